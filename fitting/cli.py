@@ -1,0 +1,114 @@
+"""The ``viscoimpact`` command line. Exit codes: 0 success, 2 bad input, 3 fit did not converge."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
+
+
+class UsageError(Exception):
+    """Bad input: printed as one line, exit code 2."""
+
+
+def _enable_x64() -> None:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _method(name: str):
+    import viscoimpact_jax as vi
+
+    if name in ("closed-form", "closed_form"):
+        return vi.ClosedForm()
+    if name == "numerical":
+        if not hasattr(vi, "Numerical"):
+            raise UsageError("--method numerical is not available in this version")
+        return vi.Numerical()
+    raise UsageError(f"--method must be 'closed-form' or 'numerical', got {name!r}")
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def cmd_example(args) -> int:
+    import warnings
+
+    import viscoimpact_jax as vi
+    from viscoimpact_jax import _example, _io
+
+    material, scene = _example.paper_example()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", vi.LargeDeformationWarning)
+        rebound = vi.simulate(material, scene)
+    traj = vi.trajectory(material, scene, _example.sample_times(rebound))
+    rows = _example.example_rows(rebound, traj, scene)
+    print("Worked example of section 5 (Goloshchapov 2019), plain reading of ../shared/spec/errata.md")
+    print(f"{'quantity':<22} {'unit':<4} {'printed':>9} {'computed':>11} {'rel.diff':>9}  status")
+    for r in rows:
+        print(f"{r['quantity']:<22} {r['unit']:<4} {r['printed']:>9g} {r['computed']:>11.6g} "
+              f"{r['rel_diff'] * 100:>8.2f}%  {r['status']}")
+    for w in caught:
+        print(f"note: {w.message}")
+    if args.method != "closed-form":
+        num = _method(args.method)
+        rn = vi.simulate(material, scene, method=num)
+        print("\nClosed form against the numerical integration of Eqs. (25), (53):")
+        print(f"{'observable':<22} {'closed form':>12} {'numerical':>12} {'rel.diff':>9}")
+        for f in ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit"):
+            a, b = float(getattr(rebound, f)), float(getattr(rn, f))
+            print(f"{f:<22} {a:>12.6g} {b:>12.6g} {(a - b) / b * 100:>8.2f}%")
+    if args.json:
+        data = _example.example_json(rebound, traj)
+        data["printed_comparison"] = rows
+        _io.atomic_write_json(args.json, data)
+        print(f"wrote {args.json}")
+    if args.plot:
+        _example.plot_figure3(material, scene, rebound, args.plot)
+        print(f"wrote {args.plot}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="viscoimpact", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("example", help="reproduce the worked example of section 5 of the paper")
+    ex.add_argument("--method", default="closed-form", help="closed-form (default) or numerical: side by side")
+    ex.add_argument("--json", metavar="FILE", help="write the Rebound fields and sampled displacements")
+    ex.add_argument("--plot", metavar="FILE.png", help="draw the paper's Figure 3")
+    ex.set_defaults(func=cmd_example)
+    _register_optional(sub)
+    return parser
+
+
+def _register_optional(sub) -> None:
+    """Subcommands that live in other modules (fit, sensitivity, simulate)."""
+    try:
+        from . import _cli_fit
+    except ImportError:
+        return
+    _cli_fit.register(sub)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _enable_x64()
+    try:
+        return args.func(args)
+    except UsageError as e:
+        print(f"viscoimpact: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except ValueError as e:  # domain errors and data errors are bad input
+        print(f"viscoimpact: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as e:
+        print(f"viscoimpact: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

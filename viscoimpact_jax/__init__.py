@@ -1,0 +1,13 @@
+"""viscoimpact_jax: viscoelastic impact of a sphere on a half-space (Goloshchapov 2019) in JAX."""
+
+from ._closed_form import ClosedForm as ClosedForm
+from ._domain import LargeDeformationWarning as LargeDeformationWarning
+from ._material import Material as Material
+from ._result import Rebound as Rebound
+from ._result import Status as Status
+from ._result import Trajectory as Trajectory
+from ._scene import Scene as Scene
+from ._simulate import simulate as simulate
+from ._simulate import trajectory as trajectory
+
+__version__ = "0.1.0"

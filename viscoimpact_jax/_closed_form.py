@@ -1,0 +1,127 @@
+"""The paper's closed-form solution (equal-work constant coefficients), Eqs. (31)-(74)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from . import _domain
+from ._kinematics import (
+    rolling_displacement,
+    rolling_velocity,
+    total_tangential_displacement,
+    total_tangential_velocity,
+)
+from ._material import Material
+from ._normal import normal_displacement, normal_solution, normal_velocity
+from ._result import Rebound, Status, Trajectory
+from ._scene import Scene
+from ._tangential import (
+    rolling_factor,
+    shear_displacement,
+    shear_velocity,
+    tangential_solution,
+)
+from ._normal import max_compression, restitution_coefficient
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedForm:
+    """The paper's closed form: Eqs. (34)-(44) for x(t), (66)-(74) for y(t). Fast, approximate
+    (errata C): the default method."""
+
+    def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
+        return closed_form_rebound(material, scene, tangential)
+
+    def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
+        return closed_form_trajectory(material, scene, t)
+
+
+def _checked_inputs(material: Material, scene: Scene):
+    """Cast, flag and sanitise the inputs; returns (material, scene, status, deformation_ratio)."""
+    material, scene = _domain.as_arrays(material, scene)
+    status = _domain.input_status(material, scene)
+    m, s = _domain.sanitize(material, scene, status == 0)
+    # Deformation bound q_xm > 0 (x_m < 1.4 R) needs x_m (Eq. 41).
+    x_m = max_compression(s.mass, s.v_normal, m.k_p, m.E_storage, s.radius, restitution_coefficient(m.E_loss / m.E_storage))
+    too_deep = rolling_factor(x_m, s.radius) <= 0
+    status = jnp.where((status == 0) & too_deep, int(Status.DEFORMATION_TOO_LARGE), status).astype(jnp.int32)
+    ratio = x_m / s.radius
+    m, s = _domain.sanitize(m, s, status == 0)
+    return m, s, status, ratio
+
+
+def _solutions(m: Material, s: Scene, status, tangential: bool):
+    normal = normal_solution(m.E_storage, m.E_loss, m.k_p, s.radius, s.mass, s.v_normal)
+    tang = None
+    if tangential:
+        tang = tangential_solution(
+            normal, m.G_storage, m.G_loss, m.k_p, m.k_h, s.radius, s.mass, s.v_tangential, s.spin
+        )
+        # Exact resonance without shear damping: (66), (67) divide by zero.
+        tiny = (jnp.finfo(tang.denominator.dtype).eps * normal.omega_x**2) ** 2
+        resonant = tang.denominator <= tiny
+        status = jnp.where((status == 0) & resonant, int(Status.RESONANCE), status).astype(jnp.int32)
+    return normal, tang, status
+
+
+def closed_form_rebound(material: Material, scene: Scene, tangential: bool = True) -> Rebound:
+    """Rebound of the closed form. ``tangential=False`` skips Eqs. (45)-(74) entirely (their fields are 0)."""
+    m, s, status, ratio = _checked_inputs(material, scene)
+    normal, tang, status = _solutions(m, s, status, tangential)
+    shape = status.shape
+    zeros = jnp.zeros(shape, dtype=normal.x_m.dtype)
+    b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
+    if tang is not None:
+        y_s_dot_end = shear_velocity(normal.tau_x, tang, normal.omega_x)
+        v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin)  # Eq. (72)
+        spin_exit = rolling_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin) / s.radius  # Eq. (74)
+        tangential_fields = dict(
+            omega_s=tang.omega_s, delta_s=tang.delta_s, v_tangential_exit=v_t_exit, spin_exit=spin_exit,
+            C_s=tang.C_s, B_s=tang.B_s, F_s=tang.F_s, A=tang.A, B=tang.B, C=tang.C,
+            omega_0s=tang.omega_0s, P_xm=tang.P_xm, q_xm=tang.q_xm, u_xm=tang.u_xm,
+        )
+    else:
+        tangential_fields = dict.fromkeys(
+            ("omega_s", "delta_s", "v_tangential_exit", "spin_exit", "C_s", "B_s", "F_s", "A", "B", "C",
+             "omega_0s", "P_xm", "q_xm", "u_xm"), zeros,
+        )
+    return Rebound(
+        restitution=b(normal.k_x),
+        max_compression=b(normal.x_m),
+        compression_time=b(normal.tau_1),
+        contact_time=b(normal.tau_x),
+        omega_x=b(normal.omega_x),
+        delta_x=b(normal.delta_x),
+        v_normal_exit=b(normal.k_x * s.v_normal),
+        C_x=b(normal.C_x),
+        B_x=b(normal.B_x),
+        omega_0x=b(normal.omega_0x),
+        deformation_ratio=b(ratio),
+        small_deformation=b(ratio <= _domain.SMALL_DEFORMATION_LIMIT),
+        valid=status == 0,
+        status=status,
+        **{k: b(v) for k, v in tangential_fields.items()},
+    )
+
+
+def closed_form_trajectory(material: Material, scene: Scene, t) -> Trajectory:
+    """Eqs. (34), (35), (69)-(74) at times ``t`` [s] (broadcast against the parameters), 0 <= t <= tau_x."""
+    m, s, status, _ = _checked_inputs(material, scene)
+    normal, tang, status = _solutions(m, s, status, True)
+    t = jnp.asarray(t, dtype=normal.x_m.dtype)
+    x = normal_displacement(t, s.v_normal, normal.omega_x, normal.delta_x)
+    x_dot = normal_velocity(t, s.v_normal, normal.omega_x, normal.delta_x)
+    y_s = shear_displacement(t, tang, normal.omega_x)
+    y_s_dot = shear_velocity(t, tang, normal.omega_x)
+    y = total_tangential_displacement(t, y_s, s.v_tangential, s.radius, s.spin)
+    y_phi = rolling_displacement(t, y_s, s.v_tangential, s.radius, s.spin)
+    y_dot = total_tangential_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
+    y_phi_dot = rolling_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
+    shape = jnp.broadcast_shapes(x.shape, y.shape, status.shape)
+    b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
+    return Trajectory(
+        t=b(t), x=b(x), x_dot=b(x_dot), y=b(y), y_dot=b(y_dot), y_s=b(y_s), y_s_dot=b(y_s_dot),
+        y_phi=b(y_phi), y_phi_dot=b(y_phi_dot), valid=b(status == 0), status=b(status),
+    )

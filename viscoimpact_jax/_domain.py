@@ -1,0 +1,169 @@
+"""Validity domain of the model (Eqs. 79, 83, and q_xm > 0), status flags and eager errors.
+
+Under jit, entries outside the domain are replaced by the paper's worked example before any physics is
+evaluated (so their outputs are finite filler values and their gradients are zero), and flagged through
+``Rebound.valid`` / ``Rebound.status``. Eager calls with concrete values raise ``ValueError`` instead.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._material import MATERIAL_FIELDS, Material
+from ._result import Status
+from ._scene import SCENE_FIELDS, Scene
+
+# The worked example of section 5 (errata.md): the filler for entries outside the domain.
+_REFERENCE = {
+    "E_storage": 2e6,
+    "E_loss": 4e5,
+    "G_storage": 2e6 / 3.0,
+    "G_loss": 2e6 / 15.0,
+    "k_p": math.sqrt(2.0),
+    "k_h": 1.0,
+    "radius": 0.01,
+    "mass": 4.0 / 3.0 * math.pi * 0.01**3 * 7800.0,
+    "v_normal": 1.0,
+    "v_tangential": 1.0,
+    "spin": 0.0,
+}
+
+SMALL_DEFORMATION_LIMIT = 0.1  # x_m / R above which the paper's small-deformation premise is stretched
+MAX_DEFORMATION_RATIO = 1.4  # q_xm > 0  <=>  x_m / R < 7/5
+
+
+def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
+    """Cast every field to one floating dtype (the promotion of the inputs; Python floats are weak)."""
+    leaves = [getattr(material, f) for f in MATERIAL_FIELDS] + [getattr(scene, f) for f in SCENE_FIELDS]
+    dtype = jnp.result_type(*leaves, 1.0)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    cast = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return jax.tree_util.tree_map(cast, material), jax.tree_util.tree_map(cast, scene)
+
+
+def input_status(material: Material, scene: Scene):
+    """Status code of each entry from the inputs alone (finite, signs, Eqs. 79 and 83)."""
+    m, s = material, scene
+    leaves = [getattr(m, f) for f in MATERIAL_FIELDS] + [getattr(s, f) for f in SCENE_FIELDS]
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves])
+    positive = functools.reduce(
+        jnp.logical_and,
+        [
+            m.E_storage > 0, m.G_storage > 0, m.k_p > 0, s.radius > 0, s.mass > 0, s.v_normal > 0,
+            m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0,
+        ],
+    )
+    # Compare through the quotient so that the status agrees with ``Material.tan_E`` exactly.
+    tan_E_ok = 3.0 * (m.E_loss / jnp.where(m.E_storage > 0, m.E_storage, 1.0)) < 1.0  # Eq. (79)
+    tan_G_ok = m.G_loss / jnp.where(m.G_storage > 0, m.G_storage, 1.0) < 1.0  # Eq. (83)
+    status = jnp.where(~tan_G_ok, int(Status.TAN_G_OUT_OF_DOMAIN), int(Status.SUCCESSFUL))
+    status = jnp.where(~tan_E_ok, int(Status.TAN_E_OUT_OF_DOMAIN), status)
+    status = jnp.where(~positive, int(Status.NONPOSITIVE_INPUT), status)
+    status = jnp.where(~finite, int(Status.NONFINITE_INPUT), status)
+    return status.astype(jnp.int32)
+
+
+def sanitize(material: Material, scene: Scene, ok) -> tuple[Material, Scene]:
+    """Replace every field of the entries where ``ok`` is False by the worked example (valid inputs)."""
+
+    def fill(obj, names, cls):
+        values = {}
+        for name in names:
+            v = getattr(obj, name)
+            values[name] = jnp.where(ok, v, jnp.asarray(_REFERENCE[name], dtype=v.dtype))
+        return cls(**values)
+
+    return fill(material, MATERIAL_FIELDS, Material), fill(scene, SCENE_FIELDS, Scene)
+
+
+def is_concrete(*trees) -> bool:
+    """True when no leaf is a tracer (an eager call with concrete values)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(trees))
+
+
+def concretely_zero(*values) -> bool:
+    """True when every value is concrete and exactly zero (used to skip the tangential model)."""
+    if not is_concrete(values):
+        return False
+    return all(bool(np.all(np.asarray(v) == 0)) for v in values)
+
+
+def _first_bad(mask) -> tuple[tuple[int, ...], str]:
+    idx = tuple(int(i) for i in np.argwhere(mask)[0]) if mask.ndim else ()
+    return idx, (f" at index {idx if len(idx) > 1 else idx[0]}" if idx else "")
+
+
+def _value(arr, idx):
+    a = np.asarray(arr)
+    return a[idx] if a.ndim else a.item()
+
+
+def raise_for_status(material: Material, scene: Scene, status, deformation_ratio) -> None:
+    """Raise ``ValueError`` naming the parameter, its value and the bound for the first invalid entry."""
+    status = np.asarray(status)
+    bad = status != int(Status.SUCCESSFUL)
+    if not bad.any():
+        return
+    idx, where = _first_bad(bad)
+    code = Status(int(status[idx] if status.ndim else status))
+    shape = status.shape
+    get = lambda obj, name: _value(np.broadcast_to(np.asarray(getattr(obj, name)), shape), idx)  # noqa: E731
+    n_bad = int(bad.sum())
+    suffix = f" ({n_bad} of {bad.size} entries invalid)" if bad.size > 1 else ""
+    if code == Status.NONFINITE_INPUT:
+        for obj, names in ((material, MATERIAL_FIELDS), (scene, SCENE_FIELDS)):
+            for name in names:
+                v = get(obj, name)
+                if not np.isfinite(v):
+                    raise ValueError(f"{name} = {v}{where} must be finite{suffix}")
+    if code == Status.NONPOSITIVE_INPUT:
+        strict = {"E_storage", "G_storage", "k_p", "radius", "mass", "v_normal"}
+        for obj, names in ((material, MATERIAL_FIELDS), (scene, SCENE_FIELDS)):
+            for name in names:
+                v = get(obj, name)
+                if name in strict and not v > 0:
+                    raise ValueError(f"{name} = {v}{where} must be > 0{suffix}")
+                if name in ("E_loss", "G_loss", "k_h") and not v >= 0:
+                    raise ValueError(f"{name} = {v}{where} must be >= 0{suffix}")
+    if code == Status.TAN_E_OUT_OF_DOMAIN:
+        tan = get(material, "E_loss") / get(material, "E_storage")
+        raise ValueError(
+            f"tan_E = E_loss / E_storage = {tan:.6g}{where} is outside the validity domain tan_E < 1/3 "
+            f"(Eq. 79; beyond it the contact is plastic, Eq. 80){suffix}"
+        )
+    if code == Status.TAN_G_OUT_OF_DOMAIN:
+        tan = get(material, "G_loss") / get(material, "G_storage")
+        raise ValueError(
+            f"tan_G = G_loss / G_storage = {tan:.6g}{where} is outside the validity domain tan_G < 1 "
+            f"(Eq. 83){suffix}"
+        )
+    if code == Status.DEFORMATION_TOO_LARGE:
+        ratio = _value(np.broadcast_to(np.asarray(deformation_ratio), shape), idx)
+        raise ValueError(
+            f"max_compression / radius = x_m / R = {ratio:.6g}{where} must be < 1.4 "
+            f"(q_xm = P_xm (1 - 5 x_m / (7 R)) > 0, Eq. 57){suffix}"
+        )
+    raise ValueError(f"{code.name}{where}: {code.message}{suffix}")
+
+
+def warn_large_deformation(deformation_ratio) -> None:
+    ratio = np.asarray(deformation_ratio)
+    if np.any(ratio > SMALL_DEFORMATION_LIMIT):
+        warnings.warn(
+            f"max_compression / radius = {float(np.max(ratio)):.3g} exceeds {SMALL_DEFORMATION_LIMIT}: the "
+            "paper's small-deformation premise is stretched (results are computed anyway; see "
+            "Rebound.small_deformation)",
+            LargeDeformationWarning,
+            stacklevel=3,
+        )
+
+
+class LargeDeformationWarning(UserWarning):
+    """x_m / R > 0.1: outside the small-deformation premise of the paper, computed anyway."""

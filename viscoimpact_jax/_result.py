@@ -1,0 +1,121 @@
+"""Result pytrees and the status enum."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import jax
+
+
+class Status(enum.IntEnum):
+    """Why an entry of a result is (in)valid. Stored as an int array in ``Rebound.status``."""
+
+    SUCCESSFUL = 0
+    NONFINITE_INPUT = 1  # an input is NaN or inf
+    NONPOSITIVE_INPUT = 2  # E', G', k_p, m, R or V0x <= 0, or E'', G'', k_h < 0
+    TAN_E_OUT_OF_DOMAIN = 3  # E''/E' >= 1/3, Eq. (79)
+    TAN_G_OUT_OF_DOMAIN = 4  # G''/G' >= 1, Eq. (83)
+    DEFORMATION_TOO_LARGE = 5  # q_xm <= 0, i.e. x_m >= 1.4 R (Eq. 57)
+    RESONANCE = 6  # omega_0s == omega_x with G'' = 0: Eqs. (66), (67) divide by zero
+    MAX_STEPS_REACHED = 7  # numerical method: the integrator ran out of steps
+    NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    Status.SUCCESSFUL: "successful",
+    Status.NONFINITE_INPUT: "an input is NaN or infinite",
+    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h >= 0",
+    Status.TAN_E_OUT_OF_DOMAIN: "tan_E = E''/E' must be < 1/3 (Eq. 79)",
+    Status.TAN_G_OUT_OF_DOMAIN: "tan_G = G''/G' must be < 1 (Eq. 83)",
+    Status.DEFORMATION_TOO_LARGE: "q_xm = P_xm (1 - 5 x_m / (7 R)) must be > 0, i.e. x_m < 1.4 R",
+    Status.RESONANCE: "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is singular",
+    Status.MAX_STEPS_REACHED: "the numerical integration reached max_steps",
+    Status.NO_SEPARATION: "the numerical integration found no end of contact",
+}
+
+
+def _pytree(cls):
+    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+
+
+@_pytree
+class Rebound:
+    """Outcome of one impact (arrays when batched). Units are SI.
+
+    restitution: k_x, normal restitution coefficient, Eq. (39) [-].
+    max_compression: x_m, maximum indentation, Eq. (41) [m].
+    compression_time: tau_1, time of maximum compression, Eq. (36) [s].
+    contact_time: tau_x = pi / omega_x, contact duration (errata A20) [s].
+    omega_x, delta_x: normal damped frequency (78) [1/s] and damping factor (43) [1/s].
+    omega_s, delta_s: tangential damped frequency (82) [1/s] and damping factor [1/s].
+    v_normal_exit: k_x V0x, rebound normal speed [m/s].
+    v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72), errata A16 [m/s].
+    spin_exit: y_phi'(tau_x) / R, exit spin, Eq. (74) [rad/s].
+    C_x [N/m], B_x [N s/m], C_s [N/m], B_s [N s/m], F_s [N]: equivalent-work constants (31), (32), (57),
+        (60), (62); A, B, C [m]: coefficients of the tangential solution (66), (67), (69).
+    omega_0x, omega_0s [1/s]; P_xm, q_xm [m]; u_xm [m^2/s]: intermediate quantities of Eqs. (31)-(62).
+    deformation_ratio: x_m / R [-]. small_deformation: x_m / R <= 0.1, the paper's small-strain premise.
+    valid: the inputs lie in the model's domain. status: a ``Status`` code (int).
+    Fields a method does not compute are NaN-free fillers (the numerical method fills the closed-form
+    constants from the closed form).
+    """
+
+    restitution: jax.Array
+    max_compression: jax.Array
+    compression_time: jax.Array
+    contact_time: jax.Array
+    omega_x: jax.Array
+    delta_x: jax.Array
+    omega_s: jax.Array
+    delta_s: jax.Array
+    v_normal_exit: jax.Array
+    v_tangential_exit: jax.Array
+    spin_exit: jax.Array
+    C_x: jax.Array
+    B_x: jax.Array
+    C_s: jax.Array
+    B_s: jax.Array
+    F_s: jax.Array
+    A: jax.Array
+    B: jax.Array
+    C: jax.Array
+    omega_0x: jax.Array
+    omega_0s: jax.Array
+    P_xm: jax.Array
+    q_xm: jax.Array
+    u_xm: jax.Array
+    deformation_ratio: jax.Array
+    small_deformation: jax.Array
+    valid: jax.Array
+    status: jax.Array
+
+
+@_pytree
+class Trajectory:
+    """Displacements [m] and velocities [m/s] of the centre of mass at the requested times.
+
+    x: normal approach (34); y_s: direct-shear displacement (69); y_phi: rolling displacement (73);
+    y = y_s + y_phi: total tangential displacement (71). ``*_dot`` are the time derivatives (35), (70),
+    (74), (72). valid / status as in ``Rebound``.
+    """
+
+    t: jax.Array
+    x: jax.Array
+    x_dot: jax.Array
+    y: jax.Array
+    y_dot: jax.Array
+    y_s: jax.Array
+    y_s_dot: jax.Array
+    y_phi: jax.Array
+    y_phi_dot: jax.Array
+    valid: jax.Array
+    status: jax.Array
+
+
+REBOUND_FIELDS = tuple(f.name for f in dataclasses.fields(Rebound))
+TRAJECTORY_FIELDS = tuple(f.name for f in dataclasses.fields(Trajectory))

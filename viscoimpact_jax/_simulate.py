@@ -1,0 +1,57 @@
+"""Public entry points: ``simulate`` and ``trajectory``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _domain
+from ._closed_form import ClosedForm
+from ._material import Material
+from ._result import Rebound, Status, Trajectory
+from ._scene import Scene
+
+
+def simulate(material: Material, scene: Scene, method=None, *, tangential: bool | None = None, throw: bool = True) -> Rebound:
+    """Simulate one impact (or a broadcast batch) and return its ``Rebound``.
+
+    Args:
+        material: ``Material`` [Pa, Pa, Pa, Pa, -, -]. scene: ``Scene`` [m, kg, m/s, m/s, rad/s].
+        method: ``ClosedForm()`` (default, the paper's closed form) or ``Numerical(...)``.
+        tangential: compute the tangential model (Eqs. 45-74). ``None``: skip it only when the scene's
+            v_tangential and spin are concretely zero, in which case its outputs are exactly 0 anyway.
+            ``False`` never traces it and fills its fields with 0.
+        throw: in an eager call with concrete values, raise ``ValueError`` for inputs outside the domain
+            (naming the parameter, its value and the bound) and warn for x_m / R > 0.1. Under jit/vmap
+            nothing is raised: read ``valid`` and ``status`` instead.
+    """
+    method = ClosedForm() if method is None else method
+    if tangential is None:
+        tangential = not _domain.concretely_zero(scene.v_tangential, scene.spin)
+    result = method.simulate(material, scene, tangential)
+    if throw and _domain.is_concrete(material, scene, result):
+        _raise_if_failed(material, scene, result.status, result.deformation_ratio)
+        _domain.warn_large_deformation(result.deformation_ratio)
+    return result
+
+
+def trajectory(material: Material, scene: Scene, t, method=None, *, throw: bool = True) -> Trajectory:
+    """Displacements and velocities at times ``t`` [s] (Eqs. 34, 35, 69-74), 0 <= t <= contact_time.
+
+    ``t`` broadcasts against the parameters: a scalar scene with a vector ``t`` gives a time series.
+    """
+    method = ClosedForm() if method is None else method
+    result = method.trajectory(material, scene, t)
+    if throw and _domain.is_concrete(material, scene, result):
+        _raise_if_failed(material, scene, result.status, np.nan)
+    return result
+
+
+def _raise_if_failed(material, scene, status, ratio) -> None:
+    status = np.asarray(status)
+    domain_codes = [int(s) for s in Status if s not in (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION)]
+    in_domain = np.isin(status, domain_codes)
+    if np.any(in_domain & (status != 0)):
+        _domain.raise_for_status(material, scene, np.where(in_domain, status, 0), ratio)
+    if np.any(status != 0):
+        code = Status(int(status[status != 0].flat[0]))
+        raise RuntimeError(f"{code.name}: {code.message} ({int((status != 0).sum())} entries)")

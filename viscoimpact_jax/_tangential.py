@@ -1,0 +1,91 @@
+"""Tangential motion: Eqs. (45)-(74) and (81)-(83) of Goloshchapov (2019), closed form.
+
+All functions are elementwise and broadcast; they follow their inputs' dtype.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from ._normal import NormalSolution, damped_frequency
+from ._numerics import safe_pow
+
+
+def contact_perimeter_term(x, radius, k_p, k_h):
+    """Eq. (46): P_x = k_h x + 2 k_p R^(1/2) x^(1/2) [m], for x [m] >= 0 (NaN-safe at x = 0)."""
+    return k_h * x + 2.0 * k_p * jnp.sqrt(radius) * safe_pow(x, 0.5)
+
+
+def rolling_factor(x, radius):
+    """Eq. (52): q_x / P_x = 1 - 5 x / (7 R) [-]."""
+    return 1.0 - 5.0 * x / (7.0 * radius)
+
+
+class TangentialSolution(NamedTuple):
+    """Closed-form constants of the tangential motion (SI units)."""
+
+    P_xm: jnp.ndarray  # (57) [m]
+    q_xm: jnp.ndarray  # (57) [m]
+    C_s: jnp.ndarray  # (57), errata A14 [N/m]
+    omega_0s: jnp.ndarray  # sqrt(C_s/m) [1/s]
+    omega_s: jnp.ndarray  # (82) [1/s]
+    B_s: jnp.ndarray  # (60) [N s/m]
+    delta_s: jnp.ndarray  # B_s/(2m) [1/s]
+    u_xm: jnp.ndarray  # (62) [m^2/s]
+    F_s: jnp.ndarray  # (62) [N]
+    A: jnp.ndarray  # (66) [m]
+    B: jnp.ndarray  # (67) [m]
+    C: jnp.ndarray  # (69) [m]
+    denominator: jnp.ndarray  # (omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2 of (66), (67) [1/s^4]
+
+
+def tangential_solution(
+    normal: NormalSolution, G_storage, G_loss, k_p, k_h, radius, mass, v_tangential, spin
+) -> TangentialSolution:
+    """Eqs. (57), (60), (62), (66), (67), (69), (82): the forced oscillator (63) of the direct shear y_s.
+
+    Args: the normal solution; G_storage G' [Pa], G_loss G'' [Pa], k_p, k_h [-], radius R [m], mass m
+    [kg], v_tangential V0y [m/s], spin omega_zi [rad/s]. omega_y = omega_s (plain reading).
+    Domain: 0 <= G''/G' < 1 (Eq. 83), q_xm > 0.
+    """
+    x_m, omega_x, tau_1 = normal.x_m, normal.omega_x, normal.tau_1
+    tan_G = G_loss / G_storage
+    P_xm = contact_perimeter_term(x_m, radius, k_p, k_h)
+    q_xm = P_xm * rolling_factor(x_m, radius)
+    C_s = 3.5 * G_storage * q_xm  # Eq. (57), errata A14
+    omega_0s = jnp.sqrt(C_s / mass)
+    omega_s = damped_frequency(omega_0s, tan_G, 1.0)  # Eq. (82)
+    B_s = 3.5 * G_loss * q_xm / omega_s  # Eq. (60)
+    delta_s = B_s / (2.0 * mass)
+    u_xm = P_xm * x_m / radius * ((5.0 / 7.0) * v_tangential + radius * spin)  # after Eq. (62)
+    F_s = u_xm * 3.5 / jnp.sin(omega_x * tau_1) * (G_storage * tau_1 + G_loss / omega_s)  # Eq. (62), A13
+    detuning = omega_0s**2 - omega_x**2
+    denominator = detuning**2 + 4.0 * delta_s**2 * omega_x**2
+    den_safe = jnp.where(denominator > 0, denominator, jnp.ones_like(denominator))
+    A = 2.0 * F_s * delta_s * omega_x / (mass * den_safe)  # Eq. (66)
+    B = -F_s * detuning / (mass * den_safe)  # Eq. (67)
+    C = (v_tangential - A * delta_s - B * omega_x) / omega_s  # after Eq. (68)
+    return TangentialSolution(P_xm, q_xm, C_s, omega_0s, omega_s, B_s, delta_s, u_xm, F_s, A, B, C, denominator)
+
+
+def shear_displacement(t, sol: TangentialSolution, omega_x):
+    """Eq. (69): y_s(t) = C e^(-d t) sin(w_s t) + A [cos(w_x t) - e^(-d t) cos(w_s t)] + B sin(w_x t) [m]."""
+    decay = jnp.exp(-sol.delta_s * t)
+    ws_t, wx_t = sol.omega_s * t, omega_x * t
+    return sol.C * decay * jnp.sin(ws_t) + sol.A * (jnp.cos(wx_t) - decay * jnp.cos(ws_t)) + sol.B * jnp.sin(wx_t)
+
+
+def shear_velocity(t, sol: TangentialSolution, omega_x):
+    """Eq. (70) with errata A16 (the exact derivative of (69)) [m/s]:
+    y_s' = C e^(-d t)[w_s cos(w_s t) - d sin(w_s t)] + A {e^(-d t)[w_s sin(w_s t) + d cos(w_s t)]
+    - w_x sin(w_x t)} + B w_x cos(w_x t)."""
+    d, ws, decay = sol.delta_s, sol.omega_s, jnp.exp(-sol.delta_s * t)
+    ws_t, wx_t = ws * t, omega_x * t
+    s, c = jnp.sin(ws_t), jnp.cos(ws_t)
+    return (
+        sol.C * decay * (ws * c - d * s)
+        + sol.A * (decay * (ws * s + d * c) - omega_x * jnp.sin(wx_t))
+        + sol.B * omega_x * jnp.cos(wx_t)
+    )
