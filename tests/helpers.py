@@ -1,0 +1,56 @@
+"""Shared jitted functions (compiled once per session) and finite-difference utilities."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import viscoimpact_jax as vi
+
+MATERIAL_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Material))
+SCENE_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Scene))
+ALL_FIELDS = MATERIAL_FIELDS + SCENE_FIELDS
+
+
+def pack(material, scene):
+    return jnp.stack([jnp.asarray(getattr(material, f), dtype=float) for f in MATERIAL_FIELDS]
+                     + [jnp.asarray(getattr(scene, f), dtype=float) for f in SCENE_FIELDS])
+
+
+def unpack(p):
+    n = len(MATERIAL_FIELDS)
+    return vi.Material(*[p[i] for i in range(n)]), vi.Scene(*[p[n + i] for i in range(len(SCENE_FIELDS))])
+
+
+simulate_jit = jax.jit(vi.simulate, static_argnames=("method", "tangential", "throw"))
+trajectory_jit = jax.jit(vi.trajectory, static_argnames=("method", "throw"))
+
+
+def central_fd(f, p, rel_step=1e-5):
+    """Central finite differences of vector-valued f at parameter vector p (float64), relative steps.
+
+    Fields that are zero (spin, v_tangential) get an absolute step."""
+    p = np.asarray(p, dtype=np.float64)
+    cols = []
+    for i in range(p.size):
+        h = rel_step * abs(p[i]) if p[i] != 0 else rel_step
+        e = np.zeros_like(p)
+        e[i] = h
+        cols.append((np.asarray(f(jnp.asarray(p + e))) - np.asarray(f(jnp.asarray(p - e)))) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+def assert_jacobian_close(J_ad, J_fd, p, f, rtol, floor=1e-3, msg=""):
+    """Compare Jacobians as elasticities N_ij = J_ij s_j / |f_i| (s_j = |p_j|, or 1 where p_j = 0):
+    |N_ad - N_fd| <= rtol * max(|N_fd|, floor). An exactly-zero derivative is held to rtol * floor."""
+    p, f = np.asarray(p, dtype=float), np.asarray(f, dtype=float)
+    s = np.where(p != 0, np.abs(p), 1.0)
+    norm = lambda J: np.asarray(J, dtype=float) * s / np.maximum(np.abs(f), 1e-300)[..., None]  # noqa: E731
+    a, b = norm(J_ad), norm(J_fd)
+    err = np.abs(a - b)
+    tol = rtol * np.maximum(np.abs(b), floor)
+    bad = err > tol
+    assert not bad.any(), f"{msg}: worst |dN| / tol = {np.max(err / tol):.3g} at {np.argwhere(bad)[:5].tolist()}"

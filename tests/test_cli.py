@@ -1,0 +1,39 @@
+"""The viscoimpact command line (subprocess: exit codes and files)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "fitting.cli", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_example_table_json_and_plot(tmp_path):
+    out, png = tmp_path / "ex.json", tmp_path / "fig3.png"
+    p = run_cli("example", "--json", str(out), "--plot", str(png))
+    assert p.returncode == 0, p.stderr
+    assert "reproduced" in p.stdout and "not reproducible (errata B" in p.stdout and "within" in p.stdout
+    data = json.loads(out.read_text())
+    for key in ("restitution", "max_compression", "omega_x", "delta_x", "compression_time", "contact_time",
+                "omega_s", "delta_s", "v_normal_exit", "v_tangential_exit", "spin_exit", "C_x", "B_x", "C_s",
+                "B_s", "F_s", "A", "B", "C", "valid", "ys_mm", "y_phi_mm", "y_mm"):
+        assert key in data, key
+    assert len(data["ys_mm"]) == 5 and abs(data["ys_mm"][-1] - (-0.96416)) < 1e-4
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert not list(tmp_path.glob(".*tmp*")), "temporary files left behind"
+
+
+def test_readme_test_command_is_what_ci_runs():
+    readme = (ROOT / "README.md").read_text()
+    ci = (ROOT / ".ci" / "run").read_text()
+    test_cmd = ".venv/bin/python -m pytest -q"
+    assert f"&& {test_cmd}\n" in readme
+    assert ci.rstrip().endswith(test_cmd)
