@@ -182,7 +182,9 @@ def test_vmap_equals_loop():
         for f in fields:
             loop[f][i] = getattr(r, f)
     for f in fields:
-        np.testing.assert_allclose(np.asarray(getattr(batched, f)), loop[f], rtol=1e-12, atol=0, err_msg=f)
+        # vector and scalar code paths of exp/log/sin may differ by an ulp, amplified by cancellation
+        scale = np.max(np.abs(loop[f]))
+        np.testing.assert_allclose(np.asarray(getattr(batched, f)), loop[f], rtol=1e-10, atol=1e-13 * scale, err_msg=f)
     # broadcasting gives the same as vmap
     broadcast = simulate_jit(mat, sc, throw=False)
     np.testing.assert_allclose(np.asarray(broadcast.contact_time), loop["contact_time"], rtol=1e-12)

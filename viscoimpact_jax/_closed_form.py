@@ -21,9 +21,9 @@ from ._tangential import (
     rolling_factor,
     shear_displacement,
     shear_velocity,
+    shear_velocity_at_contact_end,
     tangential_solution,
 )
-from ._normal import max_compression, restitution_coefficient
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,25 +39,25 @@ class ClosedForm:
 
 
 def _checked_inputs(material: Material, scene: Scene):
-    """Cast, flag and sanitise the inputs; returns (material, scene, status, deformation_ratio)."""
+    """Cast, flag and sanitise the inputs; returns (material, scene, status)."""
     material, scene = _domain.as_arrays(material, scene)
     status = _domain.input_status(material, scene)
     m, s = _domain.sanitize(material, scene, status == 0)
-    # Deformation bound q_xm > 0 (x_m < 1.4 R) needs x_m (Eq. 41).
-    x_m = max_compression(s.mass, s.v_normal, m.k_p, m.E_storage, s.radius, restitution_coefficient(m.E_loss / m.E_storage))
-    too_deep = rolling_factor(x_m, s.radius) <= 0
-    status = jnp.where((status == 0) & too_deep, int(Status.DEFORMATION_TOO_LARGE), status).astype(jnp.int32)
-    ratio = x_m / s.radius
-    m, s = _domain.sanitize(m, s, status == 0)
-    return m, s, status, ratio
+    return m, s, status
 
 
 def _solutions(m: Material, s: Scene, status, tangential: bool):
+    """Normal and tangential constants; adds the deformation (q_xm > 0) and resonance flags."""
     normal = normal_solution(m.E_storage, m.E_loss, m.k_p, s.radius, s.mass, s.v_normal)
+    # Deformation bound q_xm > 0 (x_m < 1.4 R, Eq. 57). The normal motion stays finite beyond it; the
+    # tangential one would not, so it gets a harmless x_m there (its outputs are fillers, flagged).
+    too_deep = rolling_factor(normal.x_m, s.radius) <= 0
+    status = jnp.where((status == 0) & too_deep, int(Status.DEFORMATION_TOO_LARGE), status).astype(jnp.int32)
     tang = None
     if tangential:
+        safe_normal = normal._replace(x_m=jnp.where(too_deep, 0.1 * s.radius, normal.x_m))
         tang = tangential_solution(
-            normal, m.G_storage, m.G_loss, m.k_p, m.k_h, s.radius, s.mass, s.v_tangential, s.spin
+            safe_normal, m.G_storage, m.G_loss, m.k_p, m.k_h, s.radius, s.mass, s.v_tangential, s.spin
         )
         # Exact resonance without shear damping: (66), (67) divide by zero.
         tiny = (jnp.finfo(tang.denominator.dtype).eps * normal.omega_x**2) ** 2
@@ -68,13 +68,14 @@ def _solutions(m: Material, s: Scene, status, tangential: bool):
 
 def closed_form_rebound(material: Material, scene: Scene, tangential: bool = True) -> Rebound:
     """Rebound of the closed form. ``tangential=False`` skips Eqs. (45)-(74) entirely (their fields are 0)."""
-    m, s, status, ratio = _checked_inputs(material, scene)
+    m, s, status = _checked_inputs(material, scene)
     normal, tang, status = _solutions(m, s, status, tangential)
+    ratio = normal.x_m / s.radius
     shape = status.shape
     zeros = jnp.zeros(shape, dtype=normal.x_m.dtype)
     b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
     if tang is not None:
-        y_s_dot_end = shear_velocity(normal.tau_x, tang, normal.omega_x)
+        y_s_dot_end = shear_velocity_at_contact_end(tang, normal.omega_x)
         v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin)  # Eq. (72)
         spin_exit = rolling_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin) / s.radius  # Eq. (74)
         tangential_fields = dict(
@@ -108,7 +109,7 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
 
 def closed_form_trajectory(material: Material, scene: Scene, t) -> Trajectory:
     """Eqs. (34), (35), (69)-(74) at times ``t`` [s] (broadcast against the parameters), 0 <= t <= tau_x."""
-    m, s, status, _ = _checked_inputs(material, scene)
+    m, s, status = _checked_inputs(material, scene)
     normal, tang, status = _solutions(m, s, status, True)
     t = jnp.asarray(t, dtype=normal.x_m.dtype)
     x = normal_displacement(t, s.v_normal, normal.omega_x, normal.delta_x)

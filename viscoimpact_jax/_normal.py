@@ -22,7 +22,8 @@ def max_compression(mass, v_normal, k_p, E_storage, radius, k_x):
 
     Args: mass m [kg], v_normal V0x [m/s], k_p [-], E_storage E' [Pa], radius R [m], k_x [-].
     """
-    return (15.0 * mass * v_normal**2 * k_x / (16.0 * k_p * E_storage * jnp.sqrt(radius))) ** 0.4
+    z = 15.0 * mass * v_normal**2 * k_x / (16.0 * k_p * E_storage * jnp.sqrt(radius))
+    return jnp.exp(0.4 * jnp.log(z))  # z**0.4 (z > 0 in the domain); exp/log is faster than pow on XLA:CPU
 
 
 def damped_frequency(omega_0, tan, factor):

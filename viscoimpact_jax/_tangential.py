@@ -60,7 +60,10 @@ def tangential_solution(
     B_s = 3.5 * G_loss * q_xm / omega_s  # Eq. (60)
     delta_s = B_s / (2.0 * mass)
     u_xm = P_xm * x_m / radius * ((5.0 / 7.0) * v_tangential + radius * spin)  # after Eq. (62)
-    F_s = u_xm * 3.5 / jnp.sin(omega_x * tau_1) * (G_storage * tau_1 + G_loss / omega_s)  # Eq. (62), A13
+    # Eq. (62), errata A13. sin(omega_x tau_1) = omega_x / omega_0x exactly, since tan(omega_x tau_1) =
+    # omega_x / delta_x (36) and omega_x^2 + delta_x^2 = omega_0x^2 (75, solved by 78).
+    sin_wx_tau1 = omega_x / normal.omega_0x
+    F_s = u_xm * 3.5 / sin_wx_tau1 * (G_storage * tau_1 + G_loss / omega_s)
     detuning = omega_0s**2 - omega_x**2
     denominator = detuning**2 + 4.0 * delta_s**2 * omega_x**2
     den_safe = jnp.where(denominator > 0, denominator, jnp.ones_like(denominator))
@@ -75,6 +78,14 @@ def shear_displacement(t, sol: TangentialSolution, omega_x):
     decay = jnp.exp(-sol.delta_s * t)
     ws_t, wx_t = sol.omega_s * t, omega_x * t
     return sol.C * decay * jnp.sin(ws_t) + sol.A * (jnp.cos(wx_t) - decay * jnp.cos(ws_t)) + sol.B * jnp.sin(wx_t)
+
+
+def shear_velocity_at_contact_end(sol: TangentialSolution, omega_x):
+    """Eq. (70) (errata A16) at t = tau_x = pi / omega_x, where sin(omega_x t) = 0, cos(omega_x t) = -1 [m/s]."""
+    t = jnp.pi / omega_x
+    d, ws, decay = sol.delta_s, sol.omega_s, jnp.exp(-sol.delta_s * t)
+    s, c = jnp.sin(ws * t), jnp.cos(ws * t)
+    return sol.C * decay * (ws * c - d * s) + sol.A * decay * (ws * s + d * c) - sol.B * omega_x
 
 
 def shear_velocity(t, sol: TangentialSolution, omega_x):

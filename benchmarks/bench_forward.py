@@ -1,0 +1,91 @@
+"""Forward throughput: jit+vmap closed form against a numpy-vectorised version, same process.
+
+Run: python benchmarks/bench_forward.py [--n 1000000] [--repeat 5]
+Prints impacts per second (run time; compile time separately), float64 and float32, the full model, the
+normal-only model (restitution, contact_time), and single outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(__file__))
+import numpy_model  # noqa: E402
+
+import viscoimpact_jax as vi  # noqa: E402
+
+
+def best_of(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def make_jax(outputs, tangential):
+    def f(E1, E2, G1, G2, kp, kh, R, m, V, Vy, w):
+        r = vi.simulate(vi.Material(E1, E2, G1, G2, kp, kh), vi.Scene(R, m, V, Vy, w), tangential=tangential, throw=False)
+        return tuple(getattr(r, o) for o in outputs)
+
+    return jax.jit(jax.vmap(f))
+
+
+KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--n", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args(argv)
+    n = args.n
+    print(f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores, n = {n:,} impacts\n")
+    full = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
+    variants = [
+        ("full model (4 outputs)", full, True),
+        ("normal only (restitution, contact_time)", ("restitution", "contact_time"), False),
+        ("one output: v_tangential_exit", ("v_tangential_exit",), True),
+        ("one output: contact_time", ("contact_time",), False),
+    ]
+    rows = []
+    for dtype in (np.float64, np.float32):
+        inp = numpy_model.random_inputs(n, dtype=dtype)
+        args_np = [inp[k] for k in KEYS]
+        args_jx = [jax.device_put(a) for a in args_np]
+        numpy_full = best_of(lambda: numpy_model.closed_form(*args_np), args.repeat)
+        numpy_normal = best_of(lambda: numpy_model.closed_form(*args_np, tangential=False), args.repeat)
+        for label, outputs, tangential in variants:
+            f = make_jax(outputs, tangential)
+            t0 = time.perf_counter()
+            compiled = f.lower(*args_jx).compile()
+            compile_s = time.perf_counter() - t0
+            jax.block_until_ready(compiled(*args_jx))
+            run_s = best_of(lambda: jax.block_until_ready(compiled(*args_jx)), args.repeat)
+            base = numpy_full if tangential else numpy_normal
+            rows.append((np.dtype(dtype).name, label, compile_s, run_s, n / run_s, n / base, base / run_s))
+        rows.append((np.dtype(dtype).name, "numpy vectorised, full model", float("nan"), numpy_full, n / numpy_full, n / numpy_full, 1.0))
+        rows.append((np.dtype(dtype).name, "numpy vectorised, normal only", float("nan"), numpy_normal, n / numpy_normal, n / numpy_normal, 1.0))
+    print(f"| dtype | variant | compile [s] | run [s] | impacts/s | numpy impacts/s (same outputs) | speed-up vs numpy |")
+    print("|---|---|---|---|---|---|---|")
+    for d, label, c, r, ips, nps, ratio in rows:
+        cs = "-" if np.isnan(c) else f"{c:.2f}"
+        print(f"| {d} | {label} | {cs} | {r:.4f} | {ips:.3e} | {nps:.3e} | {ratio:.2f}x |")
+    by = {(d, l): r for d, l, c, r, *_ in rows}
+    for d in ("float64", "float32"):
+        ratio = by[(d, "full model (4 outputs)")] / by[(d, "normal only (restitution, contact_time)")]
+        print(f"\n{d}: normal-only is {ratio:.2f}x faster than the full model (run time, jit+vmap)")
+
+
+if __name__ == "__main__":
+    main()
