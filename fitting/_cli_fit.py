@@ -1,0 +1,66 @@
+"""``viscoimpact fit``: the main job."""
+
+from __future__ import annotations
+
+import sys
+
+
+def _parse_fix(items) -> dict:
+    from .cli import UsageError
+
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise UsageError(f"--fix expects NAME=VALUE, got {item!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"--fix {name}: {value!r} is not a number") from None
+    return out
+
+
+def cmd_fit(args) -> int:
+    import os
+
+    from viscoimpact_jax._io import atomic_write_json
+
+    from . import _report, fit, load_impacts
+    from .cli import EXIT_NOT_CONVERGED, EXIT_OK, UsageError, _method
+
+    for out in (args.json, args.plot):
+        if out and os.path.abspath(out) == os.path.abspath(args.csv):
+            raise UsageError(f"refusing to overwrite the input file {args.csv}")
+    impacts = load_impacts(args.csv)
+    method = _method(args.method)
+
+    def progress(step, loss):
+        print(f"  step {int(step):5d}  loss {float(loss):.6g}", file=sys.stderr, flush=True)
+
+    print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; observed: {', '.join(impacts.observables)})",
+          file=sys.stderr)
+    result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
+                 n_starts=args.starts, max_steps=args.max_steps, progress=progress if not args.quiet else None)
+    print(_report.table(result))
+    print(_report.quality(result))
+    if args.json:
+        atomic_write_json(args.json, result.to_json())
+        print(f"wrote {args.json}")
+    if args.plot:
+        _report.plot(result, impacts, args.plot)
+        print(f"wrote {args.plot}")
+    return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)")
+    p.add_argument("csv", help="impacts CSV")
+    p.add_argument("--method", default="closed-form", help="closed-form (default) or numerical")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable)")
+    p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU))")
+    p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--json", metavar="FILE", help="write parameters, std_errors, determined, converged, loss, n_rows")
+    p.add_argument("--plot", metavar="FILE.png", help="measured against predicted")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=cmd_fit)

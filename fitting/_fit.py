@@ -1,0 +1,353 @@
+"""The inverse problem: fit E', E'', G', G'', k_p to impacts with an optax loop (jitted end to end)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import viscoimpact_jax as vi
+
+from ._data import Impacts
+from ._loss import pack_data, predictions, residuals
+from ._transforms import PARAMETERS, SLOTS, Parameterisation
+
+NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
+
+
+@dataclasses.dataclass(frozen=True)
+class Identifiability:
+    """What the data determine, from J^T J of the weighted residuals in log-parameter space.
+
+    names: the log-parameters analysed (free ones); eigenvalues (ascending) and eigenvectors (columns);
+    condition_number: max/min eigenvalue (inf when singular); determined: name -> bool for all five;
+    undetermined_combinations / determined_combinations: plain-language statements; warnings: list.
+    """
+
+    names: tuple
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    condition_number: float
+    determined: dict
+    determined_combinations: list
+    undetermined_combinations: list
+    warnings: list
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """Outcome of ``fit``. Parameters in Pa (moduli) and - (k_p)."""
+
+    material: vi.Material
+    parameters: dict
+    std_errors: dict
+    correlation: np.ndarray  # over PARAMETERS (NaN rows/cols for fixed or undetermined ones)
+    residuals: dict  # observable -> per-row weighted residuals (NaN where not observed)
+    predictions: dict  # observable -> per-row predictions
+    loss_history: np.ndarray
+    loss: float
+    converged: bool
+    status: str
+    identifiability: Identifiability
+    fixed: tuple
+    n_rows: int
+    n_steps: int
+    starts: dict  # multi-start: "loss" (n_starts,), "parameters" name -> (n_starts,), "converged"
+
+    @property
+    def determined(self) -> dict:
+        return self.identifiability.determined
+
+    def to_json(self) -> dict:
+        f = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
+        return {
+            "parameters": {k: float(v) for k, v in self.parameters.items()},
+            "std_errors": {k: f(v) for k, v in self.std_errors.items()},
+            "determined": {k: bool(v) for k, v in self.determined.items()},
+            "fixed": list(self.fixed),
+            "converged": bool(self.converged),
+            "status": self.status,
+            "loss": float(self.loss),
+            "n_rows": int(self.n_rows),
+            "n_steps": int(self.n_steps),
+            "condition_number": f(self.identifiability.condition_number),
+            "determined_combinations": self.identifiability.determined_combinations,
+            "undetermined_combinations": self.identifiability.undetermined_combinations,
+            "warnings": self.identifiability.warnings,
+        }
+
+
+# --- the jitted solver --------------------------------------------------------------------------------
+
+def _loss_fn(z, base, data, observables, method, param):
+    mat = param.material(z, base, dtype=data["obs"].dtype)
+    r = residuals(mat, data, observables, method)
+    n = jnp.maximum(jnp.sum(data["mask"]), 1)
+    return 0.5 * jnp.sum(r**2) / n
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
+def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
+    """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history."""
+    fun = functools.partial(_loss_fn, base=base, data=data, observables=observables, method=method, param=param)
+    lbfgs = optimizer is None
+    opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
+    vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
+
+    def one(z_init):
+        def step(carry):
+            z, state, k, hist, _, _ = carry
+            value, grad = vg(z, state=state) if lbfgs else vg(z)
+            updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
+            z_new = optax.apply_updates(z, updates)
+            if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
+                jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
+            return z_new, state, k + 1, hist.at[k].set(value), jnp.linalg.norm(grad), value
+
+        def cond(carry):
+            _, _, k, _, gnorm, _ = carry
+            return (k == 0) | ((k < max_steps) & (gnorm >= tol))
+
+        hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
+        init = (z_init, opt.init(z_init), jnp.asarray(0), hist, jnp.asarray(jnp.inf, z_init.dtype), jnp.asarray(jnp.inf, z_init.dtype))
+        z, _, k, hist, _, _ = jax.lax.while_loop(cond, step, init)
+        value, grad = jax.value_and_grad(fun)(z)
+        return z, value, jnp.linalg.norm(grad), k, hist
+
+    return jax.vmap(one)(z0)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _jacobian(z, base, data, *, observables, method, param):
+    f = lambda zz: residuals(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)  # noqa: E731
+    return jax.jacfwd(f)(z)
+
+
+def _log_params(z, base, param):
+    p = param.parameters(z, base)
+    return jnp.log(jnp.stack([jnp.asarray(p[n], dtype=z.dtype) for n in PARAMETERS]))
+
+
+# --- initial values -----------------------------------------------------------------------------------
+
+def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
+    """A data-driven start: tan_E from the mean restitution (Eq. 39'), k_p E' from the contact times
+    (contact_time scales as (k_p E')^(-2/5) at fixed tan_E), G' = E'/3, tan_G = 0.2, k_p = sqrt(2)."""
+    obs = impacts.observed
+    k_p = fix.get("k_p", math.sqrt(2.0))
+    tan_E = fix.get("tan_E", 0.1)
+    if "restitution" in obs and np.any(~np.isnan(obs["restitution"])) and "tan_E" not in fix:
+        kx = float(np.nanmean(obs["restitution"]))
+        tan_E = min(max(math.pi / 3 * (1 - kx) / (1 + kx), 0.003), 0.3)  # Eq. (39')
+    E1 = fix.get("E_storage", 1e7)
+    if "contact_time" in obs and np.any(~np.isnan(obs["contact_time"])) and "E_storage" not in fix:
+        K0 = 1e7 * k_p
+        m0 = vi.Material(K0 / k_p, tan_E * K0 / k_p, K0 / k_p / 3, 0.0, k_p)
+        sc = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal)
+        tau0 = np.asarray(vi.simulate(m0, sc, tangential=False, throw=False).contact_time)
+        ratio = np.nanmedian(tau0 / obs["contact_time"])
+        E1 = K0 * ratio**2.5 / k_p
+    params = {"E_storage": E1, "E_loss": tan_E * E1, "k_p": k_p}
+    G1 = E1 / 3.0 if tie_poisson is None else E1 / (2 * (1 + tie_poisson))
+    G1 = fix.get("G_storage", G1)
+    params.update(G_storage=G1, G_loss=fix.get("tan_G", 0.2) * G1)
+    if "E_loss" in fix:
+        params["E_loss"] = fix["E_loss"]
+        params["E_storage"] = max(params["E_storage"], fix["E_loss"] / 0.25)
+    if "G_loss" in fix:
+        params["G_loss"] = fix["G_loss"]
+        params["G_storage"] = max(params["G_storage"], fix["G_loss"] / 0.5)
+    return params
+
+
+# --- identifiability ----------------------------------------------------------------------------------
+
+_PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p"}
+
+
+def _combination_text(v, names) -> str:
+    """A direction in log-parameter space as a monomial, e.g. (1, 1, -1) -> E'*E''/k_p."""
+    v = np.asarray(v) / np.max(np.abs(v))
+    v = v * np.sign(v[np.argmax(np.abs(v))])
+    power = lambda n, c: _PRETTY[n] if abs(abs(c) - 1) < 1e-4 else f"{_PRETTY[n]}^{abs(c):.3g}"  # noqa: E731
+    num = [power(n, c) for n, c in zip(names, v) if c > 1e-6]
+    den = [power(n, c) for n, c in zip(names, v) if c < -1e-6]
+    text = "*".join(num) or "1"
+    return text + ("/" + ("*".join(den) if len(den) == 1 else "(" + "*".join(den) + ")") if den else "")
+
+
+def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
+    JTJ = J_theta.T @ J_theta
+    lam, vec = np.linalg.eigh(JTJ) if JTJ.size else (np.zeros(0), np.zeros((0, 0)))
+    lam_max = float(lam.max()) if lam.size else 0.0
+    null = lam <= NULL_RTOL * lam_max if lam.size else np.zeros(0, bool)
+    cond = float(lam_max / lam.min()) if lam.size and lam.min() > 0 else math.inf
+    determined = {p: False for p in PARAMETERS}
+    null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
+    for i, n in enumerate(names):
+        determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))
+    undetermined, determined_combos, warnings = [], [], []
+    for k in range(null_vecs.shape[1]):
+        undetermined.append(f"{_combination_text(null_vecs[:, k], names)} is not determined by the data")
+    # determined simple combinations: single parameters, products and ratios of pairs in the row space
+    row_space = vec[:, ~null] if lam.size else np.zeros((0, 0))
+    for n in names:
+        if determined[n]:
+            determined_combos.append(_PRETTY[n])
+    basis = []
+    if null_vecs.shape[1]:
+        for (i, a), (j, b) in itertools.combinations(enumerate(names), 2):
+            if determined[a] or determined[b]:
+                continue
+            for sign, text in ((1, f"{_PRETTY[a]}*{_PRETTY[b]}"), (-1, f"{_PRETTY[b]}/{_PRETTY[a]}" if a.endswith("storage") else f"{_PRETTY[a]}/{_PRETTY[b]}")):
+                u = np.zeros(len(names))
+                u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
+                u /= np.linalg.norm(u)
+                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < 1e-5
+                if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
+                    basis.append(u)
+                    determined_combos.append(text)
+    for n in structural_zero:
+        warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value")
+    if undetermined:
+        warnings.append("the data determine only " + (", ".join(determined_combos) or "no combination")
+                        + "; " + "; ".join(undetermined) + ". Fix a parameter (--fix) or add observations.")
+    if null_vecs.shape[1] == 0 and cond > 1e12:
+        warnings.append(f"J^T J is ill-conditioned (condition number {cond:.3g}): error bars are unreliable")
+    for n in fixed:
+        if n in determined:
+            determined[n] = False
+    return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings)
+
+
+# --- the public entry point ---------------------------------------------------------------------------
+
+def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
+        max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None) -> FitResult:
+    """Fit the material to ``impacts``; see the module and README for the model of the data.
+
+    Args:
+        impacts: ``Impacts`` (from ``load_impacts`` or ``Impacts.from_arrays``).
+        method: ``ClosedForm()`` (default) or ``Numerical(...)``.
+        init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
+        fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h).
+        tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
+        optimizer: an optax GradientTransformation; default ``optax.lbfgs()``.
+        max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space).
+        n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
+        progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
+    """
+    method = vi.ClosedForm() if method is None else method
+    fix = dict(fix or {})
+    param = Parameterisation.build(fix, tie_poisson)
+    observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
+    if not observables:
+        raise ValueError("no observed values to fit")
+    data = pack_data(impacts, observables)
+    all_sigma = data.pop("all_sigma")
+    if isinstance(init, vi.Material):
+        init = {n: float(getattr(init, n)) for n in PARAMETERS}
+    start = default_initial(impacts, fix, tie_poisson)
+    start.update({k: float(v) for k, v in (init or {}).items()})
+    unknown = set(init or {}) - set(PARAMETERS)
+    if unknown:
+        raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
+    slots = param.all_slots_from_parameters(start)
+    base = {s: jnp.asarray(v) for s, v in slots.items()}
+
+    # Structural dependence: a slot whose Jacobian column is exactly zero at the start is left alone.
+    z_full = jnp.asarray([slots[s] for s in param.free])
+    J0 = np.asarray(_jacobian(z_full, base, data, observables=observables, method=method, param=param))
+    used = [s for i, s in enumerate(param.free) if np.any(J0[:, i] != 0)]
+    unused_slots = [s for s in param.free if s not in used]
+    param_used = param.with_free(used)
+    slot_params = {"log_E": ["E_storage"], "logit_tan_E": ["E_loss"], "log_G": ["G_storage"],
+                   "logit_tan_G": ["G_loss"], "log_k_p": ["k_p"]}
+    structural_zero = [p for s in unused_slots for p in slot_params[s]]
+    if not used:
+        raise ValueError("no free parameter affects the observed columns")
+
+    z0 = jnp.asarray([slots[s] for s in param_used.free])
+    if n_starts > 1:
+        rng = np.random.default_rng(seed)
+        spread = np.where([s.startswith("log_") for s in param_used.free], math.log(10.0), 2.0)
+        offsets = rng.uniform(-1.0, 1.0, (n_starts - 1, z0.size)) * spread
+        z0s = jnp.concatenate([z0[None], z0[None] + jnp.asarray(offsets)], axis=0)
+    else:
+        z0s = z0[None]
+    z, loss, gnorm, steps, hist = _solve(z0s, base, data, jnp.asarray(tol), observables=observables,
+                                         method=method, param=param_used, optimizer=optimizer,
+                                         max_steps=max_steps, progress=progress)
+    loss, gnorm, steps, hist = map(np.asarray, (loss, gnorm, steps, hist))
+    finite = np.isfinite(loss)
+    best = int(np.argmin(np.where(finite, loss, np.inf)))
+    z_best = z[best]
+    converged = bool(finite[best] and gnorm[best] < tol)
+    if not finite[best]:
+        status = "the loss is not finite at any start"
+    elif converged:
+        status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
+    else:
+        status = (f"not converged: |grad| = {gnorm[best]:.2e} >= tol = {tol:g} after {int(steps[best])} steps "
+                  f"(max_steps = {max_steps})")
+
+    # Covariance (Gauss-Newton) in log-parameter space.
+    J_z = np.asarray(_jacobian(z_best, base, data, observables=observables, method=method, param=param_used))
+    H = np.asarray(jax.jacfwd(_log_params)(z_best, base, param_used))  # d log p / dz, (5, k)
+    varying = [i for i in range(len(PARAMETERS)) if np.any(H[i] != 0)]
+    # free log-parameters: one per slot, the first parameter each slot moves
+    free_idx = []
+    for k in range(H.shape[1]):
+        i = next(i for i in varying if H[i, k] != 0 and i not in free_idx)
+        free_idx.append(i)
+    T = H[free_idx]  # d theta / dz, square
+    J_theta = J_z @ np.linalg.inv(T)
+    names = [PARAMETERS[i] for i in free_idx]
+    fixed_names = [p for p in PARAMETERS if not any(H[PARAMETERS.index(p)] != 0)]
+    ident = identifiability(J_theta, names, structural_zero, [p for p in fixed_names if p not in structural_zero])
+
+    r = np.asarray(residuals(param_used.material(z_best, base, dtype=data["obs"].dtype), data, observables, method))
+    n_res = int(np.asarray(data["mask"]).sum())
+    dof = max(n_res - len(used), 1)
+    s2 = 1.0 if all_sigma else float(np.sum(r**2) / dof)
+    JTJ = J_z.T @ J_z
+    cov_z = s2 * np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
+    cov_logp = H @ cov_z @ H.T
+    pvals = {n: float(v) for n, v in param_used.parameters(z_best, base).items()}
+    std, corr = {}, np.full((5, 5), np.nan)
+    sd = np.sqrt(np.clip(np.diag(cov_logp), 0, None))
+    for i, n in enumerate(PARAMETERS):
+        if n in structural_zero or (n not in fixed_names and not ident.determined[n]):
+            std[n] = math.nan  # not determined by the data
+        elif n in fixed_names:
+            std[n] = 0.0  # held fixed (or tied)
+        else:
+            std[n] = pvals[n] * float(sd[i])
+    ok = [i for i, n in enumerate(PARAMETERS) if sd[i] > 0 and ident.determined.get(n, False)]
+    for i in ok:
+        for j in ok:
+            corr[i, j] = cov_logp[i, j] / (sd[i] * sd[j])
+
+    mat = param_used.material(z_best, base, dtype=data["obs"].dtype)
+    pred, _ = predictions(mat, data, observables, method)
+    pred = np.asarray(pred)
+    mask = np.asarray(data["mask"])
+    rr = r.reshape(pred.shape)
+    res = {o: np.where(mask[:, j], rr[:, j], np.nan) for j, o in enumerate(observables)}
+    pr = {o: pred[:, j] for j, o in enumerate(observables)}
+    start_params = jax.vmap(lambda zz: jnp.stack([jnp.asarray(v) for v in param_used.parameters(zz, base).values()]))(z)
+    starts = {"loss": loss, "converged": gnorm < tol,
+              "parameters": {n: np.asarray(start_params[:, i]) for i, n in enumerate(param_used.parameters(z_best, base))}}
+    h = hist[best]
+    return FitResult(
+        material=mat, parameters=pvals, std_errors=std, correlation=corr, residuals=res, predictions=pr,
+        loss_history=h[~np.isnan(h)], loss=float(loss[best]), converged=converged, status=status,
+        identifiability=ident, fixed=tuple(p for p in fixed_names if p not in structural_zero),
+        n_rows=impacts.n_rows, n_steps=int(steps[best]), starts=starts,
+    )

@@ -1,0 +1,125 @@
+"""Bounded parameterisation: an unconstrained vector z maps onto the validity domain.
+
+Slots of z (each present only when it is free):
+  log_E: log E' [log Pa]     logit_tan_E: tan_E = (1/3) sigmoid(z) (Eq. 79)
+  log_G: log G' [log Pa]     logit_tan_G: tan_G = sigmoid(z) (Eq. 83)
+  log_k_p: log k_p
+Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; a fixed loss modulus turns
+its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+import viscoimpact_jax as vi
+
+PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p")
+FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h")
+SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p")
+TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameterisation:
+    """Static description of which parameters are free. Hashable (a jit static argument)."""
+
+    fixed: tuple[tuple[str, float], ...] = ()
+    tie_poisson: float | None = None
+    free: tuple[str, ...] = SLOTS  # free slots, in SLOTS order
+
+    @classmethod
+    def build(cls, fix=None, tie_poisson=None) -> "Parameterisation":
+        fix = dict(fix or {})
+        for k, v in fix.items():
+            if k not in FIXABLE:
+                raise ValueError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
+            if not (isinstance(v, (int, float)) and math.isfinite(v)) or (v <= 0 and k not in ("E_loss", "G_loss", "tan_E", "tan_G", "k_h")) or v < 0:
+                raise ValueError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli and tangents)")
+        if "tan_E" in fix and not fix["tan_E"] < 1 / 3:
+            raise ValueError(f"fixed tan_E = {fix['tan_E']} must be < 1/3 (Eq. 79)")
+        if "tan_G" in fix and not fix["tan_G"] < 1:
+            raise ValueError(f"fixed tan_G = {fix['tan_G']} must be < 1 (Eq. 83)")
+        for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
+            if sum(k in fix for k in (S, L, T)) > 2:
+                raise ValueError(f"fix at most two of {S}, {L}, {T}")
+        if tie_poisson is not None:
+            if not (-1.0 < tie_poisson <= 0.5):
+                raise ValueError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
+            if "G_storage" in fix:
+                raise ValueError("G_storage cannot be both fixed and tied to E_storage by tie_poisson")
+        free = []
+        for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
+            storage_given = S in fix or (pair == "G" and tie_poisson is not None)
+            if not storage_given and L not in fix and T not in fix:
+                free += [f"log_{pair}", f"logit_tan_{pair}"]
+            elif not storage_given and T in fix and L not in fix:
+                free.append(f"log_{pair}")
+            elif not storage_given and L in fix and T in fix:
+                pass
+            elif T not in fix and not (storage_given and L in fix):
+                free.append(f"logit_tan_{pair}")
+        if "k_p" not in fix:
+            free.append("log_k_p")
+        free = tuple(s for s in SLOTS if s in free)
+        return cls(tuple(sorted(fix.items())), tie_poisson, free)
+
+    def with_free(self, free) -> "Parameterisation":
+        return dataclasses.replace(self, free=tuple(s for s in SLOTS if s in free))
+
+    @property
+    def fixed_dict(self) -> dict:
+        return dict(self.fixed)
+
+    # --- z <-> parameters --------------------------------------------------------------------------
+
+    def parameters(self, z, base: dict) -> dict:
+        """Map the free slots ``z`` (and ``base`` values for slots not free) to the five parameters."""
+        fix = self.fixed_dict
+        slot = {s: z[i] for i, s in enumerate(self.free)}
+        out = {}
+        for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
+            tan_max = TAN_MAX[pair]
+            get_slot = lambda name, default: slot[name] if name in slot else default  # noqa: E731
+            if pair == "G" and self.tie_poisson is not None:
+                storage = out["E_storage"] / (2.0 * (1.0 + self.tie_poisson))
+            elif S in fix:
+                storage = fix[S]
+            else:
+                storage = None
+            if T in fix:
+                tan = fix[T]
+            elif L in fix and storage is not None:
+                tan = fix[L] / storage
+            else:
+                tan = tan_max * jax.nn.sigmoid(get_slot(f"logit_tan_{pair}", base[f"logit_tan_{pair}"]))
+            if storage is None:
+                storage = fix[L] / tan if L in fix else jnp.exp(get_slot(f"log_{pair}", base[f"log_{pair}"]))
+            out[S] = storage
+            out[L] = fix[L] if L in fix else tan * storage
+        out["k_p"] = fix["k_p"] if "k_p" in fix else jnp.exp(slot.get("log_k_p", base["log_k_p"]))
+        return out
+
+    def material(self, z, base: dict, dtype=None) -> vi.Material:
+        p = self.parameters(z, base)
+        k_h = self.fixed_dict.get("k_h", 1.0)
+        cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
+        return vi.Material(*(cast(p[n]) for n in PARAMETERS), cast(k_h))
+
+    def all_slots_from_parameters(self, params: dict) -> dict:
+        """Slot values (all five) for given parameter values (used for initial points)."""
+        tE = params["E_loss"] / params["E_storage"]
+        tG = params["G_loss"] / params["G_storage"]
+        logit = lambda u: math.log(u / (1.0 - u))  # noqa: E731
+        clip = lambda u: min(max(u, 1e-9), 1 - 1e-9)  # noqa: E731
+        return {
+            "log_E": math.log(params["E_storage"]),
+            "logit_tan_E": logit(clip(3.0 * tE)),
+            "log_G": math.log(params["G_storage"]),
+            "logit_tan_G": logit(clip(tG)),
+            "log_k_p": math.log(params["k_p"]),
+        }
