@@ -101,22 +101,26 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
     vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
 
     def one(z_init):
+        # carry: (z, optimiser state, step, loss history, last evaluated point, its |grad|)
         def step(carry):
             z, state, k, hist, _, _ = carry
             value, grad = vg(z, state=state) if lbfgs else vg(z)
+            gnorm = jnp.linalg.norm(grad)
             updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
             z_new = optax.apply_updates(z, updates)
             if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
                 jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
-            return z_new, state, k + 1, hist.at[k].set(value), jnp.linalg.norm(grad), value
+            return z_new, state, k + 1, hist.at[k].set(value), z, gnorm
 
         def cond(carry):
-            _, _, k, _, gnorm, _ = carry
+            _, _, k, _, _, gnorm = carry
             return (k == 0) | ((k < max_steps) & (gnorm >= tol))
 
         hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
-        init = (z_init, opt.init(z_init), jnp.asarray(0), hist, jnp.asarray(jnp.inf, z_init.dtype), jnp.asarray(jnp.inf, z_init.dtype))
-        z, _, k, hist, _, _ = jax.lax.while_loop(cond, step, init)
+        init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
+        z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
+        # Stopped on tolerance: return the point whose gradient passed; else the latest iterate.
+        z = jnp.where(gnorm_eval < tol, z_eval, z_last)
         value, grad = jax.value_and_grad(fun)(z)
         return z, value, jnp.linalg.norm(grad), k, hist
 

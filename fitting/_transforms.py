@@ -115,7 +115,8 @@ class Parameterisation:
         tE = params["E_loss"] / params["E_storage"]
         tG = params["G_loss"] / params["G_storage"]
         logit = lambda u: math.log(u / (1.0 - u))  # noqa: E731
-        clip = lambda u: min(max(u, 1e-9), 1 - 1e-9)  # noqa: E731
+        # keep starts off the saturated ends of the sigmoid (a start at the bound has no gradient)
+        clip = lambda u: min(max(u, 1e-3), 0.95)  # noqa: E731
         return {
             "log_E": math.log(params["E_storage"]),
             "logit_tan_E": logit(clip(3.0 * tE)),

@@ -8,7 +8,7 @@ import sys
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
 
 
-class UsageError(Exception):
+class UsageError(ValueError):
     """Bad input: printed as one line, exit code 2."""
 
 

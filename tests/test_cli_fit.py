@@ -1,0 +1,49 @@
+"""viscoimpact fit: exit codes (subprocess), JSON keys, the input file is never overwritten."""
+
+from __future__ import annotations
+
+import json
+
+from test_cli import ROOT, run_cli
+
+
+def test_fit_bundled_data_exit_0_json_plot(tmp_path):
+    out, png = tmp_path / "fit.json", tmp_path / "fit.png"
+    p = run_cli("fit", "data/impacts.csv", "--json", str(out), "--plot", str(png), "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert "determined" in p.stdout and "E_storage" in p.stdout
+    data = json.loads(out.read_text())
+    for key in ("parameters", "std_errors", "determined", "converged", "loss", "n_rows"):
+        assert key in data
+    assert data["n_rows"] == 60 and data["converged"] is True
+    # the truth of data/make_impacts.py lies within 3 standard errors
+    truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=2**0.5)
+    for k, v in truth.items():
+        assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
+    assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_fit_bad_input_exit_2_one_line(tmp_path):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("radius_m,mass_kg,v_normal_mps,v_tangential_mps,restitution\n0.01,x,1,1,0.7\n")
+    p = run_cli("fit", str(bad))
+    assert p.returncode == 2
+    assert "Traceback" not in p.stderr
+    err = [l for l in p.stderr.splitlines() if l.startswith("viscoimpact: error")]
+    assert len(err) == 1 and "row 2" in err[0] and "mass_kg" in err[0]
+    p = run_cli("fit", str(tmp_path / "missing.csv"))
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+
+
+def test_fit_not_converged_exit_3():
+    p = run_cli("fit", "data/impacts.csv", "--max-steps", "2", "--quiet")
+    assert p.returncode == 3, (p.returncode, p.stderr)
+    assert "not converged" in p.stdout
+
+
+def test_fit_refuses_to_overwrite_input(tmp_path):
+    src = (ROOT / "data" / "paper_example.csv").read_text()
+    f = tmp_path / "in.csv"
+    f.write_text(src)
+    p = run_cli("fit", str(f), "--json", str(f))
+    assert p.returncode == 2 and f.read_text() == src

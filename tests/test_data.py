@@ -1,0 +1,64 @@
+"""fitting.load_impacts: each DataError names the file, the row (header = row 1) and the column."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import fitting
+
+HEADER = "radius_m,mass_kg,v_normal_mps,v_tangential_mps,restitution,contact_time_s"
+GOOD = ["0.01,0.0326726,1.0,1.0,0.68,0.0056", "0.005,0.004,2.0,0.5,0.7,0.002"]
+
+
+def write(tmp_path, text, name="impacts.csv", encoding="utf-8"):
+    p = tmp_path / name
+    p.write_bytes(text.encode(encoding))
+    return p
+
+
+def rows(*lines, header=HEADER):
+    return "\n".join([header, *lines]) + "\n"
+
+
+def test_good_file(tmp_path):
+    imp = fitting.load_impacts(write(tmp_path, rows(*GOOD)))
+    assert imp.n_rows == 2 and set(imp.observables) == {"restitution", "contact_time"}
+    np.testing.assert_allclose(imp.spin, 0.0)
+
+
+def test_semicolon_and_bom_and_density(tmp_path):
+    text = rows("0.01;7800;1.0;1.0;0.68;", "0.01;7800;2.0;0.0;;0.004", header="radius_m;density_kgm3;v_normal_mps;v_tangential_mps;restitution;contact_time_s")
+    imp = fitting.load_impacts(write(tmp_path, "\ufeff" + text))
+    assert imp.mass[0] == pytest.approx(4 / 3 * np.pi * 0.01**3 * 7800)
+    assert np.isnan(imp.observed["contact_time"][0]) and np.isnan(imp.observed["restitution"][1])
+
+
+@pytest.mark.parametrize(
+    "text,expected",
+    [
+        (rows(GOOD[0], header="radius_m,mass_kg,v_tangential_mps,restitution"), ["row 1", "v_normal_mps"]),
+        (rows(GOOD[0], header="radius_m,v_normal_mps,v_tangential_mps,restitution"), ["row 1", "mass_kg or density_kgm3"]),
+        (rows(GOOD[0], "0.01,abc,1.0,1.0,0.68,0.0056"), ["row 3", '"mass_kg"', "abc", "not a number"]),
+        (rows(GOOD[0], "0.01,0.03,nan,1.0,0.68,0.0056"), ["row 3", '"v_normal_mps"', "not finite"]),
+        (rows("0.01,0.03,1.0,inf,0.68,0.0056"), ["row 2", '"v_tangential_mps"', "not finite"]),
+        (rows(GOOD[0], GOOD[1], "-0.01,0.03,1.0,1.0,0.68,0.0056"), ["row 4", '"radius_m"', "> 0"]),
+        (rows("0.01,0.0,1.0,1.0,0.68,0.0056"), ["row 2", '"mass_kg"', "> 0"]),
+        (rows("0.01,0.03,-1.0,1.0,0.68,0.0056"), ["row 2", '"v_normal_mps"', "> 0"]),
+        (rows(GOOD[0], "0.01,0.03,1.0,1.0,1.2,0.0056"), ["row 3", '"restitution"', "(0, 1]"]),
+        (rows("0.01,0.03,1.0,1.0,0.0,0.0056"), ["row 2", '"restitution"', "(0, 1]"]),
+        (rows("0.01,0.03,1.0,1.0,0.6,-0.001"), ["row 2", '"contact_time_s"', "> 0"]),
+        (rows("0.01,0.03,1.0,1.0,0.6,0.001,0.7", header=HEADER + ",restitution"), ["row 1", 'duplicated column "restitution"']),
+        ("", ["empty"]),
+        (HEADER + "\n", ["no data rows"]),
+        (rows("0.01,0.03,,1.0,0.6,0.001"), ["row 2", '"v_normal_mps"', "empty cell"]),
+    ],
+)
+def test_data_errors_name_row_and_column(tmp_path, text, expected):
+    path = write(tmp_path, text)
+    with pytest.raises(fitting.DataError) as info:
+        fitting.load_impacts(path)
+    msg = str(info.value)
+    assert str(path) in msg
+    for e in expected:
+        assert e in msg, (e, msg)
