@@ -3,6 +3,7 @@
 from ._closed_form import ClosedForm as ClosedForm
 from ._domain import LargeDeformationWarning as LargeDeformationWarning
 from ._material import Material as Material
+from ._ode import Numerical as Numerical
 from ._result import Rebound as Rebound
 from ._result import Status as Status
 from ._result import Trajectory as Trajectory

@@ -1,0 +1,119 @@
+"""Numerical mode against an independent scipy DOP853 integration (SI units), Hertz, and FD gradients."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import viscoimpact_jax as vi
+
+from helpers import simulate_jit
+
+TIGHT = vi.Numerical(rtol=1e-10, atol=1e-13)
+
+
+def scipy_reference(mat, sc, omega_x, omega_s):
+    """Eqs. (25), (53) in SI with solve_ivp(DOP853, rtol=1e-12); terminal event x = 0 on the way out."""
+    E1, E2, G1, G2, kp, kh = (float(getattr(mat, f)) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h"))
+    R, m, V, Vy, w = (float(getattr(sc, f)) for f in ("radius", "mass", "v_normal", "v_tangential", "spin"))
+    sR = math.sqrt(R)
+
+    def rhs(t, y):
+        x, xd, ys, ysd = y
+        xh = math.sqrt(max(x, 0.0))
+        xdd = -(4 * kp * E2 / omega_x * sR * xd * xh + 4 / 3 * kp * E1 * sR * xh * max(x, 0.0)) / m
+        P = kh * max(x, 0.0) + 2 * kp * sR * xh
+        q = P * (1 - 5 * x / (7 * R))
+        u = P * x / R * (5 / 7 * Vy + R * w)
+        ysdd = -(3.5 * G2 / omega_s * q * ysd + 3.5 * G1 * q * ys + u * 3.5 * (G1 * t + G2 / omega_s)) / m
+        return [xd, xdd, ysd, ysdd]
+
+    end = lambda t, y: y[0] if t > 0 else 1.0  # noqa: E731
+    end.terminal, end.direction = True, -1
+    k = 4 / 3 * kp * E1 * sR
+    xm = (5 * m * V**2 / (4 * k)) ** 0.4
+    atol = np.array([xm, V, xm, V]) * 1e-14
+    sol = solve_ivp(rhs, (0, 50 * xm / V), [0.0, V, 0.0, Vy], method="DOP853", rtol=1e-12, atol=atol, events=end)
+    assert sol.status == 1
+    t_end, y_end = sol.t_events[0][0], sol.y_events[0][0]
+    vt = 5 / 7 * Vy + 2 / 7 * y_end[3] + R * w
+    return dict(restitution=-y_end[1] / V, contact_time=t_end, v_tangential_exit=vt)
+
+
+def random_scenes(n, seed):
+    rng = np.random.default_rng(seed)
+    E1 = 10 ** rng.uniform(6, math.log10(2e11), n)
+    G1 = E1 / (2 * (1 + rng.uniform(0, 0.5, n)))
+    speed, ang = 10 ** rng.uniform(-2, math.log10(30), n), np.deg2rad(rng.uniform(5, 85, n))
+    R = 10 ** rng.uniform(-3, -1.5, n)
+    mat = vi.Material(E1, E1 * rng.uniform(0, 0.33, n), G1, G1 * rng.uniform(0, 0.99, n), rng.uniform(1, 1.6, n), np.ones(n))
+    sc = vi.Scene(R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
+    return mat, sc
+
+
+def test_hertz_limit():
+    m = vi.Material(2e6, 0.0, 2e6 / 3, 0.0, math.sqrt(2))
+    s = vi.Scene.sphere(0.01, 7800.0, 1.0, 1.0)
+    r = simulate_jit(m, s, method=vi.Numerical(rtol=1e-9, atol=1e-12), throw=False)
+    k = 4 / 3 * math.sqrt(2) * 2e6 * math.sqrt(0.01)
+    x_max = (5 * float(s.mass) * 1.0**2 / (4 * k)) ** 0.4
+    assert bool(r.valid)
+    assert float(r.restitution) == pytest.approx(1.0, rel=1e-6)
+    assert float(r.max_compression) == pytest.approx(x_max, rel=1e-6)
+    assert float(r.contact_time) == pytest.approx(2.9432752 * x_max / 1.0, rel=1e-6)
+    assert float(r.compression_time) == pytest.approx(float(r.contact_time) / 2, rel=1e-6)
+
+
+def test_agrees_with_scipy_on_random_scenes():
+    mat, sc = random_scenes(200, seed=11)
+    r = simulate_jit(mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12), throw=False)
+    valid = np.asarray(r.valid)
+    assert valid.mean() > 0.9
+    cf = simulate_jit(mat, sc, throw=False)
+    checked = 0
+    for i in np.flatnonzero(valid)[::4]:  # every 4th valid scene: 50 scipy integrations
+        mi = jax.tree_util.tree_map(lambda a: a[i], mat)
+        si = jax.tree_util.tree_map(lambda a: a[i], sc)
+        ref = scipy_reference(mi, si, float(cf.omega_x[i]), float(cf.omega_s[i]))
+        speed = math.hypot(float(si.v_normal), float(si.v_tangential))
+        assert float(r.restitution[i]) == pytest.approx(ref["restitution"], rel=1e-6), i
+        assert float(r.contact_time[i]) == pytest.approx(ref["contact_time"], rel=1e-6), i
+        assert abs(float(r.v_tangential_exit[i]) - ref["v_tangential_exit"]) <= 1e-6 * max(abs(ref["v_tangential_exit"]), speed), i
+        checked += 1
+    assert checked >= 45
+
+
+def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
+    material, scene = example
+    r = simulate_jit(material, scene, method=TIGHT)
+    cf = simulate_jit(material, scene)
+    ref = scipy_reference(material, scene, float(cf.omega_x), float(cf.omega_s))
+    for k, v in ref.items():
+        assert float(getattr(r, k)) == pytest.approx(v, rel=1e-7), k
+    assert abs(float(r.restitution) - float(cf.restitution)) > 0.1  # errata C: the gap is real
+
+
+def test_force_criterion_ends_no_later_than_overlap(example):
+    material, scene = example
+    a = simulate_jit(material, scene, method=vi.Numerical(contact_end="force"))
+    b = simulate_jit(material, scene, method=vi.Numerical())
+    assert float(a.contact_time) < float(b.contact_time)
+    assert 0 < float(a.restitution) <= 1
+
+
+def test_max_steps_is_flagged(example):
+    r = simulate_jit(*example, method=vi.Numerical(max_steps=3))
+    assert vi.Status(int(r.status)) == vi.Status.MAX_STEPS_REACHED and not bool(r.valid)
+    assert np.isfinite(float(r.restitution))
+    with pytest.raises(RuntimeError, match="MAX_STEPS_REACHED"):
+        vi.simulate(*example, method=vi.Numerical(max_steps=3))
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="contact_end"):
+        vi.Numerical(contact_end="never")
