@@ -248,6 +248,9 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
     """
     method = vi.ClosedForm() if method is None else method
+    if isinstance(method, vi.Numerical):
+        raise ValueError("fitting with the numerical method is not available yet: its derivatives are not "
+                         "reliable (see viscoimpact_jax.Numerical); fit with the closed form")
     fix = dict(fix or {})
     param = Parameterisation.build(fix, tie_poisson)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))

@@ -47,3 +47,8 @@ def test_fit_refuses_to_overwrite_input(tmp_path):
     f.write_text(src)
     p = run_cli("fit", str(f), "--json", str(f))
     assert p.returncode == 2 and f.read_text() == src
+
+
+def test_fit_numerical_is_refused_clearly():
+    p = run_cli("fit", "data/paper_example.csv", "--method", "numerical", "--quiet")
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "numerical method" in p.stderr
