@@ -132,7 +132,7 @@ def _force_end(t, y, args, **kw):
 
 
 def _event_times(method, args):
-    """(T1, T_end, status) under stop_gradient."""
+    """(T1, T_end, status) under stop_gradient (the start state is rebuilt differentiably by the caller)."""
     args = jax.lax.stop_gradient(args)
     dtype = args["x_h"].dtype
     y0 = jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), args["vt_over_v"]])
@@ -146,14 +146,14 @@ def _event_times(method, args):
     steps_out = (s1.result == diffrax.RESULTS.max_steps_reached) | (s2.result == diffrax.RESULTS.max_steps_reached)
     status = jnp.where(ok1 & ok2, int(Status.SUCCESSFUL),
                        jnp.where(steps_out, int(Status.MAX_STEPS_REACHED), int(Status.NO_SEPARATION)))
-    return T1, T_end, status.astype(jnp.int32), y0
+    return T1, T_end, status.astype(jnp.int32)
 
 
 def _single(method, m, s, omega_x, omega_s):
     """One impact (scalar fields): observables with implicit event-time derivatives."""
     args = _args(m, s, omega_x, omega_s)
     args["vt_over_v"] = s.v_tangential / s.v_normal
-    T1, T_end, status, _ = _event_times(method, args)
+    T1, T_end, status = _event_times(method, args)
     sg = jax.lax.stop_gradient
     dtype = args["x_h"].dtype
     y0 = jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), s.v_tangential / s.v_normal])
