@@ -8,9 +8,18 @@ x(0) = 0, x'(0) = V0x, y_s(0) = 0, y_s'(0) = V0y; omega_x (78) and omega_s (82) 
 Scales: Hertz x_h = (5 m V0x^2 / (4 k))^(2/5), k = (4/3) k_p E' R^(1/2), and t_h = x_h / V0x, so one
 tolerance means the same for rubber as for steel.
 
-Event times are found with diffrax's event under stop_gradient; the observables are then re-integrated to
-those fixed times and the dependence of each event time on the parameters is added by implicit
-differentiation (dT/dp = -(dg/dp) / (dg/dT)), which is exact to first order.
+Why a transformed system.  In time, the right-hand side contains x^(1/2): its derivative x^(-1/2) is
+singular where contact starts and ends, so the sensitivity (tangent) equations are singular there and
+derivatives through an adaptive solver come out wrong (measured: 39 % off for d restitution / d E'').
+We integrate instead in a Sundman time theta with dT = 2 S dtheta, S = X^(1/2) as a state:
+
+    dS/dtheta = X',  dX'/dtheta = 2 S X'',  dT/dtheta = 2 S,  dY/dtheta = 2 S Y',  dY'/dtheta = 2 S Y''
+
+with X'' = -(5/4) S (beta X' + S^2) (scaled Eq. 25).  Every right-hand side is a polynomial in S, so the
+system and its tangents are smooth through both contact ends; contact ends where S crosses 0 with slope
+X' = -restitution (well conditioned).  Event locations are found under stop_gradient, the system is
+re-integrated to those fixed theta, and the parameter dependence of each event is added by implicit
+differentiation (dtheta = -dg / (dg/dtheta)), which is exact to first order.
 """
 
 from __future__ import annotations
@@ -30,7 +39,8 @@ from ._numerics import safe_pow
 from ._result import Rebound, Status, Trajectory
 from ._scene import Scene
 
-T_WINDOW = 50.0  # integration window in Hertz times x_h / V0x (the Hertz contact lasts 2.94)
+T_WINDOW = 50.0  # time window for trajectories, in Hertz times x_h / V0x (the Hertz contact lasts 2.94)
+THETA_WINDOW = 50.0  # Sundman-time window (the Hertz contact ends near theta = 2)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,10 +52,8 @@ class Numerical:
     max_steps: integrator step limit (Status.MAX_STEPS_REACHED beyond). mode: "forward" (jax.jvp/jacfwd;
     the default) or "reverse" (jax.grad) autodiff through the solver.
 
-    Known defect: values agree with scipy DOP853 to 1e-6, but derivatives through this method are NOT yet
-    reliable (measured: d restitution / d E'' off by 39 % against central differences at rtol 1e-10, in both
-    modes). The tangent equation has d f / d x ~ x^(-1/2), singular where contact starts and ends, and
-    the step controller resolves only the primal solution. Use the closed form for gradients until fixed.
+    Derivatives (jax.jacfwd in "forward" mode, jax.grad in "reverse") are those of the transformed,
+    smooth system (module docstring) and agree with central differences to 1e-4 relative or better.
     """
 
     rtol: float = 1e-6
@@ -75,23 +83,41 @@ def _scales(m: Material, s: Scene):
     return k, x_h, x_h / s.v_normal
 
 
-def _rhs(T, state, args):
-    """Hertz-scaled right-hand side: state = (X, X', Y_s, Y_s'), x = x_h X, y_s = x_h Y_s, t = t_h T."""
-    X, Xd, Y, Yd = state
-    p = args
-    X_half = safe_pow(X, 0.5)
-    # (25): (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0, beta = 3 tan_E V0x / (omega_x x_h)
-    Xdd = -1.25 * (p["beta"] * Xd * X_half + X * X_half)
-    # (53) in SI, then scaled: y_s'' = (V0x / t_h) Y''
+def _shear_acceleration(T, X, S, Y, Yd, p):
+    """Scaled Eq. (53): Y'' = (t_h / V0x) y_s'', with x = x_h X and x^(1/2) = x_h^(1/2) S."""
     x = p["x_h"] * X
-    P_x = p["k_h"] * x + 2.0 * p["k_p"] * p["sqrtR"] * p["sqrt_xh"] * X_half
+    P_x = p["k_h"] * x + 2.0 * p["k_p"] * p["sqrtR"] * p["sqrt_xh"] * S
     q_x = P_x * (1.0 - 5.0 * x / (7.0 * p["R"]))
     u_x = P_x * x / p["R"] * p["u_vel"]
     t = p["t_h"] * T
     ys, ysd = p["x_h"] * Y, p["V"] * Yd
     force = p["c1"] * q_x * ysd + p["c2"] * q_x * ys + u_x * 3.5 * (p["G1"] * t + p["c3"])
-    Ydd = -force / p["mass"] * p["t_h"] / p["V"]
-    return jnp.stack([Xd, Xdd, Yd, Ydd])
+    return -force / p["mass"] * p["t_h"] / p["V"]
+
+
+def _rhs(T, state, args):
+    """Hertz-scaled right-hand side in time (used for trajectories): state = (X, X', Y_s, Y_s')."""
+    X, Xd, Y, Yd = state
+    S = safe_pow(X, 0.5)
+    # (25): (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0, beta = 3 tan_E V0x / (omega_x x_h)
+    Xdd = -1.25 * S * (args["beta"] * Xd + X)
+    return jnp.stack([Xd, Xdd, Yd, _shear_acceleration(T, X, S, Y, Yd, args)])
+
+
+def _time_derivatives(z, p):
+    """(X'', Y'') in Hertz time for the Sundman state z = (S, X', T, Y, Y')."""
+    S, Xd, T, Y, Yd = z
+    X = S * S
+    Xdd = -1.25 * S * (p["beta"] * Xd + X)
+    return Xdd, _shear_acceleration(T, X, S, Y, Yd, p)
+
+
+def _rhs_sundman(theta, z, p):
+    """d z / d theta with dT = 2 S dtheta: polynomial in S, smooth through x = 0 (module docstring)."""
+    S, Xd, T, Y, Yd = z
+    Xdd, Ydd = _time_derivatives(z, p)
+    two_s = 2.0 * S
+    return jnp.stack([Xd, two_s * Xdd, two_s, two_s * Yd, two_s * Ydd])
 
 
 def _args(m, s, omega_x, omega_s):
@@ -105,76 +131,78 @@ def _args(m, s, omega_x, omega_s):
     }
 
 
-def _solve(method, args, y0, T0, T1, *, event=None, ts=None, differentiable=True):
-    term = diffrax.ODETerm(_rhs)
+def _solve(method, rhs, args, y0, t0, t1, *, event=None, ts=None):
     controller = diffrax.PIDController(rtol=method.rtol, atol=method.atol)
     adjoint = diffrax.ForwardMode() if method.mode == "forward" else diffrax.RecursiveCheckpointAdjoint()
     saveat = diffrax.SaveAt(ts=ts) if ts is not None else diffrax.SaveAt(t1=True)
     ev = None
     if event is not None:
         ev = diffrax.Event(event, root_finder=optx.Newton(rtol=1e-12, atol=1e-14))
-    return diffrax.diffeqsolve(term, diffrax.Tsit5(), T0, T1, 0.01, y0, args=args, saveat=saveat,
-                               stepsize_controller=controller, max_steps=method.max_steps, event=ev,
-                               adjoint=adjoint, throw=False)
+    return diffrax.diffeqsolve(diffrax.ODETerm(rhs), diffrax.Tsit5(), t0, t1, 0.01, y0, args=args,
+                               saveat=saveat, stepsize_controller=controller, max_steps=method.max_steps,
+                               event=ev, adjoint=adjoint, throw=False)
 
 
 def _compression_end(t, y, args, **kw):
-    return y[1]  # X' = 0
+    return y[1]  # X' = 0 (y is the Sundman state z)
 
 
 def _overlap_end(t, y, args, **kw):
-    return jnp.where(y[1] > 0, 1.0, y[0])  # X = 0 on the way out
+    return jnp.where(y[1] > 0, 1.0, y[0])  # S = x^(1/2) crosses 0 on the way out, with slope X'
 
 
 def _force_end(t, y, args, **kw):
-    # F_n = k x_h^(3/2) X^(1/2) (beta X' + X) (Eq. 24): zero when beta X' + X = 0 on the way out
-    return jnp.where(y[1] > 0, 1.0, args["beta"] * y[1] + y[0])
+    # F_n = k x_h^(3/2) S (beta X' + S^2) (Eq. 24) returns to 0 on the way out; S |S| keeps a sign change
+    # when beta = 0 (then the force and the overlap criteria coincide).
+    return jnp.where(y[1] > 0, 1.0, args["beta"] * y[1] + y[0] * jnp.abs(y[0]))
 
 
-def _event_times(method, args):
-    """(T1, T_end, status) under stop_gradient (the start state is rebuilt differentiably by the caller)."""
-    args = jax.lax.stop_gradient(args)
-    dtype = args["x_h"].dtype
-    y0 = jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), args["vt_over_v"]])
-    s1 = _solve(method, args, y0, 0.0, T_WINDOW, event=_compression_end)
-    T1 = s1.ts[-1]
+def _start(s, dtype):
+    zero = jnp.zeros((), dtype)
+    return jnp.stack([zero, jnp.ones((), dtype), zero, zero, (s.v_tangential / s.v_normal).astype(dtype)])
+
+
+def _event_thetas(method, args, z0):
+    """(theta_1, theta_end, status) of compression end and contact end, under stop_gradient."""
+    args, z0 = jax.lax.stop_gradient((args, z0))
+    s1 = _solve(method, _rhs_sundman, args, z0, 0.0, THETA_WINDOW, event=_compression_end)
+    th1 = s1.ts[-1]
     end_fn = _overlap_end if method.contact_end == "overlap" else _force_end
-    s2 = _solve(method, args, s1.ys[-1], T1, T_WINDOW, event=end_fn)
-    T_end = s2.ts[-1]
-    ok1 = s1.result == diffrax.RESULTS.event_occurred
-    ok2 = s2.result == diffrax.RESULTS.event_occurred
+    s2 = _solve(method, _rhs_sundman, args, s1.ys[-1], th1, THETA_WINDOW, event=end_fn)
+    th_end = s2.ts[-1]
+    ok = (s1.result == diffrax.RESULTS.event_occurred) & (s2.result == diffrax.RESULTS.event_occurred)
     steps_out = (s1.result == diffrax.RESULTS.max_steps_reached) | (s2.result == diffrax.RESULTS.max_steps_reached)
-    status = jnp.where(ok1 & ok2, int(Status.SUCCESSFUL),
+    status = jnp.where(ok, int(Status.SUCCESSFUL),
                        jnp.where(steps_out, int(Status.MAX_STEPS_REACHED), int(Status.NO_SEPARATION)))
-    return T1, T_end, status.astype(jnp.int32)
+    return th1, th_end, status.astype(jnp.int32)
 
 
 def _single(method, m, s, omega_x, omega_s):
-    """One impact (scalar fields): observables with implicit event-time derivatives."""
-    args = _args(m, s, omega_x, omega_s)
-    args["vt_over_v"] = s.v_tangential / s.v_normal
-    T1, T_end, status = _event_times(method, args)
+    """One impact (scalar fields): observables with implicit event derivatives."""
     sg = jax.lax.stop_gradient
-    dtype = args["x_h"].dtype
-    y0 = jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), s.v_tangential / s.v_normal])
-    sol = _solve(method, args, y0, 0.0, T_end, ts=jnp.stack([T1, T_end]))
-    st1, st_end = sol.ys[0], sol.ys[1]
-    f1 = _rhs(T1, st1, args)
-    f_end = _rhs(T_end, st_end, args)
-    # implicit differentiation of the event times
-    T1_star = T1 - (st1[1] - sg(st1[1])) / sg(f1[1])
+    args = _args(m, s, omega_x, omega_s)
+    z0 = _start(s, args["x_h"].dtype)
+    th1, th_end, status = _event_thetas(method, args, z0)
+    sol = _solve(method, _rhs_sundman, args, z0, 0.0, th_end, ts=jnp.stack([th1, th_end]))
+    z1, z_end = sol.ys[0], sol.ys[1]
+    # compression end X' = 0: d X'/d theta = -(5/2) S^4 < 0 there
+    f1 = _rhs_sundman(th1, z1, args)
+    z1 = z1 + sg(f1) * (-(z1[1] - sg(z1[1])) / sg(f1[1]))
     if method.contact_end == "overlap":
-        g, dg = st_end[0], f_end[0]
+        # S = 0 with d S / d theta = X' = -restitution: theta shift, then first-order state shift
+        f_end = _rhs_sundman(th_end, z_end, args)
+        z_end = z_end + sg(f_end) * (-(z_end[0] - sg(z_end[0])) / sg(z_end[1]))
     else:
-        g, dg = args["beta"] * st_end[1] + st_end[0], sg(args["beta"]) * f_end[1] + f_end[0]
-    T_star = T_end - (g - sg(g)) / sg(dg)
-    state_end = st_end + sg(f_end) * (T_star - T_end)
-    state_1 = st1 + sg(f1) * (T1_star - T1)
+        # g = beta X' + X = 0 with dg/dT = beta X'' + X' = X' at the root (X'' is proportional to g)
+        g = args["beta"] * z_end[1] + z_end[0] ** 2
+        dT = -(g - sg(g)) / sg(z_end[1])
+        Xdd, Ydd = _time_derivatives(z_end, args)
+        z_end = z_end + sg(jnp.stack([jnp.zeros_like(Xdd), Xdd, jnp.ones_like(Xdd), z_end[4], Ydd])) * dT
     t_h, x_h, V = args["t_h"], args["x_h"], s.v_normal
-    ys_dot_end = V * state_end[3]
+    ys_dot_end = V * z_end[4]
     return dict(
-        restitution=-state_end[1], contact_time=t_h * T_star, compression_time=t_h * T1_star,
-        max_compression=x_h * state_1[0], v_normal_exit=-V * state_end[1],
+        restitution=-z_end[1], contact_time=t_h * z_end[2], compression_time=t_h * z1[2],
+        max_compression=x_h * z1[0] ** 2, v_normal_exit=-V * z_end[1],
         v_tangential_exit=total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin),
         spin_exit=rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius,
         status=status,
@@ -224,7 +252,7 @@ def numerical_trajectory(method: Numerical, material: Material, scene: Scene, t)
     dtype = t.dtype
     y0 = jnp.stack([jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), s.v_tangential / s.v_normal])
     T = t / args["t_h"]
-    sol = _solve(method, args, y0, 0.0, jnp.maximum(T[-1], 1e-12), ts=T)
+    sol = _solve(method, _rhs, args, y0, 0.0, jnp.maximum(T[-1], 1e-12), ts=T)
     X, Xd, Y, Yd = sol.ys.T
     x, xd, ys, ysd = args["x_h"] * X, s.v_normal * Xd, args["x_h"] * Y, s.v_normal * Yd
     y = total_tangential_displacement(t, ys, s.v_tangential, s.radius, s.spin)

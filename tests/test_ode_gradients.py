@@ -1,0 +1,84 @@
+"""Derivatives through the numerical method against central finite differences (float64), errata-free:
+the Sundman-transformed system of viscoimpact_jax._ode is smooth, so AD must match FD to 1e-4."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import viscoimpact_jax as vi
+
+from helpers import ALL_FIELDS, assert_jacobian_close, pack, unpack
+
+OUTPUTS = ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit")
+TIGHT = dict(rtol=1e-10, atol=1e-13)
+
+# Named points across the domain; each is a change to the worked example (E' = 2 MPa, tan_E = 0.25, ...).
+POINTS = {
+    "example": {},
+    "near_elastic": dict(E_loss=2e6 * 1e-4, G_loss=(2e6 / 3) * 1e-4),  # tan_E, tan_G -> 0
+    "near_bounds": dict(E_loss=2e6 * 0.33, G_loss=(2e6 / 3) * 0.99),  # tan_E -> 1/3, tan_G -> 1
+    "stiff_fast": dict(E_storage=2e11, E_loss=2e10, G_storage=8e10, G_loss=8e9, v_normal=30.0, v_tangential=5.0),
+    "grazing_backspin": dict(v_normal=0.1, v_tangential=1.1, spin=-50.0),
+    "soft_slow": dict(E_storage=1e6, E_loss=1e5, G_storage=3e5, G_loss=6e4, v_normal=0.01, v_tangential=0.02),
+}
+
+
+def _observables(method):
+    def f(p):
+        r = vi.simulate(*unpack(p), method=method, throw=False)
+        return jnp.stack([getattr(r, k) for k in OUTPUTS])
+    return f
+
+
+def _points(example):
+    base = np.array(pack(*example))
+    ps = []
+    for change in POINTS.values():
+        p = base.copy()
+        for k, v in change.items():
+            p[ALL_FIELDS.index(k)] = v
+        ps.append(p)
+    return np.stack(ps)
+
+
+def _fd_batched(f_batched, P, rel_step=1e-5):
+    """Central differences of f at each row of P, all perturbations in one vmapped call."""
+    n, d = P.shape
+    H = np.where(P != 0, rel_step * np.abs(P), rel_step)
+    plus = P[:, None, :] + np.eye(d)[None] * H[:, None, :]
+    minus = P[:, None, :] - np.eye(d)[None] * H[:, None, :]
+    both = np.concatenate([plus.reshape(-1, d), minus.reshape(-1, d)])
+    out = np.asarray(f_batched(jnp.asarray(both)))
+    fp, fm = out[: n * d].reshape(n, d, -1), out[n * d:].reshape(n, d, -1)
+    return np.moveaxis((fp - fm) / (2 * H[:, :, None]), 1, 2)  # (n, outputs, fields)
+
+
+@pytest.mark.parametrize("contact_end", ["overlap", "force"])
+def test_jacfwd_matches_central_differences(example, contact_end):
+    """Every observable w.r.t. every Material and Scene field, at every named point, to 1e-4 (elasticities).
+    An extra row at tan_E = tan_G = 0 exactly (beta = 0: FD would step outside the domain there) is checked
+    for finite values and gradients and for restitution = 1."""
+    f = _observables(vi.Numerical(contact_end=contact_end, **TIGHT))
+    P = _points(example)
+    elastic = P[0].copy()
+    elastic[ALL_FIELDS.index("E_loss")] = elastic[ALL_FIELDS.index("G_loss")] = 0.0
+    F = jax.jit(jax.vmap(f))
+    J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(np.vstack([P, elastic]))))
+    J_fd = _fd_batched(F, P)
+    values = np.asarray(F(jnp.asarray(np.vstack([P, elastic]))))
+    assert np.isfinite(J_ad).all() and np.isfinite(values).all()
+    assert values[-1, 0] == pytest.approx(1.0, abs=1e-9)
+    for i, name in enumerate(POINTS):
+        assert_jacobian_close(J_ad[i], J_fd[i], P[i], values[i], rtol=1e-4, msg=f"{contact_end}/{name}")
+
+
+def test_reverse_mode_matches_forward_mode(example):
+    """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example."""
+    p = jnp.asarray(_points(example)[0])
+    fwd = np.asarray(jax.jacfwd(_observables(vi.Numerical(**TIGHT)))(p))[[0, 4]]
+    rev_f = _observables(vi.Numerical(mode="reverse", **TIGHT))
+    rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(p)  # restitution + 1e3 v_t_exit
+    np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd[0] + 1e3 * fwd[1]), rtol=1e-8, atol=1e-20)
