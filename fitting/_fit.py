@@ -13,6 +13,7 @@ import numpy as np
 import optax
 
 import viscoimpact_jax as vi
+from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._data import Impacts
 from ._loss import pack_data, predictions, residuals
@@ -92,10 +93,20 @@ def _loss_fn(z, base, data, observables, method, param):
     return 0.5 * jnp.sum(r**2) / n
 
 
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _loss_jit(z, base, data, *, observables, method, param):
+    """The loss as its own jitted function: traced once however often the optimiser calls it."""
+    if isinstance(method, vi.Numerical):
+        # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5 slots
+        f = lambda zz, b, d: _loss_fn(zz, b, d, observables, method, param)[None]  # noqa: E731
+        return reverse_via_forward(f)(z, base, data)[0]
+    return _loss_fn(z, base, data, observables, method, param)
+
+
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
 def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
     """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history."""
-    fun = functools.partial(_loss_fn, base=base, data=data, observables=observables, method=method, param=param)
+    fun = functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param)
     lbfgs = optimizer is None
     opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
     vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
@@ -129,8 +140,13 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _jacobian(z, base, data, *, observables, method, param):
-    f = lambda zz: residuals(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)  # noqa: E731
-    return jax.jacfwd(f)(z)
+    """Jacobian of the weighted residuals w.r.t. the free slots, with the predictions at z."""
+    def f(zz):
+        pred, _ = predictions(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
+        r = jnp.where(data["mask"], (pred - data["obs"]) / data["scale"], 0.0).reshape(-1)
+        return r, (r, pred)
+    J, (r, pred) = jax.jacfwd(f, has_aux=True)(z)
+    return J, r, pred
 
 
 def _log_params(z, base, param):
@@ -248,9 +264,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
     """
     method = vi.ClosedForm() if method is None else method
-    if isinstance(method, vi.Numerical):
-        raise ValueError("fitting with the numerical method is not available yet: its derivatives are not "
-                         "reliable (see viscoimpact_jax.Numerical); fit with the closed form")
+    if isinstance(method, vi.Numerical):  # forward mode throughout (see _solve)
+        method = dataclasses.replace(method, mode="forward")
     fix = dict(fix or {})
     param = Parameterisation.build(fix, tie_poisson)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
@@ -270,7 +285,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
     # Structural dependence: a slot whose Jacobian column is exactly zero at the start is left alone.
     z_full = jnp.asarray([slots[s] for s in param.free])
-    J0 = np.asarray(_jacobian(z_full, base, data, observables=observables, method=method, param=param))
+    # (the closed form has the same structure as the numerical method, and compiles in a fraction of the time)
+    J0 = np.asarray(_jacobian(z_full, base, data, observables=observables, method=vi.ClosedForm(), param=param)[0])
     used = [s for i, s in enumerate(param.free) if np.any(J0[:, i] != 0)]
     unused_slots = [s for s in param.free if s not in used]
     param_used = param.with_free(used)
@@ -305,7 +321,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
                   f"(max_steps = {max_steps})")
 
     # Covariance (Gauss-Newton) in log-parameter space.
-    J_z = np.asarray(_jacobian(z_best, base, data, observables=observables, method=method, param=param_used))
+    J_z, r, pred = map(np.asarray, _jacobian(z_best, base, data, observables=observables, method=method, param=param_used))
     H = np.asarray(jax.jacfwd(_log_params)(z_best, base, param_used))  # d log p / dz, (5, k)
     varying = [i for i in range(len(PARAMETERS)) if np.any(H[i] != 0)]
     # free log-parameters: one per slot, the first parameter each slot moves
@@ -319,7 +335,6 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     fixed_names = [p for p in PARAMETERS if not any(H[PARAMETERS.index(p)] != 0)]
     ident = identifiability(J_theta, names, structural_zero, [p for p in fixed_names if p not in structural_zero])
 
-    r = np.asarray(residuals(param_used.material(z_best, base, dtype=data["obs"].dtype), data, observables, method))
     n_res = int(np.asarray(data["mask"]).sum())
     dof = max(n_res - len(used), 1)
     s2 = 1.0 if all_sigma else float(np.sum(r**2) / dof)
@@ -342,8 +357,6 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             corr[i, j] = cov_logp[i, j] / (sd[i] * sd[j])
 
     mat = param_used.material(z_best, base, dtype=data["obs"].dtype)
-    pred, _ = predictions(mat, data, observables, method)
-    pred = np.asarray(pred)
     mask = np.asarray(data["mask"])
     rr = r.reshape(pred.shape)
     res = {o: np.where(mask[:, j], rr[:, j], np.nan) for j, o in enumerate(observables)}

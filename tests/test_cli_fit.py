@@ -49,6 +49,6 @@ def test_fit_refuses_to_overwrite_input(tmp_path):
     assert p.returncode == 2 and f.read_text() == src
 
 
-def test_fit_numerical_is_refused_clearly():
-    p = run_cli("fit", "data/paper_example.csv", "--method", "numerical", "--quiet")
-    assert p.returncode == 2 and "Traceback" not in p.stderr and "numerical method" in p.stderr
+def test_fit_unknown_method_is_exit_2():
+    p = run_cli("fit", "data/paper_example.csv", "--method", "exact", "--quiet")
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "--method must be" in p.stderr

@@ -125,3 +125,23 @@ def test_start_outside_the_domain_is_pulled_inside():
     res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"]))
     assert res.converged
     assert res.parameters["E_loss"] == pytest.approx(TRUTH["E_loss"], rel=1e-6)
+
+
+# --- the numerical method ------------------------------------------------------------------------------
+
+NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
+
+
+def test_numerical_method_noise_free_and_two_percent_noise():
+    """Data from the numerical model, fitted with it: exact recovery, then 2 % noise within 3 sigma."""
+    sc, obs = truth_observations(sc=scenes(12, seed=5), method=NUMERICAL)
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL)
+    assert res.converged, res.status
+    for k, v in TRUTH.items():
+        assert res.parameters[k] == pytest.approx(v, rel=1e-6), k
+    noisy, sig = _noisy(obs, np.random.default_rng(42))
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
+    assert res.converged, res.status
+    for k, v in TRUTH.items():
+        se = res.std_errors[k]
+        assert np.isfinite(se) and se > 0 and abs(res.parameters[k] - v) < 3 * se, (k, res.parameters[k], se)

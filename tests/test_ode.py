@@ -3,46 +3,27 @@
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 import viscoimpact_jax as vi
 
 from helpers import simulate_jit
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import scipy_model  # noqa: E402
+
 TIGHT = vi.Numerical(rtol=1e-10, atol=1e-13)
 
 
-def scipy_reference(mat, sc, omega_x, omega_s):
-    """Eqs. (25), (53) in SI with solve_ivp(DOP853, rtol=1e-12); terminal event x = 0 on the way out."""
-    E1, E2, G1, G2, kp, kh = (float(getattr(mat, f)) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h"))
-    R, m, V, Vy, w = (float(getattr(sc, f)) for f in ("radius", "mass", "v_normal", "v_tangential", "spin"))
-    sR = math.sqrt(R)
-
-    def rhs(t, y):
-        x, xd, ys, ysd = y
-        xh = math.sqrt(max(x, 0.0))
-        xdd = -(4 * kp * E2 / omega_x * sR * xd * xh + 4 / 3 * kp * E1 * sR * xh * max(x, 0.0)) / m
-        P = kh * max(x, 0.0) + 2 * kp * sR * xh
-        q = P * (1 - 5 * x / (7 * R))
-        u = P * x / R * (5 / 7 * Vy + R * w)
-        ysdd = -(3.5 * G2 / omega_s * q * ysd + 3.5 * G1 * q * ys + u * 3.5 * (G1 * t + G2 / omega_s)) / m
-        return [xd, xdd, ysd, ysdd]
-
-    end = lambda t, y: y[0] if t > 0 else 1.0  # noqa: E731
-    end.terminal, end.direction = True, -1
-    k = 4 / 3 * kp * E1 * sR
-    xm = (5 * m * V**2 / (4 * k)) ** 0.4
-    atol = np.array([xm, V, xm, V]) * 1e-14
-    sol = solve_ivp(rhs, (0, 50 * xm / V), [0.0, V, 0.0, Vy], method="DOP853", rtol=1e-12, atol=atol, events=end)
-    assert sol.status == 1
-    t_end, y_end = sol.t_events[0][0], sol.y_events[0][0]
-    vt = 5 / 7 * Vy + 2 / 7 * y_end[3] + R * w
-    return dict(restitution=-y_end[1] / V, contact_time=t_end, v_tangential_exit=vt)
+def scipy_reference(mat, sc, omega_x, omega_s, **kw):
+    """Eqs. (25), (53) in SI with solve_ivp(DOP853, rtol=1e-12) (benchmarks/scipy_model.py)."""
+    return scipy_model.integrate(mat, sc, omega_x, omega_s, **kw)
 
 
 def random_scenes(n, seed):
@@ -100,10 +81,14 @@ def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
 
 def test_force_criterion_ends_no_later_than_overlap(example):
     material, scene = example
-    a = simulate_jit(material, scene, method=vi.Numerical(contact_end="force"))
+    a = simulate_jit(material, scene, method=vi.Numerical(contact_end="force", rtol=1e-10, atol=1e-13))
     b = simulate_jit(material, scene, method=vi.Numerical())
     assert float(a.contact_time) < float(b.contact_time)
     assert 0 < float(a.restitution) <= 1
+    cf = simulate_jit(material, scene)
+    ref = scipy_reference(material, scene, float(cf.omega_x), float(cf.omega_s), contact_end="force")
+    for k, v in ref.items():
+        assert float(getattr(a, k)) == pytest.approx(v, rel=1e-7), k
 
 
 def test_max_steps_is_flagged(example):

@@ -7,6 +7,7 @@ untaken branch first, so both the value and the gradient are finite everywhere.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 
@@ -38,3 +39,30 @@ def select(mask, x, filler):
     """``jnp.where(mask, x, filler)`` with ``filler`` cast to ``x``'s dtype (no promotion)."""
     x = jnp.asarray(x)
     return jnp.where(mask, x, jnp.asarray(filler, dtype=x.dtype))
+
+
+def reverse_via_forward(fun):
+    """``fun(x, *consts)`` (x a 1-D array) made reverse-differentiable in x through forward mode: the VJP
+    is ``ct . J`` with ``J = jacfwd(fun)(x)``, computed with the primal. For functions that contain a
+    ``lax.while_loop`` (differentiable in forward mode only) and have few inputs. ``consts`` (pytrees of
+    arrays, possibly traced) are passed through and get zero cotangents."""
+
+    @jax.custom_vjp
+    def wrapped(x, *consts):
+        return fun(x, *consts)
+
+    def fwd(x, *consts):
+        def both(v):
+            y = fun(v, *consts)
+            return y, y
+
+        J, y = jax.jacfwd(both, has_aux=True)(x)
+        return y, (J, consts)
+
+    def bwd(res, ct):
+        J, consts = res
+        zeros = jax.tree_util.tree_map(jnp.zeros_like, consts)
+        return (jnp.tensordot(ct, J, axes=ct.ndim), *zeros)
+
+    wrapped.defvjp(fwd, bwd)
+    return wrapped

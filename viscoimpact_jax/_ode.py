@@ -29,13 +29,13 @@ import dataclasses
 import diffrax
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
 from . import _domain
 from ._closed_form import _checked_inputs, _solutions
 from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._material import Material
-from ._numerics import safe_pow
+from . import _rk
+from ._numerics import reverse_via_forward, safe_pow, safe_sqrt
 from ._result import Rebound, Status, Trajectory
 from ._scene import Scene
 
@@ -131,78 +131,86 @@ def _args(m, s, omega_x, omega_s):
     }
 
 
-def _solve(method, rhs, args, y0, t0, t1, *, event=None, ts=None):
+def _solve(method, rhs, args, y0, t0, t1, *, ts):
+    """diffrax Tsit5 solve saved at ts (trajectories)."""
     controller = diffrax.PIDController(rtol=method.rtol, atol=method.atol)
     adjoint = diffrax.ForwardMode() if method.mode == "forward" else diffrax.RecursiveCheckpointAdjoint()
-    saveat = diffrax.SaveAt(ts=ts) if ts is not None else diffrax.SaveAt(t1=True)
-    ev = None
-    if event is not None:
-        ev = diffrax.Event(event, root_finder=optx.Newton(rtol=1e-12, atol=1e-14))
     return diffrax.diffeqsolve(diffrax.ODETerm(rhs), diffrax.Tsit5(), t0, t1, 0.01, y0, args=args,
-                               saveat=saveat, stepsize_controller=controller, max_steps=method.max_steps,
-                               event=ev, adjoint=adjoint, throw=False)
-
-
-def _compression_end(t, y, args, **kw):
-    return y[1]  # X' = 0 (y is the Sundman state z)
-
-
-def _overlap_end(t, y, args, **kw):
-    return jnp.where(y[1] > 0, 1.0, y[0])  # S = x^(1/2) crosses 0 on the way out, with slope X'
-
-
-def _force_end(t, y, args, **kw):
-    # F_n = k x_h^(3/2) S (beta X' + S^2) (Eq. 24) returns to 0 on the way out; S |S| keeps a sign change
-    # when beta = 0 (then the force and the overlap criteria coincide).
-    return jnp.where(y[1] > 0, 1.0, args["beta"] * y[1] + y[0] * jnp.abs(y[0]))
+                               saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller,
+                               max_steps=method.max_steps, adjoint=adjoint, throw=False)
 
 
 def _start(s, dtype):
+    """Sundman start state z0 = (S, X', T, Y, Y') = (0, 1, 0, 0, V0y / V0x)."""
     zero = jnp.zeros((), dtype)
     return jnp.stack([zero, jnp.ones((), dtype), zero, zero, (s.v_tangential / s.v_normal).astype(dtype)])
 
 
-def _event_thetas(method, args, z0):
-    """(theta_1, theta_end, status) of compression end and contact end, under stop_gradient."""
-    args, z0 = jax.lax.stop_gradient((args, z0))
-    s1 = _solve(method, _rhs_sundman, args, z0, 0.0, THETA_WINDOW, event=_compression_end)
-    th1 = s1.ts[-1]
-    end_fn = _overlap_end if method.contact_end == "overlap" else _force_end
-    s2 = _solve(method, _rhs_sundman, args, s1.ys[-1], th1, THETA_WINDOW, event=end_fn)
-    th_end = s2.ts[-1]
-    ok = (s1.result == diffrax.RESULTS.event_occurred) & (s2.result == diffrax.RESULTS.event_occurred)
-    steps_out = (s1.result == diffrax.RESULTS.max_steps_reached) | (s2.result == diffrax.RESULTS.max_steps_reached)
-    status = jnp.where(ok, int(Status.SUCCESSFUL),
-                       jnp.where(steps_out, int(Status.MAX_STEPS_REACHED), int(Status.NO_SEPARATION)))
-    return th1, th_end, status.astype(jnp.int32)
+def _phase(method, args, z0, t0, stop, g, dg):
+    """Integrate from (t0, z0) to the zero of g (stop turns negative there); the state at the zero."""
+    f = _rhs_sundman
+    t, z, h, reason, _ = _rk.integrate_to_event(f, t0, z0, args, stop, rtol=method.rtol, atol=method.atol,
+                                                t_max=THETA_WINDOW, max_steps=method.max_steps, h0=0.01)
+    eta = _rk.locate(f, t, z, h, args, g, dg)
+    z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args))[0]  # differentiable in z and args; eta fixed
+    return t + eta, z_e, reason
+
+
+def _end_functions(method, args):
+    """(stop, g, dg) for the contact end: S = 0 ("overlap") or beta X' + S^2 = 0 ("force", Eq. 24),
+    the latter located as S - (-beta X')^(1/2) = 0, which crosses with slope X' even when beta = 0."""
+    if method.contact_end == "overlap":
+        g = lambda z: z[0]  # noqa: E731
+    else:
+        g = lambda z: z[0] - safe_sqrt(-args["beta"] * z[1])  # noqa: E731
+    stop = lambda z: jnp.where(z[1] > 0, jnp.ones_like(z[0]), g(z))  # noqa: E731
+    return stop, g, lambda z: z[1]
+
+
+def _scaled_observables(method, args, z0):
+    """Hertz-scaled observables of one impact: [restitution, T_end, T_1, X_m, Y'_end, status]."""
+    sg = jax.lax.stop_gradient
+    f = _rhs_sundman
+    # compression end X' = 0, where d X'/d theta = -(5/2) S^4 < 0
+    th1, z1, r1 = _phase(method, args, z0, 0.0, lambda z: z[1], lambda z: z[1], lambda z: f(0.0, z, args)[1])
+    f1 = f(th1, z1, args)
+    z1 = z1 + sg(f1) * (-(z1[1] - sg(z1[1])) / sg(f1[1]))  # implicit derivative of theta_1
+    stop, g, dg = _end_functions(method, args)
+    th_e, z_e, r2 = _phase(method, args, z1, th1, stop, g, dg)
+    if method.contact_end == "overlap":
+        # S = 0 with d S / d theta = X' = -restitution: first-order shift along the flow
+        f_e = f(th_e, z_e, args)
+        z_e = z_e + sg(f_e) * (-(z_e[0] - sg(z_e[0])) / sg(z_e[1]))
+    else:
+        # g = beta X' + X = 0 with dg/dT = beta X'' + X' = X' at the root (X'' is proportional to g)
+        gF = args["beta"] * z_e[1] + z_e[0] ** 2
+        dT = -(gF - sg(gF)) / sg(z_e[1])
+        Xdd, Ydd = _time_derivatives(z_e, args)
+        z_e = z_e + sg(jnp.stack([jnp.zeros_like(Xdd), Xdd, jnp.ones_like(Xdd), z_e[4], Ydd])) * dT
+    status = jnp.where((r1 == _rk.EVENT) & (r2 == _rk.EVENT), int(Status.SUCCESSFUL),
+                       jnp.where((r1 == _rk.MAX_STEPS) | (r2 == _rk.MAX_STEPS), int(Status.MAX_STEPS_REACHED),
+                                 int(Status.NO_SEPARATION)))
+    return jnp.stack([-z_e[1], z_e[2], z1[2], z1[0] ** 2, z_e[4], status.astype(z_e.dtype)])
 
 
 def _single(method, m, s, omega_x, omega_s):
-    """One impact (scalar fields): observables with implicit event derivatives."""
-    sg = jax.lax.stop_gradient
+    """One impact (scalar fields): observables in SI units with implicit event derivatives."""
     args = _args(m, s, omega_x, omega_s)
     z0 = _start(s, args["x_h"].dtype)
-    th1, th_end, status = _event_thetas(method, args, z0)
-    sol = _solve(method, _rhs_sundman, args, z0, 0.0, th_end, ts=jnp.stack([th1, th_end]))
-    z1, z_end = sol.ys[0], sol.ys[1]
-    # compression end X' = 0: d X'/d theta = -(5/2) S^4 < 0 there
-    f1 = _rhs_sundman(th1, z1, args)
-    z1 = z1 + sg(f1) * (-(z1[1] - sg(z1[1])) / sg(f1[1]))
-    if method.contact_end == "overlap":
-        # S = 0 with d S / d theta = X' = -restitution: theta shift, then first-order state shift
-        f_end = _rhs_sundman(th_end, z_end, args)
-        z_end = z_end + sg(f_end) * (-(z_end[0] - sg(z_end[0])) / sg(z_end[1]))
+    if method.mode == "forward":
+        out = _scaled_observables(method, args, z0)
     else:
-        # g = beta X' + X = 0 with dg/dT = beta X'' + X' = X' at the root (X'' is proportional to g)
-        g = args["beta"] * z_end[1] + z_end[0] ** 2
-        dT = -(g - sg(g)) / sg(z_end[1])
-        Xdd, Ydd = _time_derivatives(z_end, args)
-        z_end = z_end + sg(jnp.stack([jnp.zeros_like(Xdd), Xdd, jnp.ones_like(Xdd), z_end[4], Ydd])) * dT
+        keys = sorted(args)
+        vec = jnp.concatenate([jnp.stack([args[k] for k in keys]), z0])
+        unflat = lambda v: ({k: v[i] for i, k in enumerate(keys)}, v[len(keys):])  # noqa: E731
+        out = reverse_via_forward(lambda v: _scaled_observables(method, *unflat(v)))(vec)
+    restitution, T_end, T1, X_m, Yd_end = out[0], out[1], out[2], out[3], out[4]
+    status = jax.lax.stop_gradient(out[5]).astype(jnp.int32)
     t_h, x_h, V = args["t_h"], args["x_h"], s.v_normal
-    ys_dot_end = V * z_end[4]
+    ys_dot_end = V * Yd_end
     return dict(
-        restitution=-z_end[1], contact_time=t_h * z_end[2], compression_time=t_h * z1[2],
-        max_compression=x_h * z1[0] ** 2, v_normal_exit=-V * z_end[1],
+        restitution=restitution, contact_time=t_h * T_end, compression_time=t_h * T1,
+        max_compression=x_h * X_m, v_normal_exit=V * restitution,
         v_tangential_exit=total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin),
         spin_exit=rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius,
         status=status,

@@ -1,0 +1,94 @@
+"""A small adaptive Tsitouras 5(4) integrator with event location, written for vmapped batches.
+
+Why not diffrax here (measured, benchmarks/bench_accuracy.py and the issue-3 note): under jax.vmap on
+CPU, a diffrax Tsit5 step of the 5-state contact system costs about 740 ns per impact against 227 ns for
+this loop (same tableau, same controller), and the solve is the whole cost of the numerical method.
+diffrax remains the integrator for trajectories.
+
+The loop stops *before* the step on which an event function changes sign; ``locate`` then finds the
+crossing inside that step by Newton iteration on a single Runge-Kutta step (dense-free, exact to the
+solver's local error). Forward-mode autodiff goes through the loop (step sizes are held fixed,
+stop_gradient); reverse mode is provided by the caller (see _ode).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+# Tsitouras (2011) 5(4) coefficients, as in diffrax.Tsit5.
+_C = (0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0)
+_A = (
+    (),
+    (0.161,),
+    (-0.008480655492356989, 0.335480655492357),
+    (2.897153057105493, -6.359448489975075, 4.3622954328695815),
+    (5.325864828439257, -11.748883564062828, 7.4955393428898365, -0.09249506636175525),
+    (5.86145544294642, -12.92096931784711, 8.159367898576159, -0.071584973281401, -0.028269050394068383),
+    (0.09646076681806523, 0.01, 0.4798896504144996, 1.379008574103742, -3.290069515436081, 2.324710524099774),
+)
+_B_ERR = (0.001780011052226, 0.000816434459657, -0.007880878010262, 0.144711007173263, -0.582357165452555,
+          0.458082105929187, -1.0 / 66.0)
+
+# stop reasons
+EVENT, MAX_STEPS, WINDOW = 0, 1, 2
+
+
+def rk_step(f, t, z, h, args, k1):
+    """One Tsit5 step of size h from (t, z) with k1 = f(t, z): (z_new, error estimate, f(t + h, z_new))."""
+    ks = [k1]
+    for i in range(1, 7):
+        zi = z + h * sum(a * k for a, k in zip(_A[i], ks))
+        ks.append(f(t + _C[i] * h, zi, args))
+    z_new = z + h * sum(a * k for a, k in zip(_A[6], ks))  # FSAL: stage 7 is at z_new
+    err = h * sum(b * k for b, k in zip(_B_ERR, ks))
+    return z_new, err, ks[6]
+
+
+def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, h0):
+    """Adaptive steps from (t0, z0) until the step on which event(z) turns negative.
+
+    Returns (t, z, h, reason, n_steps): the state *before* that step and its size h (the crossing lies in
+    (t, t + h]), with reason EVENT, MAX_STEPS or WINDOW (t_max reached without the event)."""
+    dtype = z0.dtype
+    sg = jax.lax.stop_gradient
+
+    def step(carry):
+        t, z, h, k1, n, reason = carry
+        h = jnp.minimum(h, t_max - t)
+        z_new, err, k_new = rk_step(f, t, z, h, args, k1)
+        scale = atol + rtol * jnp.maximum(jnp.abs(sg(z)), jnp.abs(sg(z_new)))
+        en = jnp.sqrt(jnp.mean((sg(err) / scale) ** 2))
+        accept = en <= 1.0
+        crossed = accept & (sg(event(z_new)) < 0)
+        move = accept & ~crossed
+        factor = jnp.clip(0.9 * jnp.maximum(en, 1e-10) ** -0.2, 0.2, 10.0)
+        n = n + 1
+        t_n = jnp.where(move, t + h, t)
+        reason = jnp.where(crossed, EVENT,
+                           jnp.where(n >= max_steps, MAX_STEPS, jnp.where(t_n >= t_max, WINDOW, -1)))
+        h_n = sg(jnp.where(crossed, h, h * factor))
+        return (t_n, jnp.where(move, z_new, z), h_n, jnp.where(move, k_new, k1), n, reason)
+
+    init = (jnp.asarray(t0, dtype), z0, jnp.asarray(h0, dtype), f(t0, z0, args), jnp.asarray(0), jnp.asarray(-1))
+    t, z, h, _, n, reason = jax.lax.while_loop(lambda c: c[5] < 0, step, init)
+    return t, z, h, reason, n
+
+
+def locate(f, t, z, h, args, g, dg, iterations=6):
+    """Step size eta in (0, h] with g(z(t + eta)) = 0, by Newton on one Tsit5 step (under stop_gradient).
+
+    g(z) is the event function, dg(z) its derivative along the flow d g / dt."""
+    t, z, h, args = jax.lax.stop_gradient((t, z, h, args))
+    k1 = f(t, z, args)
+    g0 = g(z)
+    z_h = rk_step(f, t, z, h, args, k1)[0]
+    g_h = g(z_h)
+    eta = jnp.clip(h * g0 / jnp.where(g0 - g_h != 0, g0 - g_h, 1.0), 0.0, h)  # secant start
+
+    def newton(_, eta):
+        z_e = rk_step(f, t, z, eta, args, k1)[0]
+        d = dg(z_e)
+        return jnp.clip(eta - g(z_e) / jnp.where(d != 0, d, 1.0), 0.0, h)
+
+    return jax.lax.fori_loop(0, iterations, newton, eta)
