@@ -110,6 +110,7 @@ def main(argv=None):
     ap.add_argument("--n-ref", type=int, default=300, help="scenes scored against the scipy reference")
     ap.add_argument("--n-loop", type=int, default=100, help="impacts in the timed scipy loop")
     ap.add_argument("--plot", default=None, help="write the closed-form error figure here (png)")
+    ap.add_argument("--n-grad", type=int, default=1000, help="scenes in the gradient finiteness check")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores; "
@@ -163,8 +164,27 @@ def main(argv=None):
     worst6 = max(num6[4].values())
     print(f"numerical rtol 1e-6 (float64): worst error {worst6:.2e} (target <= 1e-5)")
 
+    gradient_check(p, args.n_grad)
     if args.plot:
         plot(p, cf64, ref, idx, args.plot)
+
+
+def gradient_check(p, n):
+    """Non-finite entries of jacfwd (all 11 fields) over the first n grid scenes, per method and dtype."""
+    print(f"\ngradients: jax.jacfwd of {', '.join(OUTPUTS)} w.r.t. all 11 Material/Scene fields, {n} grid scenes")
+    print("| method | dtype | non-finite values | non-finite gradient entries | valid scenes |")
+    print("|---|---|---|---|---|")
+    for label, method in (("closed form", vi.ClosedForm()), ("numerical rtol 1e-6", vi.Numerical())):
+        for dtype in (np.float64, np.float32):
+            def f(x):
+                mat = vi.Material(*x[:6])
+                sc = vi.Scene(*x[6:])
+                r = vi.simulate(mat, sc, method=method, throw=False)
+                return jnp.stack([getattr(r, k) for k in OUTPUTS]), r.valid
+            X = jnp.asarray(np.stack([p[k][:n] for k in FIELDS], axis=1), dtype=dtype)
+            (vals, valid), J = jax.jit(jax.vmap(lambda x: (f(x), jax.jacfwd(lambda y: f(y)[0])(x))))(X)
+            print(f"| {label} | {np.dtype(dtype).name} | {int(np.sum(~np.isfinite(np.asarray(vals))))} | "
+                  f"{int(np.sum(~np.isfinite(np.asarray(J))))} | {int(np.sum(np.asarray(valid)))} of {n} |")
 
 
 def plot(p, cf64, ref, idx, path):

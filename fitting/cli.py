@@ -55,7 +55,9 @@ def cmd_example(args) -> int:
         print(f"note: {w.message}")
     if args.method != "closed-form":
         num = _method(args.method)
-        rn = vi.simulate(material, scene, method=num)
+        with warnings.catch_warnings():  # the large-deformation note is printed above
+            warnings.simplefilter("ignore", vi.LargeDeformationWarning)
+            rn = vi.simulate(material, scene, method=num)
         print("\nClosed form against the numerical integration of Eqs. (25), (53):")
         print(f"{'observable':<22} {'closed form':>12} {'numerical':>12} {'rel.diff':>9}")
         for f in ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit"):

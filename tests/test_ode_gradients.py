@@ -3,6 +3,9 @@ the Sundman-transformed system of viscoimpact_jax._ode is smooth, so AD must mat
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,6 +14,9 @@ import pytest
 import viscoimpact_jax as vi
 
 from helpers import ALL_FIELDS, assert_jacobian_close, pack, unpack
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_accuracy  # noqa: E402
 
 OUTPUTS = ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit")
 TIGHT = dict(rtol=1e-10, atol=1e-13)
@@ -65,12 +71,16 @@ def test_jacfwd_matches_central_differences(example, contact_end):
     P = _points(example)
     elastic = P[0].copy()
     elastic[ALL_FIELDS.index("E_loss")] = elastic[ALL_FIELDS.index("G_loss")] = 0.0
+    # and 40 scenes of the benchmark grid (tan_E to 0.33, tan_G to 0.99, 0.01-30 m/s, 1 MPa-200 GPa)
+    g = bench_accuracy.grid(40, seed=3)
+    G = np.stack([g[k] for k in ALL_FIELDS], axis=1)
+    rows = np.vstack([P, elastic[None], G])
     F = jax.jit(jax.vmap(f))
-    J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(np.vstack([P, elastic]))))
+    J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(rows)))
     J_fd = _fd_batched(F, P)
-    values = np.asarray(F(jnp.asarray(np.vstack([P, elastic]))))
+    values = np.asarray(F(jnp.asarray(rows)))
     assert np.isfinite(J_ad).all() and np.isfinite(values).all()
-    assert values[-1, 0] == pytest.approx(1.0, abs=1e-9)
+    assert values[len(P), 0] == pytest.approx(1.0, abs=1e-9)
     for i, name in enumerate(POINTS):
         assert_jacobian_close(J_ad[i], J_fd[i], P[i], values[i], rtol=1e-4, msg=f"{contact_end}/{name}")
 

@@ -1,4 +1,4 @@
-"""Numerical mode: integrate the paper's nonlinear Eqs. (25) (errata A7) and (53) with diffrax.
+"""Numerical mode: integrate the paper's nonlinear Eqs. (25) (errata A7) and (53).
 
     m x'' + 4 k_p (E''/omega_x) R^(1/2) x' x^(1/2) + (4/3) k_p E' R^(1/2) x^(3/2) = 0          (25)
     m y_s'' + (7 G''/(2 omega_s)) q_x y_s' + (7/2) G' q_x y_s = -u_x (7/2) (G' t + G''/omega_s) (53)
@@ -20,6 +20,9 @@ system and its tangents are smooth through both contact ends; contact ends where
 X' = -restitution (well conditioned).  Event locations are found under stop_gradient, the system is
 re-integrated to those fixed theta, and the parameter dependence of each event is added by implicit
 differentiation (dtheta = -dg / (dg/dtheta)), which is exact to first order.
+
+Rebounds use the vmap-friendly Tsit5 loop of _rk (measured 3.3x cheaper per step than diffrax under vmap
+on CPU); trajectories at user times use diffrax (SaveAt(ts)) on the time-domain system.
 """
 
 from __future__ import annotations
@@ -49,8 +52,9 @@ class Numerical:
 
     rtol, atol: tolerances on the Hertz-scaled state. contact_end: "overlap" (x returns to 0, the paper's
     criterion) or "force" (the normal force of Eq. (24) returns to 0: the body leaves while x > 0).
-    max_steps: integrator step limit (Status.MAX_STEPS_REACHED beyond). mode: "forward" (jax.jvp/jacfwd;
-    the default) or "reverse" (jax.grad) autodiff through the solver.
+    max_steps: integrator step limit per phase (Status.MAX_STEPS_REACHED beyond). mode: "forward" (the
+    default) supports jax.jvp/jacfwd; "reverse" supports jax.grad/vjp (by forward-mode Jacobians of each
+    impact's ~20 inputs: cheap, but not jvp-able).
 
     Derivatives (jax.jacfwd in "forward" mode, jax.grad in "reverse") are those of the transformed,
     smooth system (module docstring) and agree with central differences to 1e-4 relative or better.
