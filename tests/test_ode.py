@@ -16,6 +16,7 @@ import viscoimpact_jax as vi
 from helpers import simulate_jit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import bench_accuracy  # noqa: E402
 import scipy_model  # noqa: E402
 
 TIGHT = vi.Numerical(rtol=1e-10, atol=1e-13)
@@ -27,14 +28,10 @@ def scipy_reference(mat, sc, omega_x, omega_s, **kw):
 
 
 def random_scenes(n, seed):
-    rng = np.random.default_rng(seed)
-    E1 = 10 ** rng.uniform(6, math.log10(2e11), n)
-    G1 = E1 / (2 * (1 + rng.uniform(0, 0.5, n)))
-    speed, ang = 10 ** rng.uniform(-2, math.log10(30), n), np.deg2rad(rng.uniform(5, 85, n))
-    R = 10 ** rng.uniform(-3, -1.5, n)
-    mat = vi.Material(E1, E1 * rng.uniform(0, 0.33, n), G1, G1 * rng.uniform(0, 0.99, n), rng.uniform(1, 1.6, n), np.ones(n))
-    sc = vi.Scene(R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
-    return mat, sc
+    """n scenes of the benchmark grid (benchmarks/bench_accuracy.py): tan_E to 0.33, tan_G to 0.99,
+    0.01-30 m/s at 5-85 degrees, E' from 1 MPa to 200 GPa, radius 1-30 mm, spin +-50 rad/s."""
+    p = bench_accuracy.grid(n, seed)
+    return bench_accuracy.split(p)
 
 
 def test_hertz_limit():
@@ -51,22 +48,24 @@ def test_hertz_limit():
 
 
 def test_agrees_with_scipy_on_random_scenes():
+    """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12, to 1e-6."""
     mat, sc = random_scenes(200, seed=11)
     r = simulate_jit(mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12), throw=False)
     valid = np.asarray(r.valid)
-    assert valid.mean() > 0.9
+    assert valid.mean() > 0.95
     cf = simulate_jit(mat, sc, throw=False)
     checked = 0
-    for i in np.flatnonzero(valid)[::4]:  # every 4th valid scene: 50 scipy integrations
+    for i in np.flatnonzero(valid):
         mi = jax.tree_util.tree_map(lambda a: a[i], mat)
         si = jax.tree_util.tree_map(lambda a: a[i], sc)
         ref = scipy_reference(mi, si, float(cf.omega_x[i]), float(cf.omega_s[i]))
         speed = math.hypot(float(si.v_normal), float(si.v_tangential))
         assert float(r.restitution[i]) == pytest.approx(ref["restitution"], rel=1e-6), i
         assert float(r.contact_time[i]) == pytest.approx(ref["contact_time"], rel=1e-6), i
+        assert float(r.max_compression[i]) == pytest.approx(ref["max_compression"], rel=1e-6), i
         assert abs(float(r.v_tangential_exit[i]) - ref["v_tangential_exit"]) <= 1e-6 * max(abs(ref["v_tangential_exit"]), speed), i
         checked += 1
-    assert checked >= 45
+    assert checked >= 190
 
 
 def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
