@@ -88,11 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _register_optional(sub) -> None:
     """Subcommands that live in other modules (fit, sensitivity, simulate)."""
-    try:
-        from . import _cli_fit
-    except ImportError:
-        return
+    from . import _cli_batch, _cli_fit
+
     _cli_fit.register(sub)
+    _cli_batch.register(sub)
 
 
 def main(argv=None) -> int:

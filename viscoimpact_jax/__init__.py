@@ -1,5 +1,6 @@
 """viscoimpact_jax: viscoelastic impact of a sphere on a half-space (Goloshchapov 2019) in JAX."""
 
+from ._batch import simulate_batch as simulate_batch
 from ._closed_form import ClosedForm as ClosedForm
 from ._domain import LargeDeformationWarning as LargeDeformationWarning
 from ._material import Material as Material
@@ -8,6 +9,8 @@ from ._result import Rebound as Rebound
 from ._result import Status as Status
 from ._result import Trajectory as Trajectory
 from ._scene import Scene as Scene
+from ._sensitivity import Sensitivity as Sensitivity
+from ._sensitivity import sensitivity as sensitivity
 from ._simulate import simulate as simulate
 from ._simulate import trajectory as trajectory
 

@@ -1,0 +1,107 @@
+"""Large batches: chunked (bounded memory) and sharded over the available devices (jax.sharding)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._material import MATERIAL_FIELDS, Material
+from ._scene import SCENE_FIELDS, Scene
+from ._sensitivity import check_outputs, needs_tangential
+
+DEFAULT_CHUNK = 1 << 17  # scenes per chunk: about 100 MB of float64 intermediates for the full model
+
+
+@functools.partial(jax.jit, static_argnames=("outputs", "method", "tangential"))
+def _kernel(material, scene, *, outputs, method, tangential):
+    r = method.simulate(material, scene, tangential)
+    out = {o: getattr(r, o) for o in outputs}
+    out["valid"], out["status"] = r.valid, r.status
+    return out
+
+
+def _mesh(devices=None):
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(devices), ("scenes",))
+
+
+def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "contact_time", "v_tangential_exit"),
+                   method=None, chunk_size: int | None = None, *, dtype=None, devices=None, progress=None) -> dict:
+    """Simulate N scenes in fixed-size chunks, each sharded across devices over a 1-D mesh.
+
+    Args:
+        material: one Material (scalar fields), or fields of length N (chunked with the scenes).
+        scenes: Scene whose fields are scalars or length-N arrays (host numpy arrays are fine) [SI units].
+        outputs: Rebound fields to return (static: only these are computed; the tangential model is not
+            traced unless a tangential output is asked for and some scene has v_tangential or spin).
+        method: ClosedForm() (default) or Numerical(...).
+        chunk_size: scenes per chunk (default 131072), rounded up to a multiple of the device count. Peak
+            memory is about N x (inputs + outputs) plus one chunk's intermediates.
+        dtype: float dtype of the computation (default: float64 if x64 is on, else float32).
+        devices: devices of the mesh (default: jax.devices(), all devices of all processes).
+        progress: optional callable(done, total) after each chunk.
+
+    Returns:
+        dict output -> numpy array (N,), plus "valid" (bool) and "status" (int32).
+
+    Multi-process (jax.distributed.initialize() first): every process passes the same full-size inputs;
+    each chunk is split across the global mesh and the results are gathered back to every process.
+    """
+    from ._closed_form import ClosedForm
+
+    outputs = check_outputs(outputs)
+    method = ClosedForm() if method is None else method
+    dtype = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
+    leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
+    leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
+    n = int(np.prod(np.broadcast_shapes(*(v.shape for v in leaves.values()))))
+    for f, v in leaves.items():
+        if v.ndim > 1:
+            raise ValueError(f"simulate_batch takes scalar or 1-D fields; {f} has shape {v.shape}")
+    tangential = needs_tangential(outputs, scenes)
+    mesh = _mesh(devices)
+    n_dev = mesh.devices.size
+    chunk = int(chunk_size or DEFAULT_CHUNK)
+    if chunk <= 0:
+        raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
+    chunk = min(chunk, max(n, 1))
+    chunk = -(-chunk // n_dev) * n_dev
+    batched = NamedSharding(mesh, PartitionSpec("scenes"))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    per_scene = {f for f, v in leaves.items() if v.ndim == 1}
+    const = {f: jax.device_put(jnp.asarray(v, dtype), replicated) for f, v in leaves.items() if f not in per_scene}
+
+    results = {o: np.empty(n, dtype) for o in outputs}
+    results["valid"], results["status"] = np.empty(n, bool), np.empty(n, np.int32)
+
+    def launch(start):
+        stop = min(start + chunk, n)
+        args = dict(const)
+        for f in per_scene:
+            part = leaves[f][start:stop].astype(dtype, copy=False)
+            if stop - start < chunk:  # pad the last chunk with its last scene: one compiled shape
+                part = np.concatenate([part, np.full(chunk - (stop - start), part[-1], dtype)])
+            args[f] = jax.device_put(part, batched)
+        mat = Material(*(args[f] for f in MATERIAL_FIELDS))
+        sc = Scene(*(args[f] for f in SCENE_FIELDS))
+        return start, stop, _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential)
+
+    def collect(start, stop, out):
+        for k, v in out.items():
+            results[k][start:stop] = np.asarray(jax.device_get(v))[: stop - start] if np.ndim(v) else v
+        if progress is not None:
+            progress(stop, n)
+
+    pending = None
+    for start in range(0, n, chunk):
+        nxt = launch(start)  # dispatched asynchronously: overlaps with copying the previous chunk out
+        if pending is not None:
+            collect(*pending)
+        pending = nxt
+    if pending is not None:
+        collect(*pending)
+    return results

@@ -1,0 +1,128 @@
+"""Sensitivity queries: d output / d parameter for every Material and Scene field, in forward mode."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _domain
+from ._material import MATERIAL_FIELDS, Material
+from ._result import Rebound
+from ._scene import SCENE_FIELDS, Scene
+
+PARAMETERS = MATERIAL_FIELDS + SCENE_FIELDS
+DEFAULT_OUTPUTS = ("restitution", "contact_time", "v_tangential_exit")
+TANGENTIAL_OUTPUTS = frozenset({"v_tangential_exit", "spin_exit", "omega_s", "delta_s", "C_s", "B_s", "F_s", "A",
+                                "B", "C", "omega_0s", "P_xm", "q_xm", "u_xm"})
+FLOAT_FIELDS = tuple(f.name for f in dataclasses.fields(Rebound) if f.name not in ("valid", "status", "small_deformation"))
+
+
+def check_outputs(outputs) -> tuple[str, ...]:
+    """The requested outputs as a tuple, each a floating Rebound field; ValueError names any other."""
+    outputs = (outputs,) if isinstance(outputs, str) else tuple(outputs)
+    bad = [o for o in outputs if o not in FLOAT_FIELDS]
+    if bad or not outputs:
+        raise ValueError(f"unknown output(s) {bad or outputs!r}; choose from {', '.join(FLOAT_FIELDS)}")
+    return outputs
+
+
+def needs_tangential(outputs, scene) -> bool:
+    """Static: trace Eqs. (45)-(74) only if a tangential output is asked for and the scene can move sideways."""
+    return bool(TANGENTIAL_OUTPUTS.intersection(outputs)) and not _domain.concretely_zero(scene.v_tangential, scene.spin)
+
+
+@dataclasses.dataclass(frozen=True)
+class Sensitivity:
+    """d output / d parameter at each scene: elasticities d ln out / d ln p when ``relative``.
+
+    values: output -> array (batch shape). derivatives: output -> parameter -> array (batch shape).
+    valid, status: as in Rebound (derivatives of invalid entries are 0).
+    Elasticities are 0 for a parameter that is exactly 0 (the limit p * d out / d p -> 0) and NaN where the
+    output itself is exactly 0 (a relative change of 0 is undefined); relative=False gives plain derivatives
+    [output unit / parameter unit] with no such cases.
+    """
+
+    outputs: tuple
+    parameters: tuple
+    values: dict
+    derivatives: dict
+    relative: bool
+    valid: np.ndarray
+    status: np.ndarray
+
+    def to_frame(self):
+        """pandas DataFrame, one row per (scene, output), columns: value, then one per parameter."""
+        import pandas as pd
+
+        shape = np.shape(self.valid)
+        n = int(np.prod(shape)) if shape else 1
+        rows = []
+        for i in range(n):
+            for o in self.outputs:
+                row = {"scene": i, "output": o, "value": float(np.ravel(self.values[o])[i])}
+                row.update({p: float(np.ravel(self.derivatives[o][p])[i]) for p in self.parameters})
+                rows.append(row)
+        return pd.DataFrame(rows).set_index(["scene", "output"])
+
+
+@functools.partial(jax.jit, static_argnames=("outputs", "method", "tangential"))
+def _values_and_jacobian(X, *, outputs, method, tangential):
+    """X: (n, 11) rows of Material + Scene fields -> values (n, k), jacobian (n, k, 11), valid, status."""
+    nm = len(MATERIAL_FIELDS)
+
+    def one(x):
+        r = method.simulate(Material(*x[:nm]), Scene(*x[nm:]), tangential)
+        return jnp.stack([getattr(r, o) for o in outputs]), (r.valid, r.status)
+
+    def with_jac(x):
+        def f(v):
+            y, aux = one(v)
+            return y, (y, aux)
+
+        J, (y, aux) = jax.jacfwd(f, has_aux=True)(x)
+        return y, J, aux
+
+    y, J, (valid, status) = jax.vmap(with_jac)(X)
+    return y, J, valid, status
+
+
+def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, method=None, relative: bool = True,
+                *, throw: bool = True) -> Sensitivity:
+    """Derivatives of ``outputs`` w.r.t. every Material field [Pa, -] and Scene field [m, kg, m/s, rad/s].
+
+    Forward mode (jax.jacfwd, 11 directions), batched over the broadcast shape of the inputs.
+    relative=True gives log-log elasticities d ln out / d ln p [-]. method: ClosedForm() (default) or
+    Numerical(mode="forward"). throw: eager calls raise ValueError for inputs outside the domain.
+    """
+    from ._closed_form import ClosedForm
+    from ._simulate import _raise_if_failed
+
+    outputs = check_outputs(outputs)
+    method = ClosedForm() if method is None else method
+    if getattr(method, "mode", "forward") != "forward":
+        method = dataclasses.replace(method, mode="forward")
+    material, scene = _domain.as_arrays(material, scene)
+    leaves = [getattr(material, f) for f in MATERIAL_FIELDS] + [getattr(scene, f) for f in SCENE_FIELDS]
+    shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in leaves))
+    X = jnp.stack([jnp.broadcast_to(v, shape).reshape(-1) for v in leaves], axis=1)
+    y, J, valid, status = _values_and_jacobian(X, outputs=outputs, method=method,
+                                               tangential=needs_tangential(outputs, scene))
+    if throw and _domain.is_concrete(material, scene):
+        _raise_if_failed(material, scene, np.asarray(status).reshape(shape), np.nan)
+    if relative:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            Jn, Xn, yn = np.asarray(J), np.asarray(X), np.asarray(y)
+            E = Jn * Xn[:, None, :] / yn[:, :, None]
+            E = np.where(Xn[:, None, :] == 0, 0.0, E)
+            E = np.where(yn[:, :, None] == 0, np.nan, E)
+        J = E
+    J = np.asarray(J)
+    y = np.asarray(y)
+    values = {o: y[:, i].reshape(shape) for i, o in enumerate(outputs)}
+    derivs = {o: {p: J[:, i, j].reshape(shape) for j, p in enumerate(PARAMETERS)} for i, o in enumerate(outputs)}
+    return Sensitivity(outputs, PARAMETERS, values, derivs, relative, np.asarray(valid).reshape(shape),
+                       np.asarray(status).reshape(shape))
