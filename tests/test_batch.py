@@ -108,3 +108,11 @@ def test_sharded_over_four_host_devices_equals_single_device():
     p = subprocess.run([sys.executable, "-c", SHARDED], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "SHARDED-OK" in p.stdout
+
+
+def test_ten_million_scenes_within_two_gib():
+    """benchmarks/bench_batch.py in its own process: 10^7 scenes, peak RSS (getrusage) <= 2 GiB."""
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_batch.py"), "--n", "10000000"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert "within the 2 GiB budget" in p.stdout
