@@ -60,8 +60,7 @@ def _solutions(m: Material, s: Scene, status, tangential: bool):
             safe_normal, m.G_storage, m.G_loss, m.k_p, m.k_h, s.radius, s.mass, s.v_tangential, s.spin
         )
         # Exact resonance without shear damping: (66), (67) divide by zero.
-        tiny = (jnp.finfo(tang.denominator.dtype).eps * normal.omega_x**2) ** 2
-        resonant = tang.denominator <= tiny
+        resonant = tang.denominator <= jnp.finfo(tang.denominator.dtype).eps ** 2  # scaled by omega_x^4
         status = jnp.where((status == 0) & resonant, int(Status.RESONANCE), status).astype(jnp.int32)
     return normal, tang, status
 

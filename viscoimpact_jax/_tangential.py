@@ -38,7 +38,7 @@ class TangentialSolution(NamedTuple):
     A: jnp.ndarray  # (66) [m]
     B: jnp.ndarray  # (67) [m]
     C: jnp.ndarray  # (69) [m]
-    denominator: jnp.ndarray  # (omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2 of (66), (67) [1/s^4]
+    denominator: jnp.ndarray  # [(omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2] / omega_x^4 of (66), (67) [-]
 
 
 def tangential_solution(
@@ -64,11 +64,15 @@ def tangential_solution(
     # omega_x / delta_x (36) and omega_x^2 + delta_x^2 = omega_0x^2 (75, solved by 78).
     sin_wx_tau1 = omega_x / normal.omega_0x
     F_s = u_xm * 3.5 / sin_wx_tau1 * (G_storage * tau_1 + G_loss / omega_s)
-    detuning = omega_0s**2 - omega_x**2
-    denominator = detuning**2 + 4.0 * delta_s**2 * omega_x**2
+    # (66), (67) in units of omega_x: without the scaling, the tangent of detuning^2 w.r.t. the mass
+    # overflows float32 for micro-spheres (omega ~ 1e7 1/s, m ~ 1e-12 kg; found by the property tests).
+    detuning = (omega_0s / omega_x) ** 2 - 1.0  # (omega_0s^2 - omega_x^2) / omega_x^2
+    damping = delta_s / omega_x
+    denominator = detuning**2 + 4.0 * damping**2
     den_safe = jnp.where(denominator > 0, denominator, jnp.ones_like(denominator))
-    A = 2.0 * F_s * delta_s * omega_x / (mass * den_safe)  # Eq. (66)
-    B = -F_s * detuning / (mass * den_safe)  # Eq. (67)
+    stiffness = mass * omega_x**2  # [N/m]
+    A = 2.0 * F_s * damping / (stiffness * den_safe)  # Eq. (66)
+    B = -F_s * detuning / (stiffness * den_safe)  # Eq. (67)
     C = (v_tangential - A * delta_s - B * omega_x) / omega_s  # after Eq. (68)
     return TangentialSolution(P_xm, q_xm, C_s, omega_0s, omega_s, B_s, delta_s, u_xm, F_s, A, B, C, denominator)
 

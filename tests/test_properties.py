@@ -1,0 +1,142 @@
+"""Property-based tests (hypothesis) over the whole validity domain, both methods.
+
+Each example is a batch of BATCH scenes evaluated by one jitted function per method and dtype, so that
+hypothesis never triggers a recompile; seeded (derandomize=True) and kept small. Heavy sweeps live in
+benchmarks/stability_map.py and benchmarks/bench_accuracy.py."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import viscoimpact_jax as vi
+
+from helpers import ALL_FIELDS, unpack
+
+BATCH = 6
+OUTPUTS = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
+SETTINGS = dict(max_examples=12, deadline=None, derandomize=True, database=None)
+METHODS = {"closed_form": vi.ClosedForm(), "numerical": vi.Numerical()}
+
+
+@st.composite
+def scene_rows(draw):
+    """One point of the domain as the 11-vector of Material + Scene fields (SI units)."""
+    u = lambda lo, hi: draw(st.floats(lo, hi, allow_nan=False, allow_infinity=False))  # noqa: E731
+    E1 = 10 ** u(5, 12)
+    tan_E = u(0, 0.3333)
+    G1 = E1 / (2 * (1 + u(0, 0.5)))
+    tan_G = u(0, 0.999)
+    R = 10 ** u(-5, 0)
+    speed = 10 ** u(-4, 2)
+    angle = math.radians(u(1, 89))
+    row = dict(E_storage=E1, E_loss=tan_E * E1, G_storage=G1, G_loss=tan_G * G1, k_p=u(0.5, 3), k_h=u(0, 2),
+               radius=R, mass=4 / 3 * math.pi * R**3 * u(1000, 20000), v_normal=speed * math.sin(angle),
+               v_tangential=speed * math.cos(angle), spin=u(-100, 100))
+    return [row[k] for k in ALL_FIELDS]
+
+
+batches = st.lists(scene_rows(), min_size=BATCH, max_size=BATCH).map(np.asarray)
+
+
+def _obs(method):
+    def f(p):
+        r = vi.simulate(*unpack(p), method=method, throw=False)
+        return jnp.stack([getattr(r, o) for o in OUTPUTS]), r.valid
+    return f
+
+
+_JIT = {}
+
+
+def evaluate(name, P, dtype=jnp.float64):
+    """(values (n, 4), valid (n,), jacobian (n, 4, 11)) in one compiled call per (method, dtype)."""
+    if (name, dtype) not in _JIT:
+        f = _obs(METHODS[name])
+
+        def both(p):
+            y, valid = f(p)
+            return y, valid, jax.jacfwd(lambda q: f(q)[0])(p)
+
+        _JIT[(name, dtype)] = jax.jit(jax.vmap(both))
+    return tuple(np.asarray(a) for a in _JIT[(name, dtype)](jnp.asarray(P, dtype=dtype)))
+
+
+def _with(P, field, values):
+    Q = P.copy()
+    Q[:, ALL_FIELDS.index(field)] = values
+    return Q
+
+
+def _check_batch(name, P, dtype):
+    y, valid, J = evaluate(name, P, dtype)
+    assert np.isfinite(y).all() and np.isfinite(J).all()  # valid or not: finite values and gradients
+    ok = valid
+    assert np.all((y[ok, 0] > 0) & (y[ok, 0] <= 1 + 1e-6))  # restitution in (0, 1]
+    assert np.all(y[ok, 1] > 0)  # contact_time > 0
+    # restitution falls as tan_E rises (E'' up by 1 % of E', staying in the domain)
+    i_E, i_L = ALL_FIELDS.index("E_storage"), ALL_FIELDS.index("E_loss")
+    tan_up = np.minimum(P[:, i_L] / P[:, i_E] + 0.01, 0.3333)
+    up = evaluate(name, _with(P, "E_loss", tan_up * P[:, i_E]), dtype)
+    moved = ok & up[1] & (tan_up > P[:, i_L] / P[:, i_E] + 1e-3)
+    assert np.all(up[0][moved, 0] < y[moved, 0])
+    # contact_time falls as v_normal rises (by 10 %)
+    faster = evaluate(name, _with(P, "v_normal", 1.1 * P[:, ALL_FIELDS.index("v_normal")]), dtype)
+    both = ok & faster[1]
+    assert np.all(faster[0][both, 1] < y[both, 1])
+    return y, valid
+
+
+@settings(**SETTINGS)
+@given(batches)
+def test_properties_closed_form_float64(P):
+    _check_batch("closed_form", P, jnp.float64)
+
+
+@settings(**SETTINGS)
+@given(batches)
+def test_properties_numerical_float64(P):
+    _check_batch("numerical", P, jnp.float64)
+
+
+@settings(**dict(SETTINGS, max_examples=6))
+@given(batches)
+def test_properties_float32_subset(P):
+    for name in METHODS:
+        _check_batch(name, P, jnp.float32)
+
+
+_single = jax.jit(lambda p: _obs(METHODS["closed_form"])(p)[0])
+_single_num = jax.jit(lambda p: _obs(METHODS["numerical"])(p)[0])
+
+
+@settings(**SETTINGS)
+@given(batches)
+def test_vmap_equals_loop(P):
+    for name, single in (("closed_form", _single), ("numerical", _single_num)):
+        y, valid, _ = evaluate(name, P)
+        loop = np.stack([np.asarray(single(jnp.asarray(p))) for p in P])
+        np.testing.assert_allclose(y, loop, rtol=1e-12, atol=1e-300, err_msg=name)
+
+
+_traj = jax.jit(jax.vmap(lambda p, t: _traj_one(p, t)))
+
+
+def _traj_one(p, frac):
+    m, s = unpack(p)
+    tau = vi.simulate(m, s, throw=False).contact_time
+    tr = vi.trajectory(m, s, frac * tau, throw=False)
+    return tr.y, tr.y_s, tr.y_phi, tr.valid
+
+
+@settings(**SETTINGS)
+@given(batches, st.lists(st.floats(0, 1), min_size=BATCH, max_size=BATCH))
+def test_total_displacement_is_shear_plus_rolling(P, fracs):
+    y, y_s, y_phi, valid = (np.asarray(a) for a in _traj(jnp.asarray(P), jnp.asarray(fracs)))
+    scale = np.maximum(np.abs(y_s), np.abs(y_phi))
+    assert np.all(np.abs(y - (y_s + y_phi)) <= 1e-12 * scale + 1e-300)  # Eq. (6); the floor: subnormals
