@@ -154,6 +154,83 @@ def _log_params(z, base, param):
     return jnp.log(jnp.stack([jnp.asarray(p[n], dtype=z.dtype) for n in PARAMETERS]))
 
 
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _grid_losses(Z, base, data, *, observables, method, param):
+    """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become inf."""
+    f = lambda z: _loss_fn(z, base, data, observables, method, param)  # noqa: E731
+    L = jax.vmap(jax.vmap(f))(Z)
+    return jnp.where(jnp.isfinite(L), L, jnp.inf)
+
+
+# grid of the tangential slots around each start: (half-width, points); tan_G over its whole range
+GRID = {"log_G": (2.0 * math.log(10.0), 33)}
+K_P_GRID = np.geomspace(0.5, 4.0, 10)  # the plausible range of k_p (Hertz: 1; the paper's example: sqrt(2))
+TAN_G_GRID = (0.02, 0.1, 0.3, 0.6, 0.9)
+GRID_CANDIDATES = 3
+RUNAWAY = 20.0  # a log-slot that moved by more than e^20 from its start went off along a flat direction
+NORMAL_OBSERVABLES = ("restitution", "contact_time")
+
+
+def _globalize(z0s, impacts, base, data, observables, method, param, tol):
+    """Move each start into the right basin before the local fit (the tangential observables oscillate with
+    omega_s / omega_x, Eq. 70, so the loss has many local minima in G' and k_p):
+
+    1. fit the normal slots (E', tan_E; with k_p E' fixed by the contact times) to the normal observables,
+       which determine them uniquely (Eqs. 39, 41, 78);
+    2. evaluate the full loss on a grid of the tangential slots (G' over +-2 decades around each start, k_p over
+       its plausible range 0.5-4 at fixed k_p E', tan_G over (0, 1)) and start from the best grid points.
+    Returns candidates (n_starts, c, k): the start itself, the start after step 1, then the best grid points.
+    Each candidate is fitted locally and each start keeps its best, so the result is never worse than
+    the plain local fit from the start."""
+    free = list(param.free)
+    raw = np.asarray(z0s)[:, None, :]  # the plain start stays a candidate: never worse than a local fit
+    normal_obs = tuple(o for o in observables if o in NORMAL_OBSERVABLES)
+    normal_slots = [s for s in ("log_E", "logit_tan_E") if s in free]
+    if normal_obs and normal_slots:
+        # k_p held at the base value here (the normal data fix only k_p E'); each start's own k_p is restored
+        # below at the same k_p E'. The tangential slots do not enter the normal observables.
+        data_n = pack_data(impacts, normal_obs)
+        data_n.pop("all_sigma")
+        idx = [free.index(s) for s in normal_slots]
+        zn = _solve(z0s[:, idx], base, data_n, jnp.asarray(tol), observables=normal_obs, method=method,
+                    param=param.with_free(normal_slots), optimizer=None, max_steps=300)[0]
+        z0s = np.array(z0s)
+        z0s[:, idx] = np.asarray(zn)
+        if "log_E" in normal_slots and "log_k_p" in free:
+            z0s[:, free.index("log_E")] += float(base["log_k_p"]) - z0s[:, free.index("log_k_p")]
+        z0s = jnp.asarray(z0s)
+    axes = []
+    for slot in free:
+        if slot in GRID:
+            half, n = GRID[slot]
+            axes.append((slot, np.linspace(-half, half, n), "offset"))
+        elif slot == "logit_tan_G":
+            axes.append((slot, np.log(np.asarray(TAN_G_GRID) / (1 - np.asarray(TAN_G_GRID))), "absolute"))
+        elif slot == "log_k_p":
+            axes.append((slot, np.log(K_P_GRID), "absolute"))
+    if len(axes) == 0 or len(normal_obs) == len(observables):
+        return jnp.asarray(np.concatenate([raw, np.asarray(z0s)[:, None, :]], axis=1))
+    mesh = np.meshgrid(*[a[1] for a in axes], indexing="ij")
+    pts = np.stack([m.ravel() for m in mesh], axis=1)  # (P, n_axes)
+    Z = np.repeat(np.asarray(z0s)[:, None, :], len(pts), axis=1)  # (S, P, k)
+    for j, (slot, _, kind) in enumerate(axes):
+        i = free.index(slot)
+        old = Z[:, :, i].copy()
+        Z[:, :, i] = pts[None, :, j] + (old if kind == "offset" else 0.0)
+        if slot == "log_k_p" and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
+            Z[:, :, free.index("log_E")] -= Z[:, :, i] - old
+    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=method, param=param))
+    # candidates: the best grid point for each grid value of the first axis (k_p when free, else G'), so that
+    # near-degenerate basins along it are all tried; then the overall best ones
+    lead = next((j for j, a in enumerate(axes) if a[0] == "log_k_p"), 0)
+    groups = [np.flatnonzero(pts[:, lead] == v) for v in np.unique(pts[:, lead])]
+    per_group = np.stack([g[np.argmin(L[:, g], axis=1)] for g in groups], axis=1)  # (S, n_groups)
+    overall = np.argsort(L, axis=1)[:, :GRID_CANDIDATES]
+    order = np.concatenate([per_group, overall], axis=1)
+    cand = Z[np.arange(Z.shape[0])[:, None], order]  # (S, n_groups + GRID_CANDIDATES, k)
+    return jnp.asarray(np.concatenate([raw, np.asarray(z0s)[:, None, :], cand], axis=1))
+
+
 # --- initial values -----------------------------------------------------------------------------------
 
 def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
@@ -249,7 +326,8 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
 # --- the public entry point ---------------------------------------------------------------------------
 
 def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
-        max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None) -> FitResult:
+        max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None,
+        globalize: bool | None = None) -> FitResult:
     """Fit the material to ``impacts``; see the module and README for the model of the data.
 
     Args:
@@ -262,6 +340,10 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space).
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
+        globalize: before the local fit, move each start into the best basin (``_globalize``: the normal
+            slots from the normal observables, then a grid over G', k_p, tan_G; about 14 local fits per
+            start). False: plain local fits. None (default): True for the closed form, False for the
+            numerical method (whose compile time makes the extra stages cost minutes).
     """
     method = vi.ClosedForm() if method is None else method
     if isinstance(method, vi.Numerical):  # forward mode throughout (see _solve)
@@ -304,16 +386,41 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         z0s = jnp.concatenate([z0[None], z0[None] + jnp.asarray(offsets)], axis=0)
     else:
         z0s = z0[None]
-    z, loss, gnorm, steps, hist = _solve(z0s, base, data, jnp.asarray(tol), observables=observables,
-                                         method=method, param=param_used, optimizer=optimizer,
-                                         max_steps=max_steps, progress=progress)
-    loss, gnorm, steps, hist = map(np.asarray, (loss, gnorm, steps, hist))
+    if globalize is None:
+        globalize = not isinstance(method, vi.Numerical)
+    cands = _globalize(z0s, impacts, base, data, observables, method, param_used, tol) if globalize else z0s[:, None, :]
+    n_s, n_c, k = cands.shape
+    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data, jnp.asarray(tol),
+                                         observables=observables, method=method, param=param_used,
+                                         optimizer=optimizer, max_steps=max_steps, progress=progress)
+    z, loss, gnorm, steps, hist = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss, gnorm, steps, hist))
+    log_slots = np.array([s.startswith("log_") for s in param_used.free])
+    runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
+    loss = np.where(runaway, np.inf, loss)  # a fit that ran off to infinity is no candidate
+    # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
+    # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
+    kp = np.stack([np.asarray(jax.vmap(lambda zz: param_used.parameters(zz, base)["k_p"])(jnp.asarray(zc)))
+                   for zc in z], axis=0) * np.ones(loss.shape)
+    plausible = (kp >= K_P_GRID[0]) & (kp <= K_P_GRID[-1])
+    any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
+    ranked = np.where(plausible | ~any_plausible, loss, np.inf)
+    pick = np.argmin(np.where(np.isfinite(ranked), ranked, np.inf), axis=1)  # each start keeps its best candidate
+    implausible_better = np.where(np.isfinite(loss), loss, np.inf).min(axis=1) < loss[np.arange(n_s), pick] * (1 - 1e-9)
+    sel = np.arange(n_s)
+    alt = np.where(np.isfinite(loss), loss, np.inf).min(axis=1)
+    alt_kp = kp[sel, np.argmin(np.where(np.isfinite(loss), loss, np.inf), axis=1)]
+    z, loss, gnorm, steps, hist, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, runaway))
     finite = np.isfinite(loss)
     best = int(np.argmin(np.where(finite, loss, np.inf)))
-    z_best = z[best]
+    z_best = jnp.asarray(z[best])
     converged = bool(finite[best] and gnorm[best] < tol)
     if not finite[best]:
-        status = "the loss is not finite at any start"
+        status = ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
+                  f"than e^{RUNAWAY:g}); fix a parameter or add observations" if runaway[best]
+                  else "the loss is not finite at any start")
+        converged = False
+        z_best = jnp.asarray(np.asarray(cands)[best, 0])
+        loss[best] = float(_loss_jit(z_best, base, data, observables=observables, method=method, param=param_used))
     elif converged:
         status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
     else:
@@ -334,6 +441,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     names = [PARAMETERS[i] for i in free_idx]
     fixed_names = [p for p in PARAMETERS if not any(H[PARAMETERS.index(p)] != 0)]
     ident = identifiability(J_theta, names, structural_zero, [p for p in fixed_names if p not in structural_zero])
+    if implausible_better[best]:
+        ident.warnings.append(
+            f"a lower loss ({alt[best]:.6g} against {loss[best]:.6g}) exists at k_p = {alt_kp[best]:.3g}, outside "
+            f"the plausible range {K_P_GRID[0]:g}-{K_P_GRID[-1]:g}; it trades k_p against G' (Eq. 46) and was not "
+            "chosen. Fix k_p (--fix k_p=...) if it is known.")
 
     n_res = int(np.asarray(data["mask"]).sum())
     dof = max(n_res - len(used), 1)

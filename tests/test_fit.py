@@ -44,12 +44,18 @@ def _noisy(obs, rng, level=0.02):
 
 
 def test_two_percent_noise_within_three_sigma_and_coverage():
+    """50 seeded 2 % noise draws: the 1-sigma intervals cover the truth 55-80 % of the time. A draw whose
+    optimum lies on the tan_G = 0 boundary reports G'' as undetermined (no error bar); at most 2 may."""
     sc, obs = truth_observations()
-    inside, total = 0, 0
+    inside, total, boundary = 0, 0, 0
     for seed in range(50):
         noisy, sig = _noisy(obs, np.random.default_rng(1000 + seed))
         res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
         assert res.converged, (seed, res.status)
+        if not all(res.determined.values()):
+            boundary += 1
+            assert all(np.isfinite(res.std_errors[k]) == res.determined[k] for k in TRUTH)
+            continue
         for k, v in TRUTH.items():
             se = res.std_errors[k]
             assert np.isfinite(se) and se > 0
@@ -57,30 +63,32 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
                 assert abs(res.parameters[k] - v) < 3 * se, (k, res.parameters[k], se)
             inside += abs(res.parameters[k] - v) < se
             total += 1
+    assert boundary <= 2, boundary
     coverage = inside / total
     assert 0.55 <= coverage <= 0.80, coverage
 
 
 def test_multistart_keeps_the_global_optimum():
-    """20 starts spread over two decades: the best is the optimum reached from the truth.
+    """20 starts spread over two decades around the truth (log-uniform +-1 decade in E', G', k_p, +-2 in the
+    logits): at least 19 reach the optimum of a fit started at the truth.
 
-    Not every start gets there: the closed form's tangential exit velocity oscillates with
-    omega_s / omega_x (cos(pi omega_s / omega_x) in Eq. 70), so G' spread over two decades crosses several
-    basins (measured: 3 of 20 starts reach the best optimum; see docs and the closing note of issue 4)."""
+    The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p trades
+    against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20 (measured); fit()
+    globalises each start first (fitting._fit._globalize)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
-    res = fitting.fit(impacts, n_starts=20, seed=3)
-    from_truth = fitting.fit(impacts, init=TRUTH)
+    from_truth = fitting.fit(impacts, init=TRUTH, globalize=False)
+    res = fitting.fit(impacts, n_starts=20, seed=3, init=TRUTH)
     assert res.converged and from_truth.converged
     assert res.loss <= from_truth.loss * (1 + 1e-9)
     for k, v in from_truth.parameters.items():
         assert res.parameters[k] == pytest.approx(v, rel=1e-5), k
     assert np.all(np.isfinite(res.starts["loss"]))
     same = np.ones(20, bool)
-    for k, v in res.parameters.items():
+    for k, v in from_truth.parameters.items():
         same &= np.abs(res.starts["parameters"][k] / v - 1) < 1e-4
-    assert same.sum() >= 2  # the best start and at least one other
+    assert same.sum() >= 19, same.sum()
 
 
 def test_normal_only_reports_what_is_undetermined():
@@ -145,3 +153,35 @@ def test_numerical_method_noise_free_and_two_percent_noise():
     for k, v in TRUTH.items():
         se = res.std_errors[k]
         assert np.isfinite(se) and se > 0 and abs(res.parameters[k] - v) < 3 * se, (k, res.parameters[k], se)
+
+
+# --- the fit at the edges of the domain ----------------------------------------------------------------
+
+EDGE_TRUTHS = {
+    "tan_E=0.001": dict(E_storage=30e6, E_loss=30e3, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
+    "tan_E=0.33": dict(E_storage=30e6, E_loss=9.9e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
+    "E=10GPa": dict(E_storage=1e10, E_loss=1.5e9, G_storage=4e9, G_loss=4e8, k_p=math.sqrt(2.0)),
+}
+
+
+@pytest.mark.parametrize("edge", list(EDGE_TRUTHS))
+def test_fit_at_the_edges(edge):
+    """Noise-free: recovers the truth to 1e-6. With 2 % noise: converges (or says it did not), no NaN, inside
+    the domain. (Within 3 standard errors is not asserted here: at these edges k_p and G' trade against each
+    other (Eq. 46) and the Gauss-Newton error bars are optimistic; the identifiability report says so.)"""
+    truth = EDGE_TRUTHS[edge]
+    sc, obs = truth_observations(vi.Material(**truth))
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs))
+    assert res.converged, res.status
+    for k, v in truth.items():
+        assert res.parameters[k] == pytest.approx(v, rel=1e-6), (edge, k)
+    noisy, sig = _noisy(obs, np.random.default_rng(11))
+    noisy["restitution"] = np.minimum(noisy["restitution"], 1.0)  # a measured restitution is <= 1
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
+    p = res.parameters
+    assert all(np.isfinite(v) for v in p.values()) and np.isfinite(res.loss)
+    assert p["E_loss"] / p["E_storage"] < 1 / 3 and p["G_loss"] / p["G_storage"] < 1
+    assert all(v > 0 for v in p.values())
+    assert all(np.isfinite(v) or not res.determined[k] for k, v in res.std_errors.items())
+    if not res.converged:
+        assert "not converged" in res.status or "ran off" in res.status
