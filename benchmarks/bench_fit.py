@@ -48,16 +48,18 @@ def main(argv=None):
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
     init = dict(E_storage=20e6, E_loss=2e6, G_storage=7e6, G_loss=1e6, k_p=1.2)
 
-    t0 = time.perf_counter()
-    first = fitting.fit(impacts, init=init)
-    first_s = time.perf_counter() - t0
-    runs = []
-    for _ in range(3):
+    timings = {}
+    for label, kw in (("local", dict(globalize=False)), ("default", {})):
         t0 = time.perf_counter()
-        res = fitting.fit(impacts, init=init)
-        runs.append(time.perf_counter() - t0)
-    run_s = min(runs)
-    compile_s = first_s - run_s
+        first = fitting.fit(impacts, init=init, **kw)
+        first_s = time.perf_counter() - t0
+        runs = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            res = fitting.fit(impacts, init=init, **kw)
+            runs.append(time.perf_counter() - t0)
+        timings[label] = (first_s - min(runs), min(runs), res)
+    compile_s, run_s, res = timings["local"]
     n_res = 4 * args.n
     jax_cost = res.loss * n_res  # 0.5 * sum r^2
 
@@ -82,9 +84,12 @@ def main(argv=None):
     print(f"n = {args.n} impacts, 4 observables, 5 parameters, closed form, float64, {os.cpu_count()} cores\n")
     print("| solver | compile [s] | run [s] | final cost 0.5*sum r^2 | steps / nfev |")
     print("|---|---|---|---|---|")
-    print(f"| fitting.fit (optax L-BFGS, jitted) | {compile_s:.2f} | {run_s:.3f} | {jax_cost:.10g} | {res.n_steps} |")
+    print(f"| fitting.fit(globalize=False): one local L-BFGS fit, jitted | {compile_s:.2f} | {run_s:.3f} | {jax_cost:.10g} | {res.n_steps} |")
+    gc, gr, gres = timings["default"]
+    print(f"| fitting.fit (default: globalised start, ~15 local fits) | {gc:.2f} | {gr:.3f} | {gres.loss * n_res:.10g} | {gres.n_steps} |")
     print(f"| scipy least_squares (trf, 2-point FD) | - | {scipy_s:.3f} | {scipy_cost:.10g} | {ls.nfev} (+{ls.nfev * 5} FD evals) |")
-    print(f"\nspeed-up after compilation: {scipy_s / run_s:.1f}x; including compilation: {scipy_s / first_s:.1f}x")
+    print(f"\nlocal fit vs scipy, after compilation: {scipy_s / run_s:.2f}x; including compilation: "
+          f"{scipy_s / (run_s + compile_s):.3f}x; the default (globalised) fit: {scipy_s / gr:.3f}x")
     print(f"cost difference (jax - scipy) / scipy: {(jax_cost - scipy_cost) / scipy_cost:.2e}")
     print("parameters:", {k: f"{v:.6g}" for k, v in res.parameters.items()})
 

@@ -167,6 +167,8 @@ GRID = {"log_G": (2.0 * math.log(10.0), 33)}
 K_P_GRID = np.geomspace(0.5, 4.0, 10)  # the plausible range of k_p (Hertz: 1; the paper's example: sqrt(2))
 TAN_G_GRID = (0.02, 0.1, 0.3, 0.6, 0.9)
 GRID_CANDIDATES = 3
+EXPLORE_ROWS = 200  # rows used to rank the candidates (a random subset of larger data sets)
+EXPLORE_STEPS = 150  # L-BFGS steps per candidate while ranking
 RUNAWAY = 20.0  # a log-slot that moved by more than e^20 from its start went off along a flat direction
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -388,11 +390,20 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         z0s = z0[None]
     if globalize is None:
         globalize = not isinstance(method, vi.Numerical)
-    cands = _globalize(z0s, impacts, base, data, observables, method, param_used, tol) if globalize else z0s[:, None, :]
+    # Exploration (globalize): candidates per start, short local fits on at most EXPLORE_ROWS rows; each start
+    # keeps its best candidate, which is then fitted to all rows.
+    data_x, impacts_x = data, impacts
+    if globalize and impacts.n_rows > EXPLORE_ROWS:
+        rows = np.random.default_rng(seed).choice(impacts.n_rows, EXPLORE_ROWS, replace=False)
+        impacts_x = impacts.subset(np.sort(rows))
+        data_x = pack_data(impacts_x, observables)
+        data_x.pop("all_sigma")
+    cands = _globalize(z0s, impacts_x, base, data_x, observables, method, param_used, tol) if globalize else z0s[:, None, :]
     n_s, n_c, k = cands.shape
-    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data, jnp.asarray(tol),
+    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data_x, jnp.asarray(tol),
                                          observables=observables, method=method, param=param_used,
-                                         optimizer=optimizer, max_steps=max_steps, progress=progress)
+                                         optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS) if n_c > 1 else max_steps,
+                                         progress=progress if n_c == 1 else None)
     z, loss, gnorm, steps, hist = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss, gnorm, steps, hist))
     log_slots = np.array([s.startswith("log_") for s in param_used.free])
     runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
@@ -410,6 +421,14 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     alt = np.where(np.isfinite(loss), loss, np.inf).min(axis=1)
     alt_kp = kp[sel, np.argmin(np.where(np.isfinite(loss), loss, np.inf), axis=1)]
     z, loss, gnorm, steps, hist, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, runaway))
+    explore_loss = loss.copy()
+    if n_c > 1:  # refine each start's pick on all rows
+        z_pick = z
+        z, loss, gnorm, steps, hist = map(np.asarray, _solve(
+            jnp.asarray(z_pick), base, data, jnp.asarray(tol), observables=observables, method=method,
+            param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress))
+        runaway = np.any(np.abs(z - z_pick)[..., log_slots] > RUNAWAY, axis=-1) | runaway
+        loss = np.where(runaway, np.inf, loss)
     finite = np.isfinite(loss)
     best = int(np.argmin(np.where(finite, loss, np.inf)))
     z_best = jnp.asarray(z[best])
@@ -443,7 +462,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     ident = identifiability(J_theta, names, structural_zero, [p for p in fixed_names if p not in structural_zero])
     if implausible_better[best]:
         ident.warnings.append(
-            f"a lower loss ({alt[best]:.6g} against {loss[best]:.6g}) exists at k_p = {alt_kp[best]:.3g}, outside "
+            f"a lower loss ({alt[best]:.6g} against {explore_loss[best]:.6g}, ranking the start candidates) exists "
+            f"at k_p = {alt_kp[best]:.3g}, outside "
             f"the plausible range {K_P_GRID[0]:g}-{K_P_GRID[-1]:g}; it trades k_p against G' (Eq. 46) and was not "
             "chosen. Fix k_p (--fix k_p=...) if it is known.")
 

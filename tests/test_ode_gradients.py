@@ -88,7 +88,7 @@ def test_jacfwd_matches_central_differences(example, contact_end):
 def test_reverse_mode_matches_forward_mode(example):
     """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example."""
     p = jnp.asarray(_points(example)[0])
-    fwd = np.asarray(jax.jacfwd(_observables(vi.Numerical(**TIGHT)))(p))[[0, 4]]
+    fwd = np.asarray(jax.jit(jax.jacfwd(_observables(vi.Numerical(**TIGHT))))(p))[[0, 4]]
     rev_f = _observables(vi.Numerical(mode="reverse", **TIGHT))
     rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(p)  # restitution + 1e3 v_t_exit
     np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd[0] + 1e3 * fwd[1]), rtol=1e-8, atol=1e-20)
