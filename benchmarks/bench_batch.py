@@ -58,8 +58,8 @@ def main(argv=None):
     run = time.perf_counter() - t0
     peak = rss_gib()
     print(f"jax {jax.__version__}, {jax.device_count()} device(s) ({jax.default_backend()}), {os.cpu_count()} CPU cores")
-    print(f"| scenes | method | dtype | outputs | first chunk incl. compile [s] | run [s] | scenes / s | "
-          f"RSS after inputs [GiB] | peak RSS [GiB] |")
+    print("| scenes | method | dtype | outputs | first chunk incl. compile [s] | run [s] | scenes / s | "
+          "RSS after inputs [GiB] | peak RSS [GiB] |")
     print("|---|---|---|---|---|---|---|---|---|")
     print(f"| {n:,} | {args.method} | {np.dtype(dtype).name} | {', '.join(outputs)} | {first:.2f} | {run:.2f} | "
           f"{n / run:.3e} | {rss_inputs:.2f} | {peak:.2f} |")

@@ -51,7 +51,7 @@ def main(argv=None):
     timings = {}
     for label, kw in (("local", dict(globalize=False)), ("default", {})):
         t0 = time.perf_counter()
-        first = fitting.fit(impacts, init=init, **kw)
+        fitting.fit(impacts, init=init, **kw)
         first_s = time.perf_counter() - t0
         runs = []
         for _ in range(3):

@@ -15,7 +15,6 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -76,7 +75,7 @@ def main(argv=None):
             rows.append((np.dtype(dtype).name, label, compile_s, run_s, n / run_s, n / base, base / run_s))
         rows.append((np.dtype(dtype).name, "numpy vectorised, full model", float("nan"), numpy_full, n / numpy_full, n / numpy_full, 1.0))
         rows.append((np.dtype(dtype).name, "numpy vectorised, normal only", float("nan"), numpy_normal, n / numpy_normal, n / numpy_normal, 1.0))
-    print(f"| dtype | variant | compile [s] | run [s] | impacts/s | numpy impacts/s (same outputs) | speed-up vs numpy |")
+    print("| dtype | variant | compile [s] | run [s] | impacts/s | numpy impacts/s (same outputs) | speed-up vs numpy |")
     print("|---|---|---|---|---|---|---|")
     for d, label, c, r, ips, nps, ratio in rows:
         cs = "-" if np.isnan(c) else f"{c:.2f}"

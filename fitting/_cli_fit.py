@@ -5,19 +5,24 @@ from __future__ import annotations
 import sys
 
 
-def _parse_fix(items) -> dict:
+def parse_assignments(items, option: str, expected: str = "NAME=VALUE") -> dict:
+    """NAME=VALUE strings -> {name: float}; UsageError naming the option and the bad item."""
     from .cli import UsageError
 
     out = {}
     for item in items or []:
         name, sep, value = item.partition("=")
         if not sep:
-            raise UsageError(f"--fix expects NAME=VALUE, got {item!r}")
+            raise UsageError(f"{option} expects {expected}, got {item!r}")
         try:
             out[name.strip()] = float(value)
         except ValueError:
-            raise UsageError(f"--fix {name}: {value!r} is not a number") from None
+            raise UsageError(f"{option} {name.strip()}: {value!r} is not a number") from None
     return out
+
+
+def _parse_fix(items) -> dict:
+    return parse_assignments(items, "--fix")
 
 
 def cmd_fit(args) -> int:

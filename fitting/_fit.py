@@ -17,7 +17,7 @@ from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._data import Impacts
 from ._loss import pack_data, predictions, residuals
-from ._transforms import PARAMETERS, SLOTS, Parameterisation
+from ._transforms import PARAMETERS, Parameterisation
 
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
 

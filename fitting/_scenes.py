@@ -103,15 +103,9 @@ def parse_material(spec: str) -> dict:
             raise UsageError(f"--material {spec}: cannot read JSON: {e}") from None
         params = data.get("parameters", data)
     else:
-        params = {}
-        for item in spec.split(","):
-            name, sep, value = item.partition("=")
-            if not sep:
-                raise UsageError(f"--material expects NAME=VALUE,... or a fit JSON file, got {item!r}")
-            try:
-                params[name.strip()] = float(value)
-            except ValueError:
-                raise UsageError(f"--material {name.strip()}: {value!r} is not a number") from None
+        from ._cli_fit import parse_assignments
+
+        params = parse_assignments(spec.split(","), "--material", "NAME=VALUE,... or a fit JSON file")
     unknown = set(params) - set(MATERIAL_NAMES)
     missing = [n for n in MATERIAL_NAMES[:5] if n not in params]
     if unknown:

@@ -54,3 +54,15 @@ def assert_jacobian_close(J_ad, J_fd, p, f, rtol, floor=1e-3, msg=""):
     tol = rtol * np.maximum(np.abs(b), floor)
     bad = err > tol
     assert not bad.any(), f"{msg}: worst |dN| / tol = {np.max(err / tol):.3g} at {np.argwhere(bad)[:5].tolist()}"
+
+
+def rows_with_changes(material, scene, changes):
+    """One 11-vector (ALL_FIELDS order) per dict of field -> value changes to (material, scene)."""
+    base = np.array(pack(material, scene))
+    rows = []
+    for change in changes:
+        p = base.copy()
+        for k, v in change.items():
+            p[ALL_FIELDS.index(k)] = v
+        rows.append(p)
+    return np.stack(rows)

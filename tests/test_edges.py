@@ -15,7 +15,7 @@ import pytest
 
 import viscoimpact_jax as vi
 
-from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, pack, unpack
+from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, pack, rows_with_changes, unpack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import scipy_model  # noqa: E402
@@ -50,14 +50,7 @@ NO_FD = {"tan_E=0", "tan_E=1/3-1e-9", "tan_G=0", "tan_G=1-1e-9"}
 
 
 def _edge_matrix(example):
-    base = np.array(pack(*example))
-    rows = []
-    for change in EDGES.values():
-        p = base.copy()
-        for k, v in change.items():
-            p[ALL_FIELDS.index(k)] = v
-        rows.append(p)
-    return np.stack(rows)
+    return rows_with_changes(*example, EDGES.values())
 
 
 def _obs(method):

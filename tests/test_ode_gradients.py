@@ -13,7 +13,7 @@ import pytest
 
 import viscoimpact_jax as vi
 
-from helpers import ALL_FIELDS, assert_jacobian_close, pack, unpack
+from helpers import ALL_FIELDS, assert_jacobian_close, rows_with_changes, unpack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_accuracy  # noqa: E402
@@ -40,14 +40,7 @@ def _observables(method):
 
 
 def _points(example):
-    base = np.array(pack(*example))
-    ps = []
-    for change in POINTS.values():
-        p = base.copy()
-        for k, v in change.items():
-            p[ALL_FIELDS.index(k)] = v
-        ps.append(p)
-    return np.stack(ps)
+    return rows_with_changes(*example, POINTS.values())
 
 
 def _fd_batched(f_batched, P, rel_step=1e-5):

@@ -10,20 +10,13 @@ import pytest
 import viscoimpact_jax as vi
 from viscoimpact_jax import _closed_form
 
-from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, pack, unpack
+from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, rows_with_changes, unpack
 
 OUTPUTS = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
 
 
 def _points(example, changes):
-    base = np.array(pack(*example))
-    rows = []
-    for ch in changes:
-        p = base.copy()
-        for k, v in ch.items():
-            p[ALL_FIELDS.index(k)] = v
-        rows.append(p)
-    return np.stack(rows)
+    return rows_with_changes(*example, changes)
 
 
 def _as_inputs(P):
