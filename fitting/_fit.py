@@ -16,7 +16,7 @@ import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._data import Impacts
-from ._loss import pack_data, predictions, residuals
+from ._loss import pack_data, predictions, residuals, weighted
 from ._transforms import PARAMETERS, Parameterisation
 
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
@@ -143,7 +143,7 @@ def _jacobian(z, base, data, *, observables, method, param):
     """Jacobian of the weighted residuals w.r.t. the free slots, with the predictions at z."""
     def f(zz):
         pred, _ = predictions(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
-        r = jnp.where(data["mask"], (pred - data["obs"]) / data["scale"], 0.0).reshape(-1)
+        r = weighted(pred, data)
         return r, (r, pred)
     J, (r, pred) = jax.jacfwd(f, has_aux=True)(z)
     return J, r, pred
@@ -407,19 +407,18 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     z, loss, gnorm, steps, hist = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss, gnorm, steps, hist))
     log_slots = np.array([s.startswith("log_") for s in param_used.free])
     runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
-    loss = np.where(runaway, np.inf, loss)  # a fit that ran off to infinity is no candidate
+    loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off to infinity is no candidate
     # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
     # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
-    kp = np.stack([np.asarray(jax.vmap(lambda zz: param_used.parameters(zz, base)["k_p"])(jnp.asarray(zc)))
-                   for zc in z], axis=0) * np.ones(loss.shape)
+    kp = np.asarray(jax.vmap(jax.vmap(lambda zz: param_used.parameters(zz, base)["k_p"]))(jnp.asarray(z)))
+    kp = np.broadcast_to(kp, loss.shape)  # a fixed k_p comes back as a scalar
     plausible = (kp >= K_P_GRID[0]) & (kp <= K_P_GRID[-1])
     any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
-    ranked = np.where(plausible | ~any_plausible, loss, np.inf)
-    pick = np.argmin(np.where(np.isfinite(ranked), ranked, np.inf), axis=1)  # each start keeps its best candidate
-    implausible_better = np.where(np.isfinite(loss), loss, np.inf).min(axis=1) < loss[np.arange(n_s), pick] * (1 - 1e-9)
+    pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)  # each start keeps its best
     sel = np.arange(n_s)
-    alt = np.where(np.isfinite(loss), loss, np.inf).min(axis=1)
-    alt_kp = kp[sel, np.argmin(np.where(np.isfinite(loss), loss, np.inf), axis=1)]
+    lowest = np.argmin(loss, axis=1)
+    alt, alt_kp = loss[sel, lowest], kp[sel, lowest]
+    implausible_better = alt < loss[sel, pick] * (1 - 1e-9)
     z, loss, gnorm, steps, hist, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, runaway))
     explore_loss = loss.copy()
     if n_c > 1:  # refine each start's pick on all rows

@@ -42,8 +42,11 @@ def predictions(material, data, observables, method):
     return jnp.stack([getattr(r, o) for o in observables], axis=1), r.valid
 
 
-def residuals(material, data, observables, method):
+def weighted(pred, data):
     """(pred - obs) / scale where observed, 0 elsewhere; flattened (n_rows * n_obs,)."""
-    pred, _ = predictions(material, data, observables, method)
-    r = jnp.where(data["mask"], (pred - data["obs"]) / data["scale"], 0.0)
-    return r.reshape(-1)
+    return jnp.where(data["mask"], (pred - data["obs"]) / data["scale"], 0.0).reshape(-1)
+
+
+def residuals(material, data, observables, method):
+    """Weighted residuals of the model for ``material`` (see ``weighted``)."""
+    return weighted(predictions(material, data, observables, method)[0], data)

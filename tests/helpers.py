@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -66,3 +67,27 @@ def rows_with_changes(material, scene, changes):
             p[ALL_FIELDS.index(k)] = v
         rows.append(p)
     return np.stack(rows)
+
+
+def observables_fn(method, outputs):
+    """p (11-vector, ALL_FIELDS order) -> (stacked outputs, valid), without raising."""
+    def f(p):
+        r = vi.simulate(*unpack(p), method=method, throw=False)
+        return jnp.stack([getattr(r, o) for o in outputs]), r.valid
+    return f
+
+
+@functools.lru_cache(maxsize=None)
+def values_and_jacobian(method, outputs):
+    """jit(vmap(p -> (values, valid, jacfwd of values))), shared across tests (one compile per dtype)."""
+    f = observables_fn(method, outputs)
+
+    def g(q):
+        y, valid = f(q)
+        return y, (y, valid)
+
+    def both(p):
+        J, (y, valid) = jax.jacfwd(g, has_aux=True)(p)
+        return y, valid, J
+
+    return jax.jit(jax.vmap(both))

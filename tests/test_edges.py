@@ -15,7 +15,10 @@ import pytest
 
 import viscoimpact_jax as vi
 
-from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, pack, rows_with_changes, unpack
+from helpers import (
+    ALL_FIELDS, assert_jacobian_close, central_fd, observables_fn, pack, rows_with_changes, unpack,
+    values_and_jacobian,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import scipy_model  # noqa: E402
@@ -53,29 +56,9 @@ def _edge_matrix(example):
     return rows_with_changes(*example, EDGES.values())
 
 
-def _obs(method):
-    def f(p):
-        r = vi.simulate(*unpack(p), method=method, throw=False)
-        return jnp.stack([getattr(r, o) for o in OUTPUTS]), r.valid
-    return f
-
-
-_CACHE = {}
-
-
 def _evaluate(method, dtype, P):
     """Values, validity and jacfwd of OUTPUTS at every edge row (one compile per method and dtype)."""
-    key = (method, dtype)
-    if key not in _CACHE:
-        f = _obs(method)
-
-        def both(p):
-            J = jax.jacfwd(lambda q: f(q)[0])(p)
-            y, valid = f(p)
-            return y, valid, J
-
-        _CACHE[key] = jax.jit(jax.vmap(both))
-    y, valid, J = _CACHE[key](jnp.asarray(P, dtype=dtype))
+    y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P, dtype=dtype))
     return np.asarray(y, dtype=np.float64), np.asarray(valid), np.asarray(J, dtype=np.float64)
 
 
@@ -91,7 +74,7 @@ def test_edge_grid_float64(example, name):
     assert np.isfinite(y).all() and np.isfinite(J).all()
     assert np.all((y[:, 0] > 0) & (y[:, 0] <= 1 + 1e-12)) and np.all(y[:, 1] > 0)
     cf = vi.simulate(*unpack(jnp.asarray(P.T)), throw=False)
-    g = jax.jit(lambda q: _obs(method)(q)[0])
+    g = jax.jit(lambda q: observables_fn(method, OUTPUTS)(q)[0])
     for i, edge in enumerate(EDGES):
         row = dict(zip(OUTPUTS, y[i]))
         mat, sc = unpack(jnp.asarray(P[i]))

@@ -13,7 +13,7 @@ import pytest
 
 import viscoimpact_jax as vi
 
-from helpers import ALL_FIELDS, assert_jacobian_close, rows_with_changes, unpack
+from helpers import ALL_FIELDS, assert_jacobian_close, observables_fn, rows_with_changes
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_accuracy  # noqa: E402
@@ -33,10 +33,8 @@ POINTS = {
 
 
 def _observables(method):
-    def f(p):
-        r = vi.simulate(*unpack(p), method=method, throw=False)
-        return jnp.stack([getattr(r, k) for k in OUTPUTS])
-    return f
+    f = observables_fn(method, OUTPUTS)
+    return lambda p: f(p)[0]
 
 
 def _points(example):

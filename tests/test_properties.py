@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 import viscoimpact_jax as vi
 
-from helpers import ALL_FIELDS, unpack
+from helpers import ALL_FIELDS, observables_fn, unpack, values_and_jacobian
 
 BATCH = 6
 OUTPUTS = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
@@ -44,27 +44,9 @@ def scene_rows(draw):
 batches = st.lists(scene_rows(), min_size=BATCH, max_size=BATCH).map(np.asarray)
 
 
-def _obs(method):
-    def f(p):
-        r = vi.simulate(*unpack(p), method=method, throw=False)
-        return jnp.stack([getattr(r, o) for o in OUTPUTS]), r.valid
-    return f
-
-
-_JIT = {}
-
-
 def evaluate(name, P, dtype=jnp.float64):
     """(values (n, 4), valid (n,), jacobian (n, 4, 11)) in one compiled call per (method, dtype)."""
-    if (name, dtype) not in _JIT:
-        f = _obs(METHODS[name])
-
-        def both(p):
-            y, valid = f(p)
-            return y, valid, jax.jacfwd(lambda q: f(q)[0])(p)
-
-        _JIT[(name, dtype)] = jax.jit(jax.vmap(both))
-    return tuple(np.asarray(a) for a in _JIT[(name, dtype)](jnp.asarray(P, dtype=dtype)))
+    return tuple(np.asarray(a) for a in values_and_jacobian(METHODS[name], OUTPUTS)(jnp.asarray(P, dtype=dtype)))
 
 
 def _with(P, field, values):
@@ -111,8 +93,8 @@ def test_properties_float32_subset(P):
         _check_batch(name, P, jnp.float32)
 
 
-_single = jax.jit(lambda p: _obs(METHODS["closed_form"])(p)[0])
-_single_num = jax.jit(lambda p: _obs(METHODS["numerical"])(p)[0])
+_single = jax.jit(lambda p: observables_fn(METHODS["closed_form"], OUTPUTS)(p)[0])
+_single_num = jax.jit(lambda p: observables_fn(METHODS["numerical"], OUTPUTS)(p)[0])
 
 
 @settings(**SETTINGS)

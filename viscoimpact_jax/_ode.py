@@ -17,9 +17,10 @@ We integrate instead in a Sundman time theta with dT = 2 S dtheta, S = X^(1/2) a
 
 with X'' = -(5/4) S (beta X' + S^2) (scaled Eq. 25).  Every right-hand side is a polynomial in S, so the
 system and its tangents are smooth through both contact ends; contact ends where S crosses 0 with slope
-X' = -restitution (well conditioned).  Event locations are found under stop_gradient, the system is
-re-integrated to those fixed theta, and the parameter dependence of each event is added by implicit
-differentiation (dtheta = -dg / (dg/dtheta)), which is exact to first order.
+X' = -restitution (well conditioned).  Each event is located inside its last step by Newton iteration
+under stop_gradient (_rk.locate); that step is then retaken differentiably to the fixed location, and the
+parameter dependence of the event is added by implicit differentiation (dtheta = -dg / (dg/dtheta)),
+which is exact to first order.
 
 Rebounds use the vmap-friendly Tsit5 loop of _rk (measured 3.3x cheaper per step than diffrax under vmap
 on CPU); trajectories at user times use diffrax (SaveAt(ts)) on the time-domain system.
@@ -36,13 +37,12 @@ import jax.numpy as jnp
 from . import _domain
 from ._closed_form import _checked_inputs, _solutions
 from ._kinematics import rolling_velocity, total_tangential_velocity
-from ._material import Material
 from . import _rk
+from ._material import Material
 from ._numerics import reverse_via_forward, safe_pow, safe_sqrt
 from ._result import Rebound, Status, Trajectory
 from ._scene import Scene
 
-T_WINDOW = 50.0  # time window for trajectories, in Hertz times x_h / V0x (the Hertz contact lasts 2.94)
 THETA_WINDOW = 50.0  # Sundman-time window (the Hertz contact ends near theta = 2)
 
 
@@ -99,21 +99,23 @@ def _shear_acceleration(T, X, S, Y, Yd, p):
     return -force / p["mass"] * p["t_h"] / p["V"]
 
 
+def _normal_acceleration(X, S, Xd, beta):
+    """Scaled Eq. (25): (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0, beta = 3 tan_E V0x / (omega_x x_h)."""
+    return -1.25 * S * (beta * Xd + X)
+
+
 def _rhs(T, state, args):
     """Hertz-scaled right-hand side in time (used for trajectories): state = (X, X', Y_s, Y_s')."""
     X, Xd, Y, Yd = state
     S = safe_pow(X, 0.5)
-    # (25): (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0, beta = 3 tan_E V0x / (omega_x x_h)
-    Xdd = -1.25 * S * (args["beta"] * Xd + X)
-    return jnp.stack([Xd, Xdd, Yd, _shear_acceleration(T, X, S, Y, Yd, args)])
+    return jnp.stack([Xd, _normal_acceleration(X, S, Xd, args["beta"]), Yd, _shear_acceleration(T, X, S, Y, Yd, args)])
 
 
 def _time_derivatives(z, p):
     """(X'', Y'') in Hertz time for the Sundman state z = (S, X', T, Y, Y')."""
     S, Xd, T, Y, Yd = z
     X = S * S
-    Xdd = -1.25 * S * (p["beta"] * Xd + X)
-    return Xdd, _shear_acceleration(T, X, S, Y, Yd, p)
+    return _normal_acceleration(X, S, Xd, p["beta"]), _shear_acceleration(T, X, S, Y, Yd, p)
 
 
 def _rhs_sundman(theta, z, p):
