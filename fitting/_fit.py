@@ -13,14 +13,15 @@ import numpy as np
 import optax
 
 import viscoimpact_jax as vi
-from viscoimpact_jax._numerics import reverse_via_forward, value_and_jacfwd
+from viscoimpact_jax._numerics import reverse_via_forward
 
 from . import _lm
 from ._data import Impacts
 from ._lm import LevenbergMarquardt
-from ._loss import all_sigma_given, pack_data, predictions, residuals, weighted
+from ._loss import all_sigma_given, pack_data, predictions, residuals, sum_of_squares, weighted
 from ._transforms import PARAMETERS, Parameterisation
 
+POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _solve)
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
 
 
@@ -89,14 +90,14 @@ class FitResult:
 # --- the jitted solver --------------------------------------------------------------------------------
 
 def _residuals_at(z, base, data, observables, method, param):
-    """Weighted residuals at the free slots z."""
+    """Weighted residuals at the free slots z (a tuple, one array per observable)."""
     return residuals(param.material(z, base, dtype=data["obs"].dtype), data, observables, method)
 
 
 def _loss_fn(z, base, data, observables, method, param):
     r = _residuals_at(z, base, data, observables, method, param)
     n = jnp.maximum(jnp.sum(data["mask"]), 1)
-    return 0.5 * jnp.sum(r**2) / n
+    return 0.5 * sum_of_squares(r) / n
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -115,8 +116,10 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
     if isinstance(optimizer, LevenbergMarquardt):
         rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
                                  param=param)
-        n_res = jnp.sum(data["mask"])
-        return jax.vmap(lambda z: _lm.solve(rfun, z, n_res, tol, max_steps, optimizer))(z0)
+        one = lambda z: _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, max_steps, optimizer)  # noqa: E731
+        if z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
+            return jax.tree_util.tree_map(lambda a: a[None], one(z0[0]))
+        return jax.vmap(one)(z0)
     fun = functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param)
     lbfgs = optimizer is None
     opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
@@ -150,13 +153,29 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _jacobian(z, base, data, *, observables, method, param):
-    """Jacobian of the weighted residuals w.r.t. the free slots, with the predictions at z."""
+def _polish(Z, base, data, tol, *, observables, method, param):
+    """At most POLISH_STEPS trust-region Gauss-Newton steps (``_lm.solve``) from each row of Z, which apply
+    the LM's xtol test too: with J^T J's condition number ~1e9 (stiff materials, where k_p and G' trade,
+    Eq. 46) L-BFGS can pass |grad| < tol ~1e-6 away from the optimum. Returns z, loss, grad norm, steps."""
+    rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
+                             param=param)
+    one = lambda z: _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, POLISH_STEPS, LevenbergMarquardt())[:4]  # noqa: E731
+    if Z.shape[0] == 1:
+        return jax.tree_util.tree_map(lambda a: a[None], one(Z[0]))
+    return jax.vmap(one)(Z)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _jacobian_parts(z, base, data, *, observables, method, param):
+    """J^T of the weighted residuals w.r.t. the free slots, observable by observable (a tuple of (k, n_rows)
+    arrays; forward mode, the k tangents batched on the leading axis), with the residuals and the
+    predictions at z (tuples of (n_rows,) arrays)."""
     def f(zz):
         pred, _ = predictions(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
         return weighted(pred, data), pred
-    (r, pred), J = value_and_jacfwd(f, z, has_aux=True)
-    return J, r, pred
+    eye = jnp.eye(z.shape[0], dtype=z.dtype)
+    (r, pred), (T, _) = jax.vmap(lambda v: jax.jvp(f, (z,), (v,)), out_axes=((None, None), 0))(eye)
+    return T, r, pred
 
 
 def _log_params(z, base, param):
@@ -164,10 +183,23 @@ def _log_params(z, base, param):
     return jnp.log(jnp.stack([jnp.asarray(p[n], dtype=z.dtype) for n in PARAMETERS]))
 
 
-@functools.partial(jax.jit, static_argnames=("param",))
-def _log_params_jacobian(z, base, *, param):
-    """d log(parameter) / d z, (5, k)."""
-    return jax.jacfwd(_log_params)(z, base, param)
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _slot_dependence(z, base, data, *, observables, method, param):
+    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence)."""
+    T, _, _ = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _at_optimum(z, Z, base, data, *, observables, method, param):
+    """Everything the report needs at the optimum z, in one call: the Jacobian's parts (see ``_jacobian``),
+    d log(parameter) / d z (5, k), the parameters at z, and at every point of Z (..., k)."""
+    T, r, pred = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    as_dtype = lambda p: {n: jnp.asarray(p[n], z.dtype) for n in PARAMETERS}  # noqa: E731
+    at_z = as_dtype(param.parameters(z, base))
+    starts = jax.vmap(lambda zz: as_dtype(param.parameters(zz, base)))(Z.reshape(-1, Z.shape[-1]))
+    return {"T": T, "r": r, "pred": pred, "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
+            "parameters": at_z, "starts": {n: v.reshape(Z.shape[:-1]) for n, v in starts.items()}}
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
@@ -396,19 +428,21 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     all_sigma = all_sigma_given(impacts, observables)
     if isinstance(init, vi.Material):
         init = {n: float(getattr(init, n)) for n in PARAMETERS}
-    start = default_initial(impacts, fix, tie_poisson)
-    start.update({k: float(v) for k, v in (init or {}).items()})
     unknown = set(init or {}) - set(PARAMETERS)
     if unknown:
         raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
+    start = {} if set(init or {}) >= set(PARAMETERS) else default_initial(impacts, fix, tie_poisson)
+    start.update({k: float(v) for k, v in (init or {}).items()})
     slots = param.all_slots_from_parameters(start)
-    base = {s: jnp.asarray(v) for s, v in slots.items()}
+    base = jax.device_put({s: np.asarray(v) for s, v in slots.items()})
 
     # Structural dependence: a slot whose Jacobian column is exactly zero at the start is left alone.
-    z_full = jnp.asarray([slots[s] for s in param.free])
+    dtype = data["obs"].dtype  # float64 under x64, else float32; host arrays below avoid eager device ops
+    z_full = np.asarray([slots[s] for s in param.free], dtype)
     # (the closed form has the same structure as the numerical method, and compiles in a fraction of the time)
-    J0 = np.asarray(_jacobian(z_full, base, data, observables=observables, method=vi.ClosedForm(), param=param)[0])
-    used = [s for i, s in enumerate(param.free) if np.any(J0[:, i] != 0)]
+    dependence = np.asarray(_slot_dependence(z_full, base, data, observables=observables, method=vi.ClosedForm(),
+                                             param=param))
+    used = [s for s, d in zip(param.free, dependence) if d]
     unused_slots = [s for s in param.free if s not in used]
     param_used = param.with_free(used)
     slot_params = {"log_E": ["E_storage"], "logit_tan_E": ["E_loss"], "log_G": ["G_storage"],
@@ -417,12 +451,12 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     if not used:
         raise ValueError("no free parameter affects the observed columns")
 
-    z0 = jnp.asarray([slots[s] for s in param_used.free])
+    z0 = np.asarray([slots[s] for s in param_used.free], dtype)
     if n_starts > 1:
         rng = np.random.default_rng(seed)
         spread = np.where([s.startswith("log_") for s in param_used.free], math.log(10.0), 2.0)
         offsets = rng.uniform(-1.0, 1.0, (n_starts - 1, z0.size)) * spread
-        z0s = jnp.concatenate([z0[None], z0[None] + jnp.asarray(offsets)], axis=0)
+        z0s = np.concatenate([z0[None], z0[None] + offsets], axis=0).astype(dtype)
     else:
         z0s = z0[None]
     if globalize is None:
@@ -434,10 +468,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         rows = np.random.default_rng(seed).choice(impacts.n_rows, EXPLORE_ROWS, replace=False)
         impacts_x = impacts.subset(np.sort(rows))
         data_x = pack_data(impacts_x, observables)
-    cands = (_globalize(z0s, impacts_x, base, data_x, observables, method, param_used, tol, optimizer)
+    cands = (np.asarray(_globalize(z0s, impacts_x, base, data_x, observables, method, param_used, tol, optimizer))
              if globalize else z0s[:, None, :])
+    tol_arr = np.asarray(tol, dtype)
     n_s, n_c, k = cands.shape
-    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data_x, jnp.asarray(tol),
+    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
                                          observables=observables, method=method, param=param_used,
                                          optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS) if n_c > 1 else max_steps,
                                          progress=progress if n_c == 1 else None)
@@ -445,36 +480,48 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     log_slots = np.array([s.startswith("log_") for s in param_used.free])
     runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off to infinity is no candidate
-    # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
-    # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
-    kp = np.asarray(_parameters_batch(jnp.asarray(z), base, param=param_used)["k_p"])
-    kp = np.broadcast_to(kp, loss.shape)  # a fixed k_p comes back as a scalar
-    plausible = (kp >= K_P_GRID[0]) & (kp <= K_P_GRID[-1])
-    any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
-    pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)  # each start keeps its best
     sel = np.arange(n_s)
-    lowest = np.argmin(loss, axis=1)
-    alt, alt_kp = loss[sel, lowest], kp[sel, lowest]
-    implausible_better = alt < loss[sel, pick] * (1 - 1e-9)
+    if n_c > 1:
+        # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
+        # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
+        kp = np.asarray(_parameters_batch(jnp.asarray(z), base, param=param_used)["k_p"])
+        kp = np.broadcast_to(kp, loss.shape)  # a fixed k_p comes back as a scalar
+        plausible = (kp >= K_P_GRID[0]) & (kp <= K_P_GRID[-1])
+        any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
+        pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)  # each start keeps its best
+        lowest = np.argmin(loss, axis=1)
+        alt, alt_kp = loss[sel, lowest], kp[sel, lowest]
+        implausible_better = alt < loss[sel, pick] * (1 - 1e-9)
+    else:  # one candidate per start: nothing to choose
+        pick = np.zeros(n_s, dtype=int)
+        implausible_better = np.zeros(n_s, dtype=bool)
     z, loss, gnorm, steps, hist, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, runaway))
     explore_loss = loss.copy()
     if n_c > 1:  # refine each start's pick on all rows
         z_pick = z
         z, loss, gnorm, steps, hist = map(np.asarray, _solve(
-            jnp.asarray(z_pick), base, data, jnp.asarray(tol), observables=observables, method=method,
+            z_pick, base, data, tol_arr, observables=observables, method=method,
             param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress))
         runaway = np.any(np.abs(z - z_pick)[..., log_slots] > RUNAWAY, axis=-1) | runaway
         loss = np.where(runaway, np.inf, loss)
+    if not isinstance(optimizer, LevenbergMarquardt):
+        # polish an optax result that passed |grad| < tol (one stopped by max_steps stays "not converged");
+        # the polished point replaces it only where it passes the test too
+        zp, lp, gp, kp_ = map(np.asarray, _polish(z, base, data, tol_arr, observables=observables, method=method,
+                                                   param=param_used))
+        use = np.isfinite(loss) & (gnorm < tol) & (gp < tol) & np.isfinite(lp)
+        z = np.where(use[:, None], zp, z)
+        loss, gnorm, steps = np.where(use, lp, loss), np.where(use, gp, gnorm), steps + np.where(use, kp_, 0)
     finite = np.isfinite(loss)
     best = int(np.argmin(np.where(finite, loss, np.inf)))
-    z_best = jnp.asarray(z[best])
+    z_best = z[best]
     converged = bool(finite[best] and gnorm[best] < tol)
     if not finite[best]:
         status = ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
                   f"than e^{RUNAWAY:g}); fix a parameter or add observations" if runaway[best]
                   else "the loss is not finite at any start")
         converged = False
-        z_best = jnp.asarray(np.asarray(cands)[best, 0])
+        z_best = cands[best, 0]
         loss[best] = float(_loss_jit(z_best, base, data, observables=observables, method=method, param=param_used))
     elif converged:
         status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
@@ -482,9 +529,12 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         status = (f"not converged: |grad| = {gnorm[best]:.2e} >= tol = {tol:g} after {int(steps[best])} steps "
                   f"(max_steps = {max_steps})")
 
-    # Covariance (Gauss-Newton) in log-parameter space.
-    J_z, r, pred = map(np.asarray, _jacobian(z_best, base, data, observables=observables, method=method, param=param_used))
-    H = np.asarray(_log_params_jacobian(z_best, base, param=param_used))  # d log p / dz, (5, k)
+    # Covariance (Gauss-Newton) in log-parameter space; one device call and one transfer for the report.
+    at = jax.device_get(_at_optimum(z_best, z, base, data, observables=observables, method=method,
+                                    param=param_used))
+    J_z = np.concatenate([t.T for t in at["T"]])
+    r, pred = np.concatenate(at["r"]), np.stack(at["pred"])
+    H = at["dlogp_dz"]  # d log p / dz, (5, k)
     varying = [i for i in range(len(PARAMETERS)) if np.any(H[i] != 0)]
     # free log-parameters: one per slot, the first parameter each slot moves
     free_idx = []
@@ -509,7 +559,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     JTJ = J_z.T @ J_z
     cov_z = s2 * np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
     cov_logp = H @ cov_z @ H.T
-    pvals = {n: float(v) for n, v in _parameters_batch(z_best, base, param=param_used).items()}
+    pvals = {n: float(at["parameters"][n]) for n in PARAMETERS}
     std, corr = {}, np.full((5, 5), np.nan)
     sd = np.sqrt(np.clip(np.diag(cov_logp), 0, None))
     for i, n in enumerate(PARAMETERS):
@@ -524,14 +574,13 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         for j in ok:
             corr[i, j] = cov_logp[i, j] / (sd[i] * sd[j])
 
-    mat = param_used.material(z_best, base, dtype=data["obs"].dtype)
+    mat = vi.Material(*(np.asarray(at["parameters"][n], dtype) for n in PARAMETERS),
+                      np.asarray(param_used.fixed_dict.get("k_h", 1.0), dtype))
     mask = np.asarray(data["mask"])
     rr = r.reshape(pred.shape)
-    res = {o: np.where(mask[:, j], rr[:, j], np.nan) for j, o in enumerate(observables)}
-    pr = {o: pred[:, j] for j, o in enumerate(observables)}
-    start_params = _parameters_batch(jnp.asarray(z), base, param=param_used)
-    starts = {"loss": loss, "converged": gnorm < tol,
-              "parameters": {n: np.asarray(v) for n, v in start_params.items()}}
+    res = {o: np.where(mask[j], rr[j], np.nan) for j, o in enumerate(observables)}
+    pr = {o: pred[j] for j, o in enumerate(observables)}
+    starts = {"loss": loss, "converged": gnorm < tol, "parameters": at["starts"]}
     h = hist[best]
     return FitResult(
         material=mat, parameters=pvals, std_errors=std, correlation=corr, residuals=res, predictions=pr,

@@ -1,11 +1,15 @@
-"""Levenberg-Marquardt on the weighted residuals: a jitted alternative to optax L-BFGS for ``fit``.
+"""Trust-region Levenberg-Marquardt on the weighted residuals: a jitted alternative to optax L-BFGS for ``fit``.
 
-The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Gauss-Newton
-steps use the residuals' Jacobian (one ``jax.jacfwd`` per step, 5 tangent directions), which L-BFGS
-rebuilds from gradients over more steps. Steps solve (J^T J + lambda diag(J^T J)) delta = -J^T r
-(Marquardt 1963); lambda follows the gain ratio rho = actual / predicted decrease (Nielsen 1999):
-lambda *= max(1/3, 1 - (2 rho - 1)^3) after a step that lowers the cost, lambda *= nu, nu *= 2 after one
-that does not (the point stays put).
+The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each accepted step
+costs one forward-mode pass for the normal equations, H = J^T J and g = J^T r, with the k tangent
+directions batched on the leading axis (no Jacobian of shape (N, k) is formed); a rejected step costs one
+residual evaluation. The step minimises the Gauss-Newton model within a trust region |delta| <= Delta
+(Levenberg 1944, Marquardt 1963, in the trust-region form of More 1978): delta(lambda) =
+-(H + lambda I)^-1 g with lambda = 0 when the Gauss-Newton step fits, else lambda > 0 such that
+|delta| = Delta, from Newton's method on 1/|delta(lambda)| (Hebden 1973) in H's eigenbasis. The radius
+follows the gain ratio rho = actual / predicted decrease as in scipy's ``least_squares(method="trf")``:
+Delta <- |delta| / 4 when rho < 1/4, Delta <- 2 Delta when rho > 3/4 on the boundary; a step is taken when
+it lowers the cost.
 """
 
 from __future__ import annotations
@@ -15,71 +19,116 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from viscoimpact_jax._numerics import value_and_jacfwd
+NEWTON_ITERATIONS = 12  # for lambda; the trust-region step need not meet |delta| = Delta exactly
 
 
 @dataclasses.dataclass(frozen=True)
 class LevenbergMarquardt:
-    """Configuration of the Levenberg-Marquardt solver; pass as ``fit(..., optimizer=LevenbergMarquardt())``.
+    """Configuration of the trust-region Levenberg-Marquardt solver; ``fit(..., optimizer=LevenbergMarquardt())``.
 
-    lambda_init: initial damping [-], relative to diag(J^T J); lambda_max: stop (not converged) when the
-    damping exceeds it: no step lowers the cost any more.
-    The stopping test is the one of the L-BFGS loop, |grad| of the mean loss < tol in the fit's z-space,
-    and in addition the last accepted step moved z by at most xtol (relative): along weakly determined
+    initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
+    None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
+    xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more.
+    The convergence test is the one of the L-BFGS loop, |grad| of the mean loss < tol in z-space, and in
+    addition the last accepted step moved z by at most xtol (relative): along weakly determined
     directions a small gradient can still leave z ~1e-6 off, which one more Gauss-Newton step removes.
     """
 
-    lambda_init: float = 0.1  # measured: 27 steps on bench_fit against 42 at 1e-3
-    lambda_max: float = 1e16
+    initial_radius: float | None = None
     xtol: float = 1e-10
+
+
+def normal_equations(residual_fn, z):
+    """r(z), H = J^T J, g = J^T r and the cost 0.5 |r|^2 (inf where not finite), from one forward-mode pass.
+    r may be a pytree of arrays (the fit's: one per observable); J^T is formed leaf by leaf, (k, N_leaf)."""
+    eye = jnp.eye(z.shape[0], dtype=z.dtype)
+    r, T = jax.vmap(lambda v: jax.jvp(residual_fn, (z,), (v,)), out_axes=(None, 0))(eye)
+    r_leaves = [x.reshape(-1) for x in jax.tree_util.tree_leaves(r)]
+    T_leaves = [t.reshape(z.shape[0], -1) for t in jax.tree_util.tree_leaves(T)]
+    H = sum(t @ t.T for t in T_leaves)
+    g = sum(t @ x for t, x in zip(T_leaves, r_leaves))
+    cost = 0.5 * sum(jnp.sum(x * x) for x in r_leaves)
+    ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(g))
+    return r, H, g, jnp.where(ok, cost, jnp.inf)
+
+
+def trust_region_step(H, g, radius):
+    """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
+    below 1e-12 of the largest and no gradient are left alone). Returns the step and whether it is the
+    Gauss-Newton step (inside the region)."""
+    lam_H, V = jnp.linalg.eigh(H)
+    c = V.T @ g
+    floor = 1e-12 * jnp.maximum(jnp.max(lam_H), jnp.finfo(H.dtype).tiny)
+    lam_H = jnp.maximum(lam_H, 0.0)
+    keep = lam_H > floor
+    gn = jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
+    gn_norm = jnp.linalg.norm(gn)
+
+    def newton(_, lam):
+        d2 = lam_H + lam
+        norm = jnp.sqrt(jnp.sum((c / d2) ** 2))
+        slope = jnp.sum(c**2 / d2**3)  # d(1/|d|)/dlam * |d|^3
+        lam_new = lam - (1.0 / norm - 1.0 / radius) * norm**3 / slope
+        return jnp.maximum(lam_new, floor)
+
+    lam0 = floor  # below the root: Newton on 1/|d(lambda)| then increases monotonically towards it
+    lam = jax.lax.fori_loop(0, NEWTON_ITERATIONS, newton, lam0)
+    constrained = -c / (lam_H + lam)
+    constrained = constrained * jnp.minimum(1.0, radius / jnp.maximum(jnp.linalg.norm(constrained), floor))
+    inside = gn_norm <= radius
+    step = V @ jnp.where(inside, gn, constrained)
+    return jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0), inside
 
 
 def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMarquardt):
     """Minimise 0.5 |r(z)|^2 / n from z0 (1-D). Returns z, mean loss, |grad of the mean loss|, steps,
-    loss history (max_steps,), like the L-BFGS loop of ``fit``. ``residual_fn(z) -> r`` (1-D), traceable."""
-    n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
+    loss history (max_steps,), like the L-BFGS loop of ``fit``. ``residual_fn(z) -> r`` (an array or a
+    pytree of arrays), traceable.
 
-    def value_and_jac(z):
-        r, J = value_and_jacfwd(residual_fn, z)
-        cost = 0.5 * jnp.sum(r * r)
-        ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(J))
-        return r, J, jnp.where(ok, cost, jnp.inf)
+    The normal equations are evaluated under ``lax.cond`` only where a step is accepted: run it unbatched
+    (under ``vmap`` the cond evaluates both branches, which stays correct but is slower)."""
+    n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
+    eps = jnp.finfo(z0.dtype).eps
+
+    def cost_of(z):
+        cost = 0.5 * sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(residual_fn(z)))
+        return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
 
     def step(carry):
-        z, r, J, cost, lam, nu, k, hist, _, _ = carry
-        g = J.T @ r
-        H = J.T @ J
-        d = jnp.diag(H)
-        d = jnp.maximum(d, jnp.finfo(d.dtype).eps * jnp.max(d))  # a slot with no effect gets a tiny floor
-        delta = -jnp.linalg.solve(H + lam * jnp.diag(d), g)
-        delta = jnp.where(jnp.isfinite(delta), delta, 0.0)
-        predicted = 0.5 * delta @ (lam * d * delta - g)  # cost decrease of the linear model, >= 0
+        z, H, g, cost, radius, k, hist, _, _ = carry
+        delta, _inside = trust_region_step(H, g, radius)
+        step_norm = jnp.linalg.norm(delta)
+        predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
         z_t = z + delta
-        r_t, J_t, cost_t = value_and_jac(z_t)
-        # Near the optimum the predicted decrease (-g . delta / 2) falls below the rounding noise of the cost
-        # (~1e-14 relative for 4000 residuals): accept a step that leaves the cost equal within that noise and
-        # lowers the gradient, or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
-        gnorm_t = jnp.linalg.norm(J_t.T @ r_t)
-        noise = 16.0 * jnp.sqrt(n) * jnp.finfo(cost.dtype).eps * cost
-        accept = (cost_t < cost) | ((cost_t <= cost + noise) & (gnorm_t < jnp.linalg.norm(g)))
-        rho = jnp.where(predicted > 0, (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0), 0.0)
-        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
-        z, r, J, cost = (jnp.where(accept, new, old) for new, old in ((z_t, z), (r_t, r), (J_t, J), (cost_t, cost)))
-        lam = jnp.where(accept, lam * shrink, lam * nu)
-        nu = jnp.where(accept, 2.0, 2.0 * nu)
-        gnorm = jnp.linalg.norm(J.T @ r) / n
+        cost_t = cost_of(z_t)
+        # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative
+        # for 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
+        # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
+        noise = 16.0 * jnp.sqrt(n) * eps * cost
+        candidate = cost_t <= cost + noise
+        H_t, g_t = jax.lax.cond(candidate, lambda: normal_equations(residual_fn, z_t)[1:3], lambda: (H, g))
+        accept = (cost_t < cost - noise) | (candidate & (jnp.linalg.norm(g_t) < jnp.linalg.norm(g)))
+        rho = jnp.where(predicted > 0, (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0), -1.0)
+        radius = jnp.where(rho < 0.25, 0.25 * step_norm,
+                           jnp.where((rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius))
+        z, H, g, cost = (jnp.where(accept, new, old) for new, old in ((z_t, z), (H_t, H), (g_t, g), (cost_t, cost)))
+        gnorm = jnp.linalg.norm(g) / n
         # a Gauss-Newton step still moving z by more than xtol means the gradient test passed early
-        moving = accept & (jnp.linalg.norm(delta) > config.xtol * (jnp.linalg.norm(z) + config.xtol))
-        return z, r, J, cost, lam, nu, k + 1, hist.at[k].set(cost / n), gnorm, moving
+        moving = accept & (step_norm > config.xtol * (jnp.linalg.norm(z) + config.xtol))
+        return z, H, g, cost, radius, k + 1, hist.at[k].set(cost / n), gnorm, moving
 
     def cond(carry):
-        *_, lam, _, k, _, gnorm, moving = carry
-        return (k == 0) | ((k < max_steps) & ((gnorm >= tol) | moving) & (lam <= config.lambda_max))
+        z, _, _, _, radius, k, _, gnorm, moving = carry
+        alive = radius > config.xtol * (jnp.linalg.norm(z) + config.xtol)
+        return (k == 0) | ((k < max_steps) & ((gnorm >= tol) | moving) & alive)
 
-    r0, J0, cost0 = value_and_jac(z0)
+    _, H0, g0, cost0 = normal_equations(residual_fn, z0)
+    if config.initial_radius is None:
+        norm0 = jnp.linalg.norm(z0)
+        radius0 = jnp.where(norm0 > 0, norm0, 1.0)
+    else:
+        radius0 = jnp.asarray(config.initial_radius, z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    lam0 = jnp.asarray(config.lambda_init, z0.dtype)
-    nu0 = jnp.asarray(2.0, z0.dtype)
-    init = (z0, r0, J0, cost0, lam0, nu0, jnp.asarray(0), hist, jnp.linalg.norm(J0.T @ r0) / n, jnp.asarray(True))
-    z, r, J, cost, _, _, k, hist, gnorm, _ = jax.lax.while_loop(cond, step, init)
+    init = (z0, H0, g0, cost0, radius0, jnp.asarray(0), hist, jnp.linalg.norm(g0) / n, jnp.asarray(True))
+    z, _, g, cost, _, k, hist, gnorm, _ = jax.lax.while_loop(cond, step, init)
     return z, cost / n, gnorm, k, hist

@@ -2,33 +2,39 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 import viscoimpact_jax as vi
+from viscoimpact_jax._factored import factored_observables, scene_factors
 
 TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit")
 
+_scene_factors = jax.jit(scene_factors)
+
 
 def pack_data(impacts, observables) -> dict:
-    """Arrays for the jitted loss: scene fields, observations (n_rows x n_obs), mask, scales.
+    """Arrays for the jitted loss: scene fields, their closed-form factors, observations (n_obs x n_rows,
+    one row per observable), mask, scales.
 
     Where a sigma is given the residual is (pred - obs) / sigma; elsewhere the column's RMS is the scale,
     so each observable counts by its relative error and the covariance is scaled by the residual variance.
     """
-    obs = np.stack([impacts.observed[o] for o in observables], axis=1)
+    obs = np.stack([impacts.observed[o] for o in observables])
     mask = ~np.isnan(obs)
     scale = np.empty_like(obs)
     for j, o in enumerate(observables):
-        col = obs[mask[:, j], j]
+        col = obs[j, mask[j]]
         rms = float(np.sqrt(np.mean(col**2))) if col.size else 1.0
         sig = impacts.sigma.get(o)
-        scale[:, j] = sig if sig is not None else (rms if rms > 0 else 1.0)
+        scale[j] = sig if sig is not None else (rms if rms > 0 else 1.0)
     scale = np.where(np.isnan(scale), 1.0, scale)
+    scene = [jnp.asarray(v) for v in (impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential,
+                                      impacts.spin)]
     return {
-        "radius": jnp.asarray(impacts.radius), "mass": jnp.asarray(impacts.mass),
-        "v_normal": jnp.asarray(impacts.v_normal), "v_tangential": jnp.asarray(impacts.v_tangential),
-        "spin": jnp.asarray(impacts.spin), "obs": jnp.asarray(np.where(mask, obs, 0.0)),
+        "radius": scene[0], "mass": scene[1], "v_normal": scene[2], "v_tangential": scene[3], "spin": scene[4],
+        "factors": _scene_factors(*scene), "obs": jnp.asarray(np.where(mask, obs, 0.0)),
         "mask": jnp.asarray(mask), "scale": jnp.asarray(scale),
     }
 
@@ -39,15 +45,29 @@ def all_sigma_given(impacts, observables) -> bool:
 
 
 def predictions(material, data, observables, method):
+    """Model values (a tuple: one (n_rows,) array per observable) and validity (n_rows,). The closed form
+    runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
+    Kept apart, not stacked: stacking the forward-mode tangents tripled the cost of the normal equations
+    (measured: 640 against 210 us for 1000 rows)."""
+    if isinstance(method, vi.ClosedForm):
+        m = material
+        out, valid = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
+                                          data["factors"], outputs=observables)
+        return tuple(out[o] for o in observables), valid
     scene = vi.Scene(data["radius"], data["mass"], data["v_normal"], data["v_tangential"], data["spin"])
     tangential = any(o in TANGENTIAL_OBSERVABLES for o in observables)
     r = vi.simulate(material, scene, method=method, tangential=tangential, throw=False)
-    return jnp.stack([getattr(r, o) for o in observables], axis=1), r.valid
+    return tuple(getattr(r, o) for o in observables), r.valid
 
 
 def weighted(pred, data):
-    """(pred - obs) / scale where observed, 0 elsewhere; flattened (n_rows * n_obs,)."""
-    return jnp.where(data["mask"], (pred - data["obs"]) / data["scale"], 0.0).reshape(-1)
+    """(pred - obs) / scale where observed, 0 elsewhere: a tuple of (n_rows,) arrays, one per observable."""
+    return tuple(jnp.where(data["mask"][j], (p - data["obs"][j]) / data["scale"][j], 0.0) for j, p in enumerate(pred))
+
+
+def sum_of_squares(r):
+    """|r|^2 over the residual arrays (a tuple of arrays, or one array)."""
+    return sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(r))
 
 
 def residuals(material, data, observables, method):
