@@ -112,7 +112,8 @@ def _loss_jit(z, base, data, *, observables, method, param):
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
 def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
-    """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history."""
+    """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history,
+    converged (|grad| < tol for an optax optimiser; see ``_lm.solve`` for the LM)."""
     if isinstance(optimizer, LevenbergMarquardt):
         rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
                                  param=param)
@@ -147,7 +148,8 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
         # Stopped on tolerance: return the point whose gradient passed; else the latest iterate.
         z = jnp.where(gnorm_eval < tol, z_eval, z_last)
         value, grad = jax.value_and_grad(fun)(z)
-        return z, value, jnp.linalg.norm(grad), k, hist
+        gnorm = jnp.linalg.norm(grad)
+        return z, value, gnorm, k, hist, jnp.isfinite(value) & (gnorm < tol)
 
     return jax.vmap(one)(z0)
 
@@ -156,10 +158,16 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
 def _polish(Z, base, data, tol, *, observables, method, param):
     """At most POLISH_STEPS trust-region Gauss-Newton steps (``_lm.solve``) from each row of Z, which apply
     the LM's xtol test too: with J^T J's condition number ~1e9 (stiff materials, where k_p and G' trade,
-    Eq. 46) L-BFGS can pass |grad| < tol ~1e-6 away from the optimum. Returns z, loss, grad norm, steps."""
+    Eq. 46) L-BFGS can pass |grad| < tol ~1e-6 away from the optimum. Returns z, loss, grad norm, steps,
+    converged."""
     rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
                              param=param)
-    one = lambda z: _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, POLISH_STEPS, LevenbergMarquardt())[:4]  # noqa: E731
+
+    def one(z):
+        zz, loss, gnorm, k, _, converged = _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, POLISH_STEPS,
+                                                     LevenbergMarquardt())
+        return zz, loss, gnorm, k, converged
+
     if Z.shape[0] == 1:
         return jax.tree_util.tree_map(lambda a: a[None], one(Z[0]))
     return jax.vmap(one)(Z)
@@ -472,11 +480,12 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
              if globalize else z0s[:, None, :])
     tol_arr = np.asarray(tol, dtype)
     n_s, n_c, k = cands.shape
-    z, loss, gnorm, steps, hist = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
+    z, loss, gnorm, steps, hist, conv = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
                                          observables=observables, method=method, param=param_used,
                                          optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS) if n_c > 1 else max_steps,
                                          progress=progress if n_c == 1 else None)
-    z, loss, gnorm, steps, hist = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss, gnorm, steps, hist))
+    z, loss, gnorm, steps, hist, conv = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:])
+                                         for a in (z, loss, gnorm, steps, hist, conv))
     log_slots = np.array([s.startswith("log_") for s in param_used.free])
     runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off to infinity is no candidate
@@ -495,11 +504,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     else:  # one candidate per start: nothing to choose
         pick = np.zeros(n_s, dtype=int)
         implausible_better = np.zeros(n_s, dtype=bool)
-    z, loss, gnorm, steps, hist, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, runaway))
+    z, loss, gnorm, steps, hist, conv, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, conv, runaway))
     explore_loss = loss.copy()
     if n_c > 1:  # refine each start's pick on all rows
         z_pick = z
-        z, loss, gnorm, steps, hist = map(np.asarray, _solve(
+        z, loss, gnorm, steps, hist, conv = map(np.asarray, _solve(
             z_pick, base, data, tol_arr, observables=observables, method=method,
             param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress))
         runaway = np.any(np.abs(z - z_pick)[..., log_slots] > RUNAWAY, axis=-1) | runaway
@@ -507,15 +516,15 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     if not isinstance(optimizer, LevenbergMarquardt):
         # polish an optax result that passed |grad| < tol (one stopped by max_steps stays "not converged");
         # the polished point replaces it only where it passes the test too
-        zp, lp, gp, kp_ = map(np.asarray, _polish(z, base, data, tol_arr, observables=observables, method=method,
-                                                   param=param_used))
-        use = np.isfinite(loss) & (gnorm < tol) & (gp < tol) & np.isfinite(lp)
+        zp, lp, gp, kp_, cp = map(np.asarray, _polish(z, base, data, tol_arr, observables=observables,
+                                                       method=method, param=param_used))
+        use = np.isfinite(loss) & conv & cp
         z = np.where(use[:, None], zp, z)
         loss, gnorm, steps = np.where(use, lp, loss), np.where(use, gp, gnorm), steps + np.where(use, kp_, 0)
     finite = np.isfinite(loss)
     best = int(np.argmin(np.where(finite, loss, np.inf)))
     z_best = z[best]
-    converged = bool(finite[best] and gnorm[best] < tol)
+    converged = bool(finite[best] and conv[best])
     if not finite[best]:
         status = ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
                   f"than e^{RUNAWAY:g}); fix a parameter or add observations" if runaway[best]
@@ -523,8 +532,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         converged = False
         z_best = cands[best, 0]
         loss[best] = float(_loss_jit(z_best, base, data, observables=observables, method=method, param=param_used))
-    elif converged:
+    elif converged and gnorm[best] < tol:
         status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
+    elif converged:
+        status = (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm[best]:.2e}, at the rounding "
+                  f"floor of this problem) after {int(steps[best])} steps")
     else:
         status = (f"not converged: |grad| = {gnorm[best]:.2e} >= tol = {tol:g} after {int(steps[best])} steps "
                   f"(max_steps = {max_steps})")
@@ -580,7 +592,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     rr = r.reshape(pred.shape)
     res = {o: np.where(mask[j], rr[j], np.nan) for j, o in enumerate(observables)}
     pr = {o: pred[j] for j, o in enumerate(observables)}
-    starts = {"loss": loss, "converged": gnorm < tol, "parameters": at["starts"]}
+    starts = {"loss": loss, "converged": conv & np.isfinite(loss), "parameters": at["starts"]}
     h = hist[best]
     return FitResult(
         material=mat, parameters=pvals, std_errors=std, correlation=corr, residuals=res, predictions=pr,

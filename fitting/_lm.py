@@ -29,9 +29,10 @@ class LevenbergMarquardt:
     initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
     None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
     xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more.
-    The convergence test is the one of the L-BFGS loop, |grad| of the mean loss < tol in z-space, and in
-    addition the last accepted step moved z by at most xtol (relative): along weakly determined
-    directions a small gradient can still leave z ~1e-6 off, which one more Gauss-Newton step removes.
+    Converged: the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol (relative),
+    as scipy's ``least_squares`` xtol test. |grad| < tol alone is not enough (along weakly determined
+    directions a small gradient can still leave z ~1e-6 off) and not always reachable: on 1000 rows with
+    2 % noise, |grad| of the mean loss scatters over 4e-11-3e-10 at the optimum (steps of 1e-14 in z).
     """
 
     initial_radius: float | None = None
@@ -52,16 +53,22 @@ def normal_equations(residual_fn, z):
     return r, H, g, jnp.where(ok, cost, jnp.inf)
 
 
-def trust_region_step(H, g, radius):
-    """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
-    below 1e-12 of the largest and no gradient are left alone). Returns the step and whether it is the
-    Gauss-Newton step (inside the region)."""
+def _gauss_newton(H, g):
+    """H's eigenbasis and the Gauss-Newton step -H^+ g in it (eigenvalues below 1e-12 of the largest are
+    treated as zero: those directions are left alone)."""
     lam_H, V = jnp.linalg.eigh(H)
     c = V.T @ g
     floor = 1e-12 * jnp.maximum(jnp.max(lam_H), jnp.finfo(H.dtype).tiny)
     lam_H = jnp.maximum(lam_H, 0.0)
     keep = lam_H > floor
-    gn = jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
+    return lam_H, V, c, floor, jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
+
+
+def trust_region_step(H, g, radius):
+    """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
+    below 1e-12 of the largest and no gradient are left alone). Returns the step and whether it is the
+    Gauss-Newton step (inside the region)."""
+    lam_H, V, c, floor, gn = _gauss_newton(H, g)
     gn_norm = jnp.linalg.norm(gn)
 
     def newton(_, lam):
@@ -82,7 +89,9 @@ def trust_region_step(H, g, radius):
 
 def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMarquardt):
     """Minimise 0.5 |r(z)|^2 / n from z0 (1-D). Returns z, mean loss, |grad of the mean loss|, steps,
-    loss history (max_steps,), like the L-BFGS loop of ``fit``. ``residual_fn(z) -> r`` (an array or a
+    loss history (max_steps,), like the L-BFGS loop of ``fit``, and whether it converged: the Gauss-Newton
+    step from z is below xtol (scipy's ``xtol`` test), or |grad| < tol. It stops when the step is below
+    xtol, after max_steps, or when the trust radius collapses (no step lowers the cost). ``residual_fn(z) -> r`` (an array or a
     pytree of arrays), traceable.
 
     The normal equations are evaluated under ``lax.cond`` only where a step is accepted: run it unbatched
@@ -109,18 +118,22 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
         H_t, g_t = jax.lax.cond(candidate, lambda: normal_equations(residual_fn, z_t)[1:3], lambda: (H, g))
         accept = (cost_t < cost - noise) | (candidate & (jnp.linalg.norm(g_t) < jnp.linalg.norm(g)))
         rho = jnp.where(predicted > 0, (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0), -1.0)
+        # below the noise the gain ratio is noise too: judge the model by the gradient test instead
+        rho = jnp.where(predicted <= noise, jnp.where(accept, 1.0, 0.0), rho)
         radius = jnp.where(rho < 0.25, 0.25 * step_norm,
                            jnp.where((rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius))
         z, H, g, cost = (jnp.where(accept, new, old) for new, old in ((z_t, z), (H_t, H), (g_t, g), (cost_t, cost)))
         gnorm = jnp.linalg.norm(g) / n
-        # a Gauss-Newton step still moving z by more than xtol means the gradient test passed early
-        moving = accept & (step_norm > config.xtol * (jnp.linalg.norm(z) + config.xtol))
-        return z, H, g, cost, radius, k + 1, hist.at[k].set(cost / n), gnorm, moving
+        return z, H, g, cost, radius, k + 1, hist.at[k].set(cost / n), gnorm, moving(z, H, g)
+
+    def moving(z, H, g):
+        # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
+        return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > config.xtol * (jnp.linalg.norm(z) + config.xtol)
 
     def cond(carry):
         z, _, _, _, radius, k, _, gnorm, moving = carry
         alive = radius > config.xtol * (jnp.linalg.norm(z) + config.xtol)
-        return (k == 0) | ((k < max_steps) & ((gnorm >= tol) | moving) & alive)
+        return (k == 0) | ((k < max_steps) & moving & alive)
 
     _, H0, g0, cost0 = normal_equations(residual_fn, z0)
     if config.initial_radius is None:
@@ -129,6 +142,7 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
     else:
         radius0 = jnp.asarray(config.initial_radius, z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    init = (z0, H0, g0, cost0, radius0, jnp.asarray(0), hist, jnp.linalg.norm(g0) / n, jnp.asarray(True))
-    z, _, g, cost, _, k, hist, gnorm, _ = jax.lax.while_loop(cond, step, init)
-    return z, cost / n, gnorm, k, hist
+    init = (z0, H0, g0, cost0, radius0, jnp.asarray(0), hist, jnp.linalg.norm(g0) / n, moving(z0, H0, g0))
+    z, _, g, cost, _, k, hist, gnorm, still_moving = jax.lax.while_loop(cond, step, init)
+    converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
+    return z, cost / n, gnorm, k, hist, converged

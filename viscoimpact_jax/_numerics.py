@@ -112,6 +112,7 @@ def _even_series(x2, k_max, coefficient):
     return p
 
 
+@jax.custom_jvp
 def sincospi(r):
     """``(sin(pi r), cos(pi r))`` [-] for real ``r`` [-], elementwise.
 
@@ -134,6 +135,15 @@ def sincospi(r):
     sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
     return sin, cos
+
+
+@sincospi.defjvp
+def _sincospi_jvp(primals, tangents):
+    """d sin(pi r) = pi cos(pi r) dr, d cos(pi r) = -pi sin(pi r) dr: from the values, not through the
+    polynomial (which would double the forward-mode work in the fit's normal equations)."""
+    (r,), (dr,) = primals, tangents
+    sin, cos = sincospi(r)
+    return (sin, cos), (jnp.pi * cos * dr, -jnp.pi * sin * dr)
 
 
 def arctan(t):
