@@ -237,6 +237,30 @@ def _grid_losses(Z, base, data, *, observables, method, param):
     return jnp.where(jnp.isfinite(L), L, jnp.inf)
 
 
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
+def _local_fit(Z0, ran_off, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
+    """The local fit from each row of Z0 in one device call: ``_solve``; a start whose log-slot moved by more
+    than RUNAWAY (or flagged in ``ran_off``) gets an infinite loss; an optax result that passed its test is
+    polished (``_polish``; the polished point is kept only where it passes too), for the closed form only
+    (through the numerical method the polish doubled the compile time: 44 -> 73 s in the test suite; pass
+    ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``) at the start
+    with the lowest loss."""
+    z, loss, gnorm, steps, hist, conv = _solve(Z0, base, data, tol, observables=observables, method=method,
+                                               param=param, optimizer=optimizer, max_steps=max_steps,
+                                               progress=progress)
+    log_slots = jnp.asarray([s.startswith("log_") for s in param.free])
+    runaway = jnp.any((jnp.abs(z - Z0) > RUNAWAY) & log_slots[None, :], axis=-1) | ran_off
+    loss = jnp.where(runaway | ~jnp.isfinite(loss), jnp.inf, loss)
+    if not isinstance(optimizer, LevenbergMarquardt) and not isinstance(method, vi.Numerical):
+        zp, lp, gp, kp, cp = _polish(z, base, data, tol, observables=observables, method=method, param=param)
+        use = jnp.isfinite(loss) & conv & cp
+        z = jnp.where(use[:, None], zp, z)
+        loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)
+    report = _at_optimum(z[jnp.argmin(loss)], z, base, data, observables=observables, method=method, param=param)
+    return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "converged": conv,
+            "runaway": runaway, "report": report}
+
+
 # grid of the tangential slots around each start: (half-width, points); tan_G over its whole range
 GRID = {"log_G": (2.0 * math.log(10.0), 33)}
 K_P_GRID = np.geomspace(0.5, 4.0, 10)  # the plausible range of k_p (Hertz: 1; the paper's example: sqrt(2))
@@ -480,17 +504,20 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
              if globalize else z0s[:, None, :])
     tol_arr = np.asarray(tol, dtype)
     n_s, n_c, k = cands.shape
-    z, loss, gnorm, steps, hist, conv = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
-                                         observables=observables, method=method, param=param_used,
-                                         optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS) if n_c > 1 else max_steps,
-                                         progress=progress if n_c == 1 else None)
-    z, loss, gnorm, steps, hist, conv = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:])
-                                         for a in (z, loss, gnorm, steps, hist, conv))
-    log_slots = np.array([s.startswith("log_") for s in param_used.free])
-    runaway = np.any(np.abs(z - np.asarray(cands))[..., log_slots] > RUNAWAY, axis=-1)
-    loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off to infinity is no candidate
-    sel = np.arange(n_s)
-    if n_c > 1:
+    local = functools.partial(_local_fit, base=base, data=data, tol=tol_arr, observables=observables, method=method,
+                              param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress)
+    implausible_better = np.zeros(n_s, dtype=bool)
+    if n_c == 1:  # one candidate per start: one device call fits, polishes and reports
+        out = jax.device_get(local(cands[:, 0], np.zeros(n_s, dtype=bool)))
+    else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
+        z, loss, gnorm, steps, hist, conv = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
+                                                   observables=observables, method=method, param=param_used,
+                                                   optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS))
+        z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
+        log_slots = np.array([s.startswith("log_") for s in param_used.free])
+        runaway = np.any(np.abs(z - cands)[..., log_slots] > RUNAWAY, axis=-1)
+        loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
+        sel = np.arange(n_s)
         # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
         # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
         kp = np.asarray(_parameters_batch(jnp.asarray(z), base, param=param_used)["k_p"])
@@ -501,30 +528,15 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         lowest = np.argmin(loss, axis=1)
         alt, alt_kp = loss[sel, lowest], kp[sel, lowest]
         implausible_better = alt < loss[sel, pick] * (1 - 1e-9)
-    else:  # one candidate per start: nothing to choose
-        pick = np.zeros(n_s, dtype=int)
-        implausible_better = np.zeros(n_s, dtype=bool)
-    z, loss, gnorm, steps, hist, conv, runaway = (a[sel, pick] for a in (z, loss, gnorm, steps, hist, conv, runaway))
-    explore_loss = loss.copy()
-    if n_c > 1:  # refine each start's pick on all rows
-        z_pick = z
-        z, loss, gnorm, steps, hist, conv = map(np.asarray, _solve(
-            z_pick, base, data, tol_arr, observables=observables, method=method,
-            param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress))
-        runaway = np.any(np.abs(z - z_pick)[..., log_slots] > RUNAWAY, axis=-1) | runaway
-        loss = np.where(runaway, np.inf, loss)
-    if not isinstance(optimizer, LevenbergMarquardt):
-        # polish an optax result that passed |grad| < tol (one stopped by max_steps stays "not converged");
-        # the polished point replaces it only where it passes the test too
-        zp, lp, gp, kp_, cp = map(np.asarray, _polish(z, base, data, tol_arr, observables=observables,
-                                                       method=method, param=param_used))
-        use = np.isfinite(loss) & conv & cp
-        z = np.where(use[:, None], zp, z)
-        loss, gnorm, steps = np.where(use, lp, loss), np.where(use, gp, gnorm), steps + np.where(use, kp_, 0)
+        explore_loss = loss[sel, pick]
+        out = jax.device_get(local(z[sel, pick], runaway[sel, pick]))
+    z, loss, gnorm, steps, hist, conv, runaway = (out[key] for key in
+                                                  ("z", "loss", "gnorm", "steps", "hist", "converged", "runaway"))
+    loss = np.array(loss)
     finite = np.isfinite(loss)
-    best = int(np.argmin(np.where(finite, loss, np.inf)))
-    z_best = z[best]
+    best = int(np.argmin(loss))  # as in _local_fit, whose report is at this start's optimum
     converged = bool(finite[best] and conv[best])
+    at = out["report"]
     if not finite[best]:
         status = ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
                   f"than e^{RUNAWAY:g}); fix a parameter or add observations" if runaway[best]
@@ -532,6 +544,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         converged = False
         z_best = cands[best, 0]
         loss[best] = float(_loss_jit(z_best, base, data, observables=observables, method=method, param=param_used))
+        at = jax.device_get(_at_optimum(z_best, z, base, data, observables=observables, method=method,
+                                        param=param_used))
     elif converged and gnorm[best] < tol:
         status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
     elif converged:
@@ -541,9 +555,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         status = (f"not converged: |grad| = {gnorm[best]:.2e} >= tol = {tol:g} after {int(steps[best])} steps "
                   f"(max_steps = {max_steps})")
 
-    # Covariance (Gauss-Newton) in log-parameter space; one device call and one transfer for the report.
-    at = jax.device_get(_at_optimum(z_best, z, base, data, observables=observables, method=method,
-                                    param=param_used))
+    # Covariance (Gauss-Newton) in log-parameter space.
     J_z = np.concatenate([t.T for t in at["T"]])
     r, pred = np.concatenate(at["r"]), np.stack(at["pred"])
     H = at["dlogp_dz"]  # d log p / dz, (5, k)

@@ -1,0 +1,96 @@
+"""The trust-region Levenberg-Marquardt pieces against independent references: the trust-region step
+against a dense numpy search over lambda, the normal equations against an explicit numpy Jacobian, and the
+solver on a textbook problem against scipy's least_squares."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+
+from fitting import _lm
+
+_step = jax.jit(_lm.trust_region_step)
+
+
+def _random_problem(seed, k=5, rank=None):
+    rng = np.random.default_rng(seed)
+    J = rng.standard_normal((40, k)) * np.geomspace(1.0, 1e-3, k)  # condition number ~1e6 in J^T J
+    if rank is not None:
+        J[:, rank:] = 0.0  # structurally zero columns
+    r = rng.standard_normal(40)
+    return J.T @ J, J.T @ r
+
+
+def _model(H, g, d):
+    return g @ d + 0.5 * d @ H @ d
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_step_minimises_the_model_in_the_region(seed):
+    H, g = _random_problem(seed)
+    gn = -np.linalg.solve(H, g)
+    for radius in (2.0 * np.linalg.norm(gn), 0.3 * np.linalg.norm(gn), 1e-3 * np.linalg.norm(gn)):
+        d, inside = map(np.asarray, _step(jnp.asarray(H), jnp.asarray(g), radius))
+        if radius > np.linalg.norm(gn):
+            assert inside and np.allclose(d, gn, rtol=1e-10)
+            continue
+        assert not inside
+        assert np.linalg.norm(d) == pytest.approx(radius, rel=1e-6)
+        # reference: the boundary minimiser d(lam) = -(H + lam I)^-1 g, lam found by bisection in numpy
+        lo, hi = 0.0, 1e6 * np.abs(H).max()
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.linalg.norm(np.linalg.solve(H + mid * np.eye(5), g)) > radius else (lo, mid)
+        ref = -np.linalg.solve(H + hi * np.eye(5), g)
+        np.testing.assert_allclose(d, ref, rtol=1e-5, atol=1e-9 * radius)
+        assert _model(H, g, d) <= _model(H, g, ref) + 1e-12 * abs(_model(H, g, ref))
+
+
+def test_zero_columns_are_left_alone():
+    H, g = _random_problem(7, rank=3)
+    for radius in (1e3, 1e-2):
+        d = np.asarray(_step(jnp.asarray(H), jnp.asarray(g), radius)[0])
+        assert np.all(np.isfinite(d)) and np.all(d[3:] == 0.0)
+        assert np.linalg.norm(d) <= radius * (1 + 1e-9)
+
+
+def test_normal_equations_against_an_explicit_jacobian():
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 2.0, 30)
+    y = rng.standard_normal(30)
+
+    def residuals(z):  # a pytree of two residual arrays, as the fit passes them
+        return (z[0] * jnp.exp(-z[1] * t) - y, 0.1 * (z[2] * t**2 - y))
+
+    z = jnp.asarray([1.3, 0.7, -0.4])
+    _, H, g, cost = jax.jit(lambda zz: _lm.normal_equations(residuals, zz))(z)
+    zz = np.asarray(z)
+    J = np.concatenate([
+        np.stack([np.exp(-zz[1] * t), -zz[0] * t * np.exp(-zz[1] * t), 0 * t], axis=1),
+        np.stack([0 * t, 0 * t, 0.1 * t**2], axis=1)])
+    r = np.concatenate([zz[0] * np.exp(-zz[1] * t) - y, 0.1 * (zz[2] * t**2 - y)])
+    np.testing.assert_allclose(np.asarray(H), J.T @ J, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g), J.T @ r, rtol=1e-12)
+    assert float(cost) == pytest.approx(0.5 * r @ r, rel=1e-12)
+
+
+def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
+    """Exponential decay plus offset, noisy (NIST-style), from a poor start."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 10.0, 200)
+    y = 3.0 * np.exp(-0.4 * t) + 0.5 + 0.01 * rng.standard_normal(t.size)
+
+    def res_np(z):
+        return z[0] * np.exp(-z[1] * t) + z[2] - y
+
+    def res_jax(z):
+        return z[0] * jnp.exp(-z[1] * t) + z[2] - y
+
+    z0 = np.array([1.0, 1.5, 0.0])
+    ref = least_squares(res_np, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    solve = jax.jit(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, _lm.LevenbergMarquardt()))
+    z, loss, gnorm, steps, _, converged = solve(jnp.asarray(z0))
+    assert bool(converged) and int(steps) < 30
+    np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
+    assert float(loss) * t.size == pytest.approx(ref.cost, rel=1e-10)
