@@ -2,7 +2,9 @@
 fitting.LevenbergMarquardt) against scipy.optimize.least_squares on the numpy model with finite-difference Jacobians, same data, same process.
 
 Run: python benchmarks/bench_fit.py [--n 1000]
-Compile and run times are reported separately; the scipy fit is stopped at (or below) the same cost.
+Compile and run times are reported separately (run: the best of 10 calls after the first; scipy: the best
+of 10; this 2-core machine's timings scatter by up to 1.5x between runs); the scipy fit is stopped at (or
+below) the same cost.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def main(argv=None):
         fitting.fit(impacts, init=init, **kw)
         first_s = time.perf_counter() - t0
         runs = []
-        for _ in range(3):
+        for _ in range(10):
             t0 = time.perf_counter()
             res = fitting.fit(impacts, init=init, **kw)
             runs.append(time.perf_counter() - t0)
@@ -75,9 +77,12 @@ def main(argv=None):
     logit = lambda u: math.log(u / (1 - u))  # noqa: E731
     z0 = np.array([math.log(init["E_storage"]), logit(3 * init["E_loss"] / init["E_storage"]), math.log(init["G_storage"]),
                    logit(init["G_loss"] / init["G_storage"]), math.log(init["k_p"])])
-    t0 = time.perf_counter()
-    ls = least_squares(resid, z0, method="trf", jac="2-point", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
-    scipy_s = time.perf_counter() - t0
+    scipy_runs = []
+    for _ in range(10):  # the best of 10, as for the jax variants after their compiling call
+        t0 = time.perf_counter()
+        ls = least_squares(resid, z0, method="trf", jac="2-point", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=2000)
+        scipy_runs.append(time.perf_counter() - t0)
+    scipy_s = min(scipy_runs)
     scipy_cost = ls.cost
     print(f"n = {args.n} impacts, 4 observables, 5 parameters, closed form, float64, {os.cpu_count()} cores\n")
     print("| solver | compile [s] | run [s] | final cost 0.5*sum r^2 | steps / nfev |")

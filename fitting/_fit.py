@@ -21,6 +21,7 @@ from ._lm import LevenbergMarquardt
 from ._loss import all_sigma_given, pack_data, predictions, residuals, sum_of_squares, weighted
 from ._transforms import PARAMETERS, Parameterisation
 
+DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
 POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _solve)
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
 
@@ -191,9 +192,12 @@ def _log_params(z, base, param):
     return jnp.log(jnp.stack([jnp.asarray(p[n], dtype=z.dtype) for n in PARAMETERS]))
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _slot_dependence(z, base, data, *, observables, method, param):
-    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence)."""
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "rows"))
+def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
+    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence); on the
+    first ``rows`` rows only when given (a slot that moves those moves the whole set)."""
+    if rows is not None:
+        data = jax.tree_util.tree_map(lambda a: a[..., :rows], data)
     T, _, _ = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
     return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0)
 
@@ -472,8 +476,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     dtype = data["obs"].dtype  # float64 under x64, else float32; host arrays below avoid eager device ops
     z_full = np.asarray([slots[s] for s in param.free], dtype)
     # (the closed form has the same structure as the numerical method, and compiles in a fraction of the time)
-    dependence = np.asarray(_slot_dependence(z_full, base, data, observables=observables, method=vi.ClosedForm(),
-                                             param=param))
+    check = functools.partial(_slot_dependence, z_full, base, data, observables=observables,
+                              method=vi.ClosedForm(), param=param)
+    dependence = np.asarray(check(rows=DEPENDENCE_ROWS))  # the first rows settle it when every slot matters
+    if not dependence.all():
+        dependence = np.asarray(check())
     used = [s for s, d in zip(param.free, dependence) if d]
     unused_slots = [s for s in param.free if s not in used]
     param_used = param.with_free(used)

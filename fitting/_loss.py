@@ -11,9 +11,6 @@ from viscoimpact_jax._factored import factored_observables, scene_factors
 
 TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit")
 
-_scene_factors = jax.jit(scene_factors)
-
-
 def pack_data(impacts, observables) -> dict:
     """Arrays for the jitted loss: scene fields, their closed-form factors, observations (n_obs x n_rows,
     one row per observable), mask, scales.
@@ -30,13 +27,21 @@ def pack_data(impacts, observables) -> dict:
         sig = impacts.sigma.get(o)
         scale[j] = sig if sig is not None else (rms if rms > 0 else 1.0)
     scale = np.where(np.isnan(scale), 1.0, scale)
-    scene = [jnp.asarray(v) for v in (impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential,
-                                      impacts.spin)]
-    return {
-        "radius": scene[0], "mass": scene[1], "v_normal": scene[2], "v_tangential": scene[3], "spin": scene[4],
-        "factors": _scene_factors(*scene), "obs": jnp.asarray(np.where(mask, obs, 0.0)),
-        "mask": jnp.asarray(mask), "scale": jnp.asarray(scale),
-    }
+    dtype = jax.dtypes.canonicalize_dtype(np.float64)  # float64 under x64, else float32
+    table = np.concatenate([np.stack([impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential,
+                                      impacts.spin]), np.where(mask, obs, 0.0), scale]).astype(dtype)
+    return _unpack(table, mask)
+
+
+@jax.jit
+def _unpack(table, mask):
+    """One transfer of the host table (5 scene fields, n_obs observations, n_obs scales; x n_rows) and one
+    call for the scene factors: 24 us per separately transferred array made pack_data cost 0.6 ms."""
+    n_obs = (table.shape[0] - 5) // 2
+    R, m, V, Vy, w = (table[i] for i in range(5))
+    return {"radius": R, "mass": m, "v_normal": V, "v_tangential": Vy, "spin": w,
+            "factors": scene_factors(R, m, V, Vy, w), "obs": table[5:5 + n_obs], "mask": mask,
+            "scale": table[5 + n_obs:]}
 
 
 def all_sigma_given(impacts, observables) -> bool:
