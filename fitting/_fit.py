@@ -204,14 +204,16 @@ def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _at_optimum(z, Z, base, data, *, observables, method, param):
-    """Everything the report needs at the optimum z, in one call: the Jacobian's parts (see ``_jacobian``),
-    d log(parameter) / d z (5, k), the parameters at z, and at every point of Z (..., k)."""
+    """Everything the report needs at the optimum z, in one call and few arrays (each transferred array
+    costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions (n_obs, n_rows),
+    observable by observable; d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
+    and at every point of Z (5, ...)."""
     T, r, pred = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
-    as_dtype = lambda p: {n: jnp.asarray(p[n], z.dtype) for n in PARAMETERS}  # noqa: E731
-    at_z = as_dtype(param.parameters(z, base))
-    starts = jax.vmap(lambda zz: as_dtype(param.parameters(zz, base)))(Z.reshape(-1, Z.shape[-1]))
-    return {"T": T, "r": r, "pred": pred, "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
-            "parameters": at_z, "starts": {n: v.reshape(Z.shape[:-1]) for n, v in starts.items()}}
+    as_vector = lambda p: jnp.stack([jnp.asarray(p[n], z.dtype) for n in PARAMETERS])  # noqa: E731
+    starts = jax.vmap(lambda zz: as_vector(param.parameters(zz, base)), out_axes=1)(Z.reshape(-1, Z.shape[-1]))
+    return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred),
+            "dlogp_dz": jax.jacfwd(_log_params)(z, base, param), "parameters": as_vector(param.parameters(z, base)),
+            "starts": starts.reshape((len(PARAMETERS),) + Z.shape[:-1])}
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
@@ -563,8 +565,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
                   f"(max_steps = {max_steps})")
 
     # Covariance (Gauss-Newton) in log-parameter space.
-    J_z = np.concatenate([t.T for t in at["T"]])
-    r, pred = np.concatenate(at["r"]), np.stack(at["pred"])
+    J_z, r, pred = at["JT"].T, at["r"], at["pred"]
     H = at["dlogp_dz"]  # d log p / dz, (5, k)
     varying = [i for i in range(len(PARAMETERS)) if np.any(H[i] != 0)]
     # free log-parameters: one per slot, the first parameter each slot moves
@@ -590,7 +591,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     JTJ = J_z.T @ J_z
     cov_z = s2 * np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
     cov_logp = H @ cov_z @ H.T
-    pvals = {n: float(at["parameters"][n]) for n in PARAMETERS}
+    pvals = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
     std, corr = {}, np.full((5, 5), np.nan)
     sd = np.sqrt(np.clip(np.diag(cov_logp), 0, None))
     for i, n in enumerate(PARAMETERS):
@@ -605,13 +606,14 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         for j in ok:
             corr[i, j] = cov_logp[i, j] / (sd[i] * sd[j])
 
-    mat = vi.Material(*(np.asarray(at["parameters"][n], dtype) for n in PARAMETERS),
+    mat = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]),
                       np.asarray(param_used.fixed_dict.get("k_h", 1.0), dtype))
     mask = np.asarray(data["mask"])
     rr = r.reshape(pred.shape)
     res = {o: np.where(mask[j], rr[j], np.nan) for j, o in enumerate(observables)}
     pr = {o: pred[j] for j, o in enumerate(observables)}
-    starts = {"loss": loss, "converged": conv & np.isfinite(loss), "parameters": at["starts"]}
+    starts = {"loss": loss, "converged": conv & np.isfinite(loss),
+              "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}}
     h = hist[best]
     return FitResult(
         material=mat, parameters=pvals, std_errors=std, correlation=corr, residuals=res, predictions=pr,
