@@ -70,7 +70,7 @@ def register(sub) -> None:
     p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--optimizer", default="lbfgs",
-                   help="lbfgs (default: optax L-BFGS) or lm (Levenberg-Marquardt: fewer steps, faster)")
+                   help="lbfgs (default: optax L-BFGS) or lm (trust-region Levenberg-Marquardt: fewer steps, faster)")
     p.add_argument("--json", metavar="FILE", help="write parameters, std_errors, determined, converged, loss, n_rows")
     p.add_argument("--plot", metavar="FILE.png", help="measured against predicted")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

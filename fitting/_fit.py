@@ -443,10 +443,12 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
         fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
-        optimizer: an optax GradientTransformation; default ``optax.lbfgs()``. Or
-            ``fitting.LevenbergMarquardt()``: Gauss-Newton steps on the residuals' Jacobian, jitted the same
-            way; fewer, costlier steps: 27 against 93, about 2x faster on 1000 rows (benchmarks/bench_fit.py).
-        max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space).
+        optimizer: an optax GradientTransformation; default ``optax.lbfgs()`` (with the closed form, its
+            result is polished by at most 5 Gauss-Newton steps). Or ``fitting.LevenbergMarquardt()``: a
+            trust-region Gauss-Newton solver on the residuals' Jacobian, jitted the same way; 5 steps against
+            L-BFGS's 97 on 1000 rows, 3.1-3.3 ms against 40 ms (benchmarks/bench_fit.py).
+        max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
+            stops, converged, when its Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
         globalize: before the local fit, move each start into the best basin (``_globalize``: the normal
