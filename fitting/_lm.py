@@ -19,6 +19,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
+XTOL_EPS = 16.0  # the xtol test never asks for less than 16 eps: 1.9e-6 in float32 (float64 keeps xtol = 1e-10)
 NEWTON_ITERATIONS = 12  # for lambda; the trust-region step need not meet |delta| = Delta exactly
 
 
@@ -28,7 +29,8 @@ class LevenbergMarquardt:
 
     initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
     None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
-    xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more.
+    xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more; at
+    least 16 eps of the dtype (float32: 1.9e-6).
     Converged: the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol (relative),
     as scipy's ``least_squares`` xtol test. |grad| < tol alone is not enough (along weakly determined
     directions a small gradient can still leave z ~1e-6 off) and not always reachable: on 1000 rows with
@@ -98,6 +100,7 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
     (under ``vmap`` the cond evaluates both branches, which stays correct but is slower)."""
     n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
     eps = jnp.finfo(z0.dtype).eps
+    xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
 
     def cost_of(z):
         cost = 0.5 * sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(residual_fn(z)))
@@ -128,11 +131,11 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
 
     def moving(z, H, g):
         # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
-        return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > config.xtol * (jnp.linalg.norm(z) + config.xtol)
+        return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
 
     def cond(carry):
         z, _, _, _, radius, k, _, gnorm, moving = carry
-        alive = radius > config.xtol * (jnp.linalg.norm(z) + config.xtol)
+        alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
         return (k == 0) | ((k < max_steps) & moving & alive)
 
     _, H0, g0, cost0 = normal_equations(residual_fn, z0)

@@ -94,3 +94,37 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
     assert bool(converged) and int(steps) < 30
     np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
     assert float(loss) * t.size == pytest.approx(ref.cost, rel=1e-10)
+
+
+def test_fit_in_float32_converges_by_the_xtol_test():
+    """Without x64 (the library follows the dtype) the LM fit stops on its xtol test, floored at 16 eps: a
+    Gauss-Newton step below 1e-10 relative is not representable in float32, and |grad| < 1e-10 is out of reach."""
+    import subprocess
+    import sys
+    import textwrap
+    from pathlib import Path
+
+    code = textwrap.dedent("""
+        import math, sys
+        import jax, numpy as np
+        import fitting, viscoimpact_jax as vi
+        assert not jax.config.jax_enable_x64
+        rng = np.random.default_rng(0)
+        R = rng.uniform(0.002, 0.01, 100)
+        speed, ang = rng.uniform(0.3, 2.5, 100), np.deg2rad(rng.uniform(15, 75, 100))
+        sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, 100))
+        truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
+        r = vi.simulate(vi.Material(**truth), vi.Scene(*sc), throw=False)
+        obs = {k: np.asarray(getattr(r, k), np.float64)
+               for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
+        res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), optimizer=fitting.LevenbergMarquardt(),
+                          globalize=False, init=dict(E_storage=25e6, E_loss=3e6, G_storage=9e6, G_loss=2e6, k_p=1.3))
+        assert res.material.E_storage.dtype == np.float32
+        assert res.converged, res.status
+        worst = max(abs(res.parameters[k] / v - 1) for k, v in truth.items())
+        assert worst < 1e-3, worst
+        print("ok", worst)
+    """)
+    root = Path(__file__).resolve().parents[1]
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300)
+    assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-2000:]
