@@ -17,8 +17,8 @@ from viscoimpact_jax._numerics import reverse_via_forward
 
 from . import _lm
 from ._data import Impacts
-from ._lm import LevenbergMarquardt
-from ._loss import all_sigma_given, pack_data, predictions, residuals, sum_of_squares, weighted
+from ._lm import LevenbergMarquardt, sum_of_squares, value_and_tangents
+from ._loss import all_sigma_given, pack_data, predictions, residuals, weighted
 from ._transforms import PARAMETERS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
@@ -156,25 +156,6 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _polish(Z, base, data, tol, *, observables, method, param):
-    """At most POLISH_STEPS trust-region Gauss-Newton steps (``_lm.solve``) from each row of Z, which apply
-    the LM's xtol test too: with J^T J's condition number ~1e9 (stiff materials, where k_p and G' trade,
-    Eq. 46) L-BFGS can pass |grad| < tol ~1e-6 away from the optimum. Returns z, loss, grad norm, steps,
-    converged."""
-    rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
-                             param=param)
-
-    def one(z):
-        zz, loss, gnorm, k, _, converged = _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, POLISH_STEPS,
-                                                     LevenbergMarquardt())
-        return zz, loss, gnorm, k, converged
-
-    if Z.shape[0] == 1:
-        return jax.tree_util.tree_map(lambda a: a[None], one(Z[0]))
-    return jax.vmap(one)(Z)
-
-
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _jacobian_parts(z, base, data, *, observables, method, param):
     """J^T of the weighted residuals w.r.t. the free slots, observable by observable (a tuple of (k, n_rows)
     arrays; forward mode, the k tangents batched on the leading axis), with the residuals and the
@@ -182,8 +163,7 @@ def _jacobian_parts(z, base, data, *, observables, method, param):
     def f(zz):
         pred, _ = predictions(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
         return weighted(pred, data), pred
-    eye = jnp.eye(z.shape[0], dtype=z.dtype)
-    (r, pred), (T, _) = jax.vmap(lambda v: jax.jvp(f, (z,), (v,)), out_axes=((None, None), 0))(eye)
+    (r, pred), (T, _) = value_and_tangents(f, z)
     return T, r, pred
 
 
@@ -209,15 +189,16 @@ def _at_optimum(z, Z, base, data, *, observables, method, param):
     observable by observable; d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
     and at every point of Z (5, ...)."""
     T, r, pred = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
-    as_vector = lambda p: jnp.stack([jnp.asarray(p[n], z.dtype) for n in PARAMETERS])  # noqa: E731
-    starts = jax.vmap(lambda zz: as_vector(param.parameters(zz, base)), out_axes=1)(Z.reshape(-1, Z.shape[-1]))
+    at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
     return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred),
-            "dlogp_dz": jax.jacfwd(_log_params)(z, base, param), "parameters": as_vector(param.parameters(z, base)),
-            "starts": starts.reshape((len(PARAMETERS),) + Z.shape[:-1])}
+            "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
+            "parameters": jnp.stack([at_z[n] for n in PARAMETERS]),
+            "starts": jnp.stack([starts[n] for n in PARAMETERS])}
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
 def _parameters_jit(Z, base, *, param):
+    """The five parameters at every point of Z (..., k), each an array (...) of Z's dtype."""
     flat = Z.reshape(-1, Z.shape[-1])
     out = jax.vmap(lambda zz: {n: jnp.asarray(v, zz.dtype) for n, v in param.parameters(zz, base).items()})(flat)
     return {n: v.reshape(Z.shape[:-1]) for n, v in out.items()}
@@ -243,22 +224,32 @@ def _grid_losses(Z, base, data, *, observables, method, param):
     return jnp.where(jnp.isfinite(L), L, jnp.inf)
 
 
+def _ran_off(z, z0, param):
+    """A start whose log-slot moved by more than e^RUNAWAY from z0 went off along a flat direction (bool, ...).
+    Works on host arrays and on traced ones."""
+    log_slots = np.array([s.startswith("log_") for s in param.free])
+    return (abs(z - z0)[..., log_slots] > RUNAWAY).any(axis=-1)
+
+
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
 def _local_fit(Z0, ran_off, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
     """The local fit from each row of Z0 in one device call: ``_solve``; a start whose log-slot moved by more
     than RUNAWAY (or flagged in ``ran_off``) gets an infinite loss; an optax result that passed its test is
-    polished (``_polish``; the polished point is kept only where it passes too), for the closed form only
+    polished (the polished point is kept only where it passes too), for the closed form only
     (through the numerical method the polish doubled the compile time: 44 -> 73 s in the test suite; pass
     ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``) at the start
     with the lowest loss."""
     z, loss, gnorm, steps, hist, conv = _solve(Z0, base, data, tol, observables=observables, method=method,
                                                param=param, optimizer=optimizer, max_steps=max_steps,
                                                progress=progress)
-    log_slots = jnp.asarray([s.startswith("log_") for s in param.free])
-    runaway = jnp.any((jnp.abs(z - Z0) > RUNAWAY) & log_slots[None, :], axis=-1) | ran_off
+    runaway = _ran_off(z, Z0, param) | ran_off
     loss = jnp.where(runaway | ~jnp.isfinite(loss), jnp.inf, loss)
     if not isinstance(optimizer, LevenbergMarquardt) and not isinstance(method, vi.Numerical):
-        zp, lp, gp, kp, cp = _polish(z, base, data, tol, observables=observables, method=method, param=param)
+        # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T J's condition
+        # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
+        # away from the optimum
+        zp, lp, gp, kp, _, cp = _solve(z, base, data, tol, observables=observables, method=method, param=param,
+                                       optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
         use = jnp.isfinite(loss) & conv & cp
         z = jnp.where(use[:, None], zp, z)
         loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)
@@ -521,12 +512,11 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     if n_c == 1:  # one candidate per start: one device call fits, polishes and reports
         out = jax.device_get(local(cands[:, 0], np.zeros(n_s, dtype=bool)))
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
-        z, loss, gnorm, steps, hist, conv = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr,
-                                                   observables=observables, method=method, param=param_used,
-                                                   optimizer=optimizer, max_steps=min(max_steps, EXPLORE_STEPS))
+        z, loss = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr, observables=observables,
+                         method=method, param=param_used, optimizer=optimizer,
+                         max_steps=min(max_steps, EXPLORE_STEPS))[:2]
         z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
-        log_slots = np.array([s.startswith("log_") for s in param_used.free])
-        runaway = np.any(np.abs(z - cands)[..., log_slots] > RUNAWAY, axis=-1)
+        runaway = _ran_off(z, cands, param_used)
         loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
         sel = np.arange(n_s)
         # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
@@ -587,7 +577,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             f"the plausible range {K_P_GRID[0]:g}-{K_P_GRID[-1]:g}; it trades k_p against G' (Eq. 46) and was not "
             "chosen. Fix k_p (--fix k_p=...) if it is known.")
 
-    n_res = int(np.asarray(data["mask"]).sum())
+    mask = np.asarray(data["mask"])
+    n_res = int(mask.sum())
     dof = max(n_res - len(used), 1)
     s2 = 1.0 if all_sigma else float(np.sum(r**2) / dof)
     JTJ = J_z.T @ J_z
@@ -610,7 +601,6 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
     mat = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]),
                       np.asarray(param_used.fixed_dict.get("k_h", 1.0), dtype))
-    mask = np.asarray(data["mask"])
     rr = r.reshape(pred.shape)
     res = {o: np.where(mask[j], rr[j], np.nan) for j, o in enumerate(observables)}
     pr = {o: pred[j] for j, o in enumerate(observables)}

@@ -41,16 +41,28 @@ class LevenbergMarquardt:
     xtol: float = 1e-10
 
 
+def sum_of_squares(r):
+    """|r|^2 over a pytree of residual arrays."""
+    return sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(r))
+
+
+def value_and_tangents(fun, z):
+    """``(fun(z), T)``: T holds fun's tangents along each coordinate of z (1-D), stacked on a leading axis
+    (forward mode). Unlike ``jax.jacfwd`` (tangent axis last), the leading axis keeps each tangent a
+    contiguous, vectorisable array."""
+    eye = jnp.eye(z.shape[0], dtype=z.dtype)
+    return jax.vmap(lambda v: jax.jvp(fun, (z,), (v,)), out_axes=(None, 0))(eye)
+
+
 def normal_equations(residual_fn, z):
     """r(z), H = J^T J, g = J^T r and the cost 0.5 |r|^2 (inf where not finite), from one forward-mode pass.
     r may be a pytree of arrays (the fit's: one per observable); J^T is formed leaf by leaf, (k, N_leaf)."""
-    eye = jnp.eye(z.shape[0], dtype=z.dtype)
-    r, T = jax.vmap(lambda v: jax.jvp(residual_fn, (z,), (v,)), out_axes=(None, 0))(eye)
+    r, T = value_and_tangents(residual_fn, z)
     r_leaves = [x.reshape(-1) for x in jax.tree_util.tree_leaves(r)]
     T_leaves = [t.reshape(z.shape[0], -1) for t in jax.tree_util.tree_leaves(T)]
     H = sum(t @ t.T for t in T_leaves)
     g = sum(t @ x for t, x in zip(T_leaves, r_leaves))
-    cost = 0.5 * sum(jnp.sum(x * x) for x in r_leaves)
+    cost = 0.5 * sum_of_squares(r)
     ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(g))
     return r, H, g, jnp.where(ok, cost, jnp.inf)
 
@@ -103,7 +115,7 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
     xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
 
     def cost_of(z):
-        cost = 0.5 * sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(residual_fn(z)))
+        cost = 0.5 * sum_of_squares(residual_fn(z))
         return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
 
     def step(carry):
@@ -134,9 +146,9 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMa
         return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
 
     def cond(carry):
-        z, _, _, _, radius, k, _, gnorm, moving = carry
+        z, _, _, _, radius, k, _, _, still_moving = carry
         alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
-        return (k == 0) | ((k < max_steps) & moving & alive)
+        return (k == 0) | ((k < max_steps) & still_moving & alive)
 
     _, H0, g0, cost0 = normal_equations(residual_fn, z0)
     if config.initial_radius is None:

@@ -11,6 +11,7 @@ from viscoimpact_jax._factored import factored_observables, scene_factors
 
 TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit")
 
+
 def pack_data(impacts, observables) -> dict:
     """Arrays for the jitted loss: scene fields, their closed-form factors, observations (n_obs x n_rows,
     one row per observable), mask, scales.
@@ -68,11 +69,6 @@ def predictions(material, data, observables, method):
 def weighted(pred, data):
     """(pred - obs) / scale where observed, 0 elsewhere: a tuple of (n_rows,) arrays, one per observable."""
     return tuple(jnp.where(data["mask"][j], (p - data["obs"][j]) / data["scale"][j], 0.0) for j, p in enumerate(pred))
-
-
-def sum_of_squares(r):
-    """|r|^2 over the residual arrays (a tuple of arrays, or one array)."""
-    return sum(jnp.sum(x * x) for x in jax.tree_util.tree_leaves(r))
 
 
 def residuals(material, data, observables, method):

@@ -105,18 +105,14 @@ def test_fit_in_float32_converges_by_the_xtol_test():
     from pathlib import Path
 
     code = textwrap.dedent("""
-        import math, sys
+        import sys
+        sys.path.insert(0, "tests")
         import jax, numpy as np
-        import fitting, viscoimpact_jax as vi
+        import fitting
+        from test_fit import TRUTH as truth, scenes, truth_observations
         assert not jax.config.jax_enable_x64
-        rng = np.random.default_rng(0)
-        R = rng.uniform(0.002, 0.01, 100)
-        speed, ang = rng.uniform(0.3, 2.5, 100), np.deg2rad(rng.uniform(15, 75, 100))
-        sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, 100))
-        truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
-        r = vi.simulate(vi.Material(**truth), vi.Scene(*sc), throw=False)
-        obs = {k: np.asarray(getattr(r, k), np.float64)
-               for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
+        sc, obs = truth_observations(sc=scenes(100))
+        obs = {k: v.astype(np.float64) for k, v in obs.items()}
         res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), optimizer=fitting.LevenbergMarquardt(),
                           globalize=False, init=dict(E_storage=25e6, E_loss=3e6, G_storage=9e6, G_loss=2e6, k_p=1.3))
         assert res.material.E_storage.dtype == np.float32

@@ -37,9 +37,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._normal import frequency_ratio, restitution_coefficient
 from ._numerics import arctan, sincospi
 from ._result import TANGENTIAL_FIELDS
+from ._tangential import rolling_factor
 
 NORMAL_OUTPUTS = ("restitution", "contact_time")
 OUTPUTS = NORMAL_OUTPUTS + ("v_tangential_exit", "spin_exit")
@@ -51,7 +53,7 @@ class SceneFactors(NamedTuple):
     With a = (k_x / (k_p E'))^(2/5) [Pa^(-2/5)] and x_m = a s_1: s1_over_R = s_1 / R [Pa^(2/5)];
     j = s_1 / (m s_2^2) [m Pa^(6/5) s^2/kg]; h = (R s_1)^(1/2) / (m s_2^2) [m Pa s^2/kg]; time_scale = pi / s_2
     [Pa^(2/5) s], so that tau_x = time_scale / b_x; v_forcing = 5/7 V0y + R omega_zi [m/s]; v_tangential = V0y
-    [m/s]; rim_speed = R omega_zi [m/s]; radius R [m].
+    [m/s]; spin omega_zi [rad/s]; radius R [m].
     """
 
     s1_over_R: jnp.ndarray
@@ -60,7 +62,7 @@ class SceneFactors(NamedTuple):
     time_scale: jnp.ndarray
     v_forcing: jnp.ndarray
     v_tangential: jnp.ndarray
-    rim_speed: jnp.ndarray
+    spin: jnp.ndarray
     radius: jnp.ndarray
 
 
@@ -75,10 +77,9 @@ def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0) -> SceneFa
     s1 = jnp.exp(0.4 * jnp.log(15.0 * mass * v_normal**2 / (16.0 * jnp.sqrt(radius))))  # Eq. (41)
     s2 = v_normal / s1
     m_s2sq = mass * s2**2
-    rim = radius * spin
     return SceneFactors(
         s1_over_R=s1 / radius, j=s1 / m_s2sq, h=jnp.sqrt(radius * s1) / m_s2sq, time_scale=jnp.pi / s2,
-        v_forcing=(5.0 / 7.0) * v_tangential + rim, v_tangential=v_tangential, rim_speed=rim, radius=radius,
+        v_forcing=(5.0 / 7.0) * v_tangential + radius * spin, v_tangential=v_tangential, spin=spin, radius=radius,
     )
 
 
@@ -113,9 +114,9 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
     c_s = frequency_ratio(tan_G, 1.0)  # omega_s / omega_0s, Eq. (82)
     g = 0.5 * tan_G / c_s**2  # delta_s / omega_s, Eq. (60)
     depth = a * f.s1_over_R  # x_m / R
-    too_deep = 1.0 - (5.0 / 7.0) * depth <= 0.0  # q_xm <= 0, Eq. (57): finite fillers, flagged
+    too_deep = rolling_factor(depth, 1.0) <= 0.0  # q_xm <= 0, Eq. (57): finite fillers, flagged
     depth = jnp.where(too_deep, 0.1, depth)
-    roll = 1.0 - (5.0 / 7.0) * depth  # q_x / P_x, Eq. (52)
+    roll = rolling_factor(depth, 1.0)  # q_x / P_x, Eq. (52), with x / R = depth
     q = (k_h * a * f.j + 2.0 * k_p * jnp.sqrt(a) * f.h) * roll  # q_xm / (m s_2^2), Eqs. (46), (57)
     r2 = (3.5 * G_storage * c_s**2 / b_x**2) * q  # (omega_s / omega_x)^2, Eqs. (57), (82), errata A14
     r = jnp.sqrt(r2)
@@ -129,7 +130,7 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
     C_ws = f.v_tangential - 2.0 * g**2 * r2 * force + detuning * force  # after Eq. (68)
     y_s_dot = jnp.exp(-jnp.pi * g * r) * (C_ws * (c - g * s) + 2.0 * g * r2 * force * (s + g * c)) + detuning * force
     if "v_tangential_exit" in outputs:
-        out["v_tangential_exit"] = (5.0 / 7.0) * f.v_tangential + (2.0 / 7.0) * y_s_dot + f.rim_speed  # Eq. (72)
+        out["v_tangential_exit"] = total_tangential_velocity(y_s_dot, f.v_tangential, f.radius, f.spin)  # Eq. (72)
     if "spin_exit" in outputs:
-        out["spin_exit"] = ((5.0 / 7.0) * (f.v_tangential - y_s_dot) + f.rim_speed) / f.radius  # Eq. (74)
+        out["spin_exit"] = rolling_velocity(y_s_dot, f.v_tangential, f.radius, f.spin) / f.radius  # Eq. (74)
     return out, ~too_deep & ~resonant
