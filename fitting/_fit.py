@@ -437,7 +437,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         optimizer: an optax GradientTransformation; default ``optax.lbfgs()`` (with the closed form, its
             result is polished by at most 5 Gauss-Newton steps). Or ``fitting.LevenbergMarquardt()``: a
             trust-region Gauss-Newton solver on the residuals' Jacobian, jitted the same way; 5 steps against
-            L-BFGS's 97 on 1000 rows, 3.1-3.3 ms against 40 ms (benchmarks/bench_fit.py).
+            L-BFGS's 94-97 on 1000 rows, 2.9-3.3 ms against 36-41 ms (benchmarks/bench_fit.py).
         max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
             stops, converged, when its Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
