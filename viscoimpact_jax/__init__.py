@@ -10,6 +10,7 @@ from ._result import Status as Status
 from ._result import Trajectory as Trajectory
 from ._scene import Scene as Scene
 from ._sensitivity import Sensitivity as Sensitivity
+from ._similarity import Similarity as Similarity
 from ._sensitivity import sensitivity as sensitivity
 from ._simulate import simulate as simulate
 from ._simulate import trajectory as trajectory

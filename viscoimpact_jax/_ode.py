@@ -241,22 +241,49 @@ def _single(method, m, s, omega_x, omega_s):
 def numerical_rebound(method: Numerical, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
     """Rebound from the numerical integration; closed-form constants fill the other fields.
     ``tangential=False`` integrates Eq. (25) alone (3 states) and fills the tangential fields with 0."""
+    def one(mm, ss, wx, ws):
+        return _single(method, mm, ss, wx, ws)
+
+    return per_impact_rebound(one, material, scene, tangential)
+
+
+def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, elementwise: bool = False) -> Rebound:
+    """A Rebound from ``one(material, scene, omega_x, omega_s)``, a one-impact solver of the nonlinear
+    equations (scalar fields; omega_s is None when ``tangential`` is False) returning a dict with
+    restitution, contact_time, compression_time, max_compression, v_normal_exit, status and, when
+    tangential, v_tangential_exit and spin_exit. The closed-form constants fill the other fields; entries
+    that are invalid (domain or solver status) keep finite closed-form fillers and are flagged.
+    ``elementwise``: ``one`` also works on broadcast arrays, so it is called on the batch directly (a vmap
+    over the flattened batch keeps XLA from fusing it with the closed-form part)."""
     m, s, status = _checked_inputs(material, scene)
     normal, tang, status = _solutions(m, s, status, tangential)
     shape = status.shape
-    b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
-    # the integration is written for one impact: vmap over the flattened batch
-    flat = lambda v: b(v).reshape(-1)  # noqa: E731
-    mf = jax.tree_util.tree_map(flat, m)
-    sf = jax.tree_util.tree_map(flat, s)
-    if tangential:
-        num = jax.vmap(lambda mm, ss, wx, ws: _single(method, mm, ss, wx, ws))(mf, sf, flat(normal.omega_x), flat(tang.omega_s))
+
+    def b(v):
+        return jnp.broadcast_to(v, shape)
+
+    def flat(v):  # the solver is written for one impact: vmap over the flattened batch
+        return b(v).reshape(-1)
+
+    omega_s = tang.omega_s if tangential else None
+    if elementwise:
+        num = one(jax.tree_util.tree_map(b, m), jax.tree_util.tree_map(b, s), b(normal.omega_x),
+                  None if omega_s is None else b(omega_s))
+        num = {k: b(v) for k, v in num.items()}
     else:
-        num = jax.vmap(lambda mm, ss, wx: _single(method, mm, ss, wx, None))(mf, sf, flat(normal.omega_x))
-    num = {k: v.reshape(shape) for k, v in num.items()}
+        mf = jax.tree_util.tree_map(flat, m)
+        sf = jax.tree_util.tree_map(flat, s)
+        if tangential:
+            num = jax.vmap(one)(mf, sf, flat(normal.omega_x), flat(omega_s))
+        else:
+            num = jax.vmap(lambda mm, ss, wx: one(mm, ss, wx, None))(mf, sf, flat(normal.omega_x))
+        num = {k: v.reshape(shape) for k, v in num.items()}
     status = jnp.where(status == 0, num.pop("status"), status).astype(jnp.int32)
     ok = status == 0
-    fill = lambda v, ref: jnp.where(ok, v, b(ref))  # noqa: E731
+
+    def fill(v, ref):
+        return jnp.where(ok, v, b(ref))
+
     zeros = jnp.zeros(shape, normal.x_m.dtype)
     tf = {k: b(getattr(tang, k)) if tangential else zeros for k in TANGENTIAL_CONSTANTS}
     return Rebound(

@@ -20,6 +20,7 @@ class Status(enum.IntEnum):
     RESONANCE = 6  # omega_0s == omega_x with G'' = 0: Eqs. (66), (67) divide by zero
     MAX_STEPS_REACHED = 7  # numerical method: the integrator ran out of steps
     NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
+    INACCURATE = 9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
 
     @property
     def message(self) -> str:
@@ -36,7 +37,13 @@ _MESSAGES = {
     Status.RESONANCE: "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is singular",
     Status.MAX_STEPS_REACHED: "the numerical integration reached max_steps",
     Status.NO_SEPARATION: "the numerical integration found no end of contact",
+    Status.INACCURATE: ("the error estimate of the fixed-step tangential integration exceeds Similarity's "
+                        "tolerance: raise Similarity(steps=...) or use Numerical()"),
 }
+
+
+# statuses set by a solver, not by the validity domain
+SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE)
 
 
 def _pytree(cls):

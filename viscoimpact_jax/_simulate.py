@@ -7,7 +7,7 @@ import numpy as np
 from . import _domain
 from ._closed_form import ClosedForm
 from ._material import Material
-from ._result import Rebound, Status, Trajectory
+from ._result import SOLVER_STATUSES, Rebound, Status, Trajectory
 from ._scene import Scene
 
 
@@ -48,7 +48,7 @@ def trajectory(material: Material, scene: Scene, t, method=None, *, throw: bool 
 
 def _raise_if_failed(material, scene, status, ratio) -> None:
     status = np.asarray(status)
-    domain_codes = [int(s) for s in Status if s not in (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION)]
+    domain_codes = [int(s) for s in Status if s not in SOLVER_STATUSES]
     in_domain = np.isin(status, domain_codes)
     if np.any(in_domain & (status != 0)):
         _domain.raise_for_status(material, scene, np.where(in_domain, status, 0), ratio)

@@ -1,0 +1,186 @@
+"""Similarity method: the nonlinear Eqs. (25) and (53) at close to closed-form cost.
+
+Normal motion.  In Hertz units, X = x / x_h and T = t V0x / x_h with x_h = (5 m V0x^2 / (4 k))^(2/5) and
+k = (4/3) k_p E' R^(1/2), Eq. (25) becomes
+
+    (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0,   X(0) = 0, X'(0) = 1,   beta = 3 tan_E k_x^(-1/10) / c_x,
+
+where k_x is Eq. (39) and c_x = omega_x / omega_0x Eq. (78): beta, and so the restitution, the scaled
+contact time T_end, compression time T_1 and maximum compression X_m, depend on tan_E alone. They are
+precomputed once (scripts/make_similarity_table.py, scipy DOP853 at rtol 1e-13) as Chebyshev series in beta
+(overlap end) and in u = (beta / beta_max)^(1/2) (force end, whose distance from the overlap end grows like
+beta^(1/2)); the series reproduce a fresh integration to 4e-13.
+
+Tangential motion.  Eq. (53) is linear in the shear state (Y, Y') = (y_s / x_h, y_s' / V0x) given x(t). It is
+integrated with the normal motion in the Sundman time theta of the numerical method (dT = 2 X^(1/2) dtheta,
+which makes every right-hand side a polynomial in S = X^(1/2), smooth through both contact ends), from 0 to
+the tabulated theta_end, with a fixed number of Dormand-Prince 8(7) steps (diffrax's tableau) in a
+``lax.scan``: no adaptive loop, no while_loop, so values and jvp/vjp derivatives come from one straight-line
+program. With P0 = 2 k_p (R x_h)^(1/2), the scaled Eq. (53) is
+
+    Y'' = -S (1 + kappa S) [(1 - rho S^2)(d1 Y' + d2 Y) + S^2 (f1 T + f0)],
+    kappa = k_h x_h / P0, rho = 5 x_h / (7 R), a = t_h P0 / (V0x m), d1 = (7/2) a V0x G'' / omega_s,
+    d2 = (7/2) a x_h G', (f1, f0) = (7/2) a (x_h / R) (5/7 V0y + R omega_zi) (G' t_h, G'' / omega_s),
+
+with omega_s of Eq. (82), as in ``Numerical``. The step count is static: each step's embedded error
+estimate is summed, and impacts whose estimate exceeds ``tolerance`` (relative to the incoming tangential
+velocity scale) are flagged ``Status.INACCURATE`` rather than returned as a silent approximation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import diffrax
+import jax
+import jax.numpy as jnp
+from . import _similarity_table as _table
+from ._kinematics import rolling_velocity, total_tangential_velocity
+from ._material import Material
+from ._normal import frequency_ratio, restitution_coefficient
+from ._numerics import safe_sqrt
+from ._ode import _scales, per_impact_rebound
+from ._result import Rebound, Status
+from ._scene import Scene
+
+_NORMAL = ("restitution", "T_end", "T_1", "X_m")
+
+_TABLEAU = diffrax.Dopri8.tableau
+_C = (0.0,) + tuple(float(c) for c in _TABLEAU.c)
+_A = ((),) + tuple(tuple(float(a) for a in row) for row in _TABLEAU.a_lower)
+_B = tuple(float(b) for b in _TABLEAU.b_sol)
+_B_ERR = tuple(float(b) for b in _TABLEAU.b_error)
+
+
+@dataclasses.dataclass(frozen=True)
+class Similarity:
+    """Eqs. (25) and (53) solved through their similarity structure (module docstring).
+
+    contact_end: "overlap" (x returns to 0, the paper's criterion) or "force" (the normal force of Eq. (24)
+    returns to 0), as in ``Numerical``. steps: fixed Dormand-Prince 8 steps for the tangential Eq. (53).
+    tolerance: an impact whose summed embedded error estimate of y_s' exceeds tolerance * (|V0y| + R |omega_zi|
+    + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
+
+    Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only: ``trajectory``
+    needs ``Numerical``.
+    """
+
+    contact_end: str = "overlap"
+    steps: int = 16
+    tolerance: float = 1e-6
+
+    def __post_init__(self):
+        if self.contact_end not in ("overlap", "force"):
+            raise ValueError(f"contact_end must be 'overlap' or 'force', got {self.contact_end!r}")
+        if not (isinstance(self.steps, int) and self.steps >= 1):
+            raise ValueError(f"steps must be an integer >= 1, got {self.steps!r}")
+        if not self.tolerance > 0:
+            raise ValueError(f"tolerance must be > 0, got {self.tolerance!r}")
+
+    def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
+        def one(m, s, omega_x, omega_s):
+            return _single(self, m, s, omega_x, omega_s)
+
+        return per_impact_rebound(one, material, scene, tangential, elementwise=True)
+
+    def trajectory(self, material: Material, scene: Scene, t):
+        raise NotImplementedError(
+            "Similarity computes rebounds only (restitution, times, exit velocities); for x(t) and y(t) use "
+            "method=Numerical() or ClosedForm()")
+
+
+def similarity_parameter(tan_E):
+    """beta = 3 tan_E k_x^(-1/10) / c_x [-] of the scaled Eq. (25), for tan_E = E''/E' in [0, 1/3] [-]:
+    3 tan_E V0x / (omega_x x_h), with omega_x (78) and x_m = x_h k_x^(2/5) (41)."""
+    k_x = restitution_coefficient(tan_E)
+    return 3.0 * tan_E * jnp.exp(-0.1 * jnp.log(k_x)) / frequency_ratio(tan_E, 3.0)
+
+
+def _chebyshev(series, x):
+    """{name: sum_k c_k T_k(x)} at x in [-1, 1] for each coefficient tuple of ``series`` (one basis for all)."""
+    basis = [jnp.ones_like(x), x]
+    for _ in range(2, max(len(c) for c in series.values())):
+        basis.append(2.0 * x * basis[-1] - basis[-2])
+    return {k: sum(c_k * t_k for c_k, t_k in zip(c, basis)) for k, c in series.items()}
+
+
+def scaled_normal(beta, contact_end, tangential=True):
+    """Hertz-scaled observables of Eq. (25) at beta [-]: dict restitution, T_end, T_1, X_m and, when
+    ``tangential``, theta_end (the Sundman time of the contact end, the range of the Eq. (53) integration)."""
+    names = _NORMAL + (("theta_end",) if tangential else ())
+    out = _chebyshev({k: _table.OVERLAP[k] for k in names}, 2.0 * beta / _table.BETA_MAX - 1.0)
+    if contact_end == "overlap":
+        return out
+    u = safe_sqrt(beta / _table.BETA_MAX)  # derivative 0 at beta = 0, where both ends coincide
+    diff = _chebyshev({k: v for k, v in _table.FORCE.items() if k in names}, 2.0 * u - 1.0)
+    for k, d in diff.items():
+        out[k] = out[k] + (u if k == "theta_end" else u * u) * d
+    return out
+
+
+def _shear_constants(m, s, x_h, t_h, omega_s):
+    """(kappa, rho, d1, d2, f1, f0) of the scaled Eq. (53) (module docstring)."""
+    P0 = 2.0 * m.k_p * jnp.sqrt(s.radius * x_h)
+    a = t_h * P0 / (s.v_normal * s.mass)
+    u_vel = (5.0 / 7.0) * s.v_tangential + s.radius * s.spin
+    forcing = 3.5 * a * (x_h / s.radius) * u_vel
+    return (m.k_h * x_h / P0, 5.0 * x_h / (7.0 * s.radius), 3.5 * a * s.v_normal * m.G_loss / omega_s,
+            3.5 * a * x_h * m.G_storage, forcing * m.G_storage * t_h, forcing * m.G_loss / omega_s)
+
+
+def _rhs(z, beta, c):
+    """d z / d theta for z = (S, X', T, Y, Y'): the scaled Eqs. (25) and (53) in Sundman time."""
+    S, Xd, T, Y, Yd = z
+    kappa, rho, d1, d2, f1, f0 = c
+    S2 = S * S
+    Xdd = -1.25 * S * (beta * Xd + S2)
+    Ydd = -S * (1.0 + kappa * S) * ((1.0 - rho * S2) * (d1 * Yd + d2 * Y) + S2 * (f1 * T + f0))
+    two_s = 2.0 * S
+    return (Xd, two_s * Xdd, two_s, two_s * Yd, two_s * Ydd)
+
+
+def _combine(z, h, weights, ks):
+    """z + h sum_j w_j k_j per state, skipping zero weights."""
+    return tuple(zi + h * sum(w * k[i] for w, k in zip(weights, ks) if w != 0.0) for i, zi in enumerate(z))
+
+
+def shear_exit(beta, c, theta_end, Yd0, steps):
+    """Y' at theta_end (fixed Dopri8 steps from the start of contact) and the summed |error estimate| of Y'."""
+    h = theta_end / steps
+    zero = jnp.zeros_like(theta_end)
+    z0 = (zero, jnp.ones_like(zero), zero, zero, Yd0 + zero)
+
+    def step(carry, _):
+        z, err = carry
+        ks = []
+        for i in range(len(_B)):
+            ks.append(_rhs(_combine(z, h, _A[i], ks) if i else z, beta, c))
+        z_new = _combine(z, h, _B, ks)
+        e = h * sum(w * k[4] for w, k in zip(_B_ERR, ks) if w != 0.0)
+        return (z_new, err + jnp.abs(e)), None
+
+    (z, err), _ = jax.lax.scan(step, (z0, zero), None, length=steps)
+    return z[4], err
+
+
+def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
+    """SI observables, elementwise over broadcast fields; omega_s None: the normal motion only."""
+    _, x_h, t_h = _scales(m, s)
+    # = similarity_parameter(tan_E), from the closed form's omega_x (78) at the cost of one division
+    beta = 3.0 * (m.E_loss / m.E_storage) * s.v_normal / (omega_x * x_h)
+    n = scaled_normal(beta, method.contact_end, tangential=omega_s is not None)
+    V = s.v_normal
+    out = dict(restitution=n["restitution"], contact_time=t_h * n["T_end"], compression_time=t_h * n["T_1"],
+               max_compression=x_h * n["X_m"], v_normal_exit=V * n["restitution"],
+               status=jnp.zeros((), jnp.int32))
+    if omega_s is None:
+        return out
+    c = _shear_constants(m, s, x_h, t_h, omega_s)
+    Yd_end, err = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps)
+    ys_dot_end = V * Yd_end
+    out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin)
+    out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
+    scale = jnp.abs(s.v_tangential) + s.radius * jnp.abs(s.spin) + V
+    inaccurate = jax.lax.stop_gradient(V * err > method.tolerance * scale)
+    out["status"] = jnp.where(inaccurate, int(Status.INACCURATE), 0).astype(jnp.int32)
+    return out
