@@ -23,8 +23,10 @@ program. With P0 = 2 k_p (R x_h)^(1/2), the scaled Eq. (53) is
     d2 = (7/2) a x_h G', (f1, f0) = (7/2) a (x_h / R) (5/7 V0y + R omega_zi) (G' t_h, G'' / omega_s),
 
 with omega_s of Eq. (82), as in ``Numerical``. The step count is static: each step's embedded error
-estimate is summed, and impacts whose estimate exceeds ``tolerance`` (relative to the incoming tangential
-velocity scale) are flagged ``Status.INACCURATE`` rather than returned as a silent approximation.
+estimate of y_s' (the difference of the 8th- and 7th-order solutions) is summed; over a random grid of the
+domain the true error never exceeded 0.07 times that sum (docs/accuracy.md), so ESTIMATE_SCALE = 0.1 times
+it is the error estimate, and impacts where it exceeds ``tolerance`` (relative to |V0y| + R |omega_zi| +
+V0x) are flagged ``Status.INACCURATE`` rather than returned as a silent approximation.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from ._scene import Scene
 
 _NORMAL = ("restitution", "T_end", "T_1", "X_m")
 
+ESTIMATE_SCALE = 0.1  # measured bound of (true error) / (summed embedded estimate): 0.07 (module docstring)
 _TABLEAU = diffrax.Dopri8.tableau
 _C = (0.0,) + tuple(float(c) for c in _TABLEAU.c)
 _A = ((),) + tuple(tuple(float(a) for a in row) for row in _TABLEAU.a_lower)
@@ -58,8 +61,8 @@ class Similarity:
 
     contact_end: "overlap" (x returns to 0, the paper's criterion) or "force" (the normal force of Eq. (24)
     returns to 0), as in ``Numerical``. steps: fixed Dormand-Prince 8 steps for the tangential Eq. (53).
-    tolerance: an impact whose summed embedded error estimate of y_s' exceeds tolerance * (|V0y| + R |omega_zi|
-    + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
+    tolerance: an impact whose estimated error of y_s' (module docstring) exceeds tolerance * (|V0y| +
+    R |omega_zi| + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only: ``trajectory``
     needs ``Numerical``.
@@ -181,6 +184,6 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin)
     out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
     scale = jnp.abs(s.v_tangential) + s.radius * jnp.abs(s.spin) + V
-    inaccurate = jax.lax.stop_gradient(V * err > method.tolerance * scale)
+    inaccurate = jax.lax.stop_gradient(ESTIMATE_SCALE * V * err > method.tolerance * scale)
     out["status"] = jnp.where(inaccurate, int(Status.INACCURATE), 0).astype(jnp.int32)
     return out

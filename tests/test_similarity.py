@@ -1,0 +1,202 @@
+"""Similarity (the nonlinear Eqs. 25 and 53 through their similarity structure) against independent references:
+the Hertz elastic limit, the scaled-solution figures checked to 10 digits in the issue that asked for the
+method, Numerical(rtol=1e-11) on a seeded random grid over the domain (both contact ends, values and
+gradients, float64 and a float32 subset), scipy DOP853 on the worked example and at the named edges, and
+central differences."""
+
+from __future__ import annotations
+
+import functools
+import math
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import viscoimpact_jax as vi
+from viscoimpact_jax._similarity import scaled_normal, similarity_parameter
+
+from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, observables_fn, pack, unpack, values_and_jacobian
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import scipy_model  # noqa: E402
+
+from test_edges import EDGES, NO_FD, _edge_matrix  # noqa: E402
+
+NORMAL = ("restitution", "contact_time", "compression_time", "max_compression")
+OUTPUTS = NORMAL + ("v_tangential_exit", "spin_exit")
+ENDS = ("overlap", "force")
+
+
+def random_grid(n, seed):
+    """Seeded scenes over the validity domain (11-vectors): tan_E in [0, 1/3), tan_G in [0, 0.99), G'/E' in
+    [0.05, 2], E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4, k_h 0-2, V0x 0.01-10 m/s, V0y and R omega up to
+    +-3 m/s; x_m / R < 0.5."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    while len(rows) < n:
+        E = math.exp(rng.uniform(math.log(1e5), math.log(1e10)))
+        tan_E, tan_G = rng.uniform(0, 1 / 3), rng.uniform(0, 0.99)
+        G = E * math.exp(rng.uniform(math.log(0.05), math.log(2.0)))
+        R = math.exp(rng.uniform(math.log(1e-4), math.log(0.1)))
+        m = 4 / 3 * math.pi * R**3 * rng.uniform(500, 8000)
+        V = math.exp(rng.uniform(math.log(0.01), math.log(10)))
+        row = [E, tan_E * E, G, tan_G * G, rng.uniform(0.5, 4), rng.uniform(0, 2), R, m, V,
+               rng.uniform(-3, 3), rng.uniform(-3, 3) / R]
+        r = vi.simulate(*unpack(jnp.asarray(row)), throw=False)
+        if bool(r.valid) and float(r.deformation_ratio) < 0.5:
+            rows.append(row)
+    return np.asarray(rows)
+
+
+@functools.lru_cache(maxsize=None)
+def _vmapped(method):
+    return jax.jit(jax.vmap(observables_fn(method, OUTPUTS)))
+
+
+def _reference(P, contact_end):
+    y, valid = _vmapped(vi.Numerical(rtol=1e-11, atol=1e-13, contact_end=contact_end))(jnp.asarray(P))
+    assert np.asarray(valid).all()
+    return np.asarray(y)
+
+
+def _errors(y, ref, P):
+    """Relative errors of the normal observables; tangential ones relative to |V0y| + R |omega| + V0x."""
+    speed = np.abs(P[:, ALL_FIELDS.index("v_tangential")]) + np.abs(
+        P[:, ALL_FIELDS.index("radius")] * P[:, ALL_FIELDS.index("spin")]) + P[:, ALL_FIELDS.index("v_normal")]
+    normal = np.abs(y[:, :4] / ref[:, :4] - 1)
+    tangential = np.abs(y[:, 4:] - ref[:, 4:]) / speed[:, None]
+    tangential[:, 1] *= P[:, ALL_FIELDS.index("radius")]
+    return normal, tangential
+
+
+def test_similarity_parameter_and_hertz_limit():
+    """beta(0) = 0 gives Hertz: restitution 1, T_end = 2.9432752, X_m = 1; beta = 3 tan_E V0x/(omega_x x_h)."""
+    n = scaled_normal(jnp.asarray(0.0), "overlap")
+    assert float(n["restitution"]) == pytest.approx(1.0, abs=1e-12)
+    assert float(n["T_end"]) == pytest.approx(2.9432752, rel=1e-7)  # Hertz: 2.94327 x_h / V0x
+    assert float(n["X_m"]) == pytest.approx(1.0, abs=1e-12)
+    assert float(n["T_1"]) == pytest.approx(2.9432752 / 2, rel=1e-7)
+    material = vi.Material(3e6, 3e6 * 0.17, 1e6, 2e5, 1.1)
+    scene = vi.Scene.sphere(0.004, 1200.0, 2.5)
+    r = vi.simulate(material, scene)
+    k = 4 / 3 * 1.1 * 3e6 * math.sqrt(0.004)
+    x_h = (5 * float(scene.mass) * 2.5**2 / (4 * k)) ** 0.4
+    beta = 3 * 0.17 * 2.5 / (float(r.omega_x) * x_h)
+    assert float(similarity_parameter(jnp.asarray(0.17))) == pytest.approx(beta, rel=1e-13)
+
+
+@pytest.mark.parametrize("tan_E, expected", [(0.05, (0.8283252629, 3.0049786213, 0.9299047647)),
+                                              (0.2, (0.4520931075, 3.2942105599, 0.7625023959))])
+def test_scaled_observables_depend_on_tan_E_alone(tan_E, expected):
+    """Restitution, contact_time V0x/X and max_compression/X at one tan_E are the same across E' 1-200 MPa,
+    R 5-20 mm, densities 1000-7800 kg/m^3 and V0x 0.1-4 m/s, and equal the 10-digit reference figures."""
+    E = np.array([1e6, 2e8, 3e7, 5e6])
+    R = np.array([0.005, 0.02, 0.01, 0.008])
+    rho = np.array([1000.0, 7800.0, 2500.0, 7800.0])
+    V = np.array([0.1, 4.0, 1.0, 2.2])
+    material = vi.Material(E, tan_E * E, E / 3, 0.1 * E / 3, 1.3)
+    scene = vi.Scene.sphere(R, rho, V)
+    r = vi.simulate(material, scene, vi.Similarity())
+    k = 4 / 3 * 1.3 * E * np.sqrt(R)
+    X = (5 * np.asarray(scene.mass) * V**2 / (4 * k)) ** 0.4
+    np.testing.assert_allclose(np.asarray(r.restitution), expected[0], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(r.contact_time) * V / X, expected[1], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(r.max_compression) / X, expected[2], rtol=1e-9)
+
+
+@pytest.mark.parametrize("contact_end", ENDS)
+def test_against_numerical_on_random_grid(contact_end):
+    """Normal observables within 1e-8 relative, tangential outputs within 1e-7 of |v|, over 40 seeded scenes."""
+    P = random_grid(40, seed=11)
+    ref = _reference(P, contact_end)
+    y, valid = _vmapped(vi.Similarity(contact_end=contact_end))(jnp.asarray(P))
+    assert np.asarray(valid).all()
+    normal, tangential = _errors(np.asarray(y), ref, P)
+    assert normal.max() < 1e-8, normal.max()
+    assert tangential.max() < 1e-7, tangential.max()
+
+
+def test_inaccurate_flag_is_honest():
+    """Too few steps for a stiff shear (G'/E' = 4): flagged INACCURATE, never a silent approximation; eagerly a
+    RuntimeError. Every unflagged entry of a coarse run still meets the tolerance (1e-6 of |v|)."""
+    P = random_grid(24, seed=5)
+    P[:4, ALL_FIELDS.index("G_storage")] = 4.0 * P[:4, ALL_FIELDS.index("E_storage")]
+    P[:4, ALL_FIELDS.index("G_loss")] = 0.05 * P[:4, ALL_FIELDS.index("G_storage")]
+    coarse = vi.Similarity(steps=6)
+    ref = _reference(P, "overlap")
+    y, valid = _vmapped(coarse)(jnp.asarray(P))
+    valid = np.asarray(valid)
+    _, tangential = _errors(np.asarray(y), ref, P)
+    assert (~valid).sum() >= 1
+    assert tangential[valid].max() < coarse.tolerance
+    assert tangential[~valid].max() > 1e-7  # the flagged ones were really off
+    r = vi.simulate(*unpack(jnp.asarray(P[~valid][0])), method=coarse, throw=False)
+    assert vi.Status(int(r.status)) == vi.Status.INACCURATE
+    with pytest.raises(RuntimeError, match="INACCURATE.*steps"):
+        vi.simulate(*unpack(jnp.asarray(P[~valid][0])), method=coarse)
+
+
+@pytest.mark.parametrize("contact_end", ENDS)
+def test_gradients_against_central_differences(contact_end):
+    """jacfwd within 1e-6 of central differences (as elasticities), and jacrev equal to jacfwd (no while_loop)."""
+    method = vi.Similarity(contact_end=contact_end)
+    P = random_grid(4, seed=3)
+    y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P))
+    f = jax.jit(lambda q: observables_fn(method, OUTPUTS)(q)[0])
+    for i in range(P.shape[0]):
+        assert_jacobian_close(np.asarray(J[i]), central_fd(f, P[i]), P[i], np.asarray(y[i]), rtol=1e-6,
+                              msg=f"{contact_end} row {i}")
+    Jr = jax.jit(jax.jacrev(f))(jnp.asarray(P[0]))
+    np.testing.assert_allclose(np.asarray(Jr), np.asarray(J[0]), rtol=1e-9, atol=1e-12 * np.abs(np.asarray(J[0])).max())
+
+
+def test_float32_subset():
+    """float32 inputs give float32 outputs within 2e-5 of the float64 reference, finite values and jacobians."""
+    P = random_grid(12, seed=8)
+    ref = _reference(P, "overlap")
+    y, valid, J = values_and_jacobian(vi.Similarity(), OUTPUTS)(jnp.asarray(P, jnp.float32))
+    assert y.dtype == jnp.float32 and np.asarray(valid).all()
+    assert np.isfinite(np.asarray(y)).all() and np.isfinite(np.asarray(J)).all()
+    normal, tangential = _errors(np.asarray(y, np.float64), ref, P)
+    assert normal.max() < 2e-5 and tangential.max() < 2e-5, (normal.max(), tangential.max())
+
+
+@pytest.mark.parametrize("contact_end", ENDS)
+def test_worked_example_and_edges_against_scipy(example, contact_end):
+    """The worked example and the named edges against scipy DOP853 (rtol 1e-12) of Eqs. (25), (53) in SI units;
+    values and jacobians finite everywhere; gradients against central differences where a step fits."""
+    method = vi.Similarity(contact_end=contact_end)
+    P = np.concatenate([np.array(pack(*example))[None], _edge_matrix(example)])
+    names = ["example"] + list(EDGES)
+    y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P))
+    y, J = np.asarray(y), np.asarray(J)
+    assert np.asarray(valid).all() and np.isfinite(y).all() and np.isfinite(J).all()
+    cf = vi.simulate(*unpack(jnp.asarray(P.T)), throw=False)
+    f = jax.jit(lambda q: observables_fn(method, OUTPUTS)(q)[0])
+    for i, name in enumerate(names):
+        mat, sc = unpack(jnp.asarray(P[i]))
+        ref = scipy_model.integrate(mat, sc, float(cf.omega_x[i]), float(cf.omega_s[i]), contact_end=contact_end)
+        speed = math.hypot(float(sc.v_normal), float(sc.v_tangential))
+        row = dict(zip(OUTPUTS, y[i]))
+        for k in ("restitution", "contact_time", "max_compression"):
+            assert row[k] == pytest.approx(ref[k], rel=1e-8), (name, k)
+        assert abs(row["v_tangential_exit"] - ref["v_tangential_exit"]) <= 1e-7 * speed, name
+        if name not in NO_FD:
+            assert_jacobian_close(J[i], central_fd(f, P[i]), P[i], y[i], rtol=1e-6, msg=f"{contact_end}/{name}")
+
+
+def test_normal_only_and_trajectory_errors(example):
+    """tangential=False computes Eq. (25) alone (tangential fields 0, normal ones unchanged); trajectories
+    need Numerical and say so."""
+    full = vi.simulate(*example, vi.Similarity())
+    normal = vi.simulate(*example, vi.Similarity(), tangential=False)
+    assert float(normal.v_tangential_exit) == 0.0 and float(normal.spin_exit) == 0.0
+    assert float(normal.restitution) == float(full.restitution)
+    with pytest.raises(NotImplementedError, match="Numerical"):
+        vi.trajectory(*example, jnp.linspace(0, 1e-3, 3), method=vi.Similarity())
+    with pytest.raises(ValueError, match="contact_end"):
+        vi.Similarity(contact_end="gap")
