@@ -1,7 +1,9 @@
 """Generate data/impacts.csv: synthetic rebounds of steel balls on a rubber-like half-space.
 
-Known truth (closed form, plain reading): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5 MPa), G' = 10 MPa,
-tan_G = 0.25 (G'' = 2.5 MPa), k_p = sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3,
+Known truth, made with the nonlinear Eqs. (25) and (53) themselves (``Numerical(rtol=1e-10)``, the
+physics a measurement sees, not the closed-form approximation): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5 MPa),
+G' = 12 MPa (0.4 E', away from the fit's default guess E'/3), tan_G = 0.25 (G'' = 3 MPa), k_p = sqrt(2),
+k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3,
 speed 0.3-2.5 m/s at 15-75 degrees to the surface, spin -50..50 rad/s. Each observed value gets Gaussian
 noise of a relative level drawn per row in 1-5 %, recorded in the *_sigma columns.
 
@@ -21,7 +23,8 @@ import pandas as pd  # noqa: E402
 
 import viscoimpact_jax as vi  # noqa: E402
 
-TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
+TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.sqrt(2.0))
+METHOD = vi.Numerical(rtol=1e-10, atol=1e-12)
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 def make(n=60, seed=20261214):
@@ -33,7 +36,7 @@ def make(n=60, seed=20261214):
     V, Vy = speed * np.sin(angle), speed * np.cos(angle)
     spin = rng.uniform(-50, 50, n)
     mass = 4 / 3 * math.pi * R**3 * rho
-    r = vi.simulate(vi.Material(**TRUTH), vi.Scene(R, mass, V, Vy, spin))
+    r = vi.simulate(vi.Material(**TRUTH), vi.Scene(R, mass, V, Vy, spin), method=METHOD)
     frame = pd.DataFrame({"radius_m": R, "density_kgm3": rho, "v_normal_mps": V, "v_tangential_mps": Vy, "spin_radps": spin})
     for col, field in (("restitution", "restitution"), ("contact_time_s", "contact_time"),
                        ("v_tangential_exit_mps", "v_tangential_exit"), ("spin_exit_radps", "spin_exit")):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 
 def parse_assignments(items, option: str, expected: str = "NAME=VALUE") -> dict:
@@ -30,7 +31,10 @@ def cmd_fit(args) -> int:
 
     from viscoimpact_jax._io import atomic_write_json
 
-    from . import LevenbergMarquardt, _report, fit, load_impacts
+    import viscoimpact_jax as vi
+
+    from . import LBFGS, LevenbergMarquardt, _report, fit, load_impacts
+    from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
     from .cli import EXIT_NOT_CONVERGED, EXIT_OK, UsageError, _method
 
     for out in (args.json, args.plot):
@@ -38,7 +42,9 @@ def cmd_fit(args) -> int:
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
     impacts = load_impacts(args.csv)
     method = _method(args.method)
-    optimizers = {"lbfgs": None, "lm": LevenbergMarquardt()}
+    if isinstance(method, vi.ClosedForm):
+        print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
+    optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt()}
     if args.optimizer not in optimizers:
         raise UsageError(f"--optimizer must be lbfgs or lm, got {args.optimizer!r}")
 
@@ -47,9 +53,11 @@ def cmd_fit(args) -> int:
 
     print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; observed: {', '.join(impacts.observables)})",
           file=sys.stderr)
-    result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
-                 n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
-                 progress=progress if not args.quiet else None)
+    with warnings.catch_warnings():  # printed above as one line
+        warnings.simplefilter("ignore", ClosedFormBiasWarning)
+        result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
+                     n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
+                     progress=progress if not args.quiet else None)
     print(_report.table(result))
     print(_report.quality(result))
     if args.json:
@@ -64,13 +72,16 @@ def cmd_fit(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)")
     p.add_argument("csv", help="impacts CSV")
-    p.add_argument("--method", default="closed-form", help="closed-form (default) or numerical")
+    p.add_argument("--method", default="similarity",
+                   help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), numerical "
+                        "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
+                        "biased, see docs/accuracy.md)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable)")
     p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU))")
     p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
     p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--optimizer", default="lbfgs",
-                   help="lbfgs (default: optax L-BFGS) or lm (trust-region Levenberg-Marquardt: fewer steps, faster)")
+    p.add_argument("--optimizer", default="lm",
+                   help="lm (default: trust-region Levenberg-Marquardt) or lbfgs (optax L-BFGS; slower end to end)")
     p.add_argument("--json", metavar="FILE", help="write parameters, std_errors, determined, converged, loss, n_rows")
     p.add_argument("--plot", metavar="FILE.png", help="measured against predicted")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

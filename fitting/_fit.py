@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import itertools
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +25,21 @@ from ._transforms import PARAMETERS, Parameterisation
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
 POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _solve)
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
+@dataclasses.dataclass(frozen=True)
+class LBFGS:
+    """optax.lbfgs() with its zoom line search, in the same jitted loop as any optax optimiser; with the closed
+    form its result is polished by at most POLISH_STEPS Gauss-Newton steps. Slower end to end than
+    ``LevenbergMarquardt`` (the default) with the nonlinear methods (benchmarks/bench_cli.py)."""
+
+
+class ClosedFormBiasWarning(UserWarning):
+    """A fit with the closed form: the paper's approximation, biased on rebounds of the nonlinear equations."""
+
+
+CLOSED_FORM_WARNING = (
+    "the closed form is the paper's equal-work approximation of Eqs. (25), (53); fitted to rebounds of the "
+    "nonlinear equations it misstates the moduli (E'' by +170 % at tan_E = 0.12, with error bars that do not "
+    "show it; tests/test_fit_accuracy.py). Use the default --method similarity for measured data.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +139,7 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
             return jax.tree_util.tree_map(lambda a: a[None], one(z0[0]))
         return jax.vmap(one)(z0)
     fun = functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param)
-    lbfgs = optimizer is None
+    lbfgs = isinstance(optimizer, LBFGS)
     opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
     vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
 
@@ -269,7 +285,7 @@ RUNAWAY = 20.0  # a log-slot that moved by more than e^20 from its start went of
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
 
-def _globalize(z0s, impacts, base, data, observables, method, param, tol, optimizer=None):
+def _globalize(z0s, impacts, base, data, observables, method, param, tol, optimizer):
     """Move each start into the right basin before the local fit (the tangential observables oscillate with
     omega_s / omega_x, Eq. 70, so the loss has many local minima in G' and k_p):
 
@@ -291,7 +307,7 @@ def _globalize(z0s, impacts, base, data, observables, method, param, tol, optimi
         idx = [free.index(s) for s in normal_slots]
         zn = _solve(z0s[:, idx], base, data_n, jnp.asarray(tol), observables=normal_obs, method=method,
                     param=param.with_free(normal_slots),
-                    optimizer=optimizer if isinstance(optimizer, LevenbergMarquardt) else None, max_steps=300)[0]
+                    optimizer=optimizer if isinstance(optimizer, LevenbergMarquardt) else LBFGS(), max_steps=300)[0]
         z0s = np.array(z0s)
         z0s[:, idx] = np.asarray(zn)
         if "log_E" in normal_slots and "log_k_p" in free:
@@ -430,14 +446,16 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
     Args:
         impacts: ``Impacts`` (from ``load_impacts`` or ``Impacts.from_arrays``).
-        method: ``ClosedForm()`` (default) or ``Numerical(...)``.
+        method: ``Similarity()`` (default: the nonlinear Eqs. 25 and 53), ``Numerical(...)`` (the same
+            equations, adaptively integrated) or ``ClosedForm()`` (the paper's approximation; biased on
+            measured data, see CLOSED_FORM_WARNING).
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
         fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
-        optimizer: an optax GradientTransformation; default ``optax.lbfgs()`` (with the closed form, its
-            result is polished by at most 5 Gauss-Newton steps). Or ``fitting.LevenbergMarquardt()``: a
-            trust-region Gauss-Newton solver on the residuals' Jacobian, jitted the same way; 5 steps against
-            L-BFGS's 94-97 on 1000 rows, 2.9-3.3 ms against 36-41 ms (benchmarks/bench_fit.py).
+        optimizer: ``fitting.LevenbergMarquardt()`` (default: a trust-region Gauss-Newton solver on the
+            residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed form its result is
+            polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation. The default was
+            picked by whole-process time (benchmarks/bench_cli.py).
         max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
             stops, converged, when its Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
@@ -447,9 +465,14 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             start). False: plain local fits. None (default): True for the closed form, False for the
             numerical method (whose compile time makes the extra stages cost minutes).
     """
-    method = vi.ClosedForm() if method is None else method
+    method = vi.Similarity() if method is None else method
+    optimizer = LevenbergMarquardt() if optimizer is None else optimizer
+    if isinstance(method, vi.ClosedForm):
+        warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
     if isinstance(method, vi.Numerical):  # forward mode throughout (see _solve)
         method = dataclasses.replace(method, mode="forward")
+    if isinstance(method, vi.Similarity):  # a fit's time goes into compiling (Similarity.unroll_stages)
+        method = dataclasses.replace(method, unroll_stages=False)
     fix = dict(fix or {})
     param = Parameterisation.build(fix, tie_poisson)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))

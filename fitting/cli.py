@@ -1,8 +1,12 @@
-"""The ``viscoimpact`` command line. Exit codes: 0 success, 2 bad input, 3 fit did not converge."""
+"""The ``viscoimpact`` command line. Exit codes: 0 success, 2 bad input, 3 fit did not converge.
+
+JAX's persistent compilation cache is on for the CLI (``compilation_cache_dir``): VISCOIMPACT_CACHE_DIR names
+the folder, VISCOIMPACT_CACHE_DIR=off turns it off."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
@@ -18,16 +22,42 @@ def _enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+def compilation_cache_dir(environ=None):
+    """Where the CLI keeps JAX's persistent compilation cache: $VISCOIMPACT_CACHE_DIR, else
+    $XDG_CACHE_HOME/viscoimpact, else ~/.cache/viscoimpact; None when VISCOIMPACT_CACHE_DIR=off."""
+    env = os.environ if environ is None else environ
+    chosen = env.get("VISCOIMPACT_CACHE_DIR")
+    if chosen == "off":
+        return None
+    if chosen:
+        return chosen
+    base = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "viscoimpact")
+
+
+def _enable_compilation_cache() -> None:
+    """Turn on JAX's persistent compilation cache (before the first JAX operation): a second run of the same
+    job skips XLA compilation. Programs that compile in under 0.2 s are not worth a disk entry."""
+    import jax
+
+    path = compilation_cache_dir()
+    if path is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+METHODS = ("similarity", "numerical", "closed-form")
+
+
 def _method(name: str):
     import viscoimpact_jax as vi
 
-    if name in ("closed-form", "closed_form"):
-        return vi.ClosedForm()
-    if name == "numerical":
-        if not hasattr(vi, "Numerical"):
-            raise UsageError("--method numerical is not available in this version")
-        return vi.Numerical()
-    raise UsageError(f"--method must be 'closed-form' or 'numerical', got {name!r}")
+    methods = {"similarity": vi.Similarity, "numerical": vi.Numerical, "closed-form": vi.ClosedForm,
+               "closed_form": vi.ClosedForm}
+    if name not in methods:
+        raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {name!r}")
+    return methods[name]()
 
 
 def _fmt(v: float) -> str:
@@ -53,13 +83,13 @@ def cmd_example(args) -> int:
               f"{r['rel_diff'] * 100:>8.2f}%  {r['status']}")
     for w in caught:
         print(f"note: {w.message}")
-    if args.method != "closed-form":
+    if args.method not in ("closed-form", "closed_form"):
         num = _method(args.method)
         with warnings.catch_warnings():  # the large-deformation note is printed above
             warnings.simplefilter("ignore", vi.LargeDeformationWarning)
             rn = vi.simulate(material, scene, method=num)
-        print("\nClosed form against the numerical integration of Eqs. (25), (53):")
-        print(f"{'observable':<22} {'closed form':>12} {'numerical':>12} {'rel.diff':>9}")
+        print(f"\nClosed form against the nonlinear Eqs. (25), (53) ({args.method}):")
+        print(f"{'observable':<22} {'closed form':>12} {args.method:>12} {'rel.diff':>9}")
         for f in ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit"):
             a, b = float(getattr(rebound, f)), float(getattr(rn, f))
             print(f"{f:<22} {a:>12.6g} {b:>12.6g} {(a - b) / b * 100:>8.2f}%")
@@ -78,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="viscoimpact", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     ex = sub.add_parser("example", help="reproduce the worked example of section 5 of the paper")
-    ex.add_argument("--method", default="closed-form", help="closed-form (default) or numerical: side by side")
+    ex.add_argument("--method", default="closed-form",
+                    help="closed-form (default: the paper's numbers), or similarity / numerical: side by side")
     ex.add_argument("--json", metavar="FILE", help="write the Rebound fields and sampled displacements")
     ex.add_argument("--plot", metavar="FILE.png", help="draw the paper's Figure 3")
     ex.set_defaults(func=cmd_example)
@@ -98,6 +129,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_x64()
+    _enable_compilation_cache()
     try:
         return args.func(args)
     except UsageError as e:

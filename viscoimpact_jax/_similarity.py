@@ -36,6 +36,7 @@ import dataclasses
 import diffrax
 import jax
 import jax.numpy as jnp
+import numpy as np
 from . import _similarity_table as _table
 from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._material import Material
@@ -49,10 +50,10 @@ _NORMAL = ("restitution", "T_end", "T_1", "X_m")
 
 ESTIMATE_SCALE = 0.1  # measured bound of (true error) / (summed embedded estimate): 0.07 (module docstring)
 _TABLEAU = diffrax.Dopri8.tableau
-_C = (0.0,) + tuple(float(c) for c in _TABLEAU.c)
 _A = ((),) + tuple(tuple(float(a) for a in row) for row in _TABLEAU.a_lower)
 _B = tuple(float(b) for b in _TABLEAU.b_sol)
 _B_ERR = tuple(float(b) for b in _TABLEAU.b_error)
+_A_MATRIX = np.array([row + (0.0,) * (len(_B) - len(row)) for row in _A])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +64,10 @@ class Similarity:
     returns to 0), as in ``Numerical``. steps: fixed Dormand-Prince 8 steps for the tangential Eq. (53).
     tolerance: an impact whose estimated error of y_s' (module docstring) exceeds tolerance * (|V0y| +
     R |omega_zi| + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
+    unroll_stages: True writes the 14 Runge-Kutta stages out in the step (fastest to run); False loops over
+    them (``lax.fori_loop``, the tableau as a matrix): the same values to rounding, 2-5x faster to compile
+    under jacfwd/grad and about 6x slower to run (benchmarks/bench_forward.py). ``fitting.fit``, whose time
+    goes into compiling, uses False.
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only: ``trajectory``
     needs ``Numerical``.
@@ -71,6 +76,7 @@ class Similarity:
     contact_end: str = "overlap"
     steps: int = 16
     tolerance: float = 1e-6
+    unroll_stages: bool = True
 
     def __post_init__(self):
         if self.contact_end not in ("overlap", "force"):
@@ -147,19 +153,38 @@ def _combine(z, h, weights, ks):
     return tuple(zi + h * sum(w * k[i] for w, k in zip(weights, ks) if w != 0.0) for i, zi in enumerate(z))
 
 
-def shear_exit(beta, c, theta_end, Yd0, steps):
+def _unrolled_step(z, h, beta, c):
+    """One Dopri8 step with the stages written out: (z_new, error estimate of Y')."""
+    ks = []
+    for i in range(len(_B)):
+        ks.append(_rhs(_combine(z, h, _A[i], ks) if i else z, beta, c))
+    return _combine(z, h, _B, ks), h * sum(w * k[4] for w, k in zip(_B_ERR, ks) if w != 0.0)
+
+
+def _looped_step(z, h, beta, c):
+    """One Dopri8 step, looping over the stages with the tableau as a matrix (a small program to compile)."""
+    z = jnp.stack(z)
+    dtype = z.dtype
+    A, b, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _B, _B_ERR))
+
+    def stage(i, K):
+        zi = z + h * jnp.tensordot(A[i], K, axes=1)
+        return K.at[i].set(jnp.stack(_rhs(tuple(zi), beta, c)))
+
+    K = jax.lax.fori_loop(0, len(_B), stage, jnp.zeros((len(_B),) + z.shape, dtype))
+    return tuple(z + h * jnp.tensordot(b, K, axes=1)), h * jnp.tensordot(b_err, K[:, 4], axes=1)
+
+
+def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True):
     """Y' at theta_end (fixed Dopri8 steps from the start of contact) and the summed |error estimate| of Y'."""
     h = theta_end / steps
     zero = jnp.zeros_like(theta_end)
     z0 = (zero, jnp.ones_like(zero), zero, zero, Yd0 + zero)
+    one_step = _unrolled_step if unroll_stages else _looped_step
 
     def step(carry, _):
         z, err = carry
-        ks = []
-        for i in range(len(_B)):
-            ks.append(_rhs(_combine(z, h, _A[i], ks) if i else z, beta, c))
-        z_new = _combine(z, h, _B, ks)
-        e = h * sum(w * k[4] for w, k in zip(_B_ERR, ks) if w != 0.0)
+        z_new, e = one_step(z, h, beta, c)
         return (z_new, err + jnp.abs(e)), None
 
     (z, err), _ = jax.lax.scan(step, (z0, zero), None, length=steps)
@@ -179,7 +204,7 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     if omega_s is None:
         return out
     c = _shear_constants(m, s, x_h, t_h, omega_s)
-    Yd_end, err = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps)
+    Yd_end, err = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps, method.unroll_stages)
     ys_dot_end = V * Yd_end
     out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin)
     out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
