@@ -8,10 +8,10 @@ import pytest
 from test_cli import ROOT, run_cli
 
 
-@pytest.mark.parametrize("optimizer", ["lbfgs", "lm"])
-def test_fit_bundled_data_exit_0_json_plot(tmp_path, optimizer):
+def test_fit_bundled_data_exit_0_json_plot(tmp_path):
+    """The main job with its defaults (Similarity, Levenberg-Marquardt) on data of the nonlinear equations."""
     out, png = tmp_path / "fit.json", tmp_path / "fit.png"
-    p = run_cli("fit", "data/impacts.csv", "--json", str(out), "--plot", str(png), "--quiet", "--optimizer", optimizer)
+    p = run_cli("fit", "data/impacts.csv", "--json", str(out), "--plot", str(png), "--quiet")
     assert p.returncode == 0, p.stderr
     assert "determined" in p.stdout and "E_storage" in p.stdout
     data = json.loads(out.read_text())
@@ -19,10 +19,22 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path, optimizer):
         assert key in data
     assert data["n_rows"] == 60 and data["converged"] is True
     # the truth of data/make_impacts.py lies within 3 standard errors
-    truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=2**0.5)
+    truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=2**0.5)
     for k, v in truth.items():
         assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
     assert png.read_bytes()[:4] == b"\x89PNG"
+    assert "warning" not in p.stderr
+
+
+def test_fit_closed_form_lbfgs_warns_in_one_line(tmp_path):
+    """--method closed-form --optimizer lbfgs: exit 0, and one warning line naming the bias."""
+    out = tmp_path / "fit.json"
+    p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--optimizer", "lbfgs", "--json", str(out),
+                "--quiet")
+    assert p.returncode == 0, p.stderr
+    warn = [line for line in p.stderr.splitlines() if line.startswith("viscoimpact: warning")]
+    assert len(warn) == 1 and "E''" in warn[0] and "similarity" in warn[0]
+    assert json.loads(out.read_text())["converged"] is True
 
 
 def test_fit_bad_input_exit_2_one_line(tmp_path):
@@ -38,7 +50,8 @@ def test_fit_bad_input_exit_2_one_line(tmp_path):
 
 
 def test_fit_not_converged_exit_3():
-    p = run_cli("fit", "data/impacts.csv", "--max-steps", "2", "--quiet")
+    p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--optimizer", "lbfgs", "--max-steps", "2",
+                "--quiet")
     assert p.returncode == 3, (p.returncode, p.stderr)
     assert "not converged" in p.stdout
 

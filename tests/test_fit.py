@@ -12,6 +12,18 @@ import viscoimpact_jax as vi
 
 from helpers import simulate_jit
 
+# These tests exercise the fitting machinery on closed-form data, with the closed form and L-BFGS they were
+# written for (the defaults before Similarity and LevenbergMarquardt; tests/test_fit_accuracy.py covers the
+# defaults on data of the nonlinear equations).
+pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
+
+
+def fit_cf(impacts, **kw):
+    """fitting.fit with the closed form and L-BFGS unless a test names its own."""
+    kw.setdefault("method", vi.ClosedForm())
+    kw.setdefault("optimizer", fitting.LBFGS())
+    return fit_cf(impacts, **kw)
+
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
 N_ROWS = 30
 
@@ -38,7 +50,7 @@ def assert_recovers(res, truth, label=""):
 
 def test_noise_free_recovers_every_parameter():
     sc, obs = truth_observations()
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs))
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs))
     assert_recovers(res, TRUTH)
     assert all(res.determined.values())
 
@@ -55,7 +67,7 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
     inside, total, boundary = 0, 0, 0
     for seed in range(50):
         noisy, sig = _noisy(obs, np.random.default_rng(1000 + seed))
-        res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
+        res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
         assert res.converged, (seed, res.status)
         if not all(res.determined.values()):
             boundary += 1
@@ -83,8 +95,8 @@ def test_multistart_keeps_the_global_optimum():
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
-    from_truth = fitting.fit(impacts, init=TRUTH, globalize=False)
-    res = fitting.fit(impacts, n_starts=20, seed=3, init=TRUTH)
+    from_truth = fit_cf(impacts, init=TRUTH, globalize=False)
+    res = fit_cf(impacts, n_starts=20, seed=3, init=TRUTH)
     assert res.converged and from_truth.converged
     assert res.loss <= from_truth.loss * (1 + 1e-9)
     for k, v in from_truth.parameters.items():
@@ -98,7 +110,7 @@ def test_multistart_keeps_the_global_optimum():
 
 def test_normal_only_reports_what_is_undetermined():
     sc, obs = truth_observations()
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
                       init=dict(TRUTH, E_storage=1e7, E_loss=1e6, G_storage=3.3e6, G_loss=7e5))
     assert res.converged
     assert not res.determined["G_storage"] and not res.determined["G_loss"]
@@ -110,7 +122,7 @@ def test_normal_only_reports_what_is_undetermined():
     p = res.parameters
     assert p["E_storage"] * p["k_p"] == pytest.approx(TRUTH["E_storage"] * TRUTH["k_p"], rel=1e-6)
     assert p["E_loss"] / p["E_storage"] == pytest.approx(0.15, rel=1e-6)
-    fixed = fitting.fit(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
+    fixed = fit_cf(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
                         fix={"k_p": math.sqrt(2.0)})
     assert fixed.determined["E_storage"] and fixed.determined["E_loss"] and "k_p" in fixed.fixed
     assert fixed.parameters["E_storage"] == pytest.approx(TRUTH["E_storage"], rel=1e-6)
@@ -119,7 +131,7 @@ def test_normal_only_reports_what_is_undetermined():
 def test_tie_poisson():
     m = vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0))
     sc, obs = truth_observations(m)
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), tie_poisson=0.5)
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs), tie_poisson=0.5)
     assert res.converged
     assert res.parameters["G_storage"] == pytest.approx(res.parameters["E_storage"] / 3, rel=1e-12)
     assert res.parameters["E_storage"] == pytest.approx(30e6, rel=1e-6)
@@ -128,14 +140,14 @@ def test_tie_poisson():
 def test_fix_validation():
     sc, obs = truth_observations()
     with pytest.raises(ValueError, match="tan_E = 0.4 must be < 1/3"):
-        fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), fix={"tan_E": 0.4})
+        fit_cf(fitting.Impacts.from_arrays(*sc, **obs), fix={"tan_E": 0.4})
     with pytest.raises(ValueError, match="cannot fix 'nu'"):
-        fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), fix={"nu": 0.4})
+        fit_cf(fitting.Impacts.from_arrays(*sc, **obs), fix={"nu": 0.4})
 
 
 def test_start_outside_the_domain_is_pulled_inside():
     sc, obs = truth_observations()
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"]))
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"]))
     assert res.converged
     assert res.parameters["E_loss"] == pytest.approx(TRUTH["E_loss"], rel=1e-6)
 
@@ -148,9 +160,9 @@ NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
 def test_numerical_method_noise_free_and_two_percent_noise():
     """Data from the numerical model, fitted with it: exact recovery, then 2 % noise within 3 sigma."""
     sc, obs = truth_observations(sc=scenes(12, seed=5), method=NUMERICAL)
-    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL), TRUTH)
+    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL), TRUTH)
     noisy, sig = _noisy(obs, np.random.default_rng(42))
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
     assert res.converged, res.status
     for k, v in TRUTH.items():
         se = res.std_errors[k]
@@ -173,10 +185,10 @@ def test_fit_at_the_edges(edge):
     other (Eq. 46) and the Gauss-Newton error bars are optimistic; the identifiability report says so.)"""
     truth = EDGE_TRUTHS[edge]
     sc, obs = truth_observations(vi.Material(**truth))
-    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs)), truth, edge)
+    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs)), truth, edge)
     noisy, sig = _noisy(obs, np.random.default_rng(11))
     noisy["restitution"] = np.minimum(noisy["restitution"], 1.0)  # a measured restitution is <= 1
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy))
     p = res.parameters
     assert all(np.isfinite(v) for v in p.values()) and np.isfinite(res.loss)
     assert p["E_loss"] / p["E_storage"] < 1 / 3 and p["G_loss"] / p["G_storage"] < 1
@@ -199,10 +211,10 @@ def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
 
     lm = fitting.LevenbergMarquardt()
     sc, obs = truth_observations()
-    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH)
+    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH)
 
     noisy, sig = _noisy(obs, np.random.default_rng(7))
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=lm)
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=lm)
     assert res.converged, res.status
 
     def resid(z):

@@ -166,13 +166,14 @@ def _looped_step(z, h, beta, c):
     z = jnp.stack(z)
     dtype = z.dtype
     A, b, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _B, _B_ERR))
+    h_states = h[None]  # (1, ...) against the (5, ...) state
 
     def stage(i, K):
-        zi = z + h * jnp.tensordot(A[i], K, axes=1)
+        zi = z + h_states * jnp.tensordot(A[i], K, axes=1)
         return K.at[i].set(jnp.stack(_rhs(tuple(zi), beta, c)))
 
     K = jax.lax.fori_loop(0, len(_B), stage, jnp.zeros((len(_B),) + z.shape, dtype))
-    return tuple(z + h * jnp.tensordot(b, K, axes=1)), h * jnp.tensordot(b_err, K[:, 4], axes=1)
+    return tuple(z + h_states * jnp.tensordot(b, K, axes=1)), h * jnp.tensordot(b_err, K[:, 4], axes=1)
 
 
 def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True):
