@@ -14,6 +14,7 @@ its error against numpy in float64 on the same (rounded) inputs, max over scenes
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 import time
@@ -39,25 +40,29 @@ def best_of(fn, repeat):
     return min(ts)
 
 
-def make_jax(outputs, tangential):
+def make_jax(outputs, tangential, method):
     def f(E1, E2, G1, G2, kp, kh, R, m, V, Vy, w):
-        r = vi.simulate(vi.Material(E1, E2, G1, G2, kp, kh), vi.Scene(R, m, V, Vy, w), tangential=tangential, throw=False)
+        r = vi.simulate(vi.Material(E1, E2, G1, G2, kp, kh), vi.Scene(R, m, V, Vy, w), method=method,
+                        tangential=tangential, throw=False)
         return tuple(getattr(r, o) for o in outputs)
 
     return jax.jit(jax.vmap(f))
 
 
-def make_blocked(outputs, tangential, n):
+def make_blocked(outputs, tangential, n, method):
     """The padded inputs and a function running simulate_batch's kernel on them."""
     block = _batch.DEFAULT_BLOCK
     padded = -(-n // block) * block
 
     def f(*args):
         mat, sc = vi.Material(*args[:6]), vi.Scene(*args[6:])
-        out = _batch._kernel(mat, sc, outputs=outputs, method=vi.ClosedForm(), tangential=tangential, n_dev=1, block=block)
+        out = _batch._kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=1, block=block)
         return tuple(out[o] for o in outputs)
 
     return padded, jax.jit(f)
+
+
+METHODS = {"closed form": vi.ClosedForm(), "Similarity": vi.Similarity()}
 
 
 KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
@@ -67,6 +72,9 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--methods", default="closed form,Similarity",
+                    help="comma-separated: closed form, Similarity (errors are against the numpy closed form, so "
+                         "Similarity's column shows how far the nonlinear equations are from it)")
     args = ap.parse_args(argv)
     n = args.n
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores, n = {n:,} impacts\n")
@@ -94,9 +102,11 @@ def main(argv=None):
         numpy_normal = best_of(lambda: numpy_model.closed_form(*args_np, tangential=False), args.repeat)
         ref = numpy_model.closed_form(*(a.astype(np.float64) for a in args_np))
         numpy_err = error(numpy_model.closed_form(*args_np), full, ref)
-        for label, outputs, tangential in variants:
-            f = make_jax(outputs, tangential)
-            padded, g = make_blocked(outputs, tangential, n)
+        for (label, outputs, tangential), mname in itertools.product(variants, args.methods.split(",")):
+            method = METHODS[mname]
+            f = make_jax(outputs, tangential, method)
+            padded, g = make_blocked(outputs, tangential, n, method)
+            label_m = f"{mname}: {label}"
             args_pad = [jax.device_put(np.concatenate([a, np.full(padded - n, a[-1], a.dtype)])) for a in args_np]
             base = numpy_full if tangential else numpy_normal
             for how, fun, xs in (("", f, args_jx), ("cache-blocked, ", g, args_pad)):
@@ -105,7 +115,7 @@ def main(argv=None):
                 compile_s = time.perf_counter() - t0
                 err = error(jax.block_until_ready(compiled(*xs)), outputs, ref)
                 run_s = best_of(lambda: jax.block_until_ready(compiled(*xs)), args.repeat)
-                rows.append((np.dtype(dtype).name, how + label, compile_s, run_s, n / run_s, n / base, base / run_s, err))
+                rows.append((np.dtype(dtype).name, how + label_m, compile_s, run_s, n / run_s, n / base, base / run_s, err))
         rows.append((np.dtype(dtype).name, "numpy vectorised, full model", float("nan"), numpy_full, n / numpy_full,
                      n / numpy_full, 1.0, numpy_err))
         rows.append((np.dtype(dtype).name, "numpy vectorised, normal only", float("nan"), numpy_normal,
@@ -120,8 +130,15 @@ def main(argv=None):
     by = {(d, lab): r for d, lab, c, r, *_ in rows}
     for d in ("float64", "float32"):
         for how in ("", "cache-blocked, "):
-            ratio = by[(d, how + "full model (4 outputs)")] / by[(d, how + "normal only (restitution, contact_time)")]
-            print(f"\n{d}: normal-only is {ratio:.2f}x faster than the full model (run time, {how or 'plain, '}jit+vmap)")
+            for mname in args.methods.split(","):
+                full_s = by[(d, f"{how}{mname}: full model (4 outputs)")]
+                normal_s = by[(d, f"{how}{mname}: normal only (restitution, contact_time)")]
+                print(f"\n{d}, {how or 'plain, '}{mname}: normal-only is {full_s / normal_s:.2f}x faster than the full model")
+                if mname != "closed form" and "closed form" in args.methods:
+                    cf_full = by[(d, f"{how}closed form: full model (4 outputs)")]
+                    cf_normal = by[(d, f"{how}closed form: normal only (restitution, contact_time)")]
+                    print(f"  {mname} / closed form run time: full model {full_s / cf_full:.1f}x, "
+                          f"normal only {normal_s / cf_normal:.1f}x")
 
 
 if __name__ == "__main__":

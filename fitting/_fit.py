@@ -280,7 +280,8 @@ K_P_GRID = np.geomspace(0.5, 4.0, 10)  # the plausible range of k_p (Hertz: 1; t
 TAN_G_GRID = (0.02, 0.1, 0.3, 0.6, 0.9)
 GRID_CANDIDATES = 3
 EXPLORE_ROWS = 200  # rows used to rank the candidates (a random subset of larger data sets)
-EXPLORE_STEPS = 150  # optimiser steps per candidate while ranking
+EXPLORE_STEPS = 150  # optimiser steps per candidate while ranking (L-BFGS and optax optimisers)
+EXPLORE_STEPS_LM = 30  # the same for Levenberg-Marquardt, which converges in 5-10 steps where L-BFGS needs ~100
 RUNAWAY = 20.0  # a log-slot that moved by more than e^20 from its start went off along a flat direction
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -525,6 +526,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         rows = np.random.default_rng(seed).choice(impacts.n_rows, EXPLORE_ROWS, replace=False)
         impacts_x = impacts.subset(np.sort(rows))
         data_x = pack_data(impacts_x, observables)
+    explore_steps = EXPLORE_STEPS_LM if isinstance(optimizer, LevenbergMarquardt) else EXPLORE_STEPS
     cands = (np.asarray(_globalize(z0s, impacts_x, base, data_x, observables, method, param_used, tol, optimizer))
              if globalize else z0s[:, None, :])
     tol_arr = np.asarray(tol, dtype)
@@ -537,7 +539,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
         z, loss = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr, observables=observables,
                          method=method, param=param_used, optimizer=optimizer,
-                         max_steps=min(max_steps, EXPLORE_STEPS))[:2]
+                         max_steps=min(max_steps, explore_steps))[:2]
         z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
         runaway = _ran_off(z, cands, param_used)
         loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate

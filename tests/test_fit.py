@@ -22,7 +22,7 @@ def fit_cf(impacts, **kw):
     """fitting.fit with the closed form and L-BFGS unless a test names its own."""
     kw.setdefault("method", vi.ClosedForm())
     kw.setdefault("optimizer", fitting.LBFGS())
-    return fit_cf(impacts, **kw)
+    return fitting.fit(impacts, **kw)
 
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
 N_ROWS = 30
