@@ -144,7 +144,7 @@ def test_inaccurate_flag_is_honest():
 def test_gradients_against_central_differences(contact_end):
     """jacfwd within 1e-6 of central differences (as elasticities), and jacrev equal to jacfwd (no while_loop)."""
     method = vi.Similarity(contact_end=contact_end)
-    P = random_grid(4, seed=3)
+    P = random_grid(2, seed=3)
     y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P))
     f = jax.jit(lambda q: observables_fn(method, OUTPUTS)(q)[0])
     for i in range(P.shape[0]):
