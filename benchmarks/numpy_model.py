@@ -1,6 +1,6 @@
 """A numpy-vectorised closed form (the baseline a user would write instead of jit+vmap).
 
-Same equations as viscoimpact_jax (plain reading of ../shared/spec/errata.md), no validity handling.
+Same equations as viscoimpact_jax (the corrected plain reading of the paper), no validity handling.
 """
 
 from __future__ import annotations

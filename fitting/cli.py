@@ -76,7 +76,7 @@ def cmd_example(args) -> int:
         rebound = vi.simulate(material, scene)
     traj = vi.trajectory(material, scene, _example.sample_times(rebound))
     rows = _example.example_rows(rebound, traj, scene)
-    print("Worked example of section 5 (Goloshchapov 2019), plain reading of ../shared/spec/errata.md")
+    print("Worked example of section 5 (Goloshchapov 2019), plain reading (the printed paper with its typos corrected)")
     print(f"{'quantity':<22} {'unit':<4} {'printed':>9} {'computed':>11} {'rel.diff':>9}  status")
     for r in rows:
         print(f"{r['quantity']:<22} {r['unit']:<4} {r['printed']:>9g} {r['computed']:>11.6g} "

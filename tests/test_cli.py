@@ -5,15 +5,31 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import tempfile
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
+# the CLI's persistent compilation cache goes to a folder of this test session, never the user's ~/.cache
+CACHE_DIR = tempfile.mkdtemp(prefix="viscoimpact-test-cache-")
+
+
 def run_cli(*args, cwd=None):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "VISCOIMPACT_CACHE_DIR": CACHE_DIR}
     return subprocess.run([sys.executable, "-m", "fitting.cli", *args], capture_output=True, text=True,
-                          cwd=cwd or ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                          cwd=cwd or ROOT, env=env)
+
+
+def test_compilation_cache_dir_resolution():
+    """VISCOIMPACT_CACHE_DIR wins, 'off' disables, then $XDG_CACHE_HOME/viscoimpact, then ~/.cache/viscoimpact."""
+    from fitting.cli import compilation_cache_dir
+
+    assert compilation_cache_dir({"VISCOIMPACT_CACHE_DIR": "/x/y", "XDG_CACHE_HOME": "/c"}) == "/x/y"
+    assert compilation_cache_dir({"VISCOIMPACT_CACHE_DIR": "off", "XDG_CACHE_HOME": "/c"}) is None
+    assert compilation_cache_dir({"XDG_CACHE_HOME": "/c"}) == os.path.join("/c", "viscoimpact")
+    assert compilation_cache_dir({}) == os.path.join(os.path.expanduser("~"), ".cache", "viscoimpact")
 
 
 def test_example_table_json_and_plot(tmp_path):

@@ -16,7 +16,7 @@ from helpers import (
     ALL_FIELDS, assert_jacobian_close, central_fd, pack, simulate_jit, trajectory_jit, unpack,
 )
 
-# ../shared/spec/example_plain_reading.md: an independent float64 implementation, 6 significant digits.
+# Reference numbers of the worked example from an independent float64 implementation, 6 significant digits.
 REFERENCE = {
     "restitution": 0.679281, "max_compression": 1.40173e-3, "C_x": 11295.5, "omega_0x": 587.978,
     "omega_x": 557.805, "B_x": 12.1499, "delta_x": 185.935, "compression_time": 2.23922e-3,

@@ -1,6 +1,6 @@
 """The worked example of section 5 of the paper: inputs, printed numbers, and their reproduction.
 
-See ../shared/spec/errata.md part B for why some printed numbers cannot be reproduced.
+Some printed numbers of the example cannot be reproduced from the printed equations; the table marks them.
 """
 
 from __future__ import annotations
