@@ -30,12 +30,12 @@ import viscoimpact_jax as vi  # noqa: E402
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
 
 
-def data(n, seed=0):
+def data(n, seed=0, method=None):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
     speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
     sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
-    r = vi.simulate(vi.Material(**TRUTH), vi.Scene(*sc), throw=False)
+    r = vi.simulate(vi.Material(**TRUTH), vi.Scene(*sc), method=method, throw=False)
     obs = {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
     sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
     noisy = {k: v + sig[k] * rng.standard_normal(n) for k, v in obs.items()}
@@ -45,26 +45,34 @@ def data(n, seed=0):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--method", default="closed-form", choices=("closed-form", "similarity"),
+                    help="the model of the data and of every jax fit (scipy always fits the numpy closed form, so "
+                         "its row is a baseline of speed, not of cost, for similarity)")
+    ap.add_argument("--repeat", type=int, default=10)
     args = ap.parse_args(argv)
-    sc, obs, sig = data(args.n)
+    method = vi.ClosedForm() if args.method == "closed-form" else vi.Similarity()
+    sc, obs, sig = data(args.n, method=method)
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
     init = dict(E_storage=20e6, E_loss=2e6, G_storage=7e6, G_loss=1e6, k_p=1.2)
 
     timings = {}
     lm = fitting.LevenbergMarquardt()
-    variants = (("local", dict(globalize=False)), ("default", {}),
+    lbfgs = fitting.LBFGS()
+    variants = (("local", dict(globalize=False, optimizer=lbfgs)), ("default", dict(optimizer=lbfgs)),
                 ("local LM", dict(globalize=False, optimizer=lm)), ("default LM", dict(optimizer=lm)))
+    if args.method == "similarity":  # L-BFGS through Similarity takes minutes per fit (README)
+        variants = variants[2:]
     for label, kw in variants:
         t0 = time.perf_counter()
-        fitting.fit(impacts, init=init, **kw)
+        fitting.fit(impacts, init=init, method=method, **kw)
         first_s = time.perf_counter() - t0
         runs = []
-        for _ in range(10):
+        for _ in range(args.repeat):
             t0 = time.perf_counter()
-            res = fitting.fit(impacts, init=init, **kw)
+            res = fitting.fit(impacts, init=init, method=method, **kw)
             runs.append(time.perf_counter() - t0)
         timings[label] = (first_s - min(runs), min(runs), res)
-    res = timings["local"][2]
+    res = timings[next(iter(timings))][2]
     n_res = 4 * args.n  # cost = 0.5 * sum r^2 = loss * n_res
 
     # scipy: same residuals (r = (pred - obs) / sigma), same parameterisation (log moduli, logit tangents)
@@ -84,15 +92,16 @@ def main(argv=None):
         scipy_runs.append(time.perf_counter() - t0)
     scipy_s = min(scipy_runs)
     scipy_cost = ls.cost
-    print(f"n = {args.n} impacts, 4 observables, 5 parameters, closed form, float64, {os.cpu_count()} cores\n")
+    print(f"n = {args.n} impacts, 4 observables, 5 parameters, {args.method}, float64, {os.cpu_count()} cores\n")
     print("| solver | compile [s] | run [s] | final cost 0.5*sum r^2 | steps / nfev |")
     print("|---|---|---|---|---|")
     labels = {
-        "local": "fitting.fit(globalize=False): one local L-BFGS fit, jitted",
-        "default": "fitting.fit (default: globalised start, ~15 local L-BFGS fits)",
-        "local LM": "fitting.fit(globalize=False, optimizer=LevenbergMarquardt()), jitted",
-        "default LM": "fitting.fit(optimizer=LevenbergMarquardt()) (globalised start)",
+        "local": "fitting.fit(globalize=False, optimizer=LBFGS()): one local L-BFGS fit, jitted",
+        "default": "fitting.fit(optimizer=LBFGS()) (globalised start, ~15 local L-BFGS fits)",
+        "local LM": "fitting.fit(globalize=False) (LevenbergMarquardt), jitted",
+        "default LM": "fitting.fit() (default: LevenbergMarquardt, globalised start)",
     }
+    labels = {k: v for k, v in labels.items() if k in timings}
     for key, text in labels.items():
         c, r_s, rr = timings[key]
         print(f"| {text} | {c:.2f} | {r_s:.4f} | {rr.loss * n_res:.10g} | {rr.n_steps} |")

@@ -6,6 +6,7 @@ central differences."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import sys
@@ -118,6 +119,8 @@ def test_against_numerical_on_random_grid(contact_end):
     normal, tangential = _errors(np.asarray(y), ref, P)
     assert normal.max() < 1e-8, normal.max()
     assert tangential.max() < 1e-7, tangential.max()
+    y_looped, _ = _vmapped(vi.Similarity(contact_end=contact_end, unroll_stages=False))(jnp.asarray(P))
+    np.testing.assert_allclose(np.asarray(y_looped), np.asarray(y), rtol=1e-12, atol=1e-14)
 
 
 def test_inaccurate_flag_is_honest():
@@ -142,7 +145,8 @@ def test_inaccurate_flag_is_honest():
 
 @pytest.mark.parametrize("contact_end", ENDS)
 def test_gradients_against_central_differences(contact_end):
-    """jacfwd within 1e-6 of central differences (as elasticities), and jacrev equal to jacfwd (no while_loop)."""
+    """jacfwd within 1e-6 of central differences (as elasticities); jacrev of the looped-stage variant (the one
+    fitting.fit uses) equal to the unrolled variant's jacfwd (reverse mode works: no while_loop)."""
     method = vi.Similarity(contact_end=contact_end)
     P = random_grid(2, seed=3)
     y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P))
@@ -150,7 +154,8 @@ def test_gradients_against_central_differences(contact_end):
     for i in range(P.shape[0]):
         assert_jacobian_close(np.asarray(J[i]), central_fd(f, P[i]), P[i], np.asarray(y[i]), rtol=1e-6,
                               msg=f"{contact_end} row {i}")
-    Jr = jax.jit(jax.jacrev(f))(jnp.asarray(P[0]))
+    looped = dataclasses.replace(method, unroll_stages=False)
+    Jr = jax.jit(jax.jacrev(lambda q: observables_fn(looped, OUTPUTS)(q)[0]))(jnp.asarray(P[0]))
     np.testing.assert_allclose(np.asarray(Jr), np.asarray(J[0]), rtol=1e-9, atol=1e-12 * np.abs(np.asarray(J[0])).max())
 
 
