@@ -240,6 +240,12 @@ def _grid_losses(Z, base, data, *, observables, method, param):
     return jnp.where(jnp.isfinite(L), L, jnp.inf)
 
 
+def _for_values(method):
+    """The method for a program of loss values only (no derivatives): Similarity with its stages unrolled, which
+    compiles about as fast as the looped variant without derivatives and runs 6x faster (docs/accuracy.md)."""
+    return dataclasses.replace(method, unroll_stages=True) if isinstance(method, vi.Similarity) else method
+
+
 def _ran_off(z, z0, param):
     """A start whose log-slot moved by more than e^RUNAWAY from z0 went off along a flat direction (bool, ...).
     Works on host arrays and on traced ones."""
@@ -334,7 +340,8 @@ def _globalize(z0s, impacts, base, data, observables, method, param, tol, optimi
         Z[:, :, i] = pts[None, :, j] + (old if kind == "offset" else 0.0)
         if slot == "log_k_p" and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
             Z[:, :, free.index("log_E")] -= Z[:, :, i] - old
-    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=method, param=param))
+    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=_for_values(method),
+                                param=param))
     # candidates: the best grid point for each grid value of the first axis (k_p when free, else G'), so that
     # near-degenerate basins along it are all tried; then the overall best ones
     lead = next((j for j, a in enumerate(axes) if a[0] == "log_k_p"), 0)
