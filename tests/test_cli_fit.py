@@ -26,11 +26,10 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     assert "warning" not in p.stderr
 
 
-def test_fit_closed_form_lbfgs_warns_in_one_line(tmp_path):
-    """--method closed-form --optimizer lbfgs: exit 0, and one warning line naming the bias."""
+def test_fit_closed_form_warns_in_one_line(tmp_path):
+    """--method closed-form: exit 0, and one warning line naming the bias (--optimizer lbfgs: test_fit_not_converged)."""
     out = tmp_path / "fit.json"
-    p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--optimizer", "lbfgs", "--json", str(out),
-                "--quiet")
+    p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--json", str(out), "--quiet")
     assert p.returncode == 0, p.stderr
     warn = [line for line in p.stderr.splitlines() if line.startswith("viscoimpact: warning")]
     assert len(warn) == 1 and "E''" in warn[0] and "similarity" in warn[0]

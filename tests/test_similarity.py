@@ -173,8 +173,9 @@ def test_float32_subset():
 @pytest.mark.parametrize("contact_end", ENDS)
 def test_worked_example_and_edges_against_scipy(example, contact_end):
     """The worked example and the named edges against scipy DOP853 (rtol 1e-12) of Eqs. (25), (53) in SI units;
-    values and jacobians finite everywhere; gradients against central differences where a step fits."""
-    method = vi.Similarity(contact_end=contact_end)
+    values and jacobians finite everywhere; gradients against central differences where a step fits. With the
+    looped stages that fitting.fit uses (equal to the unrolled ones to 1e-12, test_against_numerical...)."""
+    method = vi.Similarity(contact_end=contact_end, unroll_stages=False)
     P = np.concatenate([np.array(pack(*example))[None], _edge_matrix(example)])
     names = ["example"] + list(EDGES)
     y, valid, J = values_and_jacobian(method, OUTPUTS)(jnp.asarray(P))
