@@ -25,11 +25,14 @@ from ._transforms import PARAMETERS, Parameterisation
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
 POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _solve)
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
+
+
 @dataclasses.dataclass(frozen=True)
 class LBFGS:
     """optax.lbfgs() with its zoom line search, in the same jitted loop as any optax optimiser; with the closed
     form its result is polished by at most POLISH_STEPS Gauss-Newton steps. Slower end to end than
-    ``LevenbergMarquardt`` (the default) with the nonlinear methods (benchmarks/bench_cli.py)."""
+    ``LevenbergMarquardt`` (the default) with the nonlinear methods: the default fit of data/impacts.csv took
+    361 s against 30 s (README, "Fitting")."""
 
 
 class ClosedFormBiasWarning(UserWarning):
@@ -463,15 +466,15 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         optimizer: ``fitting.LevenbergMarquardt()`` (default: a trust-region Gauss-Newton solver on the
             residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed form its result is
             polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation. The default was
-            picked by whole-process time (benchmarks/bench_cli.py).
+            picked by end-to-end time (``LBFGS``).
         max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
             stops, converged, when its Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
         globalize: before the local fit, move each start into the best basin (``_globalize``: the normal
             slots from the normal observables, then a grid over G', k_p, tan_G; about 14 local fits per
-            start). False: plain local fits. None (default): True for the closed form, False for the
-            numerical method (whose compile time makes the extra stages cost minutes).
+            start). False: plain local fits. None (default): True for Similarity and the closed form, False for
+            the numerical method (whose compile time makes the extra stages cost minutes).
     """
     method = vi.Similarity() if method is None else method
     optimizer = LevenbergMarquardt() if optimizer is None else optimizer

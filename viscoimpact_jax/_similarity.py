@@ -37,12 +37,13 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from . import _similarity_table as _table
 from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._material import Material
 from ._normal import frequency_ratio, restitution_coefficient
 from ._numerics import safe_sqrt
-from ._ode import _scales, per_impact_rebound
+from ._ode import _normal_acceleration, _scales, per_impact_rebound
 from ._result import Rebound, Status
 from ._scene import Scene
 
@@ -66,8 +67,8 @@ class Similarity:
     R |omega_zi| + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
     unroll_stages: True writes the 14 Runge-Kutta stages out in the step (fastest to run); False loops over
     them (``lax.fori_loop``, the tableau as a matrix): the same values to rounding, 2-5x faster to compile
-    under jacfwd/grad and about 6x slower to run (benchmarks/bench_forward.py). ``fitting.fit``, whose time
-    goes into compiling, uses False.
+    under jacfwd/grad and about 6x slower to run (docs/accuracy.md). ``fitting.fit``, whose time goes into
+    compiling, uses False in its programs with derivatives.
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only: ``trajectory``
     needs ``Numerical``.
@@ -142,7 +143,7 @@ def _rhs(z, beta, c):
     S, Xd, T, Y, Yd = z
     kappa, rho, d1, d2, f1, f0 = c
     S2 = S * S
-    Xdd = -1.25 * S * (beta * Xd + S2)
+    Xdd = _normal_acceleration(S2, S, Xd, beta)
     Ydd = -S * (1.0 + kappa * S) * ((1.0 - rho * S2) * (d1 * Yd + d2 * Y) + S2 * (f1 * T + f0))
     two_s = 2.0 * S
     return (Xd, two_s * Xdd, two_s, two_s * Yd, two_s * Ydd)
