@@ -2,11 +2,15 @@
 
 from ._data import DataError as DataError
 from ._data import Impacts as Impacts
+from ._data import UnknownColumnWarning as UnknownColumnWarning
 from ._data import load_impacts as load_impacts
 from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
-from ._fit import FitResult as FitResult
 from ._fit import LBFGS as LBFGS
-from ._fit import Identifiability as Identifiability
 from ._fit import fit as fit
+from ._goodness import GoodnessOfFit as GoodnessOfFit
+from ._goodness import Trend as Trend
+from ._identifiability import Identifiability as Identifiability
 from ._lm import LevenbergMarquardt as LevenbergMarquardt
+from ._result import FitResult as FitResult
+from ._result import RowIssue as RowIssue
 from ._transforms import PARAMETERS as PARAMETERS

@@ -19,10 +19,75 @@ def _outputs(text):
 def _progress_bar(done, total, start):
     import time
 
-    frac = done / max(total, 1)
+    frac = min(done / max(total, 1), 1.0)
     bar = "#" * int(30 * frac)
     rate = done / max(time.perf_counter() - start, 1e-9)
-    print(f"\r  [{bar:<30}] {done:,} scenes  {rate:,.0f}/s", end="", file=sys.stderr, flush=True)
+    print(f"\r  [{bar:<30}] {frac:4.0%} {done:,} of {total:,} scenes  {rate:,.0f}/s", end="", file=sys.stderr,
+          flush=True)
+
+
+def count_rows(path) -> int:
+    """Lines after the header of a CSV, counted in binary blocks without parsing (the progress bar's total; a
+    blank line counts too, and the bar is capped at 100 %)."""
+    n, last = 0, b"\n"
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            n += block.count(b"\n")
+            last = block[-1:]
+    return max(n + (last != b"\n") - 1, 0)
+
+
+def checked_material(spec):
+    """The --material as a ``Material``; DomainError (exit 2) naming the parameter and its bound when it lies
+    outside the model's domain (a batch would otherwise give filler values for every row)."""
+    import numpy as np
+
+    import viscoimpact_jax as vi
+    from viscoimpact_jax import _domain
+
+    from ._scenes import parse_material
+
+    material = vi.Material(**parse_material(spec))
+    scene = vi.Scene(0.01, 0.01, 1.0)  # any valid scene: only the material's own bounds are checked here
+    _domain.raise_for_status(material, scene, np.asarray(_domain.input_status(material, scene)), np.nan)
+    return material
+
+
+def chosen_method(args):
+    """--method when given; else the method named by a fit JSON given as --material; else the closed form."""
+    import viscoimpact_jax as vi
+
+    from ._scenes import material_method
+    from .cli import _method
+
+    if args.method:
+        return _method(args.method)
+    return material_method(args.material) or vi.ClosedForm()
+
+
+class _InvalidRows:
+    """Counts invalid scenes by status and keeps the first few CSV row numbers."""
+
+    KEEP = 10
+
+    def __init__(self):
+        self.count, self.rows, self.by_status = 0, [], {}
+
+    def add(self, first_row, status):
+        import numpy as np
+
+        bad = np.flatnonzero(status != 0)
+        self.count += bad.size
+        self.rows += [int(first_row + i) for i in bad[: max(self.KEEP - len(self.rows), 0)]]
+        for code in np.unique(status[bad]):
+            name = __import__("viscoimpact_jax").Status(int(code)).name
+            self.by_status[name] = self.by_status.get(name, 0) + int(np.sum(status[bad] == code))
+
+    def text(self, total) -> str:
+        kinds = ", ".join(f"{k}: {v:,}" for k, v in sorted(self.by_status.items()))
+        more = ", ..." if self.count > len(self.rows) else ""
+        return (f"{self.count:,} of {total:,} scenes are invalid ({kinds}; rows {', '.join(map(str, self.rows))}"
+                f"{more}); their outputs are filler values, flagged by the valid and status columns")
 
 
 def cmd_simulate(args) -> int:
@@ -33,15 +98,16 @@ def cmd_simulate(args) -> int:
     import viscoimpact_jax as vi
     from viscoimpact_jax._io import atomic_path
 
-    from ._scenes import iter_scenes, parse_material
-    from .cli import EXIT_OK, UsageError, _method
+    from ._scenes import iter_scenes
+    from .cli import EXIT_INADEQUATE, EXIT_OK, UsageError
 
     if os.path.abspath(args.out) == os.path.abspath(args.csv):
         raise UsageError(f"refusing to overwrite the input file {args.csv}")
-    material = vi.Material(**parse_material(args.material))
+    material = checked_material(args.material)
     outputs = _outputs(args.outputs)
-    method = _method(args.method)
-    start, total = time.perf_counter(), 0
+    method = chosen_method(args)
+    start, total, expected = time.perf_counter(), 0, count_rows(args.csv)
+    invalid = _InvalidRows()
     columns = ["radius_m", "mass_kg", "v_normal_mps", "v_tangential_mps", "spin_radps", *outputs, "valid", "status"]
     with atomic_path(args.out) as tmp:
         with open(tmp, "w", encoding="utf-8", newline="") as f:
@@ -53,12 +119,18 @@ def cmd_simulate(args) -> int:
                                          *(r[o] for o in outputs), r["valid"].astype(int), r["status"]])
                 fmt = ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
                 np.savetxt(f, block, delimiter=",", fmt=fmt)
+                invalid.add(first_row, np.asarray(r["status"]))
                 total += len(a["radius"])
                 if not args.quiet:
-                    _progress_bar(total, total, start)
+                    _progress_bar(total, max(expected, total), start)
     if not args.quiet:
         print(file=sys.stderr)
-    print(f"wrote {args.out}: {total:,} scenes, outputs {', '.join(outputs)} ({time.perf_counter() - start:.1f} s)")
+    print(f"wrote {args.out}: {total:,} scenes, outputs {', '.join(outputs)}, {type(method).__name__} "
+          f"({time.perf_counter() - start:.1f} s)")
+    if invalid.count:
+        print(f"{'error' if args.strict else 'warning'}: {invalid.text(total)}", file=sys.stderr)
+        if args.strict:
+            return EXIT_INADEQUATE
     return EXIT_OK
 
 
@@ -68,11 +140,12 @@ def cmd_sensitivity(args) -> int:
     import viscoimpact_jax as vi
     from viscoimpact_jax._io import atomic_write_json
 
-    from ._scenes import iter_scenes, parse_material
-    from .cli import EXIT_OK, UsageError, _method
+    from ._scenes import iter_scenes
+    from .cli import EXIT_OK, UsageError
 
-    material = vi.Material(**parse_material(args.material))
+    material = checked_material(args.material)
     outputs = _outputs(args.outputs)
+    method = chosen_method(args)
     if args.scenes:
         parts = [a for _, a in iter_scenes(args.scenes)]
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -84,16 +157,16 @@ def cmd_sensitivity(args) -> int:
             scene = vi.Scene(args.radius, args.mass, args.v_normal, args.v_tangential, args.spin)
         else:
             scene = vi.Scene.sphere(args.radius, args.density, args.v_normal, args.v_tangential, args.spin)
-    s = vi.sensitivity(material, scene, outputs=outputs, method=_method(args.method), relative=not args.absolute)
+    s = vi.sensitivity(material, scene, outputs=outputs, method=method, relative=not args.absolute)
     frame = s.to_frame()
     kind = "elasticities d ln(output) / d ln(parameter)" if s.relative else "derivatives d output / d parameter [SI]"
-    print(f"sensitivity ({kind}; {args.method}):")
+    print(f"sensitivity ({kind}; {type(method).__name__}):")
     with __import__("pandas").option_context("display.width", 200, "display.max_columns", 20):
         print(frame.T.to_string(float_format=lambda v: f"{v + 0.0:.6g}"))  # + 0.0: no "-0"
     if not np.all(s.valid):
         print(f"warning: {int((~s.valid).sum())} scene(s) outside the validity domain (derivatives 0)")
     if args.json:
-        data = {"relative": s.relative, "method": args.method, "outputs": list(outputs),
+        data = {"relative": s.relative, "method": type(method).__name__, "outputs": list(outputs),
                 "parameters": list(s.parameters), "valid": np.asarray(s.valid).reshape(-1).tolist(),
                 "values": {o: np.asarray(s.values[o]).reshape(-1).tolist() for o in outputs},
                 "sensitivities": {o: {p: [None if not np.isfinite(v) else float(v)
@@ -108,13 +181,18 @@ MATERIAL_HELP = ('E_storage=..,E_loss=..,G_storage=..,G_loss=..,k_p=..[,k_h=..] 
                  'by `viscoimpact fit --json`')
 
 
+METHOD_HELP = ("closed-form, similarity or numerical; default: the method of the fit when --material is a fit "
+               "JSON (so that its predictions are reproduced), else closed-form")
+
+
 def register(sub) -> None:
     p = sub.add_parser("simulate", help="batch forward runs over a CSV of scenes, streamed in chunks")
     p.add_argument("csv", help="scenes CSV: radius_m, mass_kg or density_kgm3, v_normal_mps[, v_tangential_mps, spin_radps]")
     p.add_argument("--material", required=True, help=MATERIAL_HELP)
     p.add_argument("--out", required=True, help="results CSV (written atomically)")
     p.add_argument("--outputs", default="restitution,contact_time,v_tangential_exit", help="comma-separated Rebound fields")
-    p.add_argument("--method", default="closed-form", help="closed-form (default) or numerical")
+    p.add_argument("--method", default=None, help=METHOD_HELP)
+    p.add_argument("--strict", action="store_true", help="exit 4 when any scene is invalid (default: warn)")
     p.add_argument("--chunk-rows", type=int, default=200_000, help="CSV rows read per chunk (default 200000)")
     p.add_argument("--chunk-size", type=int, default=None, help="scenes per device batch (default 131072)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -130,7 +208,7 @@ def register(sub) -> None:
     q.add_argument("--v-tangential", type=float, default=0.0, help="[m/s] (default 0)")
     q.add_argument("--spin", type=float, default=0.0, help="[rad/s] (default 0)")
     q.add_argument("--outputs", default="restitution,contact_time,v_tangential_exit", help="comma-separated Rebound fields")
-    q.add_argument("--method", default="closed-form", help="closed-form (default) or numerical")
+    q.add_argument("--method", default=None, help=METHOD_HELP)
     q.add_argument("--absolute", action="store_true", help="plain derivatives instead of elasticities")
     q.add_argument("--json", metavar="FILE", help="write the table as JSON")
     q.set_defaults(func=cmd_sensitivity)

@@ -35,7 +35,7 @@ def cmd_fit(args) -> int:
 
     from . import LBFGS, LevenbergMarquardt, _report, fit, load_impacts
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
-    from .cli import EXIT_NOT_CONVERGED, EXIT_OK, UsageError, _method
+    from .cli import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError, _method
 
     for out in (args.json, args.plot):
         if out and os.path.abspath(out) == os.path.abspath(args.csv):
@@ -57,7 +57,7 @@ def cmd_fit(args) -> int:
         warnings.simplefilter("ignore", ClosedFormBiasWarning)
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
                      n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
-                     progress=progress if not args.quiet else None)
+                     progress=progress if not args.quiet else None, drop_unreachable=args.drop_unreachable)
     print(_report.table(result))
     print(_report.quality(result))
     if args.json:
@@ -66,11 +66,23 @@ def cmd_fit(args) -> int:
     if args.plot:
         _report.plot(result, impacts, args.plot)
         print(f"wrote {args.plot}")
-    return EXIT_OK if result.converged else EXIT_NOT_CONVERGED
+    if not result.converged:
+        return EXIT_NOT_CONVERGED
+    return EXIT_INADEQUATE if result.adequate is False else EXIT_OK
+
+
+FIT_EPILOG = """exit codes:
+  0  converged, and the model describes the data (or it cannot be judged: no sigma columns, no trend)
+  2  bad input (one line naming the file, row and column)
+  3  not converged
+  4  converged, but the model does not describe the data: chi^2 (p < 1e-3), a residual trend against
+     v_normal, the incidence angle or the radius (p < 1e-3), rows the method cannot reach, or rows
+     outside the domain at the optimum; the report says which"""
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)")
+    p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)",
+                       epilog=FIT_EPILOG, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
     p.add_argument("csv", help="impacts CSV")
     p.add_argument("--method", default="similarity",
                    help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), numerical "
@@ -82,7 +94,12 @@ def register(sub) -> None:
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--optimizer", default="lm",
                    help="lm (default: trust-region Levenberg-Marquardt) or lbfgs (optax L-BFGS; slower end to end)")
-    p.add_argument("--json", metavar="FILE", help="write parameters, std_errors, determined, converged, loss, n_rows")
-    p.add_argument("--plot", metavar="FILE.png", help="measured against predicted")
+    p.add_argument("--drop-unreachable", action="store_true",
+                   help="leave out rows whose observations the method cannot produce at any parameter value "
+                        "(without it, such rows make the fit exit 4)")
+    p.add_argument("--json", metavar="FILE", help="write the whole result: parameters (k_h included), std errors, "
+                                                  "fixed, method, optimizer, chi2, p_value, adequate, invalid rows")
+    p.add_argument("--plot", metavar="FILE.png", help="measured against predicted, and the residuals against "
+                                                      "v_normal, the incidence angle and the radius")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_fit)

@@ -27,6 +27,22 @@ class DataError(ValueError):
     """A problem with an impacts file; the message names the file, the row (header = row 1) and the column."""
 
 
+class UnknownColumnWarning(UserWarning):
+    """A CSV column that no reader uses (often a misspelling); the message suggests the closest known name."""
+
+
+def warn_unknown_columns(path, header, known) -> None:
+    """Warn once per column of ``header`` that is not in ``known``, with the closest known name if any."""
+    import difflib
+    import warnings
+
+    for h in header:
+        if h not in known:
+            close = difflib.get_close_matches(h, sorted(known), n=1, cutoff=0.6)
+            hint = f'; did you mean "{close[0]}"?' if close else ""
+            warnings.warn(f'{path}: row 1: column "{h}" is not used{hint}', UnknownColumnWarning, stacklevel=3)
+
+
 @dataclasses.dataclass(frozen=True)
 class Impacts:
     """Validated impacts. Arrays have one entry per row; unobserved values are NaN.
@@ -104,6 +120,7 @@ def load_impacts(path) -> Impacts:
         if h in seen:
             _fail(path, f'row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
         seen[h] = i
+    warn_unknown_columns(path, header, KNOWN_COLUMNS)
     frame = pd.read_csv(io.StringIO(text), sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True)
     frame.columns = header
     if len(frame) == 0:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import itertools
 import math
 import warnings
 
@@ -16,15 +15,17 @@ import optax
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
-from . import _lm
+from . import _covariance, _goodness, _lm
 from ._data import Impacts
+from ._identifiability import identifiability
 from ._lm import LevenbergMarquardt, sum_of_squares, value_and_tangents
-from ._loss import all_sigma_given, pack_data, predictions, residuals, weighted
+from ._loss import pack_data, residuals, statuses, weighted
+from ._reach import row_number, unreachable_rows
+from ._result import FitResult, RowIssue
 from ._transforms import PARAMETERS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
 POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _solve)
-NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,68 +44,6 @@ CLOSED_FORM_WARNING = (
     "the closed form is the paper's equal-work approximation of Eqs. (25), (53); fitted to rebounds of the "
     "nonlinear equations it misstates the moduli (E'' by +170 % at tan_E = 0.12, with error bars that do not "
     "show it; tests/test_fit_accuracy.py). Use the default --method similarity for measured data.")
-
-
-@dataclasses.dataclass(frozen=True)
-class Identifiability:
-    """What the data determine, from J^T J of the weighted residuals in log-parameter space.
-
-    names: the log-parameters analysed (free ones); eigenvalues (ascending) and eigenvectors (columns);
-    condition_number: max/min eigenvalue (inf when singular); determined: name -> bool for all five;
-    undetermined_combinations / determined_combinations: plain-language statements; warnings: list.
-    """
-
-    names: tuple
-    eigenvalues: np.ndarray
-    eigenvectors: np.ndarray
-    condition_number: float
-    determined: dict
-    determined_combinations: list
-    undetermined_combinations: list
-    warnings: list
-
-
-@dataclasses.dataclass(frozen=True)
-class FitResult:
-    """Outcome of ``fit``. Parameters in Pa (moduli) and - (k_p)."""
-
-    material: vi.Material
-    parameters: dict
-    std_errors: dict
-    correlation: np.ndarray  # over PARAMETERS (NaN rows/cols for fixed or undetermined ones)
-    residuals: dict  # observable -> per-row weighted residuals (NaN where not observed)
-    predictions: dict  # observable -> per-row predictions
-    loss_history: np.ndarray
-    loss: float
-    converged: bool
-    status: str
-    identifiability: Identifiability
-    fixed: tuple
-    n_rows: int
-    n_steps: int
-    starts: dict  # multi-start: "loss" (n_starts,), "parameters" name -> (n_starts,), "converged"
-
-    @property
-    def determined(self) -> dict:
-        return self.identifiability.determined
-
-    def to_json(self) -> dict:
-        f = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
-        return {
-            "parameters": {k: float(v) for k, v in self.parameters.items()},
-            "std_errors": {k: f(v) for k, v in self.std_errors.items()},
-            "determined": {k: bool(v) for k, v in self.determined.items()},
-            "fixed": list(self.fixed),
-            "converged": bool(self.converged),
-            "status": self.status,
-            "loss": float(self.loss),
-            "n_rows": int(self.n_rows),
-            "n_steps": int(self.n_steps),
-            "condition_number": f(self.identifiability.condition_number),
-            "determined_combinations": self.identifiability.determined_combinations,
-            "undetermined_combinations": self.identifiability.undetermined_combinations,
-            "warnings": self.identifiability.warnings,
-        }
 
 
 # --- the jitted solver --------------------------------------------------------------------------------
@@ -180,15 +119,16 @@ def _jacobian_parts(z, base, data, *, observables, method, param):
     arrays; forward mode, the k tangents batched on the leading axis), with the residuals and the
     predictions at z (tuples of (n_rows,) arrays)."""
     def f(zz):
-        pred, _ = predictions(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
-        return weighted(pred, data), pred
-    (r, pred), (T, _) = value_and_tangents(f, z)
-    return T, r, pred
+        pred, status = statuses(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
+        return weighted(pred, status == 0, data), pred, status.astype(zz.dtype)
+    (r, pred, status), (T, _, _) = value_and_tangents(f, z)
+    return T, r, pred, status
 
 
 def _log_params(z, base, param):
-    p = param.parameters(z, base)
-    return jnp.log(jnp.stack([jnp.asarray(p[n], dtype=z.dtype) for n in PARAMETERS]))
+    """log of the five parameters at z; a loss modulus fixed at 0 (an elastic pair) gives log 1 = 0, a constant."""
+    p = jnp.stack([jnp.asarray(v, dtype=z.dtype) for v in (param.parameters(z, base)[n] for n in PARAMETERS)])
+    return jnp.log(jnp.where(p > 0, p, 1.0))
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "rows"))
@@ -197,7 +137,7 @@ def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
     first ``rows`` rows only when given (a slot that moves those moves the whole set)."""
     if rows is not None:
         data = jax.tree_util.tree_map(lambda a: a[..., :rows], data)
-    T, _, _ = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    T = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)[0]
     return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0)
 
 
@@ -205,11 +145,11 @@ def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
 def _at_optimum(z, Z, base, data, *, observables, method, param):
     """Everything the report needs at the optimum z, in one call and few arrays (each transferred array
     costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions (n_obs, n_rows),
-    observable by observable; d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
+    observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
     and at every point of Z (5, ...)."""
-    T, r, pred = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    T, r, pred, status = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
     at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
-    return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred),
+    return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status,
             "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
             "parameters": jnp.stack([at_z[n] for n in PARAMETERS]),
             "starts": jnp.stack([starts[n] for n in PARAMETERS])}
@@ -388,71 +328,11 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
     return params
 
 
-# --- identifiability ----------------------------------------------------------------------------------
-
-_PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p"}
-
-
-def _combination_text(v, names) -> str:
-    """A direction in log-parameter space as a monomial, e.g. (1, 1, -1) -> E'*E''/k_p."""
-    v = np.asarray(v) / np.max(np.abs(v))
-    v = v * np.sign(v[np.argmax(np.abs(v))])
-    power = lambda n, c: _PRETTY[n] if abs(abs(c) - 1) < 1e-4 else f"{_PRETTY[n]}^{abs(c):.3g}"  # noqa: E731
-    num = [power(n, c) for n, c in zip(names, v) if c > 1e-6]
-    den = [power(n, c) for n, c in zip(names, v) if c < -1e-6]
-    text = "*".join(num) or "1"
-    return text + ("/" + ("*".join(den) if len(den) == 1 else "(" + "*".join(den) + ")") if den else "")
-
-
-def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
-    JTJ = J_theta.T @ J_theta
-    lam, vec = np.linalg.eigh(JTJ) if JTJ.size else (np.zeros(0), np.zeros((0, 0)))
-    lam_max = float(lam.max()) if lam.size else 0.0
-    null = lam <= NULL_RTOL * lam_max if lam.size else np.zeros(0, bool)
-    cond = float(lam_max / lam.min()) if lam.size and lam.min() > 0 else math.inf
-    determined = {p: False for p in PARAMETERS}
-    null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
-    for i, n in enumerate(names):
-        determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))
-    undetermined, determined_combos, warnings = [], [], []
-    for k in range(null_vecs.shape[1]):
-        undetermined.append(f"{_combination_text(null_vecs[:, k], names)} is not determined by the data")
-    # determined simple combinations: single parameters, products and ratios of pairs in the row space
-    row_space = vec[:, ~null] if lam.size else np.zeros((0, 0))
-    for n in names:
-        if determined[n]:
-            determined_combos.append(_PRETTY[n])
-    basis = []
-    if null_vecs.shape[1]:
-        for (i, a), (j, b) in itertools.combinations(enumerate(names), 2):
-            if determined[a] or determined[b]:
-                continue
-            for sign, text in ((1, f"{_PRETTY[a]}*{_PRETTY[b]}"), (-1, f"{_PRETTY[b]}/{_PRETTY[a]}" if a.endswith("storage") else f"{_PRETTY[a]}/{_PRETTY[b]}")):
-                u = np.zeros(len(names))
-                u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
-                u /= np.linalg.norm(u)
-                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < 1e-5
-                if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
-                    basis.append(u)
-                    determined_combos.append(text)
-    for n in structural_zero:
-        warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value")
-    if undetermined:
-        warnings.append("the data determine only " + (", ".join(determined_combos) or "no combination")
-                        + "; " + "; ".join(undetermined) + ". Fix a parameter (--fix) or add observations.")
-    if null_vecs.shape[1] == 0 and cond > 1e12:
-        warnings.append(f"J^T J is ill-conditioned (condition number {cond:.3g}): error bars are unreliable")
-    for n in fixed:
-        if n in determined:
-            determined[n] = False
-    return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings)
-
-
 # --- the public entry point ---------------------------------------------------------------------------
 
 def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
         max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None,
-        globalize: bool | None = None) -> FitResult:
+        globalize: bool | None = None, drop_unreachable: bool = False) -> FitResult:
     """Fit the material to ``impacts``; see the module and README for the model of the data.
 
     Args:
@@ -465,186 +345,264 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
         optimizer: ``fitting.LevenbergMarquardt()`` (default: a trust-region Gauss-Newton solver on the
             residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed form its result is
-            polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation. The default was
-            picked by end-to-end time (``LBFGS``).
+            polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation.
         max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
             stops, converged, when its Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
-        globalize: before the local fit, move each start into the best basin (``_globalize``: the normal
-            slots from the normal observables, then a grid over G', k_p, tan_G; about 14 local fits per
-            start). False: plain local fits. None (default): True for Similarity and the closed form, False for
-            the numerical method (whose compile time makes the extra stages cost minutes).
-    """
-    method = vi.Similarity() if method is None else method
-    optimizer = LevenbergMarquardt() if optimizer is None else optimizer
-    if isinstance(method, vi.ClosedForm):
-        warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
-    if isinstance(method, vi.Numerical):  # forward mode throughout (see _solve)
-        method = dataclasses.replace(method, mode="forward")
-    if isinstance(method, vi.Similarity):  # a fit's time goes into compiling (Similarity.unroll_stages)
-        method = dataclasses.replace(method, unroll_stages=False)
-    fix = dict(fix or {})
-    param = Parameterisation.build(fix, tie_poisson)
-    observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
-    if not observables:
-        raise ValueError("no observed values to fit")
-    data = pack_data(impacts, observables)
-    all_sigma = all_sigma_given(impacts, observables)
-    if isinstance(init, vi.Material):
-        init = {n: float(getattr(init, n)) for n in PARAMETERS}
-    unknown = set(init or {}) - set(PARAMETERS)
-    if unknown:
-        raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
-    start = {} if set(init or {}) >= set(PARAMETERS) else default_initial(impacts, fix, tie_poisson)
-    start.update({k: float(v) for k, v in (init or {}).items()})
-    slots = param.all_slots_from_parameters(start)
-    base = jax.device_put({s: np.asarray(v) for s, v in slots.items()})
+        globalize: before the local fit, move each start into the best basin (``_globalize``). False: plain
+            local fits. None (default): True for Similarity and the closed form, False for the numerical method.
+        drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
+            value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
 
-    # Structural dependence: a slot whose Jacobian column is exactly zero at the start is left alone.
-    dtype = data["obs"].dtype  # float64 under x64, else float32; host arrays below avoid eager device ops
-    z_full = np.asarray([slots[s] for s in param.free], dtype)
-    # (the closed form has the same structure as the numerical method, and compiles in a fraction of the time)
-    check = functools.partial(_slot_dependence, z_full, base, data, observables=observables,
-                              method=vi.ClosedForm(), param=param)
+    The result says whether the model describes the data (``FitResult.adequate``, ``goodness``), which rows
+    are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
+    """
+    user_method = vi.Similarity() if method is None else method
+    optimizer = LevenbergMarquardt() if optimizer is None else optimizer
+    if isinstance(user_method, vi.ClosedForm):
+        warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
+    method = _for_derivatives(user_method)
+    unreachable = unreachable_rows(impacts, user_method)
+    kept = np.arange(impacts.n_rows)
+    if unreachable and drop_unreachable:
+        kept = np.setdiff1d(kept, [u.index for u in unreachable])
+        if kept.size == 0:
+            raise ValueError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
+    fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
+    problem = _Problem.build(fitted, fix, tie_poisson, init)
+    run = _run(problem, method, optimizer, max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed,
+               progress=progress, globalize=globalize)
+    return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable)
+
+
+def _for_derivatives(method):
+    """The method as the fit's derivative programs run it: Numerical in forward mode (see ``_solve``), Similarity
+    with looped stages (a fit's time goes into compiling, Similarity.unroll_stages)."""
+    if isinstance(method, vi.Numerical):
+        return dataclasses.replace(method, mode="forward")
+    if isinstance(method, vi.Similarity):
+        return dataclasses.replace(method, unroll_stages=False)
+    return method
+
+
+@dataclasses.dataclass(frozen=True)
+class _Problem:
+    """The packed data and the parameterisation of one fit: observables, device data, the slots' base values,
+    the slots the data depend on (``param``), the start z0 and the parameters no column depends on."""
+
+    impacts: Impacts
+    observables: tuple
+    data: dict
+    base: dict
+    param: Parameterisation
+    z0: np.ndarray
+    structural_zero: tuple
+
+    @classmethod
+    def build(cls, impacts, fix, tie_poisson, init) -> "_Problem":
+        fix = dict(fix or {})
+        param = Parameterisation.build(fix, tie_poisson)
+        observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
+        if not observables:
+            raise ValueError("no observed values to fit")
+        data = pack_data(impacts, observables)
+        if isinstance(init, vi.Material):
+            init = {n: float(getattr(init, n)) for n in PARAMETERS}
+        unknown = set(init or {}) - set(PARAMETERS)
+        if unknown:
+            raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
+        start = {} if set(init or {}) >= set(PARAMETERS) else default_initial(impacts, param.fixed_dict, tie_poisson)
+        start.update({k: float(v) for k, v in (init or {}).items()})
+        slots = param.all_slots_from_parameters(start)
+        base = jax.device_put({s: np.asarray(v) for s, v in slots.items()})
+        used = _dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
+                                observables, param)
+        if not used:
+            raise ValueError("no free parameter affects the observed columns")
+        structural_zero = tuple(_covariance.SLOT_PARAMETER[s] for s in param.free if s not in used)
+        param_used = param.with_free(used)
+        z0 = np.asarray([slots[s] for s in param_used.free], data["obs"].dtype)
+        return cls(impacts, observables, data, base, param_used, z0, structural_zero)
+
+
+def _dependent_slots(z, base, data, observables, param) -> list:
+    """The free slots whose Jacobian column is not exactly zero at z (structural dependence; the closed form
+    has the same structure as the other methods and compiles in a fraction of their time)."""
+    check = functools.partial(_slot_dependence, z, base, data, observables=observables, method=vi.ClosedForm(),
+                              param=param)
     dependence = np.asarray(check(rows=DEPENDENCE_ROWS))  # the first rows settle it when every slot matters
     if not dependence.all():
         dependence = np.asarray(check())
-    used = [s for s, d in zip(param.free, dependence) if d]
-    unused_slots = [s for s in param.free if s not in used]
-    param_used = param.with_free(used)
-    slot_params = {"log_E": ["E_storage"], "logit_tan_E": ["E_loss"], "log_G": ["G_storage"],
-                   "logit_tan_G": ["G_loss"], "log_k_p": ["k_p"]}
-    structural_zero = [p for s in unused_slots for p in slot_params[s]]
-    if not used:
-        raise ValueError("no free parameter affects the observed columns")
+    return [s for s, d in zip(param.free, dependence) if d]
 
-    z0 = np.asarray([slots[s] for s in param_used.free], dtype)
-    if n_starts > 1:
-        rng = np.random.default_rng(seed)
-        spread = np.where([s.startswith("log_") for s in param_used.free], math.log(10.0), 2.0)
-        offsets = rng.uniform(-1.0, 1.0, (n_starts - 1, z0.size)) * spread
-        z0s = np.concatenate([z0[None], z0[None] + offsets], axis=0).astype(dtype)
-    else:
-        z0s = z0[None]
+
+def _starts(z0, free, n_starts, seed) -> np.ndarray:
+    """The start z0 and n_starts - 1 random ones around it: log-slots over +-1 decade, logits over +-2."""
+    if n_starts <= 1:
+        return z0[None]
+    spread = np.where([s.startswith("log_") for s in free], math.log(10.0), 2.0)
+    offsets = np.random.default_rng(seed).uniform(-1.0, 1.0, (n_starts - 1, z0.size)) * spread
+    return np.concatenate([z0[None], z0[None] + offsets], axis=0).astype(z0.dtype)
+
+
+def _run(problem, method, optimizer, *, max_steps, tol, n_starts, seed, progress, globalize) -> dict:
+    """Globalise (optionally), rank the candidates and fit locally: the host copy of ``_local_fit``'s output,
+    plus "implausible" (a lower-loss candidate with k_p outside K_P_GRID was passed over: its loss and k_p)."""
+    pr = problem
+    z0s = _starts(pr.z0, pr.param.free, n_starts, seed)
     if globalize is None:
         globalize = not isinstance(method, vi.Numerical)
-    # Exploration (globalize): candidates per start, short local fits on at most EXPLORE_ROWS rows; each start
-    # keeps its best candidate, which is then fitted to all rows.
-    data_x, impacts_x = data, impacts
-    if globalize and impacts.n_rows > EXPLORE_ROWS:
-        rows = np.random.default_rng(seed).choice(impacts.n_rows, EXPLORE_ROWS, replace=False)
-        impacts_x = impacts.subset(np.sort(rows))
-        data_x = pack_data(impacts_x, observables)
-    explore_steps = EXPLORE_STEPS_LM if isinstance(optimizer, LevenbergMarquardt) else EXPLORE_STEPS
-    cands = (np.asarray(_globalize(z0s, impacts_x, base, data_x, observables, method, param_used, tol, optimizer))
-             if globalize else z0s[:, None, :])
-    tol_arr = np.asarray(tol, dtype)
-    n_s, n_c, k = cands.shape
-    local = functools.partial(_local_fit, base=base, data=data, tol=tol_arr, observables=observables, method=method,
-                              param=param_used, optimizer=optimizer, max_steps=max_steps, progress=progress)
-    implausible_better = np.zeros(n_s, dtype=bool)
-    if n_c == 1:  # one candidate per start: one device call fits, polishes and reports
+    data_x, impacts_x = pr.data, pr.impacts
+    if globalize and pr.impacts.n_rows > EXPLORE_ROWS:
+        rows = np.random.default_rng(seed).choice(pr.impacts.n_rows, EXPLORE_ROWS, replace=False)
+        impacts_x = pr.impacts.subset(np.sort(rows))
+        data_x = pack_data(impacts_x, pr.observables)
+    tol_arr = np.asarray(tol, pr.z0.dtype)
+    cands = (np.asarray(_globalize(z0s, impacts_x, pr.base, data_x, pr.observables, method, pr.param, tol,
+                                   optimizer)) if globalize else z0s[:, None, :])
+    local = functools.partial(_local_fit, base=pr.base, data=pr.data, tol=tol_arr, observables=pr.observables,
+                              method=method, param=pr.param, optimizer=optimizer, max_steps=max_steps,
+                              progress=progress)
+    n_s = cands.shape[0]
+    if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
         out = jax.device_get(local(cands[:, 0], np.zeros(n_s, dtype=bool)))
+        implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
-        z, loss = _solve(cands.reshape(n_s * n_c, k), base, data_x, tol_arr, observables=observables,
-                         method=method, param=param_used, optimizer=optimizer,
-                         max_steps=min(max_steps, explore_steps))[:2]
-        z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
-        runaway = _ran_off(z, cands, param_used)
-        loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
+        explore_steps = EXPLORE_STEPS_LM if isinstance(optimizer, LevenbergMarquardt) else EXPLORE_STEPS
+        z, loss, runaway, pick, implausible = _rank_candidates(cands, pr, data_x, tol_arr, method, optimizer,
+                                                               min(max_steps, explore_steps))
         sel = np.arange(n_s)
-        # k_p outside its plausible range (K_P_GRID) is chosen only when no candidate of that start is inside it:
-        # the data often cannot tell k_p from G' (P_x, Eq. 46), and such optima are a trade, not a measurement
-        kp = np.asarray(_parameters_batch(jnp.asarray(z), base, param=param_used)["k_p"])
-        kp = np.broadcast_to(kp, loss.shape)  # a fixed k_p comes back as a scalar
-        plausible = (kp >= K_P_GRID[0]) & (kp <= K_P_GRID[-1])
-        any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
-        pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)  # each start keeps its best
-        lowest = np.argmin(loss, axis=1)
-        alt, alt_kp = loss[sel, lowest], kp[sel, lowest]
-        implausible_better = alt < loss[sel, pick] * (1 - 1e-9)
-        explore_loss = loss[sel, pick]
         out = jax.device_get(local(z[sel, pick], runaway[sel, pick]))
-    z, loss, gnorm, steps, hist, conv, runaway = (out[key] for key in
-                                                  ("z", "loss", "gnorm", "steps", "hist", "converged", "runaway"))
-    loss = np.array(loss)
-    finite = np.isfinite(loss)
-    best = int(np.argmin(loss))  # as in _local_fit, whose report is at this start's optimum
-    converged = bool(finite[best] and conv[best])
-    at = out["report"]
-    if not finite[best]:
-        status = ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
-                  f"than e^{RUNAWAY:g}); fix a parameter or add observations" if runaway[best]
-                  else "the loss is not finite at any start")
-        converged = False
-        z_best = cands[best, 0]
-        loss[best] = float(_loss_jit(z_best, base, data, observables=observables, method=method, param=param_used))
-        at = jax.device_get(_at_optimum(z_best, z, base, data, observables=observables, method=method,
-                                        param=param_used))
-    elif converged and gnorm[best] < tol:
-        status = f"converged: |grad| = {gnorm[best]:.2e} < tol = {tol:g} after {int(steps[best])} steps"
-    elif converged:
-        status = (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm[best]:.2e}, at the rounding "
-                  f"floor of this problem) after {int(steps[best])} steps")
-    else:
-        status = (f"not converged: |grad| = {gnorm[best]:.2e} >= tol = {tol:g} after {int(steps[best])} steps "
-                  f"(max_steps = {max_steps})")
+    out.update(implausible=implausible, first_candidates=cands[:, 0], tol=tol, max_steps=max_steps)
+    return out
 
-    # Covariance (Gauss-Newton) in log-parameter space.
-    J_z, r, pred = at["JT"].T, at["r"], at["pred"]
-    H = at["dlogp_dz"]  # d log p / dz, (5, k)
-    varying = [i for i in range(len(PARAMETERS)) if np.any(H[i] != 0)]
-    # free log-parameters: one per slot, the first parameter each slot moves
-    free_idx = []
-    for k in range(H.shape[1]):
-        i = next(i for i in varying if H[i, k] != 0 and i not in free_idx)
-        free_idx.append(i)
-    T = H[free_idx]  # d theta / dz, square
-    J_theta = J_z @ np.linalg.inv(T)
+
+def _rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps):
+    """Short local fits of every candidate on the exploration rows; each start picks its best candidate with
+    k_p inside K_P_GRID (outside it only when none is inside: the data often cannot tell k_p from G', P_x of
+    Eq. 46, and such optima are a trade, not a measurement). Returns the candidates' z and loss, runaway
+    flags, the pick per start, and (loss, k_p, picked loss) per start of the lowest, implausible, candidate
+    where it beat the pick (else None)."""
+    n_s, n_c, k = cands.shape
+    z, loss = _solve(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr, observables=pr.observables,
+                     method=method, param=pr.param, optimizer=optimizer, max_steps=steps)[:2]
+    z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
+    runaway = _ran_off(z, cands, pr.param)
+    loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
+    kp = np.broadcast_to(np.asarray(_parameters_batch(jnp.asarray(z), pr.base, param=pr.param)["k_p"]), loss.shape)
+    plausible = _plausible_k_p(kp)
+    any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
+    pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)
+    sel, lowest = np.arange(n_s), np.argmin(loss, axis=1)
+    better = loss[sel, lowest] < loss[sel, pick] * (1 - 1e-9)
+    implausible = np.stack([loss[sel, lowest], kp[sel, lowest], loss[sel, pick]], axis=1)
+    return z, loss, runaway, pick, np.where(better[:, None], implausible, np.nan)
+
+
+def _plausible_k_p(k_p):
+    return (k_p >= K_P_GRID[0]) & (k_p <= K_P_GRID[-1])
+
+
+def _status_text(run, best, tol, max_steps) -> tuple[bool, str]:
+    """(converged, the status in words) of the start ``best``."""
+    finite = math.isfinite(float(run["loss"][best]))
+    steps, gnorm = int(run["steps"][best]), float(run["gnorm"][best])
+    if not finite and run["runaway"][best]:
+        return False, ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
+                       f"than e^{RUNAWAY:g}); fix a parameter or add observations")
+    if not finite:
+        return False, "the loss is not finite at any start"
+    if run["converged"][best] and gnorm < tol:
+        return True, f"converged: |grad| = {gnorm:.2e} < tol = {tol:g} after {steps} steps"
+    if run["converged"][best]:
+        return True, (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, at the rounding "
+                      f"floor of this problem) after {steps} steps")
+    return False, f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps (max_steps = {max_steps})"
+
+
+def _optimum(problem, run, method):
+    """The report arrays at the best start (``_at_optimum``), recomputed at that start's initial candidate when
+    no start reached a finite loss; and the index of the best start and its loss."""
+    loss = np.array(run["loss"])
+    best = int(np.argmin(loss))
+    at = run["report"]
+    if not np.isfinite(loss[best]):
+        pr = problem
+        z_best = run["first_candidates"][best]
+        loss[best] = float(_loss_jit(z_best, pr.base, pr.data, observables=pr.observables, method=method,
+                                     param=pr.param))
+        at = jax.device_get(_at_optimum(z_best, run["z"], pr.base, pr.data, observables=pr.observables,
+                                        method=method, param=pr.param))
+    return at, best, loss
+
+
+def _row_issues(impacts, kept, status) -> tuple:
+    """``RowIssue``s of the rows whose Status at the optimum is not SUCCESSFUL (indices of ``impacts``)."""
+    out = []
+    for j in np.flatnonzero(status != 0):
+        code = vi.Status(int(status[j]))
+        i = int(kept[j])
+        out.append(RowIssue(i, row_number(impacts, i), code.name, code.message))
+    return tuple(out)
+
+
+def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped) -> FitResult:
+    """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
+    pr = problem
+    at, best, loss = _optimum(pr, run, _for_derivatives(user_method))
+    converged, status = _status_text(run, best, run["tol"], run["max_steps"])
+    n_obs = len(pr.observables)
+    state = np.rint(at["status"]).astype(int)
+    cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
+    r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
+    sigma_given = np.array([pr.impacts.sigma.get(o) is not None for o in pr.observables])
+    k = len(pr.param.free)
+    s2 = _covariance.observable_variances(np.nan_to_num(r), cells, sigma_given, k)
+    weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
+    J_z, H = at["JT"].T, at["dlogp_dz"]
+    free_idx = _covariance.slot_parameters(H, pr.param.free)
     names = [PARAMETERS[i] for i in free_idx]
-    fixed_names = [p for p in PARAMETERS if not any(H[PARAMETERS.index(p)] != 0)]
-    ident = identifiability(J_theta, names, structural_zero, [p for p in fixed_names if p not in structural_zero])
-    if implausible_better[best]:
-        ident.warnings.append(
-            f"a lower loss ({alt[best]:.6g} against {explore_loss[best]:.6g}, ranking the start candidates) exists "
-            f"at k_p = {alt_kp[best]:.3g}, outside "
-            f"the plausible range {K_P_GRID[0]:g}-{K_P_GRID[-1]:g}; it trades k_p against G' (Eq. 46) and was not "
-            "chosen. Fix k_p (--fix k_p=...) if it is known.")
-
-    mask = np.asarray(data["mask"])
-    n_res = int(mask.sum())
-    dof = max(n_res - len(used), 1)
-    s2 = 1.0 if all_sigma else float(np.sum(r**2) / dof)
-    JTJ = J_z.T @ J_z
-    cov_z = s2 * np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
-    cov_logp = H @ cov_z @ H.T
-    pvals = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
-    std, corr = {}, np.full((5, 5), np.nan)
-    sd = np.sqrt(np.clip(np.diag(cov_logp), 0, None))
-    for i, n in enumerate(PARAMETERS):
-        if n in structural_zero or (n not in fixed_names and not ident.determined[n]):
-            std[n] = math.nan  # not determined by the data
-        elif n in fixed_names:
-            std[n] = 0.0  # held fixed (or tied)
-        else:
-            std[n] = pvals[n] * float(sd[i])
-    ok = [i for i, n in enumerate(PARAMETERS) if sd[i] > 0 and ident.determined.get(n, False)]
-    for i in ok:
-        for j in ok:
-            corr[i, j] = cov_logp[i, j] / (sd[i] * sd[j])
-
-    mat = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]),
-                      np.asarray(param_used.fixed_dict.get("k_h", 1.0), dtype))
-    rr = r.reshape(pred.shape)
-    res = {o: np.where(mask[j], rr[j], np.nan) for j, o in enumerate(observables)}
-    pr = {o: pred[j] for j, o in enumerate(observables)}
-    starts = {"loss": loss, "converged": conv & np.isfinite(loss),
-              "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}}
-    h = hist[best]
+    fixed = tuple(p for p in PARAMETERS if not np.any(H[PARAMETERS.index(p)] != 0) and p not in pr.structural_zero)
+    J_theta = J_z @ np.linalg.pinv(H[free_idx])  # structure only: the noise weights do not change what is determined
+    ident = identifiability(J_theta, names, pr.structural_zero, fixed)
+    values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
+    ident.warnings.extend(_k_p_warnings(run, best, values, "k_p" in names))
+    undetermined = {n for n in PARAMETERS if n in pr.structural_zero or (n not in fixed and not ident.determined[n])}
+    std, corr = _covariance.standard_errors(_covariance.log_parameter_covariance(J_z, weights, H), values,
+                                            undetermined, fixed)
+    dtype = pr.data["obs"].dtype
+    k_h = pr.param.fixed_dict.get("k_h", 1.0)
+    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]), np.asarray(k_h, dtype))
+    residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
+    invalid = _row_issues(impacts, kept, state)
+    goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
+                                _goodness.covariates(pr.impacts), closed_form=isinstance(user_method, vi.ClosedForm),
+                                unreachable=() if dropped else unreachable, invalid_rows=invalid)
+    h = run["hist"][best]
+    fixed_all = fixed + (("k_h",) if "k_h" in pr.param.fixed_dict else ())
     return FitResult(
-        material=mat, parameters=pvals, std_errors=std, correlation=corr, residuals=res, predictions=pr,
-        loss_history=h[~np.isnan(h)], loss=float(loss[best]), converged=converged, status=status,
-        identifiability=ident, fixed=tuple(p for p in fixed_names if p not in structural_zero),
-        n_rows=impacts.n_rows, n_steps=int(steps[best]), starts=starts,
-    )
+        material=material, parameters=values, std_errors=std, correlation=corr, residuals=residuals_,
+        predictions={o: at["pred"][j] for j, o in enumerate(pr.observables)}, loss_history=h[~np.isnan(h)],
+        loss=float(loss[best]), converged=converged, status=status, identifiability=ident, fixed=fixed_all,
+        n_rows=impacts.n_rows, n_steps=int(run["steps"][best]),
+        starts={"loss": loss, "converged": np.asarray(run["converged"]) & np.isfinite(loss),
+                "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
+        goodness=goodness, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
+        method=user_method, optimizer=optimizer, observables=pr.observables)
+
+
+def _k_p_warnings(run, best, values, k_p_free) -> list:
+    """The k_p plausibility rule (K_P_GRID) on the final result, and a passed-over lower-loss candidate."""
+    out = []
+    lo, hi = K_P_GRID[0], K_P_GRID[-1]
+    if k_p_free and not lo <= values["k_p"] <= hi:
+        out.append(f"the fitted k_p = {values['k_p']:.3g} lies outside the plausible range {lo:g}-{hi:g}: the data "
+                   "may trade k_p against G' (Eq. 46) rather than measure it. Fix k_p (--fix k_p=...) if it is known.")
+    imp = run["implausible"]
+    if imp is not None and np.isfinite(imp[best, 0]):
+        alt, alt_kp, picked = imp[best]
+        out.append(f"a lower loss ({alt:.6g} against {picked:.6g}, ranking the start candidates) exists at k_p = "
+                   f"{alt_kp:.3g}, outside the plausible range {lo:g}-{hi:g}; it trades k_p against G' (Eq. 46) "
+                   "and was not chosen. Fix k_p (--fix k_p=...) if it is known.")
+    return out

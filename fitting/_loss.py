@@ -17,7 +17,8 @@ def pack_data(impacts, observables) -> dict:
     one row per observable), mask, scales.
 
     Where a sigma is given the residual is (pred - obs) / sigma; elsewhere the column's RMS is the scale,
-    so each observable counts by its relative error and the covariance is scaled by the residual variance.
+    so each observable counts by its relative error, and the covariance scales each such observable by its
+    own residual variance (``fitting._fit``).
     """
     obs = np.stack([impacts.observed[o] for o in observables])
     mask = ~np.isnan(obs)
@@ -51,26 +52,43 @@ def all_sigma_given(impacts, observables) -> bool:
 
 
 def predictions(material, data, observables, method):
-    """Model values (a tuple: one (n_rows,) array per observable) and validity (n_rows,). The closed form
+    """Model values (a tuple: one (n_rows,) array per observable) and validity (n_rows,); see ``statuses``."""
+    pred, status = statuses(material, data, observables, method)
+    return pred, status == 0
+
+
+def statuses(material, data, observables, method):
+    """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,). The closed form
     runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
     Kept apart, not stacked: stacking the forward-mode tangents tripled the cost of the normal equations
     (measured: 640 against 210 us for 1000 rows)."""
     if isinstance(method, vi.ClosedForm):
         m = material
-        out, valid = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
-                                          data["factors"], outputs=observables)
-        return tuple(out[o] for o in observables), valid
+        out, status = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
+                                           data["factors"], outputs=observables, return_status=True)
+        return tuple(out[o] for o in observables), status
     scene = vi.Scene(data["radius"], data["mass"], data["v_normal"], data["v_tangential"], data["spin"])
     tangential = any(o in TANGENTIAL_OBSERVABLES for o in observables)
     r = vi.simulate(material, scene, method=method, tangential=tangential, throw=False)
-    return tuple(getattr(r, o) for o in observables), r.valid
+    return tuple(getattr(r, o) for o in observables), r.status
 
 
-def weighted(pred, data):
-    """(pred - obs) / scale where observed, 0 elsewhere: a tuple of (n_rows,) arrays, one per observable."""
-    return tuple(jnp.where(data["mask"][j], (p - data["obs"][j]) / data["scale"][j], 0.0) for j, p in enumerate(pred))
+INVALID_RESIDUAL = 1e3  # the weighted residual of each observed value of a row outside the domain
+
+
+def weighted(pred, valid, data):
+    """(pred - obs) / scale where observed and valid, 0 where not observed: a tuple of (n_rows,) arrays, one
+    per observable.
+
+    A row that is invalid at this point (outside the domain, or a solver status) is never compared with the
+    data: its predictions are fillers. Each of its observed values contributes INVALID_RESIDUAL instead, a
+    constant wall. Any step that makes a row invalid raises the loss by far more than the residuals of valid
+    rows could lower it, so the optimisers (which accept only steps that lower the loss) stay in the domain,
+    and the grid of the globalisation never picks such a point while a valid one exists."""
+    return tuple(jnp.where(data["mask"][j], jnp.where(valid, (p - data["obs"][j]) / data["scale"][j],
+                                                      INVALID_RESIDUAL), 0.0) for j, p in enumerate(pred))
 
 
 def residuals(material, data, observables, method):
     """Weighted residuals of the model for ``material`` (see ``weighted``)."""
-    return weighted(predictions(material, data, observables, method)[0], data)
+    return weighted(*predictions(material, data, observables, method), data)

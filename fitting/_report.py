@@ -25,30 +25,83 @@ def table(result) -> str:
     return "\n".join(lines)
 
 
+MAX_LISTED_ROWS = 10  # rows named in the report; the JSON has them all
+
+
+def _rows_text(title, issues) -> list:
+    if not issues:
+        return []
+    lines = [f"{title}: {len(issues)}"]
+    lines += [f"  {r.where}: {r.status}: {r.message}" for r in issues[:MAX_LISTED_ROWS]]
+    if len(issues) > MAX_LISTED_ROWS:
+        lines.append(f"  ... and {len(issues) - MAX_LISTED_ROWS} more (see the JSON)")
+    return lines
+
+
+def _goodness_lines(g) -> list:
+    lines = []
+    if g.chi2 is not None:
+        lines.append(f"chi^2 = {g.chi2:.4g}, dof = {g.dof}, chi^2/dof = {g.chi2_per_dof:.3g}, p = {g.p_value:.3g}")
+    worst = g.worst_trend
+    if worst is not None:
+        lines.append(f"strongest residual trend: {worst.text}")
+    return lines
+
+
+def verdict(result) -> str:
+    """One line: does the model describe the data?"""
+    g = result.goodness
+    if g.adequate is None:
+        return ("verdict: cannot be judged (no sigma columns: give *_sigma columns for a chi^2 test); no residual "
+                "trend found")
+    if g.adequate:
+        return "verdict: the model describes the data (chi^2 and residual trends within p >= 1e-3)"
+    lines = ["verdict: the model does NOT describe the data:"] + [f"  - {p}" for p in g.problems]
+    lines += [f"  what might help: {t}" for t in g.suggestions]
+    return "\n".join(lines)
+
+
 def quality(result) -> str:
     lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}"]
     for o, r in result.residuals.items():
         rr = r[~np.isnan(r)]
-        lines.append(f"  {o:<18} n = {rr.size:<4d} RMS weighted residual = {np.sqrt(np.mean(rr**2)):.4g}")
+        f = result.goodness.per_observable[o]
+        chi = "" if f.chi2 is None else f"  chi^2/dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.3g})"
+        lines.append(f"  {o:<18} n = {rr.size:<4d} RMS weighted residual = {np.sqrt(np.mean(rr**2)):.4g}{chi}")
+    lines += _goodness_lines(result.goodness)
+    title = "unreachable rows (dropped)" if result.dropped_unreachable else "unreachable rows"
+    lines += _rows_text(title, result.unreachable_rows)
+    lines += _rows_text("rows outside the domain at the optimum", result.invalid_rows)
     ident = result.identifiability
     cond = "inf" if not math.isfinite(ident.condition_number) else f"{ident.condition_number:.3g}"
     lines.append(f"identifiability: condition number of J^T J (log-parameters) = {cond}")
     lines += [f"warning: {w}" for w in ident.warnings]
+    lines.append(verdict(result))
     return "\n".join(lines)
 
 
+def _figure(n_rows, n_cols, size):
+    """A figure that is not registered with pyplot: the caller's matplotlib backend is left alone."""
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(size[0] * n_cols, size[1] * n_rows))
+
+
 def plot(result, impacts, path) -> None:
-    """Measured against predicted, one panel per observable."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Measured against predicted (top row), and the weighted residuals against v_normal, the incidence angle
+    and the radius (one row each), one column per observable: trends of the residuals show model error that
+    measured-against-predicted hides."""
     from viscoimpact_jax._io import atomic_savefig
 
+    from ._goodness import COVARIATES, covariates
+
     obs = list(result.predictions)
-    fig, axes = plt.subplots(1, len(obs), figsize=(4 * len(obs), 4), squeeze=False)
-    for ax, o in zip(axes[0], obs):
+    fig = _figure(1 + len(COVARIATES), len(obs), (4, 3))
+    axes = fig.subplots(1 + len(COVARIATES), len(obs), squeeze=False)
+    covs = covariates(impacts)
+    units = {"v_normal": "v_normal [m/s]", "incidence_angle": "incidence angle [deg]", "radius": "radius [m]"}
+    for j, o in enumerate(obs):
+        ax = axes[0, j]
         y, p = impacts.observed[o], result.predictions[o]
         m = ~np.isnan(y)
         sig = impacts.sigma.get(o)
@@ -57,7 +110,14 @@ def plot(result, impacts, path) -> None:
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
         ax.set_xlabel(f"predicted {o}")
         ax.set_ylabel(f"measured {o}")
-    fig.suptitle("viscoimpact fit: measured against predicted")
+        r = result.residuals[o]
+        for i, c in enumerate(COVARIATES, start=1):
+            ax = axes[i, j]
+            ax.plot(covs[c], -r, "o", ms=3, alpha=0.8)  # measured - predicted
+            ax.axhline(0.0, color="k", lw=0.8)
+            ax.set_xlabel(units[c])
+            unit = " [sigma]" if impacts.sigma.get(o) is not None else " [rel.]"
+            ax.set_ylabel(f"{o}: measured - predicted{unit}")
+    fig.suptitle("viscoimpact fit: measured against predicted; residuals against the impact conditions")
     fig.tight_layout()
     atomic_savefig(fig, path)
-    plt.close(fig)

@@ -34,6 +34,9 @@ def _sniff(path):
         if h in seen:
             raise DataError(f'{path}: row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
         seen[h] = i
+    from ._data import KNOWN_COLUMNS, warn_unknown_columns
+
+    warn_unknown_columns(path, header, KNOWN_COLUMNS)
     missing = [c for c in ("radius_m", "v_normal_mps") if c not in header]
     if "mass_kg" not in header and "density_kgm3" not in header:
         missing.append("mass_kg or density_kgm3")
@@ -90,17 +93,47 @@ def iter_scenes(path, chunk_rows: int = 100_000):
         raise DataError(f"{path}: no data rows (only a header)")
 
 
-def parse_material(spec: str) -> dict:
-    """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
-    the JSON written by `viscoimpact fit --json` (its "parameters")."""
+def _is_file(spec: str) -> bool:
+    return spec.endswith(".json") or os.path.isfile(spec)
+
+
+def _read_json(spec: str) -> dict:
     from .cli import UsageError
 
-    if spec.endswith(".json") or os.path.isfile(spec):
-        try:
-            with open(spec, encoding="utf-8") as f:
-                data = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise UsageError(f"--material {spec}: cannot read JSON: {e}") from None
+    try:
+        with open(spec, encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise UsageError(f"--material {spec}: cannot read JSON: {e}") from None
+
+
+def material_method(spec: str):
+    """The method a fit JSON names ("method": {"name", "options"}), built with its options; None otherwise."""
+    from .cli import UsageError
+
+    import viscoimpact_jax as vi
+
+    if not _is_file(spec):
+        return None
+    entry = _read_json(spec).get("method")
+    if not isinstance(entry, dict):
+        return None
+    cls = {"ClosedForm": vi.ClosedForm, "Similarity": vi.Similarity, "Numerical": vi.Numerical}.get(entry.get("name"))
+    if cls is None:
+        raise UsageError(f"--material {spec}: unknown method {entry.get('name')!r}")
+    try:
+        return cls(**entry.get("options", {}))
+    except (TypeError, ValueError) as e:
+        raise UsageError(f"--material {spec}: method options: {e}") from None
+
+
+def parse_material(spec: str) -> dict:
+    """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
+    the JSON written by `viscoimpact fit --json` (its "parameters", k_h included)."""
+    from .cli import UsageError
+
+    if _is_file(spec):
+        data = _read_json(spec)
         params = data.get("parameters", data)
     else:
         from ._cli_fit import parse_assignments

@@ -40,6 +40,10 @@ class Parameterisation:
                 raise ValueError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
             if not (isinstance(v, (int, float)) and math.isfinite(v)) or (v <= 0 and k not in ("E_loss", "G_loss", "tan_E", "tan_G", "k_h")) or v < 0:
                 raise ValueError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli and tangents)")
+        for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
+            if fix.get(L) == 0 and T not in fix:  # an elastic pair: tan = 0 whatever the storage modulus
+                del fix[L]
+                fix[T] = 0.0
         if "tan_E" in fix and not fix["tan_E"] < 1 / 3:
             raise ValueError(f"fixed tan_E = {fix['tan_E']} must be < 1/3 (Eq. 79)")
         if "tan_G" in fix and not fix["tan_G"] < 1:

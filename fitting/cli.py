@@ -1,4 +1,10 @@
-"""The ``viscoimpact`` command line. Exit codes: 0 success, 2 bad input, 3 fit did not converge.
+"""The ``viscoimpact`` command line.
+
+Exit codes: 0 success (a fit converged and describes the data, or cannot be judged without sigmas); 2 bad
+input (one line naming the file, row and column, or the parameter and its bound); 3 a fit did not converge;
+4 a fit converged but the model does not describe the data (chi^2, a residual trend, unreachable or invalid
+rows; the report says which), or ``simulate --strict`` met invalid rows. Anything else is a bug: exit 1 with
+a traceback.
 
 JAX's persistent compilation cache is on for the CLI (``compilation_cache_dir``): VISCOIMPACT_CACHE_DIR names
 the folder, VISCOIMPACT_CACHE_DIR=off turns it off."""
@@ -9,7 +15,7 @@ import argparse
 import os
 import sys
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INADEQUATE = 0, 2, 3, 4
 
 
 class UsageError(ValueError):
@@ -60,10 +66,6 @@ def _method(name: str):
     return methods[name]()
 
 
-def _fmt(v: float) -> str:
-    return f"{v:.6g}"
-
-
 def cmd_example(args) -> int:
     import warnings
 
@@ -105,7 +107,8 @@ def cmd_example(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="viscoimpact", description=__doc__)
+    parser = argparse.ArgumentParser(prog="viscoimpact", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     ex = sub.add_parser("example", help="reproduce the worked example of section 5 of the paper")
     ex.add_argument("--method", default="closed-form",
@@ -125,22 +128,39 @@ def _register_optional(sub) -> None:
     _cli_batch.register(sub)
 
 
+def _input_errors() -> tuple:
+    """The exceptions that mean bad input (exit 2): the CLI's own, the CSV readers', the model's domain errors,
+    files that cannot be read or written. Any other ValueError is a bug and keeps its traceback."""
+    import viscoimpact_jax as vi
+
+    from ._data import DataError
+
+    return (UsageError, DataError, vi.DomainError, OSError)
+
+
 def main(argv=None) -> int:
+    import warnings
+
+    import viscoimpact_jax as vi
+
     parser = build_parser()
     args = parser.parse_args(argv)
     _enable_x64()
     _enable_compilation_cache()
     try:
-        return args.func(args)
-    except UsageError as e:
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            return args.func(args)
+    except _input_errors() as e:
         print(f"viscoimpact: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except ValueError as e:  # domain errors and data errors are bad input
-        print(f"viscoimpact: error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except OSError as e:
-        print(f"viscoimpact: error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+    except vi.SolverError as e:
+        print(f"viscoimpact: error: the model gave no valid result: {e}", file=sys.stderr)
+        return EXIT_INADEQUATE
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"viscoimpact: warning: {message}", file=sys.stderr)
 
 
 if __name__ == "__main__":

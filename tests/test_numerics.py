@@ -11,7 +11,7 @@ from viscoimpact_jax._numerics import arctan, safe_div, safe_pow, safe_sqrt, sin
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_safe_sqrt_and_pow_gradients_at_zero(dtype):
     x0 = jnp.asarray(0.0, dtype)
-    assert jnp.isnan(jax.grad(lambda x: jnp.sqrt(x) * x)(x0)) or True  # the pitfall itself (documented)
+    assert np.isinf(float(jax.grad(jnp.sqrt)(x0)))  # the pitfall the helpers avoid: d sqrt / dx = inf at 0
     for f in (safe_sqrt, lambda x: safe_pow(x, 0.5), lambda x: safe_pow(x, 1.5)):
         assert float(f(x0)) == 0.0
         assert np.isfinite(float(jax.grad(f)(x0)))

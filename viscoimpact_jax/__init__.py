@@ -2,7 +2,9 @@
 
 from ._batch import simulate_batch as simulate_batch
 from ._closed_form import ClosedForm as ClosedForm
+from ._domain import DomainError as DomainError
 from ._domain import LargeDeformationWarning as LargeDeformationWarning
+from ._domain import SolverError as SolverError
 from ._material import Material as Material
 from ._ode import Numerical as Numerical
 from ._result import Rebound as Rebound

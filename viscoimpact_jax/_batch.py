@@ -97,6 +97,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     dtype = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
     leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
     leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
+    leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}  # broadcasts like a scalar
     n = int(np.prod(np.broadcast_shapes(*(v.shape for v in leaves.values()))))
     for f, v in leaves.items():
         if v.ndim > 1:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
 
@@ -36,6 +37,11 @@ class ClosedForm:
 
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
         return closed_form_trajectory(material, scene, t)
+
+    def restitution_floor(self) -> float:
+        """The smallest restitution [-] the closed form gives at any material and scene: Eq. (39') at the
+        domain edge tan_E -> 1/3, k_x = (pi - 1) / (pi + 1)."""
+        return (math.pi - 1.0) / (math.pi + 1.0)
 
 
 def _checked_inputs(material: Material, scene: Scene):

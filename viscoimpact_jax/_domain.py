@@ -122,7 +122,7 @@ def _value(arr, idx):
 
 
 def raise_for_status(material: Material, scene: Scene, status, deformation_ratio) -> None:
-    """Raise ``ValueError`` naming the parameter, its value and the bound for the first invalid entry."""
+    """Raise ``DomainError`` naming the parameter, its value and the bound for the first invalid entry."""
     status = np.asarray(status)
     bad = status != int(Status.SUCCESSFUL)
     if not bad.any():
@@ -138,35 +138,36 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
             for name in names:
                 v = get(obj, name)
                 if not np.isfinite(v):
-                    raise ValueError(f"{name} = {v}{where} must be finite{suffix}")
+                    raise DomainError(f"{name} = {v}{where} must be finite{suffix}")
     if code == Status.NONPOSITIVE_INPUT:
         strict = {"E_storage", "G_storage", "k_p", "radius", "mass", "v_normal"}
         for obj, names in ((material, MATERIAL_FIELDS), (scene, SCENE_FIELDS)):
             for name in names:
                 v = get(obj, name)
                 if name in strict and not v > 0:
-                    raise ValueError(f"{name} = {v}{where} must be > 0{suffix}")
+                    raise DomainError(f"{name} = {v}{where} must be > 0{suffix}")
                 if name in ("E_loss", "G_loss", "k_h") and not v >= 0:
-                    raise ValueError(f"{name} = {v}{where} must be >= 0{suffix}")
+                    raise DomainError(f"{name} = {v}{where} must be >= 0{suffix}")
     if code == Status.TAN_E_OUT_OF_DOMAIN:
         tan = get(material, "E_loss") / get(material, "E_storage")
-        raise ValueError(
+        raise DomainError(
             f"tan_E = E_loss / E_storage = {tan:.6g}{where} is outside the validity domain tan_E < 1/3 "
             f"(Eq. 79; beyond it the contact is plastic, Eq. 80){suffix}"
         )
     if code == Status.TAN_G_OUT_OF_DOMAIN:
         tan = get(material, "G_loss") / get(material, "G_storage")
-        raise ValueError(
+        raise DomainError(
             f"tan_G = G_loss / G_storage = {tan:.6g}{where} is outside the validity domain tan_G < 1 "
             f"(Eq. 83){suffix}"
         )
     if code == Status.DEFORMATION_TOO_LARGE:
         ratio = _value(np.broadcast_to(np.asarray(deformation_ratio), shape), idx)
-        raise ValueError(
-            f"max_compression / radius = x_m / R = {ratio:.6g}{where} must be < 1.4 "
+        value = f" = {ratio:.6g}" if np.isfinite(ratio) else ""  # callers without a Rebound pass NaN
+        raise DomainError(
+            f"max_compression / radius = x_m / R{value}{where} must be < 1.4 "
             f"(q_xm = P_xm (1 - 5 x_m / (7 R)) > 0, Eq. 57){suffix}"
         )
-    raise ValueError(f"{code.name}{where}: {code.message}{suffix}")
+    raise DomainError(f"{code.name}{where}: {code.message}{suffix}")
 
 
 def warn_large_deformation(deformation_ratio) -> None:
@@ -179,6 +180,14 @@ def warn_large_deformation(deformation_ratio) -> None:
             LargeDeformationWarning,
             stacklevel=3,
         )
+
+
+class DomainError(ValueError):
+    """Inputs outside the model's validity domain; the message names the parameter, its value and the bound."""
+
+
+class SolverError(RuntimeError):
+    """A numerical method could not produce a valid result (a solver ``Status``, e.g. NO_SEPARATION)."""
 
 
 class LargeDeformationWarning(UserWarning):

@@ -131,16 +131,14 @@ def example_json(rebound, traj) -> dict:
 
 def plot_figure3(material, scene, rebound, path, method=None) -> None:
     """The paper's Figure 3: y_s, y_phi and y against t over the contact, printed points overlaid."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # not pyplot: the caller's backend is left alone
 
     from ._simulate import trajectory
 
     t = jnp.linspace(0.0, float(rebound.contact_time), 400, dtype=jnp.asarray(rebound.contact_time).dtype)
     tr = trajectory(material, scene, t, method=method)
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     t_ms = np.asarray(t) * 1e3
     for name, series, printed, color in (
         ("y_s", tr.y_s, PRINTED_YS_MM, "C0"), ("y_phi", tr.y_phi, PRINTED_YPHI_MM, "C1"), ("y", tr.y, PRINTED_Y_MM, "C2")
@@ -156,4 +154,3 @@ def plot_figure3(material, scene, rebound, path, method=None) -> None:
     from ._io import atomic_savefig
 
     atomic_savefig(fig, path)
-    plt.close(fig)

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._normal import frequency_ratio, restitution_coefficient
 from ._numerics import arctan, sincospi
-from ._result import TANGENTIAL_FIELDS
+from ._result import TANGENTIAL_FIELDS, Status
 from ._tangential import rolling_factor
 
 NORMAL_OUTPUTS = ("restitution", "contact_time")
@@ -84,12 +84,13 @@ def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0) -> SceneFa
 
 
 def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors: SceneFactors,
-                         outputs=OUTPUTS):
+                         outputs=OUTPUTS, return_status=False):
     """The closed form's ``outputs`` (a subset of restitution [-], contact_time [s], v_tangential_exit [m/s],
     spin_exit [rad/s]) for one material and the scenes of ``factors``; Eqs. (36), (39), (41), (57)-(74).
 
     Args: E_storage E', E_loss E'', G_storage G', G_loss G'' [Pa], k_p, k_h [-] (scalars, or arrays that
     broadcast with the factors). Returns (dict output -> array, valid); only the outputs asked for are computed.
+    ``return_status=True`` returns the ``Status`` codes (int32) in place of valid.
     """
     unknown = set(outputs) - set(OUTPUTS)
     if unknown:
@@ -106,9 +107,8 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
         out["restitution"] = jnp.broadcast_to(k_x, shape)
     if "contact_time" in outputs:
         out["contact_time"] = f.time_scale / b_x  # tau_x = pi / omega_x, errata A20
-    valid = jnp.ones(shape, dtype=bool)
     if not any(o in TANGENTIAL_FIELDS for o in outputs):
-        return out, valid
+        return out, (jnp.zeros(shape, jnp.int32) if return_status else jnp.ones(shape, dtype=bool))
     phi_1 = 0.5 * jnp.pi - arctan(1.5 * tan_E / c_x**2)  # omega_x tau_1, Eq. (36)
     tan_G = G_loss / G_storage
     c_s = frequency_ratio(tan_G, 1.0)  # omega_s / omega_0s, Eq. (82)
@@ -133,4 +133,8 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
         out["v_tangential_exit"] = total_tangential_velocity(y_s_dot, f.v_tangential, f.radius, f.spin)  # Eq. (72)
     if "spin_exit" in outputs:
         out["spin_exit"] = rolling_velocity(y_s_dot, f.v_tangential, f.radius, f.spin) / f.radius  # Eq. (74)
+    if return_status:
+        status = jnp.where(too_deep, int(Status.DEFORMATION_TOO_LARGE),
+                           jnp.where(resonant, int(Status.RESONANCE), int(Status.SUCCESSFUL)))
+        return out, status.astype(jnp.int32)
     return out, ~too_deep & ~resonant

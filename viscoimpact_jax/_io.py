@@ -8,13 +8,21 @@ import os
 import tempfile
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path):
-    """Yield a temporary path in the target's folder; on success it replaces ``path`` atomically."""
+    """Yield a temporary path in the target's folder; on success it replaces ``path`` atomically. The file
+    gets the permissions a plain ``open`` would give it (0o666 less the umask), not mkstemp's 0o600."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     base, ext = os.path.splitext(os.path.basename(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=f".tmp{ext}", dir=folder)
+    os.fchmod(fd, 0o666 & ~_umask())
     os.close(fd)
     try:
         yield tmp

@@ -80,6 +80,13 @@ class Numerical:
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
         return numerical_trajectory(self, material, scene, t)
 
+    def restitution_floor(self) -> float:
+        """The smallest restitution [-] of Eq. (25) at any material and scene (the same equation as
+        ``Similarity.restitution_floor``, read from its table)."""
+        from ._similarity import restitution_floor
+
+        return restitution_floor(self.contact_end)
+
 
 def _scales(m: Material, s: Scene):
     k = (4.0 / 3.0) * m.k_p * m.E_storage * jnp.sqrt(s.radius)

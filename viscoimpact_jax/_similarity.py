@@ -93,6 +93,11 @@ class Similarity:
 
         return per_impact_rebound(one, material, scene, tangential, elementwise=True)
 
+    def restitution_floor(self) -> float:
+        """The smallest restitution [-] of Eq. (25) at any material and scene: the restitution falls with
+        beta, and beta is largest at the domain edge tan_E -> 1/3 (``similarity_parameter``)."""
+        return restitution_floor(self.contact_end)
+
     def trajectory(self, material: Material, scene: Scene, t):
         raise NotImplementedError(
             "Similarity computes rebounds only (restitution, times, exit velocities); for x(t) and y(t) use "
@@ -112,6 +117,12 @@ def _chebyshev(series, x):
     for _ in range(2, max(len(c) for c in series.values())):
         basis.append(2.0 * x * basis[-1] - basis[-2])
     return {k: sum(c_k * t_k for c_k, t_k in zip(c, basis)) for k, c in series.items()}
+
+
+def restitution_floor(contact_end: str) -> float:
+    """Restitution [-] of the scaled Eq. (25) at beta = BETA_MAX (tan_E = 1/3), for either contact end."""
+    beta = np.float64(_table.BETA_MAX)
+    return float(scaled_normal(jnp.asarray(beta, jnp.result_type(float)), contact_end)["restitution"])
 
 
 def scaled_normal(beta, contact_end, tangential=True):

@@ -54,4 +54,4 @@ def _raise_if_failed(material, scene, status, ratio) -> None:
         _domain.raise_for_status(material, scene, np.where(in_domain, status, 0), ratio)
     if np.any(status != 0):
         code = Status(int(status[status != 0].flat[0]))
-        raise RuntimeError(f"{code.name}: {code.message} ({int((status != 0).sum())} entries)")
+        raise _domain.SolverError(f"{code.name}: {code.message} ({int((status != 0).sum())} entries)")

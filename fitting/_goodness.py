@@ -1,0 +1,205 @@
+"""Goodness of fit: chi^2 and its p-value, trends of the residuals, and the verdict ``adequate``.
+
+A fit can converge and still not describe the data. Two tests say so:
+
+- chi^2 (where the CSV gives sigmas): the weighted residuals of a model that describes the data are standard
+  normal, so chi^2 follows the chi^2 distribution with n - k degrees of freedom. Per observable, the k fitted
+  parameters are shared out by the observable's share of the observed values.
+- trends (with or without sigmas): residuals of a model that describes the data do not depend on the
+  conditions of the impact. Spearman's rank correlation of each observable's residuals with v_normal, the
+  incidence angle and the radius, with its two-sided p-value (t approximation, n >= MIN_TREND_ROWS).
+
+A p-value below P_INADEQUATE (1e-3) in either test makes ``adequate`` False. With 4 observables and 3
+covariates a fit of correct data raises a false alarm in about 1.5 % of data sets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+
+P_INADEQUATE = 1e-3  # p-values below this make a fit inadequate (chi^2 or a trend)
+MIN_TREND_ROWS = 10  # fewer observed rows: no trend test
+COVARIATES = ("v_normal", "incidence_angle", "radius")
+COVARIATE_TEXT = {"v_normal": "v_normal", "incidence_angle": "the incidence angle", "radius": "the radius"}
+
+
+def chi2_sf(chi2: float, dof: float) -> float:
+    """P(X >= chi2) for X ~ chi^2(dof): the regularised upper incomplete gamma Q(dof / 2, chi2 / 2)."""
+    from jax.scipy.special import gammaincc
+
+    return float(gammaincc(np.float64(dof) / 2.0, np.float64(chi2) / 2.0))
+
+
+def spearman(x, y) -> tuple[float, float]:
+    """Spearman's rank correlation rho of x and y (average ranks for ties) and its two-sided p-value from
+    t = rho sqrt((n - 2) / (1 - rho^2)) with n - 2 degrees of freedom."""
+    from jax.scipy.special import betainc
+
+    rx, ry = (pd.Series(np.asarray(v, float)).rank().to_numpy() for v in (x, y))
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    den = math.sqrt(float(np.sum(rx**2) * np.sum(ry**2)))
+    if den == 0.0:
+        return 0.0, 1.0
+    rho = float(np.clip(np.sum(rx * ry) / den, -1.0, 1.0))
+    df = len(rx) - 2
+    if abs(rho) == 1.0:
+        return rho, 0.0
+    t2 = rho**2 * df / (1.0 - rho**2)
+    return rho, float(betainc(np.float64(df) / 2.0, np.float64(0.5), np.float64(df / (df + t2))))
+
+
+@dataclasses.dataclass(frozen=True)
+class ObservableFit:
+    """chi^2 of one observable (None where it has no sigma column), its degrees of freedom and p-value, and
+    the RMS of its weighted residuals."""
+
+    n: int
+    rms: float
+    chi2: float | None = None
+    dof: float | None = None
+    p_value: float | None = None
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trend:
+    """Spearman's rho of one observable's residuals (measured - predicted) against one covariate, and its
+    p-value."""
+
+    observable: str
+    covariate: str
+    rho: float
+    p_value: float
+    n: int
+
+    @property
+    def text(self) -> str:
+        way = "rise" if self.rho > 0 else "fall"
+        return (f"{self.observable} residuals (measured - predicted) {way} with {COVARIATE_TEXT[self.covariate]} "
+                f"(Spearman rho = {self.rho:+.2f}, p = {self.p_value:.2g}, n = {self.n})")
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class GoodnessOfFit:
+    """The verdict on a fit. chi2, dof, chi2_per_dof, p_value: totals (None unless every fitted observable
+    has sigmas); per_observable: observable -> ObservableFit; trends: every trend tested; problems: why the
+    fit does not describe the data, in plain words (empty when adequate); suggestions: what might help;
+    adequate: True, False, or None when it cannot be judged (no sigmas and no significant trend)."""
+
+    per_observable: dict
+    trends: tuple
+    problems: tuple
+    suggestions: tuple
+    adequate: bool | None
+    chi2: float | None = None
+    dof: float | None = None
+    chi2_per_dof: float | None = None
+    p_value: float | None = None
+
+    @property
+    def worst_trend(self) -> Trend | None:
+        return min(self.trends, key=lambda t: t.p_value, default=None)
+
+    def to_json(self) -> dict:
+        return {"chi2": self.chi2, "dof": self.dof, "chi2_per_dof": self.chi2_per_dof, "p_value": self.p_value,
+                "adequate": self.adequate, "problems": list(self.problems), "suggestions": list(self.suggestions),
+                "per_observable": {o: v.to_json() for o, v in self.per_observable.items()},
+                "trends": [t.to_json() for t in self.trends]}
+
+
+def covariates(impacts) -> dict:
+    """The conditions of each impact that residuals are tested against: v_normal [m/s], the incidence angle
+    atan(|v_tangential| / v_normal) [deg], radius [m]."""
+    angle = np.degrees(np.arctan2(np.abs(impacts.v_tangential), impacts.v_normal))
+    return {"v_normal": impacts.v_normal, "incidence_angle": angle, "radius": impacts.radius}
+
+
+def _observable_fits(residuals, sigma_given, n_params):
+    n_total = sum(int(np.sum(~np.isnan(r))) for r in residuals.values())
+    out = {}
+    for o, r in residuals.items():
+        rr = r[~np.isnan(r)]
+        fit = ObservableFit(n=int(rr.size), rms=float(np.sqrt(np.mean(rr**2))) if rr.size else math.nan)
+        if sigma_given[o] and rr.size:
+            dof = max(rr.size - n_params * rr.size / max(n_total, 1), 1.0)
+            chi2 = float(np.sum(rr**2))
+            fit = dataclasses.replace(fit, chi2=chi2, dof=dof, p_value=chi2_sf(chi2, dof))
+        out[o] = fit
+    return out
+
+
+def _trends(residuals, covs):
+    out = []
+    for o, r in residuals.items():
+        seen = ~np.isnan(r)
+        for c in COVARIATES:
+            x = covs[c][seen]
+            if seen.sum() < MIN_TREND_ROWS or np.unique(x).size < 3:
+                continue
+            rho, p = spearman(x, -r[seen])  # FitResult.residuals are (predicted - measured) / scale
+            out.append(Trend(o, c, rho, p, int(seen.sum())))
+    return tuple(out)
+
+
+def _suggestions(bad_trends, closed_form) -> tuple:
+    tips = []
+    if closed_form:
+        tips.append("the closed form is an approximation of the model's equations: --method similarity may fit "
+                    "better")
+    if any(t.covariate == "v_normal" for t in bad_trends):
+        tips.append("real moduli depend on the loading rate, which rises with v_normal (omega_x ~ v_normal^(1/5), "
+                    "Eq. 78); constant moduli cannot follow that, and a rate-dependent material may")
+    if any(t.covariate == "incidence_angle" and t.observable in ("v_tangential_exit", "spin_exit")
+           for t in bad_trends):
+        tips.append("the model assumes the contact sticks; at large incidence angles real contacts slide "
+                    "(Coulomb friction), which this model does not describe")
+    return tuple(tips)
+
+
+def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, closed_form: bool = False,
+           unreachable=(), invalid_rows=()) -> GoodnessOfFit:
+    """The verdict from the weighted residuals at the optimum (observable -> (n_rows,), NaN where not
+    observed or invalid), whether each observable has sigmas, the number of fitted parameters, the
+    covariates (``covariates``), and the rows the method cannot produce or that are invalid at the optimum."""
+    per = _observable_fits(residuals, sigma_given, n_params)
+    trends = _trends(residuals, covs)
+    problems = []
+    if unreachable:
+        problems.append(f"{len(unreachable)} row(s) ask for observations the method cannot produce at any "
+                        "parameter value (see unreachable rows)")
+    if invalid_rows:
+        problems.append(f"{len(invalid_rows)} row(s) are outside the model's domain at the optimum "
+                        "(see invalid rows)")
+    judged = [o for o, f in per.items() if f.p_value is not None]
+    total = {}
+    if judged and len(judged) == len(per):
+        chi2 = sum(per[o].chi2 for o in judged)
+        dof = max(sum(per[o].n for o in judged) - n_params, 1)
+        total = dict(chi2=chi2, dof=dof, chi2_per_dof=chi2 / dof, p_value=chi2_sf(chi2, dof))
+        if total["p_value"] < P_INADEQUATE:
+            problems.append(f"chi^2 / dof = {chi2 / dof:.3g} (chi^2 = {chi2:.4g}, dof = {dof}, "
+                            f"p = {total['p_value']:.2g}): the residuals are larger than the sigmas allow")
+    for o in judged:
+        f = per[o]
+        if f.p_value < P_INADEQUATE and (len(judged) > 1 or not total):
+            problems.append(f"{o}: chi^2 / dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.2g}), "
+                            f"RMS residual {f.rms:.3g} sigma")
+    bad_trends = sorted((t for t in trends if t.p_value < P_INADEQUATE), key=lambda t: t.p_value)
+    problems += [t.text for t in bad_trends]
+    if problems:
+        adequate = False
+    elif judged:
+        adequate = True
+    else:
+        adequate = None
+    suggestions = _suggestions(bad_trends, closed_form) if problems else ()
+    return GoodnessOfFit(per, trends, tuple(problems), suggestions, adequate, **total)

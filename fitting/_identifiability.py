@@ -1,0 +1,90 @@
+"""Identifiability: which parameters and combinations the data determine, from J^T J at the optimum."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+
+import numpy as np
+
+from ._transforms import PARAMETERS
+
+NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
+
+
+@dataclasses.dataclass(frozen=True)
+class Identifiability:
+    """What the data determine, from J^T J of the weighted residuals in log-parameter space.
+
+    names: the log-parameters analysed (free ones); eigenvalues (ascending) and eigenvectors (columns);
+    condition_number: max/min eigenvalue (inf when singular); determined: name -> bool for all five;
+    undetermined_combinations / determined_combinations: plain-language statements; warnings: list.
+    """
+
+    names: tuple
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    condition_number: float
+    determined: dict
+    determined_combinations: list
+    undetermined_combinations: list
+    warnings: list
+
+
+_PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p"}
+
+
+def _combination_text(v, names) -> str:
+    """A direction in log-parameter space as a monomial, e.g. (1, 1, -1) -> E'*E''/k_p."""
+    v = np.asarray(v) / np.max(np.abs(v))
+    v = v * np.sign(v[np.argmax(np.abs(v))])
+    power = lambda n, c: _PRETTY[n] if abs(abs(c) - 1) < 1e-4 else f"{_PRETTY[n]}^{abs(c):.3g}"  # noqa: E731
+    num = [power(n, c) for n, c in zip(names, v) if c > 1e-6]
+    den = [power(n, c) for n, c in zip(names, v) if c < -1e-6]
+    text = "*".join(num) or "1"
+    return text + ("/" + ("*".join(den) if len(den) == 1 else "(" + "*".join(den) + ")") if den else "")
+
+
+def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
+    JTJ = J_theta.T @ J_theta
+    lam, vec = np.linalg.eigh(JTJ) if JTJ.size else (np.zeros(0), np.zeros((0, 0)))
+    lam_max = float(lam.max()) if lam.size else 0.0
+    null = lam <= NULL_RTOL * lam_max if lam.size else np.zeros(0, bool)
+    cond = float(lam_max / lam.min()) if lam.size and lam.min() > 0 else math.inf
+    determined = {p: False for p in PARAMETERS}
+    null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
+    for i, n in enumerate(names):
+        determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))
+    undetermined, determined_combos, warnings = [], [], []
+    for k in range(null_vecs.shape[1]):
+        undetermined.append(f"{_combination_text(null_vecs[:, k], names)} is not determined by the data")
+    # determined simple combinations: single parameters, products and ratios of pairs in the row space
+    row_space = vec[:, ~null] if lam.size else np.zeros((0, 0))
+    for n in names:
+        if determined[n]:
+            determined_combos.append(_PRETTY[n])
+    basis = []
+    if null_vecs.shape[1]:
+        for (i, a), (j, b) in itertools.combinations(enumerate(names), 2):
+            if determined[a] or determined[b]:
+                continue
+            for sign, text in ((1, f"{_PRETTY[a]}*{_PRETTY[b]}"), (-1, f"{_PRETTY[b]}/{_PRETTY[a]}" if a.endswith("storage") else f"{_PRETTY[a]}/{_PRETTY[b]}")):
+                u = np.zeros(len(names))
+                u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
+                u /= np.linalg.norm(u)
+                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < 1e-5
+                if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
+                    basis.append(u)
+                    determined_combos.append(text)
+    for n in structural_zero:
+        warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value")
+    if undetermined:
+        warnings.append("the data determine only " + (", ".join(determined_combos) or "no combination")
+                        + "; " + "; ".join(undetermined) + ". Fix a parameter (--fix) or add observations.")
+    if null_vecs.shape[1] == 0 and cond > 1e12:
+        warnings.append(f"J^T J is ill-conditioned (condition number {cond:.3g}): error bars are unreliable")
+    for n in fixed:
+        if n in determined:
+            determined[n] = False
+    return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings)

@@ -1,0 +1,119 @@
+"""``FitResult``: what a fit found, how far to trust it, and its JSON form."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+import viscoimpact_jax as vi
+
+from ._goodness import GoodnessOfFit
+from ._identifiability import Identifiability
+from ._transforms import PARAMETERS
+
+MATERIAL_FIELDS = PARAMETERS + ("k_h",)
+
+
+def _finite_or_none(v):
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def describe(obj) -> dict:
+    """A method or optimiser as JSON: its class name and, for a dataclass, its options."""
+    options = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else {}
+    return {"name": type(obj).__name__, "options": options}
+
+
+@dataclasses.dataclass(frozen=True)
+class RowIssue:
+    """A row of the impacts that the fit could not use as it stands. index: 0-based row of the ``Impacts``;
+    row: its number in the CSV (header = row 1), or None for arrays; status: a ``Status`` name or
+    "UNREACHABLE"; message: plain words."""
+
+    index: int
+    row: int | None
+    status: str
+    message: str
+
+    @property
+    def where(self) -> str:
+        return f"row {self.row}" if self.row is not None else f"index {self.index}"
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class FitResult:
+    """Outcome of ``fit``. Parameters in Pa (moduli) and - (k_p, k_h).
+
+    material: the fitted ``Material``; parameters / std_errors: name -> value (NaN std error: not determined;
+    0: fixed or tied); correlation: over PARAMETERS (NaN rows/cols for fixed or undetermined ones);
+    residuals: observable -> weighted residuals per row (NaN where not observed or invalid); predictions:
+    observable -> model values per row; goodness: chi^2, trends and the verdict (``adequate``);
+    invalid_rows: rows outside the domain at the optimum; unreachable_rows: rows whose observations the method
+    cannot produce (dropped from the fit when ``fit(drop_unreachable=True)``); method, optimizer: what ran.
+    """
+
+    material: vi.Material
+    parameters: dict
+    std_errors: dict
+    correlation: np.ndarray
+    residuals: dict
+    predictions: dict
+    loss_history: np.ndarray
+    loss: float
+    converged: bool
+    status: str
+    identifiability: Identifiability
+    fixed: tuple
+    n_rows: int
+    n_steps: int
+    starts: dict  # multi-start: "loss" (n_starts,), "parameters" name -> (n_starts,), "converged"
+    goodness: GoodnessOfFit
+    invalid_rows: tuple = ()
+    unreachable_rows: tuple = ()
+    dropped_unreachable: bool = False
+    method: object = None
+    optimizer: object = None
+    observables: tuple = ()
+
+    @property
+    def determined(self) -> dict:
+        return self.identifiability.determined
+
+    @property
+    def adequate(self) -> bool | None:
+        """True: the model describes the data; False: it does not (``goodness.problems`` say why); None: it
+        cannot be judged (no sigmas, no significant trend)."""
+        return self.goodness.adequate
+
+    def to_json(self) -> dict:
+        g = self.goodness
+        return {
+            "version": vi.__version__,
+            "method": describe(self.method),
+            "optimizer": describe(self.optimizer),
+            "observables": list(self.observables),
+            "parameters": {k: float(getattr(self.material, k)) for k in MATERIAL_FIELDS},
+            "std_errors": {k: _finite_or_none(v) for k, v in self.std_errors.items()},
+            "determined": {k: bool(v) for k, v in self.determined.items()},
+            "fixed": list(self.fixed),
+            "converged": bool(self.converged),
+            "status": self.status,
+            "adequate": g.adequate,
+            "chi2": g.chi2, "dof": g.dof, "chi2_per_dof": g.chi2_per_dof, "p_value": g.p_value,
+            "goodness": g.to_json(),
+            "invalid_rows": [r.to_json() for r in self.invalid_rows],
+            "unreachable_rows": [r.to_json() for r in self.unreachable_rows],
+            "dropped_unreachable": self.dropped_unreachable,
+            "loss": float(self.loss),
+            "n_rows": int(self.n_rows),
+            "n_steps": int(self.n_steps),
+            "condition_number": _finite_or_none(self.identifiability.condition_number),
+            "determined_combinations": self.identifiability.determined_combinations,
+            "undetermined_combinations": self.identifiability.undetermined_combinations,
+            "warnings": self.identifiability.warnings,
+        }

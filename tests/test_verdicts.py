@@ -1,0 +1,291 @@
+"""Honest verdicts: goodness of fit, the model's reach, validity in the loss and at the optimum, exit code 4."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.stats
+
+import fitting
+import viscoimpact_jax as vi
+from fitting import _covariance, _goodness, _loss
+
+pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
+
+
+def cli(monkeypatch, capsys, *args):
+    """The CLI in this process (its jitted programs are shared with the other tests); no disk cache."""
+    from fitting.cli import main
+
+    monkeypatch.setenv("VISCOIMPACT_CACHE_DIR", "off")
+    rc = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def write_csv(path, columns: dict) -> None:
+    names = list(columns)
+    n = len(next(iter(columns.values())))
+    rows = [",".join(names)]
+    for i in range(n):
+        rows.append(",".join("" if np.isnan(columns[c][i]) else repr(float(columns[c][i])) for c in names))
+    path.write_text("\n".join(rows) + "\n")
+
+
+# --- the statistics, against scipy ---------------------------------------------------------------------
+
+def test_chi2_and_spearman_against_scipy():
+    for chi2, dof in ((3.0, 5.0), (250.0, 200.0), (40.0, 10.5), (1e4, 30.0)):
+        assert _goodness.chi2_sf(chi2, dof) == pytest.approx(scipy.stats.chi2.sf(chi2, dof), rel=1e-9, abs=1e-300)
+    rng = np.random.default_rng(0)
+    x = np.round(rng.uniform(0, 5, 40))  # ties
+    for y in (rng.standard_normal(40), x + 0.5 * rng.standard_normal(40), -x**3):
+        rho, p = _goodness.spearman(x, y)
+        ref = scipy.stats.spearmanr(x, y)
+        assert rho == pytest.approx(ref.statistic, abs=1e-12)
+        assert p == pytest.approx(ref.pvalue, rel=1e-8, abs=1e-300)
+
+
+# --- user case 1: a speed trend that constant moduli cannot follow ---------------------------------------
+
+def drop_tests(tmp_path):
+    """Drop tests of a solid polymer ball on a rigid target (made to show the failure): the restitution falls
+    from 0.86 at 0.5 m/s to 0.80 at 6 m/s (sigma 0.003), two contact times measured (sigma 2 %)."""
+    v = np.geomspace(0.5, 6.0, 24)
+    rng = np.random.default_rng(5)
+    e = 0.86 - 0.06 * np.log(v / 0.5) / np.log(12.0) + 0.003 * rng.standard_normal(v.size)
+    R, rho = 0.02, 1150.0
+    m = 4 / 3 * math.pi * R**3 * rho
+    tau = np.full(v.size, np.nan)
+    ref = vi.simulate(vi.Material(626e6, 19e6, 209e6, 20e6, math.sqrt(2.0)), vi.Scene(R, m, v[[0, -1]]),
+                      method=vi.ClosedForm(), tangential=False)
+    tau[[0, -1]] = np.asarray(ref.contact_time)
+    csv = tmp_path / "drops.csv"
+    write_csv(csv, {"radius_m": np.full(v.size, R), "mass_kg": np.full(v.size, m), "v_normal_mps": v,
+                    "v_tangential_mps": np.zeros(v.size), "restitution": e,
+                    "restitution_sigma": np.full(v.size, 0.003), "contact_time_s": tau,
+                    "contact_time_s_sigma": 0.02 * tau})
+    return csv
+
+
+def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
+    csv, out = drop_tests(tmp_path), tmp_path / "fit.json"
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--quiet", "--json", out)
+    assert rc == 4, stdout
+    assert "converged" in stdout and "does NOT describe the data" in stdout
+    assert "restitution residuals (measured - predicted) fall with v_normal" in stdout
+    assert "rate-dependent" in stdout  # a suggestion, not a promise
+    data = json.loads(out.read_text())
+    assert data["converged"] is True and data["adequate"] is False
+    assert data["chi2_per_dof"] > 10 and data["p_value"] < 1e-3
+    worst = min(data["goodness"]["trends"], key=lambda t: t["p_value"])
+    assert worst["observable"] == "restitution" and worst["covariate"] == "v_normal" and worst["rho"] < -0.9
+
+
+# --- user case 2: a restitution the closed form cannot reach ----------------------------------------------
+
+def soft_impacts(n=18, seed=2):
+    rng = np.random.default_rng(seed)
+    R = rng.uniform(0.004, 0.01, n)
+    m = 4 / 3 * math.pi * R**3 * 7800
+    V, Vy = rng.uniform(0.5, 3.0, n), rng.uniform(0.0, 2.0, n)
+    r = vi.simulate(vi.Material(20e6, 5e6, 12e6, 6e6, 0.9), vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
+    return R, m, V, Vy, np.asarray(r.restitution), np.asarray(r.contact_time), rng
+
+
+def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, capsys):
+    """Restitution 0.40 is below (pi - 1)/(pi + 1) = 0.517, the closed form's floor at tan_E -> 1/3: the rows
+    are named before the fit and make it exit 4; --drop-unreachable fits the rest (exit 0)."""
+    R, m, V, Vy, e, tau, rng = soft_impacts()
+    e = e * (1 + 0.002 * rng.standard_normal(e.size))
+    e[[2, 7]] = 0.40
+    csv = tmp_path / "low.csv"
+    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, "restitution": e,
+                    "restitution_sigma": 0.002 * e, "contact_time_s": tau, "contact_time_s_sigma": 0.01 * tau})
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9")
+    assert rc == 4, stdout
+    assert "unreachable rows: 2" in stdout and "row 4:" in stdout and "row 9:" in stdout
+    assert "below 0.5171" in stdout
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
+                        "--drop-unreachable")
+    assert rc == 0, stdout
+    assert "unreachable rows (dropped): 2" in stdout
+
+
+def scaled_restitution_floor(contact_end):
+    """Eq. (25) in Hertz units at tan_E = 1/3, integrated by scipy: (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0."""
+    from viscoimpact_jax._similarity import similarity_parameter
+
+    beta = float(similarity_parameter(np.float64(1.0 / 3.0)))
+
+    def rhs(t, y):
+        X = max(y[0], 0.0)
+        return [y[1], -1.25 * (beta * y[1] * math.sqrt(X) + X**1.5)]
+
+    def end(t, y):
+        X = max(y[0], 0.0)
+        return y[0] if contact_end == "overlap" else beta * y[1] * math.sqrt(X) + X**1.5
+
+    end.terminal, end.direction = True, -1
+    sol = scipy.integrate.solve_ivp(rhs, (0, 20), [1e-14, 1.0], method="DOP853", rtol=1e-12, atol=1e-14,
+                                    events=end, first_step=1e-8)
+    if contact_end == "force":  # the force end: the first zero of the force after the maximum compression
+        assert sol.t_events[0].size
+    return abs(sol.y_events[0][0][1])
+
+
+@pytest.mark.parametrize("contact_end", ["overlap", "force"])
+def test_restitution_floor_against_an_independent_integration(contact_end):
+    assert vi.Similarity(contact_end=contact_end).restitution_floor() == pytest.approx(
+        scaled_restitution_floor(contact_end), rel=1e-6)
+    assert vi.Numerical(contact_end=contact_end).restitution_floor() == vi.Similarity(
+        contact_end=contact_end).restitution_floor()
+    near = vi.simulate(vi.Material(1e7, 1e7 / 3 * (1 - 1e-12), 3e6, 1e5, 1.0), vi.Scene(0.01, 0.03, 1.0),
+                       method=vi.ClosedForm(), tangential=False)
+    assert vi.ClosedForm().restitution_floor() == pytest.approx(float(near.restitution), rel=1e-9)
+
+
+# --- validity in the loss and at the optimum --------------------------------------------------------------
+
+def test_invalid_rows_contribute_the_wall_not_fillers():
+    """A row too deep for q_xm > 0 (Eq. 57) at this material: its residuals are INVALID_RESIDUAL, whatever
+    the filler prediction is."""
+    R = np.array([0.01, 0.01])
+    impacts = fitting.Impacts.from_arrays(R, 4 / 3 * math.pi * R**3 * 7800, [1.0, 400.0], [1.0, 1.0],
+                                          restitution=[0.7, 0.7], v_tangential_exit=[0.5, 0.5])
+    data = _loss.pack_data(impacts, ("restitution", "v_tangential_exit"))
+    m = vi.Material(2e6, 4e5, 2e6 / 3, 1e5, math.sqrt(2.0))
+    r = _loss.residuals(m, data, ("restitution", "v_tangential_exit"), vi.ClosedForm())
+    assert [float(x[1]) for x in r] == [_loss.INVALID_RESIDUAL] * 2
+    assert all(abs(float(x[0])) < 10 for x in r)
+
+
+def test_rows_invalid_at_the_optimum_are_listed(tmp_path):
+    """Only G'' is free: the too-deep row (v_normal = 400 m/s) stays invalid, is listed with its status, is left
+    out of the residuals, and makes the fit inadequate."""
+    R, m, V, Vy, e, tau, _ = soft_impacts(12, seed=4)
+    truth = vi.Material(20e6, 5e6, 12e6, 6e6, 0.9)
+    V = V.copy()
+    V[5] = 400.0
+    r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm(), throw=False)
+    impacts = fitting.Impacts.from_arrays(R, m, V, Vy, v_tangential_exit=np.asarray(r.v_tangential_exit))
+    res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_storage=20e6, E_loss=5e6, G_storage=12e6, k_p=0.9),
+                      init=dict(E_storage=20e6, E_loss=5e6, G_storage=12e6, G_loss=2e6, k_p=0.9))
+    assert res.converged, res.status
+    assert [(i.index, i.status) for i in res.invalid_rows] == [(5, "DEFORMATION_TOO_LARGE")]
+    assert np.isnan(res.residuals["v_tangential_exit"][5])
+    assert res.parameters["G_loss"] == pytest.approx(6e6, rel=1e-6)
+    assert res.adequate is False and "outside the model's domain" in res.goodness.problems[0]
+
+
+# --- defects of the review ---------------------------------------------------------------------------------
+
+def test_fix_loss_modulus_zero_is_an_elastic_pair():
+    """--fix E_loss=0 used to give E' = 0 / tan_E and a LinAlgError: now tan_E = 0, E' is fitted."""
+    R, m, V, Vy, *_ = soft_impacts(10, seed=6)
+    truth = vi.Material(20e6, 0.0, 12e6, 6e6, 0.9)
+    r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
+    impacts = fitting.Impacts.from_arrays(R, m, V, Vy, contact_time=np.asarray(r.contact_time),
+                                          v_tangential_exit=np.asarray(r.v_tangential_exit))
+    res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_loss=0.0, k_p=0.9))
+    assert res.converged, res.status
+    assert res.parameters["E_loss"] == 0.0 and "E_loss" in res.fixed
+    for k in ("E_storage", "G_storage", "G_loss"):
+        assert res.parameters[k] == pytest.approx(getattr(truth, k), rel=1e-6), k
+
+
+def test_per_observable_noise_without_sigmas():
+    """Restitution with 0.2 % noise and contact times with 5 %, no sigma columns: the error bars match those of
+    the same fit given the true sigmas (one pooled variance made them 3-10x off)."""
+    rng = np.random.default_rng(8)
+    n = 40
+    R = rng.uniform(0.004, 0.01, n)
+    m, V = 4 / 3 * math.pi * R**3 * 7800, rng.uniform(0.5, 3.0, n)
+    r = vi.simulate(vi.Material(20e6, 2e6, 8e6, 1e6, 0.9), vi.Scene(R, m, V), method=vi.ClosedForm(), tangential=False)
+    e = np.asarray(r.restitution) * (1 + 0.002 * rng.standard_normal(n))
+    tau = np.asarray(r.contact_time) * (1 + 0.05 * rng.standard_normal(n))
+    kw = dict(method=vi.ClosedForm(), fix={"k_p": 0.9})
+    bare = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau), **kw)
+    given = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau,
+                                                    sigma=dict(restitution=0.002 * e, contact_time=0.05 * tau)), **kw)
+    for k in ("E_storage", "E_loss"):
+        assert bare.std_errors[k] / given.std_errors[k] == pytest.approx(1.0, abs=0.3), k
+    assert bare.adequate is None and given.adequate is True
+
+
+def test_covariance_never_raises_on_a_saturated_slot():
+    """A logit at its bound moves no parameter (a zero column of d log p / dz): the slot still maps to one."""
+    H = np.zeros((5, 3))
+    H[0, 0] = 1.0  # log_E -> E' (and E'' with it)
+    H[1, 0] = 1.0
+    H[4, 2] = 1.0  # log_k_p; logit_tan_E (column 1) saturated
+    assert _covariance.slot_parameters(H, ("log_E", "logit_tan_E", "log_k_p")) == [0, 1, 4]
+    cov = _covariance.log_parameter_covariance(np.ones((4, 3)), np.ones(4), H)
+    assert np.all(np.isfinite(cov))
+
+
+def test_final_k_p_outside_the_plausible_range_is_warned():
+    R, m, V, Vy, *_ = soft_impacts(10, seed=9)
+    truth = vi.Material(20e6, 3e6, 6e6, 2e6, 6.0)
+    r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
+    impacts = fitting.Impacts.from_arrays(R, m, V, Vy, restitution=np.asarray(r.restitution),
+                                          contact_time=np.asarray(r.contact_time),
+                                          v_tangential_exit=np.asarray(r.v_tangential_exit),
+                                          spin_exit=np.asarray(r.spin_exit))
+    res = fitting.fit(impacts, method=vi.ClosedForm(), globalize=False, fix=dict(G_storage=6e6),
+                      init=dict(E_storage=25e6, E_loss=2e6, G_storage=6e6, G_loss=1e6, k_p=5.0))
+    assert res.converged, res.status
+    assert res.parameters["k_p"] == pytest.approx(6.0, rel=1e-5)
+    assert any("fitted k_p = 6 lies outside the plausible range" in w for w in res.identifiability.warnings)
+
+
+def test_unknown_columns_are_warned_with_a_suggestion(tmp_path):
+    csv = tmp_path / "typo.csv"
+    csv.write_text("radius_m,mass_kg,v_normal_mps,v_tangential_mps,restituton,contact_time_s\n0.01,0.03,1,0,0.7,1e-3\n")
+    with pytest.warns(fitting.UnknownColumnWarning, match='"restituton" is not used; did you mean "restitution"'):
+        impacts = fitting.load_impacts(csv)
+    assert impacts.observables == ("contact_time",)
+
+
+def test_domain_error_messages_have_no_nan():
+    """sensitivity and trajectory have no Rebound to quote x_m / R from: the message gives the bound only."""
+    m, s = vi.Material(1e3, 100.0, 300.0, 10.0, 1.0), vi.Scene(0.01, 0.03, 30.0)
+    for call in (lambda: vi.sensitivity(m, s), lambda: vi.trajectory(m, s, 0.0)):
+        with pytest.raises(vi.DomainError, match="x_m / R") as err:
+            call()
+        assert "nan" not in str(err.value)
+
+
+def test_simulate_batch_broadcasts_a_length_one_field():
+    n = 7
+    R = np.linspace(0.005, 0.01, n)
+    scenes = vi.Scene(R, 4 / 3 * math.pi * R**3 * 7800, np.ones(n), np.ones(n))
+    ref = vi.simulate_batch(vi.Material(2e6, 4e5, 6e5, 1e5, 1.4), scenes, chunk_size=3)
+    one = vi.simulate_batch(vi.Material(np.array([2e6]), 4e5, 6e5, 1e5, 1.4), scenes, chunk_size=3)
+    for k in ("restitution", "contact_time", "v_tangential_exit"):
+        np.testing.assert_array_equal(one[k], ref[k])
+
+
+def test_plots_leave_the_matplotlib_backend_alone(tmp_path):
+    import matplotlib
+
+    from viscoimpact_jax import _example
+
+    before = matplotlib.get_backend()
+    material, scene = _example.paper_example()
+    _example.plot_figure3(material, scene, vi.simulate(material, scene), tmp_path / "f.png")
+    assert matplotlib.get_backend() == before
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_spin_convention_initial_velocity():
+    """y'(0) = V0y + R omega_zi (the paper's convention after Eq. 10), y_s'(0) = V0y, y_phi'(0) = R omega_zi."""
+    m, s = vi.Material(2e6, 4e5, 2e6 / 3, 1e5, math.sqrt(2.0)), vi.Scene(0.01, 0.0327, 1.0, 0.7, -40.0)
+    tr = vi.trajectory(m, s, 0.0, method=vi.ClosedForm())
+    assert float(tr.y_dot) == pytest.approx(0.7 + 0.01 * -40.0, rel=1e-12)
+    assert float(tr.y_s_dot) == pytest.approx(0.7, rel=1e-12)
+    assert float(tr.y_phi_dot) == pytest.approx(0.01 * -40.0, rel=1e-12)
