@@ -7,7 +7,7 @@ import sys
 
 
 def _outputs(text):
-    from .cli import UsageError
+    from ._cli_common import UsageError
     from viscoimpact_jax._sensitivity import check_outputs
 
     try:
@@ -58,7 +58,7 @@ def chosen_method(args):
     import viscoimpact_jax as vi
 
     from ._scenes import material_method
-    from .cli import _method
+    from ._cli_common import method_from_name as _method
 
     if args.method:
         return _method(args.method)
@@ -99,7 +99,7 @@ def cmd_simulate(args) -> int:
     from viscoimpact_jax._io import atomic_path
 
     from ._scenes import iter_scenes
-    from .cli import EXIT_INADEQUATE, EXIT_OK, UsageError
+    from ._cli_common import EXIT_INADEQUATE, EXIT_OK, UsageError
 
     if os.path.abspath(args.out) == os.path.abspath(args.csv):
         raise UsageError(f"refusing to overwrite the input file {args.csv}")
@@ -141,7 +141,7 @@ def cmd_sensitivity(args) -> int:
     from viscoimpact_jax._io import atomic_write_json
 
     from ._scenes import iter_scenes
-    from .cli import EXIT_OK, UsageError
+    from ._cli_common import EXIT_OK, UsageError
 
     material = checked_material(args.material)
     outputs = _outputs(args.outputs)

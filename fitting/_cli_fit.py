@@ -6,20 +6,7 @@ import sys
 import warnings
 
 
-def parse_assignments(items, option: str, expected: str = "NAME=VALUE") -> dict:
-    """NAME=VALUE strings -> {name: float}; UsageError naming the option and the bad item."""
-    from .cli import UsageError
-
-    out = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise UsageError(f"{option} expects {expected}, got {item!r}")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            raise UsageError(f"{option} {name.strip()}: {value!r} is not a number") from None
-    return out
+from ._cli_common import parse_assignments
 
 
 def _parse_fix(items) -> dict:
@@ -35,7 +22,8 @@ def cmd_fit(args) -> int:
 
     from . import LBFGS, LevenbergMarquardt, _report, fit, load_impacts
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
-    from .cli import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError, _method
+    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
+    from ._cli_common import method_from_name as _method
 
     for out in (args.json, args.plot):
         if out and os.path.abspath(out) == os.path.abspath(args.csv):

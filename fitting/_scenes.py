@@ -98,7 +98,7 @@ def _is_file(spec: str) -> bool:
 
 
 def _read_json(spec: str) -> dict:
-    from .cli import UsageError
+    from ._cli_common import UsageError
 
     try:
         with open(spec, encoding="utf-8") as f:
@@ -109,7 +109,7 @@ def _read_json(spec: str) -> dict:
 
 def material_method(spec: str):
     """The method a fit JSON names ("method": {"name", "options"}), built with its options; None otherwise."""
-    from .cli import UsageError
+    from ._cli_common import UsageError
 
     import viscoimpact_jax as vi
 
@@ -130,13 +130,13 @@ def material_method(spec: str):
 def parse_material(spec: str) -> dict:
     """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
     the JSON written by `viscoimpact fit --json` (its "parameters", k_h included)."""
-    from .cli import UsageError
+    from ._cli_common import UsageError
 
     if _is_file(spec):
         data = _read_json(spec)
         params = data.get("parameters", data)
     else:
-        from ._cli_fit import parse_assignments
+        from ._cli_common import parse_assignments
 
         params = parse_assignments(spec.split(","), "--material", "NAME=VALUE,... or a fit JSON file")
     unknown = set(params) - set(MATERIAL_NAMES)

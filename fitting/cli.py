@@ -15,11 +15,8 @@ import argparse
 import os
 import sys
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INADEQUATE = 0, 2, 3, 4
-
-
-class UsageError(ValueError):
-    """Bad input: printed as one line, exit code 2."""
+from ._cli_common import EXIT_BAD_INPUT, EXIT_INADEQUATE, EXIT_OK, UsageError
+from ._cli_common import method_from_name as _method
 
 
 def _enable_x64() -> None:
@@ -51,19 +48,6 @@ def _enable_compilation_cache() -> None:
         return
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-
-
-METHODS = ("similarity", "numerical", "closed-form")
-
-
-def _method(name: str):
-    import viscoimpact_jax as vi
-
-    methods = {"similarity": vi.Similarity, "numerical": vi.Numerical, "closed-form": vi.ClosedForm,
-               "closed_form": vi.ClosedForm}
-    if name not in methods:
-        raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {name!r}")
-    return methods[name]()
 
 
 def cmd_example(args) -> int:

@@ -24,7 +24,9 @@ def fit_cf(impacts, **kw):
     kw.setdefault("optimizer", fitting.LBFGS())
     return fitting.fit(impacts, **kw)
 
-TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
+# Away from every default guess (fitting._fit.default_initial: G' = E'/3, tan_G = 0.2, k_p = sqrt(2)): a fit that
+# stays in the start's basin fails these tests.
+TRUTH = dict(E_storage=30e6, E_loss=1.5e6, G_storage=18e6, G_loss=10.8e6, k_p=0.9)  # tan_E 0.05, G' 0.6 E', tan_G 0.6
 N_ROWS = 30
 
 
@@ -86,8 +88,8 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
 
 
 def test_multistart_keeps_the_global_optimum():
-    """20 starts spread over two decades around the truth (log-uniform +-1 decade in E', G', k_p, +-2 in the
-    logits): at least 19 reach the optimum of a fit started at the truth.
+    """20 starts spread over two decades around the data-driven start, not the truth (log-uniform +-1 decade in
+    E', G', k_p, +-2 in the logits): at least 19 reach the optimum of a fit started at the truth.
 
     The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p trades
     against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20 (measured); fit()
@@ -96,7 +98,7 @@ def test_multistart_keeps_the_global_optimum():
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
     from_truth = fit_cf(impacts, init=TRUTH, globalize=False)
-    res = fit_cf(impacts, n_starts=20, seed=3, init=TRUTH)
+    res = fit_cf(impacts, n_starts=20, seed=3)
     assert res.converged and from_truth.converged
     assert res.loss <= from_truth.loss * (1 + 1e-9)
     for k, v in from_truth.parameters.items():
@@ -174,7 +176,7 @@ def test_numerical_method_noise_free_and_two_percent_noise():
 EDGE_TRUTHS = {
     "tan_E=0.001": dict(E_storage=30e6, E_loss=30e3, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
     "tan_E=0.33": dict(E_storage=30e6, E_loss=9.9e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
-    "E=10GPa": dict(E_storage=1e10, E_loss=1.5e9, G_storage=4e9, G_loss=4e8, k_p=math.sqrt(2.0)),
+    "E=10GPa": dict(E_storage=1e10, E_loss=5e8, G_storage=6e9, G_loss=3.6e9, k_p=0.9),  # stiff, away from defaults
 }
 
 

@@ -289,3 +289,96 @@ def test_spin_convention_initial_velocity():
     assert float(tr.y_dot) == pytest.approx(0.7 + 0.01 * -40.0, rel=1e-12)
     assert float(tr.y_s_dot) == pytest.approx(0.7, rel=1e-12)
     assert float(tr.y_phi_dot) == pytest.approx(0.01 * -40.0, rel=1e-12)
+
+
+# --- the JSON round trip, and the simulate command ---------------------------------------------------------
+
+def test_fit_json_is_complete_and_reproduces_the_predictions(tmp_path, monkeypatch, capsys):
+    """k_h fixed at 0.5: the JSON lists it under parameters and fixed, names the method, and `simulate` and
+    `sensitivity --material fit.json` (which take the fit's method from it) reproduce the fit's predictions."""
+    R, m, V, Vy, *_ = soft_impacts(10, seed=3)
+    truth = vi.Material(20e6, 5e6, 12e6, 6e6, 0.9, 0.5)
+    r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
+    obs = {"restitution": np.asarray(r.restitution), "contact_time_s": np.asarray(r.contact_time),
+           "v_tangential_exit_mps": np.asarray(r.v_tangential_exit)}
+    csv = tmp_path / "impacts.csv"
+    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, **obs})
+    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_h": 0.5, "k_p": 0.9})
+    from viscoimpact_jax._io import atomic_write_json
+
+    atomic_write_json(tmp_path / "fit.json", res.to_json())
+    data = json.loads((tmp_path / "fit.json").read_text())
+    assert data["parameters"]["k_h"] == 0.5 and set(data["fixed"]) == {"k_h", "k_p"}
+    assert data["method"] == {"name": "ClosedForm", "options": {}}
+    assert data["optimizer"]["name"] == "LevenbergMarquardt" and data["version"] == vi.__version__
+    assert data["observables"] == ["restitution", "contact_time", "v_tangential_exit"]
+    for key in ("chi2", "dof", "chi2_per_dof", "p_value", "adequate", "invalid_rows"):
+        assert key in data
+    rc, _, err = cli(monkeypatch, capsys, "simulate", csv, "--material", tmp_path / "fit.json", "--out",
+                     tmp_path / "sim.csv", "--outputs", "restitution,contact_time,v_tangential_exit", "--quiet")
+    assert rc == 0, err
+    import pandas as pd
+
+    sim = pd.read_csv(tmp_path / "sim.csv")
+    for o in ("restitution", "contact_time", "v_tangential_exit"):
+        np.testing.assert_allclose(sim[o], res.predictions[o], rtol=1e-10, atol=0)
+    rc, _, err = cli(monkeypatch, capsys, "sensitivity", "--material", tmp_path / "fit.json", "--scenes", csv,
+                     "--outputs", "v_tangential_exit", "--json", tmp_path / "s.json")
+    assert rc == 0, err
+    values = json.loads((tmp_path / "s.json").read_text())["values"]["v_tangential_exit"]
+    np.testing.assert_allclose(values, res.predictions["v_tangential_exit"], rtol=1e-10, atol=0)
+
+
+def test_simulate_counts_invalid_rows_strict_progress_and_umask(tmp_path, monkeypatch, capsys):
+    import os
+
+    n = 9
+    R = np.full(n, 0.01)
+    V = np.linspace(0.5, 2.0, n)
+    V[[3, 6]] = 400.0  # too deep: q_xm <= 0 (Eq. 57)
+    csv = tmp_path / "scenes.csv"
+    write_csv(csv, {"radius_m": R, "density_kgm3": np.full(n, 7800.0), "v_normal_mps": V,
+                    "v_tangential_mps": np.ones(n)})
+    material = "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414"
+    old = os.umask(0o027)
+    try:
+        rc, _, err = cli(monkeypatch, capsys, "simulate", csv, "--material", material, "--out", tmp_path / "o.csv",
+                         "--chunk-rows", 3)
+    finally:
+        os.umask(old)
+    assert rc == 0
+    assert "2 of 9 scenes are invalid (DEFORMATION_TOO_LARGE: 2; rows 5, 8)" in err
+    assert " 33% 3 of 9 scenes" in err and "100% 9 of 9 scenes" in err  # the bar moves with the chunks
+    assert (tmp_path / "o.csv").stat().st_mode & 0o777 == 0o640
+    rc, _, err = cli(monkeypatch, capsys, "simulate", csv, "--material", material, "--out", tmp_path / "o.csv",
+                     "--strict", "--quiet")
+    assert rc == 4 and "error: 2 of 9 scenes are invalid" in err
+    rc, _, err = cli(monkeypatch, capsys, "simulate", csv, "--material", material.replace("E_loss=4e5", "E_loss=1.5e6"),
+                     "--out", tmp_path / "o2.csv", "--quiet")
+    assert rc == 2 and "tan_E = E_loss / E_storage = 0.75" in err and "< 1/3" in err
+    assert not (tmp_path / "o2.csv").exists()
+
+
+def test_exit_codes_bad_input_solver_failure_and_bugs(monkeypatch, capsys):
+    """Only input errors are exit 2; a solver failure is one line and exit 4; any other ValueError (a
+    LinAlgError, a shape error) is a bug and keeps its traceback."""
+    import argparse
+
+    from fitting import cli as cli_module
+
+    def failing(exc):
+        def build_parser():
+            parser = argparse.ArgumentParser()
+            parser.set_defaults(func=lambda args: (_ for _ in ()).throw(exc))
+            return parser
+        return build_parser
+
+    monkeypatch.setenv("VISCOIMPACT_CACHE_DIR", "off")
+    for exc, rc in ((fitting.DataError("f.csv: row 3, column \"x\": bad"), 2), (vi.DomainError("tan_E"), 2),
+                    (vi.SolverError("NO_SEPARATION"), 4)):
+        monkeypatch.setattr(cli_module, "build_parser", failing(exc))
+        assert cli_module.main([]) == rc
+        assert capsys.readouterr().err.count("\n") == 1
+    monkeypatch.setattr(cli_module, "build_parser", failing(np.linalg.LinAlgError("SVD did not converge")))
+    with pytest.raises(np.linalg.LinAlgError):
+        cli_module.main([])
