@@ -84,6 +84,8 @@ def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
     assert data["chi2_per_dof"] > 10 and data["p_value"] < 1e-3
     worst = min(data["goodness"]["trends"], key=lambda t: t["p_value"])
     assert worst["observable"] == "restitution" and worst["covariate"] == "v_normal" and worst["rho"] < -0.9
+    # no tangential column: G' and G'' are structurally undetermined, and said so
+    assert any("G' (G_storage): no observed column depends on it" in w for w in data["warnings"])
 
 
 # --- user case 2: a restitution the closed form cannot reach ----------------------------------------------
@@ -382,3 +384,64 @@ def test_exit_codes_bad_input_solver_failure_and_bugs(monkeypatch, capsys):
     monkeypatch.setattr(cli_module, "build_parser", failing(np.linalg.LinAlgError("SVD did not converge")))
     with pytest.raises(np.linalg.LinAlgError):
         cli_module.main([])
+
+
+# --- statuses, flags and warnings that were never exercised -----------------------------------------------
+
+def test_resonance_status_in_the_closed_form_and_the_fit_loss():
+    """G'' = 0 and omega_0s = omega_x: Eqs. (66), (67) divide by zero; RESONANCE, not a NaN. G' is found from
+    omega_0s ~ G'^(1/2) (Eq. 82) at G' = 1 Pa."""
+    s = vi.Scene(0.01, 0.0327, 1.0, 1.0)
+    unit = vi.simulate(vi.Material(2e6, 4e5, 1.0, 0.0, 1.4), s, method=vi.ClosedForm(), throw=False)
+    G = float((unit.omega_x / unit.omega_0s) ** 2)
+    m = vi.Material(2e6, 4e5, G, 0.0, 1.4)
+    r = vi.simulate(m, s, method=vi.ClosedForm(), throw=False)
+    assert int(r.status) == vi.Status.RESONANCE and not bool(r.valid)
+    assert np.isfinite(float(r.v_tangential_exit))
+    with pytest.raises(vi.DomainError, match="RESONANCE"):
+        vi.simulate(m, s, method=vi.ClosedForm())
+    impacts = fitting.Impacts.from_arrays(0.01, 0.0327, 1.0, 1.0, v_tangential_exit=0.5)
+    data = _loss.pack_data(impacts, ("v_tangential_exit",))
+    found = set()
+    for ulps in range(-4, 5):  # the fit's factored closed form rounds omega_0s / omega_x its own way
+        mu = vi.Material(2e6, 4e5, G * (1 + ulps * 2.2e-16), 0.0, 1.4)
+        found.add(int(_loss.statuses(mu, data, ("v_tangential_exit",), vi.ClosedForm())[1][0]))
+    assert int(vi.Status.RESONANCE) in found
+
+
+def test_runaway_flag_and_its_status():
+    from fitting._fit import RUNAWAY, _ran_off, _status_text
+    from fitting._transforms import Parameterisation
+
+    param = Parameterisation.build({}, None)  # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
+    z0 = np.zeros((1, 5))
+    assert not _ran_off(z0 + RUNAWAY * 0.9, z0, param).any()
+    assert _ran_off(z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param).all()  # log G' ran off
+    assert not _ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param).any()  # a logit may saturate
+    run = {"loss": np.array([np.inf]), "runaway": np.array([True]), "converged": np.array([False]),
+           "steps": np.array([7]), "gnorm": np.array([1.0])}
+    converged, text = _status_text(run, 0, 1e-10, 500)
+    assert not converged and "ran off along an undetermined direction" in text
+
+
+def test_passed_over_implausible_k_p_is_warned():
+    from fitting._fit import _k_p_warnings
+
+    run = {"implausible": np.array([[0.40, 0.21, 0.44]])}
+    (text,) = _k_p_warnings(run, 0, {"k_p": 1.3}, True)
+    assert "lower loss (0.4 against 0.44" in text and "k_p = 0.21" in text and "was not chosen" in text
+
+
+def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
+    R, m, V, Vy, *_ = soft_impacts(10, seed=12)
+    r = vi.simulate(vi.Material(20e6, 4e6, 20e6 / 3, 2e6, 0.9), vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
+    csv, out = tmp_path / "tied.csv", tmp_path / "tied.json"
+    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy,
+                    "restitution": np.asarray(r.restitution), "contact_time_s": np.asarray(r.contact_time),
+                    "v_tangential_exit_mps": np.asarray(r.v_tangential_exit)})
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--tie-poisson", 0.5,
+                          "--starts", 3, "--fix", "k_p=0.9", "--quiet", "--json", out)
+    assert rc == 0, stdout + err
+    p = json.loads(out.read_text())["parameters"]
+    assert p["G_storage"] == pytest.approx(p["E_storage"] / 3, rel=1e-12)
+    assert p["E_storage"] == pytest.approx(20e6, rel=1e-6) and p["G_loss"] == pytest.approx(2e6, rel=1e-6)
