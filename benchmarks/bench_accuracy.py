@@ -208,7 +208,7 @@ def plot(p, cf64, ref, idx, path):
         ax.set_ylabel(f"closed-form relative error of {name}")
         ax.grid(alpha=0.3)
     fig.colorbar(sc, ax=axes, label="log10 |v| [m/s]")
-    fig.suptitle("Closed form (errata C: equal-work constants) against scipy DOP853 of Eqs. (25), (53)")
+    fig.suptitle("Closed form (docs/model.md C: equal-work constants) against scipy DOP853 of Eqs. (25), (53)")
     atomic_savefig(fig, path, dpi=120)
     print(f"wrote {path}")
 

@@ -1,4 +1,4 @@
-"""Independent scipy integration of Eqs. (25) (errata A7) and (53) in SI units, one impact at a time.
+"""Independent scipy integration of Eqs. (25) (docs/model.md A7) and (53) in SI units, one impact at a time.
 
 This is the code a user would write without the library, and the reference for the accuracy tables and
 tests: solve_ivp with a terminal event at x = 0 on the way out (or at F_n = 0, Eq. 24, for "force").

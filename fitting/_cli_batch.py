@@ -163,8 +163,6 @@ def cmd_sensitivity(args) -> int:
     print(f"sensitivity ({kind}; {type(method).__name__}):")
     with __import__("pandas").option_context("display.width", 200, "display.max_columns", 20):
         print(frame.T.to_string(float_format=lambda v: f"{v + 0.0:.6g}"))  # + 0.0: no "-0"
-    if not np.all(s.valid):
-        print(f"warning: {int((~s.valid).sum())} scene(s) outside the validity domain (derivatives 0)")
     if args.json:
         data = {"relative": s.relative, "method": type(method).__name__, "outputs": list(outputs),
                 "parameters": list(s.parameters), "valid": np.asarray(s.valid).reshape(-1).tolist(),

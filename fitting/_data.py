@@ -11,7 +11,6 @@ import os
 import numpy as np
 import pandas as pd
 
-INPUT_COLUMNS = ("radius_m", "mass_kg", "density_kgm3", "v_normal_mps", "v_tangential_mps", "spin_radps")
 # observation column -> Rebound field
 OBSERVATIONS = {
     "restitution": "restitution",
@@ -20,6 +19,7 @@ OBSERVATIONS = {
     "spin_exit_radps": "spin_exit",
 }
 SIGMA_SUFFIX = "_sigma"
+INPUT_COLUMNS = ("radius_m", "mass_kg", "density_kgm3", "v_normal_mps", "v_tangential_mps", "spin_radps")
 KNOWN_COLUMNS = set(INPUT_COLUMNS) | set(OBSERVATIONS) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
 
 
@@ -73,7 +73,8 @@ class Impacts:
         """Build from arrays (SI units); observations as keyword arguments named like Rebound fields."""
         radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
         n = radius.shape[0]
-        b = lambda v: np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()  # noqa: E731
+        def b(v):
+            return np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
         unknown = set(observed) - set(OBSERVATIONS.values())
         if unknown:
             raise ValueError(f"unknown observations {sorted(unknown)}; use {sorted(OBSERVATIONS.values())}")
@@ -82,7 +83,8 @@ class Impacts:
 
     def subset(self, rows) -> "Impacts":
         rows = np.asarray(rows)
-        pick = lambda a: None if a is None else a[rows]  # noqa: E731
+        def pick(a):
+            return None if a is None else a[rows]
         return dataclasses.replace(
             self, radius=self.radius[rows], mass=self.mass[rows], v_normal=self.v_normal[rows],
             v_tangential=self.v_tangential[rows], spin=self.spin[rows],
@@ -94,12 +96,103 @@ def _fail(path, msg):
     raise DataError(f"{path}: {msg}")
 
 
-def load_impacts(path) -> Impacts:
-    """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM).
+# The CSV schema: column -> (unit, what it is). One table for impacts and scenes; docs/csv.md is tested
+# against it (tests/test_data.py).
+SCHEMA = {
+    "radius_m": ("m", "sphere radius R, > 0 (required)"),
+    "mass_kg": ("kg", "sphere mass m, > 0 (this or density_kgm3 required)"),
+    "density_kgm3": ("kg/m^3", "density of a solid sphere, m = (4/3) pi R^3 rho, > 0 (instead of mass_kg)"),
+    "v_normal_mps": ("m/s", "normal approach speed V0x, > 0 (required)"),
+    "v_tangential_mps": ("m/s", "tangential velocity V0y (optional, default 0)"),
+    "spin_radps": ("rad/s", "initial spin omega_zi, positive when R omega_zi points along V0y (optional, default 0)"),
+    "restitution": ("-", "measured normal restitution, in (0, 1]"),
+    "contact_time_s": ("s", "measured contact duration, > 0"),
+    "v_tangential_exit_mps": ("m/s", "measured tangential exit velocity y'(tau_x)"),
+    "spin_exit_radps": ("rad/s", "measured exit spin"),
+}
 
-    Raises ``DataError`` naming the file, the row ("row N", the header being row 1) and the column.
-    """
-    path = os.fspath(path)
+
+def read_header(path, first_line: str) -> tuple[str, list]:
+    """The delimiter (";" when the first line has more semicolons than commas, else ",") and the stripped
+    header; DataError for a duplicated column. Unknown columns are warned about (``warn_unknown_columns``)."""
+    delimiter = ";" if first_line.count(";") > first_line.count(",") else ","
+    header = [h.strip() for h in next(csv.reader(io.StringIO(first_line), delimiter=delimiter))]
+    seen = {}
+    for i, h in enumerate(header):
+        if h in seen:
+            _fail(path, f'row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
+        seen[h] = i
+    warn_unknown_columns(path, header, KNOWN_COLUMNS)
+    missing = [c for c in ("radius_m", "v_normal_mps") if c not in header]
+    if "mass_kg" not in header and "density_kgm3" not in header:
+        missing.append("mass_kg or density_kgm3")
+    if missing:
+        _fail(path, f"row 1: missing required column(s): {', '.join(missing)}")
+    return delimiter, header
+
+
+def numeric_column(path, frame, col, first_row, *, required, positive):
+    """The column ``col`` of a frame of strings as floats (NaN where empty), vectorised; DataError naming the
+    first bad row (numbered as a spreadsheet shows it, from ``first_row``) and the column."""
+    cells = frame[col].astype(str).str.strip()
+    values = pd.to_numeric(cells, errors="coerce").to_numpy(dtype=np.float64)
+    empty = (cells == "").to_numpy()
+    spelled = cells.str.lower().isin(["nan", "inf", "-inf", "+inf", "infinity", "-infinity"]).to_numpy()
+    checks = [
+        (required & empty, lambda i: "empty cell (a value is required)"),
+        (~empty & np.isnan(values) & ~spelled, lambda i: f'"{cells.iloc[i]}" is not a number'),
+        (~empty & ~np.isfinite(values), lambda i: f"{cells.iloc[i]} is not finite"),
+    ]
+    if positive:
+        checks.append((np.isfinite(values) & ~(values > 0), lambda i: f"{values[i]:g} must be > 0"))
+    for bad, message in checks:
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, f'row {first_row + i}, column "{col}": {message(i)}')
+    return np.where(empty, np.nan, values)
+
+
+def scene_columns(path, frame, header, first_row) -> dict:
+    """radius, mass (or from density), v_normal, v_tangential, spin [SI] of a frame, validated."""
+    def col(name, **kw):
+        return numeric_column(path, frame, name, first_row, **kw)
+
+    def optional(name):
+        return np.nan_to_num(col(name, required=True, positive=False)) if name in header else np.zeros(len(frame))
+
+    radius = col("radius_m", required=True, positive=True)
+    if "mass_kg" in header:
+        mass = col("mass_kg", required=True, positive=True)
+    else:
+        mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", required=True, positive=True)
+    v_normal = col("v_normal_mps", required=True, positive=True)
+    return dict(radius=radius, mass=mass, v_normal=v_normal, v_tangential=optional("v_tangential_mps"),
+                spin=optional("spin_radps"))
+
+
+def _observation(path, frame, col):
+    """An observation column and its sigma column (or None), validated: restitution in (0, 1], contact time
+    > 0, sigmas > 0 wherever the value is observed."""
+    values = numeric_column(path, frame, col, 2, required=False, positive=False)
+    bounds = {"restitution": ((values > 0) & (values <= 1), "must lie in (0, 1]"),
+              "contact_time_s": (values > 0, "must be > 0")}
+    if col in bounds:
+        ok, text = bounds[col]
+        bad = ~np.isnan(values) & ~ok
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, f'row {i + 2}, column "{col}": {values[i]:g} {text}')
+    if col + SIGMA_SUFFIX not in frame.columns:
+        return values, None
+    sig = numeric_column(path, frame, col + SIGMA_SUFFIX, 2, required=False, positive=True)
+    missing = ~np.isnan(values) & np.isnan(sig)
+    if missing.any():
+        i = int(np.argmax(missing))
+        _fail(path, f'row {i + 2}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
+    return values, sig
+
+
+def _decoded(path) -> str:
     try:
         with open(path, "rb") as f:
             raw = f.read()
@@ -111,90 +204,33 @@ def load_impacts(path) -> Impacts:
         _fail(path, f"not UTF-8 text ({e.reason} at byte {e.start})")
     if not text.strip():
         _fail(path, "the file is empty (expected a header row and at least one data row)")
-    first = text.splitlines()[0]
-    delimiter = ";" if first.count(";") > first.count(",") else ","
-    header = next(csv.reader(io.StringIO(first), delimiter=delimiter))
-    header = [h.strip() for h in header]
-    seen = {}
-    for i, h in enumerate(header):
-        if h in seen:
-            _fail(path, f'row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
-        seen[h] = i
-    warn_unknown_columns(path, header, KNOWN_COLUMNS)
+    return text
+
+
+def load_impacts(path) -> Impacts:
+    """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM; the columns
+    of ``SCHEMA``, docs/csv.md).
+
+    Raises ``DataError`` naming the file, the row ("row N", the header being row 1) and the column.
+    """
+    path = os.fspath(path)
+    text = _decoded(path)
+    delimiter, header = read_header(path, text.splitlines()[0])
     frame = pd.read_csv(io.StringIO(text), sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True)
     frame.columns = header
     if len(frame) == 0:
         _fail(path, "no data rows (only a header)")
-    missing = [c for c in ("radius_m", "v_normal_mps", "v_tangential_mps") if c not in frame.columns]
-    if "mass_kg" not in frame.columns and "density_kgm3" not in frame.columns:
-        missing.append("mass_kg or density_kgm3")
-    if missing:
-        _fail(path, f"row 1: missing required column(s): {', '.join(missing)}")
     obs_cols = [c for c in OBSERVATIONS if c in frame.columns]
     if not obs_cols:
         _fail(path, f"row 1: no observation column; expected at least one of {', '.join(OBSERVATIONS)}")
     for c in frame.columns:
         if c.endswith(SIGMA_SUFFIX) and c[: -len(SIGMA_SUFFIX)] not in frame.columns:
             _fail(path, f'row 1: column "{c}" has no observation column "{c[: -len(SIGMA_SUFFIX)]}"')
-
-    def numeric(col, required):
-        cells = frame[col].str.strip()
-        values = np.full(len(cells), np.nan)
-        for i, cell in enumerate(cells):
-            row = i + 2
-            if cell == "":
-                if required:
-                    _fail(path, f'row {row}, column "{col}": empty cell (a value is required)')
-                continue
-            try:
-                v = float(cell)
-            except ValueError:
-                _fail(path, f'row {row}, column "{col}": "{cell}" is not a number')
-            if not math.isfinite(v):
-                _fail(path, f'row {row}, column "{col}": {cell} is not finite')
-            values[i] = v
-        return values
-
-    def positive(col, values):
-        for i, v in enumerate(values):
-            if not np.isnan(v) and not v > 0:
-                _fail(path, f'row {i + 2}, column "{col}": {v:g} must be > 0')
-
-    radius = numeric("radius_m", True)
-    positive("radius_m", radius)
-    if "mass_kg" in frame.columns:
-        mass = numeric("mass_kg", True)
-        positive("mass_kg", mass)
-    else:
-        density = numeric("density_kgm3", True)
-        positive("density_kgm3", density)
-        mass = 4.0 / 3.0 * math.pi * radius**3 * density
-    v_normal = numeric("v_normal_mps", True)
-    positive("v_normal_mps", v_normal)
-    v_tangential = numeric("v_tangential_mps", True)
-    spin = numeric("spin_radps", True) if "spin_radps" in frame.columns else np.zeros(len(frame))
-
+    scene = scene_columns(path, frame, header, 2)
     observed, sigma = {}, {}
     for col in obs_cols:
-        values = numeric(col, False)
-        field = OBSERVATIONS[col]
-        for i, v in enumerate(values):
-            if np.isnan(v):
-                continue
-            if col == "restitution" and not 0 < v <= 1:
-                _fail(path, f'row {i + 2}, column "{col}": {v:g} must lie in (0, 1]')
-            if col == "contact_time_s" and not v > 0:
-                _fail(path, f'row {i + 2}, column "{col}": {v:g} must be > 0')
-        observed[field] = values
-        sig = None
-        if col + SIGMA_SUFFIX in frame.columns:
-            sig = numeric(col + SIGMA_SUFFIX, False)
-            for i, (s, v) in enumerate(zip(sig, values)):
-                if not np.isnan(v) and np.isnan(s):
-                    _fail(path, f'row {i + 2}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
-                if not np.isnan(s) and not s > 0:
-                    _fail(path, f'row {i + 2}, column "{col + SIGMA_SUFFIX}": {s:g} must be > 0')
-        sigma[field] = sig
+        observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col)
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
-    return Impacts(radius, mass, v_normal, v_tangential, spin, observed, sigma, source=path)
+    return Impacts(scene["radius"], scene["mass"], scene["v_normal"], scene["v_tangential"], scene["spin"],
+                   observed, sigma, source=path)

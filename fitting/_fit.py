@@ -64,7 +64,8 @@ def _loss_jit(z, base, data, *, observables, method, param):
     """The loss as its own jitted function: traced once however often the optimiser calls it."""
     if isinstance(method, vi.Numerical):
         # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5 slots
-        f = lambda zz, b, d: _loss_fn(zz, b, d, observables, method, param)[None]  # noqa: E731
+        def f(zz, b, d):
+            return _loss_fn(zz, b, d, observables, method, param)[None]
         return reverse_via_forward(f)(z, base, data)[0]
     return _loss_fn(z, base, data, observables, method, param)
 
@@ -76,7 +77,8 @@ def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_st
     if isinstance(optimizer, LevenbergMarquardt):
         rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
                                  param=param)
-        one = lambda z: _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, max_steps, optimizer)  # noqa: E731
+        def one(z):
+            return _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, max_steps, optimizer)
         if z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
             return jax.tree_util.tree_map(lambda a: a[None], one(z0[0]))
         return jax.vmap(one)(z0)
@@ -178,7 +180,8 @@ def _contact_times(material, scene):
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _grid_losses(Z, base, data, *, observables, method, param):
     """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become inf."""
-    f = lambda z: _loss_fn(z, base, data, observables, method, param)  # noqa: E731
+    def f(z):
+        return _loss_fn(z, base, data, observables, method, param)
     L = jax.vmap(jax.vmap(f))(Z)
     return jnp.where(jnp.isfinite(L), L, jnp.inf)
 
@@ -346,8 +349,9 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         optimizer: ``fitting.LevenbergMarquardt()`` (default: a trust-region Gauss-Newton solver on the
             residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed form its result is
             polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation.
-        max_steps, tol: stop after max_steps or when |grad| of the mean loss < tol (in z-space); the LM also
-            stops, converged, when its Gauss-Newton step is below its xtol.
+        max_steps: stop after max_steps optimiser steps.
+        tol: stop when |grad| of the mean loss < tol (in z-space); the LM also stops, converged, when its
+            Gauss-Newton step is below its xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
         globalize: before the local fit, move each start into the best basin (``_globalize``). False: plain

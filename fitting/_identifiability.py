@@ -39,7 +39,8 @@ def _combination_text(v, names) -> str:
     """A direction in log-parameter space as a monomial, e.g. (1, 1, -1) -> E'*E''/k_p."""
     v = np.asarray(v) / np.max(np.abs(v))
     v = v * np.sign(v[np.argmax(np.abs(v))])
-    power = lambda n, c: _PRETTY[n] if abs(abs(c) - 1) < 1e-4 else f"{_PRETTY[n]}^{abs(c):.3g}"  # noqa: E731
+    def power(n, c):
+        return _PRETTY[n] if abs(abs(c) - 1) < 1e-4 else f"{_PRETTY[n]}^{abs(c):.3g}"
     num = [power(n, c) for n, c in zip(names, v) if c > 1e-6]
     den = [power(n, c) for n, c in zip(names, v) if c < -1e-6]
     text = "*".join(num) or "1"

@@ -3,21 +3,18 @@ material specifications (NAME=VALUE lists or a fit's JSON)."""
 
 from __future__ import annotations
 
-import csv
-import io
 import json
-import math
 import os
 
-import numpy as np
 import pandas as pd
 
-from ._data import DataError
+from ._data import DataError, read_header, scene_columns
 
 MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
 
 
 def _sniff(path):
+    """The delimiter and header of a scenes CSV, from its first 64 KiB (``_data.read_header``)."""
     try:
         with open(path, "rb") as f:
             head = f.read(65536)
@@ -26,42 +23,7 @@ def _sniff(path):
     text = head.decode("utf-8-sig", errors="replace")
     if not text.strip():
         raise DataError(f"{path}: the file is empty (expected a header row and at least one data row)")
-    first = text.splitlines()[0]
-    delimiter = ";" if first.count(";") > first.count(",") else ","
-    header = [h.strip() for h in next(csv.reader(io.StringIO(first), delimiter=delimiter))]
-    seen = {}
-    for i, h in enumerate(header):
-        if h in seen:
-            raise DataError(f'{path}: row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
-        seen[h] = i
-    from ._data import KNOWN_COLUMNS, warn_unknown_columns
-
-    warn_unknown_columns(path, header, KNOWN_COLUMNS)
-    missing = [c for c in ("radius_m", "v_normal_mps") if c not in header]
-    if "mass_kg" not in header and "density_kgm3" not in header:
-        missing.append("mass_kg or density_kgm3")
-    if missing:
-        raise DataError(f"{path}: row 1: missing required column(s): {', '.join(missing)}")
-    return delimiter, header
-
-
-def _column(path, frame, col, first_row, *, required, positive):
-    cells = frame[col].astype(str).str.strip()
-    values = pd.to_numeric(cells, errors="coerce").to_numpy(dtype=np.float64)
-    empty = (cells == "").to_numpy()
-    checks = [
-        (required & empty, lambda i: "empty cell (a value is required)"),
-        (~empty & np.isnan(values) & ~cells.str.lower().isin(["nan", "inf", "-inf", "+inf"]).to_numpy(),
-         lambda i: f'"{cells.iloc[i]}" is not a number'),
-        (~empty & ~np.isfinite(values), lambda i: f"{cells.iloc[i]} is not finite"),
-    ]
-    if positive:
-        checks.append((np.isfinite(values) & ~(values > 0), lambda i: f"{values[i]:g} must be > 0"))
-    for bad, message in checks:
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise DataError(f'{path}: row {first_row + i}, column "{col}": {message(i)}')
-    return np.where(empty, 0.0, values)
+    return read_header(path, text.splitlines()[0])
 
 
 def iter_scenes(path, chunk_rows: int = 100_000):
@@ -76,19 +38,8 @@ def iter_scenes(path, chunk_rows: int = 100_000):
     for frame in reader:
         frame.columns = header
         any_rows = True
-        col = lambda c, **kw: _column(path, frame, c, first_row, **kw)  # noqa: E731
-        radius = col("radius_m", required=True, positive=True)
-        if "mass_kg" in header:
-            mass = col("mass_kg", required=True, positive=True)
-        else:
-            mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", required=True, positive=True)
-        arrays = dict(radius=radius, mass=mass, v_normal=col("v_normal_mps", required=True, positive=True))
-        n = len(frame)
-        arrays["v_tangential"] = (col("v_tangential_mps", required=True, positive=False)
-                                  if "v_tangential_mps" in header else np.zeros(n))
-        arrays["spin"] = col("spin_radps", required=True, positive=False) if "spin_radps" in header else np.zeros(n)
-        yield first_row, arrays
-        first_row += n
+        yield first_row, scene_columns(path, frame, header, first_row)
+        first_row += len(frame)
     if not any_rows:
         raise DataError(f"{path}: no data rows (only a header)")
 

@@ -88,7 +88,8 @@ class Parameterisation:
         out = {}
         for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
             tan_max = TAN_MAX[pair]
-            get_slot = lambda name, default: slot[name] if name in slot else default  # noqa: E731
+            def get_slot(name, default):
+                return slot[name] if name in slot else default
             if pair == "G" and self.tie_poisson is not None:
                 storage = out["E_storage"] / (2.0 * (1.0 + self.tie_poisson))
             elif S in fix:
@@ -118,9 +119,11 @@ class Parameterisation:
         """Slot values (all five) for given parameter values (used for initial points)."""
         tE = params["E_loss"] / params["E_storage"]
         tG = params["G_loss"] / params["G_storage"]
-        logit = lambda u: math.log(u / (1.0 - u))  # noqa: E731
+        def logit(u):
+            return math.log(u / (1.0 - u))
         # keep starts off the saturated ends of the sigmoid (a start at the bound has no gradient)
-        clip = lambda u: min(max(u, 1e-3), 0.95)  # noqa: E731
+        def clip(u):
+            return min(max(u, 1e-3), 0.95)
         return {
             "log_E": math.log(params["E_storage"]),
             "logit_tan_E": logit(clip(3.0 * tE)),

@@ -36,7 +36,7 @@ def test_example_table_json_and_plot(tmp_path):
     out, png = tmp_path / "ex.json", tmp_path / "fig3.png"
     p = run_cli("example", "--json", str(out), "--plot", str(png))
     assert p.returncode == 0, p.stderr
-    assert "reproduced" in p.stdout and "not reproducible (errata B" in p.stdout and "within" in p.stdout
+    assert "reproduced" in p.stdout and "not reproducible (docs/model.md B" in p.stdout and "within" in p.stdout
     data = json.loads(out.read_text())
     for key in ("restitution", "max_compression", "omega_x", "delta_x", "compression_time", "contact_time",
                 "omega_s", "delta_s", "v_normal_exit", "v_tangential_exit", "spin_exit", "C_x", "B_x", "C_s",

@@ -62,7 +62,7 @@ def test_reference_displacements_and_velocities(example):
     assert float(r.v_normal_exit) == pytest.approx(0.679281, rel=1e-5)
 
 
-def test_printed_numbers_as_errata_B_says(example):
+def test_printed_numbers_as_model_B_says(example):
     """kx, x_m, m to their printed digits; omega_x and omega_s within 1.1 %."""
     material, scene = example
     r = simulate_jit(material, scene)
@@ -78,7 +78,7 @@ def test_printed_numbers_as_errata_B_says(example):
     for q in ("omega_x (78)", "omega_s (82)", "tau_s = pi/omega_s", "pi/(4 omega_s)"):
         assert rows[q].startswith("within"), (q, rows[q])
     for q in ("tau_x = pi/omega_x", "tau_1", "pi/(2 omega_s)", "y_s(tau_1)"):
-        assert rows[q].startswith("not reproducible (errata B"), (q, rows[q])
+        assert rows[q].startswith("not reproducible (docs/model.md B"), (q, rows[q])
 
 
 # --- gradients --------------------------------------------------------------------------------------
@@ -121,7 +121,7 @@ def test_jax_grad_works(example):
 
 @pytest.mark.parametrize("spin", [0.0, 60.0, -60.0])
 def test_trajectory_velocities_are_derivatives(example, spin):
-    """Analytic velocities vs central differences of the displacements (checks errata A16)."""
+    """Analytic velocities vs central differences of the displacements (checks docs/model.md A16)."""
     material, scene = example
     scene = vi.Scene(scene.radius, scene.mass, scene.v_normal, scene.v_tangential, spin)
     tau = float(simulate_jit(material, scene).contact_time)

@@ -62,3 +62,24 @@ def test_data_errors_name_row_and_column(tmp_path, text, expected):
     assert str(path) in msg
     for e in expected:
         assert e in msg, (e, msg)
+
+
+def test_schema_table_in_the_docs_matches_the_reader():
+    """docs/csv.md lists every column of fitting._data.SCHEMA with its unit, and nothing else."""
+    import pathlib
+    import re
+
+    from fitting._data import KNOWN_COLUMNS, SCHEMA
+
+    text = (pathlib.Path(__file__).parents[1] / "docs" / "csv.md").read_text()
+    documented = dict(re.findall(r"^\| `([a-z_0-9]+)` \| ([^|]+?) \|", text, flags=re.M))
+    assert documented == {name: unit for name, (unit, _) in SCHEMA.items()}
+    assert set(SCHEMA) | {c for c in KNOWN_COLUMNS if c.endswith("_sigma")} == KNOWN_COLUMNS
+
+
+def test_v_tangential_is_optional_in_both_readers(tmp_path):
+    from fitting._scenes import iter_scenes
+
+    path = write(tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution"))
+    assert fitting.load_impacts(path).v_tangential.tolist() == [0.0]
+    assert [a["v_tangential"].tolist() for _, a in iter_scenes(path)] == [[0.0]]

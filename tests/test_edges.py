@@ -88,7 +88,7 @@ def test_edge_grid_float64(example, name):
         if edge == "tan_E=0":
             assert row["restitution"] == pytest.approx(1.0, abs=1e-9)
             x_m = row["max_compression"]  # = Hertz's x_max here
-            hertz = 2.9432752 if name == "numerical" else math.pi  # closed form: pi x_m / V (errata C)
+            hertz = 2.9432752 if name == "numerical" else math.pi  # closed form: pi x_m / V (docs/model.md C)
             assert row["contact_time"] == pytest.approx(hertz * x_m / V, rel=1e-6)
         if edge == "tan_E=1e-12":
             assert 1 - 1e-10 < row["restitution"] < 1

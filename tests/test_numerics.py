@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from viscoimpact_jax._numerics import arctan, safe_div, safe_pow, safe_sqrt, sincospi
+from viscoimpact_jax._numerics import arctan, safe_pow, safe_sqrt, sincospi
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
@@ -21,12 +21,6 @@ def test_safe_sqrt_and_pow_gradients_at_zero(dtype):
     x = jnp.asarray(2.5, dtype)
     assert float(safe_sqrt(x)) == pytest.approx(float(jnp.sqrt(x)))
     assert float(jax.grad(lambda v: safe_pow(v, 1.5))(x)) == pytest.approx(1.5 * 2.5**0.5, rel=1e-6)
-
-
-def test_safe_div():
-    assert float(safe_div(1.0, 0.0, fill=7.0)) == 7.0
-    assert np.isfinite(float(jax.grad(lambda d: safe_div(1.0, d))(0.0)))
-    assert float(safe_div(3.0, 2.0)) == 1.5
 
 
 # Independent reference: numpy's long double (80-bit on x86-64, 64-bit mantissa) libm.

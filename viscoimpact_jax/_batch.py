@@ -38,9 +38,11 @@ def _kernel(material, scene, *, outputs, method, tangential, n_dev=1, block=None
     if block is None or per_dev <= block or per_dev % block or size % n_dev:
         return run(material, scene)
     # (size,) -> (n_dev, per_dev): each device keeps its contiguous share; the loop runs along axis 1.
-    split = lambda v: v if v.ndim == 0 else v.reshape(n_dev, per_dev)  # noqa: E731
+    def split(v):
+        return v if v.ndim == 0 else v.reshape(n_dev, per_dev)
     mat, sc = jax.tree_util.tree_map(split, (material, scene))
-    take = lambda i: lambda v: v if v.ndim == 0 else jax.lax.dynamic_slice_in_dim(v, i * block, block, axis=1)  # noqa: E731
+    def take(i):
+        return lambda v: v if v.ndim == 0 else jax.lax.dynamic_slice_in_dim(v, i * block, block, axis=1)
     shapes = jax.eval_shape(run, *jax.tree_util.tree_map(take(0), (mat, sc)))
     init = {k: jnp.zeros((n_dev, per_dev), v.dtype) for k, v in shapes.items()}
 
@@ -62,6 +64,22 @@ def _kernel(material, scene, *, outputs, method, tangential, n_dev=1, block=None
 def _mesh(devices=None):
     devices = jax.devices() if devices is None else list(devices)
     return Mesh(np.asarray(devices), ("scenes",))
+
+
+def _chunking(n, n_dev, chunk_size, block_size, requested_block):
+    """(chunk, block): scenes per chunk, at most n and a multiple of the device count (and of n_dev * block),
+    and scenes per cache block, or None. Blocking pays off for the closed form's tangential part (~30
+    intermediates), so callers pass ``block_size`` only there; ``requested_block`` is validated either way."""
+    chunk = int(chunk_size or DEFAULT_CHUNK)
+    if chunk <= 0:
+        raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
+    if requested_block is not None and int(requested_block) <= 0:
+        raise ValueError(f"block_size must be > 0 or None, got {requested_block}")
+    chunk = -(-min(chunk, max(n, 1)) // n_dev) * n_dev
+    block = int(block_size) if block_size is not None else None
+    if block is not None and chunk > n_dev * block:
+        chunk = -(-chunk // (n_dev * block)) * (n_dev * block)
+    return chunk, block
 
 
 def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "contact_time", "v_tangential_exit"),
@@ -105,18 +123,8 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     tangential = needs_tangential(outputs, scenes)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
-    chunk = int(chunk_size or DEFAULT_CHUNK)
-    if chunk <= 0:
-        raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
-    chunk = min(chunk, max(n, 1))
-    chunk = -(-chunk // n_dev) * n_dev
-    if block_size is not None and int(block_size) <= 0:
-        raise ValueError(f"block_size must be > 0 or None, got {block_size}")
-    # Blocking pays off for the closed form's tangential part (~30 intermediates); the normal part alone
-    # fuses into a few loops that XLA already runs on all cores, and blocking made it 2-3x slower.
-    block = int(block_size) if block_size is not None and tangential and isinstance(method, ClosedForm) else None
-    if block is not None and chunk > n_dev * block:
-        chunk = -(-chunk // (n_dev * block)) * (n_dev * block)
+    chunk, block = _chunking(n, n_dev, chunk_size, block_size if tangential and isinstance(method, ClosedForm)
+                             else None, block_size)
     batched = NamedSharding(mesh, PartitionSpec("scenes"))
     replicated = NamedSharding(mesh, PartitionSpec())
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}

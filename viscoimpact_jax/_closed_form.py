@@ -30,7 +30,7 @@ from ._tangential import (
 @dataclasses.dataclass(frozen=True)
 class ClosedForm:
     """The paper's closed form: Eqs. (34)-(44) for x(t), (66)-(74) for y(t). Fast, approximate
-    (errata C): the default method."""
+    (docs/model.md C): the default method."""
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return closed_form_rebound(material, scene, tangential)
@@ -78,7 +78,8 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
     ratio = normal.x_m / s.radius
     shape = status.shape
     zeros = jnp.zeros(shape, dtype=normal.x_m.dtype)
-    b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
+    def b(v):
+        return jnp.broadcast_to(v, shape)
     if tang is not None:
         y_s_dot_end = shear_velocity_at_contact_end(tang, normal.omega_x)
         v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin)  # Eq. (72)
@@ -120,7 +121,8 @@ def closed_form_trajectory(material: Material, scene: Scene, t) -> Trajectory:
     y_dot = total_tangential_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
     y_phi_dot = rolling_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
     shape = jnp.broadcast_shapes(x.shape, y.shape, status.shape)
-    b = lambda v: jnp.broadcast_to(v, shape)  # noqa: E731
+    def b(v):
+        return jnp.broadcast_to(v, shape)
     return Trajectory(
         t=b(t), x=b(x), x_dot=b(x_dot), y=b(y), y_dot=b(y_dot), y_s=b(y_s), y_s_dot=b(y_s_dot),
         y_phi=b(y_phi), y_phi_dot=b(y_phi_dot), valid=b(status == 0), status=b(status),

@@ -19,7 +19,7 @@ from ._material import MATERIAL_FIELDS, Material
 from ._result import Status
 from ._scene import SCENE_FIELDS, Scene
 
-# The worked example of section 5 (errata.md): the filler for entries outside the domain.
+# The worked example of section 5 (docs/model.md B): the filler for entries outside the domain.
 _REFERENCE = {
     "E_storage": 2e6,
     "E_loss": 4e5,
@@ -35,7 +35,6 @@ _REFERENCE = {
 }
 
 SMALL_DEFORMATION_LIMIT = 0.1  # x_m / R above which the paper's small-deformation premise is stretched
-MAX_DEFORMATION_RATIO = 1.4  # q_xm > 0  <=>  x_m / R < 7/5
 
 
 def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
@@ -44,7 +43,8 @@ def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
     dtype = jnp.result_type(*leaves, 1.0)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
-    cast = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    def cast(v):
+        return jnp.asarray(v, dtype=dtype)
     return jax.tree_util.tree_map(cast, material), jax.tree_util.tree_map(cast, scene)
 
 
@@ -130,7 +130,8 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
     idx, where = _first_bad(bad)
     code = Status(int(status[idx] if status.ndim else status))
     shape = status.shape
-    get = lambda obj, name: _value(np.broadcast_to(np.asarray(getattr(obj, name)), shape), idx)  # noqa: E731
+    def get(obj, name):
+        return _value(np.broadcast_to(np.asarray(getattr(obj, name)), shape), idx)
     n_bad = int(bad.sum())
     suffix = f" ({n_bad} of {bad.size} entries invalid)" if bad.size > 1 else ""
     if code == Status.NONFINITE_INPUT:

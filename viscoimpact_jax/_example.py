@@ -16,8 +16,8 @@ from ._scene import Scene
 
 
 def paper_example() -> tuple[Material, Scene]:
-    """Section 5: R = 10 mm steel ball (rho = 7800 kg/m^3) on an elastomer, E' = 2 MPa (errata A19),
-    nu = 0.5 so G' = E'/3 (errata A21), tan_E = tan_G = 0.2, k_p = sqrt(2), k_h = 1, V0x = V0y = 1 m/s."""
+    """Section 5: R = 10 mm steel ball (rho = 7800 kg/m^3) on an elastomer, E' = 2 MPa (docs/model.md A19),
+    nu = 0.5 so G' = E'/3 (docs/model.md A21), tan_E = tan_G = 0.2, k_p = sqrt(2), k_h = 1, V0x = V0y = 1 m/s."""
     material = Material.from_poisson(2e6, 0.2, 0.5, 0.2, math.sqrt(2.0), 1.0)
     scene = Scene.sphere(0.01, 7800.0, 1.0, 1.0, 0.0)
     return material, scene
@@ -29,25 +29,25 @@ class PrintedValue:
     printed: float
     unit: str
     key: str  # how to compute it from the model's values (see ``_computed``)
-    reason: str  # errata reference when it is not reproduced to its digits
+    reason: str  # why it is not reproduced to its digits (docs/model.md B)
     digits: int  # significant digits printed
 
 
-_REPRODUCIBLE_WITHIN = 1.1  # percent, errata B: omega_x, omega_s, tau_s, pi/(4 omega_s)
+_REPRODUCIBLE_WITHIN = 1.1  # percent, docs/model.md B: omega_x, omega_s, tau_s, pi/(4 omega_s)
 
 PRINTED = (
     PrintedValue("m", 32.67, "g", "mass_g", "", 4),
     PrintedValue("k_x (39)", 0.68, "-", "restitution", "", 2),
     PrintedValue("x_m (41)", 1.4, "mm", "x_m_mm", "", 2),
     PrintedValue("omega_x (78)", 563.6, "1/s", "omega_x",
-                 "errata B: (78) evaluated with x_m = 1.4609 mm, which the paper never derives", 4),
+                 "docs/model.md B: (78) evaluated with x_m = 1.4609 mm, which the paper never derives", 4),
     PrintedValue("omega_s (82)", 881.0, "1/s", "omega_s",
-                 "errata B: with the stated inputs omega_s < omega_0s = 877.85, so 881 is out of reach", 3),
-    PrintedValue("tau_x = pi/omega_x", 5.855, "ms", "tau_x_ms", "errata B: pi/536.6, 563.6 keyed in as 536.6", 4),
-    PrintedValue("tau_1", 2.37, "ms", "tau_1_ms", "errata B: Eq. (38) with tau_x = 5.855 ms, not Eq. (36)", 3),
-    PrintedValue("tau_s = pi/omega_s", 3.566, "ms", "tau_s_ms", "errata B: pi/881", 4),
-    PrintedValue("pi/(4 omega_s)", 0.89, "ms", "t_quarter_ms", "errata B: pi/(4*881)", 2),
-    PrintedValue("pi/(2 omega_s)", 1.763, "ms", "t_half_ms", "errata B: pi/(2*881) = 1.783, a typo", 4),
+                 "docs/model.md B: with the stated inputs omega_s < omega_0s = 877.85, so 881 is out of reach", 3),
+    PrintedValue("tau_x = pi/omega_x", 5.855, "ms", "tau_x_ms", "docs/model.md B: pi/536.6, 563.6 keyed in as 536.6", 4),
+    PrintedValue("tau_1", 2.37, "ms", "tau_1_ms", "docs/model.md B: Eq. (38) with tau_x = 5.855 ms, not Eq. (36)", 3),
+    PrintedValue("tau_s = pi/omega_s", 3.566, "ms", "tau_s_ms", "docs/model.md B: pi/881", 4),
+    PrintedValue("pi/(4 omega_s)", 0.89, "ms", "t_quarter_ms", "docs/model.md B: pi/(4*881)", 2),
+    PrintedValue("pi/(2 omega_s)", 1.763, "ms", "t_half_ms", "docs/model.md B: pi/(2*881) = 1.783, a typo", 4),
 )
 
 SAMPLE_LABELS = ("pi/(4 omega_s)", "pi/(2 omega_s)", "tau_1", "tau_s", "tau_x")
@@ -55,10 +55,10 @@ PRINTED_TIMES_MS = (0.89, 1.763, 2.37, 3.566, 5.86)
 PRINTED_YS_MM = (0.674, 0.72, 0.351, -0.792, -0.95)
 PRINTED_YPHI_MM = (0.154, 1.063, 1.44, 3.12, 4.864)
 PRINTED_Y_MM = (0.828, 1.183, 1.791, 3.041, 3.914)
-_YS_REASON = "errata B: no reading of the text reproduces the printed y_s(t) (~55,000 readings tried)"
+_YS_REASON = "docs/model.md B: no reading of the text reproduces the printed y_s(t) (~55,000 readings tried)"
 _Y_REASONS = {
-    "y": {1: "errata B: printed y = 1.183 is a typo (y_s + y_phi = 1.783)",
-          3: "errata B: printed y = 3.041 is a slip (Eq. 18 gives 2.321)"},
+    "y": {1: "docs/model.md B: printed y = 1.183 is a typo (y_s + y_phi = 1.783)",
+          3: "docs/model.md B: printed y = 3.041 is a slip (Eq. 18 gives 2.321)"},
 }
 
 
@@ -107,7 +107,7 @@ def example_rows(rebound, traj, scene) -> list[dict]:
         for i, (label, pv) in enumerate(zip(SAMPLE_LABELS, printed)):
             c = float(np.asarray(computed)[i]) * 1e3
             reason = _Y_REASONS.get(name, {}).get(i, _YS_REASON if name == "y_s" else
-                                                    "errata B: follows from the printed y_s, which is not reproducible")
+                                                    "docs/model.md B: follows from the printed y_s, which is not reproducible")
             digits = max(len(str(abs(pv)).replace(".", "").lstrip("0")), 1)
             rows.append(dict(quantity=f"{name}({label})", unit="mm", printed=pv, computed=c,
                              rel_diff=(c - pv) / pv, status=classify(pv, c, digits, reason)))

@@ -5,16 +5,16 @@ factors into a material part and a scene part, and so does everything downstream
 
     x_m = a s_1,    a = (k_x / (k_p E'))^(2/5),    s_1 = (15 m V0x^2 / (16 R^(1/2)))^(2/5)       (41)
     omega_x = b_x s_2,    b_x = c_x k_x^(1/2) / a,    s_2 = V0x / s_1             (31 with 41, 78)
-    tau_x = (pi / s_2) / b_x                                                          (errata A20)
+    tau_x = (pi / s_2) / b_x                                                          (docs/model.md A20)
 
 The tangential motion depends on the scene through x_m / R = a s_1 / R, through the frequency ratio
-r = omega_s / omega_x, with r^2 = c_s^2 3.5 G' q_xm / (m omega_x^2) (Eqs. 57, 82, errata A14), and
+r = omega_s / omega_x, with r^2 = c_s^2 3.5 G' q_xm / (m omega_x^2) (Eqs. 57, 82, docs/model.md A14), and
 
     q_xm / (m s_2^2) = (k_h a j + 2 k_p a^(1/2) h) (1 - 5 x_m / (7 R)),   j = s_1 / (m s_2^2),
     h = (R s_1)^(1/2) / (m s_2^2)                                                     (46, 52, 57)
 
 and through the forcing speed v_t = 5/7 V0y + R omega_zi (after Eq. 62). In units of omega_x, Eqs. (62),
-(66), (67) and (70) (errata A13, A16) become, with g = delta_s / omega_s = tan_G / (2 c_s^2) (60),
+(66), (67) and (70) (docs/model.md A13, A16) become, with g = delta_s / omega_s = tan_G / (2 c_s^2) (60),
 d = (r / c_s)^2 - 1 and D = d^2 + 4 g^2 r^2:
 
     f = F_s / (m omega_x D) = v_t (x_m / R) / (1 - 5 x_m / (7 R)) (r / c_s)^2 (phi_1 + tan_G / r) / (c_x D)
@@ -106,7 +106,7 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
     if "restitution" in outputs:
         out["restitution"] = jnp.broadcast_to(k_x, shape)
     if "contact_time" in outputs:
-        out["contact_time"] = f.time_scale / b_x  # tau_x = pi / omega_x, errata A20
+        out["contact_time"] = f.time_scale / b_x  # tau_x = pi / omega_x, docs/model.md A20
     if not any(o in TANGENTIAL_FIELDS for o in outputs):
         return out, (jnp.zeros(shape, jnp.int32) if return_status else jnp.ones(shape, dtype=bool))
     phi_1 = 0.5 * jnp.pi - arctan(1.5 * tan_E / c_x**2)  # omega_x tau_1, Eq. (36)
@@ -118,14 +118,14 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
     depth = jnp.where(too_deep, 0.1, depth)
     roll = rolling_factor(depth, 1.0)  # q_x / P_x, Eq. (52), with x / R = depth
     q = (k_h * a * f.j + 2.0 * k_p * jnp.sqrt(a) * f.h) * roll  # q_xm / (m s_2^2), Eqs. (46), (57)
-    r2 = (3.5 * G_storage * c_s**2 / b_x**2) * q  # (omega_s / omega_x)^2, Eqs. (57), (82), errata A14
+    r2 = (3.5 * G_storage * c_s**2 / b_x**2) * q  # (omega_s / omega_x)^2, Eqs. (57), (82), docs/model.md A14
     r = jnp.sqrt(r2)
     rs2 = r2 / c_s**2  # (omega_0s / omega_x)^2
     detuning = rs2 - 1.0
     den = detuning**2 + 4.0 * g**2 * r2  # Eqs. (66), (67) / omega_x^4
     resonant = den <= jnp.finfo(den.dtype).eps ** 2
     den = jnp.where(resonant, jnp.ones_like(den), den)
-    force = f.v_forcing * depth / roll * rs2 * (phi_1 + tan_G / r) / (c_x * den)  # Eq. (62), errata A13
+    force = f.v_forcing * depth / roll * rs2 * (phi_1 + tan_G / r) / (c_x * den)  # Eq. (62), docs/model.md A13
     s, c = sincospi(r)  # omega_s tau_x = pi r
     C_ws = f.v_tangential - 2.0 * g**2 * r2 * force + detuning * force  # after Eq. (68)
     y_s_dot = jnp.exp(-jnp.pi * g * r) * (C_ws * (c - g * s) + 2.0 * g * r2 * force * (s + g * c)) + detuning * force

@@ -1,4 +1,4 @@
-"""Rolling/shear kinematics of the sphere: Eqs. (1)-(21) with errata A1-A5.
+"""Rolling/shear kinematics of the sphere: Eqs. (1)-(21) with docs/model.md A1-A5.
 
 y = y_s + y_phi (6); the rolling part follows from J = (2/5) m R^2 (5), (7).
 """
@@ -22,5 +22,5 @@ def total_tangential_velocity(y_s_dot, v_tangential, radius, spin):
 
 
 def rolling_velocity(y_s_dot, v_tangential, radius, spin):
-    """Eq. (16): y_phi' = (5/7) V0y - (5/7) y_s' + R omega_zi [m/s]; the spin is y_phi' / R (errata A2)."""
+    """Eq. (16): y_phi' = (5/7) V0y - (5/7) y_s' + R omega_zi [m/s]; the spin is y_phi' / R (docs/model.md A2)."""
     return (5.0 / 7.0) * v_tangential - (5.0 / 7.0) * y_s_dot + radius * spin

@@ -38,7 +38,7 @@ class Material:
 
     @classmethod
     def from_poisson(cls, E_storage, tan_E, poisson_ratio, tan_G, k_p, k_h=1.0) -> "Material":
-        """Build with G' = E' / (2 (1 + nu)) (errata A21: the paper's example needs nu = 0.5, G' = E'/3).
+        """Build with G' = E' / (2 (1 + nu)) (docs/model.md A21: the paper's example needs nu = 0.5, G' = E'/3).
 
         Args:
             E_storage: E' [Pa]. tan_E: E''/E' [-]. poisson_ratio: nu [-], in (-1, 0.5].

@@ -47,7 +47,7 @@ class NormalSolution(NamedTuple):
     B_x: jnp.ndarray  # (32) [N s/m]
     delta_x: jnp.ndarray  # B_x / (2 m) (43) [1/s]
     tau_1: jnp.ndarray  # (36) [s]
-    tau_x: jnp.ndarray  # pi / omega_x, errata A20 [s]
+    tau_x: jnp.ndarray  # pi / omega_x, docs/model.md A20 [s]
 
 
 def normal_solution(E_storage, E_loss, k_p, radius, mass, v_normal) -> NormalSolution:
@@ -61,7 +61,7 @@ def normal_solution(E_storage, E_loss, k_p, radius, mass, v_normal) -> NormalSol
     x_m = max_compression(mass, v_normal, k_p, E_storage, radius, k_x)
     # Eq. (31) with (41): C_x = 16/15 k_p E' (R x_m)^(1/2) = m V0x^2 k_x / x_m^2, so omega_0x = V0x k_x^(1/2) / x_m.
     omega_0x = v_normal * jnp.sqrt(k_x) / x_m
-    C_x = mass * omega_0x**2  # Eq. (31), errata A8
+    C_x = mass * omega_0x**2  # Eq. (31), docs/model.md A8
     c_x = frequency_ratio(tan_E, 3.0)  # omega_x / omega_0x, Eq. (78)
     omega_x = c_x * omega_0x
     # Eqs. (32), (43): delta_x = B_x / (2m) = 3/2 tan_E C_x / (m omega_x), so delta_x / omega_x = 3/2 tan_E / c_x^2.
@@ -71,7 +71,7 @@ def normal_solution(E_storage, E_loss, k_p, radius, mass, v_normal) -> NormalSol
     # Eq. (36): tau_1 = atan2(omega_x, delta_x) / omega_x = (pi/2 - atan(delta_x / omega_x)) / omega_x, as
     # omega_x > 0; = pi/(2 omega_x) at E'' = 0. The polynomial arctan vectorises (XLA:CPU's atan2 does not).
     tau_1 = (0.5 * jnp.pi - arctan(rho_x)) / omega_x
-    tau_x = jnp.pi / omega_x  # zero of Eq. (34), errata A20
+    tau_x = jnp.pi / omega_x  # zero of Eq. (34), docs/model.md A20
     return NormalSolution(k_x, x_m, C_x, omega_0x, omega_x, B_x, delta_x, tau_1, tau_x)
 
 

@@ -30,19 +30,6 @@ def safe_pow(x, p):
     return jnp.where(positive, x_safe**p, jnp.zeros_like(x))
 
 
-def safe_div(num, den, fill=0.0):
-    """``num / den`` where ``den != 0``, ``fill`` elsewhere; no NaN in the value or the gradient."""
-    nonzero = den != 0
-    den_safe = jnp.where(nonzero, den, jnp.ones_like(den))
-    return jnp.where(nonzero, num / den_safe, fill)
-
-
-def select(mask, x, filler):
-    """``jnp.where(mask, x, filler)`` with ``filler`` cast to ``x``'s dtype (no promotion)."""
-    x = jnp.asarray(x)
-    return jnp.where(mask, x, jnp.asarray(filler, dtype=x.dtype))
-
-
 def value_and_jacfwd(fun, x, has_aux=False):
     """``(fun(x), d fun / d x)`` from one forward-mode pass (the value rides along as aux). With ``has_aux``,
     ``fun`` returns ``(y, aux)`` and the result is ``((y, aux), J)``, J the Jacobian of y."""

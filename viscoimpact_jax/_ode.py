@@ -1,4 +1,4 @@
-"""Numerical mode: integrate the paper's nonlinear Eqs. (25) (errata A7) and (53).
+"""Numerical mode: integrate the paper's nonlinear Eqs. (25) (docs/model.md A7) and (53).
 
     m x'' + 4 k_p (E''/omega_x) R^(1/2) x' x^(1/2) + (4/3) k_p E' R^(1/2) x^(3/2) = 0          (25)
     m y_s'' + (7 G''/(2 omega_s)) q_x y_s' + (7/2) G' q_x y_s = -u_x (7/2) (G' t + G''/omega_s) (53)
@@ -184,10 +184,13 @@ def _end_functions(method, args):
     """(stop, g, dg) for the contact end: S = 0 ("overlap") or beta X' + S^2 = 0 ("force", Eq. 24),
     the latter located as S - (-beta X')^(1/2) = 0, which crosses with slope X' even when beta = 0."""
     if method.contact_end == "overlap":
-        g = lambda z: z[0]  # noqa: E731
+        def g(z):
+            return z[0]
     else:
-        g = lambda z: z[0] - safe_sqrt(-args["beta"] * z[1])  # noqa: E731
-    stop = lambda z: jnp.where(z[1] > 0, jnp.ones_like(z[0]), g(z))  # noqa: E731
+        def g(z):
+            return z[0] - safe_sqrt(-args["beta"] * z[1])
+    def stop(z):
+        return jnp.where(z[1] > 0, jnp.ones_like(z[0]), g(z))
     return stop, g, lambda z: z[1]
 
 
@@ -229,7 +232,8 @@ def _single(method, m, s, omega_x, omega_s):
     else:
         keys = sorted(args)
         vec = jnp.concatenate([jnp.stack([args[k] for k in keys]), z0])
-        unflat = lambda v: ({k: v[i] for i, k in enumerate(keys)}, v[len(keys):])  # noqa: E731
+        def unflat(v):
+            return ({k: v[i] for i, k in enumerate(keys)}, v[len(keys):])
         out = reverse_via_forward(lambda v: _scaled_observables(method, *unflat(v)))(vec)
     restitution, T_end, T1, X_m, Yd_end = out[0], out[1], out[2], out[3], out[4]
     status = jax.lax.stop_gradient(out[5]).astype(jnp.int32)

@@ -57,11 +57,11 @@ class Rebound:
     restitution: k_x, normal restitution coefficient, Eq. (39) [-].
     max_compression: x_m, maximum indentation, Eq. (41) [m].
     compression_time: tau_1, time of maximum compression, Eq. (36) [s].
-    contact_time: tau_x = pi / omega_x, contact duration (errata A20) [s].
+    contact_time: tau_x = pi / omega_x, contact duration (docs/model.md A20) [s].
     omega_x, delta_x: normal damped frequency (78) [1/s] and damping factor (43) [1/s].
     omega_s, delta_s: tangential damped frequency (82) [1/s] and damping factor [1/s].
     v_normal_exit: k_x V0x, rebound normal speed [m/s].
-    v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72), errata A16 [m/s].
+    v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72), docs/model.md A16 [m/s].
     spin_exit: y_phi'(tau_x) / R, exit spin, Eq. (74) [rad/s].
     C_x [N/m], B_x [N s/m], C_s [N/m], B_s [N s/m], F_s [N]: equivalent-work constants (31), (32), (57),
         (60), (62); A, B, C [m]: coefficients of the tangential solution (66), (67), (69).
@@ -129,4 +129,3 @@ REBOUND_FIELDS = tuple(f.name for f in dataclasses.fields(Rebound))
 # exit velocities all fields that need the tangential model (Eqs. 45-74)
 TANGENTIAL_CONSTANTS = ("omega_s", "delta_s", "C_s", "B_s", "F_s", "A", "B", "C", "omega_0s", "P_xm", "q_xm", "u_xm")
 TANGENTIAL_FIELDS = TANGENTIAL_CONSTANTS + ("v_tangential_exit", "spin_exit")
-TRAJECTORY_FIELDS = tuple(f.name for f in dataclasses.fields(Trajectory))

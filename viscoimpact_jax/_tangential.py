@@ -28,7 +28,7 @@ class TangentialSolution(NamedTuple):
 
     P_xm: jnp.ndarray  # (57) [m]
     q_xm: jnp.ndarray  # (57) [m]
-    C_s: jnp.ndarray  # (57), errata A14 [N/m]
+    C_s: jnp.ndarray  # (57), docs/model.md A14 [N/m]
     omega_0s: jnp.ndarray  # sqrt(C_s/m) [1/s]
     omega_s: jnp.ndarray  # (82) [1/s]
     B_s: jnp.ndarray  # (60) [N s/m]
@@ -54,7 +54,7 @@ def tangential_solution(
     tan_G = G_loss / G_storage
     P_xm = contact_perimeter_term(x_m, radius, k_p, k_h)
     q_xm = P_xm * rolling_factor(x_m, radius)
-    C_s = 3.5 * G_storage * q_xm  # Eq. (57), errata A14
+    C_s = 3.5 * G_storage * q_xm  # Eq. (57), docs/model.md A14
     omega_0s = jnp.sqrt(C_s / mass)
     c_s = frequency_ratio(tan_G, 1.0)  # omega_s / omega_0s, Eq. (82)
     omega_s = c_s * omega_0s
@@ -62,7 +62,7 @@ def tangential_solution(
     delta_s = 0.5 * tan_G / c_s**2 * omega_s
     B_s = 2.0 * mass * delta_s
     u_xm = P_xm * x_m / radius * ((5.0 / 7.0) * v_tangential + radius * spin)  # after Eq. (62)
-    # Eq. (62), errata A13. sin(omega_x tau_1) = omega_x / omega_0x exactly, since tan(omega_x tau_1) =
+    # Eq. (62), docs/model.md A13. sin(omega_x tau_1) = omega_x / omega_0x exactly, since tan(omega_x tau_1) =
     # omega_x / delta_x (36) and omega_x^2 + delta_x^2 = omega_0x^2 (75, solved by 78).
     sin_wx_tau1 = omega_x / normal.omega_0x
     F_s = u_xm * 3.5 * G_storage / sin_wx_tau1 * (tau_1 + tan_G / omega_s)
@@ -87,7 +87,7 @@ def shear_displacement(t, sol: TangentialSolution, omega_x):
 
 
 def shear_velocity_at_contact_end(sol: TangentialSolution, omega_x):
-    """Eq. (70) (errata A16) at t = tau_x = pi / omega_x, where sin(omega_x t) = 0, cos(omega_x t) = -1 [m/s].
+    """Eq. (70) (docs/model.md A16) at t = tau_x = pi / omega_x, where sin(omega_x t) = 0, cos(omega_x t) = -1 [m/s].
 
     omega_s tau_x = pi omega_s / omega_x, so its sine and cosine come from ``sincospi`` (no rounding of pi).
     """
@@ -98,7 +98,7 @@ def shear_velocity_at_contact_end(sol: TangentialSolution, omega_x):
 
 
 def shear_velocity(t, sol: TangentialSolution, omega_x):
-    """Eq. (70) with errata A16 (the exact derivative of (69)) [m/s]:
+    """Eq. (70) with docs/model.md A16 (the exact derivative of (69)) [m/s]:
     y_s' = C e^(-d t)[w_s cos(w_s t) - d sin(w_s t)] + A {e^(-d t)[w_s sin(w_s t) + d cos(w_s t)]
     - w_x sin(w_x t)} + B w_x cos(w_x t)."""
     d, ws, decay = sol.delta_s, sol.omega_s, jnp.exp(-sol.delta_s * t)
