@@ -23,7 +23,7 @@ import optimistix as optx  # noqa: E402
 import fitting  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
 from fitting import _lm  # noqa: E402
-from fitting._fit import _residuals_at  # noqa: E402
+from fitting._programs import _residuals_at  # noqa: E402
 from fitting._loss import pack_data  # noqa: E402
 from fitting._transforms import Parameterisation  # noqa: E402
 

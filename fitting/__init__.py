@@ -5,8 +5,9 @@ from ._data import Impacts as Impacts
 from ._data import UnknownColumnWarning as UnknownColumnWarning
 from ._data import load_impacts as load_impacts
 from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
-from ._fit import LBFGS as LBFGS
+from ._programs import LBFGS as LBFGS
 from ._fit import fit as fit
+from ._globalization import Globalization as Globalization
 from ._goodness import GoodnessOfFit as GoodnessOfFit
 from ._goodness import Trend as Trend
 from ._identifiability import Identifiability as Identifiability

@@ -61,7 +61,7 @@ def statuses(material, data, observables, method):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,). The closed form
     runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
     Kept apart, not stacked: stacking the forward-mode tangents tripled the cost of the normal equations
-    (measured: 640 against 210 us for 1000 rows)."""
+    (docs/architecture.md, "Measured design choices")."""
     if isinstance(method, vi.ClosedForm):
         m = material
         out, status = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,

@@ -102,7 +102,7 @@ def test_multistart_keeps_the_global_optimum():
 
     The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p trades
     against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20 (measured); fit()
-    globalises each start first (fitting._fit._globalize)."""
+    globalises each start first (fitting._globalization)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)

@@ -18,7 +18,8 @@ def tracked_files():
 
 def test_no_reference_to_a_path_outside_the_repository():
     """No ``../`` that climbs above the root, and no absolute path of the machine that wrote it."""
-    outside = re.compile(r"(?<![\w.])\.\./|/work/|/home/\w|/Users/\w|[A-Z]:\\\\")
+    roots = "|".join("/" + d for d in ("work/", "home/\\w", "Users/\\w"))  # spelled apart: not a match here
+    outside = re.compile(r"(?<![\w.])\.\./|" + roots + r"|[A-Z]:\\\\")
     bad = []
     for path in tracked_files():
         if path.suffix not in TEXT or not path.is_file():

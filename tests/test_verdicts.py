@@ -243,6 +243,19 @@ def test_final_k_p_outside_the_plausible_range_is_warned():
     assert res.converged, res.status
     assert res.parameters["k_p"] == pytest.approx(6.0, rel=1e-5)
     assert any("fitted k_p = 6 lies outside the plausible range" in w for w in res.identifiability.warnings)
+    # the range is the Globalization's: widened, the same fit is not warned about
+    wide = fitting.fit(impacts, method=vi.ClosedForm(), globalize=False, fix=dict(G_storage=6e6),
+                       init=dict(E_storage=25e6, E_loss=2e6, G_storage=6e6, G_loss=1e6, k_p=5.0),
+                       globalization=fitting.Globalization(k_p_range=(0.5, 8.0)))
+    assert not any("plausible range" in w for w in wide.identifiability.warnings)
+
+
+def test_globalization_is_validated():
+    for bad in (dict(k_p_range=(4.0, 0.5)), dict(tan_G_grid=(0.1, 1.0)), dict(g_points=0), dict(runaway=0.0)):
+        with pytest.raises(ValueError, match="Globalization needs"):
+            fitting.Globalization(**bad)
+    g = fitting.Globalization(k_p_range=(1.0, 2.0), k_p_points=3)
+    np.testing.assert_allclose(g.k_p_grid, [1.0, 2**0.5, 2.0])
 
 
 def test_unknown_columns_are_warned_with_a_suggestion(tmp_path):
@@ -410,16 +423,18 @@ def test_resonance_status_in_the_closed_form_and_the_fit_loss():
 
 
 def test_runaway_flag_and_its_status():
-    from fitting._fit import RUNAWAY, _ran_off, _status_text
+    from fitting._fit import _status_text
+    from fitting._programs import ran_off
     from fitting._transforms import Parameterisation
 
+    RUNAWAY = fitting.Globalization().runaway
     param = Parameterisation.build({}, None)  # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
     z0 = np.zeros((1, 5))
-    assert not _ran_off(z0 + RUNAWAY * 0.9, z0, param).any()
-    assert _ran_off(z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param).all()  # log G' ran off
-    assert not _ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param).any()  # a logit may saturate
+    assert not ran_off(z0 + RUNAWAY * 0.9, z0, param, RUNAWAY).any()
+    assert ran_off(z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param, RUNAWAY).all()  # log G' ran off
+    assert not ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param, RUNAWAY).any()  # a logit may saturate
     run = {"loss": np.array([np.inf]), "runaway": np.array([True]), "converged": np.array([False]),
-           "steps": np.array([7]), "gnorm": np.array([1.0])}
+           "steps": np.array([7]), "gnorm": np.array([1.0]), "runaway_limit": RUNAWAY}
     converged, text = _status_text(run, 0, 1e-10, 500)
     assert not converged and "ran off along an undetermined direction" in text
 
@@ -428,7 +443,7 @@ def test_passed_over_implausible_k_p_is_warned():
     from fitting._fit import _k_p_warnings
 
     run = {"implausible": np.array([[0.40, 0.21, 0.44]])}
-    (text,) = _k_p_warnings(run, 0, {"k_p": 1.3}, True)
+    (text,) = _k_p_warnings(run, 0, {"k_p": 1.3}, True, fitting.Globalization())
     assert "lower loss (0.4 against 0.44" in text and "k_p = 0.21" in text and "was not chosen" in text
 
 

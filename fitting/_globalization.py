@@ -1,0 +1,172 @@
+"""Globalisation: move each start into the right basin before the local fit.
+
+The tangential observables oscillate with omega_s / omega_x (Eq. 70) and k_p trades against G' in P_x (Eq. 46),
+so the loss has many local minima in G' and k_p. Each start becomes a set of candidates:
+
+1. the start itself (so the result is never worse than a plain local fit);
+2. the start after fitting its normal slots (E', tan_E, with k_p E' fixed by the contact times) to the normal
+   observables, which determine them uniquely (Eqs. 39, 41, 78);
+3. the best points of a grid over the tangential slots: G' over +-``g_decades`` around the start, k_p over its
+   plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value, then the overall best.
+
+Every candidate gets a short local fit on at most ``explore_rows`` rows; each start keeps its best candidate
+with a plausible k_p (an implausible one only when no other is left) for the full local fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from ._lm import LevenbergMarquardt
+from ._loss import pack_data
+from ._programs import LBFGS, _for_values, _grid_losses, _parameters_batch, _solve, ran_off
+
+NORMAL_OBSERVABLES = ("restitution", "contact_time")
+
+
+@dataclasses.dataclass(frozen=True)
+class Globalization:
+    """Every grid and threshold of the globalisation (module docstring); ``fit(..., globalization=...)``.
+
+    g_decades, g_points: the grid of G' around each start, +-g_decades decades in g_points points.
+    k_p_range, k_p_points: the plausible range of k_p (Hertz: 1; the paper's example: sqrt(2)) and its grid
+        (geometric). A fitted k_p outside the range is warned about; a candidate outside it is chosen only
+        when no candidate inside is left.
+    tan_G_grid: tan_G values of the grid.
+    candidates: the overall best grid points kept besides one per k_p value.
+    explore_rows: rows used to rank the candidates (a random subset of larger data sets).
+    explore_steps: optimiser steps per candidate while ranking, for L-BFGS and optax optimisers;
+        explore_steps_lm: the same for Levenberg-Marquardt, which converges in 5-10 steps.
+    normal_steps: optimiser steps of the normal presolve (step 2).
+    runaway: a log-parameter that moved by more than e^runaway from its start went off along an undetermined
+        direction: such a candidate is dropped, and a fit whose every candidate did is not converged.
+    """
+
+    g_decades: float = 2.0
+    g_points: int = 33
+    k_p_range: tuple = (0.5, 4.0)
+    k_p_points: int = 10
+    tan_G_grid: tuple = (0.02, 0.1, 0.3, 0.6, 0.9)
+    candidates: int = 3
+    explore_rows: int = 200
+    explore_steps: int = 150
+    explore_steps_lm: int = 30
+    normal_steps: int = 300
+    runaway: float = 20.0
+
+    def __post_init__(self):
+        lo, hi = self.k_p_range
+        checks = [(self.g_decades > 0, "g_decades > 0"), (self.g_points >= 1, "g_points >= 1"),
+                  (0 < lo < hi, "0 < k_p_range[0] < k_p_range[1]"), (self.k_p_points >= 2, "k_p_points >= 2"),
+                  (all(0 < t < 1 for t in self.tan_G_grid), "every tan_G in (0, 1)"),
+                  (self.candidates >= 1, "candidates >= 1"), (self.explore_rows >= 1, "explore_rows >= 1"),
+                  (min(self.explore_steps, self.explore_steps_lm, self.normal_steps) >= 1, "steps >= 1"),
+                  (self.runaway > 0, "runaway > 0")]
+        bad = [text for ok, text in checks if not ok]
+        if bad:
+            raise ValueError(f"Globalization needs {', '.join(bad)}")
+
+    @property
+    def k_p_grid(self) -> np.ndarray:
+        return np.geomspace(*self.k_p_range, self.k_p_points)
+
+    def plausible(self, k_p):
+        return (k_p >= self.k_p_range[0]) & (k_p <= self.k_p_range[1])
+
+    def explore_steps_for(self, optimizer) -> int:
+        return self.explore_steps_lm if isinstance(optimizer, LevenbergMarquardt) else self.explore_steps
+
+
+def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g):
+    """Step 2: the starts with their normal slots fitted to the normal observables. k_p is held at the base
+    value there (the normal data fix only k_p E'); each start's own k_p is restored at the same k_p E'."""
+    free = list(param.free)
+    normal_obs = tuple(o for o in observables if o in NORMAL_OBSERVABLES)
+    normal_slots = [s for s in ("log_E", "logit_tan_E") if s in free]
+    if not (normal_obs and normal_slots):
+        return np.asarray(z0s)
+    idx = [free.index(s) for s in normal_slots]
+    solver = optimizer if isinstance(optimizer, LevenbergMarquardt) else LBFGS()
+    zn = _solve(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
+                method=method, param=param.with_free(normal_slots), optimizer=solver, max_steps=g.normal_steps)[0]
+    out = np.array(z0s)
+    out[:, idx] = np.asarray(zn)
+    if "log_E" in normal_slots and "log_k_p" in free:
+        out[:, free.index("log_E")] += float(base["log_k_p"]) - out[:, free.index("log_k_p")]
+    return out
+
+
+def _grid_axes(free, g) -> list:
+    """(slot, values, "offset" | "absolute") for each tangential slot that is free."""
+    axes = []
+    for slot in free:
+        if slot == "log_G":
+            half = g.g_decades * math.log(10.0)
+            axes.append((slot, np.linspace(-half, half, g.g_points), "offset"))
+        elif slot == "logit_tan_G":
+            t = np.asarray(g.tan_G_grid)
+            axes.append((slot, np.log(t / (1 - t)), "absolute"))
+        elif slot == "log_k_p":
+            axes.append((slot, np.log(g.k_p_grid), "absolute"))
+    return axes
+
+
+def _grid_points(z0s, free, axes):
+    """The grid around every start, (S, P, k), with k_p E' held where k_p moves; and the grid's points (P, a)."""
+    mesh = np.meshgrid(*[a[1] for a in axes], indexing="ij")
+    pts = np.stack([m.ravel() for m in mesh], axis=1)
+    Z = np.repeat(np.asarray(z0s)[:, None, :], len(pts), axis=1)
+    for j, (slot, _, kind) in enumerate(axes):
+        i = free.index(slot)
+        old = Z[:, :, i].copy()
+        Z[:, :, i] = pts[None, :, j] + (old if kind == "offset" else 0.0)
+        if slot == "log_k_p" and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
+            Z[:, :, free.index("log_E")] -= Z[:, :, i] - old
+    return Z, pts
+
+
+def candidates(z0s, impacts, base, data, observables, method, param, tol, optimizer, g: Globalization):
+    """Candidates (n_starts, c, k) for each start (module docstring, steps 1-3)."""
+    free = list(param.free)
+    raw = np.asarray(z0s)[:, None, :]
+    z0s = _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g)
+    axes = _grid_axes(free, g)
+    if not axes or all(o in NORMAL_OBSERVABLES for o in observables):
+        return np.concatenate([raw, z0s[:, None, :]], axis=1)
+    Z, pts = _grid_points(z0s, free, axes)
+    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=_for_values(method),
+                                param=param))
+    # the best point for each value of the first axis (k_p when free, else G'), so that near-degenerate
+    # basins along it are all tried; then the overall best ones
+    lead = next((j for j, a in enumerate(axes) if a[0] == "log_k_p"), 0)
+    groups = [np.flatnonzero(pts[:, lead] == v) for v in np.unique(pts[:, lead])]
+    per_group = np.stack([grp[np.argmin(L[:, grp], axis=1)] for grp in groups], axis=1)
+    order = np.concatenate([per_group, np.argsort(L, axis=1)[:, :g.candidates]], axis=1)
+    cand = Z[np.arange(Z.shape[0])[:, None], order]
+    return np.concatenate([raw, z0s[:, None, :], cand], axis=1)
+
+
+def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, g: Globalization):
+    """Short local fits of every candidate on the exploration rows; each start picks its best candidate with a
+    plausible k_p (an implausible one only when none is left: the data often cannot tell k_p from G', P_x of
+    Eq. 46, and such optima are a trade, not a measurement). Returns the candidates' z and loss, runaway flags,
+    the pick per start, and per start (loss, k_p, picked loss) of the lowest, implausible, candidate where it
+    beat the pick (NaN elsewhere)."""
+    n_s, n_c, k = cands.shape
+    z, loss = _solve(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr, observables=pr.observables,
+                     method=method, param=pr.param, optimizer=optimizer, max_steps=steps)[:2]
+    z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
+    runaway = ran_off(z, cands, pr.param, g.runaway)
+    loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
+    kp = np.broadcast_to(np.asarray(_parameters_batch(jnp.asarray(z), pr.base, param=pr.param)["k_p"]), loss.shape)
+    plausible = g.plausible(kp)
+    any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
+    pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)
+    sel, lowest = np.arange(n_s), np.argmin(loss, axis=1)
+    better = loss[sel, lowest] < loss[sel, pick] * (1 - 1e-9)
+    implausible = np.stack([loss[sel, lowest], kp[sel, lowest], loss[sel, pick]], axis=1)
+    return z, loss, runaway, pick, np.where(better[:, None], implausible, np.nan)

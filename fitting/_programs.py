@@ -1,0 +1,215 @@
+"""The fit's jitted programs: residuals, loss, the multi-start solvers and the report at the optimum.
+
+Each is traced once per (observables, method, parameterisation, optimiser) and data shape; ``fitting._fit``
+composes them. Solvers: ``LevenbergMarquardt`` (``fitting._lm``) or an optax optimiser in one while_loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import viscoimpact_jax as vi
+from viscoimpact_jax._numerics import reverse_via_forward
+
+from . import _lm
+from ._lm import LevenbergMarquardt, sum_of_squares, value_and_tangents
+from ._loss import residuals, statuses, weighted
+from ._transforms import PARAMETERS
+
+DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
+POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _local_fit)
+
+
+@dataclasses.dataclass(frozen=True)
+class LBFGS:
+    """optax.lbfgs() with its zoom line search, in the same jitted loop as any optax optimiser; with the closed
+    form its result is polished by at most POLISH_STEPS Gauss-Newton steps. Slower end to end than
+    ``LevenbergMarquardt`` (the default) with the nonlinear methods (README, "Fitting")."""
+
+
+
+# --- the jitted solver --------------------------------------------------------------------------------
+
+def _residuals_at(z, base, data, observables, method, param):
+    """Weighted residuals at the free slots z (a tuple, one array per observable)."""
+    return residuals(param.material(z, base, dtype=data["obs"].dtype), data, observables, method)
+
+
+def _loss_fn(z, base, data, observables, method, param):
+    r = _residuals_at(z, base, data, observables, method, param)
+    n = jnp.maximum(jnp.sum(data["mask"]), 1)
+    return 0.5 * sum_of_squares(r) / n
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _loss_jit(z, base, data, *, observables, method, param):
+    """The loss as its own jitted function: traced once however often the optimiser calls it."""
+    if isinstance(method, vi.Numerical):
+        # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5 slots
+        def f(zz, b, d):
+            return _loss_fn(zz, b, d, observables, method, param)[None]
+        return reverse_via_forward(f)(z, base, data)[0]
+    return _loss_fn(z, base, data, observables, method, param)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
+def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
+    """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history,
+    converged (|grad| < tol for an optax optimiser; see ``_lm.solve`` for the LM)."""
+    if isinstance(optimizer, LevenbergMarquardt):
+        rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
+                                 param=param)
+        def one(z):
+            return _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, max_steps, optimizer)
+        if z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
+            return jax.tree_util.tree_map(lambda a: a[None], one(z0[0]))
+        return jax.vmap(one)(z0)
+    fun = functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param)
+    lbfgs = isinstance(optimizer, LBFGS)
+    opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
+    vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
+
+    def one(z_init):
+        # carry: (z, optimiser state, step, loss history, last evaluated point, its |grad|)
+        def step(carry):
+            z, state, k, hist, _, _ = carry
+            value, grad = vg(z, state=state) if lbfgs else vg(z)
+            gnorm = jnp.linalg.norm(grad)
+            updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
+            z_new = optax.apply_updates(z, updates)
+            if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
+                jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
+            return z_new, state, k + 1, hist.at[k].set(value), z, gnorm
+
+        def cond(carry):
+            _, _, k, _, _, gnorm = carry
+            return (k == 0) | ((k < max_steps) & (gnorm >= tol))
+
+        hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
+        init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
+        z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
+        # Stopped on tolerance: return the point whose gradient passed; else the latest iterate.
+        z = jnp.where(gnorm_eval < tol, z_eval, z_last)
+        value, grad = jax.value_and_grad(fun)(z)
+        gnorm = jnp.linalg.norm(grad)
+        return z, value, gnorm, k, hist, jnp.isfinite(value) & (gnorm < tol)
+
+    return jax.vmap(one)(z0)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _jacobian_parts(z, base, data, *, observables, method, param):
+    """J^T of the weighted residuals w.r.t. the free slots, observable by observable (a tuple of (k, n_rows)
+    arrays; forward mode, the k tangents batched on the leading axis), with the residuals and the
+    predictions at z (tuples of (n_rows,) arrays)."""
+    def f(zz):
+        pred, status = statuses(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
+        return weighted(pred, status == 0, data), pred, status.astype(zz.dtype)
+    (r, pred, status), (T, _, _) = value_and_tangents(f, z)
+    return T, r, pred, status
+
+
+def _log_params(z, base, param):
+    """log of the five parameters at z; a loss modulus fixed at 0 (an elastic pair) gives log 1 = 0, a constant."""
+    p = jnp.stack([jnp.asarray(v, dtype=z.dtype) for v in (param.parameters(z, base)[n] for n in PARAMETERS)])
+    return jnp.log(jnp.where(p > 0, p, 1.0))
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "rows"))
+def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
+    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence); on the
+    first ``rows`` rows only when given (a slot that moves those moves the whole set)."""
+    if rows is not None:
+        data = jax.tree_util.tree_map(lambda a: a[..., :rows], data)
+    T = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)[0]
+    return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _at_optimum(z, Z, base, data, *, observables, method, param):
+    """Everything the report needs at the optimum z, in one call and few arrays (each transferred array
+    costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions (n_obs, n_rows),
+    observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
+    and at every point of Z (5, ...)."""
+    T, r, pred, status = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
+    return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status,
+            "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
+            "parameters": jnp.stack([at_z[n] for n in PARAMETERS]),
+            "starts": jnp.stack([starts[n] for n in PARAMETERS])}
+
+
+@functools.partial(jax.jit, static_argnames=("param",))
+def _parameters_jit(Z, base, *, param):
+    """The five parameters at every point of Z (..., k), each an array (...) of Z's dtype."""
+    flat = Z.reshape(-1, Z.shape[-1])
+    out = jax.vmap(lambda zz: {n: jnp.asarray(v, zz.dtype) for n, v in param.parameters(zz, base).items()})(flat)
+    return {n: v.reshape(Z.shape[:-1]) for n, v in out.items()}
+
+
+def _parameters_batch(Z, base, *, param):
+    """The five parameters at every point of Z (..., k): dict name -> array (...), in PARAMETERS order
+    (a jitted function returns its dict keys sorted)."""
+    out = _parameters_jit(Z, base, param=param)
+    return {n: out[n] for n in PARAMETERS if n in out}
+
+
+@jax.jit
+def _contact_times(material, scene):
+    return vi.simulate(material, scene, tangential=False, throw=False).contact_time
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+def _grid_losses(Z, base, data, *, observables, method, param):
+    """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become inf."""
+    def f(z):
+        return _loss_fn(z, base, data, observables, method, param)
+    L = jax.vmap(jax.vmap(f))(Z)
+    return jnp.where(jnp.isfinite(L), L, jnp.inf)
+
+
+def _for_values(method):
+    """The method for a program of loss values only (no derivatives): Similarity with its stages unrolled, which
+    compiles about as fast as the looped variant without derivatives and runs 6x faster (docs/accuracy.md)."""
+    return dataclasses.replace(method, unroll_stages=True) if isinstance(method, vi.Similarity) else method
+
+
+def ran_off(z, z0, param, runaway):
+    """A start whose log-slot moved by more than e^runaway from z0 went off along a flat direction (bool, ...).
+    Works on host arrays and on traced ones."""
+    log_slots = np.array([s.startswith("log_") for s in param.free])
+    return (abs(z - z0)[..., log_slots] > runaway).any(axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress",
+                                             "runaway"))
+def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
+               progress=None):
+    """The local fit from each row of Z0 in one device call: ``_solve``; a start whose log-slot moved by more
+    than e^runaway (or ``flagged``) gets an infinite loss; an optax result that passed its test is
+    polished (the polished point is kept only where it passes too), for the closed form only (through the
+    numerical method the polish doubled the compile time, docs/architecture.md "Measured design choices"; pass
+    ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``) at the start
+    with the lowest loss."""
+    z, loss, gnorm, steps, hist, conv = _solve(Z0, base, data, tol, observables=observables, method=method,
+                                               param=param, optimizer=optimizer, max_steps=max_steps,
+                                               progress=progress)
+    off = ran_off(z, Z0, param, runaway) | flagged
+    loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
+    if not isinstance(optimizer, LevenbergMarquardt) and not isinstance(method, vi.Numerical):
+        # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T J's condition
+        # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
+        # away from the optimum
+        zp, lp, gp, kp, _, cp = _solve(z, base, data, tol, observables=observables, method=method, param=param,
+                                       optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
+        use = jnp.isfinite(loss) & conv & cp
+        z = jnp.where(use[:, None], zp, z)
+        loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)
+    report = _at_optimum(z[jnp.argmin(loss)], z, base, data, observables=observables, method=method, param=param)
+    return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "converged": conv,
+            "runaway": off, "report": report}
