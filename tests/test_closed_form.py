@@ -176,11 +176,10 @@ def test_vmap_equals_loop():
     status = np.asarray(batched.status)
     assert np.mean(status == 0) > 0.9 and set(np.unique(status)) <= {0, int(vi.Status.DEFORMATION_TOO_LARGE)}
     fields = ("status", "restitution", "contact_time", "max_compression", "v_tangential_exit", "spin_exit", "compression_time")
-    loop = {f: np.empty(n) for f in fields}
-    for i in range(n):
-        r = single(jax.tree_util.tree_map(lambda a: a[i], mat), jax.tree_util.tree_map(lambda a: a[i], sc))
-        for f in fields:
-            loop[f][i] = getattr(r, f)
+    # one scene at a time: lax.map runs the scalar program sequentially (as a Python loop of `single` would,
+    # 20 s slower)
+    mapped = jax.jit(lambda m, s: jax.lax.map(lambda ms: single(*ms), (m, s)))(mat, sc)
+    loop = {f: np.asarray(getattr(mapped, f), dtype=np.float64) for f in fields}
     for f in fields:
         # vector and scalar code paths of exp/log/sin may differ by an ulp, amplified by cancellation
         scale = np.max(np.abs(loop[f]))

@@ -45,6 +45,9 @@ def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impact
         assert err <= 3 * res.std_errors[k], (k, res.parameters[k], res.std_errors[k])
     for k in ("E_storage", "E_loss"):
         assert res.parameters[k] == pytest.approx(TRUTH[k], rel=0.02), k
+    # the right model describes its data: chi^2 and every residual trend pass (p >= 1e-3)
+    assert res.adequate is True, res.goodness.problems
+    assert 0.7 < res.goodness.chi2_per_dof < 1.3
 
 
 def test_closed_form_fit_of_the_same_data_is_biased(numerical_impacts):

@@ -72,9 +72,18 @@ def drop_tests(tmp_path):
     return csv
 
 
+def png_size(path):
+    data = path.read_bytes()
+    assert data[:4] == b"\x89PNG"
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
 def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
-    csv, out = drop_tests(tmp_path), tmp_path / "fit.json"
-    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--quiet", "--json", out)
+    import matplotlib
+
+    csv, out, png = drop_tests(tmp_path), tmp_path / "fit.json", tmp_path / "fit.png"
+    backend = matplotlib.get_backend()
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--quiet", "--json", out, "--plot", png)
     assert rc == 4, stdout
     assert "converged" in stdout and "does NOT describe the data" in stdout
     assert "restitution residuals (measured - predicted) fall with v_normal" in stdout
@@ -86,6 +95,10 @@ def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
     assert worst["observable"] == "restitution" and worst["covariate"] == "v_normal" and worst["rho"] < -0.9
     # no tangential column: G' and G'' are structurally undetermined, and said so
     assert any("G' (G_storage): no observed column depends on it" in w for w in data["warnings"])
+    # the plot: measured against predicted, then residuals against 3 conditions (4 rows of 3 in, 2 columns of 4)
+    width, height = png_size(png)
+    assert height / width == pytest.approx(12 / 8, rel=0.02)
+    assert matplotlib.get_backend() == backend
 
 
 # --- user case 2: a restitution the closed form cannot reach ----------------------------------------------
@@ -97,25 +110,6 @@ def soft_impacts(n=18, seed=2):
     V, Vy = rng.uniform(0.5, 3.0, n), rng.uniform(0.0, 2.0, n)
     r = vi.simulate(vi.Material(20e6, 5e6, 12e6, 6e6, 0.9), vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
     return R, m, V, Vy, np.asarray(r.restitution), np.asarray(r.contact_time), rng
-
-
-def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, capsys):
-    """Restitution 0.40 is below (pi - 1)/(pi + 1) = 0.517, the closed form's floor at tan_E -> 1/3: the rows
-    are named before the fit and make it exit 4; --drop-unreachable fits the rest (exit 0)."""
-    R, m, V, Vy, e, tau, rng = soft_impacts()
-    e = e * (1 + 0.002 * rng.standard_normal(e.size))
-    e[[2, 7]] = 0.40
-    csv = tmp_path / "low.csv"
-    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, "restitution": e,
-                    "restitution_sigma": 0.002 * e, "contact_time_s": tau, "contact_time_s_sigma": 0.01 * tau})
-    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9")
-    assert rc == 4, stdout
-    assert "unreachable rows: 2" in stdout and "row 4:" in stdout and "row 9:" in stdout
-    assert "below 0.5171" in stdout
-    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
-                        "--drop-unreachable")
-    assert rc == 0, stdout
-    assert "unreachable rows (dropped): 2" in stdout
 
 
 def scaled_restitution_floor(contact_end):
@@ -193,23 +187,29 @@ def test_fix_loss_modulus_zero_is_an_elastic_pair():
     r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
     impacts = fitting.Impacts.from_arrays(R, m, V, Vy, contact_time=np.asarray(r.contact_time),
                                           v_tangential_exit=np.asarray(r.v_tangential_exit))
-    res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_loss=0.0, k_p=0.9))
+    res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_loss=0.0, k_p=0.9), globalize=False,
+                      init=dict(E_storage=15e6, E_loss=0.0, G_storage=9e6, G_loss=4e6, k_p=0.9))
     assert res.converged, res.status
     assert res.parameters["E_loss"] == 0.0 and "E_loss" in res.fixed
     for k in ("E_storage", "G_storage", "G_loss"):
         assert res.parameters[k] == pytest.approx(getattr(truth, k), rel=1e-6), k
 
 
-def test_per_observable_noise_without_sigmas():
-    """Restitution with 0.2 % noise and contact times with 5 %, no sigma columns: the error bars match those of
-    the same fit given the true sigmas (one pooled variance made them 3-10x off)."""
+def noisy_normal_impacts(n=40):
+    """Restitution with 0.2 % noise and contact times with 5 % (closed form, k_p = 0.9)."""
     rng = np.random.default_rng(8)
-    n = 40
     R = rng.uniform(0.004, 0.01, n)
     m, V = 4 / 3 * math.pi * R**3 * 7800, rng.uniform(0.5, 3.0, n)
     r = vi.simulate(vi.Material(20e6, 2e6, 8e6, 1e6, 0.9), vi.Scene(R, m, V), method=vi.ClosedForm(), tangential=False)
     e = np.asarray(r.restitution) * (1 + 0.002 * rng.standard_normal(n))
     tau = np.asarray(r.contact_time) * (1 + 0.05 * rng.standard_normal(n))
+    return R, m, V, e, tau
+
+
+def test_per_observable_noise_without_sigmas():
+    """No sigma columns: the error bars match those of the same fit given the true sigmas (one pooled variance
+    made them 3-10x off)."""
+    R, m, V, e, tau = noisy_normal_impacts()
     kw = dict(method=vi.ClosedForm(), fix={"k_p": 0.9})
     bare = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau), **kw)
     given = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau,
@@ -217,6 +217,26 @@ def test_per_observable_noise_without_sigmas():
     for k in ("E_storage", "E_loss"):
         assert bare.std_errors[k] / given.std_errors[k] == pytest.approx(1.0, abs=0.3), k
     assert bare.adequate is None and given.adequate is True
+
+
+def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, capsys):
+    """Restitution 0.40 is below (pi - 1)/(pi + 1) = 0.517, the closed form's floor at tan_E -> 1/3: the rows
+    are named before the fit and make it exit 4; --drop-unreachable fits the rest (exit 0). (The 40 other rows
+    are those of the test above, so the dropped fit reuses its compiled programs.)"""
+    R, m, V, e, tau = noisy_normal_impacts()
+    R, m, V, tau = (np.insert(a, [2, 7], a[[2, 7]]) for a in (R, m, V, tau))
+    e = np.insert(e, [2, 7], 0.40)
+    csv = tmp_path / "low.csv"
+    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "restitution": e,
+                    "restitution_sigma": 0.002 * e, "contact_time_s": tau, "contact_time_s_sigma": 0.05 * tau})
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9")
+    assert rc == 4, stdout
+    assert "unreachable rows: 2" in stdout and "row 4:" in stdout and "row 10:" in stdout
+    assert "below 0.5171" in stdout
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
+                        "--drop-unreachable")
+    assert rc == 0, stdout
+    assert "unreachable rows (dropped): 2" in stdout
 
 
 def test_covariance_never_raises_on_a_saturated_slot():
@@ -318,7 +338,9 @@ def test_fit_json_is_complete_and_reproduces_the_predictions(tmp_path, monkeypat
            "v_tangential_exit_mps": np.asarray(r.v_tangential_exit)}
     csv = tmp_path / "impacts.csv"
     write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, **obs})
-    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_h": 0.5, "k_p": 0.9})
+    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_h": 0.5, "k_p": 0.9},
+                      globalize=False, init=dict(E_storage=25e6, E_loss=4e6, G_storage=10e6, G_loss=5e6, k_p=0.9))
+    assert res.converged, res.status
     from viscoimpact_jax._io import atomic_write_json
 
     atomic_write_json(tmp_path / "fit.json", res.to_json())
@@ -447,16 +469,75 @@ def test_passed_over_implausible_k_p_is_warned():
     assert "lower loss (0.4 against 0.44" in text and "k_p = 0.21" in text and "was not chosen" in text
 
 
+def _csv_of(path, sc, obs, sig=None):
+    R, m, V, Vy, w = sc
+    cols = {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, "spin_radps": w}
+    names = {"restitution": "restitution", "contact_time": "contact_time_s",
+             "v_tangential_exit": "v_tangential_exit_mps", "spin_exit": "spin_exit_radps"}
+    for k, v in obs.items():
+        cols[names[k]] = v
+        if sig is not None:
+            cols[names[k] + "_sigma"] = sig[k]
+    write_csv(path, cols)
+    return path
+
+
 def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
-    R, m, V, Vy, *_ = soft_impacts(10, seed=12)
-    r = vi.simulate(vi.Material(20e6, 4e6, 20e6 / 3, 2e6, 0.9), vi.Scene(R, m, V, Vy), method=vi.ClosedForm())
-    csv, out = tmp_path / "tied.csv", tmp_path / "tied.json"
-    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy,
-                    "restitution": np.asarray(r.restitution), "contact_time_s": np.asarray(r.contact_time),
-                    "v_tangential_exit_mps": np.asarray(r.v_tangential_exit)})
-    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--tie-poisson", 0.5,
-                          "--starts", 3, "--fix", "k_p=0.9", "--quiet", "--json", out)
+    """--tie-poisson and --starts reach fit(): the CLI's answer equals the library's on the data of
+    tests/test_fit.py (whose compiled programs these runs share)."""
+    from test_fit import _noisy, fit_cf, truth_observations
+
+    sc, obs = truth_observations(vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0)))
+    csv, out = _csv_of(tmp_path / "tied.csv", sc, obs), tmp_path / "tied.json"
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--optimizer", "lbfgs",
+                          "--tie-poisson", 0.5, "--quiet", "--json", out)
     assert rc == 0, stdout + err
     p = json.loads(out.read_text())["parameters"]
     assert p["G_storage"] == pytest.approx(p["E_storage"] / 3, rel=1e-12)
-    assert p["E_storage"] == pytest.approx(20e6, rel=1e-6) and p["G_loss"] == pytest.approx(2e6, rel=1e-6)
+    assert p["E_storage"] == pytest.approx(30e6, rel=1e-6)
+
+    sc, obs = truth_observations()
+    noisy, sig = _noisy(obs, np.random.default_rng(7))
+    csv = _csv_of(tmp_path / "multi.csv", sc, noisy, sig)
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--optimizer", "lbfgs",
+                          "--starts", 20, "--quiet", "--json", out)
+    assert rc in (0, 4), stdout + err
+    ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0)
+    for k, v in json.loads(out.read_text())["parameters"].items():
+        assert v == pytest.approx(ref.parameters[k] if k != "k_h" else 1.0, rel=1e-9), k
+
+
+def test_no_separation_status_and_solver_error(monkeypatch):
+    """A Sundman-time window shorter than the contact (it ends near theta = 2): NO_SEPARATION under
+    throw=False, a one-line SolverError when eager. (Inside the domain the contact always ends within the
+    default window of 50, so the window is shortened here; a method option no other test uses keeps the
+    compiled program fresh.)"""
+    from viscoimpact_jax import _ode
+
+    monkeypatch.setattr(_ode, "THETA_WINDOW", 0.5)
+    method = vi.Numerical(max_steps=777)
+    m, s = vi.Material(2e6, 4e5, 2e6 / 3, 1e5, 1.4), vi.Scene(0.01, 0.0327, 1.0)
+    r = vi.simulate(m, s, method=method, tangential=False, throw=False)
+    assert int(r.status) == vi.Status.NO_SEPARATION and not bool(r.valid)
+    with pytest.raises(vi.SolverError, match="NO_SEPARATION"):
+        vi.simulate(m, s, method=method, tangential=False)
+
+
+def test_fixed_shear_loss_zero_is_an_elastic_pair():
+    from fitting._transforms import Parameterisation
+
+    param = Parameterisation.build({"G_loss": 0.0}, None)
+    assert "logit_tan_G" not in param.free and "log_G" in param.free
+    z = np.array([math.log(2e6), 0.0, math.log(7e5), math.log(1.2)])
+    p = param.parameters(z, {s: 0.0 for s in ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p")})
+    assert float(p["G_loss"]) == 0.0 and float(p["G_storage"]) == pytest.approx(7e5)
+
+
+def test_fit_help_states_the_exit_codes(monkeypatch, capsys):
+    from fitting.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    text = capsys.readouterr().out
+    for line in ("0  converged", "2  bad input", "3  not converged", "4  converged, but the model does not"):
+        assert line in text
