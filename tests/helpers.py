@@ -88,3 +88,14 @@ def values_and_jacobian(method, outputs):
         return y, valid, J
 
     return jax.jit(jax.vmap(both))
+
+
+def cli_in_process(monkeypatch, capsys, *args):
+    """``viscoimpact`` in this process (its jitted programs are shared with the other tests), without the
+    persistent compilation cache: (exit code, stdout, stderr)."""
+    from fitting.cli import main
+
+    monkeypatch.setenv("VISCOIMPACT_CACHE_DIR", "off")
+    rc = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err

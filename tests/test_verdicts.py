@@ -17,14 +17,7 @@ from fitting import _covariance, _goodness, _loss
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 
-def cli(monkeypatch, capsys, *args):
-    """The CLI in this process (its jitted programs are shared with the other tests); no disk cache."""
-    from fitting.cli import main
-
-    monkeypatch.setenv("VISCOIMPACT_CACHE_DIR", "off")
-    rc = main([str(a) for a in args])
-    out = capsys.readouterr()
-    return rc, out.out, out.err
+from helpers import cli_in_process as cli
 
 
 def write_csv(path, columns: dict) -> None:
