@@ -13,5 +13,6 @@ from ._goodness import Trend as Trend
 from ._identifiability import Identifiability as Identifiability
 from ._lm import LevenbergMarquardt as LevenbergMarquardt
 from ._result import FitResult as FitResult
+from ._result import FitStatus as FitStatus
 from ._result import RowIssue as RowIssue
 from ._transforms import PARAMETERS as PARAMETERS

@@ -22,7 +22,7 @@ from ._lm import LevenbergMarquardt
 from ._loss import pack_data
 from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence
 from ._reach import row_number, unreachable_rows
-from ._result import FitResult, RowIssue
+from ._result import FitResult, FitStatus, RowIssue
 from ._transforms import PARAMETERS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
@@ -108,9 +108,9 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     """
     user_method = vi.Similarity() if method is None else method
     optimizer = LevenbergMarquardt() if optimizer is None else optimizer
-    if isinstance(user_method, vi.ClosedForm):
+    if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
-    method = _for_derivatives(user_method)
+    method = user_method.for_derivatives()
     unreachable = unreachable_rows(impacts, user_method)
     kept = np.arange(impacts.n_rows)
     if unreachable and drop_unreachable:
@@ -123,16 +123,6 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     run = _run(problem, method, optimizer, g, max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed,
                progress=progress, globalize=globalize)
     return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g)
-
-
-def _for_derivatives(method):
-    """The method as the fit's derivative programs run it: Numerical in forward mode (see ``_solve``), Similarity
-    with looped stages (a fit's time goes into compiling, Similarity.unroll_stages)."""
-    if isinstance(method, vi.Numerical):
-        return dataclasses.replace(method, mode="forward")
-    if isinstance(method, vi.Similarity):
-        return dataclasses.replace(method, unroll_stages=False)
-    return method
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,7 +191,7 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
     pr = problem
     z0s = _starts(pr.z0, pr.param.free, n_starts, seed)
     if globalize is None:
-        globalize = not isinstance(method, vi.Numerical)
+        globalize = not method.expensive_to_compile
     data_x, impacts_x = pr.data, pr.impacts
     if globalize and pr.impacts.n_rows > g.explore_rows:
         rows = np.random.default_rng(seed).choice(pr.impacts.n_rows, g.explore_rows, replace=False)
@@ -227,21 +217,22 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
     return out
 
 
-def _status_text(run, best, tol, max_steps) -> tuple[bool, str]:
-    """(converged, the status in words) of the start ``best``."""
+def _status_text(run, best, tol, max_steps) -> tuple[FitStatus, str]:
+    """How the start ``best`` ended, as a ``FitStatus`` and in words."""
     finite = math.isfinite(float(run["loss"][best]))
     steps, gnorm = int(run["steps"][best]), float(run["gnorm"][best])
     if not finite and run["runaway"][best]:
-        return False, ("every candidate ran off along an undetermined direction (a log-parameter moved by more "
-                       f"than e^{run['runaway_limit']:g}); fix a parameter or add observations")
+        return FitStatus.RAN_OFF, ("every candidate ran off along an undetermined direction (a log-parameter moved "
+                                   f"by more than e^{run['runaway_limit']:g}); fix a parameter or add observations")
     if not finite:
-        return False, "the loss is not finite at any start"
+        return FitStatus.NONFINITE_LOSS, "the loss is not finite at any start"
     if run["converged"][best] and gnorm < tol:
-        return True, f"converged: |grad| = {gnorm:.2e} < tol = {tol:g} after {steps} steps"
+        return FitStatus.GRADIENT_BELOW_TOL, f"converged: |grad| = {gnorm:.2e} < tol = {tol:g} after {steps} steps"
     if run["converged"][best]:
-        return True, (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, at the rounding "
-                      f"floor of this problem) after {steps} steps")
-    return False, f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps (max_steps = {max_steps})"
+        return FitStatus.STEP_BELOW_XTOL, (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, "
+                                           f"at the rounding floor of this problem) after {steps} steps")
+    return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
+                                 f"(max_steps = {max_steps})")
 
 
 def _optimum(problem, run, method):
@@ -273,8 +264,8 @@ def _row_issues(impacts, kept, status) -> tuple:
 def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped, g) -> FitResult:
     """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
     pr = problem
-    at, best, loss = _optimum(pr, run, _for_derivatives(user_method))
-    converged, status = _status_text(run, best, run["tol"], run["max_steps"])
+    at, best, loss = _optimum(pr, run, user_method.for_derivatives())
+    result, status = _status_text(run, best, run["tol"], run["max_steps"])
     n_obs = len(pr.observables)
     state = np.rint(at["status"]).astype(int)
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
@@ -300,18 +291,18 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
     invalid = _row_issues(impacts, kept, state)
     goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
-                                _goodness.covariates(pr.impacts), closed_form=isinstance(user_method, vi.ClosedForm),
+                                _goodness.covariates(pr.impacts), closed_form=user_method.approximate,
                                 unreachable=() if dropped else unreachable, invalid_rows=invalid)
     h = run["hist"][best]
     fixed_all = fixed + (("k_h",) if "k_h" in pr.param.fixed_dict else ())
     return FitResult(
         material=material, parameters=values, std_errors=std, correlation=corr, residuals=residuals_,
         predictions={o: at["pred"][j] for j, o in enumerate(pr.observables)}, loss_history=h[~np.isnan(h)],
-        loss=float(loss[best]), converged=converged, status=status, identifiability=ident, fixed=fixed_all,
+        loss=float(loss[best]), converged=result.converged, status=status, identifiability=ident, fixed=fixed_all,
         n_rows=impacts.n_rows, n_steps=int(run["steps"][best]),
         starts={"loss": loss, "converged": np.asarray(run["converged"]) & np.isfinite(loss),
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
-        goodness=goodness, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
+        goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from ._lm import LevenbergMarquardt
 from ._loss import pack_data
-from ._programs import LBFGS, _for_values, _grid_losses, _parameters_batch, _solve, ran_off
+from ._programs import LBFGS, _grid_losses, _parameters_batch, _solve, ran_off
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -138,7 +138,7 @@ def candidates(z0s, impacts, base, data, observables, method, param, tol, optimi
     if not axes or all(o in NORMAL_OBSERVABLES for o in observables):
         return np.concatenate([raw, z0s[:, None, :]], axis=1)
     Z, pts = _grid_points(z0s, free, axes)
-    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=_for_values(method),
+    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=method.for_values(),
                                 param=param))
     # the best point for each value of the first axis (k_p when free, else G'), so that near-degenerate
     # basins along it are all tried; then the overall best ones

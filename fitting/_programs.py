@@ -49,7 +49,7 @@ def _loss_fn(z, base, data, observables, method, param):
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _loss_jit(z, base, data, *, observables, method, param):
     """The loss as its own jitted function: traced once however often the optimiser calls it."""
-    if isinstance(method, vi.Numerical):
+    if not method.reverse_mode:
         # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5 slots
         def f(zz, b, d):
             return _loss_fn(zz, b, d, observables, method, param)[None]
@@ -173,12 +173,6 @@ def _grid_losses(Z, base, data, *, observables, method, param):
     return jnp.where(jnp.isfinite(L), L, jnp.inf)
 
 
-def _for_values(method):
-    """The method for a program of loss values only (no derivatives): Similarity with its stages unrolled, which
-    compiles about as fast as the looped variant without derivatives and runs 6x faster (docs/accuracy.md)."""
-    return dataclasses.replace(method, unroll_stages=True) if isinstance(method, vi.Similarity) else method
-
-
 def ran_off(z, z0, param, runaway):
     """A start whose log-slot moved by more than e^runaway from z0 went off along a flat direction (bool, ...).
     Works on host arrays and on traced ones."""
@@ -201,7 +195,7 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
                                                progress=progress)
     off = ran_off(z, Z0, param, runaway) | flagged
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
-    if not isinstance(optimizer, LevenbergMarquardt) and not isinstance(method, vi.Numerical):
+    if not isinstance(optimizer, LevenbergMarquardt) and not method.expensive_to_compile:
         # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T J's condition
         # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
         # away from the optimum

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 
 import numpy as np
@@ -24,6 +25,20 @@ def describe(obj) -> dict:
     """A method or optimiser as JSON: its class name and, for a dataclass, its options."""
     options = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else {}
     return {"name": type(obj).__name__, "options": options}
+
+
+class FitStatus(enum.Enum):
+    """How a fit ended (``FitResult.result``; ``FitResult.status`` is the same in words, with the numbers)."""
+
+    GRADIENT_BELOW_TOL = "converged: |grad| of the mean loss below tol"
+    STEP_BELOW_XTOL = "converged: the Gauss-Newton step below xtol (the rounding floor of the problem)"
+    MAX_STEPS = "not converged: max_steps reached"
+    RAN_OFF = "not converged: every candidate ran off along an undetermined direction"
+    NONFINITE_LOSS = "not converged: the loss is not finite at any start"
+
+    @property
+    def converged(self) -> bool:
+        return self in (FitStatus.GRADIENT_BELOW_TOL, FitStatus.STEP_BELOW_XTOL)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +67,8 @@ class FitResult:
     material: the fitted ``Material``; parameters / std_errors: name -> value (NaN std error: not determined;
     0: fixed or tied); correlation: over PARAMETERS (NaN rows/cols for fixed or undetermined ones);
     residuals: observable -> weighted residuals per row (NaN where not observed or invalid); predictions:
-    observable -> model values per row; goodness: chi^2, trends and the verdict (``adequate``);
+    observable -> model values per row; result: how it ended (``FitStatus``), status: the same in words;
+    goodness: chi^2, trends and the verdict (``adequate``);
     invalid_rows: rows outside the domain at the optimum; unreachable_rows: rows whose observations the method
     cannot produce (dropped from the fit when ``fit(drop_unreachable=True)``); method, optimizer: what ran.
     """
@@ -73,6 +89,7 @@ class FitResult:
     n_steps: int
     starts: dict  # multi-start: "loss" (n_starts,), "parameters" name -> (n_starts,), "converged"
     goodness: GoodnessOfFit
+    result: FitStatus = FitStatus.GRADIENT_BELOW_TOL
     invalid_rows: tuple = ()
     unreachable_rows: tuple = ()
     dropped_unreachable: bool = False
@@ -102,6 +119,7 @@ class FitResult:
             "determined": {k: bool(v) for k, v in self.determined.items()},
             "fixed": list(self.fixed),
             "converged": bool(self.converged),
+            "result": self.result.name,
             "status": self.status,
             "adequate": g.adequate,
             "chi2": g.chi2, "dof": g.dof, "chi2_per_dof": g.chi2_per_dof, "p_value": g.p_value,

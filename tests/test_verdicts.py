@@ -83,6 +83,7 @@ def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
     assert "rate-dependent" in stdout  # a suggestion, not a promise
     data = json.loads(out.read_text())
     assert data["converged"] is True and data["adequate"] is False
+    assert data["result"] in ("GRADIENT_BELOW_TOL", "STEP_BELOW_XTOL")
     assert data["chi2_per_dof"] > 10 and data["p_value"] < 1e-3
     worst = min(data["goodness"]["trends"], key=lambda t: t["p_value"])
     assert worst["observable"] == "restitution" and worst["covariate"] == "v_normal" and worst["rho"] < -0.9
@@ -450,8 +451,9 @@ def test_runaway_flag_and_its_status():
     assert not ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param, RUNAWAY).any()  # a logit may saturate
     run = {"loss": np.array([np.inf]), "runaway": np.array([True]), "converged": np.array([False]),
            "steps": np.array([7]), "gnorm": np.array([1.0]), "runaway_limit": RUNAWAY}
-    converged, text = _status_text(run, 0, 1e-10, 500)
-    assert not converged and "ran off along an undetermined direction" in text
+    result, text = _status_text(run, 0, 1e-10, 500)
+    assert result is fitting.FitStatus.RAN_OFF and not result.converged
+    assert "ran off along an undetermined direction" in text
 
 
 def test_passed_over_implausible_k_p_is_warned():

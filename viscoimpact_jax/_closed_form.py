@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import jax.numpy as jnp
 
@@ -30,10 +31,22 @@ from ._tangential import (
 @dataclasses.dataclass(frozen=True)
 class ClosedForm:
     """The paper's closed form: Eqs. (34)-(44) for x(t), (66)-(74) for y(t). Fast, approximate
-    (docs/model.md C): the default method."""
+    (docs/model.md C); the default of ``simulate``, not of fitting."""
+
+    approximate: ClassVar[bool] = True  # the equal-work approximation of Eqs. (25), (53): docs/model.md C
+    expensive_to_compile: ClassVar[bool] = False
+    reverse_mode = True  # jax.grad works through it
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return closed_form_rebound(material, scene, tangential)
+
+    def for_derivatives(self) -> "ClosedForm":
+        """The variant for programs that differentiate it (itself)."""
+        return self
+
+    def for_values(self) -> "ClosedForm":
+        """The variant for programs of values only (itself)."""
+        return self
 
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
         return closed_form_trajectory(material, scene, t)

@@ -29,6 +29,7 @@ on CPU); trajectories at user times use diffrax (SaveAt(ts)) on the time-domain 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import diffrax
 import jax
@@ -73,6 +74,21 @@ class Numerical:
             raise ValueError(f"mode must be 'forward' or 'reverse', got {self.mode!r}")
         if not (self.rtol > 0 and self.atol > 0 and self.max_steps > 0):
             raise ValueError("rtol, atol and max_steps must be > 0")
+
+    approximate: ClassVar[bool] = False
+    expensive_to_compile: ClassVar[bool] = True  # derivative programs through the adaptive loop take minutes
+
+    @property
+    def reverse_mode(self) -> bool:
+        """Whether jax.grad works through it (mode="reverse")."""
+        return self.mode == "reverse"
+
+    def for_derivatives(self) -> "Numerical":
+        """The variant for programs that differentiate it: forward mode (jvp, jacfwd)."""
+        return dataclasses.replace(self, mode="forward")
+
+    def for_values(self) -> "Numerical":
+        return self
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return numerical_rebound(self, material, scene, tangential)

@@ -32,6 +32,7 @@ V0x) are flagged ``Status.INACCURATE`` rather than returned as a silent approxim
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import diffrax
 import jax
@@ -86,6 +87,18 @@ class Similarity:
             raise ValueError(f"steps must be an integer >= 1, got {self.steps!r}")
         if not self.tolerance > 0:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance!r}")
+
+    approximate: ClassVar[bool] = False
+    expensive_to_compile: ClassVar[bool] = False
+    reverse_mode = True  # jax.grad works through it
+
+    def for_derivatives(self) -> "Similarity":
+        """The variant for programs that differentiate it: looped stages (they compile 2-5x faster)."""
+        return dataclasses.replace(self, unroll_stages=False)
+
+    def for_values(self) -> "Similarity":
+        """The variant for programs of values only: unrolled stages (they run about 6x faster)."""
+        return dataclasses.replace(self, unroll_stages=True)
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         def one(m, s, omega_x, omega_s):
