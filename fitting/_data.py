@@ -1,4 +1,4 @@
-"""The impacts CSV: schema, validation, and the in-memory ``Impacts`` table (see data/README.md)."""
+"""The CSV schema (docs/csv.md), its one reader for impacts and scenes, and the in-memory ``Impacts`` table."""
 
 from __future__ import annotations
 

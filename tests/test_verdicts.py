@@ -536,3 +536,23 @@ def test_fit_help_states_the_exit_codes(monkeypatch, capsys):
     text = capsys.readouterr().out
     for line in ("0  converged", "2  bad input", "3  not converged", "4  converged, but the model does not"):
         assert line in text
+
+
+def test_cli_method_numerical(tmp_path, monkeypatch, capsys):
+    """--method numerical reaches fit(): 4 normal impacts made by the numerical method itself, k_p fixed:
+    E' and E'' recovered, adequate (the rows have sigmas)."""
+    R = np.array([0.004, 0.006, 0.008, 0.01])
+    m, V = 4 / 3 * math.pi * R**3 * 7800, np.array([0.5, 1.0, 1.5, 2.0])
+    method = vi.Numerical(rtol=1e-10, atol=1e-13)
+    r = vi.simulate(vi.Material(5e6, 0.6e6, 1.6e6, 0.5e6, 1.2), vi.Scene(R, m, V), method=method, tangential=False)
+    e, tau = np.asarray(r.restitution), np.asarray(r.contact_time)
+    csv, out = tmp_path / "num.csv", tmp_path / "num.json"
+    write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "restitution": e,
+                    "restitution_sigma": 1e-3 * e, "contact_time_s": tau, "contact_time_s_sigma": 1e-3 * tau})
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "numerical", "--fix", "k_p=1.2", "--quiet",
+                          "--json", out)
+    assert rc == 0, stdout + err
+    data = json.loads(out.read_text())
+    assert data["method"]["name"] == "Numerical" and data["adequate"] is True
+    assert data["parameters"]["E_storage"] == pytest.approx(5e6, rel=1e-4)
+    assert data["parameters"]["E_loss"] == pytest.approx(0.6e6, rel=1e-4)
