@@ -201,8 +201,8 @@ def noisy_normal_impacts(n=40):
 
 
 def test_per_observable_noise_without_sigmas():
-    """No sigma columns: the error bars match those of the same fit given the true sigmas (one pooled variance
-    made them 3-10x off)."""
+    """No sigma columns: the error bars match those of the same fit given the true sigmas, within 30 % (one
+    pooled variance for both observables cannot: their relative noise differs 25-fold)."""
     R, m, V, e, tau = noisy_normal_impacts()
     kw = dict(method=vi.ClosedForm(), fix={"k_p": 0.9})
     bare = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau), **kw)
