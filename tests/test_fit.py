@@ -63,8 +63,8 @@ def _noisy(obs, rng, level=0.02):
 
 
 # The calibration truth of the coverage test below. At TRUTH (away from the default guesses) 2 % noise leaves
-# k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma coverage was 0.40 and the
-# worst error 32 standard errors, with the fit at a lower loss than the local fit from the truth (measured;
+# k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma coverage was 0.50 and the
+# worst error 28 standard errors, with the fit at a lower loss than the local fit from the truth (measured;
 # Gauss-Newton bars do not describe such a valley, which is issue 16's subject). The coverage test keeps the
 # truth where the valley is straight enough for Gauss-Newton to be calibrated.
 CALIBRATION_TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
