@@ -1,8 +1,11 @@
-"""simulate_batch at scale: 10^7 scenes in bounded memory, peak RSS measured (resource.getrusage).
+"""simulate_batch at scale: 10^7 scenes in bounded memory, peak RSS measured (VmHWM of /proc/self/status).
 
 Run: python benchmarks/bench_batch.py [--n 10000000] [--outputs restitution,contact_time,v_tangential_exit]
        [--method closed-form|numerical] [--chunk-size 131072] [--float32]
-Each run is its own process, so ru_maxrss is this job's peak. The inputs alone (5 float64 arrays) take
+Each run is its own process and reads its own high-water mark, VmHWM: Linux carries getrusage's ru_maxrss
+across fork and exec, so a run started by a large process (a long pytest session: 2.68 GiB measured where the
+job's own peak was 0.99 GiB) would report its parent's peak; ru_maxrss is the fallback where /proc is
+missing. The inputs alone (5 float64 arrays) take
 40 bytes per scene and the outputs 8 per output plus 5 (valid, status): 10^7 scenes hold about 0.8 GB of
 numpy arrays before JAX allocates anything.
 """
@@ -20,6 +23,14 @@ import numpy as np
 
 
 def rss_gib() -> float:
+    """Peak resident set size of this process [GiB]."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2**20  # kB
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
 
 
