@@ -37,32 +37,24 @@ def count_rows(path) -> int:
     return max(n + (last != b"\n") - 1, 0)
 
 
-def checked_material(spec):
-    """The --material as a ``Material``; DomainError (exit 2) naming the parameter and its bound when it lies
-    outside the model's domain (a batch would otherwise give filler values for every row)."""
+def material_and_method(args):
+    """The --material as a ``Material`` and the method: --method when given; else the method of the fit JSON
+    given as --material; else the closed form. DomainError (exit 2) naming the parameter and its bound when the
+    material lies outside the model's domain (a batch would otherwise give filler values for every row)."""
     import numpy as np
 
     import viscoimpact_jax as vi
     from viscoimpact_jax import _domain
 
+    from ._cli_common import method_from_name
     from ._scenes import parse_material
 
-    material = vi.Material(**parse_material(spec))
+    params, fit_method = parse_material(args.material)
+    material = vi.Material(**params)
     scene = vi.Scene(0.01, 0.01, 1.0)  # any valid scene: only the material's own bounds are checked here
     _domain.raise_for_status(material, scene, np.asarray(_domain.input_status(material, scene)), np.nan)
-    return material
-
-
-def chosen_method(args):
-    """--method when given; else the method named by a fit JSON given as --material; else the closed form."""
-    import viscoimpact_jax as vi
-
-    from ._scenes import material_method
-    from ._cli_common import method_from_name as _method
-
-    if args.method:
-        return _method(args.method)
-    return material_method(args.material) or vi.ClosedForm()
+    method = method_from_name(args.method) if args.method else fit_method or vi.ClosedForm()
+    return material, method
 
 
 class _InvalidRows:
@@ -76,11 +68,13 @@ class _InvalidRows:
     def add(self, first_row, status):
         import numpy as np
 
+        import viscoimpact_jax as vi
+
         bad = np.flatnonzero(status != 0)
         self.count += bad.size
         self.rows += [int(first_row + i) for i in bad[: max(self.KEEP - len(self.rows), 0)]]
         for code in np.unique(status[bad]):
-            name = __import__("viscoimpact_jax").Status(int(code)).name
+            name = vi.Status(int(code)).name
             self.by_status[name] = self.by_status.get(name, 0) + int(np.sum(status[bad] == code))
 
     def text(self, total) -> str:
@@ -103,9 +97,8 @@ def cmd_simulate(args) -> int:
 
     if os.path.abspath(args.out) == os.path.abspath(args.csv):
         raise UsageError(f"refusing to overwrite the input file {args.csv}")
-    material = checked_material(args.material)
+    material, method = material_and_method(args)
     outputs = _outputs(args.outputs)
-    method = chosen_method(args)
     start, total, expected = time.perf_counter(), 0, count_rows(args.csv)
     invalid = _InvalidRows()
     columns = ["radius_m", "mass_kg", "v_normal_mps", "v_tangential_mps", "spin_radps", *outputs, "valid", "status"]
@@ -143,9 +136,8 @@ def cmd_sensitivity(args) -> int:
     from ._scenes import iter_scenes
     from ._cli_common import EXIT_OK, UsageError
 
-    material = checked_material(args.material)
+    material, method = material_and_method(args)
     outputs = _outputs(args.outputs)
-    method = chosen_method(args)
     if args.scenes:
         parts = [a for _, a in iter_scenes(args.scenes)]
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

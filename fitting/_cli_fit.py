@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 import warnings
-
 
 from ._cli_common import parse_assignments
 
@@ -70,7 +70,7 @@ FIT_EPILOG = """exit codes:
 
 def register(sub) -> None:
     p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)",
-                       epilog=FIT_EPILOG, formatter_class=__import__("argparse").RawDescriptionHelpFormatter)
+                       epilog=FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("csv", help="impacts CSV")
     p.add_argument("--method", default="similarity",
                    help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), numerical "

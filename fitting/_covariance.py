@@ -14,14 +14,19 @@ SLOT_PARAMETER = {"log_E": "E_storage", "logit_tan_E": "E_loss", "log_G": "G_sto
                   "log_k_p": "k_p"}
 
 
+def observable_dof(counts, n_params) -> np.ndarray:
+    """Degrees of freedom of each observable: its n_j observed values less its share n_j / n of the k fitted
+    parameters (at least 1). counts: (n_obs,) observed values per observable."""
+    n_j = np.asarray(counts, dtype=np.float64)
+    return np.maximum(n_j - n_params * n_j / max(n_j.sum(), 1.0), 1.0)
+
+
 def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
     """The noise variance of each observable's weighted residuals: 1 where the CSV gives sigmas; else the
     observable's own residual variance sum(r^2) / (n_j - k n_j / n), with the k fitted parameters shared out
     by the observable's share n_j / n of the observed values. r, cells: (n_obs, n_rows) residuals and the
     observed, valid cells; sigma_given: (n_obs,) bool."""
-    n_j = cells.sum(axis=1)
-    n = max(int(n_j.sum()), 1)
-    dof = np.maximum(n_j - n_params * n_j / n, 1.0)
+    dof = observable_dof(cells.sum(axis=1), n_params)
     own = np.where(cells, r, 0.0) ** 2
     floor = np.finfo(np.float64).eps ** 2  # noise-free data: error bars of zero size, not a division by zero
     return np.where(sigma_given, 1.0, np.maximum(own.sum(axis=1) / dof, floor))

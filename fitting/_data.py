@@ -19,8 +19,14 @@ OBSERVATIONS = {
     "spin_exit_radps": "spin_exit",
 }
 SIGMA_SUFFIX = "_sigma"
-INPUT_COLUMNS = ("radius_m", "mass_kg", "density_kgm3", "v_normal_mps", "v_tangential_mps", "spin_radps")
-KNOWN_COLUMNS = set(INPUT_COLUMNS) | set(OBSERVATIONS) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
+# The CSV schema, column -> unit: one table for impacts and scenes. docs/csv.md describes each column and is
+# tested against it (tests/test_data.py); each observation may also have a column <observation>_sigma.
+SCHEMA = {
+    "radius_m": "m", "mass_kg": "kg", "density_kgm3": "kg/m^3", "v_normal_mps": "m/s", "v_tangential_mps": "m/s",
+    "spin_radps": "rad/s", "restitution": "-", "contact_time_s": "s", "v_tangential_exit_mps": "m/s",
+    "spin_exit_radps": "rad/s",
+}
+KNOWN_COLUMNS = set(SCHEMA) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
 
 
 class DataError(ValueError):
@@ -94,22 +100,6 @@ class Impacts:
 
 def _fail(path, msg):
     raise DataError(f"{path}: {msg}")
-
-
-# The CSV schema: column -> (unit, what it is). One table for impacts and scenes; docs/csv.md is tested
-# against it (tests/test_data.py).
-SCHEMA = {
-    "radius_m": ("m", "sphere radius R, > 0 (required)"),
-    "mass_kg": ("kg", "sphere mass m, > 0 (this or density_kgm3 required)"),
-    "density_kgm3": ("kg/m^3", "density of a solid sphere, m = (4/3) pi R^3 rho, > 0 (instead of mass_kg)"),
-    "v_normal_mps": ("m/s", "normal approach speed V0x, > 0 (required)"),
-    "v_tangential_mps": ("m/s", "tangential velocity V0y (optional, default 0)"),
-    "spin_radps": ("rad/s", "initial spin omega_zi, positive when R omega_zi points along V0y (optional, default 0)"),
-    "restitution": ("-", "measured normal restitution, in (0, 1]"),
-    "contact_time_s": ("s", "measured contact duration, > 0"),
-    "v_tangential_exit_mps": ("m/s", "measured tangential exit velocity y'(tau_x)"),
-    "spin_exit_radps": ("rad/s", "measured exit spin"),
-}
 
 
 def read_header(path, first_line: str) -> tuple[str, list]:

@@ -28,8 +28,6 @@ from ._transforms import PARAMETERS, Parameterisation
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
 
 
-
-
 class ClosedFormBiasWarning(UserWarning):
     """A fit with the closed form: the paper's approximation, biased on rebounds of the nonlinear equations."""
 
@@ -122,7 +120,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     g = Globalization() if globalization is None else globalization
     run = _run(problem, method, optimizer, g, max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed,
                progress=progress, globalize=globalize)
-    return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g)
+    return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
+                   max_steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,18 +211,17 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
         z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, g)
         sel = np.arange(n_s)
         out = jax.device_get(local(z[sel, pick], runaway[sel, pick]))
-    out.update(implausible=implausible, first_candidates=cands[:, 0], tol=tol, max_steps=max_steps,
-               runaway_limit=g.runaway)
+    out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out
 
 
-def _status_text(run, best, tol, max_steps) -> tuple[FitStatus, str]:
+def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
     """How the start ``best`` ended, as a ``FitStatus`` and in words."""
     finite = math.isfinite(float(run["loss"][best]))
     steps, gnorm = int(run["steps"][best]), float(run["gnorm"][best])
     if not finite and run["runaway"][best]:
         return FitStatus.RAN_OFF, ("every candidate ran off along an undetermined direction (a log-parameter moved "
-                                   f"by more than e^{run['runaway_limit']:g}); fix a parameter or add observations")
+                                   f"by more than e^{runaway:g}); fix a parameter or add observations")
     if not finite:
         return FitStatus.NONFINITE_LOSS, "the loss is not finite at any start"
     if run["converged"][best] and gnorm < tol:
@@ -261,18 +259,19 @@ def _row_issues(impacts, kept, status) -> tuple:
     return tuple(out)
 
 
-def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped, g) -> FitResult:
+def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped, g, tol,
+            max_steps) -> FitResult:
     """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
     pr = problem
     at, best, loss = _optimum(pr, run, user_method.for_derivatives())
-    result, status = _status_text(run, best, run["tol"], run["max_steps"])
+    result, status = _status_text(run, best, tol, max_steps, g.runaway)
     n_obs = len(pr.observables)
     state = np.rint(at["status"]).astype(int)
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
     sigma_given = np.array([pr.impacts.sigma.get(o) is not None for o in pr.observables])
     k = len(pr.param.free)
-    s2 = _covariance.observable_variances(np.nan_to_num(r), cells, sigma_given, k)
+    s2 = _covariance.observable_variances(r, cells, sigma_given, k)
     weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
     J_z, H = at["JT"].T, at["dlogp_dz"]
     free_idx = _covariance.slot_parameters(H, pr.param.free)
@@ -291,19 +290,30 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
     invalid = _row_issues(impacts, kept, state)
     goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
-                                _goodness.covariates(pr.impacts), closed_form=user_method.approximate,
+                                _goodness.covariates(pr.impacts), approximate_method=user_method.approximate,
                                 unreachable=() if dropped else unreachable, invalid_rows=invalid)
     h = run["hist"][best]
     fixed_all = fixed + (("k_h",) if "k_h" in pr.param.fixed_dict else ())
     return FitResult(
-        material=material, parameters=values, std_errors=std, correlation=corr, residuals=residuals_,
-        predictions={o: at["pred"][j] for j, o in enumerate(pr.observables)}, loss_history=h[~np.isnan(h)],
+        material=material, parameters=values, std_errors=std, correlation=corr,
+        residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
+        predictions={o: _all_rows(at["pred"][j], kept, impacts.n_rows) for j, o in enumerate(pr.observables)},
+        loss_history=h[~np.isnan(h)],
         loss=float(loss[best]), converged=result.converged, status=status, identifiability=ident, fixed=fixed_all,
         n_rows=impacts.n_rows, n_steps=int(run["steps"][best]),
         starts={"loss": loss, "converged": np.asarray(run["converged"]) & np.isfinite(loss),
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables)
+
+
+def _all_rows(values, kept, n_rows) -> np.ndarray:
+    """Per-row values of the fitted rows, at their places among all n_rows rows (NaN where a row was dropped)."""
+    if kept.size == n_rows:
+        return values
+    out = np.full(n_rows, np.nan, dtype=np.result_type(values, np.float32))
+    out[kept] = values
+    return out
 
 
 def _k_p_warnings(run, best, values, k_p_free, g) -> list:

@@ -21,6 +21,8 @@ import math
 import numpy as np
 import pandas as pd
 
+from ._covariance import observable_dof
+
 P_INADEQUATE = 1e-3  # p-values below this make a fit inadequate (chi^2 or a trend)
 MIN_TREND_ROWS = 10  # fewer observed rows: no trend test
 COVARIATES = ("v_normal", "incidence_angle", "radius")
@@ -124,13 +126,13 @@ def covariates(impacts) -> dict:
 
 
 def _observable_fits(residuals, sigma_given, n_params):
-    n_total = sum(int(np.sum(~np.isnan(r))) for r in residuals.values())
+    dofs = observable_dof([np.sum(~np.isnan(r)) for r in residuals.values()], n_params)
     out = {}
-    for o, r in residuals.items():
+    for (o, r), dof in zip(residuals.items(), dofs):
         rr = r[~np.isnan(r)]
         fit = ObservableFit(n=int(rr.size), rms=float(np.sqrt(np.mean(rr**2))) if rr.size else math.nan)
         if sigma_given[o] and rr.size:
-            dof = max(rr.size - n_params * rr.size / max(n_total, 1), 1.0)
+            dof = float(dof)
             chi2 = float(np.sum(rr**2))
             fit = dataclasses.replace(fit, chi2=chi2, dof=dof, p_value=chi2_sf(chi2, dof))
         out[o] = fit
@@ -150,9 +152,9 @@ def _trends(residuals, covs):
     return tuple(out)
 
 
-def _suggestions(bad_trends, closed_form) -> tuple:
+def _suggestions(bad_trends, approximate_method) -> tuple:
     tips = []
-    if closed_form:
+    if approximate_method:
         tips.append("the closed form is an approximation of the model's equations: --method similarity may fit "
                     "better")
     if any(t.covariate == "v_normal" for t in bad_trends):
@@ -165,11 +167,12 @@ def _suggestions(bad_trends, closed_form) -> tuple:
     return tuple(tips)
 
 
-def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, closed_form: bool = False,
+def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, approximate_method: bool = False,
            unreachable=(), invalid_rows=()) -> GoodnessOfFit:
     """The verdict from the weighted residuals at the optimum (observable -> (n_rows,), NaN where not
     observed or invalid), whether each observable has sigmas, the number of fitted parameters, the
-    covariates (``covariates``), and the rows the method cannot produce or that are invalid at the optimum."""
+    covariates (``covariates``), whether the method is an approximation of the model's equations (the closed
+    form), and the rows the method cannot produce or that are invalid at the optimum."""
     per = _observable_fits(residuals, sigma_given, n_params)
     trends = _trends(residuals, covs)
     problems = []
@@ -201,5 +204,5 @@ def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, clo
         adequate = True
     else:
         adequate = None
-    suggestions = _suggestions(bad_trends, closed_form) if problems else ()
+    suggestions = _suggestions(bad_trends, approximate_method) if problems else ()
     return GoodnessOfFit(per, trends, tuple(problems), suggestions, adequate, **total)

@@ -46,17 +46,6 @@ def _unpack(table, mask):
             "scale": table[5 + n_obs:]}
 
 
-def all_sigma_given(impacts, observables) -> bool:
-    """True when every fitted observable comes with its sigma (then the covariance is not rescaled)."""
-    return all(impacts.sigma.get(o) is not None for o in observables)
-
-
-def predictions(material, data, observables, method):
-    """Model values (a tuple: one (n_rows,) array per observable) and validity (n_rows,); see ``statuses``."""
-    pred, status = statuses(material, data, observables, method)
-    return pred, status == 0
-
-
 def statuses(material, data, observables, method):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,). The closed form
     runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
@@ -91,4 +80,5 @@ def weighted(pred, valid, data):
 
 def residuals(material, data, observables, method):
     """Weighted residuals of the model for ``material`` (see ``weighted``)."""
-    return weighted(*predictions(material, data, observables, method), data)
+    pred, status = statuses(material, data, observables, method)
+    return weighted(pred, status == 0, data)

@@ -63,11 +63,9 @@ def verdict(result) -> str:
 
 def quality(result) -> str:
     lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}"]
-    for o, r in result.residuals.items():
-        rr = r[~np.isnan(r)]
-        f = result.goodness.per_observable[o]
+    for o, f in result.goodness.per_observable.items():
         chi = "" if f.chi2 is None else f"  chi^2/dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.3g})"
-        lines.append(f"  {o:<18} n = {rr.size:<4d} RMS weighted residual = {np.sqrt(np.mean(rr**2)):.4g}{chi}")
+        lines.append(f"  {o:<18} n = {f.n:<4d} RMS weighted residual = {f.rms:.4g}{chi}")
     lines += _goodness_lines(result.goodness)
     title = "unreachable rows (dropped)" if result.dropped_unreachable else "unreachable rows"
     lines += _rows_text(title, result.unreachable_rows)

@@ -58,15 +58,12 @@ def _read_json(spec: str) -> dict:
         raise UsageError(f"--material {spec}: cannot read JSON: {e}") from None
 
 
-def material_method(spec: str):
-    """The method a fit JSON names ("method": {"name", "options"}), built with its options; None otherwise."""
+def _fit_method(spec: str, entry):
+    """The method a fit JSON names ("method": {"name", "options"}), built with its options; None without one."""
     from ._cli_common import UsageError
 
     import viscoimpact_jax as vi
 
-    if not _is_file(spec):
-        return None
-    entry = _read_json(spec).get("method")
     if not isinstance(entry, dict):
         return None
     cls = {"ClosedForm": vi.ClosedForm, "Similarity": vi.Similarity, "Numerical": vi.Numerical}.get(entry.get("name"))
@@ -78,14 +75,17 @@ def material_method(spec: str):
         raise UsageError(f"--material {spec}: method options: {e}") from None
 
 
-def parse_material(spec: str) -> dict:
+def parse_material(spec: str) -> tuple[dict, object]:
     """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
-    the JSON written by `viscoimpact fit --json` (its "parameters", k_h included)."""
+    the JSON written by `viscoimpact fit --json` (its "parameters", k_h included), and the method that JSON
+    names (None for NAME=VALUE lists and JSON without one)."""
     from ._cli_common import UsageError
 
+    method = None
     if _is_file(spec):
         data = _read_json(spec)
         params = data.get("parameters", data)
+        method = _fit_method(spec, data.get("method"))
     else:
         from ._cli_common import parse_assignments
 
@@ -96,4 +96,4 @@ def parse_material(spec: str) -> dict:
         raise UsageError(f"--material: unknown parameter(s) {sorted(unknown)}; use {', '.join(MATERIAL_NAMES)}")
     if missing:
         raise UsageError(f"--material: missing {', '.join(missing)}")
-    return {k: float(v) for k, v in params.items()}
+    return {k: float(v) for k, v in params.items()}, method

@@ -73,7 +73,7 @@ def test_schema_table_in_the_docs_matches_the_reader():
 
     text = (pathlib.Path(__file__).parents[1] / "docs" / "csv.md").read_text()
     documented = dict(re.findall(r"^\| `([a-z_0-9]+)` \| ([^|]+?) \|", text, flags=re.M))
-    assert documented == {name: unit for name, (unit, _) in SCHEMA.items()}
+    assert documented == SCHEMA
     assert set(SCHEMA) | {c for c in KNOWN_COLUMNS if c.endswith("_sigma")} == KNOWN_COLUMNS
 
 

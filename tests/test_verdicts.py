@@ -227,10 +227,16 @@ def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, c
     assert rc == 4, stdout
     assert "unreachable rows: 2" in stdout and "row 4:" in stdout and "row 10:" in stdout
     assert "below 0.5171" in stdout
+    png, out = tmp_path / "dropped.png", tmp_path / "dropped.json"
     rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
-                        "--drop-unreachable")
+                        "--drop-unreachable", "--plot", png, "--json", out)
     assert rc == 0, stdout
     assert "unreachable rows (dropped): 2" in stdout
+    # the per-row arrays keep the CSV's rows (NaN at the dropped ones), so the plot lines them up with the data
+    assert png_size(png)[0] > 0
+    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_p": 0.9}, drop_unreachable=True)
+    assert res.predictions["restitution"].shape == (42,) and np.isnan(res.predictions["restitution"][[2, 8]]).all()
+    assert np.isfinite(res.predictions["restitution"][[0, 1, 3, 7, 9]]).all()
 
 
 def test_covariance_never_raises_on_a_saturated_slot():
@@ -450,8 +456,8 @@ def test_runaway_flag_and_its_status():
     assert ran_off(z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param, RUNAWAY).all()  # log G' ran off
     assert not ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param, RUNAWAY).any()  # a logit may saturate
     run = {"loss": np.array([np.inf]), "runaway": np.array([True]), "converged": np.array([False]),
-           "steps": np.array([7]), "gnorm": np.array([1.0]), "runaway_limit": RUNAWAY}
-    result, text = _status_text(run, 0, 1e-10, 500)
+           "steps": np.array([7]), "gnorm": np.array([1.0])}
+    result, text = _status_text(run, 0, 1e-10, 500, RUNAWAY)
     assert result is fitting.FitStatus.RAN_OFF and not result.converged
     assert "ran off along an undetermined direction" in text
 

@@ -66,17 +66,18 @@ def _mesh(devices=None):
     return Mesh(np.asarray(devices), ("scenes",))
 
 
-def _chunking(n, n_dev, chunk_size, block_size, requested_block):
+def _chunking(n, n_dev, chunk_size, block_size, blocked: bool):
     """(chunk, block): scenes per chunk, at most n and a multiple of the device count (and of n_dev * block),
-    and scenes per cache block, or None. Blocking pays off for the closed form's tangential part (~30
-    intermediates), so callers pass ``block_size`` only there; ``requested_block`` is validated either way."""
+    and scenes per cache block, or None when not ``blocked``. Blocking pays off for the closed form's tangential
+    part (~30 intermediates); the normal part alone fuses into a few loops that XLA already runs on all cores,
+    and blocking made it 2-3x slower."""
     chunk = int(chunk_size or DEFAULT_CHUNK)
     if chunk <= 0:
         raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
-    if requested_block is not None and int(requested_block) <= 0:
-        raise ValueError(f"block_size must be > 0 or None, got {requested_block}")
+    if block_size is not None and int(block_size) <= 0:
+        raise ValueError(f"block_size must be > 0 or None, got {block_size}")
     chunk = -(-min(chunk, max(n, 1)) // n_dev) * n_dev
-    block = int(block_size) if block_size is not None else None
+    block = int(block_size) if block_size is not None and blocked else None
     if block is not None and chunk > n_dev * block:
         chunk = -(-chunk // (n_dev * block)) * (n_dev * block)
     return chunk, block
@@ -123,8 +124,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     tangential = needs_tangential(outputs, scenes)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
-    chunk, block = _chunking(n, n_dev, chunk_size, block_size if tangential and isinstance(method, ClosedForm)
-                             else None, block_size)
+    chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and isinstance(method, ClosedForm))
     batched = NamedSharding(mesh, PartitionSpec("scenes"))
     replicated = NamedSharding(mesh, PartitionSpec())
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}
