@@ -18,8 +18,6 @@ def cmd_fit(args) -> int:
 
     from viscoimpact_jax._io import atomic_write_json
 
-    import viscoimpact_jax as vi
-
     from . import LBFGS, LevenbergMarquardt, _report, fit, load_impacts
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
     from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
@@ -30,7 +28,7 @@ def cmd_fit(args) -> int:
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
     impacts = load_impacts(args.csv)
     method = _method(args.method)
-    if isinstance(method, vi.ClosedForm):
+    if method.approximate:
         print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
     optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt()}
     if args.optimizer not in optimizers:

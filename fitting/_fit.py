@@ -18,11 +18,11 @@ from . import _covariance, _goodness
 from ._data import Impacts
 from ._globalization import Globalization, candidates, rank_candidates
 from ._identifiability import identifiability
-from ._lm import LevenbergMarquardt
 from ._loss import pack_data
 from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence
 from ._reach import row_number, unreachable_rows
 from ._result import FitResult, FitStatus, RowIssue
+from ._solvers import RESULTS, as_solver
 from ._transforms import PARAMETERS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
@@ -86,9 +86,10 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
         fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
-        optimizer: ``fitting.LevenbergMarquardt()`` (default: a trust-region Gauss-Newton solver on the
-            residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed form its result is
-            polished by at most 5 Gauss-Newton steps), or any optax GradientTransformation.
+        optimizer: a solver (``fitting._solvers``): ``fitting.LevenbergMarquardt()`` (default: a trust-region
+            Gauss-Newton solver on the residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed
+            form its result is polished by at most 5 Gauss-Newton steps), ``fitting.Optax(transformation)``, or a
+            bare optax GradientTransformation (wrapped in ``Optax``).
         max_steps: stop after max_steps optimiser steps.
         tol: stop when |grad| of the mean loss < tol (in z-space); the LM also stops, converged, when its
             Gauss-Newton step is below its xtol.
@@ -105,7 +106,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
     """
     user_method = vi.Similarity() if method is None else method
-    optimizer = LevenbergMarquardt() if optimizer is None else optimizer
+    optimizer = as_solver(optimizer)
     if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
     method = user_method.for_derivatives()
@@ -224,9 +225,10 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
                                    f"by more than e^{runaway:g}); fix a parameter or add observations")
     if not finite:
         return FitStatus.NONFINITE_LOSS, "the loss is not finite at any start"
-    if run["converged"][best] and gnorm < tol:
+    code = RESULTS(int(run["result"][best]))
+    if code == RESULTS.successful:
         return FitStatus.GRADIENT_BELOW_TOL, f"converged: |grad| = {gnorm:.2e} < tol = {tol:g} after {steps} steps"
-    if run["converged"][best]:
+    if code == RESULTS.step_below_xtol:
         return FitStatus.STEP_BELOW_XTOL, (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, "
                                            f"at the rounding floor of this problem) after {steps} steps")
     return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
@@ -301,7 +303,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         loss_history=h[~np.isnan(h)],
         loss=float(loss[best]), converged=result.converged, status=status, identifiability=ident, fixed=fixed_all,
         n_rows=impacts.n_rows, n_steps=int(run["steps"][best]),
-        starts={"loss": loss, "converged": np.asarray(run["converged"]) & np.isfinite(loss),
+        starts={"loss": loss, "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables)

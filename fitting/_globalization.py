@@ -21,9 +21,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ._lm import LevenbergMarquardt
 from ._loss import pack_data
-from ._programs import LBFGS, _grid_losses, _parameters_batch, _solve, ran_off
+from ._programs import _grid_losses, _parameters_batch, _solve, ran_off
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -40,7 +39,7 @@ class Globalization:
     candidates: the overall best grid points kept besides one per k_p value.
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
     explore_steps: optimiser steps per candidate while ranking, for L-BFGS and optax optimisers;
-        explore_steps_lm: the same for Levenberg-Marquardt, which converges in 5-10 steps.
+        explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in 5-10 steps).
     normal_steps: optimiser steps of the normal presolve (step 2).
     runaway: a log-parameter that moved by more than e^runaway from its start went off along an undetermined
         direction: such a candidate is dropped, and a fit whose every candidate did is not converged.
@@ -78,7 +77,7 @@ class Globalization:
         return (k_p >= self.k_p_range[0]) & (k_p <= self.k_p_range[1])
 
     def explore_steps_for(self, optimizer) -> int:
-        return self.explore_steps_lm if isinstance(optimizer, LevenbergMarquardt) else self.explore_steps
+        return self.explore_steps_lm if optimizer.few_steps else self.explore_steps
 
 
 def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g):
@@ -90,9 +89,8 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     if not (normal_obs and normal_slots):
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
-    solver = optimizer if isinstance(optimizer, LevenbergMarquardt) else LBFGS()
     zn = _solve(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
-                method=method, param=param.with_free(normal_slots), optimizer=solver, max_steps=g.normal_steps)[0]
+                method=method, param=param.with_free(normal_slots), optimizer=optimizer.presolver(), max_steps=g.normal_steps)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
     if "log_E" in normal_slots and "log_k_p" in free:

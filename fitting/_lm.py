@@ -1,4 +1,5 @@
-"""Trust-region Levenberg-Marquardt on the weighted residuals: a jitted alternative to optax L-BFGS for ``fit``.
+"""Trust-region Levenberg-Marquardt on the weighted residuals: the numerics behind ``fitting.LevenbergMarquardt``
+(``fitting._solvers``).
 
 The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each accepted step
 costs one forward-mode pass for the normal equations, H = J^T J and g = J^T r, with the k tangent
@@ -14,31 +15,11 @@ it lowers the cost.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 
 XTOL_EPS = 16.0  # the xtol test never asks for less than 16 eps: 1.9e-6 in float32 (float64 keeps xtol = 1e-10)
 NEWTON_ITERATIONS = 12  # for lambda; the trust-region step need not meet |delta| = Delta exactly
-
-
-@dataclasses.dataclass(frozen=True)
-class LevenbergMarquardt:
-    """Configuration of the trust-region Levenberg-Marquardt solver; ``fit(..., optimizer=LevenbergMarquardt())``.
-
-    initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
-    None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
-    xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more; at
-    least 16 eps of the dtype (float32: 1.9e-6).
-    Converged: the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol (relative),
-    as scipy's ``least_squares`` xtol test. |grad| < tol alone is not enough (along weakly determined
-    directions a small gradient can still leave z ~1e-6 off) and not always reachable: on 1000 rows with
-    2 % noise, |grad| of the mean loss scatters over 4e-11-3e-10 at the optimum (steps of 1e-14 in z).
-    """
-
-    initial_radius: float | None = None
-    xtol: float = 1e-10
 
 
 def sum_of_squares(r):
@@ -101,7 +82,7 @@ def trust_region_step(H, g, radius):
     return jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0), inside
 
 
-def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config: LevenbergMarquardt):
+def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config):
     """Minimise 0.5 |r(z)|^2 / n from z0 (1-D). Returns z, mean loss, |grad of the mean loss|, steps,
     loss history (max_steps,), like the L-BFGS loop of ``fit``, and whether it converged: the Gauss-Newton
     step from z is below xtol (scipy's ``xtol`` test), or |grad| < tol. It stops when the step is below

@@ -51,7 +51,7 @@ def statuses(material, data, observables, method):
     runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
     Kept apart, not stacked: stacking the forward-mode tangents tripled the cost of the normal equations
     (docs/architecture.md, "Measured design choices")."""
-    if isinstance(method, vi.ClosedForm):
+    if method.scene_factored:
         m = material
         out, status = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
                                            data["factors"], outputs=observables, return_status=True)

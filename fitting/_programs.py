@@ -1,36 +1,26 @@
 """The fit's jitted programs: residuals, loss, the multi-start solvers and the report at the optimum.
 
 Each is traced once per (observables, method, parameterisation, optimiser) and data shape; ``fitting._fit``
-composes them. Solvers: ``LevenbergMarquardt`` (``fitting._lm``) or an optax optimiser in one while_loop."""
+composes them. The solvers themselves are in ``fitting._solvers``."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
-from . import _lm
-from ._lm import LevenbergMarquardt, sum_of_squares, value_and_tangents
+from ._lm import sum_of_squares, value_and_tangents
 from ._loss import residuals, statuses, weighted
+from ._solvers import RESULTS, LevenbergMarquardt, Objective, Solution
 from ._transforms import PARAMETERS
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
 POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _local_fit)
-
-
-@dataclasses.dataclass(frozen=True)
-class LBFGS:
-    """optax.lbfgs() with its zoom line search, in the same jitted loop as any optax optimiser; with the closed
-    form its result is polished by at most POLISH_STEPS Gauss-Newton steps. Slower end to end than
-    ``LevenbergMarquardt`` (the default) with the nonlinear methods (README, "Fitting")."""
-
 
 
 # --- the jitted solver --------------------------------------------------------------------------------
@@ -58,48 +48,14 @@ def _loss_jit(z, base, data, *, observables, method, param):
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
-def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None):
-    """Minimise from each row of z0 (vmapped multi-start); returns z, loss, grad norm, steps, history,
-    converged (|grad| < tol for an optax optimiser; see ``_lm.solve`` for the LM)."""
-    if isinstance(optimizer, LevenbergMarquardt):
-        rfun = functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
-                                 param=param)
-        def one(z):
-            return _lm.solve(rfun, z, jnp.sum(data["mask"]), tol, max_steps, optimizer)
-        if z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
-            return jax.tree_util.tree_map(lambda a: a[None], one(z0[0]))
-        return jax.vmap(one)(z0)
-    fun = functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param)
-    lbfgs = isinstance(optimizer, LBFGS)
-    opt = optax.lbfgs() if lbfgs else optax.with_extra_args_support(optimizer)
-    vg = optax.value_and_grad_from_state(fun) if lbfgs else jax.value_and_grad(fun)
-
-    def one(z_init):
-        # carry: (z, optimiser state, step, loss history, last evaluated point, its |grad|)
-        def step(carry):
-            z, state, k, hist, _, _ = carry
-            value, grad = vg(z, state=state) if lbfgs else vg(z)
-            gnorm = jnp.linalg.norm(grad)
-            updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
-            z_new = optax.apply_updates(z, updates)
-            if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
-                jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
-            return z_new, state, k + 1, hist.at[k].set(value), z, gnorm
-
-        def cond(carry):
-            _, _, k, _, _, gnorm = carry
-            return (k == 0) | ((k < max_steps) & (gnorm >= tol))
-
-        hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
-        init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
-        z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
-        # Stopped on tolerance: return the point whose gradient passed; else the latest iterate.
-        z = jnp.where(gnorm_eval < tol, z_eval, z_last)
-        value, grad = jax.value_and_grad(fun)(z)
-        gnorm = jnp.linalg.norm(grad)
-        return z, value, gnorm, k, hist, jnp.isfinite(value) & (gnorm < tol)
-
-    return jax.vmap(one)(z0)
+def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None) -> Solution:
+    """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``)."""
+    objective = Objective(
+        residuals=functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
+                                    param=param),
+        loss=functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param),
+        n_residuals=jnp.sum(data["mask"]))
+    return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -190,20 +146,21 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
     numerical method the polish doubled the compile time, docs/architecture.md "Measured design choices"; pass
     ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``) at the start
     with the lowest loss."""
-    z, loss, gnorm, steps, hist, conv = _solve(Z0, base, data, tol, observables=observables, method=method,
+    z, loss, gnorm, steps, hist, code = _solve(Z0, base, data, tol, observables=observables, method=method,
                                                param=param, optimizer=optimizer, max_steps=max_steps,
                                                progress=progress)
     off = ran_off(z, Z0, param, runaway) | flagged
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
-    if not isinstance(optimizer, LevenbergMarquardt) and not method.expensive_to_compile:
+    if optimizer.polished and not method.expensive_to_compile:
         # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T J's condition
         # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
         # away from the optimum
         zp, lp, gp, kp, _, cp = _solve(z, base, data, tol, observables=observables, method=method, param=param,
                                        optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
-        use = jnp.isfinite(loss) & conv & cp
+        use = jnp.isfinite(loss) & RESULTS.converged(code) & RESULTS.converged(cp)
         z = jnp.where(use[:, None], zp, z)
         loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)
+        code = jnp.where(use, cp, code)
     report = _at_optimum(z[jnp.argmin(loss)], z, base, data, observables=observables, method=method, param=param)
-    return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "converged": conv,
+    return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "result": code,
             "runaway": off, "report": report}

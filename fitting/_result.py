@@ -21,10 +21,15 @@ def _finite_or_none(v):
     return None if v is None or not math.isfinite(v) else float(v)
 
 
+def _json_value(v):
+    return v if isinstance(v, (bool, int, float, str, type(None))) else repr(v)
+
+
 def describe(obj) -> dict:
-    """A method or optimiser as JSON: its class name and, for a dataclass, its options."""
-    options = dataclasses.asdict(obj) if dataclasses.is_dataclass(obj) else {}
-    return {"name": type(obj).__name__, "options": options}
+    """A method or optimiser as JSON: its class name and, for a dataclass, its options (a value that JSON
+    cannot hold, such as an optax transformation, as its repr)."""
+    fields = dataclasses.fields(obj) if dataclasses.is_dataclass(obj) else ()
+    return {"name": type(obj).__name__, "options": {f.name: _json_value(getattr(obj, f.name)) for f in fields}}
 
 
 class FitStatus(enum.Enum):

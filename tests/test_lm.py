@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+import fitting
 from fitting import _lm
 
 _step = jax.jit(_lm.trust_region_step)
@@ -89,7 +90,7 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
 
     z0 = np.array([1.0, 1.5, 0.0])
     ref = least_squares(res_np, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    solve = jax.jit(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, _lm.LevenbergMarquardt()))
+    solve = jax.jit(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, fitting.LevenbergMarquardt()))
     z, loss, gnorm, steps, _, converged = solve(jnp.asarray(z0))
     assert bool(converged) and int(steps) < 30
     np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
@@ -125,3 +126,31 @@ def test_fit_in_float32_converges_by_the_xtol_test():
     root = Path(__file__).resolve().parents[1]
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=300)
     assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-2000:]
+
+
+def test_solvers_share_one_interface_and_their_results():
+    """Every solver minimises the same Objective through minimise_starts and reports a RESULTS code: the
+    minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when stopped early,
+    nonfinite where the loss is not finite; a bare optax transformation is wrapped in Optax."""
+    import optax
+
+    from fitting._solvers import Objective, as_solver
+
+    def residuals(z):
+        return (jnp.stack([10.0 * (z[1] - z[0] ** 2), 1.0 - z[0]]),)
+
+    def loss(z):
+        return 0.5 * jnp.sum(residuals(z)[0] ** 2) / 2.0
+
+    obj = Objective(residuals, loss, 2)
+    Z0 = jnp.array([[-1.2, 1.0], [0.5, 0.5]])
+    assert isinstance(as_solver(optax.adam(1e-2)), fitting.Optax)
+    R = fitting.RESULTS
+    for solver, steps in ((fitting.LevenbergMarquardt(), 200), (fitting.LBFGS(), 500)):
+        sol = jax.jit(lambda z: solver.minimise_starts(obj, z, 1e-10, steps))(Z0)
+        np.testing.assert_allclose(sol.z, 1.0, atol=1e-6)
+        assert np.all(R.converged(np.asarray(sol.result)))
+        short = solver.minimise_starts(obj, Z0, 1e-14, 2)
+        assert np.all(np.asarray(short.result) == R.max_steps_reached)
+    bad = fitting.LevenbergMarquardt().minimise_starts(Objective(lambda z: (z * jnp.inf,), loss, 2), Z0, 1e-10, 5)
+    assert np.all(np.asarray(bad.result) == R.nonfinite)

@@ -7,6 +7,11 @@ from ._domain import LargeDeformationWarning as LargeDeformationWarning
 from ._domain import SolverError as SolverError
 from ._material import Material as Material
 from ._ode import Numerical as Numerical
+from ._rate import FractionalZener as FractionalZener
+from ._rate import KelvinVoigt as KelvinVoigt
+from ._rate import Prony as Prony
+from ._rate import Zener as Zener
+from ._rate import impact_frequency as impact_frequency
 from ._result import Rebound as Rebound
 from ._result import Status as Status
 from ._result import Trajectory as Trajectory

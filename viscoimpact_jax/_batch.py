@@ -124,7 +124,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     tangential = needs_tangential(outputs, scenes)
     mesh = _mesh(devices)
     n_dev = mesh.devices.size
-    chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and isinstance(method, ClosedForm))
+    chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and method.cache_blocked)
     batched = NamedSharding(mesh, PartitionSpec("scenes"))
     replicated = NamedSharding(mesh, PartitionSpec())
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}

@@ -35,6 +35,8 @@ class ClosedForm:
 
     approximate: ClassVar[bool] = True  # the equal-work approximation of Eqs. (25), (53): docs/model.md C
     expensive_to_compile: ClassVar[bool] = False
+    scene_factored: ClassVar[bool] = True  # its observables run on per-scene factors (_factored)
+    cache_blocked: ClassVar[bool] = True  # its tangential batches run in cache-sized blocks (_batch._chunking)
     reverse_mode = True  # jax.grad works through it
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
@@ -114,6 +116,7 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
         omega_0x=b(normal.omega_0x),
         deformation_ratio=b(ratio),
         small_deformation=b(ratio <= _domain.SMALL_DEFORMATION_LIMIT),
+        omega_eval=b(normal.omega_x),
         valid=status == 0,
         status=status,
         **{k: b(v) for k, v in tangential_fields.items()},

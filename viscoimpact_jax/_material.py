@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,12 @@ class Material:
     G_loss: jax.Array | float
     k_p: jax.Array | float
     k_h: jax.Array | float = 1.0
+
+    rate_dependent: ClassVar[bool] = False  # constant moduli: ``at`` gives the material itself
+
+    def at(self, omega) -> "Material":
+        """The moduli at angular frequency omega [rad/s]: constant, so the material itself."""
+        return self
 
     @classmethod
     def from_loss_tangents(cls, E_storage, tan_E, G_storage, tan_G, k_p, k_h=1.0) -> "Material":

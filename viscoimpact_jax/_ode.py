@@ -77,6 +77,8 @@ class Numerical:
 
     approximate: ClassVar[bool] = False
     expensive_to_compile: ClassVar[bool] = True  # derivative programs through the adaptive loop take minutes
+    scene_factored: ClassVar[bool] = False  # see ClosedForm.scene_factored
+    cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
 
     @property
     def reverse_mode(self) -> bool:
@@ -322,7 +324,8 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
         v_tangential_exit=fill(num["v_tangential_exit"], zeros) if tangential else zeros,
         spin_exit=fill(num["spin_exit"], zeros) if tangential else zeros,
         C_x=b(normal.C_x), B_x=b(normal.B_x), omega_0x=b(normal.omega_0x), deformation_ratio=b(normal.x_m / s.radius),
-        small_deformation=b(normal.x_m / s.radius <= _domain.SMALL_DEFORMATION_LIMIT), valid=ok, status=status,
+        small_deformation=b(normal.x_m / s.radius <= _domain.SMALL_DEFORMATION_LIMIT), omega_eval=b(normal.omega_x),
+        valid=ok, status=status,
         **tf,
     )
 

@@ -67,6 +67,9 @@ class Rebound:
         (60), (62); A, B, C [m]: coefficients of the tangential solution (66), (67), (69).
     omega_0x, omega_0s [1/s]; P_xm, q_xm [m]; u_xm [m^2/s]: intermediate quantities of Eqs. (31)-(62).
     deformation_ratio: x_m / R [-]. small_deformation: x_m / R <= 0.1, the paper's small-strain premise.
+    omega_eval: the frequency at which the moduli were evaluated [rad/s]: for a rate-dependent material model,
+        the self-consistent omega* = omega_x(model.at(omega*)) (Eq. 78, ``viscoimpact_jax._rate``); for a
+        constant ``Material``, omega_x itself.
     valid: the inputs lie in the model's domain. status: a ``Status`` code (int).
     Fields a method does not compute are NaN-free fillers (the numerical method fills the closed-form
     constants from the closed form).
@@ -98,6 +101,7 @@ class Rebound:
     u_xm: jax.Array
     deformation_ratio: jax.Array
     small_deformation: jax.Array
+    omega_eval: jax.Array
     valid: jax.Array
     status: jax.Array
 

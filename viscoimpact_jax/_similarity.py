@@ -90,6 +90,8 @@ class Similarity:
 
     approximate: ClassVar[bool] = False
     expensive_to_compile: ClassVar[bool] = False
+    scene_factored: ClassVar[bool] = False  # see ClosedForm.scene_factored
+    cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
     reverse_mode = True  # jax.grad works through it
 
     def for_derivatives(self) -> "Similarity":

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax.numpy as jnp
 import numpy as np
 
 from . import _domain
 from ._closed_form import ClosedForm
 from ._material import Material
+from ._rate import impact_frequency
 from ._result import SOLVER_STATUSES, Rebound, Status, Trajectory
 from ._scene import Scene
 
@@ -15,7 +19,9 @@ def simulate(material: Material, scene: Scene, method=None, *, tangential: bool 
     """Simulate one impact (or a broadcast batch) and return its ``Rebound``.
 
     Args:
-        material: ``Material`` [Pa, Pa, Pa, Pa, -, -]. scene: ``Scene`` [m, kg, m/s, m/s, rad/s].
+        material: ``Material`` [Pa, Pa, Pa, Pa, -, -], or a rate model (``KelvinVoigt``, ``Zener``,
+            ``FractionalZener``, ``Prony``), evaluated at the self-consistent frequency omega* of Eq. (78)
+            (``Rebound.omega_eval``); the domain is checked at omega*. scene: ``Scene`` [m, kg, m/s, m/s, rad/s].
         method: ``ClosedForm()`` (default, the paper's closed form) or ``Numerical(...)``.
         tangential: compute the tangential model (Eqs. 45-74). ``None``: skip it only when the scene's
             v_tangential and spin are concretely zero, in which case its outputs are exactly 0 anyway.
@@ -27,7 +33,13 @@ def simulate(material: Material, scene: Scene, method=None, *, tangential: bool 
     method = ClosedForm() if method is None else method
     if tangential is None:
         tangential = not _domain.concretely_zero(scene.v_tangential, scene.spin)
-    result = method.simulate(material, scene, tangential)
+    if material.rate_dependent:  # a rate model: its moduli at the self-consistent frequency (Eq. 78)
+        omega = impact_frequency(material, scene)
+        material = material.at(omega)
+        result = method.simulate(material, scene, tangential)
+        result = dataclasses.replace(result, omega_eval=jnp.broadcast_to(omega, result.omega_x.shape))
+    else:
+        result = method.simulate(material, scene, tangential)
     if throw and _domain.is_concrete(material, scene, result):
         _raise_if_failed(material, scene, result.status, result.deformation_ratio)
         _domain.warn_large_deformation(result.deformation_ratio)

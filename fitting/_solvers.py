@@ -1,0 +1,189 @@
+"""The fit's local solvers, behind one interface, with a ``RESULTS`` enum.
+
+A solver is a frozen (hashable) dataclass with
+
+- ``minimise(objective, z0, tol, max_steps, progress) -> Solution``: one start, traceable;
+- ``minimise_starts(objective, Z0, tol, max_steps, progress) -> Solution``: every row of Z0 (vmapped);
+- ``few_steps``: it converges in a few (5-10) steps, so the globalisation explores with a shorter budget;
+- ``polished``: its result is refined by Gauss-Newton steps (``LevenbergMarquardt``) where that is cheap;
+- ``presolver()``: the solver for the globalisation's normal-only presolve.
+
+``Solution.result`` holds a ``RESULTS`` code per start; ``fitting._fit`` turns the best start's code into a
+``FitStatus``. ``LevenbergMarquardt`` (``fitting._lm``) is the default; ``LBFGS`` and ``Optax`` run any optax
+optimiser in one while_loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from . import _lm
+
+
+class RESULTS(enum.IntEnum):
+    """How one local solve ended (an int32 per start inside jit)."""
+
+    successful = 0  # |grad| of the mean loss below tol
+    step_below_xtol = 1  # the Gauss-Newton step from the point is below xtol: the rounding floor of the problem
+    max_steps_reached = 2
+    nonfinite = 3  # the loss is not finite at the end point
+
+    @classmethod
+    def converged(cls, code):
+        """Whether a code (or an array of codes) means converged."""
+        return code <= cls.step_below_xtol
+
+
+class Objective(NamedTuple):
+    """What a solver minimises: ``residuals(z)`` (a tuple of weighted-residual arrays), ``loss(z)`` = 0.5
+    |r|^2 / n_residuals (its own jitted function, with the gradient mode the method needs), n_residuals."""
+
+    residuals: Callable
+    loss: Callable
+    n_residuals: Any
+
+
+class Solution(NamedTuple):
+    """A solver's output, per start: z, mean loss, |grad| of the mean loss, steps, loss history (max_steps,),
+    and the ``RESULTS`` code."""
+
+    z: Any
+    loss: Any
+    gnorm: Any
+    steps: Any
+    history: Any
+    result: Any
+
+
+def _code(loss, gnorm, tol, converged_by_step):
+    """The RESULTS code from the end point's loss and gradient and the solver's own step test."""
+    return jnp.where(~jnp.isfinite(loss), RESULTS.nonfinite,
+                     jnp.where(gnorm < tol, RESULTS.successful,
+                               jnp.where(converged_by_step, RESULTS.step_below_xtol,
+                                         RESULTS.max_steps_reached))).astype(jnp.int32)
+
+
+class _Vmapped:
+    """``minimise_starts`` by vmap over the starts."""
+
+    def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
+        return jax.vmap(lambda z: self.minimise(objective, z, tol, max_steps, progress))(Z0)
+
+
+@dataclasses.dataclass(frozen=True)
+class LevenbergMarquardt(_Vmapped):
+    """Trust-region Levenberg-Marquardt on the weighted residuals (``fitting._lm``), the default solver.
+
+    initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
+    None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
+    xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more; at
+    least 16 eps of the dtype (float32: 1.9e-6).
+    Converged: |grad| < tol, or the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol
+    (relative), as scipy's ``least_squares`` xtol test (``RESULTS.step_below_xtol``). |grad| < tol alone is not
+    enough (along weakly determined directions a small gradient can still leave z ~1e-6 off) and not always
+    reachable: on 1000 rows with 2 % noise, |grad| of the mean loss scatters over 4e-11-3e-10 at the optimum
+    (steps of 1e-14 in z).
+    """
+
+    initial_radius: float | None = None
+    xtol: float = 1e-10
+
+    few_steps = True
+    polished = False
+
+    def presolver(self):
+        return self
+
+    def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        z, loss, gnorm, k, hist, conv = _lm.solve(objective.residuals, z0, objective.n_residuals, tol, max_steps,
+                                                  self)
+        by_step = conv & ~(gnorm < tol)
+        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step))
+
+    def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
+        if Z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
+            out = self.minimise(objective, Z0[0], tol, max_steps, progress)
+            return jax.tree_util.tree_map(lambda a: a[None], out)
+        return _Vmapped.minimise_starts(self, objective, Z0, tol, max_steps, progress)
+
+
+def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress):
+    """Minimise ``fun`` from z_init with the optax optimiser ``opt`` in one while_loop, until |grad| < tol or
+    max_steps; ``vg(z, state)`` gives (value, grad). Returns the point whose gradient passed where one did,
+    else the latest iterate, with its loss, |grad|, steps and history."""
+    def step(carry):
+        z, state, k, hist, _, _ = carry
+        value, grad = vg(z, state)
+        gnorm = jnp.linalg.norm(grad)
+        updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
+        if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
+            jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
+        return optax.apply_updates(z, updates), state, k + 1, hist.at[k].set(value), z, gnorm
+
+    def cond(carry):
+        _, _, k, _, _, gnorm = carry
+        return (k == 0) | ((k < max_steps) & (gnorm >= tol))
+
+    hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
+    init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
+    z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
+    z = jnp.where(gnorm_eval < tol, z_eval, z_last)
+    value, grad = jax.value_and_grad(fun)(z)
+    gnorm = jnp.linalg.norm(grad)
+    return Solution(z, value, gnorm, k, hist, _code(value, gnorm, tol, False))
+
+
+@dataclasses.dataclass(frozen=True)
+class Optax(_Vmapped):
+    """Any optax optimiser (``optax.GradientTransformation``), e.g. ``Optax(optax.adam(1e-2))``: minimises the
+    mean loss until |grad| < tol; with the closed form its result is polished by Gauss-Newton steps."""
+
+    transformation: Any
+
+    few_steps = False
+    polished = True
+
+    def presolver(self):
+        return LBFGS()
+
+    def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        opt = optax.with_extra_args_support(self.transformation)
+        vg = jax.value_and_grad(objective.loss)
+        return _optax_loop(opt, lambda z, state: vg(z), objective.loss, z0, tol, max_steps, progress)
+
+
+@dataclasses.dataclass(frozen=True)
+class LBFGS(_Vmapped):
+    """optax.lbfgs() with its zoom line search, in the same jitted loop as ``Optax``; with the closed form its
+    result is polished by Gauss-Newton steps. Slower end to end than ``LevenbergMarquardt`` (the default) with
+    the nonlinear methods (README, "Fitting")."""
+
+    few_steps = False
+    polished = True
+
+    def presolver(self):
+        return self
+
+    def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        vg = optax.value_and_grad_from_state(objective.loss)
+        return _optax_loop(optax.lbfgs(), lambda z, state: vg(z, state=state), objective.loss, z0, tol, max_steps,
+                           progress)
+
+
+def as_solver(optimizer):
+    """The solver for ``fit(optimizer=...)``: None gives ``LevenbergMarquardt()``; a bare optax
+    ``GradientTransformation`` is wrapped in ``Optax``."""
+    if optimizer is None:
+        return LevenbergMarquardt()
+    if hasattr(optimizer, "minimise_starts"):
+        return optimizer
+    if hasattr(optimizer, "init") and hasattr(optimizer, "update"):
+        return Optax(optimizer)
+    raise TypeError(f"optimizer must be fitting.LevenbergMarquardt(), fitting.LBFGS(), fitting.Optax(...) or an "
+                    f"optax GradientTransformation; got {type(optimizer).__name__}")
