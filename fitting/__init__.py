@@ -10,6 +10,10 @@ from ._globalization import Globalization as Globalization
 from ._goodness import GoodnessOfFit as GoodnessOfFit
 from ._goodness import Trend as Trend
 from ._identifiability import Identifiability as Identifiability
+from ._rate_fit import Comparison as Comparison
+from ._rate_fit import RateFitResult as RateFitResult
+from ._rate_fit import compare_models as compare_models
+from ._rate_fit import fit_rate_model as fit_rate_model
 from ._result import FitResult as FitResult
 from ._result import FitStatus as FitStatus
 from ._result import RowIssue as RowIssue

@@ -47,8 +47,12 @@ def material_and_method(args):
     from viscoimpact_jax import _domain
 
     from ._cli_common import method_from_name
-    from ._scenes import parse_material
+    from ._scenes import parse_material, rate_model_from_spec
 
+    rate = rate_model_from_spec(args.material)
+    if rate is not None:
+        model, fit_method = rate
+        return model, method_from_name(args.method) if args.method else fit_method
     params, fit_method = parse_material(args.material)
     material = vi.Material(**params)
     scene = vi.Scene(0.01, 0.01, 1.0)  # any valid scene: only the material's own bounds are checked here
@@ -84,6 +88,26 @@ class _InvalidRows:
                 f"{more}); their outputs are filler values, flagged by the valid and status columns")
 
 
+def _at_impact_frequency(model, scene):
+    import viscoimpact_jax as vi
+
+    return model.at(vi.impact_frequency(model, scene))
+
+
+_per_scene_jit = None
+
+
+def _per_scene_material(model, scene):
+    """The constant ``Material`` of each scene: ``model`` at that scene's impact frequency omega* (Eq. 78),
+    one compiled program for every chunk of the same length."""
+    import jax
+
+    global _per_scene_jit
+    if _per_scene_jit is None:
+        _per_scene_jit = jax.jit(_at_impact_frequency)
+    return _per_scene_jit(model, scene)
+
+
 def cmd_simulate(args) -> int:
     import time
 
@@ -107,7 +131,8 @@ def cmd_simulate(args) -> int:
             f.write(",".join(columns) + "\n")
             for first_row, a in iter_scenes(args.csv, args.chunk_rows):
                 scene = vi.Scene(a["radius"], a["mass"], a["v_normal"], a["v_tangential"], a["spin"])
-                r = vi.simulate_batch(material, scene, outputs=outputs, method=method, chunk_size=args.chunk_size)
+                at = _per_scene_material(material, scene) if material.rate_dependent else material
+                r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size)
                 block = np.column_stack([a["radius"], a["mass"], a["v_normal"], a["v_tangential"], a["spin"],
                                          *(r[o] for o in outputs), r["valid"].astype(int), r["status"]])
                 fmt = ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
@@ -137,6 +162,9 @@ def cmd_sensitivity(args) -> int:
     from ._cli_common import EXIT_OK, UsageError
 
     material, method = material_and_method(args)
+    if material.rate_dependent:
+        raise UsageError(f"sensitivity takes constant moduli; {args.material} holds a {type(material).__name__} "
+                         "model (simulate accepts it)")
     outputs = _outputs(args.outputs)
     if args.scenes:
         parts = [a for _, a in iter_scenes(args.scenes)]

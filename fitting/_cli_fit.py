@@ -28,6 +28,9 @@ def cmd_fit(args) -> int:
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
     impacts = load_impacts(args.csv)
     method = _method(args.method)
+    if args.material_model != "constant":
+        from ._cli_rate import cmd_fit_rate
+        return cmd_fit_rate(args, impacts, method)
     if method.approximate:
         print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
     optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt()}
@@ -75,7 +78,12 @@ def register(sub) -> None:
                         "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
                         "biased, see docs/accuracy.md)")
     p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable)")
-    p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU))")
+    p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU)); with a rate model "
+                                                                   "G*(omega) = E*(omega) / (2 (1 + NU))")
+    p.add_argument("--material-model", default="constant",
+                   help="constant (default: the paper's constant moduli), kelvin-voigt, zener, fractional-zener, "
+                        "prony:N (N log-spaced relaxation times), or compare (fit them all, recommend the lowest "
+                        "BIC among those that describe the data); see docs/rate.md")
     p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--optimizer", default="lm",

@@ -75,7 +75,7 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
 def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
         max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None,
         globalize: bool | None = None, globalization: Globalization | None = None,
-        drop_unreachable: bool = False) -> FitResult:
+        drop_unreachable: bool = False, model=None):
     """Fit the material to ``impacts``; see the module and README for the model of the data.
 
     Args:
@@ -101,10 +101,16 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         globalization: its grids and thresholds (``Globalization()`` by default).
         drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
             value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
+        model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
+            ``vi.Prony``): fitted by ``fitting.fit_rate_model`` (fix and init by the model's field names), which
+            returns a ``RateFitResult``. None or ``vi.Material``: constant moduli, a ``FitResult``.
 
     The result says whether the model describes the data (``FitResult.adequate``, ``goodness``), which rows
     are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
     """
+    if model is not None and model.rate_dependent:
+        from ._rate_fit import fit_rate_model
+        return fit_rate_model(impacts, model, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
     user_method = vi.Similarity() if method is None else method
     optimizer = as_solver(optimizer)
     if user_method.approximate:

@@ -75,6 +75,24 @@ def _fit_method(spec: str, entry):
         raise UsageError(f"--material {spec}: method options: {e}") from None
 
 
+def rate_model_from_spec(spec: str):
+    """(model, method) from a rate-model fit JSON (one with "material_model" other than "constant"); else None."""
+    from ._cli_common import UsageError
+
+    if not _is_file(spec):
+        return None
+    data = _read_json(spec)
+    if data.get("material_model", "constant") == "constant":
+        return None
+    from ._rate_fit import model_from_json
+
+    try:
+        model = model_from_json(data)
+    except (KeyError, TypeError, ValueError) as e:
+        raise UsageError(f"--material {spec}: not a readable rate-model fit: {e}") from None
+    return model, _fit_method(spec, data.get("method"))
+
+
 def parse_material(spec: str) -> tuple[dict, object]:
     """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
     the JSON written by `viscoimpact fit --json` (its "parameters", k_h included), and the method that JSON

@@ -110,7 +110,9 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     each chunk is split across the global mesh and the results are gathered back to every process.
     """
     from ._closed_form import ClosedForm
+    from ._rate import constant_material_only
 
+    constant_material_only(material, "simulate_batch")
     outputs = check_outputs(outputs)
     method = ClosedForm() if method is None else method
     dtype = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))

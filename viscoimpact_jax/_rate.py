@@ -255,3 +255,11 @@ def frequency_residual(model, scene, omega):
     """|omega - omega_x(model.at(omega))| / omega [-]: how well omega solves the fixed point."""
     w = loading_frequency(model.at(omega), scene.radius, scene.mass, scene.v_normal)
     return jnp.abs(omega - w) / omega
+
+
+def constant_material_only(material, where: str) -> None:
+    """TypeError for a rate model where only a constant ``Material`` is supported yet."""
+    if material.rate_dependent:
+        raise TypeError(f"{where} takes a constant Material; for a {type(material).__name__} model use "
+                        "jax.vmap(viscoimpact_jax.simulate), or evaluate it first with "
+                        "model.at(viscoimpact_jax.impact_frequency(model, scene))")

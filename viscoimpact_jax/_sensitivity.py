@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _domain
+from ._rate import constant_material_only
 from ._material import MATERIAL_FIELDS, Material
 from ._numerics import value_and_jacfwd
 from ._result import TANGENTIAL_FIELDS, Rebound
@@ -97,6 +98,7 @@ def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, metho
     from ._closed_form import ClosedForm
     from ._simulate import _raise_if_failed
 
+    constant_material_only(material, "sensitivity")
     outputs = check_outputs(outputs)
     method = ClosedForm() if method is None else method
     if getattr(method, "mode", "forward") != "forward":

@@ -1,0 +1,93 @@
+"""``viscoimpact fit --material-model ...``: rate-dependent fits and the model comparison, as text and JSON."""
+
+from __future__ import annotations
+
+import math
+import sys
+
+MODEL_CHOICES = "constant, kelvin-voigt, zener, fractional-zener, prony:N or compare"
+
+
+def _parse_model(text):
+    """(model class, n_taus) for a --material-model name other than constant and compare."""
+    from ._cli_common import UsageError
+    from ._rate_params import MODELS
+
+    base, _, n = text.partition(":")
+    if base not in MODELS or base == "constant" or (n and base != "prony"):
+        raise UsageError(f"--material-model must be one of {MODEL_CHOICES}; got {text!r}")
+    if base == "prony" and not (n.isdigit() and int(n) >= 1):
+        raise UsageError(f"--material-model prony:N needs N >= 1 relaxation times, got {text!r}")
+    return MODELS[base], int(n) if n else None
+
+
+def _value(v, s) -> str:
+    if s is None or not math.isfinite(s):
+        return f"{v:.6g} (not determined)"
+    return f"{v:.6g} +- {s:.3g} ({100 * s / abs(v):.2g} %)" if v else f"{v:.6g} +- {s:.3g}"
+
+
+def fit_text(res) -> str:
+    """The report of one rate-model fit."""
+    g = res.goodness
+    lo, hi = res.omega_range
+    lines = [f"material model: {res.model_name} ({type(res.method).__name__}); {res.status}",
+             f"impact frequencies omega* = {lo:.4g}-{hi:.4g} rad/s"]
+    lines += [f"  {n:16s} {_value(v, res.std_errors.get(n))}" for n, v in res.parameters.items()]
+    lines += [f"  {n:16s} {v} (fixed)" for n, v in res.fixed.items() if n != "k_h" or v != 1.0]
+    chi = f"chi^2/dof = {g.chi2_per_dof:.3g} (p = {g.p_value:.2g})" if g.chi2 is not None else "no sigma columns"
+    lines.append(f"{chi}; AIC {res.aic:.5g}, BIC {res.bic:.5g}")
+    lines += [f"note: {t}" for t in res.notes]
+    verdict = {True: "the model describes the data", False: "the model does NOT describe the data",
+               None: "cannot be judged (no sigma columns, no significant trend)"}[g.adequate]
+    lines.append(f"verdict: {verdict}")
+    lines += [f"  - {p}" for p in g.problems]
+    return "\n".join(lines)
+
+
+def comparison_text(c) -> str:
+    """The comparison table and its recommendation."""
+    head = f"{'model':18s} {'k':>2s} {'chi2/dof':>9s} {'AIC':>10s} {'BIC':>10s} {'adequate':>9s}  omega* [rad/s]"
+    lines = [head]
+    for name, f in c.fits.items():
+        g = f.goodness
+        chi = f"{g.chi2_per_dof:9.3g}" if g.chi2_per_dof is not None else f"{'-':>9s}"
+        lo, hi = f.omega_range
+        lines.append(f"{name:18s} {f.n_params:2d} {chi} {f.aic:10.5g} {f.bic:10.5g} {str(g.adequate):>9s}  "
+                     f"{lo:.4g}-{hi:.4g}{'' if f.converged else '  (not converged)'}")
+    lines.append(f"recommended: {c.recommended or 'none'}: {c.reason}")
+    return "\n".join(lines)
+
+
+def cmd_fit_rate(args, impacts, method) -> int:
+    """Fit one rate model, or compare them; write --json; the exit code of ``viscoimpact fit``."""
+    from viscoimpact_jax._io import atomic_write_json
+
+    from . import compare_models, fit_rate_model
+    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
+    from ._cli_fit import _parse_fix
+
+    if args.plot:
+        raise UsageError("--plot is not available with --material-model (yet); use --json")
+    fix = _parse_fix(args.fix)
+    print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; material model "
+          f"{args.material_model})", file=sys.stderr)
+    if args.material_model == "compare":
+        c = compare_models(impacts, method=method, fix=fix, tie_poisson=args.tie_poisson)
+        print(comparison_text(c))
+        if args.json:
+            atomic_write_json(args.json, {"recommended": c.recommended, "reason": c.reason,
+                                          "fits": {k: f.to_json() for k, f in c.fits.items()
+                                                   if k != "constant"}})
+            print(f"wrote {args.json}")
+        return EXIT_OK if c.recommended else EXIT_INADEQUATE
+    model, n_taus = _parse_model(args.material_model)
+    res = fit_rate_model(impacts, model, method=method, fix=fix, tie_poisson=args.tie_poisson, n_taus=n_taus,
+                         max_steps=args.max_steps)
+    print(fit_text(res))
+    if args.json:
+        atomic_write_json(args.json, res.to_json())
+        print(f"wrote {args.json}")
+    if not res.converged:
+        return EXIT_NOT_CONVERGED
+    return EXIT_INADEQUATE if res.adequate is False else EXIT_OK

@@ -1,0 +1,342 @@
+"""Fitting rate-dependent material models (``viscoimpact_jax._rate``) to impacts, and comparing them.
+
+``fit_rate_model`` composes: a constant-modulus fit (``fitting.fit``) for the start and the frequencies the
+impacts probe; starts of the model that reproduce that fit's moduli at the median frequency, over a grid of
+omega tau; one vmapped Levenberg-Marquardt solve from all starts (``fitting._solvers``); and the report:
+Gauss-Newton errors in the model's own parameters, identifiability against the probed frequency range, the
+goodness of fit (``fitting._goodness``) and AIC/BIC. ``compare_models`` fits several and picks one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import viscoimpact_jax as vi
+
+from . import _covariance, _goodness
+from ._goodness import GoodnessOfFit
+from ._lm import sum_of_squares
+from ._loss import TANGENTIAL_OBSERVABLES, pack_data, weighted
+from ._rate_params import MODELS, RateParameterisation, model_name
+from ._solvers import RESULTS, LevenbergMarquardt, Objective
+
+OMEGA_TAU_STARTS = (0.1, 0.3, 1.0, 3.0, 10.0)  # omega_med * tau of the Zener-type starts
+ALPHA_START = 0.6  # the fractional order of the FractionalZener starts
+
+
+@dataclasses.dataclass(frozen=True)
+class RateFitResult:
+    """Outcome of ``fit_rate_model``. model: the fitted model instance; parameters / std_errors: free parameter
+    -> value / 1-sigma [SI units] (NaN: not determined); omega: per-row impact frequency omega* [rad/s];
+    omega_range: (min, max) [rad/s]; goodness: as ``FitResult.goodness``; aic, bic: information criteria;
+    n_params: free parameters; notes: identifiability in words; converged, status: how the solve ended."""
+
+    model: object
+    model_name: str
+    parameters: dict
+    std_errors: dict
+    fixed: dict
+    omega: np.ndarray
+    goodness: GoodnessOfFit
+    aic: float
+    bic: float
+    n_params: int
+    notes: tuple
+    converged: bool
+    status: str
+    residuals: dict
+    predictions: dict
+    method: object = None
+    tie_poisson: float | None = None
+
+    @property
+    def adequate(self):
+        return self.goodness.adequate
+
+    @property
+    def omega_range(self) -> tuple:
+        w = self.omega[np.isfinite(self.omega)]
+        return (float(w.min()), float(w.max())) if w.size else (math.nan, math.nan)
+
+    def to_json(self) -> dict:
+        from ._result import _finite_or_none, describe
+
+        g = self.goodness
+        return {"version": vi.__version__, "material_model": self.model_name, "method": describe(self.method),
+                "tie_poisson": self.tie_poisson,
+                "parameters": {k: _json_number(v) for k, v in _model_fields(self.model).items()},
+                "std_errors": {k: _finite_or_none(v) for k, v in self.std_errors.items()},
+                "fixed": {k: _json_number(v) for k, v in self.fixed.items()},
+                "omega_range": list(self.omega_range), "converged": self.converged, "status": self.status,
+                "adequate": g.adequate, "chi2": g.chi2, "dof": g.dof, "chi2_per_dof": g.chi2_per_dof,
+                "p_value": g.p_value, "aic": _finite_or_none(self.aic), "bic": _finite_or_none(self.bic),
+                "notes": list(self.notes), "goodness": g.to_json()}
+
+
+def _json_number(v):
+    a = np.asarray(v, dtype=np.float64)
+    return a.tolist() if a.ndim else float(a)
+
+
+def _model_fields(model) -> dict:
+    return {f.name: getattr(model, f.name) for f in dataclasses.fields(model)
+            if f.name != "tie_poisson" and getattr(model, f.name) is not None}
+
+
+def model_from_json(data: dict):
+    """The model instance of a rate-model fit JSON ("material_model", "parameters", "tie_poisson")."""
+    cls = MODELS[data["material_model"]]
+    params = {k: (jnp.asarray(v) if isinstance(v, list) else v) for k, v in data["parameters"].items()}
+    return cls(**params, tie_poisson=data.get("tie_poisson"))
+
+
+# --- the jitted solve ---------------------------------------------------------------------------------
+
+def _rate_residuals(z, data, *, param, method, observables):
+    model = param.model_at(z)
+    scene = vi.Scene(data["radius"], data["mass"], data["v_normal"], data["v_tangential"], data["spin"])
+    tangential = any(o in TANGENTIAL_OBSERVABLES for o in observables)
+    r = vi.simulate(model, scene, method=method, tangential=tangential, throw=False)
+    pred = tuple(getattr(r, o) for o in observables)
+    return weighted(pred, r.status == 0, data), pred, r.status, r.omega_eval
+
+
+@functools.partial(jax.jit, static_argnames=("param", "method", "observables", "optimizer", "max_steps"))
+def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
+    def residuals(z):
+        return _rate_residuals(z, data, param=param, method=method, observables=observables)[0]
+
+    n = jnp.maximum(jnp.sum(data["mask"]), 1)
+
+    def loss(z):
+        return 0.5 * sum_of_squares(residuals(z)) / n
+
+    return optimizer.minimise_starts(Objective(residuals, loss, n), Z0, tol, max_steps)
+
+
+@functools.partial(jax.jit, static_argnames=("param", "method", "observables"))
+def _at_optimum(z, data, *, param, method, observables):
+    """Residuals, predictions, statuses and omega* at z, the Jacobian of the residuals (n_obs * n_rows, k) and
+    d(parameter values)/dz (k, k)."""
+    def flat(zz):
+        return jnp.concatenate(_rate_residuals(zz, data, param=param, method=method, observables=observables)[0])
+    r, pred, status, omega = _rate_residuals(z, data, param=param, method=method, observables=observables)
+    return {"r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status, "omega": omega,
+            "J": jax.jacfwd(flat)(z), "D": jax.jacfwd(param.flat_values)(z), "values": param.flat_values(z)}
+
+
+# --- starts -------------------------------------------------------------------------------------------
+
+def _pair_start(cls, storage, loss, omega, x, alpha, taus):
+    """Parameters of one complex modulus of ``cls`` that give (storage, loss) [Pa] at omega [rad/s], with
+    omega tau = x (Zener types) or the given Prony taus."""
+    if cls is vi.KelvinVoigt:
+        return {"{}": storage, "eta_{}": loss / omega}
+    if cls is vi.Prony:
+        wt = omega * np.asarray(taus)
+        re, im = wt**2 / (1 + wt**2), wt / (1 + wt**2)
+        c = loss / max(im.sum(), 1e-300)
+        inf = storage - c * re.sum()
+        if inf <= 0.05 * storage:  # keep E_inf positive: less loss at the start
+            c, inf = 0.95 * storage / re.sum(), 0.05 * storage
+        return {"{}_inf": inf, "{}_weights": np.full(len(taus), c)}
+    a = 1.0 if cls is vi.Zener else alpha
+    z = (1j * x) ** a
+    w = z / (1 + z)
+    d = loss / w.imag
+    relaxed = storage - d * w.real
+    if relaxed <= 0.05 * storage:
+        d, relaxed = 0.95 * storage / max(w.real, 1e-300), 0.05 * storage
+    out = {"{}_relaxed": relaxed, "{}_unrelaxed": relaxed + d, "tau_{}": x / omega}
+    if cls is vi.FractionalZener:
+        out["alpha_{}"] = alpha
+    return out
+
+
+def _starts(param, material, omega_med) -> np.ndarray:
+    """z of every start: the constant fit's moduli at omega_med, over OMEGA_TAU_STARTS for the Zener types."""
+    cls = param.model
+    fixed = dict(param.fixed)
+    taus = fixed.get("taus")
+    xs = OMEGA_TAU_STARTS if cls in (vi.Zener, vi.FractionalZener) else (1.0,)
+    out = []
+    for x in xs:
+        p = {"k_p": float(material.k_p)}
+        pairs = ("E",) if param.tie_poisson is not None else ("E", "G")
+        for pair in pairs:
+            S = float(getattr(material, f"{pair}_storage"))
+            L = max(float(getattr(material, f"{pair}_loss")), 1e-3 * S)
+            p.update({k.format(pair): v for k, v in _pair_start(cls, S, L, omega_med, x, ALPHA_START,
+                                                                  taus).items()})
+        p.update({k: v for k, v in fixed.items() if k != "taus"})
+        out.append(param.z_from(p))
+    return np.stack(out)
+
+
+# --- the fit ------------------------------------------------------------------------------------------
+
+def fit_rate_model(impacts, model, *, method=None, fix=None, tie_poisson=None, init=None, n_taus=None,
+                   max_steps=200, tol=1e-10, constant_fit=None) -> RateFitResult:
+    """Fit a rate-dependent material model to impacts.
+
+    Args:
+        impacts: ``fitting.Impacts``. model: ``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener`` or
+            ``vi.Prony`` (the class). method: default ``vi.Similarity()``.
+        fix: parameter -> value, by the model's field names (``model.parameter_names(tie_poisson)``); a
+            Prony fit needs ``taus`` [s] or ``n_taus`` (log-spaced over 1/(10 omega_max)-10/omega_min).
+        tie_poisson: nu, G*(omega) = E*(omega) / (2 (1 + nu)).
+        init: parameter -> value for the first start (the others come from the constant fit).
+        constant_fit: a ``FitResult`` of constant moduli to start from (default: ``fitting.fit`` with the same
+            method, fix of k_p and tie).
+    """
+    from ._fit import fit
+
+    method = vi.Similarity() if method is None else method
+    fix = dict(fix or {})
+    base = constant_fit or fit(impacts, method=method, fix={k: v for k, v in fix.items() if k in ("k_p", "k_h")},
+                               tie_poisson=tie_poisson)
+    material = base.material
+    scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
+    omega_c = np.asarray(vi.impact_frequency(material, scenes))
+    if model is vi.Prony and "taus" not in fix:
+        n = int(n_taus or 3)
+        fix["taus"] = np.geomspace(0.1 / omega_c.max(), 10.0 / omega_c.min(), n)
+    param = RateParameterisation.build(model, fix, tie_poisson)
+    observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
+    data = pack_data(impacts, observables)
+    Z0 = _starts(param, material, float(np.median(omega_c)))
+    if init:
+        Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
+    Z0 = jnp.asarray(Z0, data["obs"].dtype)
+    tol_arr = jnp.asarray(tol, data["obs"].dtype)
+    sol = _solve(Z0, data, tol_arr, param=param, method=method, observables=observables,
+                 optimizer=LevenbergMarquardt(), max_steps=max_steps)
+    loss = np.where(np.isfinite(np.asarray(sol.loss)), np.asarray(sol.loss), np.inf)
+    best = int(np.argmin(loss))
+    at = jax.device_get(_at_optimum(sol.z[best], data, param=param, method=method, observables=observables))
+    code = RESULTS(int(sol.result[best]))
+    return _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
+
+
+def _start_params(param, z) -> dict:
+    v = param.values(jnp.asarray(z))
+    return {k: np.asarray(x) for k, x in v.items()}
+
+
+def _report(impacts, param, method, observables, data, at, code, steps, z) -> RateFitResult:
+    n_obs = len(observables)
+    ok = np.asarray(at["status"]) == 0
+    cells = np.asarray(data["mask"]) & ok[None, :]
+    r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
+    sigma_given = np.array([impacts.sigma.get(o) is not None for o in observables])
+    k = len(param.slots)
+    s2 = _covariance.observable_variances(r, cells, sigma_given, k)
+    weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
+    J = np.asarray(at["J"])
+    cov_z = np.linalg.pinv(J.T @ (weights[:, None] * J), rcond=1e-12, hermitian=True)
+    D = np.asarray(at["D"])
+    sd = np.sqrt(np.clip(np.diag(D @ cov_z @ D.T), 0, None))
+    values = dict(zip(param.free, np.asarray(at["values"], dtype=np.float64)))
+    omega = np.where(ok, np.asarray(at["omega"]), np.nan)
+    std = {n: float(s) if np.isfinite(s) else math.nan for n, s in zip(param.free, sd)}
+    residuals = {o: r[j] for j, o in enumerate(observables)}
+    goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), k, _goodness.covariates(impacts),
+                                approximate_method=method.approximate)
+    aic, bic = information_criteria(residuals, dict(zip(observables, sigma_given)), k)
+    model = param.model_at(z)
+    return RateFitResult(
+        model=model, model_name=model_name(param.model), parameters=values, std_errors=std,
+        fixed=dict(param.fixed), omega=omega, goodness=goodness, aic=aic, bic=bic, n_params=k,
+        notes=_notes(values, std, omega), converged=bool(RESULTS.converged(code)), status=f"{code.name} after "
+        f"{steps} steps", residuals=residuals, predictions={o: np.asarray(at["pred"][j]) for j, o in
+                                                            enumerate(observables)},
+        method=method, tie_poisson=param.tie_poisson)
+
+
+def _notes(values, std, omega) -> tuple:
+    """Identifiability in words: each parameter whose error bar is as large as itself (or undefined)."""
+    w = omega[np.isfinite(omega)]
+    span = f"{w.min() / 1e3:.3g}-{w.max() / 1e3:.3g} krad/s" if w.size else "no valid row"
+    out = []
+    for n, s in std.items():
+        if not s < abs(values[n]):
+            why = f"the data span omega = {span} only" if n.startswith(("tau", "alpha", "eta")) or "weights" in n \
+                else "the data do not fix it"
+            out.append(f"{n} is not determined: {why}")
+    return tuple(out)
+
+
+def information_criteria(residuals: dict, sigma_given: dict, k: int) -> tuple[float, float]:
+    """AIC = -2 ln L + 2 k', BIC = -2 ln L + k' ln n, with -2 ln L = chi^2 for an observable with sigmas and
+    n_j ln(RSS_j / n_j) (its noise variance at its maximum-likelihood value, which adds one parameter to k')
+    for one without; constants that do not depend on the model are left out, so only differences between
+    models fitted to the same data mean anything."""
+    m2lnL, k_total, n = 0.0, k, 0
+    for o, r in residuals.items():
+        rr = r[~np.isnan(r)]
+        n += rr.size
+        if sigma_given[o]:
+            m2lnL += float(np.sum(rr**2))
+        else:
+            m2lnL += rr.size * math.log(max(float(np.mean(rr**2)), 1e-300))
+            k_total += 1
+    return m2lnL + 2 * k_total, m2lnL + k_total * math.log(max(n, 1))
+
+
+@dataclasses.dataclass(frozen=True)
+class Comparison:
+    """``compare_models``: the fits by model name, the recommended name (lowest BIC among the models not
+    judged inadequate; None when every model is inadequate) and the reason in words."""
+
+    fits: dict
+    recommended: str | None
+    reason: str
+
+
+def compare_models(impacts, models=("constant", "kelvin-voigt", "zener", "fractional-zener"), *, method=None,
+                   fix=None, tie_poisson=None) -> Comparison:
+    """Fit every model in ``models`` (names of ``MODELS``; "prony:N" for N relaxation times) and recommend the
+    lowest BIC among those whose fit is not inadequate (``adequate`` True, or None where it cannot be judged)."""
+    from ._fit import fit
+
+    method = vi.Similarity() if method is None else method
+    fix = dict(fix or {})
+    constant = fit(impacts, method=method, fix={k: v for k, v in fix.items() if k in ("k_p", "k_h")},
+                   tie_poisson=tie_poisson)
+    fits = {}
+    for name in models:
+        if name == "constant":
+            fits[name] = constant_as_rate_result(constant, impacts)
+            continue
+        base, _, n = name.partition(":")
+        fits[name] = fit_rate_model(impacts, MODELS[base], method=method, fix=fix, tie_poisson=tie_poisson,
+                                    n_taus=int(n) if n else None, constant_fit=constant)
+    usable = {k: f for k, f in fits.items() if f.converged and f.adequate is not False}
+    if not usable:
+        return Comparison(fits, None, "no model describes the data (every fit is inadequate or not converged)")
+    best = min(usable, key=lambda k: usable[k].bic)
+    others = sorted((f.bic - usable[best].bic, k) for k, f in usable.items() if k != best)
+    why = f"lowest BIC among the models that describe the data ({len(usable)} of {len(fits)})"
+    if others:
+        why += f"; next: {others[0][1]} at delta BIC = {others[0][0]:.3g}"
+    return Comparison(fits, best, why)
+
+
+def constant_as_rate_result(res, impacts) -> RateFitResult:
+    """A constant-modulus ``FitResult`` in the form of a ``RateFitResult`` (for the comparison table)."""
+    k = sum(bool(v) for v in res.determined.values())
+    sigma_given = {o: impacts.sigma.get(o) is not None for o in res.observables}
+    aic, bic = information_criteria(res.residuals, sigma_given, k)
+    scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
+    omega = np.asarray(vi.impact_frequency(res.material, scenes))
+    return RateFitResult(
+        model=res.material, model_name="constant", parameters=dict(res.parameters), std_errors=dict(res.std_errors),
+        fixed={n: res.parameters.get(n) for n in res.fixed}, omega=omega, goodness=res.goodness, aic=aic, bic=bic,
+        n_params=k, notes=tuple(res.identifiability.warnings), converged=res.converged, status=res.status,
+        residuals=res.residuals, predictions=res.predictions, method=res.method)

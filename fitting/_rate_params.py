@@ -1,0 +1,126 @@
+"""Parameterisation of a rate-dependent material model for the fit: an unconstrained z onto each model's domain.
+
+Each free parameter of the model (``model.parameter_names``) gets slots of z:
+  alpha_*: alpha = sigmoid(z), in (0, 1);
+  *_unrelaxed: E_u = E_r + e^z, above the relaxed modulus;
+  *_weights (Prony): E_i = e^(z_i), one slot per relaxation time;
+  every other parameter: e^z, > 0.
+``taus`` (Prony) are given, never fitted; k_h is 1 unless fixed. ``fixed`` holds the rest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import viscoimpact_jax as vi
+
+MODELS = {"constant": vi.Material, "kelvin-voigt": vi.KelvinVoigt, "zener": vi.Zener,
+          "fractional-zener": vi.FractionalZener, "prony": vi.Prony}
+
+
+def model_name(model) -> str:
+    """The CLI and JSON name of a model class (``MODELS``)."""
+    return next(k for k, v in MODELS.items() if v is model)
+
+
+def _kind(name) -> str:
+    if name.startswith("alpha_"):
+        return "fraction"
+    if name.endswith("_unrelaxed"):
+        return "above"
+    return "positive"
+
+
+@dataclasses.dataclass(frozen=True)
+class RateParameterisation:
+    """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static argument).
+
+    slots: (name, index) per slot of z, index the position in a vector parameter (Prony weights) or -1;
+    fixed: (name, value) of the fixed ones, a vector as a tuple; vector_size: N of the Prony weights."""
+
+    model: type
+    tie_poisson: float | None
+    fixed: tuple
+    slots: tuple
+    vector_size: int = 0
+
+    @classmethod
+    def build(cls, model, fix=None, tie_poisson=None, n_vector=0) -> "RateParameterisation":
+        fix = dict(fix or {})
+        names = model.parameter_names(tie_poisson)
+        unknown = set(fix) - set(names)
+        if unknown:
+            raise ValueError(f"cannot fix {sorted(unknown)} for {model.__name__}: its parameters are "
+                             f"{', '.join(names)}")
+        if "taus" in names and "taus" not in fix:
+            raise ValueError("a Prony fit needs its relaxation times: fix={'taus': [...]} [s]")
+        fix.setdefault("k_h", 1.0)
+        if tie_poisson is not None and not (-1.0 < tie_poisson <= 0.5):
+            raise ValueError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
+        n_vec = len(fix["taus"]) if "taus" in fix else n_vector
+        slots = []
+        for n in names:
+            if n in fix:
+                continue
+            slots += [(n, i) for i in range(n_vec)] if n.endswith("_weights") else [(n, -1)]
+        frozen = tuple((k, tuple(float(x) for x in np.ravel(v)) if np.ndim(v) else float(v))
+                       for k, v in sorted(fix.items()))
+        return cls(model, tie_poisson, frozen, tuple(slots), n_vec)
+
+    @property
+    def free(self) -> tuple:
+        """The free parameters, a vector's entries as name[i]."""
+        return tuple(n if i < 0 else f"{n}[{i}]" for n, i in self.slots)
+
+    def _fixed_value(self, name, dtype):
+        v = dict(self.fixed)[name]
+        return jnp.asarray(v, dtype)
+
+    def values(self, z) -> dict:
+        """name -> value of every model parameter at z (vectors as arrays)."""
+        dtype = z.dtype
+        out = {n: self._fixed_value(n, dtype) for n, _ in self.fixed}
+        raw = {}
+        for j, (n, i) in enumerate(self.slots):
+            raw.setdefault(n, []).append(z[j])
+        for n, zs in raw.items():
+            if n.endswith("_weights"):
+                out[n] = jnp.exp(jnp.stack(zs))
+            elif _kind(n) == "fraction":
+                out[n] = jax.nn.sigmoid(zs[0])
+            elif _kind(n) == "positive":
+                out[n] = jnp.exp(zs[0])
+        for n, zs in raw.items():  # after the relaxed moduli they sit above
+            if _kind(n) == "above":
+                out[n] = out[n.replace("_unrelaxed", "_relaxed")] + jnp.exp(zs[0])
+        return out
+
+    def model_at(self, z):
+        """The model instance at z."""
+        return self.model(**self.values(z), tie_poisson=self.tie_poisson)
+
+    def flat_values(self, z):
+        """The free parameters' values at z, in ``free`` order, (k,)."""
+        v = self.values(z)
+        return jnp.stack([v[n] if i < 0 else v[n][i] for n, i in self.slots])
+
+    def z_from(self, params: dict) -> np.ndarray:
+        """z for given values of the free parameters (each clipped into its open domain)."""
+        z = []
+        for n, i in self.slots:
+            v = float(np.ravel(params[n])[i]) if i >= 0 else float(params[n])
+            if _kind(n) == "fraction":
+                u = min(max(v, 1e-3), 1 - 1e-3)
+                z.append(math.log(u / (1 - u)))
+            elif _kind(n) == "above":
+                relaxed = params.get(n.replace("_unrelaxed", "_relaxed"), dict(self.fixed).get(
+                    n.replace("_unrelaxed", "_relaxed")))
+                z.append(math.log(max(v - float(relaxed), 1e-3 * float(relaxed))))
+            else:
+                z.append(math.log(max(v, 1e-300)))
+        return np.asarray(z)

@@ -1,0 +1,138 @@
+"""Fitting rate-dependent material models: recovery of every model from rebounds of the numerical method
+(Eq. 25 integrated adaptively) over 0.1-10 m/s at 2 % noise, the model comparison, identifiability against
+the probed frequencies, and the CLI with its JSON (simulate --material fit.json reproduces the predictions).
+Fits start from a constant-modulus fit, away from the truth."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import cli_in_process
+
+import fitting
+import viscoimpact_jax as vi
+
+R, RHO, N = 0.01, 1200.0, 30
+V = np.geomspace(0.1, 10.0, N)
+MASS = 4.0 / 3.0 * np.pi * R**3 * RHO
+TAUS = np.array([1e-4, 3e-4, 1e-3])
+TRUTHS = {
+    "kelvin-voigt": vi.KelvinVoigt(E=25e6, eta_E=1.2e3, k_p=1.2, tie_poisson=0.5),
+    "zener": vi.Zener(20e6, 32e6, 3e-4, 1.2, tie_poisson=0.5),
+    "fractional-zener": vi.FractionalZener(15e6, 40e6, 3e-4, 0.5, 1.2, tie_poisson=0.5),
+    "prony": vi.Prony(18e6, jnp.array([3e6, 6e6, 3e6]), jnp.asarray(TAUS), 1.2, tie_poisson=0.5),
+    "constant": vi.Material.from_poisson(25e6, 0.12, 0.5, 0.12, 1.2),
+}
+
+
+@pytest.fixture(scope="module")
+def rebounds():
+    """Restitution and contact time of every truth at V, from one call of the numerical method: each row's
+    material is the model at its own impact frequency (simulate(model) is simulate(model.at(omega*)),
+    tests/test_rate.py)."""
+    sc = vi.Scene(R, MASS, jnp.asarray(V))
+    mats = [m.at(vi.impact_frequency(m, sc)) for m in TRUTHS.values()]
+    cat = jax.tree_util.tree_map(lambda *a: jnp.concatenate([jnp.broadcast_to(x, (N,)) for x in a]), *mats)
+    k = len(TRUTHS)
+    r = vi.simulate(cat, vi.Scene(jnp.full(k * N, R), jnp.full(k * N, MASS), jnp.tile(jnp.asarray(V), k)),
+                    method=vi.Numerical(), tangential=False)
+    assert np.all(np.asarray(r.status) == 0)
+    e, t = (np.asarray(a).reshape(k, N) for a in (r.restitution, r.contact_time))
+    return {name: (e[i], t[i]) for i, name in enumerate(TRUTHS)}
+
+
+def impacts(rebounds, name, seed, v=V):
+    e, t = rebounds[name]
+    rng = np.random.default_rng(seed)
+    return fitting.Impacts.from_arrays(np.full(N, R), np.full(N, MASS), v,
+                                       restitution=e * (1 + 0.02 * rng.standard_normal(N)),
+                                       contact_time=t * (1 + 0.02 * rng.standard_normal(N)),
+                                       sigma={"restitution": 0.02 * e, "contact_time": 0.02 * t})
+
+
+def _truth_value(truth, name):
+    base, _, index = name.partition("[")
+    return float(np.ravel(getattr(truth, base))[int(index[:-1]) if index else 0])
+
+
+@pytest.mark.parametrize("name", ["kelvin-voigt", "zener", "fractional-zener", "prony"])
+def test_each_model_recovered_within_three_sigma(rebounds, name):
+    truth = TRUTHS[name]
+    fix = {"k_p": 1.2, **({"taus": TAUS} if name == "prony" else {})}
+    res = fitting.fit(impacts(rebounds, name, seed=1), model=type(truth), fix=fix, tie_poisson=0.5)
+    assert isinstance(res, fitting.RateFitResult) and res.converged and res.adequate
+    for n, v in res.parameters.items():
+        t = _truth_value(truth, n)
+        assert abs(v - t) <= 3 * res.std_errors[n], (n, v, t, res.std_errors[n])
+        assert res.std_errors[n] < 0.5 * abs(t)  # a measurement, not a bar that covers everything
+    lo, hi = res.omega_range
+    assert 1e3 < lo < hi < 1e4  # the impacts probe a few krad/s
+
+
+def test_compare_picks_the_true_model(rebounds):
+    """Zener data: compare recommends zener in at least 9 of 10 seeds; Kelvin-Voigt data likewise."""
+    models = ("constant", "kelvin-voigt", "zener", "fractional-zener")
+    for name in ("zener", "kelvin-voigt"):
+        picks = [fitting.compare_models(impacts(rebounds, name, seed), models, fix={"k_p": 1.2},
+                                        tie_poisson=0.5).recommended for seed in range(10)]
+        assert picks.count(name) >= 9, (name, picks)
+
+
+def test_compare_does_not_prefer_a_rate_model_on_constant_moduli(rebounds):
+    for seed in range(3):
+        c = fitting.compare_models(impacts(rebounds, "constant", seed), fix={"k_p": 1.2}, tie_poisson=0.5)
+        assert c.recommended == "constant", (c.recommended, {k: f.bic for k, f in c.fits.items()})
+        assert c.fits["constant"].adequate
+
+
+def test_constant_fit_of_rate_data_is_inadequate_with_a_speed_trend(rebounds):
+    res = fitting.fit(impacts(rebounds, "zener", 3), fix={"k_p": 1.2}, tie_poisson=0.5)
+    assert res.adequate is False
+    assert any("v_normal" in p for p in res.goodness.problems)
+    assert any("rate-dependent" in s for s in res.goodness.suggestions)
+
+
+def test_tau_not_determined_over_a_narrow_speed_range(rebounds):
+    """Rebounds at 1.0-1.02 m/s probe omega* over 0.4 % only: a Zener's tau is not determined there (its error
+    bar exceeds it), and the note says so with the frequency span."""
+    v = np.geomspace(1.0, 1.02, N)
+    sc = vi.Scene(R, MASS, jnp.asarray(v))
+    r = vi.simulate(TRUTHS["zener"], sc, method=vi.Similarity(), tangential=False)
+    rng = np.random.default_rng(0)
+    e, t = np.asarray(r.restitution), np.asarray(r.contact_time)
+    imp = fitting.Impacts.from_arrays(np.full(N, R), np.full(N, MASS), v,
+                                      restitution=e * (1 + 0.02 * rng.standard_normal(N)),
+                                      contact_time=t * (1 + 0.02 * rng.standard_normal(N)),
+                                      sigma={"restitution": 0.02 * e, "contact_time": 0.02 * t})
+    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5)
+    assert any(n.startswith("tau_E is not determined: the data span omega =") for n in res.notes), res.notes
+
+
+def test_cli_rate_fit_json_and_simulate_reproduce_predictions(rebounds, tmp_path, monkeypatch, capsys):
+    imp = impacts(rebounds, "zener", 4)
+    csv = tmp_path / "z.csv"
+    pd.DataFrame({"radius_m": R, "mass_kg": MASS, "v_normal_mps": V,
+                  "restitution": imp.observed["restitution"], "restitution_sigma": imp.sigma["restitution"],
+                  "contact_time_s": imp.observed["contact_time"],
+                  "contact_time_s_sigma": imp.sigma["contact_time"]}).to_csv(csv, index=False)
+    out_json = tmp_path / "fit.json"
+    rc, out, _ = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "zener", "--fix", "k_p=1.2",
+                                "--tie-poisson", "0.5", "--json", out_json)
+    assert rc == 0 and "tau_E" in out and "verdict: the model describes the data" in out
+    data = json.loads(out_json.read_text())
+    assert data["material_model"] == "zener" and set(data["parameters"]) >= {"E_relaxed", "E_unrelaxed", "tau_E"}
+    scenes = tmp_path / "scenes.csv"
+    pd.DataFrame({"radius_m": R, "mass_kg": MASS, "v_normal_mps": V}).to_csv(scenes, index=False)
+    rc, _, _ = cli_in_process(monkeypatch, capsys, "simulate", scenes, "--material", out_json, "--out",
+                              tmp_path / "o.csv", "--outputs", "restitution,contact_time", "--quiet")
+    assert rc == 0
+    o = pd.read_csv(tmp_path / "o.csv")
+    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5)
+    np.testing.assert_allclose(o["restitution"], res.predictions["restitution"], rtol=1e-10)
+    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "maxwell")
+    assert rc == 2 and "--material-model must be one of" in err
+    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "prony")
+    assert rc == 2 and "prony:N" in err
