@@ -27,6 +27,10 @@ def _value(v, s) -> str:
     return f"{v:.6g} +- {s:.3g} ({100 * s / abs(v):.2g} %)" if v else f"{v:.6g} +- {s:.3g}"
 
 
+def _fixed_text(v) -> str:
+    return ", ".join(f"{x:.6g}" for x in v) if isinstance(v, tuple) else f"{v:.6g}"
+
+
 def fit_text(res) -> str:
     """The report of one rate-model fit."""
     g = res.goodness
@@ -34,7 +38,7 @@ def fit_text(res) -> str:
     lines = [f"material model: {res.model_name} ({type(res.method).__name__}); {res.status}",
              f"impact frequencies omega* = {lo:.4g}-{hi:.4g} rad/s"]
     lines += [f"  {n:16s} {_value(v, res.std_errors.get(n))}" for n, v in res.parameters.items()]
-    lines += [f"  {n:16s} {v} (fixed)" for n, v in res.fixed.items() if n != "k_h" or v != 1.0]
+    lines += [f"  {n:16s} {_fixed_text(v)} (fixed)" for n, v in res.fixed.items() if n != "k_h" or v != 1.0]
     chi = f"chi^2/dof = {g.chi2_per_dof:.3g} (p = {g.p_value:.2g})" if g.chi2 is not None else "no sigma columns"
     lines.append(f"{chi}; AIC {res.aic:.5g}, BIC {res.bic:.5g}")
     lines += [f"note: {t}" for t in res.notes]

@@ -21,6 +21,7 @@ import viscoimpact_jax as vi
 
 from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
+from ._identifiability import NULL_RTOL
 from ._lm import sum_of_squares
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data, weighted
 from ._rate_params import MODELS, RateParameterisation, model_name
@@ -207,8 +208,9 @@ def fit_rate_model(impacts, model, *, method=None, fix=None, tie_poisson=None, i
     if model is vi.Prony and "taus" not in fix:
         n = int(n_taus or 3)
         fix["taus"] = np.geomspace(0.1 / omega_c.max(), 10.0 / omega_c.min(), n)
-    param = RateParameterisation.build(model, fix, tie_poisson)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
+    unused = _unused_shear(model, material, float(np.median(omega_c)), fix, tie_poisson, observables)
+    param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson)
     data = pack_data(impacts, observables)
     Z0 = _starts(param, material, float(np.median(omega_c)))
     if init:
@@ -221,7 +223,38 @@ def fit_rate_model(impacts, model, *, method=None, fix=None, tie_poisson=None, i
     best = int(np.argmin(loss))
     at = jax.device_get(_at_optimum(sol.z[best], data, param=param, method=method, observables=observables))
     code = RESULTS(int(sol.result[best]))
-    return _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
+    res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
+    if unused:
+        res = dataclasses.replace(res, notes=res.notes + (
+            f"{', '.join(unused)}: no observed column depends on them (no tangential observations); held at "
+            "values matching the constant fit",))
+    return res
+
+
+def _unused_shear(model, material, omega_med, fix, tie_poisson, observables) -> dict:
+    """Values for the shear parameters when no observed column depends on them (no tangential observable and
+    no Poisson tie): those that give the constant fit's G', G'' at omega_med, to be held fixed."""
+    if tie_poisson is not None or any(o in TANGENTIAL_OBSERVABLES for o in observables):
+        return {}
+    S = float(material.G_storage)
+    L = max(float(material.G_loss), 1e-3 * S)
+    pair = _pair_start(model, S, L, omega_med, 1.0, ALPHA_START, fix.get("taus"))
+    return {k.format("G"): v for k, v in pair.items() if k.format("G") not in fix}
+
+
+def _in_null_space(JTJ) -> np.ndarray:
+    """Per slot: whether an undetermined direction of J^T W J (eigenvalue below NULL_RTOL of the largest)
+    moves it; such a slot's parameter is not determined, whatever the pseudo-inverse says."""
+    lam, vec = np.linalg.eigh(JTJ)
+    null = lam <= NULL_RTOL * max(lam.max(), 0.0)
+    return np.any(np.abs(vec[:, null]) > 1e-4, axis=1)
+
+
+def effective_parameters(JTJ) -> int:
+    """The numerical rank of J^T W J: the number of parameter combinations the data determine (eigenvalues
+    above NULL_RTOL of the largest), the parameter count of the information criteria."""
+    lam = np.linalg.eigvalsh(JTJ) if np.size(JTJ) else np.zeros(0)
+    return int(np.sum(lam > NULL_RTOL * lam.max())) if lam.size and lam.max() > 0 else 0
 
 
 def _start_params(param, z) -> dict:
@@ -239,31 +272,39 @@ def _report(impacts, param, method, observables, data, at, code, steps, z) -> Ra
     s2 = _covariance.observable_variances(r, cells, sigma_given, k)
     weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
     J = np.asarray(at["J"])
-    cov_z = np.linalg.pinv(J.T @ (weights[:, None] * J), rcond=1e-12, hermitian=True)
+    JTJ = J.T @ (weights[:, None] * J)
+    cov_z = np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
+    rank = effective_parameters(JTJ)
     D = np.asarray(at["D"])
     sd = np.sqrt(np.clip(np.diag(D @ cov_z @ D.T), 0, None))
     values = dict(zip(param.free, np.asarray(at["values"], dtype=np.float64)))
     omega = np.where(ok, np.asarray(at["omega"]), np.nan)
-    std = {n: float(s) if np.isfinite(s) else math.nan for n, s in zip(param.free, sd)}
+    lost = _in_null_space(JTJ)
+    std = {n: float(s) if np.isfinite(s) and not u else math.nan for n, s, u in zip(param.free, sd, lost)}
     residuals = {o: r[j] for j, o in enumerate(observables)}
-    goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), k, _goodness.covariates(impacts),
-                                approximate_method=method.approximate)
-    aic, bic = information_criteria(residuals, dict(zip(observables, sigma_given)), k)
+    goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), rank,
+                                _goodness.covariates(impacts), approximate_method=method.approximate)
+    aic, bic = information_criteria(residuals, dict(zip(observables, sigma_given)), rank)
     model = param.model_at(z)
     return RateFitResult(
         model=model, model_name=model_name(param.model), parameters=values, std_errors=std,
-        fixed=dict(param.fixed), omega=omega, goodness=goodness, aic=aic, bic=bic, n_params=k,
-        notes=_notes(values, std, omega), converged=bool(RESULTS.converged(code)), status=f"{code.name} after "
+        fixed=dict(param.fixed), omega=omega, goodness=goodness, aic=aic, bic=bic, n_params=rank,
+        notes=_notes(values, std, omega, rank), converged=bool(RESULTS.converged(code)), status=f"{code.name} after "
         f"{steps} steps", residuals=residuals, predictions={o: np.asarray(at["pred"][j]) for j, o in
                                                             enumerate(observables)},
         method=method, tie_poisson=param.tie_poisson)
 
 
-def _notes(values, std, omega) -> tuple:
-    """Identifiability in words: each parameter whose error bar is as large as itself (or undefined)."""
+def _notes(values, std, omega, rank) -> tuple:
+    """Identifiability in words: how many combinations are determined, and each parameter whose error bar is
+    as large as itself (or undefined)."""
     w = omega[np.isfinite(omega)]
     span = f"{w.min() / 1e3:.3g}-{w.max() / 1e3:.3g} krad/s" if w.size else "no valid row"
     out = []
+    if rank < len(values):
+        out.append(f"the data determine only {rank} combination(s) of the {len(values)} free parameters; fix one "
+                   "(k_p, or a modulus known from elsewhere) or add observations (contact_time fixes the stiffness "
+                   "and with it the frequency scale)")
     for n, s in std.items():
         if not s < abs(values[n]):
             why = f"the data span omega = {span} only" if n.startswith(("tau", "alpha", "eta")) or "weights" in n \
@@ -330,7 +371,7 @@ def compare_models(impacts, models=("constant", "kelvin-voigt", "zener", "fracti
 
 def constant_as_rate_result(res, impacts) -> RateFitResult:
     """A constant-modulus ``FitResult`` in the form of a ``RateFitResult`` (for the comparison table)."""
-    k = sum(bool(v) for v in res.determined.values())
+    k = effective_parameters(np.diag(res.identifiability.eigenvalues))
     sigma_given = {o: impacts.sigma.get(o) is not None for o in res.observables}
     aic, bic = information_criteria(res.residuals, sigma_given, k)
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
