@@ -15,6 +15,9 @@ from ._rate_fit import RateFitResult as RateFitResult
 from ._rate_fit import compare_models as compare_models
 from ._rate_fit import fit_rate_model as fit_rate_model
 from ._result import FitResult as FitResult
+from ._sweep import Sweep as Sweep
+from ._sweep import SweepPoint as SweepPoint
+from ._sweep import frequency_sweep as frequency_sweep
 from ._result import FitStatus as FitStatus
 from ._result import RowIssue as RowIssue
 from ._solvers import LBFGS as LBFGS

@@ -95,3 +95,57 @@ def cmd_fit_rate(args, impacts, method) -> int:
     if not res.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_INADEQUATE if res.adequate is False else EXIT_OK
+
+
+SWEEP_MODELS = ("kelvin-voigt", "zener", "fractional-zener")
+
+
+def cmd_sweep(args) -> int:
+    """``viscoimpact sweep``: the moduli per group at the frequencies the group probes; --plot overlays the
+    rate models fitted to all rows."""
+    import os
+
+    from viscoimpact_jax._io import atomic_write_json
+
+    from . import compare_models, load_impacts
+    from ._cli_common import EXIT_OK, UsageError
+    from ._cli_common import method_from_name as _method
+    from ._cli_fit import _parse_fix
+    from ._sweep import frequency_sweep, plot_sweep, sweep_text
+
+    for out in (args.json, args.plot):
+        if out and os.path.abspath(out) == os.path.abspath(args.csv):
+            raise UsageError(f"refusing to overwrite the input file {args.csv}")
+    impacts = load_impacts(args.csv)
+    method = _method(args.method)
+    fix = _parse_fix(args.fix)
+    try:
+        sweep = frequency_sweep(impacts, bins=args.bins, method=method, fix=fix, tie_poisson=args.tie_poisson)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    print(sweep_text(sweep))
+    if args.json:
+        atomic_write_json(args.json, sweep.to_json())
+        print(f"wrote {args.json}")
+    if args.plot:
+        c = compare_models(impacts, SWEEP_MODELS, method=method, fix={**fix, "k_p": sweep.k_p},
+                           tie_poisson=args.tie_poisson)
+        models = {k: f.model for k, f in c.fits.items() if f.converged}
+        plot_sweep(sweep, args.plot, models)
+        print(f"wrote {args.plot} (curves: {', '.join(models) or 'none converged'})")
+    return EXIT_OK
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sweep", help="moduli per group of impacts at the frequencies each probes (like a DMA)")
+    p.add_argument("csv", help="impacts CSV; an optional group column groups the rows")
+    p.add_argument("--bins", type=int, default=5, help="without a group column: bins of v_normal with equal "
+                                                       "row counts (default 5)")
+    p.add_argument("--method", default="similarity", help="similarity (default), numerical or closed-form")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                   help="hold a parameter in every group (k_p: else estimated once from all rows)")
+    p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU)) in every group")
+    p.add_argument("--json", metavar="FILE", help="write the sweep as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="E', E'', tan_E against omega*, with the fitted "
+                                                      "kelvin-voigt, zener and fractional-zener curves")
+    p.set_defaults(func=cmd_sweep)

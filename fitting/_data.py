@@ -24,7 +24,7 @@ SIGMA_SUFFIX = "_sigma"
 SCHEMA = {
     "radius_m": "m", "mass_kg": "kg", "density_kgm3": "kg/m^3", "v_normal_mps": "m/s", "v_tangential_mps": "m/s",
     "spin_radps": "rad/s", "restitution": "-", "contact_time_s": "s", "v_tangential_exit_mps": "m/s",
-    "spin_exit_radps": "rad/s",
+    "spin_exit_radps": "rad/s", "group": "label",
 }
 KNOWN_COLUMNS = set(SCHEMA) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
 
@@ -65,6 +65,7 @@ class Impacts:
     observed: dict
     sigma: dict
     source: str = "<arrays>"
+    group: np.ndarray | None = None  # labels of the optional "group" column (``viscoimpact sweep``)
 
     @property
     def n_rows(self) -> int:
@@ -95,6 +96,7 @@ class Impacts:
             self, radius=self.radius[rows], mass=self.mass[rows], v_normal=self.v_normal[rows],
             v_tangential=self.v_tangential[rows], spin=self.spin[rows],
             observed={k: v[rows] for k, v in self.observed.items()}, sigma={k: pick(v) for k, v in self.sigma.items()},
+            group=pick(self.group),
         )
 
 
@@ -222,5 +224,6 @@ def load_impacts(path) -> Impacts:
         observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col)
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
+    group = frame["group"].str.strip().to_numpy() if "group" in frame.columns else None
     return Impacts(scene["radius"], scene["mass"], scene["v_normal"], scene["v_tangential"], scene["spin"],
-                   observed, sigma, source=path)
+                   observed, sigma, source=path, group=group)

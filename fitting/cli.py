@@ -106,10 +106,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _register_optional(sub) -> None:
     """Subcommands that live in other modules (fit, sensitivity, simulate)."""
-    from . import _cli_batch, _cli_fit
+    from . import _cli_batch, _cli_fit, _cli_rate
 
     _cli_fit.register(sub)
     _cli_batch.register(sub)
+    _cli_rate.register(sub)
 
 
 def _input_errors() -> tuple:

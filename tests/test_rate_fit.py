@@ -136,3 +136,36 @@ def test_cli_rate_fit_json_and_simulate_reproduce_predictions(rebounds, tmp_path
     assert rc == 2 and "--material-model must be one of" in err
     rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "prony")
     assert rc == 2 and "prony:N" in err
+
+
+def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch, capsys):
+    """Five bins of v_normal on Zener data: each group's E' and E'' lie within 3 sigma (plus the spread of the
+    truth over the group's own frequencies) of the Zener moduli at the group's median omega*; the points
+    come ordered by omega*; the CLI prints the same table and writes JSON; the plot is written."""
+    from fitting._sweep import plot_sweep
+
+    imp = impacts(rebounds, "zener", 5)
+    sweep = fitting.frequency_sweep(imp, bins=5, fix={"k_p": 1.2}, tie_poisson=0.5)
+    truth = TRUTHS["zener"]
+    assert len(sweep.points) == 5 and sweep.k_p == 1.2
+    w = [p.omega[0] for p in sweep.points]
+    assert w == sorted(w) and w[-1] > 2 * w[0]
+    for p in sweep.points:
+        S, L = (float(a) for a in truth.modulus("E", p.omega[0]))
+        S_lo, L_lo = (float(a) for a in truth.modulus("E", p.omega[1]))
+        S_hi, L_hi = (float(a) for a in truth.modulus("E", p.omega[2]))
+        assert abs(p.values["E_storage"] - S) <= 3 * p.std_errors["E_storage"] + abs(S_hi - S_lo)
+        assert abs(p.values["E_loss"] - L) <= 3 * p.std_errors["E_loss"] + abs(L_hi - L_lo)
+    plot_sweep(sweep, tmp_path / "s.png", {"zener (truth)": truth})
+    assert (tmp_path / "s.png").stat().st_size > 10_000
+    csv = tmp_path / "z.csv"
+    pd.DataFrame({"radius_m": R, "mass_kg": MASS, "v_normal_mps": V,
+                  "restitution": imp.observed["restitution"], "restitution_sigma": imp.sigma["restitution"],
+                  "contact_time_s": imp.observed["contact_time"],
+                  "contact_time_s_sigma": imp.sigma["contact_time"],
+                  "group": np.where(V < 1.0, "slow", "fast")}).to_csv(csv, index=False)
+    rc, out, _ = cli_in_process(monkeypatch, capsys, "sweep", csv, "--fix", "k_p=1.2", "--tie-poisson", "0.5",
+                                "--json", tmp_path / "s.json")
+    assert rc == 0 and "slow" in out and "fast" in out
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert [p["label"] for p in data["points"]] == ["slow", "fast"]
