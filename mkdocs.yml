@@ -11,6 +11,7 @@ nav:
   - Methods and accuracy: accuracy.md
   - Fitting and identifiability: fitting.md
   - Verdicts: verdicts.md
+  - Rate-dependent materials: rate.md
   - Sensitivities and batches: batches.md
   - Architecture: architecture.md
   - API: api.md

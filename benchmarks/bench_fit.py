@@ -2,6 +2,8 @@
 fitting.LevenbergMarquardt) against scipy.optimize.least_squares on the numpy model with finite-difference Jacobians, same data, same process.
 
 Run: python benchmarks/bench_fit.py [--n 1000]
+     python benchmarks/bench_fit.py --models [--n 60]: one row per rate-dependent material model
+     (fitting.fit_rate_model on Zener rebounds over 0.1-10 m/s, Similarity), the constant fit as baseline.
 Compile and run times are reported separately (run: the best of 10 calls after the first; scipy: the best
 of 10; this 2-core machine's timings scatter by up to 1.5x between runs); the scipy fit is stopped at (or
 below) the same cost.
@@ -42,14 +44,61 @@ def data(n, seed=0, method=None):
     return sc, noisy, sig
 
 
+def _timed(fn, repeat):
+    """(compile [s] = first call - best later call, best run [s], result)."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        res = fn()
+        runs.append(time.perf_counter() - t0)
+    return first - min(runs), min(runs), res
+
+
+def rate_models(n, repeat):
+    """Compile and run time of a fit of each material model to the same n Zener rebounds (2 % noise, k_p
+    fixed, tie_poisson 0.5, restitution and contact time), with the constant-modulus fit as the baseline."""
+    truth = vi.Zener(20e6, 32e6, 3e-4, 1.2, tie_poisson=0.5)
+    v = np.geomspace(0.1, 10.0, n)
+    R = 0.01
+    mass = 4 / 3 * np.pi * R**3 * 1200.0
+    r = vi.simulate(truth, vi.Scene(R, mass, v), method=vi.Similarity(), tangential=False)
+    rng = np.random.default_rng(0)
+    e, t = np.asarray(r.restitution), np.asarray(r.contact_time)
+    imp = fitting.Impacts.from_arrays(np.full(n, R), np.full(n, mass), v,
+                                      restitution=e * (1 + 0.02 * rng.standard_normal(n)),
+                                      contact_time=t * (1 + 0.02 * rng.standard_normal(n)),
+                                      sigma={"restitution": 0.02 * e, "contact_time": 0.02 * t})
+    kw = dict(fix={"k_p": 1.2}, tie_poisson=0.5)
+    print(f"n = {n} Zener rebounds (Similarity data and fits, float64, {os.cpu_count()} cores); run: the best "
+          f"of {repeat} after the first call; compile = first - run\n")
+    print("| model | compile [s] | run [s] | chi^2/dof | BIC |")
+    print("|---|---|---|---|---|")
+    c, run_s, res = _timed(lambda: fitting.fit(imp, **kw), repeat)
+    print(f"| constant (fitting.fit, the baseline) | {c:.2f} | {run_s:.3f} | {res.goodness.chi2_per_dof:.3g} | - |")
+    base = res
+    for name, cls in (("kelvin-voigt", vi.KelvinVoigt), ("zener", vi.Zener), ("fractional-zener", vi.FractionalZener),
+                      ("prony:3", vi.Prony)):
+        extra = {"n_taus": 3} if cls is vi.Prony else {}
+        c, run_s, res = _timed(lambda: fitting.fit_rate_model(imp, cls, constant_fit=base, **kw, **extra), repeat)
+        print(f"| {name} (fit_rate_model from the constant fit) | {c:.2f} | {run_s:.3f} | "
+              f"{res.goodness.chi2_per_dof:.3g} | {res.bic:.5g} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--n", type=int, default=1000)
+    ap.add_argument("--n", type=int, default=None, help="rows (default 1000; 60 with --models)")
+    ap.add_argument("--models", action="store_true", help="the rate-dependent material models instead")
     ap.add_argument("--method", default="closed-form", choices=("closed-form", "similarity"),
                     help="the model of the data and of every jax fit (scipy always fits the numpy closed form, so "
                          "its row is a baseline of speed, not of cost, for similarity)")
     ap.add_argument("--repeat", type=int, default=10)
     args = ap.parse_args(argv)
+    if args.models:
+        return rate_models(args.n or 60, min(args.repeat, 5))
+    args.n = args.n or 1000
     method = vi.ClosedForm() if args.method == "closed-form" else vi.Similarity()
     sc, obs, sig = data(args.n, method=method)
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
