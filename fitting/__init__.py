@@ -1,5 +1,7 @@
 """fitting: recover E', E'', G', G'', k_p from measured rebounds (the inverse problem)."""
 
+from ._bootstrap import Intervals as Intervals
+from ._bootstrap import bootstrap as bootstrap
 from ._data import DataError as DataError
 from ._data import Impacts as Impacts
 from ._data import UnknownColumnWarning as UnknownColumnWarning
@@ -10,10 +12,10 @@ from ._globalization import Globalization as Globalization
 from ._goodness import GoodnessOfFit as GoodnessOfFit
 from ._goodness import Trend as Trend
 from ._identifiability import Identifiability as Identifiability
-from ._rate_fit import Comparison as Comparison
+from ._models import Comparison as Comparison
 from ._rate_fit import RateFitResult as RateFitResult
-from ._rate_fit import compare_models as compare_models
-from ._rate_fit import fit_rate_model as fit_rate_model
+from ._models import compare_models as compare_models
+from ._models import fit_rate_model as fit_rate_model
 from ._result import FitResult as FitResult
 from ._sweep import Sweep as Sweep
 from ._sweep import SweepPoint as SweepPoint

@@ -69,11 +69,11 @@ def cmd_fit_rate(args, impacts, method) -> int:
 
     from . import compare_models, fit_rate_model
     from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
-    from ._cli_fit import _parse_fix
+    from ._cli_common import parse_assignments
 
     if args.plot:
         raise UsageError("--plot is not available with --material-model (yet); use --json")
-    fix = _parse_fix(args.fix)
+    fix = parse_assignments(args.fix, "--fix")
     print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; material model "
           f"{args.material_model})", file=sys.stderr)
     if args.material_model == "compare":
@@ -110,7 +110,7 @@ def cmd_sweep(args) -> int:
     from . import compare_models, load_impacts
     from ._cli_common import EXIT_OK, UsageError
     from ._cli_common import method_from_name as _method
-    from ._cli_fit import _parse_fix
+    from ._cli_common import parse_assignments
     from ._sweep import frequency_sweep, plot_sweep, sweep_text
 
     for out in (args.json, args.plot):
@@ -118,7 +118,7 @@ def cmd_sweep(args) -> int:
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
     impacts = load_impacts(args.csv)
     method = _method(args.method)
-    fix = _parse_fix(args.fix)
+    fix = parse_assignments(args.fix, "--fix")
     try:
         sweep = frequency_sweep(impacts, bins=args.bins, method=method, fix=fix, tie_poisson=args.tie_poisson)
     except ValueError as e:

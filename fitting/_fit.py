@@ -102,15 +102,16 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
             value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
         model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
-            ``vi.Prony``): fitted by ``fitting.fit_rate_model`` (fix and init by the model's field names), which
-            returns a ``RateFitResult``. None or ``vi.Material``: constant moduli, a ``FitResult``.
+            ``vi.Prony``): fitted as by ``fitting.fit_rate_model`` (fix and init by the model's field names),
+            giving a ``RateFitResult``. None or ``vi.Material``: constant moduli, a ``FitResult``.
 
     The result says whether the model describes the data (``FitResult.adequate``, ``goodness``), which rows
     are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
     """
-    if model is not None and model.rate_dependent:
-        from ._rate_fit import fit_rate_model
-        return fit_rate_model(impacts, model, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
+    if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate_fit)
+        from ._rate_fit import constant_fix, fit_from_constant
+        base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson)
+        return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
     user_method = vi.Similarity() if method is None else method
     optimizer = as_solver(optimizer)
     if user_method.approximate:

@@ -58,7 +58,13 @@ class RateFitResult:
 
     @property
     def adequate(self):
+        """As ``FitResult.adequate``: True, False, or None (cannot be judged)."""
         return self.goodness.adequate
+
+    @property
+    def material(self):
+        """The fitted model (as ``FitResult.material``; ``.at(omega)`` gives its moduli)."""
+        return self.model
 
     @property
     def omega_range(self) -> tuple:
@@ -134,38 +140,12 @@ def _at_optimum(z, data, *, param, method, observables):
 
 # --- starts -------------------------------------------------------------------------------------------
 
-def _pair_start(cls, storage, loss, omega, x, alpha, taus):
-    """Parameters of one complex modulus of ``cls`` that give (storage, loss) [Pa] at omega [rad/s], with
-    omega tau = x (Zener types) or the given Prony taus."""
-    if cls is vi.KelvinVoigt:
-        return {"{}": storage, "eta_{}": loss / omega}
-    if cls is vi.Prony:
-        wt = omega * np.asarray(taus)
-        re, im = wt**2 / (1 + wt**2), wt / (1 + wt**2)
-        c = loss / max(im.sum(), 1e-300)
-        inf = storage - c * re.sum()
-        if inf <= 0.05 * storage:  # keep E_inf positive: less loss at the start
-            c, inf = 0.95 * storage / re.sum(), 0.05 * storage
-        return {"{}_inf": inf, "{}_weights": np.full(len(taus), c)}
-    a = 1.0 if cls is vi.Zener else alpha
-    z = (1j * x) ** a
-    w = z / (1 + z)
-    d = loss / w.imag
-    relaxed = storage - d * w.real
-    if relaxed <= 0.05 * storage:
-        d, relaxed = 0.95 * storage / max(w.real, 1e-300), 0.05 * storage
-    out = {"{}_relaxed": relaxed, "{}_unrelaxed": relaxed + d, "tau_{}": x / omega}
-    if cls is vi.FractionalZener:
-        out["alpha_{}"] = alpha
-    return out
-
-
 def _starts(param, material, omega_med) -> np.ndarray:
     """z of every start: the constant fit's moduli at omega_med, over OMEGA_TAU_STARTS for the Zener types."""
     cls = param.model
     fixed = dict(param.fixed)
     taus = fixed.get("taus")
-    xs = OMEGA_TAU_STARTS if cls in (vi.Zener, vi.FractionalZener) else (1.0,)
+    xs = OMEGA_TAU_STARTS if cls.relaxation_time else (1.0,)
     out = []
     for x in xs:
         p = {"k_p": float(material.k_p)}
@@ -173,8 +153,8 @@ def _starts(param, material, omega_med) -> np.ndarray:
         for pair in pairs:
             S = float(getattr(material, f"{pair}_storage"))
             L = max(float(getattr(material, f"{pair}_loss")), 1e-3 * S)
-            p.update({k.format(pair): v for k, v in _pair_start(cls, S, L, omega_med, x, ALPHA_START,
-                                                                  taus).items()})
+            p.update({k.format(pair): v for k, v in cls.matching(S, L, omega_med, omega_tau=x, alpha=ALPHA_START,
+                                                                 taus=taus).items()})
         p.update({k: v for k, v in fixed.items() if k != "taus"})
         out.append(param.z_from(p))
     return np.stack(out)
@@ -182,26 +162,17 @@ def _starts(param, material, omega_med) -> np.ndarray:
 
 # --- the fit ------------------------------------------------------------------------------------------
 
-def fit_rate_model(impacts, model, *, method=None, fix=None, tie_poisson=None, init=None, n_taus=None,
-                   max_steps=200, tol=1e-10, constant_fit=None) -> RateFitResult:
-    """Fit a rate-dependent material model to impacts.
+def constant_fix(fix) -> dict:
+    """The part of a rate model's fix that a constant-modulus fit shares: k_p and k_h."""
+    return {k: v for k, v in dict(fix or {}).items() if k in ("k_p", "k_h")}
 
-    Args:
-        impacts: ``fitting.Impacts``. model: ``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener`` or
-            ``vi.Prony`` (the class). method: default ``vi.Similarity()``.
-        fix: parameter -> value, by the model's field names (``model.parameter_names(tie_poisson)``); a
-            Prony fit needs ``taus`` [s] or ``n_taus`` (log-spaced over 1/(10 omega_max)-10/omega_min).
-        tie_poisson: nu, G*(omega) = E*(omega) / (2 (1 + nu)).
-        init: parameter -> value for the first start (the others come from the constant fit).
-        constant_fit: a ``FitResult`` of constant moduli to start from (default: ``fitting.fit`` with the same
-            method, fix of k_p and tie).
-    """
-    from ._fit import fit
 
+def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisson=None, init=None, n_taus=None,
+                      max_steps=200, tol=1e-10) -> RateFitResult:
+    """Fit a rate model (``fitting.fit_rate_model`` documents the arguments) from the constant-modulus fit
+    ``base`` (a ``FitResult`` with the same method, ``constant_fix(fix)`` and tie_poisson)."""
     method = vi.Similarity() if method is None else method
     fix = dict(fix or {})
-    base = constant_fit or fit(impacts, method=method, fix={k: v for k, v in fix.items() if k in ("k_p", "k_h")},
-                               tie_poisson=tie_poisson)
     material = base.material
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
     omega_c = np.asarray(vi.impact_frequency(material, scenes))
@@ -238,7 +209,7 @@ def _unused_shear(model, material, omega_med, fix, tie_poisson, observables) -> 
         return {}
     S = float(material.G_storage)
     L = max(float(material.G_loss), 1e-3 * S)
-    pair = _pair_start(model, S, L, omega_med, 1.0, ALPHA_START, fix.get("taus"))
+    pair = model.matching(S, L, omega_med, alpha=ALPHA_START, taus=fix.get("taus"))
     return {k.format("G"): v for k, v in pair.items() if k.format("G") not in fix}
 
 
@@ -328,56 +299,3 @@ def information_criteria(residuals: dict, sigma_given: dict, k: int) -> tuple[fl
             m2lnL += rr.size * math.log(max(float(np.mean(rr**2)), 1e-300))
             k_total += 1
     return m2lnL + 2 * k_total, m2lnL + k_total * math.log(max(n, 1))
-
-
-@dataclasses.dataclass(frozen=True)
-class Comparison:
-    """``compare_models``: the fits by model name, the recommended name (lowest BIC among the models not
-    judged inadequate; None when every model is inadequate) and the reason in words."""
-
-    fits: dict
-    recommended: str | None
-    reason: str
-
-
-def compare_models(impacts, models=("constant", "kelvin-voigt", "zener", "fractional-zener"), *, method=None,
-                   fix=None, tie_poisson=None) -> Comparison:
-    """Fit every model in ``models`` (names of ``MODELS``; "prony:N" for N relaxation times) and recommend the
-    lowest BIC among those whose fit is not inadequate (``adequate`` True, or None where it cannot be judged)."""
-    from ._fit import fit
-
-    method = vi.Similarity() if method is None else method
-    fix = dict(fix or {})
-    constant = fit(impacts, method=method, fix={k: v for k, v in fix.items() if k in ("k_p", "k_h")},
-                   tie_poisson=tie_poisson)
-    fits = {}
-    for name in models:
-        if name == "constant":
-            fits[name] = constant_as_rate_result(constant, impacts)
-            continue
-        base, _, n = name.partition(":")
-        fits[name] = fit_rate_model(impacts, MODELS[base], method=method, fix=fix, tie_poisson=tie_poisson,
-                                    n_taus=int(n) if n else None, constant_fit=constant)
-    usable = {k: f for k, f in fits.items() if f.converged and f.adequate is not False}
-    if not usable:
-        return Comparison(fits, None, "no model describes the data (every fit is inadequate or not converged)")
-    best = min(usable, key=lambda k: usable[k].bic)
-    others = sorted((f.bic - usable[best].bic, k) for k, f in usable.items() if k != best)
-    why = f"lowest BIC among the models that describe the data ({len(usable)} of {len(fits)})"
-    if others:
-        why += f"; next: {others[0][1]} at delta BIC = {others[0][0]:.3g}"
-    return Comparison(fits, best, why)
-
-
-def constant_as_rate_result(res, impacts) -> RateFitResult:
-    """A constant-modulus ``FitResult`` in the form of a ``RateFitResult`` (for the comparison table)."""
-    k = effective_parameters(np.diag(res.identifiability.eigenvalues))
-    sigma_given = {o: impacts.sigma.get(o) is not None for o in res.observables}
-    aic, bic = information_criteria(res.residuals, sigma_given, k)
-    scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
-    omega = np.asarray(vi.impact_frequency(res.material, scenes))
-    return RateFitResult(
-        model=res.material, model_name="constant", parameters=dict(res.parameters), std_errors=dict(res.std_errors),
-        fixed={n: res.parameters.get(n) for n in res.fixed}, omega=omega, goodness=res.goodness, aic=aic, bic=bic,
-        n_params=k, notes=tuple(res.identifiability.warnings), converged=res.converged, status=res.status,
-        residuals=res.residuals, predictions=res.predictions, method=res.method)

@@ -100,10 +100,13 @@ _single_num = jax.jit(lambda p: observables_fn(METHODS["numerical"], OUTPUTS)(p)
 @settings(**SETTINGS)
 @given(batches)
 def test_vmap_equals_loop(P):
-    for name, single in (("closed_form", _single), ("numerical", _single_num)):
+    """A batch equals its rows one by one: to 1e-12 for the closed form; to 1e-11 for the adaptive integration,
+    whose step-size control amplifies last-bit differences between the batched and the single program (2e-12
+    measured on one spin_exit under two pytest-xdist workers, where the same rows passed at 1e-12 serially)."""
+    for name, single, rtol in (("closed_form", _single, 1e-12), ("numerical", _single_num, 1e-11)):
         y, valid, _ = evaluate(name, P)
         loop = np.stack([np.asarray(single(jnp.asarray(p))) for p in P])
-        np.testing.assert_allclose(y, loop, rtol=1e-12, atol=1e-300, err_msg=name)
+        np.testing.assert_allclose(y, loop, rtol=rtol, atol=1e-300, err_msg=name)
 
 
 _traj = jax.jit(jax.vmap(lambda p, t: _traj_one(p, t)))

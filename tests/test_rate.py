@@ -188,3 +188,18 @@ def test_loading_frequency_is_the_closed_form_omega_x():
     np.testing.assert_allclose(loading_frequency(m, sc.radius, sc.mass, sc.v_normal),
                                vi.simulate(m, sc).omega_x, rtol=1e-14)
     np.testing.assert_allclose(vi.impact_frequency(m, sc), vi.simulate(m, sc).omega_x, rtol=1e-12)
+
+
+def test_vmap_over_models_and_scenes_equals_broadcasting():
+    """simulate of a rate model under jax.vmap (over the model's parameters and the scenes) equals one broadcast
+    call, with ClosedForm and Similarity."""
+    taus = jnp.array([1e-4, 2e-4, 4e-4])
+    sc = vi.Scene.sphere(R, RHO, jnp.asarray(SPEEDS), v_tangential=0.3)
+    for method in (vi.ClosedForm(), vi.Similarity()):
+        def one(tau, v):
+            z = vi.Zener(20e6, 26e6, tau, 1.2, tie_poisson=0.45)
+            return vi.simulate(z, vi.Scene.sphere(R, RHO, v, v_tangential=0.3), method=method, throw=False)
+        mapped = jax.vmap(one)(taus, sc.v_normal)
+        whole = vi.simulate(vi.Zener(20e6, 26e6, taus, 1.2, tie_poisson=0.45), sc, method=method, throw=False)
+        for f in ("restitution", "omega_eval", "v_tangential_exit"):
+            np.testing.assert_allclose(getattr(mapped, f), getattr(whole, f), rtol=1e-12, err_msg=f)

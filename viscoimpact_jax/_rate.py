@@ -15,6 +15,7 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._material import Material
 from ._normal import frequency_ratio, max_compression, restitution_coefficient
@@ -35,6 +36,7 @@ class _RateModel:
     """Shared code: ``at``, the shear tie, and the model's parameter names (``parameter_names``)."""
 
     rate_dependent: ClassVar[bool] = True  # simulate evaluates it at impact_frequency
+    relaxation_time: ClassVar[bool] = False  # it has a fitted relaxation time tau (Zener types)
     FORM: ClassVar[tuple[str, ...]]  # parameter names of one complex modulus, "{}" standing for E or G
 
     @classmethod
@@ -70,6 +72,18 @@ def _standard_linear(relaxed, unrelaxed, z):
     return relaxed + d * jnp.real(w), d * jnp.imag(w)
 
 
+def _standard_linear_matching(storage, loss, omega, omega_tau, alpha) -> dict:
+    """E_r, E_u, tau with E'(omega) = storage, E''(omega) = loss [Pa] at omega tau = omega_tau (host floats);
+    where that would put E_r below 5 % of storage, less loss."""
+    z = (1j * omega_tau) ** alpha
+    w = z / (1 + z)
+    d = loss / w.imag
+    relaxed = storage - d * w.real
+    if relaxed <= 0.05 * storage:
+        d, relaxed = 0.95 * storage / max(w.real, 1e-300), 0.05 * storage
+    return {"{}_relaxed": relaxed, "{}_unrelaxed": relaxed + d, "tau_{}": omega_tau / omega}
+
+
 def _i_power(omega_tau, alpha):
     """(i omega tau)^alpha = (omega tau)^alpha e^(i pi alpha / 2), complex; omega tau >= 0."""
     r = jnp.exp(alpha * jnp.log(jnp.maximum(omega_tau, jnp.finfo(jnp.result_type(omega_tau, float)).tiny)))
@@ -103,6 +117,11 @@ class KelvinVoigt(_RateModel):
     def _complex(storage, eta, omega):
         return storage + 0.0 * omega, omega * eta
 
+    @classmethod
+    def matching(cls, storage, loss, omega, **_) -> dict:
+        """Parameters of one modulus ("{}" for E or G) with E'(omega) = storage, E''(omega) = loss [Pa]."""
+        return {"{}": storage, "eta_{}": loss / omega}
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -124,10 +143,16 @@ class Zener(_RateModel):
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}")
+    relaxation_time: ClassVar[bool] = True
 
     @staticmethod
     def _complex(relaxed, unrelaxed, tau, omega):
         return _standard_linear(relaxed, unrelaxed, _i_power(omega * tau, 1.0))
+
+    @classmethod
+    def matching(cls, storage, loss, omega, *, omega_tau=1.0, **_) -> dict:
+        """Parameters of one modulus with E'(omega) = storage, E''(omega) = loss [Pa] and omega tau = omega_tau."""
+        return _standard_linear_matching(storage, loss, omega, omega_tau, 1.0)
 
 
 @jax.tree_util.register_dataclass
@@ -152,10 +177,17 @@ class FractionalZener(_RateModel):
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}", "alpha_{}")
+    relaxation_time: ClassVar[bool] = True
 
     @staticmethod
     def _complex(relaxed, unrelaxed, tau, alpha, omega):
         return _standard_linear(relaxed, unrelaxed, _i_power(omega * tau, alpha))
+
+    @classmethod
+    def matching(cls, storage, loss, omega, *, omega_tau=1.0, alpha=0.6, **_) -> dict:
+        """Parameters of one modulus with E'(omega) = storage, E''(omega) = loss [Pa], omega tau = omega_tau and
+        the fractional order alpha."""
+        return {**_standard_linear_matching(storage, loss, omega, omega_tau, alpha), "alpha_{}": alpha}
 
 
 @jax.tree_util.register_dataclass
@@ -179,6 +211,18 @@ class Prony(_RateModel):
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_inf", "{}_weights")
     SHARED: ClassVar[tuple[str, ...]] = ("taus",)
+
+    @classmethod
+    def matching(cls, storage, loss, omega, *, taus, **_) -> dict:
+        """Equal weights and E_inf with E'(omega) = storage, E''(omega) = loss [Pa] for the given taus [s]
+        (less loss where that would make E_inf < 5 % of storage)."""
+        wt = omega * np.asarray(taus)
+        re, im = wt**2 / (1 + wt**2), wt / (1 + wt**2)
+        c = loss / max(float(im.sum()), 1e-300)
+        inf = storage - c * re.sum()
+        if inf <= 0.05 * storage:
+            c, inf = 0.95 * storage / re.sum(), 0.05 * storage
+        return {"{}_inf": float(inf), "{}_weights": np.full(len(taus), c)}
 
     def _complex(self, inf, weights, omega):
         omega = jnp.asarray(omega)[..., None]

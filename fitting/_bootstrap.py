@@ -1,0 +1,160 @@
+"""Bootstrap error bars: refits of resampled impacts, all in one compiled, vmapped program.
+
+Two kinds (Efron and Tibshirani 1993, ch. 9):
+  "cases": each resample draws n rows with replacement; a row drawn c times weighs c in the loss (its
+      weighted residuals scale by c^(1/2)), so every resample keeps the data's shape and one program serves all.
+  "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
+      weighted residuals drawn with replacement among the same observable's, times the row's own scale.
+Every refit is a Levenberg-Marquardt solve from the point estimate, in the fit's own parameterisation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._lm import sum_of_squares
+from ._programs import _parameters_jit, _residuals_at
+from ._solvers import RESULTS, LevenbergMarquardt, Objective
+from ._transforms import PARAMETERS
+
+CHUNK = 250  # resamples per device call: one compiled program for every chunk
+PER_RESAMPLE = ("obs", "scale", "mask")  # the data leaves that differ between resamples
+
+
+@dataclasses.dataclass(frozen=True)
+class Intervals:
+    """Error bars of a fit from resampling or sampling.
+
+    method: "bootstrap-cases", "bootstrap-residuals" or "posterior-nuts"; n: resamples (or samples);
+    converged_fraction: refits that converged (bootstrap); intervals: parameter -> {"p2.5", "p16", "p50",
+    "p84", "p97.5"} [parameter units]; std_errors: parameter -> standard deviation of the refits; correlation:
+    (5, 5) over PARAMETERS of the log-parameters (NaN for fixed ones); samples: parameter -> (n_used,) values;
+    diagnostics: sampler diagnostics (posterior) or {}."""
+
+    method: str
+    n: int
+    converged_fraction: float
+    intervals: dict
+    std_errors: dict
+    correlation: np.ndarray
+    samples: dict
+    diagnostics: dict = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        def num(v):
+            return None if not math.isfinite(v) else float(v)
+        return {"method": self.method, "n": self.n, "converged_fraction": self.converged_fraction,
+                "intervals": {k: {q: num(v) for q, v in d.items()} for k, d in self.intervals.items()},
+                "std_errors": {k: num(v) for k, v in self.std_errors.items()},
+                "diagnostics": self.diagnostics}
+
+
+def summarise(samples: dict, method: str, n: int, converged_fraction: float, diagnostics=None) -> Intervals:
+    """Percentile intervals, standard deviations and the log-parameter correlation of parameter samples."""
+    qs = {"p2.5": 2.5, "p16": 16.0, "p50": 50.0, "p84": 84.0, "p97.5": 97.5}
+    intervals = {k: {q: float(np.percentile(v, p)) if v.size else math.nan for q, p in qs.items()}
+                 for k, v in samples.items()}
+    std = {k: float(np.std(v, ddof=1)) if v.size > 1 else math.nan for k, v in samples.items()}
+    logs = np.stack([np.log(np.maximum(samples[k], 1e-300)) for k in PARAMETERS])
+    varying = np.array([np.ptp(row) > 0 for row in logs]) if logs.shape[1] > 1 else np.zeros(5, bool)
+    corr = np.full((5, 5), np.nan)
+    if varying.sum() >= 1:
+        c = np.corrcoef(logs[varying])
+        corr[np.ix_(varying, varying)] = c
+    return Intervals(method, n, converged_fraction, intervals, std, corr, samples, diagnostics or {})
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps"))
+def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps):
+    """The LM refit from z0 of every resample in ``batch`` (the PER_RESAMPLE leaves with a leading axis):
+    z (B, k), the RESULTS codes (B,) and the five parameters (dict of (B,))."""
+    def one(leaves):
+        d = {**data, **leaves}
+        rfun = functools.partial(_residuals_at, base=base, data=d, observables=observables, method=method,
+                                 param=param)
+        n = jnp.maximum(jnp.sum(d["mask"]), 1)
+
+        def loss(z):
+            return 0.5 * sum_of_squares(rfun(z)) / n
+
+        sol = LevenbergMarquardt().minimise(Objective(rfun, loss, n), z0, tol, max_steps)
+        return sol.z, sol.result
+
+    z, code = jax.vmap(one)(batch)
+    return z, code, _parameters_jit(z, base, param=param)
+
+
+def _case_batch(data, rng, b):
+    """Resamples of rows with replacement as weights: scale / c^(1/2), rows drawn c = 0 times masked out."""
+    n = data["mask"].shape[1]
+    counts = np.stack([np.bincount(rng.integers(0, n, n), minlength=n) for _ in range(b)])
+    mask = np.asarray(data["mask"])[None] & (counts[:, None, :] > 0)
+    scale = np.asarray(data["scale"])[None] / np.sqrt(np.maximum(counts, 1))[:, None, :]
+    obs = np.broadcast_to(np.asarray(data["obs"]), mask.shape)
+    return {"obs": obs, "scale": scale, "mask": mask}
+
+
+def _residual_batch(data, pred, r, rng, b):
+    """Observations = prediction + a weighted residual of the same observable drawn with replacement, times
+    the row's scale; the mask is the data's."""
+    mask = np.asarray(data["mask"])
+    scale = np.asarray(data["scale"])
+    obs = np.empty((b,) + mask.shape)
+    for j in range(mask.shape[0]):
+        pool = r[j][np.isfinite(r[j])]
+        draws = rng.choice(pool, size=(b, mask.shape[1])) if pool.size else np.zeros((b, mask.shape[1]))
+        obs[:, j] = pred[j][None] - draws * scale[j][None]  # residuals are (predicted - measured) / scale
+    obs = np.where(mask[None], obs, 0.0)
+    return {"obs": obs, "scale": np.broadcast_to(scale, obs.shape), "mask": np.broadcast_to(mask, obs.shape)}
+
+
+def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
+              tie_poisson=None, max_steps: int = 100, tol: float = 1e-10) -> Intervals:
+    """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
+    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from the point estimate.
+
+    Args:
+        impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or "residuals"
+            (the fit's weighted residuals, per observable, with replacement). seed: the resampling seed.
+        result: the ``FitResult`` to resample around (default: ``fitting.fit`` with method, fix, tie_poisson);
+            pass the fix and tie_poisson it was fitted with.
+    Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of the
+    log-parameters and the fraction of refits that converged (only those enter the intervals).
+    """
+    from ._fit import _Problem, fit
+
+    if kind not in ("cases", "residuals"):
+        raise ValueError(f"kind must be 'cases' or 'residuals', got {kind!r}")
+    if n < 2:
+        raise ValueError(f"n = {n} must be >= 2")
+    res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
+    method = res.method
+    problem = _Problem.build(impacts, fix, tie_poisson, {k: res.parameters[k] for k in PARAMETERS})
+    slots = problem.param.all_slots_from_parameters(res.parameters)
+    z0 = jnp.asarray([slots[s] for s in problem.param.free], problem.data["obs"].dtype)
+    rng = np.random.default_rng(seed)
+    pred = np.stack([res.predictions[o] for o in problem.observables])
+    r = np.stack([res.residuals[o] for o in problem.observables])
+    kept = {k: [] for k in PARAMETERS}
+    converged = 0
+    for start in range(0, n, CHUNK):
+        b = min(CHUNK, n - start)
+        batch = _case_batch(problem.data, rng, b) if kind == "cases" else _residual_batch(problem.data, pred, r, rng, b)
+        batch = {k: np.concatenate([v, np.repeat(v[-1:], CHUNK - b, axis=0)]) for k, v in batch.items()}
+        batch = jax.device_put({k: v.astype(problem.data[k].dtype) for k, v in batch.items()})
+        _, code, params = jax.device_get(_refits(z0, problem.base, problem.data, batch,
+                                                 jnp.asarray(tol, z0.dtype), observables=problem.observables,
+                                                 method=method.for_derivatives(), param=problem.param,
+                                                 max_steps=max_steps))
+        ok = RESULTS.converged(code[:b])
+        converged += int(ok.sum())
+        for k in PARAMETERS:
+            kept[k].append(np.asarray(params[k][:b])[ok])
+    samples = {k: np.concatenate(v) for k, v in kept.items()}
+    return summarise(samples, f"bootstrap-{kind}", n, converged / n)
