@@ -23,7 +23,7 @@ from ._programs import _parameters_jit, _residuals_at
 from ._solvers import RESULTS, LevenbergMarquardt, Objective
 from ._transforms import PARAMETERS
 
-CHUNK = 250  # resamples per device call: one compiled program for every chunk
+CHUNK = 100  # resamples per device call: one compiled program for every chunk (a chunk runs until its slowest refit ends)
 PER_RESAMPLE = ("obs", "scale", "mask")  # the data leaves that differ between resamples
 
 
@@ -115,7 +115,7 @@ def _residual_batch(data, pred, r, rng, b):
 
 
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
-              tie_poisson=None, max_steps: int = 100, tol: float = 1e-10) -> Intervals:
+              tie_poisson=None, max_steps: int = 30, tol: float = 1e-10) -> Intervals:
     """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
     vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from the point estimate.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import warnings
 
@@ -14,7 +15,6 @@ def _parse_fix(items) -> dict:
 
 
 def cmd_fit(args) -> int:
-    import os
 
     from viscoimpact_jax._io import atomic_write_json
 
@@ -49,8 +49,19 @@ def cmd_fit(args) -> int:
                      progress=progress if not args.quiet else None, drop_unreachable=args.drop_unreachable)
     print(_report.table(result))
     print(_report.quality(result))
+    data = result.to_json()
+    if args.bootstrap:
+        from . import bootstrap
+        if args.bootstrap < 2:
+            raise UsageError(f"--bootstrap N needs N >= 2, got {args.bootstrap}")
+        b = bootstrap(impacts, n=args.bootstrap, kind=args.bootstrap_kind, result=result,
+                      fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
+        print(_report.intervals_text(b))
+        data["intervals"] = b.to_json()
+    if args.posterior:
+        data["posterior"] = _posterior(args, impacts, result)
     if args.json:
-        atomic_write_json(args.json, result.to_json())
+        atomic_write_json(args.json, data)
         print(f"wrote {args.json}")
     if args.plot:
         _report.plot(result, impacts, args.plot)
@@ -58,6 +69,30 @@ def cmd_fit(args) -> int:
     if not result.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_INADEQUATE if result.adequate is False else EXIT_OK
+
+
+def _posterior(args, impacts, result) -> dict:
+    """--posterior: NUTS samples (numpyro), the intervals block, a corner plot next to --plot; its JSON."""
+    from . import _report
+    from ._cli_common import UsageError
+
+    try:
+        from ._posterior import corner_plot, sample_posterior
+        post = sample_posterior(impacts, num_samples=args.samples, num_warmup=args.warmup, chains=args.chains,
+                                result=result, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
+    except ImportError as e:
+        raise UsageError(str(e)) from None
+    except ValueError as e:
+        raise UsageError(f"--posterior: {e}") from None
+    print(_report.intervals_text(post))
+    d = post.diagnostics
+    print(f"NUTS: {d['chains']} chains x {d['num_samples']} samples after {d['num_warmup']} warm-up; divergences "
+          f"{d['divergences']}; r_hat max {max(d['r_hat'].values()):.3f}; n_eff min {min(d['n_eff'].values()):.0f}")
+    if args.plot:
+        path = os.path.splitext(args.plot)[0] + ".corner.png"
+        corner_plot(post, path)
+        print(f"wrote {path}")
+    return post.to_json()
 
 
 FIT_EPILOG = """exit codes:
@@ -95,5 +130,16 @@ def register(sub) -> None:
                                                   "fixed, method, optimizer, chi2, p_value, adequate, invalid rows")
     p.add_argument("--plot", metavar="FILE.png", help="measured against predicted, and the residuals against "
                                                       "v_normal, the incidence angle and the radius")
+    p.add_argument("--bootstrap", type=int, metavar="N", default=0,
+                   help="N bootstrap refits in one vmapped program: 68 %% and 95 %% percentile intervals, in the "
+                        "report and the JSON's intervals block (docs/fitting.md)")
+    p.add_argument("--bootstrap-kind", default="cases", choices=("cases", "residuals"),
+                   help="resample rows (cases, default) or the fit's residuals")
+    p.add_argument("--posterior", action="store_true",
+                   help="NUTS posterior samples (numpyro: pip install 'viscoimpact-jax[bayes]'): intervals, r_hat, "
+                        "n_eff, divergences; with --plot also a corner plot FILE.corner.png")
+    p.add_argument("--samples", type=int, default=1000, help="posterior samples per chain (default 1000)")
+    p.add_argument("--warmup", type=int, default=500, help="posterior warm-up steps per chain (default 500)")
+    p.add_argument("--chains", type=int, default=2, help="posterior chains (default 2)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_fit)

@@ -25,6 +25,18 @@ def table(result) -> str:
     return "\n".join(lines)
 
 
+def intervals_text(b) -> str:
+    """The block of bootstrap (or posterior) intervals."""
+    lines = [f"intervals ({b.method}, n = {b.n}, converged {100 * b.converged_fraction:.1f} %):",
+             f"{'parameter':<10} {'p16':>12} {'p84':>12} {'p2.5':>12} {'p97.5':>12} {'std':>11}"]
+    for n, q in b.intervals.items():
+        if not b.std_errors[n] > 1e-12 * abs(q["p50"]):
+            continue  # fixed or tied: no spread beyond rounding
+        lines.append(f"{n:<10} {q['p16']:>12.6g} {q['p84']:>12.6g} {q['p2.5']:>12.6g} {q['p97.5']:>12.6g} "
+                     f"{b.std_errors[n]:>11.4g}")
+    return "\n".join(lines)
+
+
 MAX_LISTED_ROWS = 10  # rows named in the report; the JSON has them all
 
 

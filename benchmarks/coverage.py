@@ -1,0 +1,90 @@
+"""Calibration of the error bars: 1-sigma and 2-sigma coverage of Gauss-Newton and of the bootstrap (cases and
+residuals) over noise draws, at two points:
+
+  example: the paper's worked-example material (E' = 2 MPa, tan_E = tan_G = 0.2, nu = 0.5, k_p = sqrt(2)),
+      k_p free; 60 impacts of steel balls (R 5-15 mm, 0.5-2 m/s at 15-75 degrees, spin);
+  edge: a stiff material (E' = 10 GPa, tan_E = 0.05, G' = 0.4 E', tan_G = 0.2, k_p = 1.2), k_p free: the
+      contact stays small (x_m / R ~ 1 %), so k_p trades against G' through P_x (Eq. 46).
+
+Closed form for data and fits (so that only the noise differs between draws); 2 % noise with sigma columns.
+Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2) standard errors (Gauss-
+Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
+(bootstrap). Run: python benchmarks/coverage.py [--draws 100] [--boot 200]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+import warnings
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import numpy as np  # noqa: E402
+
+import fitting  # noqa: E402
+import viscoimpact_jax as vi  # noqa: E402
+
+CF = vi.ClosedForm()
+
+
+def points():
+    ex = vi.Material.from_poisson(2e6, 0.2, 0.5, 0.2, math.sqrt(2.0))
+    E = 10e9
+    edge = vi.Material(E, 0.05 * E, 0.4 * E, 0.08 * E, 1.2)
+    return {"example": (ex, (0.005, 0.015), 7800.0), "edge": (edge, (0.002, 0.01), 7800.0)}
+
+
+def design(material, radii, density, n=60, seed=7):
+    rng = np.random.default_rng(seed)
+    R = rng.uniform(*radii, n)
+    speed, ang = rng.uniform(0.5, 2.0, n), np.deg2rad(rng.uniform(15, 75, n))
+    sc = (R, 4 / 3 * np.pi * R**3 * density, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
+    r = vi.simulate(material, vi.Scene(*sc), method=CF, throw=False)
+    return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
+
+
+def coverage(material, radii, density, draws, n_boot):
+    sc, obs = design(material, radii, density)
+    truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS}
+    hits = {m: {1: [], 2: []} for m in ("Gauss-Newton", "bootstrap-cases", "bootstrap-residuals")}
+    for d in range(draws):
+        rng = np.random.default_rng(1000 + d)
+        sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
+        imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                             for k, v in obs.items()})
+        res = fitting.fit(imp, method=CF)
+        boots = {kind: fitting.bootstrap(imp, n=n_boot, kind=kind, result=res, seed=d) for kind in ("cases", "residuals")}
+        for k, t in truth.items():
+            s = res.std_errors[k]
+            for z in (1, 2):
+                hits["Gauss-Newton"][z].append(bool(abs(res.parameters[k] - t) <= z * s) if math.isfinite(s) else False)
+            for kind, b in boots.items():
+                q = b.intervals[k]
+                hits[f"bootstrap-{kind}"][1].append(q["p16"] <= t <= q["p84"])
+                hits[f"bootstrap-{kind}"][2].append(q["p2.5"] <= t <= q["p97.5"])
+    return {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--draws", type=int, default=100)
+    ap.add_argument("--boot", type=int, default=200)
+    args = ap.parse_args(argv)
+    warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
+    print(f"{args.draws} noise draws of 60 impacts, 2 % noise, closed form, {args.boot} bootstrap refits per draw, "
+          f"{os.cpu_count()} cores; nominal coverage 0.683 (1 sigma) and 0.954 (2 sigma)\n")
+    print("| point | error bars | 1-sigma coverage | 2-sigma coverage |")
+    print("|---|---|---|---|")
+    for name, (material, radii, density) in points().items():
+        t0 = time.perf_counter()
+        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot).items():
+            print(f"| {name} | {method} | {c1:.3f} | {c2:.3f} |")
+        print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->")
+
+
+if __name__ == "__main__":
+    main()

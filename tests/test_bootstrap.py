@@ -1,0 +1,135 @@
+"""Bootstrap error bars (fitting.bootstrap) against Gauss-Newton on a well-determined, near-linear case, their
+1-sigma coverage over noise draws, seeded reproducibility, and the CLI's intervals block. Closed form
+throughout (data and fits), so that the method's own bias does not enter the comparison."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from helpers import cli_in_process
+
+import fitting
+import viscoimpact_jax as vi
+
+CF = vi.ClosedForm()
+TRUTH = vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2)  # tan_E = 0.05, tan_G = 0.1: the near-linear regime
+MODULI = ("E_storage", "E_loss", "G_storage", "G_loss")
+pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
+
+
+def design(n, seed):
+    rng = np.random.default_rng(seed)
+    R = rng.uniform(0.002, 0.01, n)
+    speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
+    sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
+    r = vi.simulate(TRUTH, vi.Scene(*sc), method=CF, throw=False)
+    return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
+
+
+@pytest.fixture(scope="module")
+def homoscedastic():
+    """200 impacts, 1 % of each column's RMS as noise, no sigma columns: Gauss-Newton then scales each
+    observable by its own residual variance, the noise model both bootstrap kinds resample."""
+    sc, obs = design(200, 0)
+    rng = np.random.default_rng(1)
+    noisy = {k: v + 0.01 * np.sqrt(np.mean(v**2)) * rng.standard_normal(v.size) for k, v in obs.items()}
+    imp = fitting.Impacts.from_arrays(*sc, **noisy)
+    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+
+
+@pytest.mark.parametrize("kind, shear_rel", [("residuals", 0.10), ("cases", 0.25)])
+def test_bootstrap_agrees_with_gauss_newton_in_the_linear_regime(homoscedastic, kind, shear_rel):
+    """Standard errors and 68 % half-widths within 10 % of Gauss-Newton's. The residual bootstrap keeps the
+    design, as Gauss-Newton does; the cases bootstrap resamples it too, and the shear moduli, which depend on
+    each row's angle and spin, then vary with the draw of rows: their bars came out 0.84-1.22 of Gauss-Newton's
+    over three noise draws (the normal moduli 0.96-1.06), so 25 % is allowed there."""
+    imp, res = homoscedastic
+    b = fitting.bootstrap(imp, n=1000, kind=kind, result=res, fix={"k_p": 1.2}, seed=0)
+    assert b.converged_fraction > 0.99 and b.method == f"bootstrap-{kind}"
+    for k in MODULI:
+        rel = shear_rel if k.startswith("G") else 0.10
+        half_68 = 0.5 * (b.intervals[k]["p84"] - b.intervals[k]["p16"])
+        assert b.std_errors[k] == pytest.approx(res.std_errors[k], rel=rel), k
+        assert half_68 == pytest.approx(res.std_errors[k], rel=rel), k
+        assert b.intervals[k]["p2.5"] < b.intervals[k]["p16"] < b.intervals[k]["p50"] < b.intervals[k]["p84"]
+    assert b.std_errors["k_p"] < 1e-12  # fixed: every refit keeps it
+
+
+def test_seeded_bootstrap_is_reproducible(homoscedastic):
+    imp, res = homoscedastic
+    a, b, c = (fitting.bootstrap(imp, n=300, result=res, fix={"k_p": 1.2}, seed=s) for s in (3, 3, 4))
+    assert a.intervals == b.intervals
+    assert a.intervals["E_loss"] != c.intervals["E_loss"]
+
+
+def test_bootstrap_coverage_over_noise_draws():
+    """50 noise draws at 2 % (sigma columns, k_p free, E' = 30 MPa): the 68 % bootstrap interval (cases) holds
+    the truth in 58-78 % of the draws and parameters; Gauss-Newton's coverage is computed alongside."""
+    sc, obs = design(60, 7)
+    truth = {"E_storage": 30e6, "E_loss": 1.5e6, "G_storage": 12e6, "G_loss": 1.2e6, "k_p": 1.2}
+    boot, gn = [], []
+    for d in range(50):
+        rng = np.random.default_rng(100 + d)
+        sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
+        imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                             for k, v in obs.items()})
+        res = fitting.fit(imp, method=CF)
+        b = fitting.bootstrap(imp, n=200, result=res, seed=d)
+        boot += [b.intervals[k]["p16"] <= t <= b.intervals[k]["p84"] for k, t in truth.items()]
+        gn += [abs(res.parameters[k] - t) <= res.std_errors[k] for k, t in truth.items()]
+    assert 0.58 <= np.mean(boot) <= 0.78, (np.mean(boot), np.mean(gn))
+
+
+def test_cli_bootstrap_block(tmp_path, monkeypatch, capsys):
+    sc, obs = design(40, 2)
+    rng = np.random.default_rng(5)
+    frame = pd.DataFrame({"radius_m": sc[0], "mass_kg": sc[1], "v_normal_mps": sc[2], "v_tangential_mps": sc[3],
+                          "spin_radps": sc[4], "restitution": obs["restitution"] * (1 + 0.01 * rng.standard_normal(40)),
+                          "contact_time_s": obs["contact_time"] * (1 + 0.01 * rng.standard_normal(40))})
+    csv = tmp_path / "i.csv"
+    frame.to_csv(csv, index=False)
+    rc, out, _ = cli_in_process(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--fix", "k_p=1.2",
+                                "--bootstrap", "100", "--json", tmp_path / "f.json")
+    assert rc == 0 and "intervals (bootstrap-cases, n = 100" in out
+    data = json.loads((tmp_path / "f.json").read_text())
+    assert data["intervals"]["method"] == "bootstrap-cases"
+    q = data["intervals"]["intervals"]["E_storage"]
+    assert q["p2.5"] < q["p16"] < q["p84"] < q["p97.5"]
+
+
+@pytest.fixture(scope="module")
+def normal_only():
+    """60 impacts, restitution and contact time with 1 % sigma columns: two free parameters (k_p fixed)."""
+    sc, obs = design(60, 0)
+    rng = np.random.default_rng(1)
+    sig = {k: 0.01 * np.abs(obs[k]) for k in ("restitution", "contact_time")}
+    imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: obs[k] + sig[k] * rng.standard_normal(60) for k in sig})
+    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+
+
+def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
+    """NUTS (2 chains x 400 after 200 warm-up) on a near-linear case with known sigmas: posterior standard
+    deviations of E' and E'' within 10 % of Gauss-Newton's, r_hat < 1.05, no divergence; the same seed gives
+    the same intervals."""
+    imp, res = normal_only
+    kw = dict(num_samples=400, num_warmup=200, chains=2, result=res, fix={"k_p": 1.2}, seed=3)
+    post = fitting.sample_posterior(imp, **kw)
+    d = post.diagnostics
+    assert post.method == "posterior-nuts" and d["divergences"] == 0 and max(d["r_hat"].values()) < 1.05
+    for k in ("E_storage", "E_loss"):
+        assert post.std_errors[k] == pytest.approx(res.std_errors[k], rel=0.10), k
+    assert fitting.sample_posterior(imp, **kw).intervals == post.intervals
+
+
+def test_cli_posterior_without_numpyro_exits_2_with_the_pip_command(normal_only, tmp_path, monkeypatch, capsys):
+    import sys
+
+    imp, _ = normal_only
+    csv = tmp_path / "n.csv"
+    pd.DataFrame({"radius_m": imp.radius, "mass_kg": imp.mass, "v_normal_mps": imp.v_normal,
+                  "restitution": imp.observed["restitution"]}).to_csv(csv, index=False)
+    monkeypatch.setitem(sys.modules, "numpyro", None)  # as if the [bayes] extra were not installed
+    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--fix", "k_p=1.2",
+                                "--posterior")
+    assert rc == 2 and "pip install 'viscoimpact-jax[bayes]'" in err
