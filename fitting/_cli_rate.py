@@ -59,6 +59,10 @@ def comparison_text(c) -> str:
         lo, hi = f.omega_range
         lines.append(f"{name:18s} {f.n_params:2d} {chi} {f.aic:10.5g} {f.bic:10.5g} {str(g.adequate):>9s}  "
                      f"{lo:.4g}-{hi:.4g}{'' if f.converged else '  (not converged)'}")
+    lines.append("parameters:")
+    for name, f in c.fits.items():
+        values = ", ".join(f"{n} = {v:.4g}" for n, v in f.parameters.items() if not n.startswith("k_h"))
+        lines.append(f"  {name:18s} {values}")
     lines.append(f"recommended: {c.recommended or 'none'}: {c.reason}")
     return "\n".join(lines)
 

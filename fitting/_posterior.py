@@ -76,8 +76,11 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     Args:
         impacts: ``fitting.Impacts``. num_samples, num_warmup: per chain. chains: run vectorized on one device.
         seed: the sampler's seed. method: as ``fitting.fit`` (default Similarity; it must support reverse mode).
-        fix, tie_poisson: as ``fitting.fit``. priors: name -> (low, high) of a log-uniform prior, for E_storage,
-            tan_E, G_storage, tan_G, k_p, noise_scale. result: the ``FitResult`` whose optimum starts the chains.
+        fix: as ``fitting.fit``.
+        tie_poisson: as ``fitting.fit``.
+        priors: name -> (low, high) of a log-uniform prior, for E_storage, tan_E, G_storage, tan_G, k_p,
+            noise_scale.
+        result: the ``FitResult`` whose optimum starts the chains.
     Returns ``Intervals`` (method "posterior-nuts") with diagnostics: r_hat and n_eff per sampled parameter,
     the number of divergent transitions.
     """

@@ -122,6 +122,17 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
     assert fitting.sample_posterior(imp, **kw).intervals == post.intervals
 
 
+def test_corner_plot_is_written(normal_only, tmp_path):
+    from fitting._bootstrap import summarise
+    from fitting._posterior import corner_plot
+
+    rng = np.random.default_rng(0)
+    samples = {k: np.exp(rng.normal(np.log(v), 0.01, 500)) for k, v in normal_only[1].parameters.items()}
+    samples["k_p"] = np.full(500, 1.2)  # fixed: left out of the plot
+    corner_plot(summarise(samples, "posterior-nuts", 500, 1.0), tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 10_000
+
+
 def test_cli_posterior_without_numpyro_exits_2_with_the_pip_command(normal_only, tmp_path, monkeypatch, capsys):
     import sys
 
