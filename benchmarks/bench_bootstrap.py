@@ -3,7 +3,7 @@
 - fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt program;
 - the baseline, in the same run: a loop of scipy.optimize.least_squares refits (trf, 2-point finite
   differences) on the numpy closed form (benchmarks/numpy_model.py), each from the same point estimate and
-  with the same convergence test (xtol = 1e-10 on the relative step; ftol and gtol off), on the same resampled
+  with the same convergence test (--xtol on the relative step, default 1e-10; ftol and gtol off), on the same resampled
   rows; timed on the first --scipy-refits resamples and scaled to n;
 - fitting.sample_posterior on the same 1000 rows (NUTS, 2 chains).
 Compile time is reported apart: the bootstrap's first call less a second call with another seed.
@@ -47,7 +47,7 @@ def data(n, seed=0):
     return sc, {k: v + sig[k] * rng.standard_normal(n) for k, v in obs.items()}, sig
 
 
-def scipy_refits(sc, obs, sig, p, m, seed):
+def scipy_refits(sc, obs, sig, p, m, seed, xtol):
     """m least_squares refits of resampled rows from the point estimate p: seconds and their parameters."""
     rng = np.random.default_rng(seed)
     n = sc[0].size
@@ -64,7 +64,7 @@ def scipy_refits(sc, obs, sig, p, m, seed):
             sigm = 1 / (1 + np.exp(-z[[1, 3]]))
             return numpy_model.weighted_residuals(np.exp(z[0]), sigm[0] / 3, np.exp(z[2]), sigm[1], 1.2, s, o, g)
 
-        ls = least_squares(resid, z0, method="trf", jac="2-point", xtol=1e-10, ftol=None, gtol=None, max_nfev=300)
+        ls = least_squares(resid, z0, method="trf", jac="2-point", xtol=xtol, ftol=None, gtol=None, max_nfev=300)
         out.append(math.exp(ls.x[0]))
     return time.perf_counter() - t0, np.array(out)
 
@@ -75,21 +75,23 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=1000, help="bootstrap refits")
     ap.add_argument("--scipy-refits", type=int, default=100)
     ap.add_argument("--samples", type=int, default=500, help="posterior samples per chain (warm-up: half)")
+    ap.add_argument("--xtol", type=float, default=1e-10, help="relative step test of every refit, both sides")
+    ap.add_argument("--no-posterior", action="store_true")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
     sc, obs, sig = data(args.n_rows)
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
     t0 = time.perf_counter()
-    fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0)
+    fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0, xtol=args.xtol)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    b = fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=1)
+    b = fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=1, xtol=args.xtol)
     run = time.perf_counter() - t0
-    sp_s, sp_E = scipy_refits(sc, obs, sig, res.parameters, args.scipy_refits, seed=1)
+    sp_s, sp_E = scipy_refits(sc, obs, sig, res.parameters, args.scipy_refits, seed=1, xtol=args.xtol)
     sp_total = sp_s * args.n / args.scipy_refits
     print(f"{args.n_rows} rows, 4 observables, 4 free parameters (k_p fixed), closed form, float64, "
-          f"{os.cpu_count()} cores\n")
+          f"{os.cpu_count()} cores, xtol = {args.xtol:g} for every refit\n")
     print("| job | compile [s] | run [s] | note |")
     print("|---|---|---|---|")
     print(f"| fitting.bootstrap(n={args.n}, cases) | {first - run:.2f} | {run:.3f} | converged "
@@ -98,6 +100,8 @@ def main(argv=None):
           f"std E' = {np.std(sp_E, ddof=1):.4g} Pa |")
     print(f"\nbootstrap speed-up over the scipy loop: {sp_total / run:.1f}x after compilation, "
           f"{sp_total / first:.1f}x including it")
+    if args.no_posterior:
+        return
     t0 = time.perf_counter()
     post = fitting.sample_posterior(imp, num_samples=args.samples, num_warmup=args.samples // 2, chains=2,
                                     result=res, fix={"k_p": 1.2})

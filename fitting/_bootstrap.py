@@ -70,8 +70,8 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
     return Intervals(method, n, converged_fraction, intervals, std, corr, samples, diagnostics or {})
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps"))
-def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps):
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
+def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps, xtol):
     """The LM refit from z0 of every resample in ``batch`` (the PER_RESAMPLE leaves with a leading axis):
     z (B, k), the RESULTS codes (B,) and the five parameters (dict of (B,))."""
     def one(leaves):
@@ -83,7 +83,7 @@ def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps
         def loss(z):
             return 0.5 * sum_of_squares(rfun(z)) / n
 
-        sol = LevenbergMarquardt().minimise(Objective(rfun, loss, n), z0, tol, max_steps)
+        sol = LevenbergMarquardt(xtol=xtol).minimise(Objective(rfun, loss, n), z0, tol, max_steps)
         return sol.z, sol.result
 
     z, code = jax.vmap(one)(batch)
@@ -115,7 +115,7 @@ def _residual_batch(data, pred, r, rng, b):
 
 
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
-              tie_poisson=None, max_steps: int = 30, tol: float = 1e-10) -> Intervals:
+              tie_poisson=None, max_steps: int = 30, tol: float = 1e-10, xtol: float = 1e-10) -> Intervals:
     """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
     vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from the point estimate.
 
@@ -124,6 +124,10 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
             (the fit's weighted residuals, per observable, with replacement). seed: the resampling seed.
         result: the ``FitResult`` to resample around (default: ``fitting.fit`` with method, fix, tie_poisson);
             pass the fix and tie_poisson it was fitted with.
+        max_steps: steps of each refit (``LevenbergMarquardt``).
+        tol: its gradient tolerance.
+        xtol: its relative step test (default 1e-10, as the fit's; the intervals need far less: 1e-6 moves a
+            refit by 1e-6 relative against spreads of order 1e-3-1e-1).
     Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of the
     log-parameters and the fraction of refits that converged (only those enter the intervals).
     """
@@ -151,7 +155,7 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
         _, code, params = jax.device_get(_refits(z0, problem.base, problem.data, batch,
                                                  jnp.asarray(tol, z0.dtype), observables=problem.observables,
                                                  method=method.for_derivatives(), param=problem.param,
-                                                 max_steps=max_steps))
+                                                 max_steps=max_steps, xtol=xtol))
         ok = RESULTS.converged(code[:b])
         converged += int(ok.sum())
         for k in PARAMETERS:
