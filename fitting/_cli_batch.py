@@ -38,25 +38,22 @@ def count_rows(path) -> int:
 
 
 def material_and_method(args):
-    """The --material as a ``Material`` and the method: --method when given; else the method of the fit JSON
-    given as --material; else the closed form. DomainError (exit 2) naming the parameter and its bound when the
-    material lies outside the model's domain (a batch would otherwise give filler values for every row)."""
+    """The --material (a ``Material``, or a rate model from a rate-model fit JSON) and the method: --method when
+    given; else the method of the fit JSON given as --material; else the closed form. DomainError (exit 2)
+    naming the parameter and its bound when a constant material lies outside the model's domain (a batch would
+    otherwise give filler values for every row)."""
     import numpy as np
 
     import viscoimpact_jax as vi
     from viscoimpact_jax import _domain
 
     from ._cli_common import method_from_name
-    from ._scenes import parse_material, rate_model_from_spec
+    from ._scenes import parse_material
 
-    rate = rate_model_from_spec(args.material)
-    if rate is not None:
-        model, fit_method = rate
-        return model, method_from_name(args.method) if args.method else fit_method
-    params, fit_method = parse_material(args.material)
-    material = vi.Material(**params)
-    scene = vi.Scene(0.01, 0.01, 1.0)  # any valid scene: only the material's own bounds are checked here
-    _domain.raise_for_status(material, scene, np.asarray(_domain.input_status(material, scene)), np.nan)
+    material, fit_method = parse_material(args.material)
+    if not material.rate_dependent:
+        scene = vi.Scene(0.01, 0.01, 1.0)  # any valid scene: only the material's own bounds are checked here
+        _domain.raise_for_status(material, scene, np.asarray(_domain.input_status(material, scene)), np.nan)
     method = method_from_name(args.method) if args.method else fit_method or vi.ClosedForm()
     return material, method
 

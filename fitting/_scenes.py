@@ -75,35 +75,33 @@ def _fit_method(spec: str, entry):
         raise UsageError(f"--material {spec}: method options: {e}") from None
 
 
-def rate_model_from_spec(spec: str):
-    """(model, method) from a rate-model fit JSON (one with "material_model" other than "constant"); else None."""
+def _rate_model(spec: str, data: dict):
+    """The model of a rate-model fit JSON (one with "material_model" other than "constant")."""
     from ._cli_common import UsageError
-
-    if not _is_file(spec):
-        return None
-    data = _read_json(spec)
-    if data.get("material_model", "constant") == "constant":
-        return None
     from ._rate_fit import model_from_json
 
     try:
-        model = model_from_json(data)
+        return model_from_json(data)
     except (KeyError, TypeError, ValueError) as e:
         raise UsageError(f"--material {spec}: not a readable rate-model fit: {e}") from None
-    return model, _fit_method(spec, data.get("method"))
 
 
-def parse_material(spec: str) -> tuple[dict, object]:
-    """A material from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]" or from
-    the JSON written by `viscoimpact fit --json` (its "parameters", k_h included), and the method that JSON
-    names (None for NAME=VALUE lists and JSON without one)."""
+def parse_material(spec: str):
+    """The material of --material, and the method its fit JSON names (None for NAME=VALUE lists and JSON
+    without one): a ``Material`` from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]"
+    or from the JSON written by `viscoimpact fit --json` (its "parameters", k_h included); the rate model of
+    the JSON of `viscoimpact fit --material-model ...`. The JSON is read once."""
+    import viscoimpact_jax as vi
+
     from ._cli_common import UsageError
 
     method = None
     if _is_file(spec):
         data = _read_json(spec)
-        params = data.get("parameters", data)
         method = _fit_method(spec, data.get("method"))
+        if data.get("material_model", "constant") != "constant":
+            return _rate_model(spec, data), method
+        params = data.get("parameters", data)
     else:
         from ._cli_common import parse_assignments
 
@@ -114,4 +112,4 @@ def parse_material(spec: str) -> tuple[dict, object]:
         raise UsageError(f"--material: unknown parameter(s) {sorted(unknown)}; use {', '.join(MATERIAL_NAMES)}")
     if missing:
         raise UsageError(f"--material: missing {', '.join(missing)}")
-    return {k: float(v) for k, v in params.items()}, method
+    return vi.Material(**{k: float(v) for k, v in params.items()}), method
