@@ -56,10 +56,16 @@ def statuses(material, data, observables, method):
         out, status = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
                                            data["factors"], outputs=observables, return_status=True)
         return tuple(out[o] for o in observables), status
+    r = simulated(material, data, observables, method)
+    return tuple(getattr(r, o) for o in observables), r.status
+
+
+def simulated(material, data, observables, method) -> vi.Rebound:
+    """``simulate`` on the packed scenes (any material, rate models included), tracing the tangential model
+    only when an observable needs it."""
     scene = vi.Scene(data["radius"], data["mass"], data["v_normal"], data["v_tangential"], data["spin"])
     tangential = any(o in TANGENTIAL_OBSERVABLES for o in observables)
-    r = vi.simulate(material, scene, method=method, tangential=tangential, throw=False)
-    return tuple(getattr(r, o) for o in observables), r.status
+    return vi.simulate(material, scene, method=method, tangential=tangential, throw=False)
 
 
 INVALID_RESIDUAL = 1e3  # the weighted residual of each observed value of a row outside the domain

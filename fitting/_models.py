@@ -77,7 +77,7 @@ def compare_models(impacts, models=("constant", "kelvin-voigt", "zener", "fracti
 
 def constant_as_rate_result(res, impacts) -> RateFitResult:
     """A constant-modulus ``FitResult`` in the form of a ``RateFitResult`` (for the comparison table)."""
-    k = effective_parameters(np.diag(res.identifiability.eigenvalues))
+    k = effective_parameters(res.identifiability.eigenvalues)
     sigma_given = {o: impacts.sigma.get(o) is not None for o in res.observables}
     aic, bic = information_criteria(res.residuals, sigma_given, k)
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)

@@ -18,12 +18,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import viscoimpact_jax as vi
+from viscoimpact_jax._numerics import value_and_jacfwd
 
 from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
 from ._lm import sum_of_squares
-from ._loss import TANGENTIAL_OBSERVABLES, pack_data, weighted
+from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._solvers import RESULTS, LevenbergMarquardt, Objective
 
@@ -106,10 +107,8 @@ def model_from_json(data: dict):
 # --- the jitted solve ---------------------------------------------------------------------------------
 
 def _rate_residuals(z, data, *, param, method, observables):
-    model = param.model_at(z)
-    scene = vi.Scene(data["radius"], data["mass"], data["v_normal"], data["v_tangential"], data["spin"])
-    tangential = any(o in TANGENTIAL_OBSERVABLES for o in observables)
-    r = vi.simulate(model, scene, method=method, tangential=tangential, throw=False)
+    """Weighted residuals, predictions, statuses and omega* of the model at z."""
+    r = simulated(param.model_at(z), data, observables, method)
     pred = tuple(getattr(r, o) for o in observables)
     return weighted(pred, r.status == 0, data), pred, r.status, r.omega_eval
 
@@ -132,10 +131,12 @@ def _at_optimum(z, data, *, param, method, observables):
     """Residuals, predictions, statuses and omega* at z, the Jacobian of the residuals (n_obs * n_rows, k) and
     d(parameter values)/dz (k, k)."""
     def flat(zz):
-        return jnp.concatenate(_rate_residuals(zz, data, param=param, method=method, observables=observables)[0])
-    r, pred, status, omega = _rate_residuals(z, data, param=param, method=method, observables=observables)
-    return {"r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status, "omega": omega,
-            "J": jax.jacfwd(flat)(z), "D": jax.jacfwd(param.flat_values)(z), "values": param.flat_values(z)}
+        r, pred, status, omega = _rate_residuals(zz, data, param=param, method=method, observables=observables)
+        return jnp.concatenate(r), (pred, status, omega)
+
+    (r, (pred, status, omega)), J = value_and_jacfwd(flat, z, has_aux=True)  # one forward-mode pass
+    return {"r": r, "pred": jnp.stack(pred), "status": status, "omega": omega, "J": J,
+            "D": jax.jacfwd(param.flat_values)(z), "values": param.flat_values(z)}
 
 
 # --- starts -------------------------------------------------------------------------------------------
@@ -146,10 +147,10 @@ def _starts(param, material, omega_med) -> np.ndarray:
     fixed = dict(param.fixed)
     taus = fixed.get("taus")
     xs = OMEGA_TAU_STARTS if cls.relaxation_time else (1.0,)
+    pairs = ("E",) if param.tie_poisson is not None else ("E", "G")
     out = []
     for x in xs:
         p = {"k_p": float(material.k_p)}
-        pairs = ("E",) if param.tie_poisson is not None else ("E", "G")
         for pair in pairs:
             S = float(getattr(material, f"{pair}_storage"))
             L = max(float(getattr(material, f"{pair}_loss")), 1e-3 * S)
@@ -176,14 +177,15 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     material = base.material
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
     omega_c = np.asarray(vi.impact_frequency(material, scenes))
+    omega_med = float(np.median(omega_c))
     if model is vi.Prony and "taus" not in fix:
         n = int(n_taus or 3)
         fix["taus"] = np.geomspace(0.1 / omega_c.max(), 10.0 / omega_c.min(), n)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
-    unused = _unused_shear(model, material, float(np.median(omega_c)), fix, tie_poisson, observables)
+    unused = _unused_shear(model, material, omega_med, fix, tie_poisson, observables)
     param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson)
     data = pack_data(impacts, observables)
-    Z0 = _starts(param, material, float(np.median(omega_c)))
+    Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
     Z0 = jnp.asarray(Z0, data["obs"].dtype)
@@ -213,19 +215,26 @@ def _unused_shear(model, material, omega_med, fix, tie_poisson, observables) -> 
     return {k.format("G"): v for k, v in pair.items() if k.format("G") not in fix}
 
 
-def _in_null_space(JTJ) -> np.ndarray:
-    """Per slot: whether an undetermined direction of J^T W J (eigenvalue below NULL_RTOL of the largest)
-    moves it; such a slot's parameter is not determined, whatever the pseudo-inverse says."""
+def determined_directions(lam) -> np.ndarray:
+    """Which eigenvalues of J^T W J lie above NULL_RTOL of the largest: the directions the data determine."""
+    lam = np.asarray(lam)
+    return lam > NULL_RTOL * lam.max() if lam.size and lam.max() > 0 else np.zeros(lam.shape, bool)
+
+
+def effective_parameters(lam) -> int:
+    """The number of parameter combinations the data determine (the numerical rank of J^T W J, from its
+    eigenvalues lam): the parameter count of the information criteria."""
+    return int(np.sum(determined_directions(lam)))
+
+
+def _gauss_newton(JTJ):
+    """From one eigendecomposition of J^T W J: the covariance of z (the pseudo-inverse over the determined
+    directions), the rank, and per slot whether an undetermined direction moves it (its parameter is then not
+    determined, whatever the pseudo-inverse says)."""
     lam, vec = np.linalg.eigh(JTJ)
-    null = lam <= NULL_RTOL * max(lam.max(), 0.0)
-    return np.any(np.abs(vec[:, null]) > 1e-4, axis=1)
-
-
-def effective_parameters(JTJ) -> int:
-    """The numerical rank of J^T W J: the number of parameter combinations the data determine (eigenvalues
-    above NULL_RTOL of the largest), the parameter count of the information criteria."""
-    lam = np.linalg.eigvalsh(JTJ) if np.size(JTJ) else np.zeros(0)
-    return int(np.sum(lam > NULL_RTOL * lam.max())) if lam.size and lam.max() > 0 else 0
+    keep = determined_directions(lam)
+    cov = (vec[:, keep] / lam[keep]) @ vec[:, keep].T
+    return cov, int(keep.sum()), np.any(np.abs(vec[:, ~keep]) > 1e-4, axis=1)
 
 
 def _start_params(param, z) -> dict:
@@ -243,14 +252,11 @@ def _report(impacts, param, method, observables, data, at, code, steps, z) -> Ra
     s2 = _covariance.observable_variances(r, cells, sigma_given, k)
     weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
     J = np.asarray(at["J"])
-    JTJ = J.T @ (weights[:, None] * J)
-    cov_z = np.linalg.pinv(JTJ, rcond=NULL_RTOL, hermitian=True)
-    rank = effective_parameters(JTJ)
+    cov_z, rank, lost = _gauss_newton(J.T @ (weights[:, None] * J))
     D = np.asarray(at["D"])
     sd = np.sqrt(np.clip(np.diag(D @ cov_z @ D.T), 0, None))
     values = dict(zip(param.free, np.asarray(at["values"], dtype=np.float64)))
     omega = np.where(ok, np.asarray(at["omega"]), np.nan)
-    lost = _in_null_space(JTJ)
     std = {n: float(s) if np.isfinite(s) and not u else math.nan for n, s, u in zip(param.free, sd, lost)}
     residuals = {o: r[j] for j, o in enumerate(observables)}
     goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), rank,

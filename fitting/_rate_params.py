@@ -41,16 +41,15 @@ class RateParameterisation:
     """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static argument).
 
     slots: (name, index) per slot of z, index the position in a vector parameter (Prony weights) or -1;
-    fixed: (name, value) of the fixed ones, a vector as a tuple; vector_size: N of the Prony weights."""
+    fixed: (name, value) of the fixed ones, a vector as a tuple."""
 
     model: type
     tie_poisson: float | None
     fixed: tuple
     slots: tuple
-    vector_size: int = 0
 
     @classmethod
-    def build(cls, model, fix=None, tie_poisson=None, n_vector=0) -> "RateParameterisation":
+    def build(cls, model, fix=None, tie_poisson=None) -> "RateParameterisation":
         fix = dict(fix or {})
         names = model.parameter_names(tie_poisson)
         unknown = set(fix) - set(names)
@@ -62,7 +61,7 @@ class RateParameterisation:
         fix.setdefault("k_h", 1.0)
         if tie_poisson is not None and not (-1.0 < tie_poisson <= 0.5):
             raise ValueError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
-        n_vec = len(fix["taus"]) if "taus" in fix else n_vector
+        n_vec = len(fix["taus"]) if "taus" in fix else 0
         slots = []
         for n in names:
             if n in fix:
@@ -70,7 +69,7 @@ class RateParameterisation:
             slots += [(n, i) for i in range(n_vec)] if n.endswith("_weights") else [(n, -1)]
         frozen = tuple((k, tuple(float(x) for x in np.ravel(v)) if np.ndim(v) else float(v))
                        for k, v in sorted(fix.items()))
-        return cls(model, tie_poisson, frozen, tuple(slots), n_vec)
+        return cls(model, tie_poisson, frozen, tuple(slots))
 
     @property
     def free(self) -> tuple:

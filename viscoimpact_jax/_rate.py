@@ -1,7 +1,6 @@
 """Rate-dependent material models: complex moduli E*(omega) = E'(omega) + i E''(omega), and G* alike.
 
-The paper's moduli are the values at the impact's loading frequency (docs/model.md, "Rate-dependent
-materials"). Each model here is a pytree with ``.at(omega) -> Material``; ``impact_frequency`` finds the
+The paper's moduli are the values at the impact's loading frequency (docs/rate.md). Each model here is a pytree with ``.at(omega) -> Material``; ``impact_frequency`` finds the
 self-consistent omega* = omega_x(model.at(omega*)) of Eq. (78), at which ``simulate`` evaluates it.
 
 Shear has parameters of the same form as compression, or is tied by ``tie_poisson = nu``:
@@ -38,6 +37,7 @@ class _RateModel:
     rate_dependent: ClassVar[bool] = True  # simulate evaluates it at impact_frequency
     relaxation_time: ClassVar[bool] = False  # it has a fitted relaxation time tau (Zener types)
     FORM: ClassVar[tuple[str, ...]]  # parameter names of one complex modulus, "{}" standing for E or G
+    SHARED: ClassVar[tuple[str, ...]] = ()  # parameters shared by E and G (Prony's taus)
 
     @classmethod
     def parameter_names(cls, tie_poisson=None) -> tuple[str, ...]:
@@ -45,8 +45,6 @@ class _RateModel:
         pairs = ("E",) if tie_poisson is not None else ("E", "G")
         names = tuple(f.format(p) for p in pairs for f in cls.FORM)
         return names + tuple(n for n in cls.SHARED if n not in names) + ("k_p", "k_h")
-
-    SHARED: ClassVar[tuple[str, ...]] = ()
 
     def _params(self, pair):
         return [getattr(self, f.format(pair)) for f in self.FORM]
