@@ -18,13 +18,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._lm import sum_of_squares
-from ._programs import _parameters_jit, _residuals_at
+from ._programs import _loss_fn, _parameters_jit, _residuals_at
 from ._solvers import RESULTS, LevenbergMarquardt, Objective
 from ._transforms import PARAMETERS
 
 CHUNK = 100  # resamples per device call: one compiled program for every chunk (a chunk runs until its slowest refit ends)
-PER_RESAMPLE = ("obs", "scale", "mask")  # the data leaves that differ between resamples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,22 +70,19 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
 def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps, xtol):
-    """The LM refit from z0 of every resample in ``batch`` (the PER_RESAMPLE leaves with a leading axis):
-    z (B, k), the RESULTS codes (B,) and the five parameters (dict of (B,))."""
+    """The LM refit from z0 of every resample in ``batch`` (the data leaves that differ between resamples,
+    "obs", "scale" and "mask", with a leading axis): the RESULTS codes (B,) and the five parameters (dict of
+    (B,))."""
     def one(leaves):
         d = {**data, **leaves}
-        rfun = functools.partial(_residuals_at, base=base, data=d, observables=observables, method=method,
-                                 param=param)
-        n = jnp.maximum(jnp.sum(d["mask"]), 1)
-
-        def loss(z):
-            return 0.5 * sum_of_squares(rfun(z)) / n
-
-        sol = LevenbergMarquardt(xtol=xtol).minimise(Objective(rfun, loss, n), z0, tol, max_steps)
+        kw = dict(base=base, data=d, observables=observables, method=method, param=param)
+        objective = Objective(functools.partial(_residuals_at, **kw), functools.partial(_loss_fn, **kw),
+                              jnp.maximum(jnp.sum(d["mask"]), 1))
+        sol = LevenbergMarquardt(xtol=xtol).minimise(objective, z0, tol, max_steps)
         return sol.z, sol.result
 
     z, code = jax.vmap(one)(batch)
-    return z, code, _parameters_jit(z, base, param=param)
+    return code, _parameters_jit(z, base, param=param)
 
 
 def _case_batch(data, rng, b):
@@ -152,7 +147,7 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
         batch = _case_batch(problem.data, rng, b) if kind == "cases" else _residual_batch(problem.data, pred, r, rng, b)
         batch = {k: np.concatenate([v, np.repeat(v[-1:], CHUNK - b, axis=0)]) for k, v in batch.items()}
         batch = jax.device_put({k: v.astype(problem.data[k].dtype) for k, v in batch.items()})
-        _, code, params = jax.device_get(_refits(z0, problem.base, problem.data, batch,
+        code, params = jax.device_get(_refits(z0, problem.base, problem.data, batch,
                                                  jnp.asarray(tol, z0.dtype), observables=problem.observables,
                                                  method=method.for_derivatives(), param=problem.param,
                                                  max_steps=max_steps, xtol=xtol))

@@ -119,8 +119,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
                    "n_eff": {k: float(v["n_eff"]) for k, v in stats.items()},
                    "divergences": int(np.sum(mcmc.get_extra_fields()["diverging"])),
                    "chains": chains, "num_warmup": num_warmup, "num_samples": num_samples}
-    out = summarise(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
-    return out
+    return summarise(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
 
 
 def corner_plot(intervals, path) -> None:
