@@ -93,20 +93,24 @@ def test_properties_float32_subset(P):
         _check_batch(name, P, jnp.float32)
 
 
-_single = jax.jit(lambda p: observables_fn(METHODS["closed_form"], OUTPUTS)(p)[0])
-_single_num = jax.jit(lambda p: observables_fn(METHODS["numerical"], OUTPUTS)(p)[0])
+def _values(name):
+    return lambda p: observables_fn(METHODS[name], OUTPUTS)(p)[0]
+
+
+_single = {name: jax.jit(_values(name)) for name in METHODS}
+_batched = {name: jax.jit(jax.vmap(_values(name))) for name in METHODS}
 
 
 @settings(**SETTINGS)
 @given(batches)
 def test_vmap_equals_loop(P):
-    """A batch equals its rows one by one: to 1e-12 for the closed form; to 1e-11 for the adaptive integration,
-    whose step-size control amplifies last-bit differences between the batched and the single program (2e-12
-    measured on one spin_exit under two pytest-xdist workers, where the same rows passed at 1e-12 serially)."""
-    for name, single, rtol in (("closed_form", _single, 1e-12), ("numerical", _single_num, 1e-11)):
-        y, valid, _ = evaluate(name, P)
-        loop = np.stack([np.asarray(single(jnp.asarray(p))) for p in P])
-        np.testing.assert_allclose(y, loop, rtol=rtol, atol=1e-300, err_msg=name)
+    """A batch equals its rows one by one, to 1e-12, for the closed form and the adaptive integration. Both
+    sides are the same value program (the primal of the forward-mode program of ``evaluate`` is compiled
+    differently and differs from it by ~1e-13: the step-size control then amplifies last bits)."""
+    for name in METHODS:
+        batch = np.asarray(_batched[name](jnp.asarray(P)))
+        loop = np.stack([np.asarray(_single[name](jnp.asarray(p))) for p in P])
+        np.testing.assert_allclose(batch, loop, rtol=1e-12, atol=1e-300, err_msg=name)
 
 
 _traj = jax.jit(jax.vmap(lambda p, t: _traj_one(p, t)))
