@@ -105,48 +105,94 @@ def _per_scene_material(model, scene):
     return _per_scene_jit(model, scene)
 
 
+SCENE_COLUMNS = ("radius", "mass", "v_normal", "v_tangential", "spin")
+
+
 def cmd_simulate(args) -> int:
     import time
 
-    import numpy as np
+    from viscoimpact_jax._io import atomic_file
 
-    import viscoimpact_jax as vi
-    from viscoimpact_jax._io import atomic_path
-
-    from ._scenes import iter_scenes
+    from . import _cli_processes
     from ._cli_common import EXIT_INADEQUATE, EXIT_OK, UsageError
 
     if os.path.abspath(args.out) == os.path.abspath(args.csv):
         raise UsageError(f"refusing to overwrite the input file {args.csv}")
+    processes = _cli_processes.start(args)
     material, method = material_and_method(args)
     outputs = _outputs(args.outputs)
-    start, total, expected = time.perf_counter(), 0, count_rows(args.csv)
+    start, expected = time.perf_counter(), count_rows(args.csv)
     invalid = _InvalidRows()
-    columns = ["radius_m", "mass_kg", "v_normal_mps", "v_tangential_mps", "spin_radps", *outputs, "valid", "status"]
-    with atomic_path(args.out) as tmp:
-        with open(tmp, "w", encoding="utf-8", newline="") as f:
-            f.write(",".join(columns) + "\n")
-            for first_row, a in iter_scenes(args.csv, args.chunk_rows):
-                scene = vi.Scene(a["radius"], a["mass"], a["v_normal"], a["v_tangential"], a["spin"])
-                at = _per_scene_material(material, scene) if material.rate_dependent else material
-                r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size)
-                block = np.column_stack([a["radius"], a["mass"], a["v_normal"], a["v_tangential"], a["spin"],
-                                         *(r[o] for o in outputs), r["valid"].astype(int), r["status"]])
-                fmt = ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
-                np.savetxt(f, block, delimiter=",", fmt=fmt)
-                invalid.add(first_row, np.asarray(r["status"]))
-                total += len(a["radius"])
-                if not args.quiet:
-                    _progress_bar(total, max(expected, total), start)
+    writer = processes.index == 0
+    try:
+        with atomic_file(args.out) if writer else _nothing() as f:
+            total = _simulate_rows(args, processes, material, method, outputs, f, invalid, start, expected)
+    except Exception as e:
+        lost = _cli_processes.lost_process(e, processes)
+        if lost is None:
+            raise
+        raise lost from None
+    if not writer:
+        return EXIT_OK
     if not args.quiet:
         print(file=sys.stderr)
-    print(f"wrote {args.out}: {total:,} scenes, outputs {', '.join(outputs)}, {type(method).__name__} "
+    where = f" by {processes.count} processes" if processes.count > 1 else ""
+    print(f"wrote {args.out}: {total:,} scenes, outputs {', '.join(outputs)}, {type(method).__name__}{where} "
           f"({time.perf_counter() - start:.1f} s)")
     if invalid.count:
         print(f"{'error' if args.strict else 'warning'}: {invalid.text(total)}", file=sys.stderr)
         if args.strict:
             return EXIT_INADEQUATE
     return EXIT_OK
+
+
+class _nothing:
+    """The output of a process that does not write (process 0 writes every row)."""
+
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False
+
+
+def _simulate_rows(args, processes, material, method, outputs, f, invalid, start, expected) -> int:
+    """Stream the CSV's rows through ``simulate_batch`` and (process 0) into the open output ``f``; the row count.
+    Several processes: each simulates its part of every chunk, and process 0 gathers the chunk in row order."""
+    import numpy as np
+
+    import viscoimpact_jax as vi
+    from viscoimpact_jax import _distributed
+
+    from ._scenes import iter_scene_share, iter_scenes
+
+    columns = [f"{c}_{u}" for c, u in zip(SCENE_COLUMNS, ("m", "kg", "mps", "mps", "radps"))]
+    if f is not None:
+        f.write(",".join([*columns, *outputs, "valid", "status"]) + "\n")
+    several = processes.count > 1
+    chunks = (iter_scene_share(args.csv, args.chunk_rows, processes, expected) if several
+              else iter_scenes(args.csv, args.chunk_rows))
+    total, fmt = 0, ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
+    for first_row, a in chunks:
+        scene = vi.Scene(*(a[c] for c in SCENE_COLUMNS))
+        at = _per_scene_material(material, scene) if material.rate_dependent and a["radius"].size else material
+        r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size,
+                              process_local=several)
+        rows = {**{c: a[c] for c in SCENE_COLUMNS}, **{o: r[o][: a["radius"].size] for o in outputs},
+                "valid": r["valid"][: a["radius"].size], "status": r["status"][: a["radius"].size]}
+        if several:
+            rows = _distributed.gather_rows(rows)
+            first_row -= processes.index * processes.share(args.chunk_rows)[1]
+        total += rows["radius"].size
+        if f is None:
+            continue
+        block = np.column_stack([*(rows[c] for c in SCENE_COLUMNS), *(rows[o] for o in outputs),
+                                 rows["valid"].astype(int), rows["status"]])
+        np.savetxt(f, block, delimiter=",", fmt=fmt)
+        invalid.add(first_row, np.asarray(rows["status"]))
+        if not args.quiet:
+            _progress_bar(total, max(expected, total), start)
+    return total
 
 
 def cmd_sensitivity(args) -> int:
@@ -201,6 +247,8 @@ METHOD_HELP = ("closed-form, similarity or numerical; default: the method of the
 
 
 def register(sub) -> None:
+    from . import _cli_processes
+
     p = sub.add_parser("simulate", help="batch forward runs over a CSV of scenes, streamed in chunks")
     p.add_argument("csv", help="scenes CSV: radius_m, mass_kg or density_kgm3, v_normal_mps[, v_tangential_mps, spin_radps]")
     p.add_argument("--material", required=True, help=MATERIAL_HELP)
@@ -211,6 +259,7 @@ def register(sub) -> None:
     p.add_argument("--chunk-rows", type=int, default=200_000, help="CSV rows read per chunk (default 200000)")
     p.add_argument("--chunk-size", type=int, default=None, help="scenes per device batch (default 131072)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _cli_processes.add_arguments(p)
     p.set_defaults(func=cmd_simulate)
 
     q = sub.add_parser("sensitivity", help="d output / d parameter (elasticities) for one scene or a CSV of scenes")

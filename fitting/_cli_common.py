@@ -4,6 +4,7 @@ parsers. Subcommand modules import this one, never ``cli`` (which imports them).
 from __future__ import annotations
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INADEQUATE = 0, 2, 3, 4
+EXIT_PROCESS_LOST = 5  # a multi-process run lost one of its processes (no output is written)
 
 METHODS = ("similarity", "numerical", "closed-form")
 

@@ -12,6 +12,8 @@ import warnings
 import jax
 import numpy as np
 
+from viscoimpact_jax import _distributed
+
 import viscoimpact_jax as vi
 
 from . import _covariance, _goodness
@@ -212,15 +214,26 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
                               runaway=g.runaway, progress=progress)
     n_s = cands.shape[0]
     if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
-        out = jax.device_get(local(cands[:, 0], np.zeros(n_s, dtype=bool)))
+        out = _starts_over_devices(local, cands[:, 0], np.zeros(n_s, dtype=bool))
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
         steps = min(max_steps, g.explore_steps_for(optimizer))
         z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, g)
         sel = np.arange(n_s)
-        out = jax.device_get(local(z[sel, pick], runaway[sel, pick]))
+        out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))
     out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out
+
+
+def _starts_over_devices(local, Z0, flagged) -> dict:
+    """``local(Z0, flagged)`` on the host: the starts split over the devices of every process when their number
+    is a multiple of the device count (several processes: each runs its share, the results are gathered), else
+    all on the default device."""
+    mesh = _distributed.global_mesh()
+    if mesh.devices.size == 1 or Z0.shape[0] % mesh.devices.size:
+        return jax.device_get(local(Z0, flagged))
+    rows = _distributed.sharded(mesh)
+    return _distributed.fetch_full(local(_distributed.put_full(Z0, rows), _distributed.put_full(flagged, rows)))
 
 
 def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:

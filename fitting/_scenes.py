@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
 import pandas as pd
 
 from ._data import DataError, read_header, scene_columns
@@ -42,6 +43,34 @@ def iter_scenes(path, chunk_rows: int = 100_000):
         first_row += len(frame)
     if not any_rows:
         raise DataError(f"{path}: no data rows (only a header)")
+
+
+def iter_scene_share(path, chunk_rows: int, processes, n_rows: int):
+    """``iter_scenes`` for process ``processes.index`` of ``processes.count``: one item per chunk of the CSV, with
+    this process's consecutive part of it (``Processes.share``; empty past the end). Only these rows are parsed;
+    the skipped lines are only scanned for their ends. Every process yields the same number of items, which
+    keeps the processes' collective steps in step."""
+    path = os.fspath(path)
+    delimiter, header = _sniff(path)
+    if n_rows <= 0:
+        raise DataError(f"{path}: no data rows (only a header)")
+    total, per_process = processes.share(chunk_rows)
+    p = processes.index
+
+    def skip(line):
+        return line > 0 and ((line - 1) % total) // per_process != p
+
+    reader = pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
+                         chunksize=per_process, encoding="utf-8-sig", skiprows=skip)
+    empty = {k: np.zeros(0) for k in ("radius", "mass", "v_normal", "v_tangential", "spin")}
+    for k in range(-(-n_rows // total)):
+        first_row = 2 + k * total + p * per_process
+        frame = next(reader, None)
+        if frame is None:
+            yield first_row, empty
+            continue
+        frame.columns = header
+        yield first_row, scene_columns(path, frame, header, first_row)
 
 
 def _is_file(spec: str) -> bool:

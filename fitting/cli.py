@@ -15,7 +15,8 @@ import argparse
 import os
 import sys
 
-from ._cli_common import EXIT_BAD_INPUT, EXIT_INADEQUATE, EXIT_OK, UsageError
+from ._cli_common import EXIT_BAD_INPUT, EXIT_INADEQUATE, EXIT_OK, EXIT_PROCESS_LOST, UsageError
+from ._cli_processes import ProcessGroupError
 from ._cli_common import method_from_name as _method
 
 
@@ -142,6 +143,11 @@ def main(argv=None) -> int:
     except vi.SolverError as e:
         print(f"viscoimpact: error: the model gave no valid result: {e}", file=sys.stderr)
         return EXIT_INADEQUATE
+    except ProcessGroupError as e:
+        # JAX's exit handler would wait on a shutdown barrier that the lost process never reaches, and abort
+        print(f"viscoimpact: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_PROCESS_LOST)
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:

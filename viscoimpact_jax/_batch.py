@@ -7,8 +7,8 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import _distributed
 from ._material import MATERIAL_FIELDS, Material
 from ._scene import SCENE_FIELDS, Scene
 from ._sensitivity import check_outputs, needs_tangential
@@ -61,11 +61,6 @@ def _kernel(material, scene, *, outputs, method, tangential, n_dev=1, block=None
     return {k: v.reshape(size) for k, v in acc.items()}
 
 
-def _mesh(devices=None):
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("scenes",))
-
-
 def _chunking(n, n_dev, chunk_size, block_size, blocked: bool):
     """(chunk, block): scenes per chunk, at most n and a multiple of the device count (and of n_dev * block),
     and scenes per cache block, or None when not ``blocked``. Blocking pays off for the closed form's tangential
@@ -85,7 +80,7 @@ def _chunking(n, n_dev, chunk_size, block_size, blocked: bool):
 
 def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "contact_time", "v_tangential_exit"),
                    method=None, chunk_size: int | None = None, *, block_size: int | None = DEFAULT_BLOCK,
-                   dtype=None, devices=None, progress=None) -> dict:
+                   dtype=None, devices=None, progress=None, process_local: bool = False) -> dict:
     """Simulate N scenes in fixed-size chunks, each sharded across devices over a 1-D mesh.
 
     Args:
@@ -101,13 +96,18 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
             Used by the closed form when it computes the tangential model.
         dtype: float dtype of the computation (default: float64 if x64 is on, else float32).
         devices: devices of the mesh (default: jax.devices(), all devices of all processes).
-        progress: optional callable(done, total) after each chunk.
+        progress: optional callable(done, total) after each chunk (``process_local``: this process's rows).
+        process_local: several processes only. False (the default): every process passes the same full-size
+            inputs and gets every result. True: each process passes its own scenes (any number, scalar fields
+            equal in every process) and gets the results of its own rows; the global batch is the processes'
+            rows in process order.
 
     Returns:
         dict output -> numpy array (N,), plus "valid" (bool) and "status" (int32).
 
-    Multi-process (jax.distributed.initialize() first): every process passes the same full-size inputs;
-    each chunk is split across the global mesh and the results are gathered back to every process.
+    Several processes (after ``jax.distributed.initialize()``): each chunk is split over the devices of all
+    processes; each process builds only its own devices' shards, and with ``process_local=False`` the results
+    are gathered back to every process (``process_allgather``). docs/batches.md gives the launch.
     """
     from ._closed_form import ClosedForm
     from ._rate import constant_material_only
@@ -116,49 +116,78 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     outputs = check_outputs(outputs)
     method = ClosedForm() if method is None else method
     dtype = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
-    leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
-    leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
-    leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}  # broadcasts like a scalar
+    leaves = _leaves(material, scenes)
     n = int(np.prod(np.broadcast_shapes(*(v.shape for v in leaves.values()))))
-    for f, v in leaves.items():
-        if v.ndim > 1:
-            raise ValueError(f"simulate_batch takes scalar or 1-D fields; {f} has shape {v.shape}")
     tangential = needs_tangential(outputs, scenes)
-    mesh = _mesh(devices)
+    mesh = _distributed.global_mesh(devices)
+    multi = _distributed.spans_processes(mesh)
     n_dev = mesh.devices.size
-    chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and method.cache_blocked)
-    batched = NamedSharding(mesh, PartitionSpec("scenes"))
-    replicated = NamedSharding(mesh, PartitionSpec())
+    if process_local and multi:  # each process's chunk: its share of a global chunk
+        n_proc, n_loc = _distributed.process_count(mesh), _distributed.local_device_count(mesh)
+        local_chunk, block = _chunking(_distributed.max_over_processes(n), n_loc, -(-int(chunk_size or DEFAULT_CHUNK) // n_proc),
+                                       block_size, blocked=tangential and method.cache_blocked)
+        chunk, n_chunks = local_chunk, -(-_distributed.max_over_processes(n) // local_chunk)
+    else:
+        chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and method.cache_blocked)
+        n_chunks = -(-n // chunk)
+    replicated = _distributed.replicated(mesh)
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}
     const = {f: jax.device_put(jnp.asarray(v, dtype), replicated) for f, v in leaves.items() if f not in per_scene}
 
     results = {o: np.empty(n, dtype) for o in outputs}
     results["valid"], results["status"] = np.empty(n, bool), np.empty(n, np.int32)
 
-    def launch(start):
+    def put(part):
+        if process_local and multi:
+            return _distributed.put_local(part, mesh)
+        return _distributed.put_full(part, _distributed.sharded(mesh))
+
+    def launch(i):
+        start = i * chunk
         stop = min(start + chunk, n)
         args = dict(const)
         for f in per_scene:
-            part = leaves[f][start:stop].astype(dtype, copy=False)
-            if stop - start < chunk:  # pad the last chunk with its last scene: one compiled shape
-                part = np.concatenate([part, np.full(chunk - (stop - start), part[-1], dtype)])
-            args[f] = jax.device_put(part, batched)
+            args[f] = put(_padded(leaves[f][start:stop], chunk, dtype))
         mat = Material(*(args[f] for f in MATERIAL_FIELDS))
         sc = Scene(*(args[f] for f in SCENE_FIELDS))
-        return start, stop, _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=n_dev, block=block)
+        out = _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=n_dev, block=block)
+        return start, stop, out
 
     def collect(start, stop, out):
-        for k, v in out.items():
-            results[k][start:stop] = np.asarray(jax.device_get(v))[: stop - start] if np.ndim(v) else v
+        host = _distributed.fetch_local(out, mesh) if process_local else _distributed.fetch_full(out)
+        for k, v in host.items():
+            if stop > start:
+                results[k][start:stop] = v[: stop - start] if np.ndim(v) else v
         if progress is not None:
-            progress(stop, n)
+            progress(max(stop, start), n)
 
     pending = None
-    for start in range(0, n, chunk):
-        nxt = launch(start)  # dispatched asynchronously: overlaps with copying the previous chunk out
+    for i in range(n_chunks):
+        nxt = launch(i)  # dispatched asynchronously: overlaps with copying the previous chunk out
         if pending is not None:
             collect(*pending)
         pending = nxt
     if pending is not None:
         collect(*pending)
     return results
+
+
+def _leaves(material, scenes) -> dict:
+    """Host arrays of every Material and Scene field, scalar or 1-D (a length-1 field broadcasts like a scalar)."""
+    leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
+    leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
+    leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}
+    for f, v in leaves.items():
+        if v.ndim > 1:
+            raise ValueError(f"simulate_batch takes scalar or 1-D fields; {f} has shape {v.shape}")
+    return leaves
+
+
+def _padded(part, size: int, dtype):
+    """``part`` cast and padded to ``size`` with its last scene (one compiled shape for every chunk); a process
+    with no rows left pads with ones (any finite scene: the padding's results are discarded)."""
+    part = part.astype(dtype, copy=False)
+    if part.size == size:
+        return part
+    fill = part[-1] if part.size else np.ones((), dtype)
+    return np.concatenate([part, np.full(size - part.size, fill, dtype)])

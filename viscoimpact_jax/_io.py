@@ -33,6 +33,44 @@ def atomic_path(path):
         raise
 
 
+@contextlib.contextmanager
+def atomic_file(path, encoding="utf-8"):
+    """Yield a text file open for writing that replaces ``path`` atomically when the block ends without error.
+
+    On Linux the data go to an unnamed file (O_TMPFILE) that is linked into place only at the end: a process
+    killed before then, even by SIGKILL or an abort, leaves nothing behind. Elsewhere (or on a file system
+    without O_TMPFILE) it falls back to ``atomic_path``'s named temporary file, removed on any exception."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    try:
+        fd = os.open(folder, getattr(os, "O_TMPFILE") | os.O_WRONLY, 0o666)  # umask applies, as for open()
+    except (AttributeError, OSError):
+        with atomic_path(path) as tmp, open(tmp, "w", encoding=encoding, newline="") as f:
+            yield f
+        return
+    with open(fd, "w", encoding=encoding, newline="") as f:
+        yield f
+        f.flush()
+        name = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{id(f):x}.tmp")
+        _link_unnamed(fd, name)
+        try:
+            os.replace(name, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(name)
+            raise
+
+
+def _link_unnamed(fd: int, name: str) -> None:
+    """Give the O_TMPFILE file ``fd`` a name: linkat(AT_SYMLINK_FOLLOW) on its /proc/self/fd entry (a dir_fd
+    makes Python call linkat with that flag instead of link, which would not follow the /proc link)."""
+    root = os.open("/", os.O_RDONLY)
+    try:
+        os.link(f"/proc/self/fd/{fd}", name, src_dir_fd=root, follow_symlinks=True)
+    finally:
+        os.close(root)
+
+
 def atomic_write_text(path, text: str) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "w", encoding="utf-8") as f:

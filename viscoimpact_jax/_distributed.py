@@ -1,0 +1,117 @@
+"""Several processes (``jax.distributed``): the global mesh, global arrays built from host data, and results
+brought back to the host. One process with its local devices takes the plain ``device_put`` / ``device_get``
+path, so single-process behaviour does not depend on this module's multi-process branches.
+
+Conventions (docs/batches.md, "Several processes"): the mesh lists the devices process by process, so that each
+process's devices hold one contiguous block of a sharded axis; "full" inputs are the same host array in every
+process (each process materialises only its own devices' shards); "process-local" inputs are each process's
+own rows, concatenated in process order.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "scenes"
+
+
+def global_mesh(devices=None) -> Mesh:
+    """A 1-D mesh over ``devices`` (default: every device of every process), ordered by (process, id)."""
+    devices = jax.devices() if devices is None else list(devices)
+    return Mesh(np.asarray(sorted(devices, key=lambda d: (d.process_index, d.id))), (AXIS,))
+
+
+def spans_processes(mesh: Mesh) -> bool:
+    """Whether the mesh has devices of another process (then results need a gather)."""
+    return any(d.process_index != jax.process_index() for d in mesh.devices.flat)
+
+
+def process_count(mesh: Mesh) -> int:
+    """How many processes own devices of the mesh."""
+    return len({d.process_index for d in mesh.devices.flat})
+
+
+def local_device_count(mesh: Mesh) -> int:
+    """This process's devices in the mesh."""
+    return sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+
+
+def sharded(mesh: Mesh) -> NamedSharding:
+    """Leading axis split over the mesh."""
+    return NamedSharding(mesh, PartitionSpec(AXIS))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def put_full(array, sharding: NamedSharding):
+    """A global array from a host array that every process holds in full: each process builds only the shards
+    of its own devices (``jax.make_array_from_callback``)."""
+    array = np.asarray(array)
+    if not spans_processes(sharding.mesh):
+        return jax.device_put(array, sharding)
+    return jax.make_array_from_callback(array.shape, sharding, lambda index: array[index])
+
+
+def put_full_tree(tree, sharding: NamedSharding):
+    """``put_full`` of every leaf of a pytree (host or device arrays, the same in every process)."""
+    return jax.tree_util.tree_map(lambda v: put_full(np.asarray(v), sharding), tree)
+
+
+def put_local(array, mesh: Mesh):
+    """A global array, sharded along axis 0, from this process's rows (each process passes the same number of
+    rows, a multiple of its device count): ``jax.make_array_from_process_local_data``."""
+    array = np.asarray(array)
+    if not spans_processes(mesh):
+        return jax.device_put(array, sharded(mesh))
+    shape = (array.shape[0] * process_count(mesh),) + array.shape[1:]
+    return jax.make_array_from_process_local_data(sharded(mesh), array, shape)
+
+
+def fetch_full(tree):
+    """Host numpy copies of global arrays, whole in every process (``process_allgather`` across processes)."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    if all(getattr(v, "is_fully_addressable", True) for v in leaves):
+        return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+    return jax.tree_util.tree_map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+
+
+def fetch_local(tree, mesh: Mesh):
+    """This process's rows of global arrays sharded along axis 0 (the inverse of ``put_local``)."""
+    if not spans_processes(mesh):
+        return jax.tree_util.tree_map(np.asarray, jax.device_get(tree))
+    local = multihost_utils.global_array_to_host_local_array(tree, mesh, PartitionSpec(AXIS))
+    return jax.tree_util.tree_map(np.asarray, local)
+
+
+def gather_rows(columns: dict) -> dict:
+    """Every process's rows of host arrays (1-D, any length per process), concatenated in process order, in
+    every process. One process: the arrays themselves."""
+    if jax.process_count() == 1:
+        return columns
+    n = int(next(iter(columns.values())).shape[0])
+    counts = np.asarray(multihost_utils.process_allgather(np.asarray([n], np.int64))).reshape(-1)
+    width = max(int(counts.max()), 1)
+    padded = {k: np.concatenate([v, np.zeros(width - n, v.dtype)]) for k, v in columns.items()}
+    stacked = multihost_utils.process_allgather(padded)  # (processes, width) each
+    return {k: np.concatenate([np.asarray(v)[p, : counts[p]] for p in range(counts.size)])
+            for k, v in stacked.items()}
+
+
+def max_over_processes(value: int) -> int:
+    """The largest of an integer across processes (every process calls it)."""
+    if jax.process_count() == 1:
+        return int(value)
+    return int(np.max(multihost_utils.process_allgather(np.asarray([value], np.int64))))
+
+
+def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
+               *, heartbeat_timeout_s: int = 100) -> None:
+    """``jax.distributed.initialize`` for the CLI: with all three arguments on one machine or a fixed cluster;
+    with none on a cluster JAX detects (SLURM's SLURM_* variables, Open MPI, ...)."""
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id,
+                               heartbeat_timeout_seconds=heartbeat_timeout_s)
