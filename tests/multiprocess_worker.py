@@ -58,7 +58,7 @@ def bootstrap_samples():
     import fitting
 
     data = impacts()
-    result = fitting.fit(data, method=vi.ClosedForm(), fix={"k_p": np.sqrt(2.0)}, n_starts=4)
+    result = fitting.fit(data, method=vi.ClosedForm(), fix={"k_p": np.sqrt(2.0)}, n_starts=4, globalize=False)
     iv = fitting.bootstrap(data, N_RESAMPLES, result=result, fix={"k_p": np.sqrt(2.0)})
     fitted = {f"fit_{k}": np.asarray(v) for k, v in result.parameters.items()}
     return fitted | {k: np.asarray(v) for k, v in iv.samples.items()} | {"converged": np.asarray(iv.converged_fraction)}

@@ -120,50 +120,60 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     n = int(np.prod(np.broadcast_shapes(*(v.shape for v in leaves.values()))))
     tangential = needs_tangential(outputs, scenes)
     mesh = _distributed.global_mesh(devices)
-    multi = _distributed.spans_processes(mesh)
-    n_dev = mesh.devices.size
-    if process_local and multi:  # each process's chunk: its share of a global chunk
-        n_proc, n_loc = _distributed.process_count(mesh), _distributed.local_device_count(mesh)
-        local_chunk, block = _chunking(_distributed.max_over_processes(n), n_loc, -(-int(chunk_size or DEFAULT_CHUNK) // n_proc),
-                                       block_size, blocked=tangential and method.cache_blocked)
-        chunk, n_chunks = local_chunk, -(-_distributed.max_over_processes(n) // local_chunk)
-    else:
-        chunk, block = _chunking(n, n_dev, chunk_size, block_size, blocked=tangential and method.cache_blocked)
-        n_chunks = -(-n // chunk)
+    local = process_local and _distributed.spans_processes(mesh)
+    chunk, block, n_chunks = _plan(n, mesh, chunk_size, block_size, tangential and method.cache_blocked, local)
     replicated = _distributed.replicated(mesh)
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}
     const = {f: jax.device_put(jnp.asarray(v, dtype), replicated) for f, v in leaves.items() if f not in per_scene}
-
-    results = {o: np.empty(n, dtype) for o in outputs}
-    results["valid"], results["status"] = np.empty(n, bool), np.empty(n, np.int32)
-
-    def put(part):
-        if process_local and multi:
-            return _distributed.put_local(part, mesh)
-        return _distributed.put_full(part, _distributed.sharded(mesh))
 
     def launch(i):
         start = i * chunk
         stop = min(start + chunk, n)
         args = dict(const)
         for f in per_scene:
-            args[f] = put(_padded(leaves[f][start:stop], chunk, dtype))
+            part = _padded(leaves[f][start:stop], chunk, dtype)
+            args[f] = _distributed.put_local(part, mesh) if local else _distributed.put_full(part, _distributed.sharded(mesh))
         mat = Material(*(args[f] for f in MATERIAL_FIELDS))
         sc = Scene(*(args[f] for f in SCENE_FIELDS))
-        out = _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=n_dev, block=block)
+        out = _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=mesh.devices.size,
+                      block=block)
         return start, stop, out
 
+    def fetch(out):
+        return _distributed.fetch_local(out, mesh) if process_local else _distributed.fetch_full(out)
+
+    return _run_chunks(launch, fetch, n, n_chunks, outputs, dtype, progress)
+
+
+def _plan(n, mesh, chunk_size, block_size, blocked: bool, local: bool):
+    """(chunk, block, number of chunks). ``local`` (process-local rows over several processes): the chunk is
+    each process's share of a global chunk, sized by the largest process's row count so that every process
+    makes the same number of collective calls."""
+    if not local:
+        chunk, block = _chunking(n, mesh.devices.size, chunk_size, block_size, blocked=blocked)
+        return chunk, block, -(-n // chunk)
+    n_max = _distributed.max_over_processes(n)
+    per_process = -(-int(chunk_size or DEFAULT_CHUNK) // _distributed.process_count(mesh))
+    chunk, block = _chunking(n_max, _distributed.local_device_count(mesh), per_process, block_size, blocked=blocked)
+    return chunk, block, -(-n_max // chunk)
+
+
+def _run_chunks(launch, fetch, n, n_chunks, outputs, dtype, progress) -> dict:
+    """Launch chunk i + 1 before copying chunk i out (dispatch is asynchronous: the copy overlaps the next
+    chunk's computation); the host arrays of every output, "valid" and "status"."""
+    results = {o: np.empty(n, dtype) for o in outputs}
+    results["valid"], results["status"] = np.empty(n, bool), np.empty(n, np.int32)
+
     def collect(start, stop, out):
-        host = _distributed.fetch_local(out, mesh) if process_local else _distributed.fetch_full(out)
-        for k, v in host.items():
+        for k, v in fetch(out).items():
             if stop > start:
                 results[k][start:stop] = v[: stop - start] if np.ndim(v) else v
         if progress is not None:
-            progress(max(stop, start), n)
+            progress(stop, n)  # a process past its last row (process_local) reports n
 
     pending = None
     for i in range(n_chunks):
-        nxt = launch(i)  # dispatched asynchronously: overlaps with copying the previous chunk out
+        nxt = launch(i)
         if pending is not None:
             collect(*pending)
         pending = nxt
