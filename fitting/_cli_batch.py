@@ -175,7 +175,7 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
     total, fmt = 0, ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
     for first_row, a in chunks:
         scene = vi.Scene(*(a[c] for c in SCENE_COLUMNS))
-        at = _per_scene_material(material, scene) if material.rate_dependent and a["radius"].size else material
+        at = _per_scene_material(material, scene) if material.rate_dependent else material
         r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size,
                               process_local=several)
         rows = {**{c: a[c] for c in SCENE_COLUMNS}, **{o: r[o][: a["radius"].size] for o in outputs},

@@ -89,16 +89,16 @@ def _cli_commands(csv, out, coordinator, extra=(), quiet=(True, True)):
 
 def test_cli_simulate_over_two_processes_equals_one(tmp_path, monkeypatch, capsys):
     csv = tmp_path / "scenes.csv"
-    _scenes_csv(csv, 10_007)
+    _scenes_csv(csv, 8_001)  # the last chunk: one row for process 0, none for process 1
     single, multi = tmp_path / "single.csv", tmp_path / "multi.csv"
     rc, _, _ = cli_in_process(monkeypatch, capsys, "simulate", csv, "--material", MATERIAL, "--out", single,
                               "--outputs", ",".join(OUTPUTS), "--chunk-rows", "4000", "--quiet")
     assert rc == 0
     runs = _finish(_launch(_cli_commands(csv, multi, f"127.0.0.1:{_free_port()}")))
     assert [r[0] for r in runs] == [0, 0], runs[0][2][-2000:] + runs[1][2][-2000:]
-    assert "by 2 processes" in runs[0][1] and "warning: 11 of 10,007 scenes are invalid" in runs[0][2]
+    assert "by 2 processes" in runs[0][1] and "warning: 9 of 8,001 scenes are invalid" in runs[0][2]
     a, b = pd.read_csv(single), pd.read_csv(multi)
-    assert list(a.columns) == list(b.columns) and len(a) == len(b) == 10_007
+    assert list(a.columns) == list(b.columns) and len(a) == len(b) == 8_001
     np.testing.assert_array_equal(a[["valid", "status"]].to_numpy(), b[["valid", "status"]].to_numpy())
     np.testing.assert_allclose(b.to_numpy(float), a.to_numpy(float), rtol=1e-13, atol=0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["multi.csv", "scenes.csv", "single.csv"]

@@ -116,7 +116,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     outputs = check_outputs(outputs)
     method = ClosedForm() if method is None else method
     dtype = np.dtype(dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32))
-    leaves = _leaves(material, scenes)
+    leaves = _leaves(material, scenes, keep_length_one=process_local)
     n = int(np.prod(np.broadcast_shapes(*(v.shape for v in leaves.values()))))
     tangential = needs_tangential(outputs, scenes)
     mesh = _distributed.global_mesh(devices)
@@ -182,11 +182,14 @@ def _run_chunks(launch, fetch, n, n_chunks, outputs, dtype, progress) -> dict:
     return results
 
 
-def _leaves(material, scenes) -> dict:
-    """Host arrays of every Material and Scene field, scalar or 1-D (a length-1 field broadcasts like a scalar)."""
+def _leaves(material, scenes, keep_length_one: bool = False) -> dict:
+    """Host arrays of every Material and Scene field, scalar or 1-D. A length-1 field broadcasts like a scalar,
+    except with ``keep_length_one`` (process-local rows: a process with one row must build the same program as
+    the others)."""
     leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
     leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
-    leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}
+    if not keep_length_one:
+        leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}
     for f, v in leaves.items():
         if v.ndim > 1:
             raise ValueError(f"simulate_batch takes scalar or 1-D fields; {f} has shape {v.shape}")
