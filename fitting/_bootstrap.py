@@ -24,7 +24,9 @@ from ._programs import _loss_fn, _parameters_jit, _residuals_at
 from ._solvers import RESULTS, LevenbergMarquardt, Objective
 from ._transforms import PARAMETERS
 
-CHUNK = 100  # resamples per device call (rounded up to a multiple of the devices of all processes): one compiled program for every chunk (a chunk runs until its slowest refit ends)
+# resamples per device call, rounded up to a multiple of the devices of all processes: one compiled program for
+# every chunk (a chunk runs until its slowest refit ends)
+CHUNK = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,14 +149,15 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     mesh = _distributed.global_mesh()
     size = -(-CHUNK // mesh.devices.size) * mesh.devices.size  # resamples per call: a multiple of the devices
     rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
-    fixed = _distributed.put_full_tree((z0, problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
+    z0_d, base_d, data_d, tol_d = _distributed.put_full_tree(
+        (z0, problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
     for start in range(0, n, size):
         b = min(size, n - start)
         batch = _case_batch(problem.data, rng, b) if kind == "cases" else _residual_batch(problem.data, pred, r, rng, b)
         batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]).astype(problem.data[k].dtype)
                  for k, v in batch.items()}
         code, params = _distributed.fetch_full(
-            _refits(*fixed[:3], _distributed.put_full_tree(batch, rows), fixed[3], observables=problem.observables,
+            _refits(z0_d, base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d, observables=problem.observables,
                     method=method.for_derivatives(), param=problem.param, max_steps=max_steps, xtol=xtol))
         ok = RESULTS.converged(code[:b])
         converged += int(ok.sum())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 
@@ -125,7 +126,7 @@ def cmd_simulate(args) -> int:
     invalid = _InvalidRows()
     writer = processes.index == 0
     try:
-        with atomic_file(args.out) if writer else _nothing() as f:
+        with atomic_file(args.out) if writer else contextlib.nullcontext() as f:  # process 0 writes every row
             total = _simulate_rows(args, processes, material, method, outputs, f, invalid, start, expected)
     except Exception as e:
         lost = _cli_processes.lost_process(e, processes)
@@ -144,16 +145,6 @@ def cmd_simulate(args) -> int:
         if args.strict:
             return EXIT_INADEQUATE
     return EXIT_OK
-
-
-class _nothing:
-    """The output of a process that does not write (process 0 writes every row)."""
-
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
 
 
 def _simulate_rows(args, processes, material, method, outputs, f, invalid, start, expected) -> int:
@@ -178,11 +169,9 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
         at = _per_scene_material(material, scene) if material.rate_dependent else material
         r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size,
                               process_local=several)
-        rows = {**{c: a[c] for c in SCENE_COLUMNS}, **{o: r[o][: a["radius"].size] for o in outputs},
-                "valid": r["valid"][: a["radius"].size], "status": r["status"][: a["radius"].size]}
+        rows = {**{c: a[c] for c in SCENE_COLUMNS}, **{k: r[k] for k in (*outputs, "valid", "status")}}
         if several:
             rows = _distributed.gather_rows(rows)
-            first_row -= processes.index * processes.share(args.chunk_rows)[1]
         total += rows["radius"].size
         if f is None:
             continue

@@ -76,7 +76,7 @@ def lost_process(error: BaseException, processes: Processes) -> ProcessGroupErro
     """The ProcessGroupError a runtime error of a multi-process run means, or None for another error."""
     import jax
 
-    if processes.count == 1 or not isinstance(error, (jax.errors.JaxRuntimeError, RuntimeError)):
+    if processes.count == 1 or not isinstance(error, jax.errors.JaxRuntimeError):
         return None
     text = str(error).splitlines()[0][:300] if str(error) else type(error).__name__
     return ProcessGroupError(f"process {processes.index} of {processes.count}: another process failed or lost "

@@ -12,9 +12,8 @@ import warnings
 import jax
 import numpy as np
 
-from viscoimpact_jax import _distributed
-
 import viscoimpact_jax as vi
+from viscoimpact_jax import _distributed
 
 from . import _covariance, _goodness
 from ._data import Impacts

@@ -34,9 +34,7 @@ def iter_scenes(path, chunk_rows: int = 100_000):
     path = os.fspath(path)
     delimiter, header = _sniff(path)
     first_row, any_rows = 2, False
-    reader = pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
-                         chunksize=chunk_rows, encoding="utf-8-sig")
-    for frame in reader:
+    for frame in _reader(path, delimiter, chunk_rows):
         frame.columns = header
         any_rows = True
         yield first_row, scene_columns(path, frame, header, first_row)
@@ -45,11 +43,17 @@ def iter_scenes(path, chunk_rows: int = 100_000):
         raise DataError(f"{path}: no data rows (only a header)")
 
 
+def _reader(path, delimiter, chunksize, skiprows=None):
+    """pandas' chunked reader of a scenes CSV, every cell a string (validated by ``scene_columns``)."""
+    return pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
+                       chunksize=chunksize, encoding="utf-8-sig", skiprows=skiprows)
+
+
 def iter_scene_share(path, chunk_rows: int, processes, n_rows: int):
-    """``iter_scenes`` for process ``processes.index`` of ``processes.count``: one item per chunk of the CSV, with
-    this process's consecutive part of it (``Processes.share``; empty past the end). Only these rows are parsed;
-    the skipped lines are only scanned for their ends. Every process yields the same number of items, which
-    keeps the processes' collective steps in step."""
+    """``iter_scenes`` for process ``processes.index`` of ``processes.count``: one item per chunk of the CSV,
+    (the chunk's first row, this process's consecutive part of it: ``Processes.share``; empty past the end).
+    Only these rows are parsed; the skipped lines are only scanned for their ends. Every process yields the
+    same number of items, which keeps the processes' collective steps in step."""
     path = os.fspath(path)
     delimiter, header = _sniff(path)
     if n_rows <= 0:
@@ -60,17 +64,16 @@ def iter_scene_share(path, chunk_rows: int, processes, n_rows: int):
     def skip(line):
         return line > 0 and ((line - 1) % total) // per_process != p
 
-    reader = pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
-                         chunksize=per_process, encoding="utf-8-sig", skiprows=skip)
+    reader = _reader(path, delimiter, per_process, skiprows=skip)
     empty = {k: np.zeros(0) for k in ("radius", "mass", "v_normal", "v_tangential", "spin")}
     for k in range(-(-n_rows // total)):
-        first_row = 2 + k * total + p * per_process
+        chunk_first = 2 + k * total
         frame = next(reader, None)
         if frame is None:
-            yield first_row, empty
+            yield chunk_first, empty
             continue
         frame.columns = header
-        yield first_row, scene_columns(path, frame, header, first_row)
+        yield chunk_first, scene_columns(path, frame, header, chunk_first + p * per_process)
 
 
 def _is_file(spec: str) -> bool:

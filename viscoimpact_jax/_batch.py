@@ -122,7 +122,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     mesh = _distributed.global_mesh(devices)
     local = process_local and _distributed.spans_processes(mesh)
     chunk, block, n_chunks = _plan(n, mesh, chunk_size, block_size, tangential and method.cache_blocked, local)
-    replicated = _distributed.replicated(mesh)
+    replicated, rows = _distributed.replicated(mesh), _distributed.sharded(mesh)
     per_scene = {f for f, v in leaves.items() if v.ndim == 1}
     const = {f: jax.device_put(jnp.asarray(v, dtype), replicated) for f, v in leaves.items() if f not in per_scene}
 
@@ -132,7 +132,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
         args = dict(const)
         for f in per_scene:
             part = _padded(leaves[f][start:stop], chunk, dtype)
-            args[f] = _distributed.put_local(part, mesh) if local else _distributed.put_full(part, _distributed.sharded(mesh))
+            args[f] = _distributed.put_local(part, mesh) if local else _distributed.put_full(part, rows)
         mat = Material(*(args[f] for f in MATERIAL_FIELDS))
         sc = Scene(*(args[f] for f in SCENE_FIELDS))
         out = _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=mesh.devices.size,
@@ -140,7 +140,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
         return start, stop, out
 
     def fetch(out):
-        return _distributed.fetch_local(out, mesh) if process_local else _distributed.fetch_full(out)
+        return _distributed.fetch_local(out, mesh) if local else _distributed.fetch_full(out)
 
     return _run_chunks(launch, fetch, n, n_chunks, outputs, dtype, progress)
 

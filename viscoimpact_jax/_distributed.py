@@ -59,7 +59,7 @@ def put_full(array, sharding: NamedSharding):
 
 def put_full_tree(tree, sharding: NamedSharding):
     """``put_full`` of every leaf of a pytree (host or device arrays, the same in every process)."""
-    return jax.tree_util.tree_map(lambda v: put_full(np.asarray(v), sharding), tree)
+    return jax.tree_util.tree_map(lambda v: put_full(v, sharding), tree)
 
 
 def put_local(array, mesh: Mesh):
@@ -94,7 +94,7 @@ def gather_rows(columns: dict) -> dict:
     if jax.process_count() == 1:
         return columns
     n = int(next(iter(columns.values())).shape[0])
-    counts = np.asarray(multihost_utils.process_allgather(np.asarray([n], np.int64))).reshape(-1)
+    counts = _every_process(n)
     width = max(int(counts.max()), 1)
     padded = {k: np.concatenate([v, np.zeros(width - n, v.dtype)]) for k, v in columns.items()}
     stacked = multihost_utils.process_allgather(padded)  # (processes, width) each
@@ -106,7 +106,12 @@ def max_over_processes(value: int) -> int:
     """The largest of an integer across processes (every process calls it)."""
     if jax.process_count() == 1:
         return int(value)
-    return int(np.max(multihost_utils.process_allgather(np.asarray([value], np.int64))))
+    return int(_every_process(value).max())
+
+
+def _every_process(value: int) -> np.ndarray:
+    """Each process's value of an integer, in process order (every process calls it)."""
+    return np.asarray(multihost_utils.process_allgather(np.asarray([value], np.int64))).reshape(-1)
 
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
