@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
@@ -171,14 +172,16 @@ def test_vmap_equals_loop():
     p["mass"] = 4 / 3 * math.pi * p["radius"] ** 3 * p.pop("density")
     mat = vi.Material(*(jnp.asarray(p[f]) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")))
     sc = vi.Scene(*(jnp.asarray(p[f]) for f in ("radius", "mass", "v_normal", "v_tangential", "spin")))
-    batched = jax.jit(jax.vmap(lambda m, s: vi.simulate(m, s, throw=False)))(mat, sc)
+    axes = (vi.Material(0, 0, 0, 0, 0, 0, None), 0)  # friction: the default (no slip) for every row
+    batched = jax.jit(jax.vmap(lambda m, s: vi.simulate(m, s, throw=False), in_axes=axes))(mat, sc)
     single = jax.jit(lambda m, s: vi.simulate(m, s, throw=False, tangential=True))
     status = np.asarray(batched.status)
     assert np.mean(status == 0) > 0.9 and set(np.unique(status)) <= {0, int(vi.Status.DEFORMATION_TOO_LARGE)}
     fields = ("status", "restitution", "contact_time", "max_compression", "v_tangential_exit", "spin_exit", "compression_time")
     # one scene at a time: lax.map runs the scalar program sequentially (as a Python loop of `single` would,
     # 20 s slower)
-    mapped = jax.jit(lambda m, s: jax.lax.map(lambda ms: single(*ms), (m, s)))(mat, sc)
+    mapped = jax.jit(lambda m, s: jax.lax.map(lambda ms: single(dataclasses.replace(ms[0], friction=math.inf), ms[1]),
+                                              (dataclasses.replace(m, friction=None), s)))(mat, sc)
     loop = {f: np.asarray(getattr(mapped, f), dtype=np.float64) for f in fields}
     for f in fields:
         # vector and scalar code paths of exp/log/sin may differ by an ulp, amplified by cancellation

@@ -27,6 +27,7 @@ _REFERENCE = {
     "G_loss": 2e6 / 15.0,
     "k_p": math.sqrt(2.0),
     "k_h": 1.0,
+    "friction": math.inf,
     "radius": 0.01,
     "mass": 4.0 / 3.0 * math.pi * 0.01**3 * 7800.0,
     "v_normal": 1.0,
@@ -51,13 +52,13 @@ def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
 def input_status(material: Material, scene: Scene):
     """Status code of each entry from the inputs alone (finite, signs, Eqs. 79 and 83)."""
     m, s = material, scene
-    leaves = [getattr(m, f) for f in MATERIAL_FIELDS] + [getattr(s, f) for f in SCENE_FIELDS]
-    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves])
+    leaves = [getattr(m, f) for f in MATERIAL_FIELDS if f != "friction"] + [getattr(s, f) for f in SCENE_FIELDS]
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves]) & ~jnp.isnan(m.friction)
     positive = functools.reduce(
         jnp.logical_and,
         [
             m.E_storage > 0, m.G_storage > 0, m.k_p > 0, s.radius > 0, s.mass > 0, s.v_normal > 0,
-            m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0,
+            m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0, ~(m.friction < 0),
         ],
     )
     # Compare through the quotient so that the status agrees with ``Material.tan_E`` exactly.
@@ -85,6 +86,8 @@ def sanitize(material: Material, scene: Scene) -> tuple[Material, Scene]:
     """
 
     def clean(name, v):
+        if name == "friction":  # +inf (no slip) is valid; NaN or negative becomes +inf
+            return jnp.where(v >= 0, v, jnp.asarray(math.inf, dtype=v.dtype))
         finite = jnp.isfinite(v)
         if name in _POSITIVE_FIELDS:
             return jnp.where(finite & (v > 0), v, jnp.asarray(_REFERENCE[name], dtype=v.dtype))
@@ -109,6 +112,13 @@ def concretely_zero(*values) -> bool:
     if not is_concrete(values):
         return False
     return all(bool(np.all(np.asarray(v) == 0)) for v in values)
+
+
+def concretely_inf(value) -> bool:
+    """True when the value is concrete and +inf everywhere (the default friction: no slip)."""
+    if not is_concrete(value):
+        return False
+    return bool(np.all(np.isposinf(np.asarray(value))))
 
 
 def _first_bad(mask) -> tuple[tuple[int, ...], str]:
@@ -138,7 +148,7 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
         for obj, names in ((material, MATERIAL_FIELDS), (scene, SCENE_FIELDS)):
             for name in names:
                 v = get(obj, name)
-                if not np.isfinite(v):
+                if np.isnan(v) or (name != "friction" and not np.isfinite(v)):
                     raise DomainError(f"{name} = {v}{where} must be finite{suffix}")
     if code == Status.NONPOSITIVE_INPUT:
         strict = {"E_storage", "G_storage", "k_p", "radius", "mass", "v_normal"}
@@ -147,7 +157,7 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
                 v = get(obj, name)
                 if name in strict and not v > 0:
                     raise DomainError(f"{name} = {v}{where} must be > 0{suffix}")
-                if name in ("E_loss", "G_loss", "k_h") and not v >= 0:
+                if name in ("E_loss", "G_loss", "k_h", "friction") and not v >= 0:
                     raise DomainError(f"{name} = {v}{where} must be >= 0{suffix}")
     if code == Status.TAN_E_OUT_OF_DOMAIN:
         tan = get(material, "E_loss") / get(material, "E_storage")

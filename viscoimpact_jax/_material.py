@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import ClassVar
 
 import jax
@@ -23,6 +24,11 @@ class Material:
         G_loss: G'', loss modulus in shear [Pa], >= 0, G''/G' < 1 (Eq. 83).
         k_p: coefficient of the contact-area radius, Eqs. (22)-(24) [-], > 0 (the paper's example: sqrt(2)).
         k_h: coefficient of the depth of the contact surface in P_x, Eq. (46) [-], >= 0 (default 1).
+        friction: mu, the Coulomb coefficient of sliding friction at the contact [-], >= 0 (default
+            ``math.inf``: the paper's no-slip model, Eqs. 45-74). A finite value limits the tangential force
+            to mu max(F_n, 0): ``Numerical`` integrates the stick-slip motion; the no-slip methods
+            (``ClosedForm``, ``Similarity``) flag ``Status.SLIDING`` where mu < ``Rebound.friction_required``
+            (docs/model.md, "Sliding").
     """
 
     E_storage: jax.Array | float
@@ -31,6 +37,7 @@ class Material:
     G_loss: jax.Array | float
     k_p: jax.Array | float
     k_h: jax.Array | float = 1.0
+    friction: jax.Array | float = math.inf
 
     rate_dependent: ClassVar[bool] = False  # constant moduli: ``at`` gives the material itself
 
@@ -39,20 +46,20 @@ class Material:
         return self
 
     @classmethod
-    def from_loss_tangents(cls, E_storage, tan_E, G_storage, tan_G, k_p, k_h=1.0) -> "Material":
-        """Build from storage moduli [Pa] and loss tangents tan_E = E''/E', tan_G = G''/G' [-]."""
-        return cls(E_storage, tan_E * E_storage, G_storage, tan_G * G_storage, k_p, k_h)
+    def from_loss_tangents(cls, E_storage, tan_E, G_storage, tan_G, k_p, k_h=1.0, friction=math.inf) -> "Material":
+        """Build from storage moduli [Pa], loss tangents tan_E = E''/E', tan_G = G''/G' [-] and mu [-]."""
+        return cls(E_storage, tan_E * E_storage, G_storage, tan_G * G_storage, k_p, k_h, friction)
 
     @classmethod
-    def from_poisson(cls, E_storage, tan_E, poisson_ratio, tan_G, k_p, k_h=1.0) -> "Material":
+    def from_poisson(cls, E_storage, tan_E, poisson_ratio, tan_G, k_p, k_h=1.0, friction=math.inf) -> "Material":
         """Build with G' = E' / (2 (1 + nu)) (docs/model.md A21: the paper's example needs nu = 0.5, G' = E'/3).
 
         Args:
             E_storage: E' [Pa]. tan_E: E''/E' [-]. poisson_ratio: nu [-], in (-1, 0.5].
-            tan_G: G''/G' [-]. k_p, k_h: contact coefficients [-].
+            tan_G: G''/G' [-]. k_p, k_h: contact coefficients [-]. friction: mu [-].
         """
         G_storage = E_storage / (2.0 * (1.0 + poisson_ratio))
-        return cls.from_loss_tangents(E_storage, tan_E, G_storage, tan_G, k_p, k_h)
+        return cls.from_loss_tangents(E_storage, tan_E, G_storage, tan_G, k_p, k_h, friction)
 
     @property
     def tan_E(self):

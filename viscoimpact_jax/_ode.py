@@ -38,7 +38,7 @@ import jax.numpy as jnp
 from . import _domain
 from ._closed_form import _checked_inputs, _solutions
 from ._kinematics import rolling_velocity, total_tangential_velocity
-from . import _rk
+from . import _forces, _rk
 from ._material import Material
 from ._numerics import reverse_via_forward, safe_pow, safe_sqrt
 from ._result import TANGENTIAL_CONSTANTS, Rebound, Status, Trajectory
@@ -188,14 +188,48 @@ def _start(s, dtype, tangential=True):
     return jnp.stack([zero, jnp.ones((), dtype), zero, zero, (s.v_tangential / s.v_normal).astype(dtype)])
 
 
-def _phase(method, args, z0, t0, stop, g, dg):
-    """Integrate from (t0, z0) to the zero of g (stop turns negative there); the state at the zero."""
+def _phase(method, args, z0, t0, stop, g, dg, monitor=None):
+    """Integrate from (t0, z0) to the zero of g (stop turns negative there); the state at the zero, and the
+    peak of |monitor| on the way (``_rk.integrate_to_event``)."""
     f = _rhs_sundman
-    t, z, h, reason, _ = _rk.integrate_to_event(f, t0, z0, args, stop, rtol=method.rtol, atol=method.atol,
-                                                t_max=THETA_WINDOW, max_steps=method.max_steps, h0=0.01)
+    t, z, h, reason, _, peak = _rk.integrate_to_event(
+        f, t0, z0, args, stop, rtol=method.rtol, atol=method.atol, t_max=THETA_WINDOW,
+        max_steps=method.max_steps, h0=0.01, monitor=monitor)
     eta = _rk.locate(f, t, z, h, args, g, dg)
     z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args))[0]  # differentiable in z and args; eta fixed
-    return t + eta, z_e, reason
+    return t + eta, z_e, reason, peak
+
+
+def along_flow(g, z, args):
+    """d g(z) / d theta along the Sundman flow."""
+    return jax.jvp(g, (z,), (_rhs_sundman(0.0, z, args),))[1]
+
+
+def implicit_shift(g, z, args):
+    """z at a zero of g, moved along the flow by the implicit derivative of the event's location
+    (d theta = -dg / (dg / d theta)); its value is unchanged, its tangents are first-order exact."""
+    sg = jax.lax.stop_gradient
+    val = g(z)
+    return z + sg(_rhs_sundman(0.0, z, args)) * (-(val - sg(val)) / sg(along_flow(g, z, args)))
+
+
+def _check_end(args, z1):
+    """(g, dg) of the end of the part of the contact over which friction_required is taken: the instant in
+    restitution where the normal force has fallen to _forces.CHECK_END_FORCE times its value at maximum compression."""
+    level = _forces.CHECK_END_FORCE * _forces.normal_force(z1, args) * z1[0]
+
+    def g(z):
+        return _forces.normal_force(z, args) * z[0] - level
+
+    return g, lambda z: along_flow(g, z, args)
+
+
+def _compression(method, args, z0, monitor):
+    """Phase 1, to maximum compression X' = 0 (where d X'/d theta = -(5/2) S^4 < 0)."""
+    f = _rhs_sundman
+    th1, z1, r1, peak = _phase(method, args, z0, 0.0, lambda z: z[1], lambda z: z[1],
+                               lambda z: f(0.0, z, args)[1], monitor)
+    return th1, implicit_shift(lambda z: z[1], z1, args), r1, peak
 
 
 def _end_functions(method, args):
@@ -213,19 +247,24 @@ def _end_functions(method, args):
 
 
 def _scaled_observables(method, args, z0):
-    """Hertz-scaled observables of one impact: [restitution, T_end, T_1, X_m, Y'_end, status]."""
+    """Hertz-scaled observables of one impact: [restitution, T_end, T_1, X_m, Y'_end, status,
+    friction_required]. With the tangential state, the restitution phase is split at the end of the part of
+    the contact over which |F_t| / F_n is monitored (``_check_end``)."""
     sg = jax.lax.stop_gradient
-    f = _rhs_sundman
-    # compression end X' = 0, where d X'/d theta = -(5/2) S^4 < 0
-    th1, z1, r1 = _phase(method, args, z0, 0.0, lambda z: z[1], lambda z: z[1], lambda z: f(0.0, z, args)[1])
-    f1 = f(th1, z1, args)
-    z1 = z1 + sg(f1) * (-(z1[1] - sg(z1[1])) / sg(f1[1]))  # implicit derivative of theta_1
+    tangential = z0.shape[0] == 5
+    monitor = (lambda z: _forces.force_ratio(z, args)) if tangential else None
+    th1, z1, r1, peak1 = _compression(method, args, z0, monitor)
     stop, g, dg = _end_functions(method, args)
-    th_e, z_e, r2 = _phase(method, args, z1, th1, stop, g, dg)
+    th_c, z_c, r_c, peak = th1, z1, _rk.EVENT, peak1
+    if tangential:
+        g_c, dg_c = _check_end(args, z1)
+        th_c, z_c, r_c, peak2 = _phase(method, args, z1, th1, lambda z: jnp.minimum(g_c(z), stop(z)), g_c, dg_c,
+                                       monitor)
+        z_c = implicit_shift(g_c, z_c, args)
+        peak = jnp.maximum(peak1, peak2)
+    th_e, z_e, r2, _ = _phase(method, args, z_c, th_c, stop, g, dg)
     if method.contact_end == "overlap":
-        # S = 0 with d S / d theta = X' = -restitution: first-order shift along the flow
-        f_e = f(th_e, z_e, args)
-        z_e = z_e + sg(f_e) * (-(z_e[0] - sg(z_e[0])) / sg(z_e[1]))
+        z_e = implicit_shift(lambda z: z[0], z_e, args)  # S = 0 with d S / d theta = X' = -restitution
     else:
         # g = beta X' + X = 0 with dg/dT = beta X'' + X' = X' at the root (X'' is proportional to g)
         gF = args["beta"] * z_e[1] + z_e[0] ** 2
@@ -233,32 +272,51 @@ def _scaled_observables(method, args, z0):
         Xdd, Ydd = _time_derivatives(z_e, args)
         flow = [jnp.zeros_like(Xdd), Xdd, jnp.ones_like(Xdd)] + ([] if Ydd is None else [z_e[4], Ydd])
         z_e = z_e + sg(jnp.stack(flow)) * dT
-    status = jnp.where((r1 == _rk.EVENT) & (r2 == _rk.EVENT), int(Status.SUCCESSFUL),
-                       jnp.where((r1 == _rk.MAX_STEPS) | (r2 == _rk.MAX_STEPS), int(Status.MAX_STEPS_REACHED),
-                                 int(Status.NO_SEPARATION)))
-    Yd_end = z_e[4] if z_e.shape[0] == 5 else jnp.zeros_like(z_e[1])
-    return jnp.stack([-z_e[1], z_e[2], z1[2], z1[0] ** 2, Yd_end, status.astype(z_e.dtype)])
+    events = (r1 == _rk.EVENT) & (r_c == _rk.EVENT) & (r2 == _rk.EVENT)
+    max_steps = (r1 == _rk.MAX_STEPS) | (r_c == _rk.MAX_STEPS) | (r2 == _rk.MAX_STEPS)
+    status = jnp.where(events, int(Status.SUCCESSFUL),
+                       jnp.where(max_steps, int(Status.MAX_STEPS_REACHED), int(Status.NO_SEPARATION)))
+    Yd_end = z_e[4] if tangential else jnp.zeros_like(z_e[1])
+    return jnp.stack([-z_e[1], z_e[2], z1[2], z1[0] ** 2, Yd_end, status.astype(z_e.dtype), peak])
 
 
-def _single(method, m, s, omega_x, omega_s):
+def _observables(method, args, z0, friction):
+    """The no-slip observables of ``_scaled_observables`` or, with ``friction`` (the Coulomb coefficient
+    array, or None), the stick-slip ones with the no-slip friction_required: [restitution, T_end, T_1, X_m,
+    Y'_end, status, friction_required, sliding]."""
+    no_slip = _scaled_observables(method, args, z0)
+    if friction is None or z0.shape[0] == 3:
+        return jnp.concatenate([no_slip, jnp.zeros_like(no_slip[:1])])
+    from ._stick_slip import friction_args, stick_slip_observables
+
+    slipping = stick_slip_observables(method, friction_args(args, friction), z0)
+    flagged = (args["c3"] <= 0) & jnp.isfinite(friction)  # G'' = 0 with a Coulomb limit (Numerical docstring)
+    status = jnp.where(flagged, int(Status.NONPOSITIVE_INPUT), jnp.where(no_slip[5] != 0, no_slip[5], slipping[5]))
+    return jnp.concatenate([slipping[:5], status[None].astype(z0.dtype), no_slip[6:7], slipping[6:7]])
+
+
+def _single(method, m, s, omega_x, omega_s, friction=False):
     """One impact (scalar fields): observables in SI units with implicit event derivatives. omega_s None:
-    the normal motion only (Eq. 25), with v_tangential_exit and spin_exit left to the caller."""
+    the normal motion only (Eq. 25), with v_tangential_exit and spin_exit left to the caller. friction:
+    integrate the stick-slip motion of ``_stick_slip`` (m.friction may be inf there, which never slips)."""
     args = _args(m, s, omega_x, omega_s)
     z0 = _start(s, args["x_h"].dtype, tangential=omega_s is not None)
+    mu = m.friction if friction else None
     if method.mode == "forward":
-        out = _scaled_observables(method, args, z0)
+        out = _observables(method, args, z0, mu)
     else:
         keys = sorted(args)
         vec = jnp.concatenate([jnp.stack([args[k] for k in keys]), z0])
         def unflat(v):
             return ({k: v[i] for i, k in enumerate(keys)}, v[len(keys):])
-        out = reverse_via_forward(lambda v: _scaled_observables(method, *unflat(v)))(vec)
+        out = reverse_via_forward(lambda v: _observables(method, *unflat(v), mu))(vec)
     restitution, T_end, T1, X_m, Yd_end = out[0], out[1], out[2], out[3], out[4]
     status = jax.lax.stop_gradient(out[5]).astype(jnp.int32)
     t_h, x_h, V = args["t_h"], args["x_h"], s.v_normal
     out = dict(
         restitution=restitution, contact_time=t_h * T_end, compression_time=t_h * T1,
         max_compression=x_h * X_m, v_normal_exit=V * restitution, status=status,
+        friction_required=_forces.uncapped(out[6]), sliding=jax.lax.stop_gradient(out[7]) > 0.5,
     )
     if omega_s is not None:
         ys_dot_end = V * Yd_end
@@ -270,8 +328,10 @@ def _single(method, m, s, omega_x, omega_s):
 def numerical_rebound(method: Numerical, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
     """Rebound from the numerical integration; closed-form constants fill the other fields.
     ``tangential=False`` integrates Eq. (25) alone (3 states) and fills the tangential fields with 0."""
+    friction = not _domain.concretely_inf(material.friction)
+
     def one(mm, ss, wx, ws):
-        return _single(method, mm, ss, wx, ws)
+        return _single(method, mm, ss, wx, ws, friction=friction and ws is not None)
 
     return per_impact_rebound(one, material, scene, tangential)
 
@@ -323,6 +383,8 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
         v_normal_exit=fill(num["v_normal_exit"], normal.k_x * s.v_normal),
         v_tangential_exit=fill(num["v_tangential_exit"], zeros) if tangential else zeros,
         spin_exit=fill(num["spin_exit"], zeros) if tangential else zeros,
+        friction_required=fill(num["friction_required"], zeros) if "friction_required" in num else zeros,
+        sliding=(ok & num["sliding"]) if "sliding" in num else jnp.zeros(shape, bool),
         C_x=b(normal.C_x), B_x=b(normal.B_x), omega_0x=b(normal.omega_0x), deformation_ratio=b(normal.x_m / s.radius),
         small_deformation=b(normal.x_m / s.radius <= _domain.SMALL_DEFORMATION_LIMIT), omega_eval=b(normal.omega_x),
         valid=ok, status=status,

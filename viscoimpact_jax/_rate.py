@@ -4,12 +4,13 @@ The paper's moduli are the values at the impact's loading frequency (docs/rate.m
 self-consistent omega* = omega_x(model.at(omega*)) of Eq. (78), at which ``simulate`` evaluates it.
 
 Shear has parameters of the same form as compression, or is tied by ``tie_poisson = nu``:
-G*(omega) = E*(omega) / (2 (1 + nu)). k_p and k_h are constants. Every model broadcasts like ``Material``.
+G*(omega) = E*(omega) / (2 (1 + nu)). k_p, k_h and the friction coefficient mu are constants. Every model broadcasts like ``Material``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import ClassVar
 
 import jax
@@ -60,7 +61,7 @@ class _RateModel:
         """The constant-modulus ``Material`` at angular frequency omega [rad/s]."""
         E_s, E_l = self.modulus("E", omega)
         G_s, G_l = self.modulus("G", omega)
-        return Material(E_s, E_l, G_s, G_l, self.k_p, self.k_h)
+        return Material(E_s, E_l, G_s, G_l, self.k_p, self.k_h, self.friction)
 
 
 def _standard_linear(relaxed, unrelaxed, z):
@@ -107,6 +108,7 @@ class KelvinVoigt(_RateModel):
     G: jax.Array | float | None = None
     eta_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
+    friction: jax.Array | float = math.inf
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}", "eta_{}")
@@ -138,6 +140,7 @@ class Zener(_RateModel):
     G_unrelaxed: jax.Array | float | None = None
     tau_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
+    friction: jax.Array | float = math.inf
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}")
@@ -172,6 +175,7 @@ class FractionalZener(_RateModel):
     tau_G: jax.Array | float | None = None
     alpha_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
+    friction: jax.Array | float = math.inf
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}", "alpha_{}")
@@ -205,6 +209,7 @@ class Prony(_RateModel):
     G_inf: jax.Array | float | None = None
     G_weights: jax.Array | None = None
     k_h: jax.Array | float = 1.0
+    friction: jax.Array | float = math.inf
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_inf", "{}_weights")

@@ -12,8 +12,8 @@ class Status(enum.IntEnum):
     """Why an entry of a result is (in)valid. Stored as an int array in ``Rebound.status``."""
 
     SUCCESSFUL = 0
-    NONFINITE_INPUT = 1  # an input is NaN or inf
-    NONPOSITIVE_INPUT = 2  # E', G', k_p, m, R or V0x <= 0, or E'', G'', k_h < 0
+    NONFINITE_INPUT = 1  # an input is NaN or inf (friction may be +inf: no slip)
+    NONPOSITIVE_INPUT = 2  # E', G', k_p, m, R or V0x <= 0, or E'', G'', k_h, friction < 0
     TAN_E_OUT_OF_DOMAIN = 3  # E''/E' >= 1/3, Eq. (79)
     TAN_G_OUT_OF_DOMAIN = 4  # G''/G' >= 1, Eq. (83)
     DEFORMATION_TOO_LARGE = 5  # q_xm <= 0, i.e. x_m >= 1.4 R (Eq. 57)
@@ -21,6 +21,7 @@ class Status(enum.IntEnum):
     MAX_STEPS_REACHED = 7  # numerical method: the integrator ran out of steps
     NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
     INACCURATE = 9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
+    SLIDING = 10  # a no-slip method with friction < friction_required: the contact slides, use Numerical()
 
     @property
     def message(self) -> str:
@@ -29,8 +30,8 @@ class Status(enum.IntEnum):
 
 _MESSAGES = {
     Status.SUCCESSFUL: "successful",
-    Status.NONFINITE_INPUT: "an input is NaN or infinite",
-    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h >= 0",
+    Status.NONFINITE_INPUT: "an input is NaN or infinite (friction may be +inf)",
+    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h, friction >= 0",
     Status.TAN_E_OUT_OF_DOMAIN: "tan_E = E''/E' must be < 1/3 (Eq. 79)",
     Status.TAN_G_OUT_OF_DOMAIN: "tan_G = G''/G' must be < 1 (Eq. 83)",
     Status.DEFORMATION_TOO_LARGE: "q_xm = P_xm (1 - 5 x_m / (7 R)) must be > 0, i.e. x_m < 1.4 R",
@@ -39,11 +40,13 @@ _MESSAGES = {
     Status.NO_SEPARATION: "the numerical integration found no end of contact",
     Status.INACCURATE: ("the error estimate of the fixed-step tangential integration exceeds Similarity's "
                         "tolerance: raise Similarity(steps=...) or use Numerical()"),
+    Status.SLIDING: ("friction is below friction_required: the contact slides, which this no-slip method does "
+                     "not model; use Numerical(), which integrates the stick-slip motion"),
 }
 
 
 # statuses set by a solver, not by the validity domain
-SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE)
+SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE, Status.SLIDING)
 
 
 def _pytree(cls):
@@ -63,6 +66,13 @@ class Rebound:
     v_normal_exit: k_x V0x, rebound normal speed [m/s].
     v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72), docs/model.md A16 [m/s].
     spin_exit: y_phi'(tau_x) / R, exit spin, Eq. (74) [rad/s].
+    friction_required: the smallest Coulomb coefficient mu [-] at which the method's no-slip solution does not
+        slide: the largest |F_t| / F_n over the contact up to the instant in restitution where the normal
+        force has fallen to 1/4 of its value at maximum compression (docs/model.md, "Sliding": past it F_n -> 0
+        while F_t does not, so every finite mu slides in a last, short phase, which this leaves out).
+        inf where F_n vanishes before F_t (E'' = 0 with G'' > 0); 0 without the tangential model.
+    sliding: the solution slid before that instant: mu < friction_required for the no-slip methods (which then
+        flag Status.SLIDING), a slip phase of the stick-slip integration for ``Numerical`` [bool].
     C_x [N/m], B_x [N s/m], C_s [N/m], B_s [N s/m], F_s [N]: equivalent-work constants (31), (32), (57),
         (60), (62); A, B, C [m]: coefficients of the tangential solution (66), (67), (69).
     omega_0x, omega_0s [1/s]; P_xm, q_xm [m]; u_xm [m^2/s]: intermediate quantities of Eqs. (31)-(62).
@@ -86,6 +96,8 @@ class Rebound:
     v_normal_exit: jax.Array
     v_tangential_exit: jax.Array
     spin_exit: jax.Array
+    friction_required: jax.Array
+    sliding: jax.Array
     C_x: jax.Array
     B_x: jax.Array
     C_s: jax.Array

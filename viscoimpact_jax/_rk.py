@@ -45,15 +45,26 @@ def rk_step(f, t, z, h, args, k1):
     return z_new, err, ks[6]
 
 
-def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, h0):
+def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, h0, monitor=None):
     """Adaptive steps from (t0, z0) until the step on which event(z) turns negative.
 
-    Returns (t, z, h, reason, n_steps): the state *before* that step and its size h (the crossing lies in
-    (t, t + h]), with reason EVENT, MAX_STEPS or WINDOW (t_max reached without the event)."""
+    Returns (t, z, h, reason, n_steps, peak): the state *before* that step and its size h (the crossing lies
+    in (t, t + h]), with reason EVENT, MAX_STEPS or WINDOW (t_max reached without the event). ``monitor``:
+    an optional smooth scalar function of z; ``peak`` is the largest |monitor| over the accepted steps, from
+    the step ends and the extrema of each step's cubic Hermite interpolant (``hermite_peak``), so a peak
+    between step ends is found to the interpolant's O(h^4) accuracy (0 without a monitor)."""
     dtype = z0.dtype
     sg = jax.lax.stop_gradient
+    use_monitor = monitor is not None
+    if not use_monitor:
+        def monitor(z):
+            return jnp.zeros((), dtype)
+
+    def rate(z, k):  # d monitor / dt along the flow, k = f(t, z)
+        return jax.jvp(monitor, (z,), (k,))[1] if use_monitor else jnp.zeros((), dtype)
 
     def step(carry):
+        carry, (w, dw, peak) = carry[:6], carry[6]
         t, z, h, k1, n, reason = carry
         h = jnp.minimum(h, t_max - t)
         z_new, err, k_new = rk_step(f, t, z, h, args, k1)
@@ -68,11 +79,40 @@ def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, 
         reason = jnp.where(crossed, EVENT,
                            jnp.where(n >= max_steps, MAX_STEPS, jnp.where(t_n >= t_max, WINDOW, -1)))
         h_n = sg(jnp.where(crossed, h, h * factor))
-        return (t_n, jnp.where(move, z_new, z), h_n, jnp.where(move, k_new, k1), n, reason)
+        if use_monitor:
+            w1, dw1 = monitor(z_new), rate(z_new, k_new)
+            peak = jnp.where(move, jnp.maximum(peak, hermite_peak(w, w1, h * dw, h * dw1)), peak)
+            w, dw = jnp.where(move, w1, w), jnp.where(move, dw1, dw)
+        return (t_n, jnp.where(move, z_new, z), h_n, jnp.where(move, k_new, k1), n, reason, (w, dw, peak))
 
-    init = (jnp.asarray(t0, dtype), z0, jnp.asarray(h0, dtype), f(t0, z0, args), jnp.asarray(0), jnp.asarray(-1))
-    t, z, h, _, n, reason = jax.lax.while_loop(lambda c: c[5] < 0, step, init)
-    return t, z, h, reason, n
+    k0 = f(t0, z0, args)
+    w0 = monitor(z0)
+    init = (jnp.asarray(t0, dtype), z0, jnp.asarray(h0, dtype), k0, jnp.asarray(0), jnp.asarray(-1),
+            (w0, rate(z0, k0), jnp.abs(w0)))
+    t, z, h, _, n, reason, (_, _, peak) = jax.lax.while_loop(lambda c: c[5] < 0, step, init)
+    return t, z, h, reason, n, peak
+
+
+def hermite_peak(p0, p1, m0, m1):
+    """Largest |p(s)| for s in [0, 1] of the cubic Hermite interpolant with p(0) = p0, p(1) = p1, p'(0) = m0,
+    p'(1) = m1 (the slopes per unit s, i.e. h times the time derivatives): the ends and the real roots of
+    p'(s) = a s^2 + b s + c in (0, 1). NaN-free: degenerate quadratics fall back to the linear root."""
+    a = 6.0 * p0 + 3.0 * m0 - 6.0 * p1 + 3.0 * m1
+    b = -6.0 * p0 - 4.0 * m0 + 6.0 * p1 - 2.0 * m1
+    c = m0
+    disc = jnp.maximum(b * b - 4.0 * a * c, 0.0)
+    q = -0.5 * (b + jnp.where(b >= 0, 1.0, -1.0) * jnp.sqrt(disc))  # stable roots q / a and c / q
+    roots = jnp.stack([q / jnp.where(a != 0, a, 1.0), c / jnp.where(q != 0, q, 1.0)])
+    linear = -c / jnp.where(b != 0, b, 1.0)
+    roots = jnp.where(jnp.abs(a) > 1e-12 * (jnp.abs(b) + jnp.abs(c)), roots, jnp.stack([linear, linear]))
+
+    def p(s):
+        s2, s3 = s * s, s * s * s
+        return (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
+
+    inside = (roots > 0) & (roots < 1)
+    interior = jnp.where(inside, jnp.abs(p(jnp.clip(roots, 0.0, 1.0))), 0.0)
+    return jnp.maximum(jnp.maximum(jnp.abs(p0), jnp.abs(p1)), jnp.max(interior))
 
 
 def locate(f, t, z, h, args, g, dg, iterations=6):
