@@ -19,7 +19,7 @@ from ._material import Material
 from ._normal import normal_displacement, normal_solution, normal_velocity
 from ._result import TANGENTIAL_CONSTANTS, TANGENTIAL_FIELDS, Rebound, Status, Trajectory
 from ._scene import Scene
-from ._slip_check import closed_form_friction_required
+from ._slip_check import closed_form_friction_required, sliding_status
 from ._tangential import (
     rolling_factor,
     shear_displacement,
@@ -104,10 +104,11 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
         tangential_fields.update(v_tangential_exit=v_t_exit, spin_exit=spin_exit)
     else:
         tangential_fields = dict.fromkeys(TANGENTIAL_FIELDS, zeros)
-    required = zeros if tang is None else closed_form_friction_required(s, normal, tang)
+    required = zeros if tang is None else b(closed_form_friction_required(s, normal, tang))
+    sliding, status = sliding_status(status == 0, None, b(m.friction), required, b(status))
     return Rebound(
-        friction_required=b(required),
-        sliding=b((status == 0) & (m.friction < required)),
+        friction_required=required,
+        sliding=sliding,
         restitution=b(normal.k_x),
         max_compression=b(normal.x_m),
         compression_time=b(normal.tau_1),

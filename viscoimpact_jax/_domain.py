@@ -159,6 +159,9 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
                     raise DomainError(f"{name} = {v}{where} must be > 0{suffix}")
                 if name in ("E_loss", "G_loss", "k_h", "friction") and not v >= 0:
                     raise DomainError(f"{name} = {v}{where} must be >= 0{suffix}")
+        if get(material, "G_loss") == 0 and np.isfinite(get(material, "friction")):
+            raise DomainError(f"G_loss = 0{where} must be > 0 with a finite friction: the stick-slip law of "
+                              f"Numerical needs shear damping (docs/model.md, 'Sliding'){suffix}")
     if code == Status.TAN_E_OUT_OF_DOMAIN:
         tan = get(material, "E_loss") / get(material, "E_storage")
         raise DomainError(

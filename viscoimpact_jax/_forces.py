@@ -63,12 +63,13 @@ def tangential_force(z, p, deformation=None, deformation_rate=None):
     return _to_scaled(force, p)
 
 
-def slip_deformation_rate(z, p, direction):
+def slip_deformation_rate(z, p, direction, limit):
     """D' = delta' / V0x while the contact slides in ``direction`` (+1 or -1): the deformation rate at which
-    F_t of Eq. (51) equals direction * mu max(F_n, 0) (a Kelvin-Voigt element in series with a Coulomb
-    slider). Needs G'' > 0: with G'' = 0 the deformation would follow the limit instantaneously."""
+    F_t of Eq. (51) equals direction * limit, limit = mu max(F_n, 0) / S in units of m V0x / t_h (a
+    Kelvin-Voigt element in series with a Coulomb slider). Needs G'' > 0: with G'' = 0 the deformation would
+    follow the limit instantaneously."""
     P = contact_width(z, p)
-    limit = direction * p["mu"] * jnp.maximum(normal_force(z, p), 0.0) * p["mass"] * p["V"] / p["t_h"]
+    limit = direction * limit * p["mass"] * p["V"] / p["t_h"]
     elastic = p["G1"] * P * p["x_h"] * z[5] + _rolling_force(z, p, P)
     return (limit - elastic) / (p["c3"] * P * p["V"])
 

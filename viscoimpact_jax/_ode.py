@@ -43,6 +43,7 @@ from ._material import Material
 from ._numerics import reverse_via_forward, safe_pow, safe_sqrt
 from ._result import TANGENTIAL_CONSTANTS, Rebound, Status, Trajectory
 from ._scene import Scene
+from ._slip_check import sliding_status
 
 THETA_WINDOW = 50.0  # Sundman-time window (the Hertz contact ends near theta = 2)
 
@@ -376,6 +377,8 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
 
     zeros = jnp.zeros(shape, normal.x_m.dtype)
     tf = {k: b(getattr(tang, k)) if tangential else zeros for k in TANGENTIAL_CONSTANTS}
+    required = fill(num["friction_required"], zeros) if "friction_required" in num else zeros
+    sliding, status = sliding_status(ok, num.get("sliding"), b(m.friction), required, status)
     return Rebound(
         restitution=fill(num["restitution"], normal.k_x), max_compression=fill(num["max_compression"], normal.x_m),
         compression_time=fill(num["compression_time"], normal.tau_1), contact_time=fill(num["contact_time"], normal.tau_x),
@@ -383,11 +386,10 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
         v_normal_exit=fill(num["v_normal_exit"], normal.k_x * s.v_normal),
         v_tangential_exit=fill(num["v_tangential_exit"], zeros) if tangential else zeros,
         spin_exit=fill(num["spin_exit"], zeros) if tangential else zeros,
-        friction_required=fill(num["friction_required"], zeros) if "friction_required" in num else zeros,
-        sliding=(ok & num["sliding"]) if "sliding" in num else jnp.zeros(shape, bool),
+        friction_required=required, sliding=sliding,
         C_x=b(normal.C_x), B_x=b(normal.B_x), omega_0x=b(normal.omega_0x), deformation_ratio=b(normal.x_m / s.radius),
         small_deformation=b(normal.x_m / s.radius <= _domain.SMALL_DEFORMATION_LIMIT), omega_eval=b(normal.omega_x),
-        valid=ok, status=status,
+        valid=status == 0, status=status,
         **tf,
     )
 

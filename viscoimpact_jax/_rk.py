@@ -93,10 +93,17 @@ def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, 
     return t, z, h, reason, n, peak
 
 
-def hermite_peak(p0, p1, m0, m1):
-    """Largest |p(s)| for s in [0, 1] of the cubic Hermite interpolant with p(0) = p0, p(1) = p1, p'(0) = m0,
-    p'(1) = m1 (the slopes per unit s, i.e. h times the time derivatives): the ends and the real roots of
-    p'(s) = a s^2 + b s + c in (0, 1). NaN-free: degenerate quadratics fall back to the linear root."""
+def _hermite(p0, p1, m0, m1, s):
+    """The cubic Hermite interpolant on [0, 1] with values p0, p1 and slopes m0, m1 (per unit s) at s."""
+    s2, s3 = s * s, s * s * s
+    return (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
+
+
+def hermite_peak(p0, p1, m0, m1, upto=1.0):
+    """Largest |p(s)| for s in [0, upto] (upto <= 1) of the cubic Hermite interpolant with p(0) = p0,
+    p(1) = p1, p'(0) = m0, p'(1) = m1 (slopes per unit s, i.e. h times the time derivatives): the ends and
+    the real roots of p'(s) = a s^2 + b s + c in (0, upto). NaN-free: degenerate quadratics fall back to the
+    linear root."""
     a = 6.0 * p0 + 3.0 * m0 - 6.0 * p1 + 3.0 * m1
     b = -6.0 * p0 - 4.0 * m0 + 6.0 * p1 - 2.0 * m1
     c = m0
@@ -104,15 +111,22 @@ def hermite_peak(p0, p1, m0, m1):
     q = -0.5 * (b + jnp.where(b >= 0, 1.0, -1.0) * jnp.sqrt(disc))  # stable roots q / a and c / q
     roots = jnp.stack([q / jnp.where(a != 0, a, 1.0), c / jnp.where(q != 0, q, 1.0)])
     linear = -c / jnp.where(b != 0, b, 1.0)
-    roots = jnp.where(jnp.abs(a) > 1e-12 * (jnp.abs(b) + jnp.abs(c)), roots, jnp.stack([linear, linear]))
+    quadratic = (jnp.abs(a) > 1e-12 * (jnp.abs(b) + jnp.abs(c)))[None]
+    roots = jnp.where(quadratic, roots, jnp.stack([linear, linear]))
+    inside = (roots > 0) & (roots < jnp.asarray(upto)[None])
+    interior = jnp.where(inside, jnp.abs(_hermite(p0[None], p1[None], m0[None], m1[None], jnp.clip(roots, 0.0, 1.0))), 0.0)
+    end = jnp.abs(_hermite(p0, p1, m0, m1, upto))
+    return jnp.maximum(jnp.maximum(jnp.abs(p0), end), jnp.max(interior, axis=0))
 
-    def p(s):
-        s2, s3 = s * s, s * s * s
-        return (2 * s3 - 3 * s2 + 1) * p0 + (s3 - 2 * s2 + s) * m0 + (-2 * s3 + 3 * s2) * p1 + (s3 - s2) * m1
 
-    inside = (roots > 0) & (roots < 1)
-    interior = jnp.where(inside, jnp.abs(p(jnp.clip(roots, 0.0, 1.0))), 0.0)
-    return jnp.maximum(jnp.maximum(jnp.abs(p0), jnp.abs(p1)), jnp.max(interior))
+def hermite_root(p0, p1, m0, m1, iterations=4):
+    """A root in [0, 1] of the cubic Hermite interpolant of a function with p0 > 0 >= p1 (secant start, then
+    Newton, clipped to [0, 1])."""
+    s = jnp.clip(p0 / jnp.where(p0 != p1, p0 - p1, 1.0), 0.0, 1.0)
+    for _ in range(iterations):
+        value, slope = jax.jvp(lambda u: _hermite(p0, p1, m0, m1, u), (s,), (jnp.ones_like(s),))
+        s = jnp.clip(s - value / jnp.where(slope != 0, slope, 1.0), 0.0, 1.0)
+    return s
 
 
 def locate(f, t, z, h, args, g, dg, iterations=6):

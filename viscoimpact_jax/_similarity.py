@@ -44,7 +44,8 @@ from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._material import Material
 from ._normal import frequency_ratio, restitution_coefficient
 from ._numerics import safe_sqrt
-from ._ode import _normal_acceleration, _scales, per_impact_rebound
+from . import _forces
+from ._ode import _args, _normal_acceleration, _scales, per_impact_rebound
 from ._result import Rebound, Status
 from ._scene import Scene
 
@@ -203,20 +204,48 @@ def _looped_step(z, h, beta, c):
     return tuple(z + h_states * jnp.tensordot(b, K, axes=1)), h * jnp.tensordot(b_err, K[:, 4], axes=1)
 
 
-def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True):
-    """Y' at theta_end (fixed Dopri8 steps from the start of contact) and the summed |error estimate| of Y'."""
+def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True, check=None):
+    """Y' at theta_end (fixed Dopri8 steps from the start of contact), the summed |error estimate| of Y'
+    and, with ``check`` = (forces args of ``_forces``, level of the end of the checked part), the largest
+    |F_t| / F_n over the checked part (``_ratio_peak``; 0 without)."""
     h = theta_end / steps
     zero = jnp.zeros_like(theta_end)
     z0 = (zero, jnp.ones_like(zero), zero, zero, Yd0 + zero)
     one_step = _unrolled_step if unroll_stages else _looped_step
+    monitor = _ratio_monitor(beta, c, h, *check) if check is not None else None
 
     def step(carry, _):
-        z, err = carry
+        z, err, m = carry
         z_new, e = one_step(z, h, beta, c)
-        return (z_new, err + jnp.abs(e)), None
+        m = monitor(z_new, m) if monitor is not None else m
+        return (z_new, err + jnp.abs(e), m), None
 
-    (z, err), _ = jax.lax.scan(step, (z0, zero), None, length=steps)
-    return z[4], err
+    m0 = monitor.start(z0) if monitor is not None else (zero,)
+    (z, err, m), _ = jax.lax.scan(step, (z0, zero, m0), None, length=steps)
+    return z[4], err, m[-1]
+
+
+def _ratio_monitor(beta, c, h, p, level):
+    """The running peak of |F_t| / F_n over the part of the contact before the normal force falls, in
+    restitution, to ``level`` (``_forces``; ``_ode`` takes the same part): per step, the peak of the cubic
+    Hermite interpolant (``_rk.hermite_peak``), cut where the interpolant of F_n - level crosses 0."""
+    from . import _rk
+
+    def values(z):
+        rate = _rhs(z, beta, c)
+        (ratio, d_ratio) = jax.jvp(lambda y: _forces.force_ratio(y, p), (z,), (rate,))
+        (excess, d_excess) = jax.jvp(lambda y: _forces.normal_force(y, p) * y[0] - level, (z,), (rate,))
+        return ratio, h * d_ratio, excess, h * d_excess, (z[1] > 0) | (excess >= 0)
+
+    def update(z_new, m):
+        r0, dr0, g0, dg0, in0, peak = m
+        r1, dr1, g1, dg1, in1 = values(z_new)
+        upto = jnp.where(in1, 1.0, _rk.hermite_root(g0, g1, dg0, dg1))
+        peak = jnp.where(in0, jnp.maximum(peak, _rk.hermite_peak(r0, r1, dr0, dr1, upto)), peak)
+        return (r1, dr1, g1, dg1, in1 & in0, peak)
+
+    update.start = lambda z0: values(z0) + (jnp.abs(values(z0)[0]),)
+    return update
 
 
 def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
@@ -232,7 +261,11 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     if omega_s is None:
         return out
     c = _shear_constants(m, s, x_h, t_h, omega_s)
-    Yd_end, err = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps, method.unroll_stages)
+    level = _forces.CHECK_END_FORCE * 1.25 * n["X_m"] ** 1.5  # F_n(tau_1) = (5/4) X_m^(3/2) in Hertz units
+    p = _args(m, s, omega_x, omega_s)
+    Yd_end, err, peak = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps, method.unroll_stages,
+                                   check=(p, level))
+    out["friction_required"] = _forces.uncapped(peak)
     ys_dot_end = V * Yd_end
     out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin)
     out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius

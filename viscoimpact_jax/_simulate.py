@@ -41,9 +41,27 @@ def simulate(material: Material, scene: Scene, method=None, *, tangential: bool 
     else:
         result = method.simulate(material, scene, tangential)
     if throw and _domain.is_concrete(material, scene, result):
+        _raise_if_sliding(material, result, method)
         _raise_if_failed(material, scene, result.status, result.deformation_ratio)
         _domain.warn_large_deformation(result.deformation_ratio)
     return result
+
+
+def _raise_if_sliding(material, result: Rebound, method) -> None:
+    """SolverError naming mu, friction_required and the remedy for the first Status.SLIDING entry."""
+    status = np.asarray(result.status)
+    bad = status == int(Status.SLIDING)
+    if not bad.any():
+        return
+    idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else ()
+    mu = np.broadcast_to(np.asarray(material.friction), status.shape)[idx]
+    need = np.asarray(result.friction_required)[idx]
+    where = f" at index {idx if len(idx) > 1 else idx[0]}" if idx else ""
+    count = f" ({int(bad.sum())} of {bad.size} entries)" if bad.size > 1 else ""
+    raise _domain.SolverError(
+        f"SLIDING: friction = {float(mu):.6g}{where} is below friction_required = {float(need):.6g}: the no-slip "
+        f"solution of {type(method).__name__} slides{count}. Use method=Numerical(), which integrates the "
+        "stick-slip motion (or throw=False to read the no-slip values, flagged invalid)")
 
 
 def trajectory(material: Material, scene: Scene, t, method=None, *, throw: bool = True) -> Trajectory:

@@ -5,7 +5,7 @@ m y_s'' + B_s y_s' + C_s y_s = -F_s sin(omega_x t) (Eq. 63), so its contact forc
 F_n = B_x x' + C_x x and F_t = (2/7) (B_s y_s' + C_s y_s + F_s sin(omega_x t)) (Eqs. 1, 2, 8), on the motion of
 Eqs. (34), (35), (69), (70). Both are finite and F_n = B_x V0x > 0 at t = 0, so |F_t| / F_n is smooth on the
 checked part of the contact, [0, t_c], where t_c is the instant in restitution at which F_n has fallen to
-CHECK_END_FORCE times F_n(tau_1) = C_x x_m.
+CHECK_END_FORCE times F_n(tau_1) = C_x x(tau_1).
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import jax.numpy as jnp
 
 from ._normal import normal_displacement, normal_velocity
 from ._forces import CHECK_END_FORCE
+from ._result import Status
 from ._tangential import shear_displacement, shear_velocity
 
 GRID = 33  # samples of the ratio on [0, t_c] before the Newton refinement of its largest one
@@ -40,7 +41,7 @@ def _d_dt(f, t):
 def _check_end(s, normal, tang):
     """t_c [s]: F_n(t_c) = CHECK_END_FORCE C_x x_m in (tau_1, tau_x), by bisection (F_n decreases there), then one
     differentiable Newton step (the implicit derivative of t_c)."""
-    level = CHECK_END_FORCE * normal.C_x * normal.x_m
+    level = CHECK_END_FORCE * _forces(normal.tau_1, s, normal, tang)[0]  # C_x x(tau_1): Eq. (34), not x_m of (41)
 
     def excess(t):
         return _forces(t, s, normal, tang)[0] - level
@@ -92,3 +93,13 @@ def closed_form_friction_required(s, normal, tang):
 def _forces_ratio(t, s, normal, tang):
     F_n, F_t = _forces(t, s, normal, tang)
     return F_t / jnp.where(F_n > 0, F_n, 1.0)
+
+
+def sliding_status(ok, sliding, friction, required, status):
+    """(sliding, status): a stick-slip solver's own ``sliding`` flag, or, for a no-slip solution (sliding
+    None), friction < friction_required, flagged Status.SLIDING (its values stay the no-slip ones)."""
+    if sliding is not None:
+        return ok & sliding, status
+    sliding = ok & (friction < required)
+    return sliding, jnp.where(sliding, int(Status.SLIDING), status).astype(jnp.int32)
+

@@ -13,7 +13,8 @@ Coulomb slider of strength mu max(F_n, 0), F_n of Eq. (24):
 The sphere obeys m y_s'' = -(7/2) F_t in both (Eqs. 2, 8), so Eqs. (14), (16) still give its exit velocity
 and spin. The state (S, X', T, Y, Y', D) is integrated in the Sundman time of ``_ode`` phase by phase: each
 phase ends at the first of the events maximum compression (X' = 0), end of the checked part (``_ode``),
-end of contact, and stick -> slip (mu max(F_n, 0) - |F_t| = 0) or slip -> stick (s v_r = 0). Each event
+end of contact, F_n = 0 (an "overlap" contact, after which the limit is 0), and stick -> slip
+(mu max(F_n, 0) - |F_t| = 0) or slip -> stick (s v_r = 0). Each event
 is located by Newton iteration inside its step and carries its implicit derivative, as the contact end of
 ``_ode`` does. Events are detected at step ends: a slip interval shorter than one step is missed (steps are
 ~1/30 of the contact at rtol 1e-6).
@@ -28,8 +29,8 @@ from . import _forces, _rk
 from ._result import Status
 
 STICK, SLIP = 0, 1
-MAX_PHASES = 24  # events per impact: 3 of the normal motion plus up to 21 stick/slip switches
-_COMPRESSION, _CHECK_END, _CONTACT_END, _SWITCH = 0, 1, 2, 3
+MAX_PHASES = 24  # events per impact: 4 of the normal motion plus up to 20 stick/slip switches
+_COMPRESSION, _CHECK_END, _CONTACT_END, _SWITCH, _PULL = 0, 1, 2, 3, 4
 
 
 def friction_args(args, friction):
@@ -45,22 +46,28 @@ def rhs(theta, z, p):
     Xdd = -1.25 * S * (p["beta"] * Xd + S * S)  # scaled Eq. (25)
     slip = p["slip"]
     Ydd_stick = -3.5 * S * _forces.tangential_force(z, p, deformation=z[5])
-    Ydd_slip = -3.5 * p["sgn"] * p["mu"] * jnp.maximum(S * _forces.normal_force(z, p), 0.0)
+    Ydd_slip = -3.5 * p["sgn"] * _limit(z, p) * S
     Dd = jnp.where(slip, _safe_slip_rate(z, p), z[4])
     two_s = 2.0 * S
     return jnp.stack([Xd, two_s * Xdd, two_s, two_s * z[4], two_s * jnp.where(slip, Ydd_slip, Ydd_stick), two_s * Dd])
 
 
+def _limit(z, p):
+    """mu max(F_n, 0) / S in units of m V0x / t_h. The sign of F_n is the phase's (p["pulling"]: past the
+    event F_n = 0 of an "overlap" contact), not tested at each stage: a max() inside the Runge-Kutta step
+    would put a kink into it, which costs accuracy and first-order derivatives."""
+    return jnp.where(p["pulling"], 0.0, p["mu"] * _forces.normal_force(z, p))
+
+
 def _safe_slip_rate(z, p):
     """``_forces.slip_deformation_rate`` with G'' = 0 kept finite (such entries are flagged, not integrated)."""
     q = p | {"c3": jnp.where(p["c3"] > 0, p["c3"], 1.0)}
-    return _forces.slip_deformation_rate(z, q, p["sgn"])
+    return _forces.slip_deformation_rate(z, q, p["sgn"], _limit(z, p))
 
 
 def _switch_margin(z, p):
     """Positive while the current mode holds: mu max(F_n, 0) - |F_t| in stick, s v_r / V0x in slip."""
-    stick = jnp.where(p["no_slip"], 1.0, p["mu"] * jnp.maximum(_forces.normal_force(z, p), 0.0)
-                      - jnp.abs(_forces.tangential_force(z, p, deformation=z[5])))
+    stick = jnp.where(p["no_slip"], 1.0, _limit(z, p) - jnp.abs(_forces.tangential_force(z, p, deformation=z[5])))
     slip = p["sgn"] * (z[4] - _safe_slip_rate(z, p))
     return jnp.where(p["slip"], slip, stick)
 
@@ -91,11 +98,13 @@ def _events(method, p, c):
         return _switch_margin(z, p)
 
     compression = lambda z: z[1]  # noqa: E731
+    pull = lambda z: _forces.normal_force(z, p)  # noqa: E731
     return (
         (compression, compression, compression, ~c["compressed"]),
         (check_end, check_end, check_end, c["compressed"] & ~c["checked"]),
         (end_stop, end_g, force_end, jnp.asarray(True)),
-        (margin, margin, margin, ~p["no_slip"]),
+        (margin, margin, margin, ~p["no_slip"] & ~c["pulling"]),  # no friction, so no sticking, once F_n < 0
+        (pull, pull, pull, c["compressed"] & ~c["pulling"] & (method.contact_end == "overlap")),
     )
 
 
@@ -124,22 +133,22 @@ def _next_event(method, p, c):
 def _initial_carry(p, z0):
     """Phase carry at first contact: slip from the start where mu < |F_t| / F_n at x -> 0 (both forces vanish
     like x^(1/2) there, their quotient does not)."""
-    stick = p | {"slip": jnp.asarray(False), "sgn": jnp.ones_like(z0[0])}
+    stick = p | {"slip": jnp.asarray(False), "sgn": jnp.ones_like(z0[0]), "pulling": jnp.asarray(False)}
     slip0 = _switch_margin(z0, stick) < 0
     F_t = _forces.tangential_force(z0, stick, deformation=z0[5])
     false = jnp.asarray(False)
     return dict(theta=jnp.zeros_like(z0[0]), z=z0, slip=slip0, sgn=jnp.where(F_t < 0, -1.0, 1.0).astype(z0.dtype),
-                compressed=false, checked=false, done=false, slid=slip0, phases=jnp.asarray(0),
+                compressed=false, checked=false, pulling=false, done=false, slid=slip0, phases=jnp.asarray(0),
                 status=jnp.asarray(int(Status.SUCCESSFUL)), level=jnp.zeros_like(z0[0]), T1=jnp.zeros_like(z0[0]),
                 X_m=jnp.zeros_like(z0[0]))
 
 
 def _advance(method, p0, c):
     """One phase: integrate to the first event and update the carry (modes, flags, recorded values)."""
-    p = p0 | {"slip": c["slip"], "sgn": c["sgn"]}
+    p = p0 | {"slip": c["slip"], "sgn": c["sgn"], "pulling": c["pulling"]}
     which, theta, z, reason = _next_event(method, p, c)
     ok = reason == _rk.EVENT
-    at = {i: ok & (which == i) for i in (_COMPRESSION, _CHECK_END, _CONTACT_END, _SWITCH)}
+    at = {i: ok & (which == i) for i in (_COMPRESSION, _CHECK_END, _CONTACT_END, _SWITCH, _PULL)}
     to_slip = at[_SWITCH] & ~c["slip"]
     F_t = _forces.tangential_force(z, p, deformation=z[5])
     status = jnp.where(ok, c["status"], jnp.where(reason == _rk.MAX_STEPS, int(Status.MAX_STEPS_REACHED),
@@ -147,9 +156,10 @@ def _advance(method, p0, c):
     phases = c["phases"] + 1
     status = jnp.where(~at[_CONTACT_END] & ok & (phases >= MAX_PHASES), int(Status.MAX_STEPS_REACHED), status)
     return dict(
-        theta=theta, z=z, slip=c["slip"] ^ at[_SWITCH],
+        theta=theta, z=z, slip=(c["slip"] ^ at[_SWITCH]) | at[_PULL],
         sgn=jnp.where(to_slip, jnp.where(F_t < 0, -1.0, 1.0).astype(z.dtype), c["sgn"]),
         compressed=c["compressed"] | at[_COMPRESSION], checked=c["checked"] | at[_CHECK_END],
+        pulling=c["pulling"] | at[_PULL],
         done=at[_CONTACT_END] | ~ok | (phases >= MAX_PHASES), slid=c["slid"] | (to_slip & ~c["checked"]),
         phases=phases, status=status,
         level=jnp.where(at[_COMPRESSION], _forces.CHECK_END_FORCE * _forces.normal_force(z, p) * z[0], c["level"]),
