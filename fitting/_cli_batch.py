@@ -227,8 +227,9 @@ def cmd_sensitivity(args) -> int:
     return EXIT_OK
 
 
-MATERIAL_HELP = ('E_storage=..,E_loss=..,G_storage=..,G_loss=..,k_p=..[,k_h=..] in Pa and -, or the JSON written '
-                 'by `viscoimpact fit --json`')
+MATERIAL_HELP = ('E_storage=..,E_loss=..,G_storage=..,G_loss=..,k_p=..[,k_h=..][,friction=..] in Pa and -, or the '
+                 'JSON written by `viscoimpact fit --json` (friction: the Coulomb mu, default inf: no slip; a finite '
+                 'one needs --method numerical where rows slide)')
 
 
 METHOD_HELP = ("closed-form, similarity or numerical; default: the method of the fit when --material is a fit "

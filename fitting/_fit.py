@@ -14,6 +14,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 from viscoimpact_jax import _distributed
+from viscoimpact_jax._scene import SCENE_FIELDS
 
 from . import _covariance, _goodness
 from ._data import Impacts
@@ -114,6 +115,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson)
         return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
     user_method = vi.Similarity() if method is None else method
+    _check_friction(fix, user_method)
     optimizer = as_solver(optimizer)
     if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
@@ -307,14 +309,15 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                                             undetermined, fixed)
     dtype = pr.data["obs"].dtype
     k_h = pr.param.fixed_dict.get("k_h", 1.0)
-    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]), np.asarray(k_h, dtype))
+    friction = pr.param.fixed_dict.get("friction", math.inf)
+    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]), np.asarray(k_h, dtype), friction)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
     invalid = _row_issues(impacts, kept, state)
     goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
                                 _goodness.covariates(pr.impacts), approximate_method=user_method.approximate,
                                 unreachable=() if dropped else unreachable, invalid_rows=invalid)
     h = run["hist"][best]
-    fixed_all = fixed + (("k_h",) if "k_h" in pr.param.fixed_dict else ())
+    fixed_all = fixed + tuple(k for k in ("k_h", "friction") if k in pr.param.fixed_dict)
     return FitResult(
         material=material, parameters=values, std_errors=std, correlation=corr,
         residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
@@ -325,7 +328,18 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         starts={"loss": loss, "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
-        method=user_method, optimizer=optimizer, observables=pr.observables)
+        method=user_method, optimizer=optimizer, observables=pr.observables,
+        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f))[kept] for f in SCENE_FIELDS)))
+
+
+def _check_friction(fix, method) -> None:
+    """A finite fixed friction is a Coulomb limit, which only a stick-slip method integrates."""
+    mu = dict(fix or {}).get("friction", math.inf)
+    if mu != math.inf and not getattr(method, "stick_slip", False):
+        raise ValueError(
+            f"friction = {mu:g} is a Coulomb limit, which only Numerical() integrates: use method=Numerical() "
+            f"(--method numerical). {type(method).__name__} is a no-slip method: it fits friction = inf and reports "
+            "friction_required, the smallest mu at which its solution does not slide (FitResult.slip_check)")
 
 
 def _all_rows(values, kept, n_rows) -> np.ndarray:

@@ -82,6 +82,7 @@ def quality(result) -> str:
     title = "unreachable rows (dropped)" if result.dropped_unreachable else "unreachable rows"
     lines += _rows_text(title, result.unreachable_rows)
     lines += _rows_text("rows outside the domain at the optimum", result.invalid_rows)
+    lines += _slip_lines(result)
     ident = result.identifiability
     cond = "inf" if not math.isfinite(ident.condition_number) else f"{ident.condition_number:.3g}"
     lines.append(f"identifiability: condition number of J^T J (log-parameters) = {cond}")
@@ -131,3 +132,18 @@ def plot(result, impacts, path) -> None:
     fig.suptitle("viscoimpact fit: measured against predicted; residuals against the impact conditions")
     fig.tight_layout()
     atomic_savefig(fig, path)
+
+
+def _slip_lines(result) -> list:
+    """The Coulomb check at the optimum (FitResult.slip_check)."""
+    check = result.slip_check
+    if check is None:
+        return []
+    mu = float(result.material.friction)
+    need = check["friction_required"]
+    need_text = "n/a" if need is None else f"{need:.4g}"
+    if math.isinf(mu):
+        return [f"sliding: no-slip fit (friction = inf); it holds for friction >= {need_text} (the largest "
+                "friction_required of the rows)"]
+    return [f"sliding: {check['sliding_rows']} of {result.scenes.radius.size} rows slid at the optimum "
+            f"(friction = {mu:.4g}; the no-slip solution needs friction >= {need_text})"]

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import enum
 import math
 
+import jax
 import numpy as np
 
 import viscoimpact_jax as vi
@@ -101,6 +103,21 @@ class FitResult:
     method: object = None
     optimizer: object = None
     observables: tuple = ()
+    scenes: object = None  # the fitted rows' vi.Scene, for slip_check
+
+    @functools.cached_property
+    def slip_check(self) -> dict | None:
+        """The Coulomb check at the optimum over the fitted rows (None without a tangential observable):
+        "sliding_rows", how many rows slid (always 0 for a no-slip method at friction = inf), and
+        "friction_required", the largest Rebound.friction_required: the smallest mu for which no row's no-slip
+        solution slides. Computed on first use (one more compiled forward run)."""
+        if self.scenes is None or not any(o in ("v_tangential_exit", "spin_exit") for o in self.observables):
+            return None
+        r = _simulate_jit(self.material, self.scenes, self.method)
+        ok = np.asarray(r.valid) | (np.asarray(r.status) == int(vi.Status.SLIDING))
+        need = np.asarray(r.friction_required)[ok]
+        return {"sliding_rows": int(np.sum(np.asarray(r.sliding))),
+                "friction_required": float(np.max(need)) if need.size else None}
 
     @property
     def determined(self) -> dict:
@@ -119,7 +136,9 @@ class FitResult:
             "method": describe(self.method),
             "optimizer": describe(self.optimizer),
             "observables": list(self.observables),
-            "parameters": {k: float(getattr(self.material, k)) for k in MATERIAL_FIELDS},
+            "parameters": {k: float(getattr(self.material, k)) for k in MATERIAL_FIELDS}
+            | {"friction": _finite_or_none(float(self.material.friction))},  # null: inf, no slip
+            "slip_check": self.slip_check,
             "std_errors": {k: _finite_or_none(v) for k, v in self.std_errors.items()},
             "determined": {k: bool(v) for k, v in self.determined.items()},
             "fixed": list(self.fixed),
@@ -140,3 +159,8 @@ class FitResult:
             "undetermined_combinations": self.identifiability.undetermined_combinations,
             "warnings": self.identifiability.warnings,
         }
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _simulate_jit(material, scenes, method):
+    return vi.simulate(material, scenes, method, throw=False)

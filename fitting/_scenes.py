@@ -11,7 +11,7 @@ import pandas as pd
 
 from ._data import DataError, read_header, scene_columns
 
-MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
+MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "friction")
 
 
 def _sniff(path):
@@ -120,8 +120,9 @@ def _rate_model(spec: str, data: dict):
 
 def parse_material(spec: str):
     """The material of --material, and the method its fit JSON names (None for NAME=VALUE lists and JSON
-    without one): a ``Material`` from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]"
-    or from the JSON written by `viscoimpact fit --json` (its "parameters", k_h included); the rate model of
+    without one): a ``Material`` from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]
+    [,friction=0.1]" or from the JSON written by `viscoimpact fit --json` (its "parameters", k_h included,
+    friction null for inf: no slip); the rate model of
     the JSON of `viscoimpact fit --material-model ...`. The JSON is read once."""
     import viscoimpact_jax as vi
 
@@ -144,4 +145,4 @@ def parse_material(spec: str):
         raise UsageError(f"--material: unknown parameter(s) {sorted(unknown)}; use {', '.join(MATERIAL_NAMES)}")
     if missing:
         raise UsageError(f"--material: missing {', '.join(missing)}")
-    return vi.Material(**{k: float(v) for k, v in params.items()}), method
+    return vi.Material(**{k: float("inf") if v is None else float(v) for k, v in params.items()}), method

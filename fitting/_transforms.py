@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import viscoimpact_jax as vi
 
 PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p")
-FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h")
+FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h", "friction")  # friction: the Coulomb mu, default inf (no slip)
 SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p")
 TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
 
@@ -38,8 +38,11 @@ class Parameterisation:
         for k, v in fix.items():
             if k not in FIXABLE:
                 raise ValueError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
-            if not (isinstance(v, (int, float)) and math.isfinite(v)) or (v <= 0 and k not in ("E_loss", "G_loss", "tan_E", "tan_G", "k_h")) or v < 0:
-                raise ValueError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli and tangents)")
+            if k == "friction" and isinstance(v, (int, float)) and v == math.inf:
+                continue
+            if not (isinstance(v, (int, float)) and math.isfinite(v)) or (v <= 0 and k not in ("E_loss", "G_loss", "tan_E", "tan_G", "k_h", "friction")) or v < 0:
+                raise ValueError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli, tangents, k_h "
+                                 "and friction; friction may also be inf)")
         for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
             if fix.get(L) == 0 and T not in fix:  # an elastic pair: tan = 0 whatever the storage modulus
                 del fix[L]
@@ -113,7 +116,8 @@ class Parameterisation:
         p = self.parameters(z, base)
         k_h = self.fixed_dict.get("k_h", 1.0)
         cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
-        return vi.Material(*(cast(p[n]) for n in PARAMETERS), cast(k_h))
+        # friction stays a Python float: at inf (the default) the methods take their no-slip path
+        return vi.Material(*(cast(p[n]) for n in PARAMETERS), cast(k_h), float(self.fixed_dict.get("friction", math.inf)))
 
     def all_slots_from_parameters(self, params: dict) -> dict:
         """Slot values (all five) for given parameter values (used for initial points)."""

@@ -70,6 +70,8 @@ def cmd_example(args) -> int:
               f"{r['rel_diff'] * 100:>8.2f}%  {r['status']}")
     for w in caught:
         print(f"note: {w.message}")
+    print(f"friction_required = {float(rebound.friction_required):.6g}: the closed-form solution does not slide for a "
+          "Coulomb friction mu at or above it (docs/model.md, 'Sliding')")
     if args.method not in ("closed-form", "closed_form"):
         num = _method(args.method)
         with warnings.catch_warnings():  # the large-deformation note is printed above
@@ -77,7 +79,8 @@ def cmd_example(args) -> int:
             rn = vi.simulate(material, scene, method=num)
         print(f"\nClosed form against the nonlinear Eqs. (25), (53) ({args.method}):")
         print(f"{'observable':<22} {'closed form':>12} {args.method:>12} {'rel.diff':>9}")
-        for f in ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit"):
+        for f in ("restitution", "contact_time", "compression_time", "max_compression", "v_tangential_exit", "spin_exit",
+                  "friction_required"):
             a, b = float(getattr(rebound, f)), float(getattr(rn, f))
             print(f"{f:<22} {a:>12.6g} {b:>12.6g} {(a - b) / b * 100:>8.2f}%")
     if args.json:

@@ -32,7 +32,14 @@ from ._tangential import (
 @dataclasses.dataclass(frozen=True)
 class ClosedForm:
     """The paper's closed form: Eqs. (34)-(44) for x(t), (66)-(74) for y(t). Fast, approximate
-    (docs/model.md C); the default of ``simulate``, not of fitting."""
+    (docs/model.md C); the default of ``simulate``, not of fitting.
+
+    slip_check: compute ``Rebound.friction_required`` (``_slip_check``). False (the variant of programs that
+    differentiate, ``for_derivatives``, which never need it) reports it as inf, the value that flags any
+    finite friction ``Status.SLIDING``: an unchecked contact is never passed as not sliding.
+    """
+
+    slip_check: bool = True
 
     approximate: ClassVar[bool] = True  # the equal-work approximation of Eqs. (25), (53): docs/model.md C
     expensive_to_compile: ClassVar[bool] = False
@@ -41,11 +48,11 @@ class ClosedForm:
     reverse_mode = True  # jax.grad works through it
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
-        return closed_form_rebound(material, scene, tangential)
+        return closed_form_rebound(material, scene, tangential, self.slip_check)
 
     def for_derivatives(self) -> "ClosedForm":
-        """The variant for programs that differentiate it (itself)."""
-        return self
+        """The variant for programs that differentiate it: without the slip check."""
+        return dataclasses.replace(self, slip_check=False)
 
     def for_values(self) -> "ClosedForm":
         """The variant for programs of values only (itself)."""
@@ -87,8 +94,9 @@ def _solutions(m: Material, s: Scene, status, tangential: bool):
     return normal, tang, status
 
 
-def closed_form_rebound(material: Material, scene: Scene, tangential: bool = True) -> Rebound:
-    """Rebound of the closed form. ``tangential=False`` skips Eqs. (45)-(74) entirely (their fields are 0)."""
+def closed_form_rebound(material: Material, scene: Scene, tangential: bool = True, slip_check: bool = True) -> Rebound:
+    """Rebound of the closed form. ``tangential=False`` skips Eqs. (45)-(74) entirely (their fields are 0);
+    ``slip_check=False`` reports friction_required as inf (``ClosedForm``)."""
     m, s, status = _checked_inputs(material, scene)
     normal, tang, status = _solutions(m, s, status, tangential)
     ratio = normal.x_m / s.radius
@@ -104,7 +112,10 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
         tangential_fields.update(v_tangential_exit=v_t_exit, spin_exit=spin_exit)
     else:
         tangential_fields = dict.fromkeys(TANGENTIAL_FIELDS, zeros)
-    required = zeros if tang is None else b(closed_form_friction_required(s, normal, tang))
+    if tang is None:
+        required = zeros
+    else:
+        required = b(closed_form_friction_required(s, normal, tang) if slip_check else jnp.inf)
     sliding, status = sliding_status(status == 0, None, b(m.friction), required, b(status))
     return Rebound(
         friction_required=required,

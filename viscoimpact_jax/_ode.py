@@ -60,6 +60,11 @@ class Numerical:
 
     Derivatives (jax.jacfwd in "forward" mode, jax.grad in "reverse") are those of the transformed,
     smooth system (module docstring) and agree with central differences to 1e-4 relative or better.
+
+    A finite ``Material.friction`` integrates the stick-slip motion (``_stick_slip``): G'' > 0 is needed there
+    (Status.NONPOSITIVE_INPUT otherwise). slip_check: also compute ``Rebound.friction_required`` from the
+    no-slip solution (a second integration when the friction is finite); False, the variant of programs that
+    differentiate (``for_derivatives``), reports it as inf.
     """
 
     rtol: float = 1e-6
@@ -67,6 +72,7 @@ class Numerical:
     contact_end: str = "overlap"
     max_steps: int = 4096
     mode: str = "forward"
+    slip_check: bool = True
 
     def __post_init__(self):
         if self.contact_end not in ("overlap", "force"):
@@ -77,6 +83,7 @@ class Numerical:
             raise ValueError("rtol, atol and max_steps must be > 0")
 
     approximate: ClassVar[bool] = False
+    stick_slip: ClassVar[bool] = True  # integrates the Coulomb limit of a finite Material.friction
     expensive_to_compile: ClassVar[bool] = True  # derivative programs through the adaptive loop take minutes
     scene_factored: ClassVar[bool] = False  # see ClosedForm.scene_factored
     cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
@@ -87,8 +94,8 @@ class Numerical:
         return self.mode == "reverse"
 
     def for_derivatives(self) -> "Numerical":
-        """The variant for programs that differentiate it: forward mode (jvp, jacfwd)."""
-        return dataclasses.replace(self, mode="forward")
+        """The variant for programs that differentiate it: forward mode (jvp, jacfwd), no slip check."""
+        return dataclasses.replace(self, mode="forward", slip_check=False)
 
     def for_values(self) -> "Numerical":
         return self
@@ -253,11 +260,12 @@ def _scaled_observables(method, args, z0):
     the contact over which |F_t| / F_n is monitored (``_check_end``)."""
     sg = jax.lax.stop_gradient
     tangential = z0.shape[0] == 5
-    monitor = (lambda z: _forces.force_ratio(z, args)) if tangential else None
+    checked = tangential and method.slip_check
+    monitor = (lambda z: _forces.force_ratio(z, args)) if checked else None
     th1, z1, r1, peak1 = _compression(method, args, z0, monitor)
     stop, g, dg = _end_functions(method, args)
-    th_c, z_c, r_c, peak = th1, z1, _rk.EVENT, peak1
-    if tangential:
+    th_c, z_c, r_c, peak = th1, z1, _rk.EVENT, jnp.where(checked, peak1, jnp.inf)
+    if checked:
         g_c, dg_c = _check_end(args, z1)
         th_c, z_c, r_c, peak2 = _phase(method, args, z1, th1, lambda z: jnp.minimum(g_c(z), stop(z)), g_c, dg_c,
                                        monitor)
@@ -285,12 +293,17 @@ def _observables(method, args, z0, friction):
     """The no-slip observables of ``_scaled_observables`` or, with ``friction`` (the Coulomb coefficient
     array, or None), the stick-slip ones with the no-slip friction_required: [restitution, T_end, T_1, X_m,
     Y'_end, status, friction_required, sliding]."""
-    no_slip = _scaled_observables(method, args, z0)
     if friction is None or z0.shape[0] == 3:
+        no_slip = _scaled_observables(method, args, z0)
         return jnp.concatenate([no_slip, jnp.zeros_like(no_slip[:1])])
     from ._stick_slip import friction_args, stick_slip_observables
 
     slipping = stick_slip_observables(method, friction_args(args, friction), z0)
+    if method.slip_check:
+        no_slip = _scaled_observables(method, args, z0)
+    else:  # its status is the stick-slip one; friction_required unknown (inf)
+        no_slip = jnp.concatenate([jnp.zeros_like(slipping[:5]), jnp.zeros_like(slipping[:1]),
+                                   jnp.full_like(slipping[:1], jnp.inf)])
     flagged = (args["c3"] <= 0) & jnp.isfinite(friction)  # G'' = 0 with a Coulomb limit (Numerical docstring)
     status = jnp.where(flagged, int(Status.NONPOSITIVE_INPUT), jnp.where(no_slip[5] != 0, no_slip[5], slipping[5]))
     return jnp.concatenate([slipping[:5], status[None].astype(z0.dtype), no_slip[6:7], slipping[6:7]])

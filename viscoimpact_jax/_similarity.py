@@ -70,7 +70,9 @@ class Similarity:
     unroll_stages: True writes the 14 Runge-Kutta stages out in the step (fastest to run); False loops over
     them (``lax.fori_loop``, the tableau as a matrix): the same values to rounding, 2-5x faster to compile
     under jacfwd/grad and about 6x slower to run (docs/accuracy.md). ``fitting.fit``, whose time goes into
-    compiling, uses False in its programs with derivatives.
+    compiling, uses False in its programs with derivatives. slip_check: compute ``Rebound.friction_required``
+    from the steps' cubic Hermite interpolants of |F_t| / F_n (to ~3e-5 relative at 16 steps); False (with
+    ``for_derivatives``) reports it as inf, which flags any finite friction ``Status.SLIDING``.
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only: ``trajectory``
     needs ``Numerical``.
@@ -80,6 +82,7 @@ class Similarity:
     steps: int = 16
     tolerance: float = 1e-6
     unroll_stages: bool = True
+    slip_check: bool = True
 
     def __post_init__(self):
         if self.contact_end not in ("overlap", "force"):
@@ -97,7 +100,7 @@ class Similarity:
 
     def for_derivatives(self) -> "Similarity":
         """The variant for programs that differentiate it: looped stages (they compile 2-5x faster)."""
-        return dataclasses.replace(self, unroll_stages=False)
+        return dataclasses.replace(self, unroll_stages=False, slip_check=False)
 
     def for_values(self) -> "Similarity":
         """The variant for programs of values only: unrolled stages (they run about 6x faster)."""
@@ -264,8 +267,8 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     level = _forces.CHECK_END_FORCE * 1.25 * n["X_m"] ** 1.5  # F_n(tau_1) = (5/4) X_m^(3/2) in Hertz units
     p = _args(m, s, omega_x, omega_s)
     Yd_end, err, peak = shear_exit(beta, c, n["theta_end"], s.v_tangential / V, method.steps, method.unroll_stages,
-                                   check=(p, level))
-    out["friction_required"] = _forces.uncapped(peak)
+                                   check=(p, level) if method.slip_check else None)
+    out["friction_required"] = _forces.uncapped(peak) if method.slip_check else jnp.full_like(peak, jnp.inf)
     ys_dot_end = V * Yd_end
     out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin)
     out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
