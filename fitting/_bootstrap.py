@@ -57,15 +57,23 @@ class Intervals:
                 "diagnostics": self.diagnostics}
 
 
+def fitted_friction_unsupported(res, what: str) -> None:
+    """NotImplementedError for a result whose friction was fitted (``fit(fit_friction=True)``)."""
+    if math.isfinite(res.parameters.get("friction", math.inf)) and "friction" not in res.fixed:
+        raise NotImplementedError(f"{what} of a fit with a fitted friction is not implemented; fix friction "
+                                  "(fix={'friction': ...}) to resample the other parameters")
+
+
 def summarise(samples: dict, method: str, n: int, converged_fraction: float, diagnostics=None) -> Intervals:
     """Percentile intervals, standard deviations and the log-parameter correlation of parameter samples."""
     qs = {"p2.5": 2.5, "p16": 16.0, "p50": 50.0, "p84": 84.0, "p97.5": 97.5}
     intervals = {k: {q: float(np.percentile(v, p)) if v.size else math.nan for q, p in qs.items()}
                  for k, v in samples.items()}
     std = {k: float(np.std(v, ddof=1)) if v.size > 1 else math.nan for k, v in samples.items()}
-    logs = np.stack([np.log(np.maximum(samples[k], 1e-300)) for k in PARAMETERS])
-    varying = np.array([np.ptp(row) > 0 for row in logs]) if logs.shape[1] > 1 else np.zeros(5, bool)
-    corr = np.full((5, 5), np.nan)
+    # a fixed friction of inf (no slip) has log inf: it is a constant, counted as log 1 = 0
+    logs = np.stack([np.log(np.where(np.isfinite(samples[k]), np.maximum(samples[k], 1e-300), 1.0)) for k in PARAMETERS])
+    varying = np.array([np.ptp(row) > 0 for row in logs]) if logs.shape[1] > 1 else np.zeros(len(PARAMETERS), bool)
+    corr = np.full((len(PARAMETERS), len(PARAMETERS)), np.nan)
     if varying.sum() >= 1:
         c = np.corrcoef(logs[varying])
         corr[np.ix_(varying, varying)] = c
@@ -137,6 +145,7 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     if n < 2:
         raise ValueError(f"n = {n} must be >= 2")
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
+    fitted_friction_unsupported(res, "bootstrap")
     method = res.method
     problem = _Problem.build(impacts, fix, tie_poisson, {k: res.parameters[k] for k in PARAMETERS})
     slots = problem.param.all_slots_from_parameters(res.parameters)

@@ -45,7 +45,7 @@ def cmd_fit(args) -> int:
     with warnings.catch_warnings():  # printed above as one line
         warnings.simplefilter("ignore", ClosedFormBiasWarning)
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
-                     n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
+                     fit_friction=args.fit_friction, n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
                      progress=progress if not args.quiet else None, drop_unreachable=args.drop_unreachable)
     print(_report.table(result))
     print(_report.quality(result))
@@ -112,7 +112,9 @@ def register(sub) -> None:
                    help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), numerical "
                         "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
                         "biased, see docs/accuracy.md)")
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable)")
+    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable); "
+                   "--fix friction=0.09 holds a Coulomb limit (needs --method numerical)")
+    p.add_argument("--fit-friction", action="store_true", help="fit the Coulomb coefficient mu too (needs --method numerical)")
     p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU)); with a rate model "
                                                                    "G*(omega) = E*(omega) / (2 (1 + NU))")
     p.add_argument("--material-model", default="constant",

@@ -11,7 +11,7 @@ from ._transforms import PARAMETERS
 
 # the parameter a slot moves when nothing else decides it (a saturated logit moves nothing to first order)
 SLOT_PARAMETER = {"log_E": "E_storage", "logit_tan_E": "E_loss", "log_G": "G_storage", "logit_tan_G": "G_loss",
-                  "log_k_p": "k_p"}
+                  "log_k_p": "k_p", "log_friction": "friction"}
 
 
 def observable_dof(counts, n_params) -> np.ndarray:
@@ -60,7 +60,7 @@ def standard_errors(cov_logp, values, undetermined, fixed):
     std = {}
     for i, n in enumerate(PARAMETERS):
         std[n] = math.nan if n in undetermined else 0.0 if n in fixed else values[n] * float(sd[i])
-    corr = np.full((5, 5), np.nan)
+    corr = np.full((len(PARAMETERS), len(PARAMETERS)), np.nan)
     ok = [i for i, n in enumerate(PARAMETERS) if sd[i] > 0 and n not in undetermined and n not in fixed]
     for i in ok:
         for j in ok:

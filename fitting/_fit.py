@@ -77,7 +77,7 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
 def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
         max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None,
         globalize: bool | None = None, globalization: Globalization | None = None,
-        drop_unreachable: bool = False, model=None):
+        drop_unreachable: bool = False, model=None, fit_friction: bool = False):
     """Fit the material to ``impacts``; see the module and README for the model of the data.
 
     Args:
@@ -86,7 +86,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             equations, adaptively integrated) or ``ClosedForm()`` (the paper's approximation; biased on
             measured data, see CLOSED_FORM_WARNING).
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
-        fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h).
+        fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h, friction:
+            the Coulomb mu, which needs ``Numerical``; default inf, the paper's no-slip model).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
         optimizer: a solver (``fitting._solvers``): ``fitting.LevenbergMarquardt()`` (default: a trust-region
             Gauss-Newton solver on the residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed
@@ -101,6 +102,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             False: plain local fits. None (default): True for Similarity and the closed form, False for the
             numerical method.
         globalization: its grids and thresholds (``Globalization()`` by default).
+        fit_friction: fit the Coulomb coefficient mu (``Material.friction``) as well; needs ``Numerical``. Its
+            start is init["friction"] or 0.3. Without it mu is fixed: fix["friction"], or inf (no slip).
         drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
             value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
         model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
@@ -115,7 +118,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson)
         return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
     user_method = vi.Similarity() if method is None else method
-    _check_friction(fix, user_method)
+    _check_friction(fix, user_method, fit_friction)
     optimizer = as_solver(optimizer)
     if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
@@ -127,7 +130,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         if kept.size == 0:
             raise ValueError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
     fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
-    problem = _Problem.build(fitted, fix, tie_poisson, init)
+    problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction)
     g = Globalization() if globalization is None else globalization
     run = _run(problem, method, optimizer, g, max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed,
                progress=progress, globalize=globalize)
@@ -149,9 +152,9 @@ class _Problem:
     structural_zero: tuple
 
     @classmethod
-    def build(cls, impacts, fix, tie_poisson, init) -> "_Problem":
+    def build(cls, impacts, fix, tie_poisson, init, fit_friction=False) -> "_Problem":
         fix = dict(fix or {})
-        param = Parameterisation.build(fix, tie_poisson)
+        param = Parameterisation.build(fix, tie_poisson, fit_friction)
         observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
         if not observables:
             raise ValueError("no observed values to fit")
@@ -161,7 +164,7 @@ class _Problem:
         unknown = set(init or {}) - set(PARAMETERS)
         if unknown:
             raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
-        start = {} if set(init or {}) >= set(PARAMETERS) else default_initial(impacts, param.fixed_dict, tie_poisson)
+        start = {} if set(init or {}) >= set(PARAMETERS[:5]) else default_initial(impacts, param.fixed_dict, tie_poisson)
         start.update({k: float(v) for k, v in (init or {}).items()})
         slots = param.all_slots_from_parameters(start)
         base = jax.device_put({s: np.asarray(v) for s, v in slots.items()})
@@ -309,15 +312,17 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                                             undetermined, fixed)
     dtype = pr.data["obs"].dtype
     k_h = pr.param.fixed_dict.get("k_h", 1.0)
-    friction = pr.param.fixed_dict.get("friction", math.inf)
-    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"]), np.asarray(k_h, dtype), friction)
+    friction = values["friction"]  # a Python float: inf keeps the methods' no-slip path
+    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"][:5]), np.asarray(k_h, dtype), friction)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
     invalid = _row_issues(impacts, kept, state)
     goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
                                 _goodness.covariates(pr.impacts), approximate_method=user_method.approximate,
                                 unreachable=() if dropped else unreachable, invalid_rows=invalid)
     h = run["hist"][best]
-    fixed_all = fixed + tuple(k for k in ("k_h", "friction") if k in pr.param.fixed_dict)
+    # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed is listed
+    fixed_all = tuple(p for p in fixed if p != "friction") + tuple(k for k in ("k_h", "friction")
+                                                                   if k in pr.param.fixed_dict)
     return FitResult(
         material=material, parameters=values, std_errors=std, correlation=corr,
         residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
@@ -329,12 +334,15 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables,
-        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f))[kept] for f in SCENE_FIELDS)))
+        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)))
 
 
-def _check_friction(fix, method) -> None:
-    """A finite fixed friction is a Coulomb limit, which only a stick-slip method integrates."""
+def _check_friction(fix, method, fit_friction=False) -> None:
+    """A finite fixed friction, or a fitted one, is a Coulomb limit, which only a stick-slip method integrates."""
     mu = dict(fix or {}).get("friction", math.inf)
+    if fit_friction and not getattr(method, "stick_slip", False):
+        raise ValueError(f"fit_friction needs method=Numerical() (--method numerical): {type(method).__name__} is a "
+                         "no-slip method, on which friction has no effect")
     if mu != math.inf and not getattr(method, "stick_slip", False):
         raise ValueError(
             f"friction = {mu:g} is a Coulomb limit, which only Numerical() integrates: use method=Numerical() "

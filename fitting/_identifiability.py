@@ -32,7 +32,7 @@ class Identifiability:
     warnings: list
 
 
-_PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p"}
+_PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p", "friction": "mu"}
 
 
 def _combination_text(v, names) -> str:

@@ -91,6 +91,9 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     from ._fit import _Problem, fit
 
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
+    from ._bootstrap import fitted_friction_unsupported
+
+    fitted_friction_unsupported(res, "sample_posterior")
     method = res.method.for_derivatives()
     if not method.reverse_mode:
         raise ValueError("NUTS needs reverse-mode gradients: use method=Similarity() or ClosedForm()")
@@ -128,7 +131,8 @@ def corner_plot(intervals, path) -> None:
 
     from viscoimpact_jax._io import atomic_path
 
-    names = [k for k in PARAMETERS if np.ptp(intervals.samples[k]) > 1e-12 * abs(np.median(intervals.samples[k]))]
+    names = [k for k in PARAMETERS if np.all(np.isfinite(intervals.samples[k]))
+             and np.ptp(intervals.samples[k]) > 1e-12 * abs(np.median(intervals.samples[k]))]
     k = len(names)
     fig = Figure(figsize=(2.2 * k, 2.2 * k), layout="constrained")
     axes = np.atleast_2d(fig.subplots(k, k, squeeze=False))

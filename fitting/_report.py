@@ -8,13 +8,15 @@ import numpy as np
 
 from ._transforms import PARAMETERS
 
-UNITS = {"E_storage": "Pa", "E_loss": "Pa", "G_storage": "Pa", "G_loss": "Pa", "k_p": "-"}
+UNITS = {"E_storage": "Pa", "E_loss": "Pa", "G_storage": "Pa", "G_loss": "Pa", "k_p": "-", "friction": "-"}
 
 
 def table(result) -> str:
     lines = [f"{'parameter':<10} {'value':>12} {'std.error':>12} {'rel.error':>9}  {'unit':<4} determined"]
     for n in PARAMETERS:
         v, se = result.parameters[n], result.std_errors[n]
+        if n == "friction" and math.isinf(v):  # the paper's no-slip model: nothing to report
+            continue
         if n in result.fixed:
             tag = "fixed"
         else:

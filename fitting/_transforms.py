@@ -3,7 +3,7 @@
 Slots of z (each present only when it is free):
   log_E: log E' [log Pa]     logit_tan_E: tan_E = (1/3) sigmoid(z) (Eq. 79)
   log_G: log G' [log Pa]     logit_tan_G: tan_G = sigmoid(z) (Eq. 83)
-  log_k_p: log k_p
+  log_k_p: log k_p           log_friction: log mu (only with ``fit_friction``; otherwise mu is fixed, inf by default)
 Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; a fixed loss modulus turns
 its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
 """
@@ -18,9 +18,10 @@ import jax.numpy as jnp
 
 import viscoimpact_jax as vi
 
-PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p")
-FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h", "friction")  # friction: the Coulomb mu, default inf (no slip)
-SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p")
+PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "friction")
+FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h")  # friction: the Coulomb mu, fixed at inf (no slip) by default
+SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p", "log_friction")
+FRICTION_START = 0.3  # the start of a fitted mu without init
 TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
 
 
@@ -33,8 +34,10 @@ class Parameterisation:
     free: tuple[str, ...] = SLOTS  # free slots, in SLOTS order
 
     @classmethod
-    def build(cls, fix=None, tie_poisson=None) -> "Parameterisation":
+    def build(cls, fix=None, tie_poisson=None, fit_friction=False) -> "Parameterisation":
         fix = dict(fix or {})
+        if fit_friction and "friction" in fix:
+            raise ValueError("friction cannot be both fixed and fitted (fit_friction)")
         for k, v in fix.items():
             if k not in FIXABLE:
                 raise ValueError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
@@ -72,6 +75,8 @@ class Parameterisation:
                 free.append(f"logit_tan_{pair}")
         if "k_p" not in fix:
             free.append("log_k_p")
+        if fit_friction:
+            free.append("log_friction")
         free = tuple(s for s in SLOTS if s in free)
         return cls(tuple(sorted(fix.items())), tie_poisson, free)
 
@@ -110,14 +115,16 @@ class Parameterisation:
             out[S] = storage
             out[L] = fix[L] if L in fix else tan * storage
         out["k_p"] = fix["k_p"] if "k_p" in fix else jnp.exp(slot.get("log_k_p", base["log_k_p"]))
+        # a Python float unless fitted: at inf the methods take their no-slip path
+        out["friction"] = jnp.exp(slot["log_friction"]) if "log_friction" in slot else float(fix.get("friction", math.inf))
         return out
 
     def material(self, z, base: dict, dtype=None) -> vi.Material:
         p = self.parameters(z, base)
         k_h = self.fixed_dict.get("k_h", 1.0)
         cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
-        # friction stays a Python float: at inf (the default) the methods take their no-slip path
-        return vi.Material(*(cast(p[n]) for n in PARAMETERS), cast(k_h), float(self.fixed_dict.get("friction", math.inf)))
+        friction = p["friction"] if isinstance(p["friction"], float) else cast(p["friction"])
+        return vi.Material(*(cast(p[n]) for n in PARAMETERS[:5]), cast(k_h), friction)
 
     def all_slots_from_parameters(self, params: dict) -> dict:
         """Slot values (all five) for given parameter values (used for initial points)."""
@@ -134,4 +141,6 @@ class Parameterisation:
             "log_G": math.log(params["G_storage"]),
             "logit_tan_G": logit(clip(tG)),
             "log_k_p": math.log(params["k_p"]),
+            "log_friction": math.log(params["friction"] if 0 < params.get("friction", math.inf) < math.inf
+                                     else FRICTION_START),
         }

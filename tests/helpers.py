@@ -12,7 +12,8 @@ import numpy as np
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import value_and_jacfwd
 
-MATERIAL_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Material))
+# the paper's six material fields; friction keeps its default (inf, no slip): tests/test_friction.py covers it
+MATERIAL_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Material) if f.name != "friction")
 SCENE_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Scene))
 ALL_FIELDS = MATERIAL_FIELDS + SCENE_FIELDS
 

@@ -191,3 +191,30 @@ def test_friction_domain():
         vi.simulate(dataclasses.replace(m, friction=math.nan), s)
     elastic_shear = dataclasses.replace(m, G_loss=0.0, friction=0.3)
     assert int(_force_end(*_arrays(elastic_shear, s)).status) == int(vi.Status.NONPOSITIVE_INPUT)
+
+
+def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
+    """Synthetic oblique impacts over 5-75 degrees at 1.5 m/s, made with the tight numerical method at mu = 0.3;
+    fitted with the default numerical tolerances from mu = 0.6 and 1.6 G' (E', E'', k_p and tan_G held)."""
+    import fitting
+
+    m, s = paper_example()
+    truth = dataclasses.replace(m, friction=0.3)
+    theta = np.deg2rad(np.linspace(5.0, 75.0, 8))
+    n = theta.size
+    scenes = dataclasses.replace(s, v_normal=jnp.asarray(1.5 * np.cos(theta)), v_tangential=jnp.asarray(1.5 * np.sin(theta)))
+    r = _force_end(*_arrays(dataclasses.replace(truth, friction=jnp.full(n, 0.3)), scenes))
+    assert np.all(np.asarray(r.status) == 0) and 0 < np.asarray(r.sliding).sum() < n  # sticking and sliding rows
+    impacts = fitting.Impacts.from_arrays(
+        np.full(n, float(s.radius)), np.full(n, float(s.mass)), np.asarray(scenes.v_normal),
+        np.asarray(scenes.v_tangential), np.zeros(n), v_tangential_exit=np.asarray(r.v_tangential_exit),
+        spin_exit=np.asarray(r.spin_exit))
+    fix = {"E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p), "tan_G": 0.2}
+    init = {"G_storage": 1.6 * float(m.G_storage), "G_loss": 0.32 * float(m.G_storage), "friction": 0.6,
+            "E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p)}
+    res = fitting.fit(impacts, method=vi.Numerical(contact_end="force"), fix=fix, init=init, fit_friction=True)
+    assert res.converged, res.status
+    np.testing.assert_allclose(res.parameters["friction"], 0.3, rtol=1e-4)
+    np.testing.assert_allclose(res.parameters["G_storage"], float(m.G_storage), rtol=1e-4)
+    assert res.determined["friction"] and res.determined["G_storage"]
+    assert 0 < res.slip_check["sliding_rows"] < n

@@ -346,7 +346,7 @@ def test_fit_json_is_complete_and_reproduces_the_predictions(tmp_path, monkeypat
     atomic_write_json(tmp_path / "fit.json", res.to_json())
     data = json.loads((tmp_path / "fit.json").read_text())
     assert data["parameters"]["k_h"] == 0.5 and set(data["fixed"]) == {"k_h", "k_p"}
-    assert data["method"] == {"name": "ClosedForm", "options": {}}
+    assert data["method"] == {"name": "ClosedForm", "options": {"slip_check": True}}
     assert data["optimizer"]["name"] == "LevenbergMarquardt" and data["version"] == vi.__version__
     assert data["observables"] == ["restitution", "contact_time", "v_tangential_exit"]
     for key in ("chi2", "dof", "chi2_per_dof", "p_value", "adequate", "invalid_rows"):
@@ -505,6 +505,9 @@ def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     assert rc in (0, 4), stdout + err
     ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0)
     for k, v in json.loads(out.read_text())["parameters"].items():
+        if k == "friction":  # inf, the no-slip default, is written as null
+            assert v is None and ref.parameters[k] == math.inf
+            continue
         assert v == pytest.approx(ref.parameters[k] if k != "k_h" else 1.0, rel=1e-9), k
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -70,13 +71,17 @@ class Sensitivity:
         return pd.DataFrame(rows).set_index(["scene", "output"])
 
 
-@functools.partial(jax.jit, static_argnames=("outputs", "method", "tangential"))
-def _values_and_jacobian(X, *, outputs, method, tangential):
-    """X: (n, 11) rows of Material + Scene fields -> values (n, k), jacobian (n, k, 11), valid, status."""
+@functools.partial(jax.jit, static_argnames=("outputs", "method", "tangential", "no_slip"))
+def _values_and_jacobian(X, *, outputs, method, tangential, no_slip=False):
+    """X: (n, 12) rows of Material + Scene fields -> values (n, k), jacobian (n, k, 12), valid, status.
+    no_slip: every friction is inf, so the method's no-slip path runs (the friction column is 0)."""
     nm = len(MATERIAL_FIELDS)
 
     def one(x):
-        r = method.simulate(Material(*x[:nm]), Scene(*x[nm:]), tangential)
+        fields = list(x[:nm])
+        if no_slip:
+            fields[MATERIAL_FIELDS.index("friction")] = math.inf
+        r = method.simulate(Material(*fields), Scene(*x[nm:]), tangential)
         return jnp.stack([getattr(r, o) for o in outputs]), (r.valid, r.status)
 
     def with_jac(x):
@@ -91,7 +96,7 @@ def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, metho
                 *, throw: bool = True) -> Sensitivity:
     """Derivatives of ``outputs`` w.r.t. every Material field [Pa, -] and Scene field [m, kg, m/s, rad/s].
 
-    Forward mode (jax.jacfwd, 11 directions), batched over the broadcast shape of the inputs.
+    Forward mode (jax.jacfwd, 12 directions; d/d friction is 0 where friction is inf, the no-slip model), batched over the broadcast shape of the inputs.
     relative=True gives log-log elasticities d ln out / d ln p [-]. method: ClosedForm() (default) or
     Numerical(mode="forward"). throw: eager calls raise ValueError for inputs outside the domain.
     """
@@ -107,15 +112,20 @@ def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, metho
     leaves = [getattr(material, f) for f in MATERIAL_FIELDS] + [getattr(scene, f) for f in SCENE_FIELDS]
     shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in leaves))
     X = jnp.stack([jnp.broadcast_to(v, shape).reshape(-1) for v in leaves], axis=1)
+    no_slip = _domain.concretely_inf(material.friction)
+    if no_slip:  # a finite stand-in keeps the column of inf out of the arithmetic
+        X = X.at[:, MATERIAL_FIELDS.index("friction")].set(1.0)
     y, J, valid, status = _values_and_jacobian(X, outputs=outputs, method=method,
-                                               tangential=needs_tangential(outputs, scene))
+                                               tangential=needs_tangential(outputs, scene), no_slip=no_slip)
+    if no_slip:
+        X = X.at[:, MATERIAL_FIELDS.index("friction")].set(jnp.inf)
     if throw and _domain.is_concrete(material, scene):
         _raise_if_failed(material, scene, np.asarray(status).reshape(shape), np.nan)
     if relative:
         with np.errstate(divide="ignore", invalid="ignore"):
             Jn, Xn, yn = np.asarray(J), np.asarray(X), np.asarray(y)
             E = Jn * Xn[:, None, :] / yn[:, :, None]
-            E = np.where(Xn[:, None, :] == 0, 0.0, E)
+            E = np.where((Xn[:, None, :] == 0) | np.isinf(Xn[:, None, :]), 0.0, E)  # inf: friction, no slip
             E = np.where(yn[:, :, None] == 0, np.nan, E)
         J = E
     J = np.asarray(J)

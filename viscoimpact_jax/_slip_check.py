@@ -18,7 +18,7 @@ from ._forces import CHECK_END_FORCE
 from ._result import Status
 from ._tangential import shear_displacement, shear_velocity
 
-GRID = 33  # samples of the ratio on [0, t_c] before the Newton refinement of its largest one
+GRID = 17  # samples of the ratio on [0, t_c] before the Newton refinement of its largest one
 NEWTON = 3
 BISECTIONS = 48
 

@@ -109,7 +109,11 @@ def _events(method, p, c):
 
 
 def _next_event(method, p, c):
-    """Integrate the phase of carry c to its first event: (event index, theta, z at the event, reason)."""
+    """Integrate the phase of carry c to its first event: (event index, theta, z at the event, reason).
+
+    The event is picked by the secant estimate of each crossing inside the last step, located by Newton's
+    method (``_rk.locate``), and picked again if another event turns out to cross before it: two locations
+    per phase instead of one per event."""
     events = _events(method, p, c)
 
     def stop(z):
@@ -119,15 +123,30 @@ def _next_event(method, p, c):
                                                    atol=method.atol, t_max=50.0, max_steps=method.max_steps, h0=0.01)
     k1 = rhs(t, z, p)
     z_full = _rk.rk_step(rhs, t, z, h, p, k1)[0]
-    etas = []
-    for s, g, _, armed in events:
-        eta = _rk.locate(rhs, t, z, h, p, g, lambda y, g=g: along_flow(g, y, p))
-        etas.append(jnp.where(armed & (s(z_full) < 0), eta, jnp.inf))
-    etas = jnp.stack(etas)
-    which = jnp.argmin(etas)
-    z_e = _rk.rk_step(rhs, t, z, jnp.minimum(etas[which], h), p, k1)[0]  # differentiable in z and p
-    shifted = jnp.stack([_shift(correct, z_e, p) for _, _, correct, _ in events])
-    return which, t + etas[which], shifted[which], reason
+    g0 = jnp.stack([g(z) for _, g, _, _ in events])
+    crossed = jnp.stack([armed & (s(z_full) < 0) for s, _, _, armed in events])
+
+    def first(span, z_end):
+        """The crossed event with the earliest secant estimate in (0, span], located."""
+        g1 = jnp.stack([g(z_end) for _, g, _, _ in events])
+        est = jnp.where(crossed, span * g0 / jnp.where(g0 != g1, g0 - g1, 1.0), jnp.inf)
+        which = jnp.argmin(est)
+        g_sel = _selected([g for _, g, _, _ in events], which)
+        return which, _rk.locate(rhs, t, z, span, p, g_sel, lambda y: along_flow(g_sel, y, p))
+
+    which, eta = first(h, z_full)
+    z_e = _rk.rk_step(rhs, t, z, eta, p, k1)[0]
+    earlier = crossed & (jnp.stack([s(z_e) for s, _, _, _ in events]) < 0) & (jnp.arange(len(events)) != which)
+    crossed = earlier
+    which2, eta2 = first(eta, z_e)
+    which, eta = jnp.where(jnp.any(earlier), which2, which), jnp.where(jnp.any(earlier), eta2, eta)
+    z_e = _rk.rk_step(rhs, t, z, eta, p, k1)[0]  # differentiable in z and p
+    return which, t + eta, _shift(_selected([correct for _, _, correct, _ in events], which), z_e, p), reason
+
+
+def _selected(functions, which):
+    """The function of index ``which`` (traced) among ``functions`` (each evaluated: they are cheap)."""
+    return lambda y: jnp.stack([f(y) for f in functions])[which]
 
 
 def _initial_carry(p, z0):
