@@ -59,7 +59,7 @@ class Intervals:
 
 def fitted_friction_unsupported(res, what: str) -> None:
     """NotImplementedError for a result whose friction was fitted (``fit(fit_friction=True)``)."""
-    if math.isfinite(res.parameters.get("friction", math.inf)) and "friction" not in res.fixed:
+    if "friction" in res.parameters and "friction" not in res.fixed:
         raise NotImplementedError(f"{what} of a fit with a fitted friction is not implemented; fix friction "
                                   "(fix={'friction': ...}) to resample the other parameters")
 
@@ -70,8 +70,9 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
     intervals = {k: {q: float(np.percentile(v, p)) if v.size else math.nan for q, p in qs.items()}
                  for k, v in samples.items()}
     std = {k: float(np.std(v, ddof=1)) if v.size > 1 else math.nan for k, v in samples.items()}
-    # a fixed friction of inf (no slip) has log inf: it is a constant, counted as log 1 = 0
-    logs = np.stack([np.log(np.where(np.isfinite(samples[k]), np.maximum(samples[k], 1e-300), 1.0)) for k in PARAMETERS])
+    # a parameter without samples (friction of a no-slip fit) is a constant: log 1 = 0, no correlation
+    size = next(iter(samples.values())).size
+    logs = np.stack([np.log(np.maximum(samples[k], 1e-300)) if k in samples else np.zeros(size) for k in PARAMETERS])
     varying = np.array([np.ptp(row) > 0 for row in logs]) if logs.shape[1] > 1 else np.zeros(len(PARAMETERS), bool)
     corr = np.full((len(PARAMETERS), len(PARAMETERS)), np.nan)
     if varying.sum() >= 1:
@@ -147,13 +148,13 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
     fitted_friction_unsupported(res, "bootstrap")
     method = res.method
-    problem = _Problem.build(impacts, fix, tie_poisson, {k: res.parameters[k] for k in PARAMETERS})
+    problem = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters))
     slots = problem.param.all_slots_from_parameters(res.parameters)
     z0 = jnp.asarray([slots[s] for s in problem.param.free], problem.data["obs"].dtype)
     rng = np.random.default_rng(seed)
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
-    kept = {k: [] for k in PARAMETERS}
+    kept = {k: [] for k in PARAMETERS if k in res.parameters}
     converged = 0
     mesh = _distributed.global_mesh()
     size = -(-CHUNK // mesh.devices.size) * mesh.devices.size  # resamples per call: a multiple of the devices
@@ -170,7 +171,7 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
                     method=method.for_derivatives(), param=problem.param, max_steps=max_steps, xtol=xtol))
         ok = RESULTS.converged(code[:b])
         converged += int(ok.sum())
-        for k in PARAMETERS:
+        for k in kept:
             kept[k].append(np.asarray(params[k][:b])[ok])
     samples = {k: np.concatenate(v) for k, v in kept.items()}
     return summarise(samples, f"bootstrap-{kind}", n, converged / n)

@@ -186,7 +186,8 @@ def _dependent_slots(z, base, data, observables, param) -> list:
     dependence = np.asarray(check(rows=DEPENDENCE_ROWS))  # the first rows settle it when every slot matters
     if not dependence.all():
         dependence = np.asarray(check())
-    return [s for s, d in zip(param.free, dependence) if d]
+    # the closed form has no Coulomb limit: a fitted friction is kept (fit() admits it with Numerical only)
+    return [s for s, d in zip(param.free, dependence) if d or s == "log_friction"]
 
 
 def _starts(z0, free, n_starts, seed) -> np.ndarray:
@@ -323,6 +324,8 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed is listed
     fixed_all = tuple(p for p in fixed if p != "friction") + tuple(k for k in ("k_h", "friction")
                                                                    if k in pr.param.fixed_dict)
+    if "friction" not in fixed_all and "friction" not in names:  # the no-slip default: not a parameter of this fit
+        values, std = _without_friction(values), _without_friction(std)
     return FitResult(
         material=material, parameters=values, std_errors=std, correlation=corr,
         residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
@@ -331,10 +334,14 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         loss=float(loss[best]), converged=result.converged, status=status, identifiability=ident, fixed=fixed_all,
         n_rows=impacts.n_rows, n_steps=int(run["steps"][best]),
         starts={"loss": loss, "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
-                "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"])}},
+                "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables,
         scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)))
+
+
+def _without_friction(d: dict) -> dict:
+    return {k: v for k, v in d.items() if k != "friction"}
 
 
 def _check_friction(fix, method, fit_friction=False) -> None:

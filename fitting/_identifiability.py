@@ -53,7 +53,7 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     lam_max = float(lam.max()) if lam.size else 0.0
     null = lam <= NULL_RTOL * lam_max if lam.size else np.zeros(0, bool)
     cond = float(lam_max / lam.min()) if lam.size and lam.min() > 0 else math.inf
-    determined = {p: False for p in PARAMETERS}
+    determined = {p: False for p in PARAMETERS if p != "friction" or p in names}  # friction: only when fitted
     null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
     for i, n in enumerate(names):
         determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))

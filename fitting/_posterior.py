@@ -101,7 +101,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     unknown = set(priors or {}) - set(PRIOR_BOUNDS)
     if unknown:
         raise ValueError(f"unknown prior(s) {sorted(unknown)}; use {', '.join(PRIOR_BOUNDS)}")
-    pr = _Problem.build(impacts, fix, tie_poisson, {k: res.parameters[k] for k in PARAMETERS})
+    pr = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters))
     sigma_given = tuple(impacts.sigma.get(o) is not None for o in pr.observables)
     p = res.parameters
     start = {"E_storage": p["E_storage"], "tan_E": p["E_loss"] / p["E_storage"], "G_storage": p["G_storage"],
@@ -117,7 +117,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     flat = {k: np.asarray(v).reshape(-1) for k, v in grouped.items()}
     Z = np.stack([np.asarray(_slot_from_log(s, jnp.asarray(flat[SLOT_PRIOR[s]]))) for s in pr.param.free], axis=-1)
     params = jax.device_get(_parameters_jit(jnp.asarray(Z, pr.z0.dtype), pr.base, param=pr.param))
-    samples = {k: np.asarray(params[k], dtype=np.float64) for k in PARAMETERS}
+    samples = {k: np.asarray(params[k], dtype=np.float64) for k in PARAMETERS if k in res.parameters}
     diagnostics = {"r_hat": {k: float(v["r_hat"]) for k, v in stats.items()},
                    "n_eff": {k: float(v["n_eff"]) for k, v in stats.items()},
                    "divergences": int(np.sum(mcmc.get_extra_fields()["diverging"])),
@@ -131,7 +131,7 @@ def corner_plot(intervals, path) -> None:
 
     from viscoimpact_jax._io import atomic_path
 
-    names = [k for k in PARAMETERS if np.all(np.isfinite(intervals.samples[k]))
+    names = [k for k in PARAMETERS if k in intervals.samples
              and np.ptp(intervals.samples[k]) > 1e-12 * abs(np.median(intervals.samples[k]))]
     k = len(names)
     fig = Figure(figsize=(2.2 * k, 2.2 * k), layout="constrained")

@@ -14,9 +14,9 @@ UNITS = {"E_storage": "Pa", "E_loss": "Pa", "G_storage": "Pa", "G_loss": "Pa", "
 def table(result) -> str:
     lines = [f"{'parameter':<10} {'value':>12} {'std.error':>12} {'rel.error':>9}  {'unit':<4} determined"]
     for n in PARAMETERS:
-        v, se = result.parameters[n], result.std_errors[n]
-        if n == "friction" and math.isinf(v):  # the paper's no-slip model: nothing to report
+        if n not in result.parameters:  # friction of a no-slip fit (inf, the paper's model)
             continue
+        v, se = result.parameters[n], result.std_errors[n]
         if n in result.fixed:
             tag = "fixed"
         else:

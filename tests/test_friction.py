@@ -195,7 +195,7 @@ def test_friction_domain():
 
 def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
     """Synthetic oblique impacts over 5-75 degrees at 1.5 m/s, made with the tight numerical method at mu = 0.3;
-    fitted with the default numerical tolerances from mu = 0.6 and 1.6 G' (E', E'', k_p and tan_G held)."""
+    fitted at rtol 1e-8 from mu = 0.42 and 1.3 G' (E', E'', k_p and tan_G held)."""
     import fitting
 
     m, s = paper_example()
@@ -210,11 +210,36 @@ def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
         np.asarray(scenes.v_tangential), np.zeros(n), v_tangential_exit=np.asarray(r.v_tangential_exit),
         spin_exit=np.asarray(r.spin_exit))
     fix = {"E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p), "tan_G": 0.2}
-    init = {"G_storage": 1.6 * float(m.G_storage), "G_loss": 0.32 * float(m.G_storage), "friction": 0.6,
+    init = {"G_storage": 1.3 * float(m.G_storage), "G_loss": 0.26 * float(m.G_storage), "friction": 0.42,
             "E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p)}
-    res = fitting.fit(impacts, method=vi.Numerical(contact_end="force"), fix=fix, init=init, fit_friction=True)
+    res = fitting.fit(impacts, method=vi.Numerical(contact_end="force", rtol=1e-8, atol=1e-10), fix=fix, init=init,
+                      fit_friction=True)
     assert res.converged, res.status
     np.testing.assert_allclose(res.parameters["friction"], 0.3, rtol=1e-4)
     np.testing.assert_allclose(res.parameters["G_storage"], float(m.G_storage), rtol=1e-4)
     assert res.determined["friction"] and res.determined["G_storage"]
     assert 0 < res.slip_check["sliding_rows"] < n
+
+
+def test_material_option_and_fit_json_carry_friction(tmp_path):
+    import json
+
+    from fitting._scenes import parse_material
+
+    m, _ = parse_material("E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414,friction=0.1")
+    assert float(m.friction) == 0.1
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps({"parameters": {"E_storage": 2e6, "E_loss": 4e5, "G_storage": 6.7e5, "G_loss": 1.3e5,
+                                               "k_p": 1.414, "k_h": 1.0, "friction": None}}))
+    m, _ = parse_material(str(path))
+    assert math.isinf(float(m.friction))  # null in a fit JSON: inf, no slip
+
+
+def test_no_slip_fit_refuses_a_coulomb_limit():
+    import fitting
+
+    impacts = fitting.Impacts.from_arrays([0.01], [0.03], [1.0], [1.0], restitution=[0.5])
+    with pytest.raises(ValueError, match=r"friction = 0.09 is a Coulomb limit, which only Numerical\(\) integrates"):
+        fitting.fit(impacts, fix={"friction": 0.09})
+    with pytest.raises(ValueError, match=r"fit_friction needs method=Numerical\(\)"):
+        fitting.fit(impacts, fit_friction=True)

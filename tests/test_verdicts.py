@@ -241,7 +241,7 @@ def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, c
 
 def test_covariance_never_raises_on_a_saturated_slot():
     """A logit at its bound moves no parameter (a zero column of d log p / dz): the slot still maps to one."""
-    H = np.zeros((5, 3))
+    H = np.zeros((len(fitting.PARAMETERS), 3))
     H[0, 0] = 1.0  # log_E -> E' (and E'' with it)
     H[1, 0] = 1.0
     H[4, 2] = 1.0  # log_k_p; logit_tan_E (column 1) saturated
