@@ -86,8 +86,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             equations, adaptively integrated) or ``ClosedForm()`` (the paper's approximation; biased on
             measured data, see CLOSED_FORM_WARNING).
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
-        fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h, friction:
-            the Coulomb mu, which needs ``Numerical``; default inf, the paper's no-slip model).
+        fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h, friction).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
         optimizer: a solver (``fitting._solvers``): ``fitting.LevenbergMarquardt()`` (default: a trust-region
             Gauss-Newton solver on the residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed
@@ -102,8 +101,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             False: plain local fits. None (default): True for Similarity and the closed form, False for the
             numerical method.
         globalization: its grids and thresholds (``Globalization()`` by default).
-        fit_friction: fit the Coulomb coefficient mu (``Material.friction``) as well; needs ``Numerical``. Its
-            start is init["friction"] or 0.3. Without it mu is fixed: fix["friction"], or inf (no slip).
+        fit_friction: fit the Coulomb mu too (from init or 0.3; Numerical only; docs/fitting.md, "Friction").
         drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
             value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
         model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
