@@ -37,7 +37,7 @@ def sweep(friction: float, speed: float, angles_deg: np.ndarray) -> dict:
     out = {"psi": np.tan(theta) / friction, "theta_deg": angles_deg}
     for label, mu in (("no_slip", math.inf), ("coulomb", friction)):
         run = jax.jit(lambda m, s: vi.simulate(m, s, method, throw=False))
-        m = dataclasses.replace(material, friction=jnp.full(theta.shape, mu))
+        m = dataclasses.replace(material, friction=None if math.isinf(mu) else jnp.full(theta.shape, mu))
         t0 = time.perf_counter()
         r = jax.block_until_ready(run(m, scenes))
         first = time.perf_counter() - t0

@@ -311,7 +311,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                                             undetermined, fixed)
     dtype = pr.data["obs"].dtype
     k_h = pr.param.fixed_dict.get("k_h", 1.0)
-    friction = values["friction"]  # a Python float: inf keeps the methods' no-slip path
+    friction = None if values["friction"] == math.inf else values["friction"]  # None: the no-slip path
     material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"][:5]), np.asarray(k_h, dtype), friction)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
     invalid = _row_issues(impacts, kept, state)

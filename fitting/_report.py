@@ -141,7 +141,7 @@ def _slip_lines(result) -> list:
     check = result.slip_check
     if check is None:
         return []
-    mu = float(result.material.friction)
+    mu = math.inf if result.material.friction is None else float(result.material.friction)
     need = check["friction_required"]
     need_text = "n/a" if need is None else f"{need:.4g}"
     if math.isinf(mu):

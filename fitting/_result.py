@@ -136,8 +136,8 @@ class FitResult:
             "method": describe(self.method),
             "optimizer": describe(self.optimizer),
             "observables": list(self.observables),
-            "parameters": {k: float(getattr(self.material, k)) for k in MATERIAL_FIELDS}
-            | {"friction": _finite_or_none(float(self.material.friction))},  # null: inf, no slip
+            "parameters": {k: float(getattr(self.material, k)) for k in MATERIAL_FIELDS if k != "friction"}
+            | {"friction": None if self.material.friction is None else _finite_or_none(float(self.material.friction))},
             "slip_check": self.slip_check,
             "std_errors": {k: _finite_or_none(v) for k, v in self.std_errors.items()},
             "determined": {k: bool(v) for k, v in self.determined.items()},

@@ -145,4 +145,5 @@ def parse_material(spec: str):
         raise UsageError(f"--material: unknown parameter(s) {sorted(unknown)}; use {', '.join(MATERIAL_NAMES)}")
     if missing:
         raise UsageError(f"--material: missing {', '.join(missing)}")
-    return vi.Material(**{k: float("inf") if v is None else float(v) for k, v in params.items()}), method
+    params = {k: v for k, v in params.items() if not (k == "friction" and (v is None or float(v) == float("inf")))}
+    return vi.Material(**{k: float(v) for k, v in params.items()}), method  # no friction: None, no slip

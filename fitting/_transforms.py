@@ -123,7 +123,8 @@ class Parameterisation:
         p = self.parameters(z, base)
         k_h = self.fixed_dict.get("k_h", 1.0)
         cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
-        friction = p["friction"] if isinstance(p["friction"], float) else cast(p["friction"])
+        mu = p["friction"]
+        friction = (None if mu == math.inf else mu) if isinstance(mu, float) else cast(mu)  # None: no slip
         return vi.Material(*(cast(p[n]) for n in PARAMETERS[:5]), cast(k_h), friction)
 
     def all_slots_from_parameters(self, params: dict) -> dict:

@@ -232,7 +232,7 @@ def test_material_option_and_fit_json_carry_friction(tmp_path):
     path.write_text(json.dumps({"parameters": {"E_storage": 2e6, "E_loss": 4e5, "G_storage": 6.7e5, "G_loss": 1.3e5,
                                                "k_p": 1.414, "k_h": 1.0, "friction": None}}))
     m, _ = parse_material(str(path))
-    assert math.isinf(float(m.friction))  # null in a fit JSON: inf, no slip
+    assert m.friction is None  # null in a fit JSON: no slip
 
 
 def test_no_slip_fit_refuses_a_coulomb_limit():

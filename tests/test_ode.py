@@ -119,7 +119,7 @@ def test_normal_only_integrates_three_states_and_agrees_with_scipy(monkeypatch):
         for k in ("v_tangential_exit", "spin_exit", "omega_s", "F_s"):
             np.testing.assert_array_equal(np.asarray(getattr(r, k)), 0.0, err_msg=k)
         for i in np.flatnonzero(np.asarray(r.valid)):
-            mi = jax.tree_util.tree_map(lambda a: a[i], mat)
+            mi = jax.tree_util.tree_map(lambda a: a[i], mat)  # friction None: not a leaf
             si = jax.tree_util.tree_map(lambda a: a[i], sc)
             ref = scipy_reference(mi, si, float(cf.omega_x[i]), float(cf.omega_s[i]), contact_end=end)
             for k in ("restitution", "contact_time", "max_compression"):

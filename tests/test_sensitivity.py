@@ -24,8 +24,9 @@ def _as_inputs(P):
 
 
 def _jacobians(S, n):
-    """(n, outputs, 11) from a Sensitivity over a batch of n scenes."""
-    return np.stack([[[np.ravel(S.derivatives[o][p])[i] for p in S.parameters] for o in S.outputs] for i in range(n)])
+    """(n, outputs, 11) from a Sensitivity over a batch of n scenes (friction, inf here, left out)."""
+    return np.stack([[[np.ravel(S.derivatives[o][p])[i] for p in S.parameters if p != "friction"] for o in S.outputs]
+                     for i in range(n)])
 
 
 POINTS = [dict(), dict(spin=-35.0, v_tangential=2.0), dict(E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0)]
@@ -36,7 +37,8 @@ POINTS = [dict(), dict(spin=-35.0, v_tangential=2.0), dict(E_storage=2e9, E_loss
 def test_matches_central_differences(example, method, rtol):
     P = _points(example, POINTS)
     S = vi.sensitivity(*_as_inputs(P), outputs=OUTPUTS, method=method, relative=False)
-    assert tuple(S.parameters) == ALL_FIELDS
+    assert tuple(p for p in S.parameters if p != "friction") == ALL_FIELDS
+    assert all(np.all(S.derivatives[o]["friction"] == 0) for o in OUTPUTS)  # no slip: mu = inf does not act
     J_ad = _jacobians(S, len(P))
     f = jax.jit(jax.vmap(lambda p: jnp.stack([getattr(vi.simulate(*unpack(p), method=method, throw=False), o) for o in OUTPUTS])))
     for i, p in enumerate(P):
@@ -74,7 +76,7 @@ def test_to_frame_and_undefined_elasticity(example):
     normal = vi.Scene(scene.radius, scene.mass, scene.v_normal)  # v_tangential = spin = 0
     S = vi.sensitivity(material, normal, outputs=("restitution", "v_tangential_exit"))
     df = S.to_frame()
-    assert list(df.columns) == ["value", *ALL_FIELDS]
+    assert list(df.columns) == ["value", *ALL_FIELDS[:6], "friction", *ALL_FIELDS[6:]]
     assert df.shape == (2, 12)
     assert df.loc[(0, "v_tangential_exit"), "value"] == 0.0
     assert np.isnan(df.loc[(0, "v_tangential_exit"), "E_storage"])  # ln(0) undefined: NaN, documented

@@ -506,7 +506,7 @@ def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0)
     for k, v in json.loads(out.read_text())["parameters"].items():
         if k == "friction":  # inf, the no-slip default, is written as null
-            assert v is None and ref.parameters[k] == math.inf
+            assert v is None and "friction" not in ref.parameters
             continue
         assert v == pytest.approx(ref.parameters[k] if k != "k_h" else 1.0, rel=1e-9), k
 

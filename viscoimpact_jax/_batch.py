@@ -133,7 +133,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
         for f in per_scene:
             part = _padded(leaves[f][start:stop], chunk, dtype)
             args[f] = _distributed.put_local(part, mesh) if local else _distributed.put_full(part, rows)
-        mat = Material(*(args[f] for f in MATERIAL_FIELDS))
+        mat = Material(*(args.get(f) for f in MATERIAL_FIELDS))  # friction None: no slip
         sc = Scene(*(args[f] for f in SCENE_FIELDS))
         out = _kernel(mat, sc, outputs=outputs, method=method, tangential=tangential, n_dev=mesh.devices.size,
                       block=block)
@@ -186,7 +186,7 @@ def _leaves(material, scenes, keep_length_one: bool = False) -> dict:
     """Host arrays of every Material and Scene field, scalar or 1-D. A length-1 field broadcasts like a scalar,
     except with ``keep_length_one`` (process-local rows: a process with one row must build the same program as
     the others)."""
-    leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS}
+    leaves = {f: np.asarray(getattr(material, f)) for f in MATERIAL_FIELDS if getattr(material, f) is not None}
     leaves.update({f: np.asarray(getattr(scenes, f)) for f in SCENE_FIELDS})
     if not keep_length_one:
         leaves = {f: v.reshape(()) if v.shape == (1,) else v for f, v in leaves.items()}

@@ -116,7 +116,8 @@ def closed_form_rebound(material: Material, scene: Scene, tangential: bool = Tru
         required = zeros
     else:
         required = b(closed_form_friction_required(s, normal, tang) if slip_check else jnp.inf)
-    sliding, status = sliding_status(status == 0, None, b(m.friction), required, b(status))
+    sliding, status = sliding_status(status == 0, None, None if m.friction is None else b(m.friction), required,
+                                     b(status))
     return Rebound(
         friction_required=required,
         sliding=sliding,

@@ -40,7 +40,8 @@ SMALL_DEFORMATION_LIMIT = 0.1  # x_m / R above which the paper's small-deformati
 
 def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
     """Cast every field to one floating dtype (the promotion of the inputs; Python floats are weak)."""
-    leaves = [getattr(material, f) for f in MATERIAL_FIELDS] + [getattr(scene, f) for f in SCENE_FIELDS]
+    leaves = [getattr(material, f) for f in MATERIAL_FIELDS if getattr(material, f) is not None]
+    leaves += [getattr(scene, f) for f in SCENE_FIELDS]
     dtype = jnp.result_type(*leaves, 1.0)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
@@ -53,12 +54,13 @@ def input_status(material: Material, scene: Scene):
     """Status code of each entry from the inputs alone (finite, signs, Eqs. 79 and 83)."""
     m, s = material, scene
     leaves = [getattr(m, f) for f in MATERIAL_FIELDS if f != "friction"] + [getattr(s, f) for f in SCENE_FIELDS]
-    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves]) & ~jnp.isnan(m.friction)
+    mu = jnp.inf if m.friction is None else m.friction
+    finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves]) & ~jnp.isnan(mu)
     positive = functools.reduce(
         jnp.logical_and,
         [
             m.E_storage > 0, m.G_storage > 0, m.k_p > 0, s.radius > 0, s.mass > 0, s.v_normal > 0,
-            m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0, ~(m.friction < 0),
+            m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0, ~(mu < 0),
         ],
     )
     # Compare through the quotient so that the status agrees with ``Material.tan_E`` exactly.
@@ -95,7 +97,7 @@ def sanitize(material: Material, scene: Scene) -> tuple[Material, Scene]:
             return jnp.where(finite & (v >= 0), v, jnp.zeros_like(v))
         return jnp.where(finite, v, jnp.zeros_like(v))
 
-    m = {f: clean(f, getattr(material, f)) for f in MATERIAL_FIELDS}
+    m = {f: None if getattr(material, f) is None else clean(f, getattr(material, f)) for f in MATERIAL_FIELDS}
     s = {f: clean(f, getattr(scene, f)) for f in SCENE_FIELDS}
     m["E_loss"] = jnp.where(3.0 * m["E_loss"] < m["E_storage"], m["E_loss"], jnp.zeros_like(m["E_loss"]))
     m["G_loss"] = jnp.where(m["G_loss"] < m["G_storage"], m["G_loss"], jnp.zeros_like(m["G_loss"]))
@@ -116,6 +118,8 @@ def concretely_zero(*values) -> bool:
 
 def concretely_inf(value) -> bool:
     """True when the value is concrete and +inf everywhere (the default friction: no slip)."""
+    if value is None:
+        return True
     if not is_concrete(value):
         return False
     return bool(np.all(np.isposinf(np.asarray(value))))
@@ -141,7 +145,8 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
     code = Status(int(status[idx] if status.ndim else status))
     shape = status.shape
     def get(obj, name):
-        return _value(np.broadcast_to(np.asarray(getattr(obj, name)), shape), idx)
+        v = getattr(obj, name)
+        return _value(np.broadcast_to(np.asarray(math.inf if v is None else v), shape), idx)
     n_bad = int(bad.sum())
     suffix = f" ({n_bad} of {bad.size} entries invalid)" if bad.size > 1 else ""
     if code == Status.NONFINITE_INPUT:

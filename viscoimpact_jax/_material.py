@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import ClassVar
 
 import jax
@@ -24,8 +23,9 @@ class Material:
         G_loss: G'', loss modulus in shear [Pa], >= 0, G''/G' < 1 (Eq. 83).
         k_p: coefficient of the contact-area radius, Eqs. (22)-(24) [-], > 0 (the paper's example: sqrt(2)).
         k_h: coefficient of the depth of the contact surface in P_x, Eq. (46) [-], >= 0 (default 1).
-        friction: mu, the Coulomb coefficient of sliding friction at the contact [-], >= 0 (default
-            ``math.inf``: the paper's no-slip model, Eqs. 45-74). A finite value limits the tangential force
+        friction: mu, the Coulomb coefficient of sliding friction at the contact [-], >= 0. None (the default)
+            or ``math.inf``: the paper's no-slip model, Eqs. 45-74. None is an empty pytree node, so a jitted or
+            vmapped call keeps the no-slip program; an array of inf takes the stick-slip one, which never slips. A finite value limits the tangential force
             to mu max(F_n, 0): ``Numerical`` integrates the stick-slip motion; the no-slip methods
             (``ClosedForm``, ``Similarity``) flag ``Status.SLIDING`` where mu < ``Rebound.friction_required``
             (docs/model.md, "Sliding").
@@ -37,7 +37,7 @@ class Material:
     G_loss: jax.Array | float
     k_p: jax.Array | float
     k_h: jax.Array | float = 1.0
-    friction: jax.Array | float = math.inf
+    friction: jax.Array | float | None = None
 
     rate_dependent: ClassVar[bool] = False  # constant moduli: ``at`` gives the material itself
 
@@ -46,12 +46,12 @@ class Material:
         return self
 
     @classmethod
-    def from_loss_tangents(cls, E_storage, tan_E, G_storage, tan_G, k_p, k_h=1.0, friction=math.inf) -> "Material":
+    def from_loss_tangents(cls, E_storage, tan_E, G_storage, tan_G, k_p, k_h=1.0, friction=None) -> "Material":
         """Build from storage moduli [Pa], loss tangents tan_E = E''/E', tan_G = G''/G' [-] and mu [-]."""
         return cls(E_storage, tan_E * E_storage, G_storage, tan_G * G_storage, k_p, k_h, friction)
 
     @classmethod
-    def from_poisson(cls, E_storage, tan_E, poisson_ratio, tan_G, k_p, k_h=1.0, friction=math.inf) -> "Material":
+    def from_poisson(cls, E_storage, tan_E, poisson_ratio, tan_G, k_p, k_h=1.0, friction=None) -> "Material":
         """Build with G' = E' / (2 (1 + nu)) (docs/model.md A21: the paper's example needs nu = 0.5, G' = E'/3).
 
         Args:

@@ -265,12 +265,12 @@ def _scaled_observables(method, args, z0):
     th1, z1, r1, peak1 = _compression(method, args, z0, monitor)
     stop, g, dg = _end_functions(method, args)
     th_c, z_c, r_c, peak = th1, z1, _rk.EVENT, jnp.where(checked, peak1, jnp.inf)
-    if checked:
+    if tangential:  # split with or without the check, so that both variants take the same steps
         g_c, dg_c = _check_end(args, z1)
         th_c, z_c, r_c, peak2 = _phase(method, args, z1, th1, lambda z: jnp.minimum(g_c(z), stop(z)), g_c, dg_c,
                                        monitor)
         z_c = implicit_shift(g_c, z_c, args)
-        peak = jnp.maximum(peak1, peak2)
+        peak = jnp.maximum(peak1, peak2) if checked else peak
     th_e, z_e, r2, _ = _phase(method, args, z_c, th_c, stop, g, dg)
     if method.contact_end == "overlap":
         z_e = implicit_shift(lambda z: z[0], z_e, args)  # S = 0 with d S / d theta = X' = -restitution
@@ -391,7 +391,8 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
     zeros = jnp.zeros(shape, normal.x_m.dtype)
     tf = {k: b(getattr(tang, k)) if tangential else zeros for k in TANGENTIAL_CONSTANTS}
     required = fill(num["friction_required"], zeros) if "friction_required" in num else zeros
-    sliding, status = sliding_status(ok, num.get("sliding"), b(m.friction), required, status)
+    sliding, status = sliding_status(ok, num.get("sliding"), None if m.friction is None else b(m.friction), required,
+                                     status)
     return Rebound(
         restitution=fill(num["restitution"], normal.k_x), max_compression=fill(num["max_compression"], normal.x_m),
         compression_time=fill(num["compression_time"], normal.tau_1), contact_time=fill(num["contact_time"], normal.tau_x),

@@ -10,7 +10,6 @@ G*(omega) = E*(omega) / (2 (1 + nu)). k_p, k_h and the friction coefficient mu a
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import ClassVar
 
 import jax
@@ -108,7 +107,7 @@ class KelvinVoigt(_RateModel):
     G: jax.Array | float | None = None
     eta_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
-    friction: jax.Array | float = math.inf
+    friction: jax.Array | float | None = None
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}", "eta_{}")
@@ -140,7 +139,7 @@ class Zener(_RateModel):
     G_unrelaxed: jax.Array | float | None = None
     tau_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
-    friction: jax.Array | float = math.inf
+    friction: jax.Array | float | None = None
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}")
@@ -175,7 +174,7 @@ class FractionalZener(_RateModel):
     tau_G: jax.Array | float | None = None
     alpha_G: jax.Array | float | None = None
     k_h: jax.Array | float = 1.0
-    friction: jax.Array | float = math.inf
+    friction: jax.Array | float | None = None
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_relaxed", "{}_unrelaxed", "tau_{}", "alpha_{}")
@@ -209,7 +208,7 @@ class Prony(_RateModel):
     G_inf: jax.Array | float | None = None
     G_weights: jax.Array | None = None
     k_h: jax.Array | float = 1.0
-    friction: jax.Array | float = math.inf
+    friction: jax.Array | float | None = None
     tie_poisson: float | None = _static()
 
     FORM: ClassVar[tuple[str, ...]] = ("{}_inf", "{}_weights")

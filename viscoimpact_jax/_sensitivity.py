@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +79,7 @@ def _values_and_jacobian(X, *, outputs, method, tangential, no_slip=False):
     def one(x):
         fields = list(x[:nm])
         if no_slip:
-            fields[MATERIAL_FIELDS.index("friction")] = math.inf
+            fields[MATERIAL_FIELDS.index("friction")] = None
         r = method.simulate(Material(*fields), Scene(*x[nm:]), tangential)
         return jnp.stack([getattr(r, o) for o in outputs]), (r.valid, r.status)
 
@@ -109,7 +108,8 @@ def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, metho
     if getattr(method, "mode", "forward") != "forward":
         method = dataclasses.replace(method, mode="forward")
     material, scene = _domain.as_arrays(material, scene)
-    leaves = [getattr(material, f) for f in MATERIAL_FIELDS] + [getattr(scene, f) for f in SCENE_FIELDS]
+    leaves = [jnp.inf if getattr(material, f) is None else getattr(material, f) for f in MATERIAL_FIELDS]
+    leaves += [getattr(scene, f) for f in SCENE_FIELDS]
     shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in leaves))
     X = jnp.stack([jnp.broadcast_to(v, shape).reshape(-1) for v in leaves], axis=1)
     no_slip = _domain.concretely_inf(material.friction)

@@ -100,6 +100,8 @@ def sliding_status(ok, sliding, friction, required, status):
     None), friction < friction_required, flagged Status.SLIDING (its values stay the no-slip ones)."""
     if sliding is not None:
         return ok & sliding, status
+    if friction is None:  # no slip
+        return jnp.zeros_like(ok), status
     sliding = ok & (friction < required)
     return sliding, jnp.where(sliding, int(Status.SLIDING), status).astype(jnp.int32)
 

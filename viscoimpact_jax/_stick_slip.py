@@ -175,7 +175,7 @@ def _advance(method, p0, c):
     phases = c["phases"] + 1
     status = jnp.where(~at[_CONTACT_END] & ok & (phases >= MAX_PHASES), int(Status.MAX_STEPS_REACHED), status)
     return dict(
-        theta=theta, z=z, slip=(c["slip"] ^ at[_SWITCH]) | at[_PULL],
+        theta=theta, z=z, slip=(c["slip"] ^ at[_SWITCH]) | (at[_PULL] & ~p0["no_slip"]),
         sgn=jnp.where(to_slip, jnp.where(F_t < 0, -1.0, 1.0).astype(z.dtype), c["sgn"]),
         compressed=c["compressed"] | at[_COMPRESSION], checked=c["checked"] | at[_CHECK_END],
         pulling=c["pulling"] | at[_PULL],
