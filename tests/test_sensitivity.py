@@ -77,7 +77,7 @@ def test_to_frame_and_undefined_elasticity(example):
     S = vi.sensitivity(material, normal, outputs=("restitution", "v_tangential_exit"))
     df = S.to_frame()
     assert list(df.columns) == ["value", *ALL_FIELDS[:6], "friction", *ALL_FIELDS[6:]]
-    assert df.shape == (2, 12)
+    assert df.shape == (2, 13)
     assert df.loc[(0, "v_tangential_exit"), "value"] == 0.0
     assert np.isnan(df.loc[(0, "v_tangential_exit"), "E_storage"])  # ln(0) undefined: NaN, documented
     assert df.loc[(0, "restitution"), "spin"] == 0.0  # p = 0: elasticity 0
