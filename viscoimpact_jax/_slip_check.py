@@ -68,8 +68,7 @@ def closed_form_friction_required(s, normal, tang):
     t_c = _check_end(s, normal, tang)
 
     def ratio(t):
-        F_n, F_t = _forces(t, s, normal, tang)
-        return F_t / jnp.where(F_n > 0, F_n, 1.0)
+        return _forces_ratio(t, s, normal, tang)
 
     shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in jax.tree_util.tree_leaves((t_c, s, normal, tang))))
     step = jnp.broadcast_to(t_c / (GRID - 1), shape)

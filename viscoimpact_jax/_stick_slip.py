@@ -114,13 +114,15 @@ def _next_event(method, p, c):
     The event is picked by the secant estimate of each crossing inside the last step, located by Newton's
     method (``_rk.locate``), and picked again if another event turns out to cross before it: two locations
     per phase instead of one per event."""
+    from ._ode import THETA_WINDOW
+
     events = _events(method, p, c)
 
     def stop(z):
         return jnp.min(jnp.stack([jnp.where(armed, s(z), 1.0) for s, _, _, armed in events]))
 
     t, z, h, reason, _, _ = _rk.integrate_to_event(rhs, c["theta"], c["z"], p, stop, rtol=method.rtol,
-                                                   atol=method.atol, t_max=50.0, max_steps=method.max_steps, h0=0.01)
+                                                   atol=method.atol, t_max=THETA_WINDOW, max_steps=method.max_steps, h0=0.01)
     k1 = rhs(t, z, p)
     z_full = _rk.rk_step(rhs, t, z, h, p, k1)[0]
     g0 = jnp.stack([g(z) for _, g, _, _ in events])
