@@ -221,8 +221,11 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
         steps = min(max_steps, g.explore_steps_for(optimizer))
-        z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, g)
+        z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps,
+                                                              max_steps, g)
         sel = np.arange(n_s)
+        if data_x is pr.data:  # the ranking's compiled solve fits the same rows: reuse it
+            local = functools.partial(local, pad_to=cands.shape[0] * cands.shape[1])
         out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))
     out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out

@@ -82,45 +82,47 @@ def trust_region_step(H, g, radius):
     return jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0), inside
 
 
-def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config):
+def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None):
     """Minimise 0.5 |r(z)|^2 / n from z0 (1-D). Returns z, mean loss, |grad of the mean loss|, steps,
     loss history (max_steps,), like the L-BFGS loop of ``fit``, and whether it converged: the Gauss-Newton
     step from z is below xtol (scipy's ``xtol`` test), or |grad| < tol. It stops when the step is below
-    xtol, after max_steps, or when the trust radius collapses (no step lowers the cost). ``residual_fn(z) -> r`` (an array or a
-    pytree of arrays), traceable.
+    xtol, after max_steps (or ``limit``, a traced cap below it), or when the trust radius collapses (no step
+    lowers the cost). ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable.
 
-    The normal equations are evaluated under ``lax.cond`` only where a step is accepted: run it unbatched
-    (under ``vmap`` the cond evaluates both branches, which stays correct but is slower)."""
+    Each iteration evaluates the normal equations once, at the trial point, and the first iteration evaluates
+    them at z0: the program holds one copy of the forward-mode model. A copy for z0, a residual-only copy for
+    the trial cost and a ``lax.cond``-guarded one for accepted steps made the fit's Similarity programs
+    compile 2-3x slower (docs/architecture.md, "Measured design choices"); a rejected step now costs a
+    forward-mode pass instead of a residual evaluation, which under ``vmap`` (the multi-start fits) the cond
+    evaluated anyway."""
     n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
     eps = jnp.finfo(z0.dtype).eps
     xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
 
-    def cost_of(z):
-        cost = 0.5 * sum_of_squares(residual_fn(z))
-        return jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-
     def step(carry):
         z, H, g, cost, radius, k, hist, _, _ = carry
+        first = k < 0  # the evaluation at z0
         delta, _inside = trust_region_step(H, g, radius)
+        delta = jnp.where(first, 0.0, delta)
         step_norm = jnp.linalg.norm(delta)
         predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
         z_t = z + delta
-        cost_t = cost_of(z_t)
+        _, H_t, g_t, cost_t = normal_equations(residual_fn, z_t)
         # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative
         # for 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
         # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
-        noise = 16.0 * jnp.sqrt(n) * eps * cost
+        noise = 16.0 * jnp.sqrt(n) * eps * jnp.where(first, 0.0, cost)
         candidate = cost_t <= cost + noise
-        H_t, g_t = jax.lax.cond(candidate, lambda: normal_equations(residual_fn, z_t)[1:3], lambda: (H, g))
-        accept = (cost_t < cost - noise) | (candidate & (jnp.linalg.norm(g_t) < jnp.linalg.norm(g)))
+        accept = first | (cost_t < cost - noise) | (candidate & (jnp.linalg.norm(g_t) < jnp.linalg.norm(g)))
         rho = jnp.where(predicted > 0, (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0), -1.0)
         # below the noise the gain ratio is noise too: judge the model by the gradient test instead
         rho = jnp.where(predicted <= noise, jnp.where(accept, 1.0, 0.0), rho)
-        radius = jnp.where(rho < 0.25, 0.25 * step_norm,
-                           jnp.where((rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius))
+        radius = jnp.where(first, radius, jnp.where(rho < 0.25, 0.25 * step_norm, jnp.where(
+            (rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius)))
         z, H, g, cost = (jnp.where(accept, new, old) for new, old in ((z_t, z), (H_t, H), (g_t, g), (cost_t, cost)))
         gnorm = jnp.linalg.norm(g) / n
-        return z, H, g, cost, radius, k + 1, hist.at[k].set(cost / n), gnorm, moving(z, H, g)
+        hist = jnp.where(first, hist, hist.at[jnp.maximum(k, 0)].set(cost / n))
+        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, H, g)
 
     def moving(z, H, g):
         # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
@@ -129,16 +131,18 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config):
     def cond(carry):
         z, _, _, _, radius, k, _, _, still_moving = carry
         alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
-        return (k == 0) | ((k < max_steps) & still_moving & alive)
+        return (k <= 0) | ((k < (max_steps if limit is None else limit)) & still_moving & alive)
 
-    _, H0, g0, cost0 = normal_equations(residual_fn, z0)
     if config.initial_radius is None:
         norm0 = jnp.linalg.norm(z0)
         radius0 = jnp.where(norm0 > 0, norm0, 1.0)
     else:
         radius0 = jnp.asarray(config.initial_radius, z0.dtype)
+    k = z0.shape[0]
+    zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    init = (z0, H0, g0, cost0, radius0, jnp.asarray(0), hist, jnp.linalg.norm(g0) / n, moving(z0, H0, g0))
+    init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
+            jnp.asarray(True))
     z, _, g, cost, _, k, hist, gnorm, still_moving = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
     return z, cost / n, gnorm, k, hist, converged

@@ -20,7 +20,7 @@ from ._solvers import RESULTS, LevenbergMarquardt, Objective, Solution
 from ._transforms import PARAMETERS
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
-POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _local_fit)
+POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _finish_local)
 
 
 # --- the jitted solver --------------------------------------------------------------------------------
@@ -48,13 +48,15 @@ def _loss_jit(z, base, data, *, observables, method, param):
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
-def _solve(z0, base, data, tol, *, observables, method, param, optimizer, max_steps, progress=None) -> Solution:
-    """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``)."""
+def _solve(z0, base, data, tol, step_limit=None, *, observables, method, param, optimizer, max_steps,
+           progress=None) -> Solution:
+    """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``),
+    for at most max_steps steps (static: the history's length) or step_limit (traced), whichever is smaller."""
     objective = Objective(
         residuals=functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
                                     param=param),
         loss=functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param),
-        n_residuals=jnp.sum(data["mask"]))
+        n_residuals=jnp.sum(data["mask"]), step_limit=step_limit)
     return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
 
 
@@ -136,19 +138,29 @@ def ran_off(z, z0, param, runaway):
     return (abs(z - z0)[..., log_slots] > runaway).any(axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress",
-                                             "runaway"))
 def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
-               progress=None):
-    """The local fit from each row of Z0 in one device call: ``_solve``; a start whose log-slot moved by more
-    than e^runaway (or ``flagged``) gets an infinite loss; an optax result that passed its test is
-    polished (the polished point is kept only where it passes too), for the closed form only (through the
-    numerical method the polish doubled the compile time, docs/architecture.md "Measured design choices"; pass
-    ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``) at the start
-    with the lowest loss."""
-    z, loss, gnorm, steps, hist, code = _solve(Z0, base, data, tol, observables=observables, method=method,
-                                               param=param, optimizer=optimizer, max_steps=max_steps,
-                                               progress=progress)
+               progress=None, pad_to=None):
+    """The local fit from each row of Z0: ``_solve``, then ``_finish_local``. With ``pad_to``, the starts are
+    padded (with copies of the last) to that many rows, so that the fit reuses the globalisation's compiled
+    solve of as many candidates on the same rows instead of compiling one of its own."""
+    n = Z0.shape[0]
+    Zp = Z0 if pad_to is None or pad_to <= n else jnp.concatenate([Z0, jnp.repeat(Z0[-1:], pad_to - n, axis=0)])
+    solution = _solve(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables, method=method,
+                      param=param, optimizer=optimizer, max_steps=max_steps,
+                      progress=progress if optimizer.reports_progress else None)
+    solution = Solution(*(a[:n] for a in solution))
+    return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
+                         optimizer=optimizer, runaway=runaway)
+
+
+@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "runaway"))
+def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method, param, optimizer, runaway):
+    """The local fits' results in one device call: a start whose log-slot moved by more than e^runaway from Z0
+    (or ``flagged``) gets an infinite loss; an optax result that passed its test is polished (the polished point
+    is kept only where it passes too), for the closed form only (through the numerical method the polish doubled
+    the compile time, docs/architecture.md "Measured design choices"; pass ``optimizer=LevenbergMarquardt()``
+    there for the same test); the report (``_at_optimum``) at the start with the lowest loss."""
+    z, loss, gnorm, steps, hist, code = solution
     off = ran_off(z, Z0, param, runaway) | flagged
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
     if optimizer.polished and not method.expensive_to_compile:

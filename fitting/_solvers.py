@@ -6,6 +6,8 @@ A solver is a frozen (hashable) dataclass with
 - ``minimise_starts(objective, Z0, tol, max_steps, progress) -> Solution``: every row of Z0 (vmapped);
 - ``few_steps``: it converges in a few (5-10) steps, so the globalisation explores with a shorter budget;
 - ``polished``: its result is refined by Gauss-Newton steps (``LevenbergMarquardt``) where that is cheap;
+- ``reports_progress``: it calls ``progress(step, loss)`` (a solver that does not gets None, so that a fit with
+  and one without a progress callback share their compiled programs);
 - ``presolver()``: the solver for the globalisation's normal-only presolve.
 
 ``Solution.result`` holds a ``RESULTS`` code per start; ``fitting._fit`` turns the best start's code into a
@@ -42,11 +44,17 @@ class RESULTS(enum.IntEnum):
 
 class Objective(NamedTuple):
     """What a solver minimises: ``residuals(z)`` (a tuple of weighted-residual arrays), ``loss(z)`` = 0.5
-    |r|^2 / n_residuals (its own jitted function, with the gradient mode the method needs), n_residuals."""
+    |r|^2 / n_residuals (its own jitted function, with the gradient mode the method needs), n_residuals, and
+    step_limit: a traced cap on the steps, at most the static max_steps (None: max_steps), so that one compiled
+    solve serves both the globalisation's short fits and the local fit."""
 
     residuals: Callable
     loss: Callable
     n_residuals: Any
+    step_limit: Any = None
+
+    def limit(self, max_steps):
+        return max_steps if self.step_limit is None else jnp.minimum(self.step_limit, max_steps)
 
 
 class Solution(NamedTuple):
@@ -96,24 +104,25 @@ class LevenbergMarquardt(_Vmapped):
 
     few_steps = True
     polished = False
+    reports_progress = False
 
     def presolver(self):
         return self
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         z, loss, gnorm, k, hist, conv = _lm.solve(objective.residuals, z0, objective.n_residuals, tol, max_steps,
-                                                  self)
+                                                  self, objective.limit(max_steps))
         by_step = conv & ~(gnorm < tol)
         return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step))
 
     def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
-        if Z0.shape[0] == 1:  # unbatched: the solver's lax.cond then skips the Jacobian on rejected steps
+        if Z0.shape[0] == 1:  # unbatched: no start waits for the slowest one
             out = self.minimise(objective, Z0[0], tol, max_steps, progress)
             return jax.tree_util.tree_map(lambda a: a[None], out)
         return _Vmapped.minimise_starts(self, objective, Z0, tol, max_steps, progress)
 
 
-def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress):
+def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit=None):
     """Minimise ``fun`` from z_init with the optax optimiser ``opt`` in one while_loop, until |grad| < tol or
     max_steps; ``vg(z, state)`` gives (value, grad). Returns the point whose gradient passed where one did,
     else the latest iterate, with its loss, |grad|, steps and history."""
@@ -128,7 +137,7 @@ def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress):
 
     def cond(carry):
         _, _, k, _, _, gnorm = carry
-        return (k == 0) | ((k < max_steps) & (gnorm >= tol))
+        return (k == 0) | ((k < (max_steps if limit is None else limit)) & (gnorm >= tol))
 
     hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
     init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
@@ -148,6 +157,7 @@ class Optax(_Vmapped):
 
     few_steps = False
     polished = True
+    reports_progress = True
 
     def presolver(self):
         return LBFGS()
@@ -155,7 +165,8 @@ class Optax(_Vmapped):
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         opt = optax.with_extra_args_support(self.transformation)
         vg = jax.value_and_grad(objective.loss)
-        return _optax_loop(opt, lambda z, state: vg(z), objective.loss, z0, tol, max_steps, progress)
+        return _optax_loop(opt, lambda z, state: vg(z), objective.loss, z0, tol, max_steps, progress,
+                           objective.limit(max_steps))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +177,7 @@ class LBFGS(_Vmapped):
 
     few_steps = False
     polished = True
+    reports_progress = True
 
     def presolver(self):
         return self
@@ -173,7 +185,7 @@ class LBFGS(_Vmapped):
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         vg = optax.value_and_grad_from_state(objective.loss)
         return _optax_loop(optax.lbfgs(), lambda z, state: vg(z, state=state), objective.loss, z0, tol, max_steps,
-                           progress)
+                           progress, objective.limit(max_steps))
 
 
 def as_solver(optimizer):

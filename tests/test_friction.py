@@ -19,6 +19,7 @@ import pytest
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._example import paper_example
+from viscoimpact_jax._numerics import value_and_jacfwd
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import scipy_model  # noqa: E402
@@ -125,13 +126,14 @@ def test_jacobian_matches_central_differences_through_switches():
         return jnp.stack([r.v_tangential_exit, r.spin_exit])
 
     p0 = np.array([float(getattr(m, n)) if n != "v_tangential" else float(s.v_tangential) for n in names])
-    J = np.asarray(jax.jit(jax.jacfwd(f))(jnp.asarray(p0)))
-    fj = jax.jit(f)
-    for j in range(len(p0)):
-        h = 1e-5 * abs(p0[j])
-        e = np.zeros_like(p0)
-        e[j] = h
-        fd = (np.asarray(fj(jnp.asarray(p0 + e))) - np.asarray(fj(jnp.asarray(p0 - e)))) / (2 * h)
+    h = 1e-5 * np.abs(p0)
+    points = np.concatenate([p0[None], p0 + np.diag(h), p0 - np.diag(h)])
+    # one compiled program: the values at every point and the Jacobian (used at p0 only)
+    values, J = jax.jit(jax.vmap(lambda p: value_and_jacfwd(f, p)))(jnp.asarray(points))
+    values, J = np.asarray(values), np.asarray(J[0])
+    k = len(p0)
+    for j in range(k):
+        fd = (values[1 + j] - values[1 + k + j]) / (2 * h[j])
         np.testing.assert_allclose(J[:, j], fd, rtol=1e-5, err_msg=names[j])
 
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
-import diffrax
 import jax
 import jax.numpy as jnp
 
@@ -180,7 +179,10 @@ def _args(m, s, omega_x, omega_s):
 
 
 def _solve(method, rhs, args, y0, t0, t1, *, ts):
-    """diffrax Tsit5 solve saved at ts (trajectories)."""
+    """diffrax Tsit5 solve saved at ts (trajectories). diffrax is imported here: with equinox it costs 0.5 s
+    of a process's start, and only trajectories need it."""
+    import diffrax
+
     controller = diffrax.PIDController(rtol=method.rtol, atol=method.atol)
     adjoint = diffrax.ForwardMode() if method.mode == "forward" else diffrax.RecursiveCheckpointAdjoint()
     return diffrax.diffeqsolve(diffrax.ODETerm(rhs), diffrax.Tsit5(), t0, t1, 0.01, y0, args=args,

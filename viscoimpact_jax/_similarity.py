@@ -34,11 +34,11 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _dopri8
 from . import _similarity_table as _table
 from ._kinematics import rolling_velocity, total_tangential_velocity
 from ._material import Material
@@ -52,10 +52,9 @@ from ._scene import Scene
 _NORMAL = ("restitution", "T_end", "T_1", "X_m")
 
 ESTIMATE_SCALE = 0.1  # measured bound of (true error) / (summed embedded estimate): 0.07 (module docstring)
-_TABLEAU = diffrax.Dopri8.tableau
-_A = ((),) + tuple(tuple(float(a) for a in row) for row in _TABLEAU.a_lower)
-_B = tuple(float(b) for b in _TABLEAU.b_sol)
-_B_ERR = tuple(float(b) for b in _TABLEAU.b_error)
+_A = ((),) + _dopri8.A_LOWER  # diffrax.Dopri8's tableau (viscoimpact_jax/_dopri8.py)
+_B = _dopri8.B_SOL
+_B_ERR = _dopri8.B_ERROR
 _A_MATRIX = np.array([row + (0.0,) * (len(_B) - len(row)) for row in _A])
 
 
