@@ -3,7 +3,7 @@ session: the bare-JAX floor (`python -c "import jax, jax.numpy as jnp; jnp.zeros
 plain scipy script (the numpy closed form of benchmarks/numpy_model.py plus scipy least_squares) fitting the same
 file. Each CLI row runs cold (an empty persistent compilation cache) and then warm (the cache the cold run filled).
 
-Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods similarity,closed-form]
+Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods similarity,closed-form,numerical]
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--csv", default="data/impacts.csv")
     ap.add_argument("--repeat", type=int, default=2)
-    ap.add_argument("--methods", default="similarity,closed-form")
+    ap.add_argument("--methods", default="similarity,closed-form,numerical")
     args = ap.parse_args(argv)
     py = sys.executable
     cli = [py, "-m", "fitting.cli", "fit", args.csv, "--quiet"]

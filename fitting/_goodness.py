@@ -25,6 +25,9 @@ from ._covariance import observable_dof
 
 P_INADEQUATE = 1e-3  # p-values below this make a fit inadequate (chi^2 or a trend)
 MIN_TREND_ROWS = 10  # fewer observed rows: no trend test
+# residuals whose RMS is below this (in sigmas, or relative to the column's scale) reproduce the data to far better
+# than any measurement: their ranks follow the rounding of the model's evaluation, so they get no trend test
+TREND_FLOOR = 1e-9
 COVARIATES = ("v_normal", "incidence_angle", "radius")
 COVARIATE_TEXT = {"v_normal": "v_normal", "incidence_angle": "the incidence angle", "radius": "the radius"}
 
@@ -143,6 +146,8 @@ def _trends(residuals, covs):
     out = []
     for o, r in residuals.items():
         seen = ~np.isnan(r)
+        if not seen.any() or np.sqrt(np.mean(r[seen] ** 2)) < max(TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps):
+            continue
         for c in COVARIATES:
             x = covs[c][seen]
             if seen.sum() < MIN_TREND_ROWS or np.unique(x).size < 3:

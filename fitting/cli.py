@@ -41,14 +41,16 @@ def compilation_cache_dir(environ=None):
 
 def _enable_compilation_cache() -> None:
     """Turn on JAX's persistent compilation cache (before the first JAX operation): a second run of the same
-    job skips XLA compilation. Programs that compile in under 0.2 s are not worth a disk entry."""
+    job skips XLA compilation. Every program is cached, however fast it compiles: with JAX's default floor
+    (1 s) or 0.2 s the small ones (the CSV's unpacking, the p-values' special functions) were compiled again
+    in every run, 0.9 s of a warm fit (docs/architecture.md, "Measured design choices")."""
     import jax
 
     path = compilation_cache_dir()
     if path is None:
         return
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def cmd_example(args) -> int:

@@ -565,3 +565,12 @@ def test_cli_method_numerical(tmp_path, monkeypatch, capsys):
     assert data["method"]["name"] == "Numerical" and data["adequate"] is True
     assert data["parameters"]["E_storage"] == pytest.approx(5e6, rel=1e-4)
     assert data["parameters"]["E_loss"] == pytest.approx(0.6e6, rel=1e-4)
+
+
+def test_rounding_level_residuals_get_no_trend_test():
+    """Residuals that rise perfectly with v_normal are a trend at 1e-3 and rounding at 1e-15 (a noise-free fit)."""
+    v = np.linspace(0.5, 3.0, 30)
+    covs = {"v_normal": v, "incidence_angle": np.linspace(1.0, 60.0, 30), "radius": np.full(30, 0.01)}
+    for size, flagged in ((1e-3, True), (1e-15, False)):
+        g = _goodness.assess({"restitution": size * (v - v.mean())}, {"restitution": False}, 2, covs)
+        assert (g.adequate is False) == flagged and (len(g.trends) > 0) == flagged, size
