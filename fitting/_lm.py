@@ -39,13 +39,26 @@ def normal_equations(residual_fn, z):
     """r(z), H = J^T J, g = J^T r and the cost 0.5 |r|^2 (inf where not finite), from one forward-mode pass.
     r may be a pytree of arrays (the fit's: one per observable); J^T is formed leaf by leaf, (k, N_leaf)."""
     r, T = value_and_tangents(residual_fn, z)
+    return (r, *_normal_from_tangents(r, T, z))
+
+
+def _normal_from_tangents(r, T, z):
     r_leaves = [x.reshape(-1) for x in jax.tree_util.tree_leaves(r)]
     T_leaves = [t.reshape(z.shape[0], -1) for t in jax.tree_util.tree_leaves(T)]
     H = sum(t @ t.T for t in T_leaves)
     g = sum(t @ x for t, x in zip(T_leaves, r_leaves))
     cost = 0.5 * sum_of_squares(r)
     ok = jnp.isfinite(cost) & jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(g))
-    return r, H, g, jnp.where(ok, cost, jnp.inf)
+    return H, g, jnp.where(ok, cost, jnp.inf)
+
+
+def _evaluate(residual_fn, z, has_aux):
+    """H, g, cost at z, and (r, J^T, aux) there: aux is residual_fn's second output with has_aux, else ()."""
+    if has_aux:
+        (r, aux), (T, _) = value_and_tangents(residual_fn, z)
+    else:
+        (r, T), aux = value_and_tangents(residual_fn, z), ()
+    return _normal_from_tangents(r, T, z), (r, T, aux)
 
 
 def _gauss_newton(H, g):
@@ -82,12 +95,15 @@ def trust_region_step(H, g, radius):
     return jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0), inside
 
 
-def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None):
+def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
     """Minimise 0.5 |r(z)|^2 / n from z0 (1-D). Returns z, mean loss, |grad of the mean loss|, steps,
     loss history (max_steps,), like the L-BFGS loop of ``fit``, and whether it converged: the Gauss-Newton
     step from z is below xtol (scipy's ``xtol`` test), or |grad| < tol. It stops when the step is below
     xtol, after max_steps (or ``limit``, a traced cap below it), or when the trust radius collapses (no step
-    lowers the cost). ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable.
+    lowers the cost). ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable. With ``end_init``
+    (zeros shaped as (r, J^T leaf by leaf, aux), which the caller knows: tracing the model for them would cost
+    as much as tracing the fit) it returns (r, aux), and a seventh output holds (r, J^T, aux) at the returned z:
+    the fit's report reads them there instead of compiling another forward-mode pass of the model.
 
     Each iteration evaluates the normal equations once, at the trial point, and the first iteration evaluates
     them at z0: the program holds one copy of the forward-mode model. A copy for z0, a residual-only copy for
@@ -97,17 +113,19 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None)
     evaluated anyway."""
     n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
     eps = jnp.finfo(z0.dtype).eps
+    has_aux = end_init is not None
     xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
 
     def step(carry):
-        z, H, g, cost, radius, k, hist, _, _ = carry
+        z, H, g, cost, radius, k, hist, _, _, end = carry
         first = k < 0  # the evaluation at z0
         delta, _inside = trust_region_step(H, g, radius)
         delta = jnp.where(first, 0.0, delta)
         step_norm = jnp.linalg.norm(delta)
         predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
         z_t = z + delta
-        _, H_t, g_t, cost_t = normal_equations(residual_fn, z_t)
+        (H_t, g_t, cost_t), end_t = _evaluate(residual_fn, z_t, has_aux)
+        end_t = end_t if has_aux else ()
         # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative
         # for 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
         # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
@@ -119,17 +137,18 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None)
         rho = jnp.where(predicted <= noise, jnp.where(accept, 1.0, 0.0), rho)
         radius = jnp.where(first, radius, jnp.where(rho < 0.25, 0.25 * step_norm, jnp.where(
             (rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius)))
-        z, H, g, cost = (jnp.where(accept, new, old) for new, old in ((z_t, z), (H_t, H), (g_t, g), (cost_t, cost)))
+        z, H, g, cost, end = jax.tree_util.tree_map(lambda new, old: jnp.where(accept, new, old),
+                                                    (z_t, H_t, g_t, cost_t, end_t), (z, H, g, cost, end))
         gnorm = jnp.linalg.norm(g) / n
         hist = jnp.where(first, hist, hist.at[jnp.maximum(k, 0)].set(cost / n))
-        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, H, g)
+        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, H, g), end
 
     def moving(z, H, g):
         # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
         return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
 
     def cond(carry):
-        z, _, _, _, radius, k, _, _, still_moving = carry
+        z, _, _, _, radius, k, _, _, still_moving, _ = carry
         alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
         return (k <= 0) | ((k < (max_steps if limit is None else limit)) & still_moving & alive)
 
@@ -141,8 +160,10 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None)
     k = z0.shape[0]
     zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
+    end0 = end_init if has_aux else ()
     init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
-            jnp.asarray(True))
-    z, _, g, cost, _, k, hist, gnorm, still_moving = jax.lax.while_loop(cond, step, init)
+            jnp.asarray(True), end0)
+    z, _, g, cost, _, k, hist, gnorm, still_moving, end = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
-    return z, cost / n, gnorm, k, hist, converged
+    out = z, cost / n, gnorm, k, hist, converged
+    return out + (end,) if has_aux else out

@@ -52,12 +52,26 @@ def _solve(z0, base, data, tol, step_limit=None, *, observables, method, param, 
            progress=None) -> Solution:
     """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``),
     for at most max_steps steps (static: the history's length) or step_limit (traced), whichever is smaller."""
-    objective = Objective(
-        residuals=functools.partial(_residuals_at, base=base, data=data, observables=observables, method=method,
-                                    param=param),
-        loss=functools.partial(_loss_jit, base=base, data=data, observables=observables, method=method, param=param),
-        n_residuals=jnp.sum(data["mask"]), step_limit=step_limit)
+    kw = dict(base=base, data=data, observables=observables, method=method, param=param)
+    objective = Objective(residuals=functools.partial(_residuals_at, **kw), loss=functools.partial(_loss_jit, **kw),
+                          n_residuals=jnp.sum(data["mask"]), step_limit=step_limit,
+                          with_report=(functools.partial(_residuals_and_report, **kw),
+                                       _report_zeros(z0.shape[-1], data, observables)))
     return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
+
+
+def _residuals_and_report(z, base, data, observables, method, param):
+    """The weighted residuals at z and, as aux, what the report needs besides them: the predictions (a tuple,
+    one (n_rows,) array per observable) and the rows' Status codes (as floats)."""
+    pred, status = statuses(param.material(z, base, dtype=data["obs"].dtype), data, observables, method)
+    return weighted(pred, status == 0, data), (pred, status.astype(z.dtype))
+
+
+def _report_zeros(k, data, observables):
+    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``."""
+    n, dt = data["obs"].shape[1], data["obs"].dtype
+    rows = tuple(jnp.zeros(n, dt) for _ in observables)
+    return rows, tuple(jnp.zeros((k, n), dt) for _ in observables), (rows, jnp.zeros(n, dt))
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -66,9 +80,8 @@ def _jacobian_parts(z, base, data, *, observables, method, param):
     arrays; forward mode, the k tangents batched on the leading axis), with the residuals and the
     predictions at z (tuples of (n_rows,) arrays)."""
     def f(zz):
-        pred, status = statuses(param.material(zz, base, dtype=data["obs"].dtype), data, observables, method)
-        return weighted(pred, status == 0, data), pred, status.astype(zz.dtype)
-    (r, pred, status), (T, _, _) = value_and_tangents(f, z)
+        return _residuals_and_report(zz, base, data, observables, method, param)
+    (r, (pred, status)), (T, _) = value_and_tangents(f, z)
     return T, r, pred, status
 
 
@@ -95,6 +108,11 @@ def _at_optimum(z, Z, base, data, *, observables, method, param):
     observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
     and at every point of Z (5, ...)."""
     T, r, pred, status = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    return _report_arrays(z, Z, base, param, T, r, pred, status)
+
+
+def _report_arrays(z, Z, base, param, T, r, pred, status):
+    """``_at_optimum``'s dict from J^T, the residuals, predictions and Status codes at z."""
     at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
     return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status,
             "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
@@ -148,7 +166,7 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
     solution = _solve(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables, method=method,
                       param=param, optimizer=optimizer, max_steps=max_steps,
                       progress=progress if optimizer.reports_progress else None)
-    solution = Solution(*(a[:n] for a in solution))
+    solution = jax.tree_util.tree_map(lambda a: a[:n], solution)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
                          optimizer=optimizer, runaway=runaway)
 
@@ -160,19 +178,25 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
     is kept only where it passes too), for the closed form only (through the numerical method the polish doubled
     the compile time, docs/architecture.md "Measured design choices"; pass ``optimizer=LevenbergMarquardt()``
     there for the same test); the report (``_at_optimum``) at the start with the lowest loss."""
-    z, loss, gnorm, steps, hist, code = solution
+    z, loss, gnorm, steps, hist, code, at_end = solution
     off = ran_off(z, Z0, param, runaway) | flagged
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
     if optimizer.polished and not method.expensive_to_compile:
         # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T J's condition
         # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
         # away from the optimum
-        zp, lp, gp, kp, _, cp = _solve(z, base, data, tol, observables=observables, method=method, param=param,
-                                       optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
+        zp, lp, gp, kp, _, cp, _ = _solve(z, base, data, tol, observables=observables, method=method, param=param,
+                                          optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
         use = jnp.isfinite(loss) & RESULTS.converged(code) & RESULTS.converged(cp)
         z = jnp.where(use[:, None], zp, z)
         loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)
         code = jnp.where(use, cp, code)
-    report = _at_optimum(z[jnp.argmin(loss)], z, base, data, observables=observables, method=method, param=param)
+        at_end = None  # the polished points moved
+    best = jnp.argmin(loss)
+    if at_end is None:
+        report = _at_optimum(z[best], z, base, data, observables=observables, method=method, param=param)
+    else:  # the solver's own last evaluation at each start's end point: no model pass of its own here
+        r, T, (pred, status) = jax.tree_util.tree_map(lambda a: a[best], at_end)
+        report = _report_arrays(z[best], z, base, param, T, r, pred, status)
     return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "result": code,
             "runaway": off, "report": report}

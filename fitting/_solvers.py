@@ -52,6 +52,9 @@ class Objective(NamedTuple):
     loss: Callable
     n_residuals: Any
     step_limit: Any = None
+    # with_report: (z -> (r, aux), zeros shaped as (r, J^T, aux)); a solver that can returns them at its end
+    # point in Solution.at_end (fitting._lm.solve), None where it cannot
+    with_report: Any = None
 
     def limit(self, max_steps):
         return max_steps if self.step_limit is None else jnp.minimum(self.step_limit, max_steps)
@@ -67,6 +70,7 @@ class Solution(NamedTuple):
     steps: Any
     history: Any
     result: Any
+    at_end: Any = None  # (r, J^T, aux) at z where the objective asked for them and the solver provides them
 
 
 def _code(loss, gnorm, tol, converged_by_step):
@@ -110,10 +114,11 @@ class LevenbergMarquardt(_Vmapped):
         return self
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
-        z, loss, gnorm, k, hist, conv = _lm.solve(objective.residuals, z0, objective.n_residuals, tol, max_steps,
-                                                  self, objective.limit(max_steps))
+        fn, end_init = objective.with_report or (objective.residuals, None)
+        z, loss, gnorm, k, hist, conv, *at_end = _lm.solve(fn, z0, objective.n_residuals, tol, max_steps, self,
+                                                           objective.limit(max_steps), end_init)
         by_step = conv & ~(gnorm < tol)
-        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step))
+        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step), at_end[0] if at_end else None)
 
     def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
         if Z0.shape[0] == 1:  # unbatched: no start waits for the slowest one
