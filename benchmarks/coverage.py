@@ -9,7 +9,9 @@ residuals) over noise draws, at two points:
 Closed form for data and fits (so that only the noise differs between draws); 2 % noise with sigma columns.
 Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2) standard errors (Gauss-
 Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
-(bootstrap). Run: python benchmarks/coverage.py [--draws 100] [--boot 200]
+(bootstrap), or within the posterior's 68 % (95 %) interval (NUTS, with --posterior N samples per chain, 2 chains,
+N/2 warm-up; the [bayes] extra). Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
+[--points example,edge]
 """
 
 from __future__ import annotations
@@ -47,25 +49,31 @@ def design(material, radii, density, n=60, seed=7):
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
-def coverage(material, radii, density, draws, n_boot):
+def coverage(material, radii, density, draws, n_boot, n_posterior=0):
     sc, obs = design(material, radii, density)
-    truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS}
-    hits = {m: {1: [], 2: []} for m in ("Gauss-Newton", "bootstrap-cases", "bootstrap-residuals")}
+    truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"}  # no slip
+    kinds = ("cases", "residuals") if n_boot else ()
+    names = ("Gauss-Newton",) + tuple(f"bootstrap-{k}" for k in kinds) + (("posterior-nuts",) if n_posterior else ())
+    hits = {m: {1: [], 2: []} for m in names}
     for d in range(draws):
         rng = np.random.default_rng(1000 + d)
         sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
         imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
                                                              for k, v in obs.items()})
         res = fitting.fit(imp, method=CF)
-        boots = {kind: fitting.bootstrap(imp, n=n_boot, kind=kind, result=res, seed=d) for kind in ("cases", "residuals")}
+        boots = {f"bootstrap-{kind}": fitting.bootstrap(imp, n=n_boot, kind=kind, result=res, seed=d) for kind in kinds}
+        if n_posterior:
+            boots["posterior-nuts"] = fitting.sample_posterior(imp, num_samples=n_posterior,
+                                                               num_warmup=n_posterior // 2, chains=2, seed=d,
+                                                               result=res)
         for k, t in truth.items():
             s = res.std_errors[k]
             for z in (1, 2):
                 hits["Gauss-Newton"][z].append(bool(abs(res.parameters[k] - t) <= z * s) if math.isfinite(s) else False)
-            for kind, b in boots.items():
+            for name, b in boots.items():
                 q = b.intervals[k]
-                hits[f"bootstrap-{kind}"][1].append(q["p16"] <= t <= q["p84"])
-                hits[f"bootstrap-{kind}"][2].append(q["p2.5"] <= t <= q["p97.5"])
+                hits[name][1].append(q["p16"] <= t <= q["p84"])
+                hits[name][2].append(q["p2.5"] <= t <= q["p97.5"])
     return {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()}
 
 
@@ -73,6 +81,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--draws", type=int, default=100)
     ap.add_argument("--boot", type=int, default=200)
+    ap.add_argument("--posterior", type=int, default=0, help="NUTS samples per chain (0: no posterior)")
+    ap.add_argument("--points", default="example,edge")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
     print(f"{args.draws} noise draws of 60 impacts, 2 % noise, closed form, {args.boot} bootstrap refits per draw, "
@@ -80,8 +90,10 @@ def main(argv=None):
     print("| point | error bars | 1-sigma coverage | 2-sigma coverage |")
     print("|---|---|---|---|")
     for name, (material, radii, density) in points().items():
+        if name not in args.points.split(","):
+            continue
         t0 = time.perf_counter()
-        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot).items():
+        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot, args.posterior).items():
             print(f"| {name} | {method} | {c1:.3f} | {c2:.3f} |")
         print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->")
 
