@@ -90,7 +90,8 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
     zn = _solve(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
-                method=method, param=param.with_free(normal_slots), optimizer=optimizer.presolver(), max_steps=g.normal_steps)[0]
+                method=method, param=param.with_free(normal_slots), optimizer=optimizer.presolver(), max_steps=g.normal_steps,
+                progress=None)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
     if "log_E" in normal_slots and "log_k_p" in free:
@@ -158,7 +159,7 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     n_s, n_c, k = cands.shape
     z, loss = _solve(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr, np.asarray(steps, np.int32),
                      observables=pr.observables, method=method, param=pr.param, optimizer=optimizer,
-                     max_steps=max_steps, progress=None)[:2]  # progress named, as the local fit names it
+                     max_steps=max_steps, progress=None)[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate

@@ -142,12 +142,12 @@ def _observable_fits(residuals, sigma_given, n_params):
     return out
 
 
-def _trends(residuals, covs):
+def _trends(residuals, covs, per):
     out = []
     for o, r in residuals.items():
-        seen = ~np.isnan(r)
-        if not seen.any() or np.sqrt(np.mean(r[seen] ** 2)) < max(TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps):
+        if not per[o].rms >= max(TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps):  # NaN (no row) fails too
             continue
+        seen = ~np.isnan(r)
         for c in COVARIATES:
             x = covs[c][seen]
             if seen.sum() < MIN_TREND_ROWS or np.unique(x).size < 3:
@@ -179,7 +179,7 @@ def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, app
     covariates (``covariates``), whether the method is an approximation of the model's equations (the closed
     form), and the rows the method cannot produce or that are invalid at the optimum."""
     per = _observable_fits(residuals, sigma_given, n_params)
-    trends = _trends(residuals, covs)
+    trends = _trends(residuals, covs, per)
     problems = []
     if unreachable:
         problems.append(f"{len(unreachable)} row(s) ask for observations the method cannot produce at any "

@@ -53,11 +53,11 @@ def _normal_from_tangents(r, T, z):
 
 
 def _evaluate(residual_fn, z, has_aux):
-    """H, g, cost at z, and (r, J^T, aux) there: aux is residual_fn's second output with has_aux, else ()."""
-    if has_aux:
-        (r, aux), (T, _) = value_and_tangents(residual_fn, z)
-    else:
-        (r, T), aux = value_and_tangents(residual_fn, z), ()
+    """H, g, cost at z, and with has_aux (residual_fn returns (r, aux)) also (r, J^T, aux) there, else ()."""
+    if not has_aux:
+        r, T = value_and_tangents(residual_fn, z)
+        return _normal_from_tangents(r, T, z), ()
+    (r, aux), (T, _) = value_and_tangents(residual_fn, z)
     return _normal_from_tangents(r, T, z), (r, T, aux)
 
 
@@ -125,7 +125,6 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
         predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
         z_t = z + delta
         (H_t, g_t, cost_t), end_t = _evaluate(residual_fn, z_t, has_aux)
-        end_t = end_t if has_aux else ()
         # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative
         # for 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
         # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
@@ -160,9 +159,8 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     k = z0.shape[0]
     zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    end0 = end_init if has_aux else ()
     init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
-            jnp.asarray(True), end0)
+            jnp.asarray(True), end_init if has_aux else ())
     z, _, g, cost, _, k, hist, gnorm, still_moving, end = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
     out = z, cost / n, gnorm, k, hist, converged

@@ -49,9 +49,11 @@ def _loss_jit(z, base, data, *, observables, method, param):
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
 def _solve(z0, base, data, tol, step_limit=None, *, observables, method, param, optimizer, max_steps,
-           progress=None) -> Solution:
+           progress) -> Solution:
     """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``),
-    for at most max_steps steps (static: the history's length) or step_limit (traced), whichever is smaller."""
+    for at most max_steps steps (static: the history's length) or step_limit (traced), whichever is smaller.
+    ``progress`` has no default: jit keys its cache on which keywords a call names, so a call that left it out
+    compiled apart from one that passed None."""
     kw = dict(base=base, data=data, observables=observables, method=method, param=param)
     objective = Objective(residuals=functools.partial(_residuals_at, **kw), loss=functools.partial(_loss_jit, **kw),
                           n_residuals=jnp.sum(data["mask"]), step_limit=step_limit,
@@ -186,7 +188,7 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
         # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol ~1e-6
         # away from the optimum
         zp, lp, gp, kp, _, cp, _ = _solve(z, base, data, tol, observables=observables, method=method, param=param,
-                                          optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS)
+                                          optimizer=LevenbergMarquardt(), max_steps=POLISH_STEPS, progress=None)
         use = jnp.isfinite(loss) & RESULTS.converged(code) & RESULTS.converged(cp)
         z = jnp.where(use[:, None], zp, z)
         loss, gnorm, steps = jnp.where(use, lp, loss), jnp.where(use, gp, gnorm), steps + jnp.where(use, kp, 0)

@@ -127,9 +127,9 @@ class LevenbergMarquardt(_Vmapped):
         return _Vmapped.minimise_starts(self, objective, Z0, tol, max_steps, progress)
 
 
-def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit=None):
+def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
     """Minimise ``fun`` from z_init with the optax optimiser ``opt`` in one while_loop, until |grad| < tol or
-    max_steps; ``vg(z, state)`` gives (value, grad). Returns the point whose gradient passed where one did,
+    ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). Returns the point whose gradient passed where one did,
     else the latest iterate, with its loss, |grad|, steps and history."""
     def step(carry):
         z, state, k, hist, _, _ = carry
@@ -142,7 +142,7 @@ def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit=None):
 
     def cond(carry):
         _, _, k, _, _, gnorm = carry
-        return (k == 0) | ((k < (max_steps if limit is None else limit)) & (gnorm >= tol))
+        return (k == 0) | ((k < limit) & (gnorm >= tol))
 
     hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
     init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
