@@ -37,7 +37,9 @@ def points():
     ex = vi.Material.from_poisson(2e6, 0.2, 0.5, 0.2, math.sqrt(2.0))
     E = 10e9
     edge = vi.Material(E, 0.05 * E, 0.4 * E, 0.08 * E, 1.2)
-    return {"example": (ex, (0.005, 0.015), 7800.0), "edge": (edge, (0.002, 0.01), 7800.0)}
+    valley = vi.Material(30e6, 1.5e6, 18e6, 10.8e6, 0.9)
+    return {"example": (ex, (0.005, 0.015), 7800.0), "valley": (valley, (0.002, 0.01), 7800.0),
+            "edge": (edge, (0.002, 0.01), 7800.0)}
 
 
 def design(material, radii, density, n=60, seed=7):
@@ -55,6 +57,7 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0):
     kinds = ("cases", "residuals") if n_boot else ()
     names = ("Gauss-Newton",) + tuple(f"bootstrap-{k}" for k in kinds) + (("posterior-nuts",) if n_posterior else ())
     hits = {m: {1: [], 2: []} for m in names}
+    flagged = 0
     for d in range(draws):
         rng = np.random.default_rng(1000 + d)
         sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
@@ -66,6 +69,7 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0):
             boots["posterior-nuts"] = fitting.sample_posterior(imp, num_samples=n_posterior,
                                                                num_warmup=n_posterior // 2, chains=2, seed=d,
                                                                result=res)
+            flagged += bool(boots["posterior-nuts"].diagnostics["warnings"])
         for k, t in truth.items():
             s = res.std_errors[k]
             for z in (1, 2):
@@ -74,6 +78,8 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0):
                 q = b.intervals[k]
                 hits[name][1].append(q["p16"] <= t <= q["p84"])
                 hits[name][2].append(q["p2.5"] <= t <= q["p97.5"])
+    if n_posterior:
+        print(f"<!-- posterior: {flagged} of {draws} draws warned (fitting.PosteriorWarning) -->")
     return {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()}
 
 
@@ -85,6 +91,7 @@ def main(argv=None):
     ap.add_argument("--points", default="example,edge")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
+    warnings.simplefilter("ignore", fitting.PosteriorWarning)  # counted per point instead
     print(f"{args.draws} noise draws of 60 impacts, 2 % noise, closed form, {args.boot} bootstrap refits per draw, "
           f"{os.cpu_count()} cores; nominal coverage 0.683 (1 sigma) and 0.954 (2 sigma)\n")
     print("| point | error bars | 1-sigma coverage | 2-sigma coverage |")

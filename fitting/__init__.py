@@ -16,6 +16,7 @@ from ._models import Comparison as Comparison
 from ._rate_fit import RateFitResult as RateFitResult
 from ._models import compare_models as compare_models
 from ._models import fit_rate_model as fit_rate_model
+from ._posterior import PosteriorWarning as PosteriorWarning
 from ._posterior import sample_posterior as sample_posterior
 from ._result import FitResult as FitResult
 from ._sweep import Sweep as Sweep

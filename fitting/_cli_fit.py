@@ -77,9 +77,11 @@ def _posterior(args, impacts, result) -> dict:
     from ._cli_common import UsageError
 
     try:
-        from ._posterior import corner_plot, sample_posterior
-        post = sample_posterior(impacts, num_samples=args.samples, num_warmup=args.warmup, chains=args.chains,
-                                result=result, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
+        from ._posterior import PosteriorWarning, corner_plot, sample_posterior
+        with warnings.catch_warnings():  # printed below, with the diagnostics
+            warnings.simplefilter("ignore", PosteriorWarning)
+            post = sample_posterior(impacts, num_samples=args.samples, num_warmup=args.warmup, chains=args.chains,
+                                    result=result, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
     except ImportError as e:
         raise UsageError(str(e)) from None
     except ValueError as e:
@@ -88,6 +90,8 @@ def _posterior(args, impacts, result) -> dict:
     d = post.diagnostics
     print(f"NUTS: {d['chains']} chains x {d['num_samples']} samples after {d['num_warmup']} warm-up; divergences "
           f"{d['divergences']}; r_hat max {max(d['r_hat'].values()):.3f}; n_eff min {min(d['n_eff'].values()):.0f}")
+    for w in d["warnings"]:
+        print(f"warning: {w}")
     if args.plot:
         path = os.path.splitext(args.plot)[0] + ".corner.png"
         corner_plot(post, path)

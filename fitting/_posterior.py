@@ -14,6 +14,7 @@ k_p over 0.1-10, each s_j over 1e-3-1e3; ``priors`` replaces any of them by (low
 from __future__ import annotations
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -28,6 +29,35 @@ PRIOR_BOUNDS = {"E_storage": (1e3, 1e12), "tan_E": (1e-4, 1.0 / 3.0), "G_storage
 SLOT_PRIOR = {"log_E": "E_storage", "logit_tan_E": "tan_E", "log_G": "G_storage", "logit_tan_G": "tan_G",
               "log_k_p": "k_p"}
 INSTALL = "pip install 'viscoimpact-jax[bayes]'  (or: pip install numpyro)"
+
+
+R_HAT_MAX = 1.01  # Vehtari et al. (2021), "Rank-normalization, folding, and localization", Bayesian Analysis
+N_EFF_MIN = 100
+
+
+class PosteriorWarning(UserWarning):
+    """NUTS samples that do not describe the posterior: chains that have not mixed, too few effective
+    samples, or divergent transitions."""
+
+
+def sampler_warnings(d) -> list:
+    """What makes the posterior's intervals untrustworthy, from the diagnostics of ``sample_posterior``."""
+    out = []
+    bad = {k: v for k, v in d["r_hat"].items() if not v <= R_HAT_MAX}
+    if bad:
+        worst = max(bad, key=bad.get)
+        out.append(f"the chains have not mixed: r_hat {bad[worst]:.3f} > {R_HAT_MAX} for {worst} "
+                   f"({', '.join(sorted(bad))}); the posterior may have several modes or a ridge the chains did "
+                   "not cross. Run more warm-up and samples, or fix a parameter the data do not determine")
+    low = {k: v for k, v in d["n_eff"].items() if not v >= N_EFF_MIN}
+    if low:
+        worst = min(low, key=low.get)
+        out.append(f"too few effective samples: n_eff {low[worst]:.0f} < {N_EFF_MIN} for {worst}; "
+                   "the intervals' tails are noise. Take more samples")
+    if d["divergences"]:
+        out.append(f"{d['divergences']} divergent transitions: the sampler skipped regions of high curvature, "
+                   "so the intervals may miss them")
+    return out
 
 
 def _numpyro():
@@ -106,10 +136,13 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     p = res.parameters
     start = {"E_storage": p["E_storage"], "tan_E": p["E_loss"] / p["E_storage"], "G_storage": p["G_storage"],
              "tan_G": p["G_loss"] / p["G_storage"], "k_p": p["k_p"]}
-    init = {SLOT_PRIOR[s]: math.log(min(max(start[SLOT_PRIOR[s]], bounds[SLOT_PRIOR[s]][0] * 1.01),
-                                        bounds[SLOT_PRIOR[s]][1] * 0.99)) for s in pr.param.free}
-    mcmc = MCMC(NUTS(_model, init_strategy=init_to_value(values=init), dense_mass=True), num_warmup=num_warmup,
-                num_samples=num_samples, num_chains=chains, chain_method="vectorized", progress_bar=False)
+    init = {SLOT_PRIOR[s]: _inside(math.log(start[SLOT_PRIOR[s]]), bounds[SLOT_PRIOR[s]]) for s in pr.param.free}
+    init.update(_noise_start(pr, sigma_given, bounds, method))
+    sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, method)
+    kernel = NUTS(_model, init_strategy=init_to_value(values=init), dense_mass=[sites],
+                  inverse_mass_matrix={sites: inverse_mass})
+    mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=chains, chain_method="vectorized",
+                progress_bar=False)
     mcmc.run(jax.random.PRNGKey(seed), pr.base, pr.data, pr.observables, method, pr.param, sigma_given, bounds,
              extra_fields=("diverging",))
     grouped = mcmc.get_samples(group_by_chain=True)
@@ -122,7 +155,63 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
                    "n_eff": {k: float(v["n_eff"]) for k, v in stats.items()},
                    "divergences": int(np.sum(mcmc.get_extra_fields()["diverging"])),
                    "chains": chains, "num_warmup": num_warmup, "num_samples": num_samples}
+    diagnostics["warnings"] = sampler_warnings(diagnostics)
+    for w in diagnostics["warnings"]:
+        warnings.warn(w, PosteriorWarning, stacklevel=2)
     return summarise(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
+
+
+def _inside(u, bound):
+    """u = log(value) moved 1 % inside the log-uniform prior's (low, high)."""
+    lo, hi = math.log(bound[0]), math.log(bound[1])
+    return min(max(u, lo + 0.01 * (hi - lo)), hi - 0.01 * (hi - lo))
+
+
+def _noise_start(pr, sigma_given, bounds, method):
+    """log s_j of each observable without sigmas at the fit's optimum: the RMS of its scaled residuals."""
+    r = _residuals_at(jnp.asarray(pr.z0), pr.base, pr.data, pr.observables, method, pr.param)
+    out = {}
+    for j, o in enumerate(pr.observables):
+        if not sigma_given[j]:
+            n = max(float(np.sum(np.asarray(pr.data["mask"][j]))), 1.0)
+            rms = math.sqrt(float(np.sum(np.asarray(r[j]) ** 2)) / n)
+            out[f"log_noise_{o}"] = _inside(math.log(max(rms, 1e-300)), bounds["noise_scale"])
+    return out
+
+
+def _initial_mass(pr, sigma_given, bounds, init, method):
+    """The sites and a dense inverse mass matrix for NUTS's unconstrained coordinates y (numpyro maps each
+    log-uniform site u = log(value) in (a, b) as u = a + (b - a) sigmoid(y)): the Gauss-Newton covariance at
+    the optimum, (J^T W J + prior precision)^-1 in u, moved to y by du/dy = (u - a)(b - u) / (b - a).
+
+    The prior term, the inverse of the uniform prior's variance (b - a)^2 / 12, keeps a direction that the
+    data do not determine at the prior's width, so that the chains can travel along it. Started from the
+    identity instead, a short warm-up does not adapt to a ridge far longer than it is wide (measured in
+    docs/fitting.md)."""
+    free = pr.param.free
+    names = [SLOT_PRIOR[s] for s in free]
+    u0 = jnp.asarray([init[n] for n in names], pr.z0.dtype)
+
+    def r_of_u(u):
+        z = jnp.stack([_slot_from_log(s, u[i]) for i, s in enumerate(free)])
+        return jnp.concatenate(_residuals_at(z, pr.base, pr.data, pr.observables, method, pr.param))
+
+    J = np.asarray(jax.jacfwd(r_of_u)(u0), np.float64)
+    n_rows = pr.data["mask"].shape[1]
+    noise = [o for j, o in enumerate(pr.observables) if not sigma_given[j]]
+    w = np.concatenate([np.full(n_rows, 1.0 if sigma_given[j] else math.exp(-2 * init[f"log_noise_{o}"]))
+                        for j, o in enumerate(pr.observables)])
+    k = len(names) + len(noise)
+    precision = np.zeros((k, k))
+    precision[:len(names), :len(names)] = (J * w[:, None]).T @ J
+    for i, o in enumerate(noise):
+        precision[len(names) + i, len(names) + i] = 2.0 * float(np.sum(np.asarray(pr.data["mask"][pr.observables.index(o)])))
+    sites = names + [f"log_noise_{o}" for o in noise]
+    ab = [tuple(math.log(b) for b in bounds["noise_scale" if s.startswith("log_noise_") else s]) for s in sites]
+    precision += np.diag([12.0 / (b - a) ** 2 for a, b in ab])
+    du_dy = np.array([(init[s] - a) * (b - init[s]) / (b - a) for s, (a, b) in zip(sites, ab)])
+    cov_y = np.linalg.inv(precision) / np.outer(du_dy, du_dy)
+    return tuple(sites), jnp.asarray(0.5 * (cov_y + cov_y.T))
 
 
 def corner_plot(intervals, path) -> None:

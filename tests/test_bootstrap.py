@@ -117,6 +117,7 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
     post = fitting.sample_posterior(imp, **kw)
     d = post.diagnostics
     assert post.method == "posterior-nuts" and d["divergences"] == 0 and max(d["r_hat"].values()) < 1.05
+    assert d["warnings"] == [], d
     for k in ("E_storage", "E_loss"):
         assert post.std_errors[k] == pytest.approx(res.std_errors[k], rel=0.10), k
     assert fitting.sample_posterior(imp, **kw).intervals == post.intervals
@@ -144,3 +145,12 @@ def test_cli_posterior_without_numpyro_exits_2_with_the_pip_command(normal_only,
     rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--fix", "k_p=1.2",
                                 "--posterior")
     assert rc == 2 and "pip install 'viscoimpact-jax[bayes]'" in err
+
+
+def test_short_chains_warn_that_the_posterior_is_not_sampled(normal_only):
+    """2 chains of 30 samples after 10 warm-up cannot give 100 effective samples: the result says so, in its
+    diagnostics and as a PosteriorWarning."""
+    imp, res = normal_only
+    with pytest.warns(fitting.PosteriorWarning, match="too few effective samples"):
+        post = fitting.sample_posterior(imp, num_samples=30, num_warmup=10, chains=2, result=res, fix={"k_p": 1.2})
+    assert any("n_eff" in w for w in post.diagnostics["warnings"])
