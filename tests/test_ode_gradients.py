@@ -41,16 +41,20 @@ def _points(example):
     return rows_with_changes(*example, POINTS.values())
 
 
-def _fd_batched(f_batched, P, rel_step=1e-5):
-    """Central differences of f at each row of P, all perturbations in one vmapped call."""
+def _fd_points(P, rel_step=1e-5):
+    """The central-difference perturbations of each row of P: (2 n d, d) points and the steps H (n, d)."""
     n, d = P.shape
     H = np.where(P != 0, rel_step * np.abs(P), rel_step)
     plus = P[:, None, :] + np.eye(d)[None] * H[:, None, :]
     minus = P[:, None, :] - np.eye(d)[None] * H[:, None, :]
-    both = np.concatenate([plus.reshape(-1, d), minus.reshape(-1, d)])
-    out = np.asarray(f_batched(jnp.asarray(both)))
+    return np.concatenate([plus.reshape(-1, d), minus.reshape(-1, d)]), H
+
+
+def _fd_from(out, H):
+    """Central differences (n, outputs, fields) from f at the points of ``_fd_points``."""
+    n, d = H.shape
     fp, fm = out[: n * d].reshape(n, d, -1), out[n * d:].reshape(n, d, -1)
-    return np.moveaxis((fp - fm) / (2 * H[:, :, None]), 1, 2)  # (n, outputs, fields)
+    return np.moveaxis((fp - fm) / (2 * H[:, :, None]), 1, 2)
 
 
 @pytest.mark.parametrize("contact_end", ["overlap", "force"])
@@ -66,10 +70,10 @@ def test_jacfwd_matches_central_differences(example, contact_end):
     g = bench_accuracy.grid(40, seed=3)
     G = np.stack([g[k] for k in ALL_FIELDS], axis=1)
     rows = np.vstack([P, elastic[None], G])
-    F = jax.jit(jax.vmap(f))
     J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(rows)))
-    J_fd = _fd_batched(F, P)
-    values = np.asarray(F(jnp.asarray(rows)))
+    perturbed, H = _fd_points(P)
+    out = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(np.vstack([rows, perturbed]))))  # one program for both
+    values, J_fd = out[: len(rows)], _fd_from(out[len(rows):], H)
     assert np.isfinite(J_ad).all() and np.isfinite(values).all()
     assert values[len(P), 0] == pytest.approx(1.0, abs=1e-9)
     for i, name in enumerate(POINTS):
