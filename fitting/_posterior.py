@@ -137,8 +137,10 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     start = {"E_storage": p["E_storage"], "tan_E": p["E_loss"] / p["E_storage"], "G_storage": p["G_storage"],
              "tan_G": p["G_loss"] / p["G_storage"], "k_p": p["k_p"]}
     init = {SLOT_PRIOR[s]: _inside(math.log(start[SLOT_PRIOR[s]]), bounds[SLOT_PRIOR[s]]) for s in pr.param.free}
-    init.update(_noise_start(pr, sigma_given, bounds, method))
-    sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, method)
+    r, J = _linearised(pr, init, method)
+    n_obs = np.sum(np.asarray(pr.data["mask"]), axis=1).astype(np.float64)
+    init.update(_noise_start(r, n_obs, pr, sigma_given, bounds))
+    sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, J, n_obs)
     kernel = NUTS(_model, init_strategy=init_to_value(values=init), dense_mass=[sites],
                   inverse_mass_matrix={sites: inverse_mass})
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=chains, chain_method="vectorized",
@@ -167,19 +169,29 @@ def _inside(u, bound):
     return min(max(u, lo + 0.01 * (hi - lo)), hi - 0.01 * (hi - lo))
 
 
-def _noise_start(pr, sigma_given, bounds, method):
+def _linearised(pr, init, method):
+    """The weighted residuals (a tuple, one array per observable) and their Jacobian (rows, slots) with
+    respect to u = log(parameter) of the free slots, at ``init``: one forward-mode pass."""
+    free = pr.param.free
+    u0 = jnp.asarray([init[SLOT_PRIOR[s]] for s in free], pr.z0.dtype)
+
+    def r_of_u(u):
+        z = jnp.stack([_slot_from_log(s, u[i]) for i, s in enumerate(free)])
+        r = _residuals_at(z, pr.base, pr.data, pr.observables, method, pr.param)
+        return jnp.concatenate(r), r
+
+    J, r = jax.jacfwd(r_of_u, has_aux=True)(u0)
+    return tuple(np.asarray(x, np.float64) for x in r), np.asarray(J, np.float64)
+
+
+def _noise_start(r, n_obs, pr, sigma_given, bounds):
     """log s_j of each observable without sigmas at the fit's optimum: the RMS of its scaled residuals."""
-    r = _residuals_at(jnp.asarray(pr.z0), pr.base, pr.data, pr.observables, method, pr.param)
-    out = {}
-    for j, o in enumerate(pr.observables):
-        if not sigma_given[j]:
-            n = max(float(np.sum(np.asarray(pr.data["mask"][j]))), 1.0)
-            rms = math.sqrt(float(np.sum(np.asarray(r[j]) ** 2)) / n)
-            out[f"log_noise_{o}"] = _inside(math.log(max(rms, 1e-300)), bounds["noise_scale"])
-    return out
+    return {f"log_noise_{o}": _inside(math.log(max(math.sqrt(float(np.sum(r[j] ** 2)) / max(n_obs[j], 1.0)),
+                                                   1e-300)), bounds["noise_scale"])
+            for j, o in enumerate(pr.observables) if not sigma_given[j]}
 
 
-def _initial_mass(pr, sigma_given, bounds, init, method):
+def _initial_mass(pr, sigma_given, bounds, init, J, n_obs):
     """The sites and a dense inverse mass matrix for NUTS's unconstrained coordinates y (numpyro maps each
     log-uniform site u = log(value) in (a, b) as u = a + (b - a) sigmoid(y)): the Gauss-Newton covariance at
     the optimum, (J^T W J + prior precision)^-1 in u, moved to y by du/dy = (u - a)(b - u) / (b - a).
@@ -188,25 +200,16 @@ def _initial_mass(pr, sigma_given, bounds, init, method):
     data do not determine at the prior's width, so that the chains can travel along it. Started from the
     identity instead, a short warm-up does not adapt to a ridge far longer than it is wide (measured in
     docs/fitting.md)."""
-    free = pr.param.free
-    names = [SLOT_PRIOR[s] for s in free]
-    u0 = jnp.asarray([init[n] for n in names], pr.z0.dtype)
-
-    def r_of_u(u):
-        z = jnp.stack([_slot_from_log(s, u[i]) for i, s in enumerate(free)])
-        return jnp.concatenate(_residuals_at(z, pr.base, pr.data, pr.observables, method, pr.param))
-
-    J = np.asarray(jax.jacfwd(r_of_u)(u0), np.float64)
+    names = [SLOT_PRIOR[s] for s in pr.param.free]
     n_rows = pr.data["mask"].shape[1]
-    noise = [o for j, o in enumerate(pr.observables) if not sigma_given[j]]
+    noise = [j for j in range(len(pr.observables)) if not sigma_given[j]]
+    sites = names + [f"log_noise_{pr.observables[j]}" for j in noise]
     w = np.concatenate([np.full(n_rows, 1.0 if sigma_given[j] else math.exp(-2 * init[f"log_noise_{o}"]))
                         for j, o in enumerate(pr.observables)])
-    k = len(names) + len(noise)
-    precision = np.zeros((k, k))
+    precision = np.zeros((len(sites), len(sites)))
     precision[:len(names), :len(names)] = (J * w[:, None]).T @ J
-    for i, o in enumerate(noise):
-        precision[len(names) + i, len(names) + i] = 2.0 * float(np.sum(np.asarray(pr.data["mask"][pr.observables.index(o)])))
-    sites = names + [f"log_noise_{o}" for o in noise]
+    for i, j in enumerate(noise):
+        precision[len(names) + i, len(names) + i] = 2.0 * n_obs[j]  # Fisher information of log s_j
     ab = [tuple(math.log(b) for b in bounds["noise_scale" if s.startswith("log_noise_") else s]) for s in sites]
     precision += np.diag([12.0 / (b - a) ** 2 for a, b in ab])
     du_dy = np.array([(init[s] - a) * (b - init[s]) / (b - a) for s, (a, b) in zip(sites, ab)])
