@@ -92,8 +92,10 @@ class _Vmapped:
 class LevenbergMarquardt(_Vmapped):
     """Trust-region Levenberg-Marquardt on the weighted residuals (``fitting._lm``), the default solver.
 
-    initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents);
-    None: |z0| (or 1 when z0 = 0), as scipy's ``least_squares``.
+    initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents): 1 lets
+    the first step change a modulus by up to a factor e; it doubles after each step the model predicts well.
+    None: |z0| (or 1 when z0 = 0), scipy's ``least_squares`` rule, which in these coordinates (|z0| ~ 25 for
+    moduli of 1e7 Pa) lets the first step jump to a far valley (docs/architecture.md, "Measured design choices").
     xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more; at
     least 16 eps of the dtype (float32: 1.9e-6).
     Converged: |grad| < tol, or the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol
@@ -103,7 +105,7 @@ class LevenbergMarquardt(_Vmapped):
     (steps of 1e-14 in z).
     """
 
-    initial_radius: float | None = None
+    initial_radius: float | None = 1.0
     xtol: float = 1e-10
 
     few_steps = True

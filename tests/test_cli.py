@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import subprocess
 import tempfile
 import sys
@@ -14,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # the CLI's persistent compilation cache goes to a folder of this test session, never the user's ~/.cache
 CACHE_DIR = tempfile.mkdtemp(prefix="viscoimpact-test-cache-")
+atexit.register(shutil.rmtree, CACHE_DIR, True)
 
 
 def run_cli(*args, cwd=None):

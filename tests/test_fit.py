@@ -169,11 +169,14 @@ NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
 
 
 def test_numerical_method_noise_free_and_two_percent_noise():
-    """Data from the numerical model, fitted with it: exact recovery, then 2 % noise within 3 sigma."""
+    """Data from the numerical model, fitted with it and the default optimiser (Levenberg-Marquardt, not
+    globalised: Numerical is expensive to compile): exact recovery, then 2 % noise within 3 sigma. With
+    scipy's first trust radius, |z0| ~ 25 in log-moduli, the noisy fit's first step left for a far valley
+    (E' = 6.8 kPa, k_p = 3850) and ended not converged at 12 times the optimum's loss."""
     sc, obs = truth_observations(sc=scenes(12, seed=5), method=NUMERICAL)
-    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL), TRUTH)
+    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL), TRUTH)
     noisy, sig = _noisy(obs, np.random.default_rng(42))
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
     assert res.converged, res.status
     for k, v in TRUTH.items():
         se = res.std_errors[k]
