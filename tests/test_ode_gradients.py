@@ -57,6 +57,11 @@ def _fd_from(out, H):
     return np.moveaxis((fp - fm) / (2 * H[:, :, None]), 1, 2)
 
 
+# jax.jacfwd at the worked example (the first row of _points), per contact end, from the test below: the
+# reverse-mode test compares with it instead of compiling another forward-mode program of the integrator
+_EXAMPLE_JACOBIAN = {}
+
+
 @pytest.mark.parametrize("contact_end", ["overlap", "force"])
 def test_jacfwd_matches_central_differences(example, contact_end):
     """Every observable w.r.t. every Material and Scene field, at every named point, to 1e-4 (elasticities).
@@ -71,6 +76,7 @@ def test_jacfwd_matches_central_differences(example, contact_end):
     G = np.stack([g[k] for k in ALL_FIELDS], axis=1)
     rows = np.vstack([P, elastic[None], G])
     J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(rows)))
+    _EXAMPLE_JACOBIAN[contact_end] = J_ad[0]
     perturbed, H = _fd_points(P)
     out = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(np.vstack([rows, perturbed]))))  # one program for both
     values, J_fd = out[: len(rows)], _fd_from(out[len(rows):], H)
@@ -83,7 +89,10 @@ def test_jacfwd_matches_central_differences(example, contact_end):
 def test_reverse_mode_matches_forward_mode(example):
     """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example."""
     p = jnp.asarray(_points(example)[0])
-    fwd = np.asarray(jax.jit(jax.jacfwd(_observables(vi.Numerical(**TIGHT))))(p))[[0, 4]]
+    J = _EXAMPLE_JACOBIAN.get("overlap")
+    if J is None:  # run on its own
+        J = np.asarray(jax.jit(jax.jacfwd(_observables(vi.Numerical(**TIGHT))))(p))
+    fwd = J[[0, 4]]
     rev_f = _observables(vi.Numerical(mode="reverse", **TIGHT))
     rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(p)  # restitution + 1e3 v_t_exit
     np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd[0] + 1e3 * fwd[1]), rtol=1e-8, atol=1e-20)
