@@ -99,7 +99,8 @@ def _model(base, data, observables, method, param, sigma_given, bounds):
 
 
 def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500, chains: int = 2, seed: int = 0,
-                     method=None, fix=None, tie_poisson=None, priors=None, result=None):
+                     method=None, fix=None, tie_poisson=None, priors=None, result=None,
+                     adapt_mass_matrix: bool = False):
     """NUTS samples of the fit's posterior (numpyro, ``[bayes]`` extra); the module docstring gives the
     likelihood and the default priors.
 
@@ -111,6 +112,10 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
         priors: name -> (low, high) of a log-uniform prior, for E_storage, tan_E, G_storage, tan_G, k_p,
             noise_scale.
         result: the ``FitResult`` whose optimum starts the chains.
+        adapt_mass_matrix: re-estimate the mass matrix from the warm-up draws (numpyro's windowed adaptation).
+            False (default): the chains keep the prior-regularised Gauss–Newton one and adapt the step size
+            only. On 200 well-determined rows (benchmarks/bench_bootstrap.py's data, 2 chains of 500 after
+            250 warm-up) the re-estimate lowered n_eff of tan_E from 750 to 23 and took 85 s against 18 s.
     Returns ``Intervals`` (method "posterior-nuts") with diagnostics: r_hat and n_eff per sampled parameter,
     the number of divergent transitions.
     """
@@ -142,7 +147,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     init.update(_noise_start(r, n_obs, pr, sigma_given, bounds))
     sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, J, n_obs)
     kernel = NUTS(_model, init_strategy=init_to_value(values=init), dense_mass=[sites],
-                  inverse_mass_matrix={sites: inverse_mass})
+                  inverse_mass_matrix={sites: inverse_mass}, adapt_mass_matrix=adapt_mass_matrix)
     mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=chains, chain_method="vectorized",
                 progress_bar=False)
     mcmc.run(jax.random.PRNGKey(seed), pr.base, pr.data, pr.observables, method, pr.param, sigma_given, bounds,
