@@ -1,8 +1,10 @@
 """Posterior sampling of the constant-modulus fit with NUTS (numpyro, the optional ``[bayes]`` extra).
 
-numpyro was picked over blackjax: it ships the warm-up (step size and mass matrix adaptation), several chains,
-and the diagnostics (split r_hat, effective sample size, divergences) that a user needs to judge the samples;
-with blackjax those would be hand-written here.
+numpyro was picked over blackjax: it ships the warm-up (step size and mass matrix adaptation) in its NUTS kernel,
+the model's transforms to unconstrained coordinates, and the diagnostics (split r_hat, effective sample size)
+that a user needs to judge the samples; with blackjax those would be hand-written here. The chains run in one
+jitted program of numpyro's functional kernel (``_run_chains``) rather than its ``MCMC`` driver, which
+compiles afresh in every call (docs/fitting.md).
 
 Likelihood: Gaussian in the weighted residuals of the fit (``fitting._loss``): with sigma columns,
 -0.5 sum r^2; for an observable without, its residuals (scaled by the column's RMS) get a noise scale s_j of
@@ -13,8 +15,10 @@ k_p over 0.1-10, each s_j over 1e-3-1e3; ``priors`` replaces any of them by (low
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -121,7 +125,6 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     """
     _numpyro()  # a clear ImportError with the pip command when the extra is missing
     from numpyro.diagnostics import summary
-    from numpyro.infer import MCMC, NUTS, init_to_value
 
     from ._fit import _Problem, fit
 
@@ -146,13 +149,11 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     n_obs = np.sum(np.asarray(pr.data["mask"]), axis=1).astype(np.float64)
     init.update(_noise_start(r, n_obs, pr, sigma_given, bounds))
     sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, J, n_obs)
-    kernel = NUTS(_model, init_strategy=init_to_value(values=init), dense_mass=[sites],
-                  inverse_mass_matrix={sites: inverse_mass}, adapt_mass_matrix=adapt_mass_matrix)
-    mcmc = MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, num_chains=chains, chain_method="vectorized",
-                progress_bar=False)
-    mcmc.run(jax.random.PRNGKey(seed), pr.base, pr.data, pr.observables, method, pr.param, sigma_given, bounds,
-             extra_fields=("diverging",))
-    grouped = mcmc.get_samples(group_by_chain=True)
+    spec = _ChainSpec(pr.observables, method, pr.param, sigma_given, tuple(sorted(bounds.items())), sites,
+                      num_warmup, num_samples, adapt_mass_matrix)
+    keys = jax.random.split(jax.random.PRNGKey(seed), chains)
+    init_values = {k: jnp.asarray(v, pr.z0.dtype) for k, v in init.items()}
+    grouped, diverging = jax.device_get(_run_chains(keys, init_values, inverse_mass, pr.base, pr.data, spec=spec))
     stats = summary({k: np.asarray(v) for k, v in grouped.items()}, group_by_chain=True)
     flat = {k: np.asarray(v).reshape(-1) for k, v in grouped.items()}
     Z = np.stack([np.asarray(_slot_from_log(s, jnp.asarray(flat[SLOT_PRIOR[s]]))) for s in pr.param.free], axis=-1)
@@ -160,12 +161,63 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     samples = {k: np.asarray(params[k], dtype=np.float64) for k in PARAMETERS if k in res.parameters}
     diagnostics = {"r_hat": {k: float(v["r_hat"]) for k, v in stats.items()},
                    "n_eff": {k: float(v["n_eff"]) for k, v in stats.items()},
-                   "divergences": int(np.sum(mcmc.get_extra_fields()["diverging"])),
+                   "divergences": int(np.sum(diverging)),
                    "chains": chains, "num_warmup": num_warmup, "num_samples": num_samples}
     diagnostics["warnings"] = sampler_warnings(diagnostics)
     for w in diagnostics["warnings"]:
         warnings.warn(w, PosteriorWarning, stacklevel=2)
     return summarise(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
+
+
+class _ChainSpec(NamedTuple):
+    """What ``_run_chains`` compiles for (hashable): the model's static arguments, the prior bounds as sorted
+    (name, (low, high)) items, the sites of the dense mass matrix, the chains' lengths and the adaptation."""
+
+    observables: tuple
+    method: Any
+    param: Any
+    sigma_given: tuple
+    bounds: tuple
+    sites: tuple
+    num_warmup: int
+    num_samples: int
+    adapt_mass_matrix: bool
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _run_chains(keys, init_values, inverse_mass, base, data, *, spec):
+    """NUTS chains (numpyro's ``hmc`` kernel, vmapped over ``keys``) from ``init_values`` (the sites' values),
+    with the dense ``inverse_mass`` over ``spec.sites`` in numpyro's unconstrained coordinates: the samples
+    of every site, (chains, num_samples), and the divergent transitions (chains, num_samples).
+
+    One compiled program per ``spec`` and data shape, reused by later calls: numpyro's ``MCMC`` driver builds
+    its kernel and loop afresh in each run, and the process kept every one compiled (about 1200 memory maps
+    and 60 MB per posterior; Linux's limit of 65530 maps ended a process after about 50 posteriors)."""
+    from numpyro.infer.hmc import hmc
+    from numpyro.infer.util import constrain_fn, potential_energy, unconstrain_fn
+
+    def model(b, d):
+        _model(b, d, spec.observables, spec.method, spec.param, spec.sigma_given, dict(spec.bounds))
+
+    args = (base, data)
+    init_kernel, sample_kernel = hmc(potential_fn_gen=lambda *a: functools.partial(potential_energy, model, a, {}),
+                                     algo="NUTS")
+    y0 = unconstrain_fn(model, args, {}, init_values)
+
+    def chain(key):
+        state = init_kernel(y0, spec.num_warmup, inverse_mass_matrix={spec.sites: inverse_mass},
+                            dense_mass=[spec.sites], adapt_mass_matrix=spec.adapt_mass_matrix, model_args=args,
+                            rng_key=key)
+
+        def step(s, _):
+            s = sample_kernel(s, model_args=args)
+            return s, (s.z, s.diverging)
+
+        state = jax.lax.fori_loop(0, spec.num_warmup, lambda _, s: sample_kernel(s, model_args=args), state)
+        _, (y, diverging) = jax.lax.scan(step, state, None, length=spec.num_samples)
+        return jax.vmap(lambda yy: constrain_fn(model, args, {}, yy))(y), diverging
+
+    return jax.vmap(chain)(keys)
 
 
 def _inside(u, bound):
