@@ -11,7 +11,7 @@ Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2
 Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
 (bootstrap), or within the posterior's 68 % (95 %) interval (NUTS, with --posterior N samples per chain, 2 chains,
 N/2 warm-up; the [bayes] extra). Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
-[--points example,edge]
+[--points example,edge] [--adapt-mass-matrix]
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def design(material, radii, density, n=60, seed=7):
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
-def coverage(material, radii, density, draws, n_boot, n_posterior=0):
+def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=False):
     sc, obs = design(material, radii, density)
     truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"}  # no slip
     kinds = ("cases", "residuals") if n_boot else ()
@@ -68,7 +68,7 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0):
         if n_posterior:
             boots["posterior-nuts"] = fitting.sample_posterior(imp, num_samples=n_posterior,
                                                                num_warmup=n_posterior // 2, chains=2, seed=d,
-                                                               result=res)
+                                                               result=res, adapt_mass_matrix=adapt_mass_matrix)
             flagged += bool(boots["posterior-nuts"].diagnostics["warnings"])
         for k, t in truth.items():
             s = res.std_errors[k]
@@ -89,6 +89,8 @@ def main(argv=None):
     ap.add_argument("--boot", type=int, default=200)
     ap.add_argument("--posterior", type=int, default=0, help="NUTS samples per chain (0: no posterior)")
     ap.add_argument("--points", default="example,edge")
+    ap.add_argument("--adapt-mass-matrix", action="store_true",
+                    help="let the posterior's warm-up re-estimate the mass matrix (sample_posterior's option)")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
     warnings.simplefilter("ignore", fitting.PosteriorWarning)  # counted per point instead
@@ -100,7 +102,8 @@ def main(argv=None):
         if name not in args.points.split(","):
             continue
         t0 = time.perf_counter()
-        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot, args.posterior).items():
+        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot, args.posterior,
+                                               args.adapt_mass_matrix).items():
             print(f"| {name} | {method} | {c1:.3f} | {c2:.3f} |")
         print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->")
 

@@ -34,15 +34,15 @@ COVARIATE_TEXT = {"v_normal": "v_normal", "incidence_angle": "the incidence angl
 
 def chi2_sf(chi2: float, dof: float) -> float:
     """P(X >= chi2) for X ~ chi^2(dof): the regularised upper incomplete gamma Q(dof / 2, chi2 / 2)."""
-    from jax.scipy.special import gammaincc
+    from scipy.special import gammaincc  # on the host: jax.scipy's compiled a program in every process
 
-    return float(gammaincc(np.float64(dof) / 2.0, np.float64(chi2) / 2.0))
+    return float(gammaincc(dof / 2.0, chi2 / 2.0))
 
 
 def spearman(x, y) -> tuple[float, float]:
     """Spearman's rank correlation rho of x and y (average ranks for ties) and its two-sided p-value from
     t = rho sqrt((n - 2) / (1 - rho^2)) with n - 2 degrees of freedom."""
-    from jax.scipy.special import betainc
+    from scipy.special import betainc
 
     rx, ry = (pd.Series(np.asarray(v, float)).rank().to_numpy() for v in (x, y))
     rx, ry = rx - rx.mean(), ry - ry.mean()
@@ -54,7 +54,7 @@ def spearman(x, y) -> tuple[float, float]:
     if abs(rho) == 1.0:
         return rho, 0.0
     t2 = rho**2 * df / (1.0 - rho**2)
-    return rho, float(betainc(np.float64(df) / 2.0, np.float64(0.5), np.float64(df / (df + t2))))
+    return rho, float(betainc(df / 2.0, 0.5, df / (df + t2)))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,6 +15,7 @@ import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._lm import sum_of_squares, value_and_tangents
+from ._serialized import serialised
 from ._loss import residuals, statuses, weighted
 from ._solvers import RESULTS, LevenbergMarquardt, Objective, Solution
 from ._transforms import PARAMETERS
@@ -164,11 +165,11 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
     padded (with copies of the last) to that many rows, so that the fit reuses the globalisation's compiled
     solve of as many candidates on the same rows instead of compiling one of its own."""
     n = Z0.shape[0]
-    Zp = Z0 if pad_to is None or pad_to <= n else jnp.concatenate([Z0, jnp.repeat(Z0[-1:], pad_to - n, axis=0)])
+    xp = np if isinstance(Z0, np.ndarray) else jnp  # host starts are padded on the host: no compiled program
+    Zp = Z0 if pad_to is None or pad_to <= n else xp.concatenate([Z0, xp.repeat(Z0[-1:], pad_to - n, axis=0)])
     solution = _solve(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables, method=method,
                       param=param, optimizer=optimizer, max_steps=max_steps,
                       progress=progress if optimizer.reports_progress else None)
-    solution = jax.tree_util.tree_map(lambda a: a[:n], solution)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
                          optimizer=optimizer, runaway=runaway)
 
@@ -179,7 +180,9 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
     (or ``flagged``) gets an infinite loss; an optax result that passed its test is polished (the polished point
     is kept only where it passes too), for the closed form only (through the numerical method the polish doubled
     the compile time, docs/architecture.md "Measured design choices"; pass ``optimizer=LevenbergMarquardt()``
-    there for the same test); the report (``_at_optimum``) at the start with the lowest loss."""
+    there for the same test); the report (``_at_optimum``) at the start with the lowest loss. ``solution``
+    may hold more starts than Z0 (``_local_fit``'s padding): those beyond Z0's are dropped."""
+    solution = jax.tree_util.tree_map(lambda a: a[:Z0.shape[0]], solution)
     z, loss, gnorm, steps, hist, code, at_end = solution
     off = ran_off(z, Z0, param, runaway) | flagged
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
@@ -202,3 +205,11 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
         report = _report_arrays(z[best], z, base, param, T, r, pred, status)
     return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "result": code,
             "runaway": off, "report": report}
+
+
+# the programs a fit runs from the host: stored and reloaded across processes where the CLI enables it
+_solve = serialised(_solve, ("observables", "method", "param", "optimizer", "max_steps", "progress"))
+_slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
+_parameters_jit = serialised(_parameters_jit, ("param",))
+_grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
+_finish_local = serialised(_finish_local, ("observables", "method", "param", "optimizer", "runaway"))

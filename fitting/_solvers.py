@@ -73,6 +73,9 @@ class Solution(NamedTuple):
     at_end: Any = None  # (r, J^T, aux) at z where the objective asked for them and the solver provides them
 
 
+jax.export.register_namedtuple_serialization(Solution, serialized_name="viscoimpact.fitting.Solution")
+
+
 def _code(loss, gnorm, tol, converged_by_step):
     """The RESULTS code from the end point's loss and gradient and the solver's own step test."""
     return jnp.where(~jnp.isfinite(loss), RESULTS.nonfinite,

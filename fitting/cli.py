@@ -6,8 +6,9 @@ input (one line naming the file, row and column, or the parameter and its bound)
 rows; the report says which), or ``simulate --strict`` met invalid rows. Anything else is a bug: exit 1 with
 a traceback.
 
-JAX's persistent compilation cache is on for the CLI (``compilation_cache_dir``): VISCOIMPACT_CACHE_DIR names
-the folder, VISCOIMPACT_CACHE_DIR=off turns it off."""
+JAX's persistent compilation cache is on for the CLI (``compilation_cache_dir``), and the fit's programs are
+stored there as exported programs (``fitting._serialized``): VISCOIMPACT_CACHE_DIR names the folder,
+VISCOIMPACT_CACHE_DIR=off turns both off."""
 
 from __future__ import annotations
 
@@ -46,7 +47,10 @@ def _enable_compilation_cache() -> None:
     in every run, 0.9 s of a warm fit (docs/architecture.md, "Measured design choices")."""
     import jax
 
+    from . import _serialized
+
     path = compilation_cache_dir()
+    _serialized.enable(path)  # the fit's programs, stored traced and lowered next to the cache (None: off)
     if path is None:
         return
     jax.config.update("jax_compilation_cache_dir", path)

@@ -11,6 +11,8 @@ import tempfile
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -33,6 +35,44 @@ def test_compilation_cache_dir_resolution():
     assert compilation_cache_dir({"VISCOIMPACT_CACHE_DIR": "off", "XDG_CACHE_HOME": "/c"}) is None
     assert compilation_cache_dir({"XDG_CACHE_HOME": "/c"}) == os.path.join("/c", "viscoimpact")
     assert compilation_cache_dir({}) == os.path.join(os.path.expanduser("~"), ".cache", "viscoimpact")
+
+
+def test_serialised_programs_round_trip(tmp_path):
+    """fitting._serialized: a program is exported to the folder on first use and loaded from it later, with the
+    plain jitted function's results; a damaged file is exported again; traced arguments and a callable static
+    argument bypass it."""
+    import functools
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting import _serialized
+
+    @functools.partial(jax.jit, static_argnames=("power",))
+    def f(x, d, *, power):
+        return {"y": jnp.sum(x**power) + d["a"], "z": (x * d["a"],)}
+
+    g = _serialized.serialised(f, ("power",))
+    x, d = np.linspace(0.0, 1.0, 7), {"a": np.float32(2.0)}
+    want = jax.device_get(f(x, d, power=3))
+    try:
+        _serialized.enable(str(tmp_path))
+        got = jax.device_get(g(x, d, power=3))
+        files = list((tmp_path / "programs").glob("*.jax"))
+        assert len(files) == 1
+        _serialized.enable(str(tmp_path))  # a new process: nothing loaded yet
+        assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, jax.device_get(g(x, d, power=3)), want))
+        files[0].write_bytes(b"damaged")
+        _serialized.enable(str(tmp_path))
+        assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
+        assert jax.grad(lambda xx: g(xx, d, power=3)["y"])(x) == pytest.approx(3 * x**2)
+        h = _serialized.serialised(jax.jit(lambda v, *, op: op(v), static_argnames=("op",)), ("op",))
+        assert np.array_equal(np.asarray(h(x, op=jnp.sin)), np.asarray(jnp.sin(x)))
+        assert len(list((tmp_path / "programs").glob("*.jax"))) == 1  # a callable has no stable key: not stored
+    finally:
+        _serialized.enable(None)
+    assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, got, want))
 
 
 def test_example_table_json_and_plot(tmp_path):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
-from test_cli import ROOT, run_cli
+from pathlib import Path
+
+from test_cli import CACHE_DIR, ROOT, run_cli
 
 
 def test_fit_bundled_data_exit_0_json_plot(tmp_path):
@@ -23,6 +25,14 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
         assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
+    # a second run loads the programs the first stored (fitting._serialized) and must give the same fit
+    assert list((Path(CACHE_DIR) / "programs").glob("*.jax"))
+    again = tmp_path / "again.json"
+    p = run_cli("fit", "data/impacts.csv", "--json", str(again), "--quiet")
+    assert p.returncode == 0, p.stderr
+    second = json.loads(again.read_text())
+    for key in ("parameters", "std_errors", "loss", "chi2", "n_steps"):
+        assert second[key] == data[key], key
 
 
 def test_fit_closed_form_warns_in_one_line(tmp_path):

@@ -138,9 +138,12 @@ def _chebyshev(series, x):
 
 
 def restitution_floor(contact_end: str) -> float:
-    """Restitution [-] of the scaled Eq. (25) at beta = BETA_MAX (tan_E = 1/3), for either contact end."""
-    beta = np.float64(_table.BETA_MAX)
-    return float(scaled_normal(jnp.asarray(beta, jnp.result_type(float)), contact_end)["restitution"])
+    """Restitution [-] of the scaled Eq. (25) at beta = BETA_MAX (tan_E = 1/3), for either contact end: the
+    series of ``scaled_normal`` at the end of their ranges, evaluated on the host (no compiled program)."""
+    e = np.polynomial.chebyshev.chebval(1.0, _table.OVERLAP["restitution"])
+    if contact_end == "force":  # u = 1 there
+        e += np.polynomial.chebyshev.chebval(1.0, _table.FORCE["restitution"])
+    return float(e)
 
 
 def scaled_normal(beta, contact_end, tangential=True):

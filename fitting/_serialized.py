@@ -1,0 +1,108 @@
+"""Serialised programs: the fit's jitted programs stored with ``jax.export`` next to JAX's persistent compilation
+cache, so that a later process loads them instead of tracing and lowering them again.
+
+JAX's persistent cache skips XLA's compilation, but a process still traces and lowers every program to find
+its cache key; for the CLI's default fit that was about half of a warm run (docs/architecture.md, "Measured
+design choices"). ``serialised(fn)`` wraps a jitted function: once ``enable(folder)`` has been called (the CLI
+does, with its cache folder), a call with concrete arrays looks up the program for its static arguments and
+its arguments' shapes and dtypes in ``folder``, exports and writes it (atomically) when it is missing, and
+runs the stored program. Without ``enable``, under a transformation, or with static arguments that have no
+stable ``repr`` (a callable), it calls ``fn`` itself. The key holds a digest of the package's own source files,
+so an edited package never runs a program exported from an older one.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pathlib
+
+import jax
+import numpy as np
+
+from viscoimpact_jax._factored import SceneFactors
+
+# the pytrees in the programs' arguments and results besides dicts and tuples (fitting._solvers: Solution)
+jax.export.register_namedtuple_serialization(SceneFactors, serialized_name="viscoimpact.SceneFactors")
+
+_state = {"folder": None, "loaded": {}}
+_SOURCE_DIGEST = None
+
+
+def enable(folder) -> None:
+    """Store and load programs under ``folder``/programs (None: off)."""
+    _state["folder"] = None if folder is None else os.path.join(folder, "programs")
+    _state["loaded"] = {}
+
+
+def _source_digest() -> str:
+    global _SOURCE_DIGEST
+    if _SOURCE_DIGEST is None:
+        h = hashlib.sha256(jax.__version__.encode())
+        here = pathlib.Path(__file__).resolve().parent
+        for pkg in (here, here.parent / "viscoimpact_jax"):
+            for f in sorted(pkg.glob("*.py")):
+                h.update(f.name.encode() + f.read_bytes())
+        _SOURCE_DIGEST = h.hexdigest()
+    return _SOURCE_DIGEST
+
+
+def _aval(x) -> str:
+    a = np.asarray(x) if not hasattr(x, "dtype") else x
+    return f"{a.dtype}{tuple(np.shape(a))}{getattr(getattr(x, 'aval', None), 'weak_type', False)}"
+
+
+def _key(name, args, dynamic, static):
+    leaves, tree = jax.tree_util.tree_flatten((args, dynamic))
+    text = "|".join([_source_digest(), name, str(jax.config.jax_enable_x64), repr(sorted(static.items())),
+                     str(tree), ",".join(_aval(x) for x in leaves)])
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _stable(static) -> bool:
+    return all(not callable(v) and " at 0x" not in repr(v) for v in static.values())
+
+
+def _concrete(leaves) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+def serialised(jitted, static_argnames):
+    """``jitted`` (a ``jax.jit`` function with these static argument names), run through a stored exported
+    program when ``enable`` has named a folder (module docstring)."""
+    static_names = frozenset(static_argnames)
+
+    @functools.wraps(jitted)
+    def call(*args, **kwargs):
+        folder = _state["folder"]
+        static = {k: v for k, v in kwargs.items() if k in static_names}
+        dynamic = {k: v for k, v in kwargs.items() if k not in static_names}
+        if folder is None or not _stable(static) or not _concrete(jax.tree_util.tree_leaves((args, dynamic))):
+            return jitted(*args, **kwargs)
+        key = _key(jitted.__qualname__ if hasattr(jitted, "__qualname__") else repr(jitted), args, dynamic, static)
+        program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, kwargs)
+        return program(*args, **dynamic)
+
+    call.jitted = jitted
+    return call
+
+
+def _load_or_export(folder, key, jitted, args, kwargs):
+    from viscoimpact_jax._io import atomic_path
+
+    path = os.path.join(folder, key + ".jax")
+    exported = None
+    if os.path.exists(path):
+        try:
+            exported = jax.export.deserialize(bytearray(pathlib.Path(path).read_bytes()))
+        except Exception:  # a truncated or foreign file: export it again
+            exported = None
+    if exported is None:
+        exported = jax.export.export(jitted)(*args, **kwargs)
+        os.makedirs(folder, exist_ok=True)
+        with atomic_path(path) as tmp:
+            pathlib.Path(tmp).write_bytes(exported.serialize())
+    program = jax.jit(exported.call)
+    _state["loaded"][key] = program
+    return program
