@@ -11,7 +11,7 @@ Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2
 Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
 (bootstrap), or within the posterior's 68 % (95 %) interval (NUTS, with --posterior N samples per chain, 2 chains,
 N/2 warm-up; the [bayes] extra). Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
-[--points example,edge] [--adapt-mass-matrix]
+[--points example,edge] [--adapt-mass-matrix auto|on|off]
 """
 
 from __future__ import annotations
@@ -51,13 +51,13 @@ def design(material, radii, density, n=60, seed=7):
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
-def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=False):
+def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=None):
     sc, obs = design(material, radii, density)
     truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"}  # no slip
     kinds = ("cases", "residuals") if n_boot else ()
     names = ("Gauss-Newton",) + tuple(f"bootstrap-{k}" for k in kinds) + (("posterior-nuts",) if n_posterior else ())
     hits = {m: {1: [], 2: []} for m in names}
-    flagged = 0
+    flagged = adapted = 0
     for d in range(draws):
         rng = np.random.default_rng(1000 + d)
         sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
@@ -70,6 +70,7 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_
                                                                num_warmup=n_posterior // 2, chains=2, seed=d,
                                                                result=res, adapt_mass_matrix=adapt_mass_matrix)
             flagged += bool(boots["posterior-nuts"].diagnostics["warnings"])
+            adapted += boots["posterior-nuts"].diagnostics["adapt_mass_matrix"]
         for k, t in truth.items():
             s = res.std_errors[k]
             for z in (1, 2):
@@ -79,7 +80,8 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_
                 hits[name][1].append(q["p16"] <= t <= q["p84"])
                 hits[name][2].append(q["p2.5"] <= t <= q["p97.5"])
     if n_posterior:
-        print(f"<!-- posterior: {flagged} of {draws} draws warned (fitting.PosteriorWarning) -->")
+        print(f"<!-- posterior: {flagged} of {draws} draws warned (fitting.PosteriorWarning); the warm-up re-estimated "
+              f"the mass matrix in {adapted} -->")
     return {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()}
 
 
@@ -89,8 +91,8 @@ def main(argv=None):
     ap.add_argument("--boot", type=int, default=200)
     ap.add_argument("--posterior", type=int, default=0, help="NUTS samples per chain (0: no posterior)")
     ap.add_argument("--points", default="example,edge")
-    ap.add_argument("--adapt-mass-matrix", action="store_true",
-                    help="let the posterior's warm-up re-estimate the mass matrix (sample_posterior's option)")
+    ap.add_argument("--adapt-mass-matrix", default="auto", choices=("auto", "on", "off"),
+                    help="sample_posterior's adapt_mass_matrix: None (auto, its default), True or False")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
     warnings.simplefilter("ignore", fitting.PosteriorWarning)  # counted per point instead
@@ -103,7 +105,7 @@ def main(argv=None):
             continue
         t0 = time.perf_counter()
         for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot, args.posterior,
-                                               args.adapt_mass_matrix).items():
+                                               {"auto": None, "on": True, "off": False}[args.adapt_mass_matrix]).items():
             print(f"| {name} | {method} | {c1:.3f} | {c2:.3f} |")
         print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->")
 

@@ -104,7 +104,7 @@ def _model(base, data, observables, method, param, sigma_given, bounds):
 
 def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500, chains: int = 2, seed: int = 0,
                      method=None, fix=None, tie_poisson=None, priors=None, result=None,
-                     adapt_mass_matrix: bool = False):
+                     adapt_mass_matrix: bool | None = None):
     """NUTS samples of the fit's posterior (numpyro, ``[bayes]`` extra); the module docstring gives the
     likelihood and the default priors.
 
@@ -117,9 +117,13 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
             noise_scale.
         result: the ``FitResult`` whose optimum starts the chains.
         adapt_mass_matrix: re-estimate the mass matrix from the warm-up draws (numpyro's windowed adaptation).
-            False (default): the chains keep the prior-regularised Gauss–Newton one and adapt the step size
-            only. On 200 well-determined rows (benchmarks/bench_bootstrap.py's data, 2 chains of 500 after
-            250 warm-up) the re-estimate lowered n_eff of tan_E from 750 to 23 and took 85 s against 18 s.
+            False: the chains keep the prior-regularised Gauss–Newton one and adapt the step size only. None
+            (default): True where the fit's identifiability report names a combination the data do not
+            determine, else False. Where the data determine every parameter the Gauss–Newton matrix describes
+            the posterior, and the re-estimate from a short warm-up only adds noise (on 200 such rows, 2 chains
+            of 500 after 250 warm-up, it lowered n_eff of tan_E from 750 to 23). Along an undetermined ridge
+            it does not, and the re-estimate reaches further (``benchmarks/coverage.py``'s stiff edge: 1-sigma
+            coverage 0.280 against 0.093; docs/fitting.md).
     Returns ``Intervals`` (method "posterior-nuts") with diagnostics: r_hat and n_eff per sampled parameter,
     the number of divergent transitions.
     """
@@ -149,6 +153,8 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     n_obs = np.sum(np.asarray(pr.data["mask"]), axis=1).astype(np.float64)
     init.update(_noise_start(r, n_obs, pr, sigma_given, bounds))
     sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, J, n_obs)
+    if adapt_mass_matrix is None:
+        adapt_mass_matrix = bool(res.identifiability.undetermined_combinations)
     spec = _ChainSpec(pr.observables, method, pr.param, sigma_given, tuple(sorted(bounds.items())), sites,
                       num_warmup, num_samples, adapt_mass_matrix)
     keys = jax.random.split(jax.random.PRNGKey(seed), chains)
@@ -162,7 +168,8 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     diagnostics = {"r_hat": {k: float(v["r_hat"]) for k, v in stats.items()},
                    "n_eff": {k: float(v["n_eff"]) for k, v in stats.items()},
                    "divergences": int(np.sum(diverging)),
-                   "chains": chains, "num_warmup": num_warmup, "num_samples": num_samples}
+                   "chains": chains, "num_warmup": num_warmup, "num_samples": num_samples,
+                   "adapt_mass_matrix": adapt_mass_matrix}
     diagnostics["warnings"] = sampler_warnings(diagnostics)
     for w in diagnostics["warnings"]:
         warnings.warn(w, PosteriorWarning, stacklevel=2)

@@ -6,8 +6,9 @@ its cache key; for the CLI's default fit that was about half of a warm run (docs
 design choices"). ``serialised(fn)`` wraps a jitted function: once ``enable(folder)`` has been called (the CLI
 does, with its cache folder), a call with concrete arrays looks up the program for its static arguments and
 its arguments' shapes and dtypes in ``folder``, exports and writes it (atomically) when it is missing, and
-runs the stored program. Without ``enable``, under a transformation, or with static arguments that have no
-stable ``repr`` (a callable), it calls ``fn`` itself. The key holds a digest of the package's own source files,
+runs the stored program. Without ``enable``, under a transformation, with several devices (the multi-start
+fits are then sharded), or with static arguments that have no stable ``repr`` (a callable), it calls ``fn``
+itself. The key holds a digest of the package's own source files,
 so an edited package never runs a program exported from an older one.
 """
 
@@ -55,7 +56,8 @@ def _aval(x) -> str:
 
 def _key(name, args, dynamic, static):
     leaves, tree = jax.tree_util.tree_flatten((args, dynamic))
-    text = "|".join([_source_digest(), name, str(jax.config.jax_enable_x64), repr(sorted(static.items())),
+    text = "|".join([_source_digest(), name, jax.default_backend(), str(jax.config.jax_enable_x64),
+                     repr(sorted(static.items())),
                      str(tree), ",".join(_aval(x) for x in leaves)])
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
@@ -78,7 +80,8 @@ def serialised(jitted, static_argnames):
         folder = _state["folder"]
         static = {k: v for k, v in kwargs.items() if k in static_names}
         dynamic = {k: v for k, v in kwargs.items() if k not in static_names}
-        if folder is None or not _stable(static) or not _concrete(jax.tree_util.tree_leaves((args, dynamic))):
+        if (folder is None or jax.device_count() > 1 or not _stable(static)
+                or not _concrete(jax.tree_util.tree_leaves((args, dynamic)))):
             return jitted(*args, **kwargs)
         key = _key(jitted.__qualname__ if hasattr(jitted, "__qualname__") else repr(jitted), args, dynamic, static)
         program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, kwargs)
