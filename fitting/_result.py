@@ -119,7 +119,7 @@ class FitResult:
         m, sc = self.material, self.scenes
         fields = tuple(getattr(m, f) for f in _MATERIAL_ORDER) + (() if m.friction is None else (m.friction,))
         valid, status, required, sliding = jax.device_get(
-            _slip_arrays(fields, tuple(getattr(sc, f) for f in SCENE_FIELDS), method=self.method))
+            _slip_arrays(fields, tuple(getattr(sc, f) for f in SCENE_FIELDS), method=self.method.for_one_run()))
         need = required[valid | (status == int(vi.Status.SLIDING))]
         return {"sliding_rows": int(np.sum(sliding)), "friction_required": float(np.max(need)) if need.size else None}
 

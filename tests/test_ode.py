@@ -46,10 +46,12 @@ def test_hertz_limit():
     assert float(r.compression_time) == pytest.approx(float(r.contact_time) / 2, rel=1e-6)
 
 
-def test_agrees_with_scipy_on_random_scenes():
-    """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12, to 1e-6."""
+@pytest.mark.parametrize("unroll", [True, False], ids=["unrolled", "looped"])
+def test_agrees_with_scipy_on_random_scenes(unroll):
+    """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12, to 1e-6;
+    with the Runge-Kutta stages written out (the default) and looped (``for_derivatives``, the fit's)."""
     mat, sc = random_scenes(200, seed=11)
-    r = simulate_jit(mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12), throw=False)
+    r = simulate_jit(mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12, unroll_stages=unroll), throw=False)
     valid = np.asarray(r.valid)
     assert valid.mean() > 0.95
     cf = simulate_jit(mat, sc, throw=False)

@@ -58,6 +58,10 @@ class ClosedForm:
         """The variant for programs of values only (itself)."""
         return self
 
+    def for_one_run(self) -> "ClosedForm":
+        """The variant for a program compiled to run once on few rows (the fit's slip check): itself."""
+        return self
+
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
         return closed_form_trajectory(material, scene, t)
 

@@ -63,7 +63,10 @@ class Numerical:
     A finite ``Material.friction`` integrates the stick-slip motion (``_stick_slip``): G'' > 0 is needed there
     (Status.NONPOSITIVE_INPUT otherwise). slip_check: also compute ``Rebound.friction_required`` from the
     no-slip solution (a second integration when the friction is finite); False, the variant of programs that
-    differentiate (``for_derivatives``), reports it as inf.
+    differentiate (``for_derivatives``), reports it as inf. unroll_stages: True writes the Runge-Kutta
+    stages out (fastest to run); False loops over them, the same values to rounding: under jacfwd the
+    program compiles in about a third of the time and runs about 3.5x slower (docs/architecture.md).
+    ``for_derivatives`` uses False.
     """
 
     rtol: float = 1e-6
@@ -72,6 +75,7 @@ class Numerical:
     max_steps: int = 4096
     mode: str = "forward"
     slip_check: bool = True
+    unroll_stages: bool = True
 
     def __post_init__(self):
         if self.contact_end not in ("overlap", "force"):
@@ -93,11 +97,17 @@ class Numerical:
         return self.mode == "reverse"
 
     def for_derivatives(self) -> "Numerical":
-        """The variant for programs that differentiate it: forward mode (jvp, jacfwd), no slip check."""
-        return dataclasses.replace(self, mode="forward", slip_check=False)
+        """The variant for programs that differentiate it: forward mode (jvp, jacfwd), no slip check, looped
+        stages (the fit's programs compile in about a third of the time)."""
+        return dataclasses.replace(self, mode="forward", slip_check=False, unroll_stages=False)
 
     def for_values(self) -> "Numerical":
         return self
+
+    def for_one_run(self) -> "Numerical":
+        """The variant for a program compiled to run once on few rows (the fit's slip check): looped stages,
+        which compile faster; the same values to rounding."""
+        return dataclasses.replace(self, unroll_stages=False)
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return numerical_rebound(self, material, scene, tangential)
@@ -202,11 +212,12 @@ def _phase(method, args, z0, t0, stop, g, dg, monitor=None):
     """Integrate from (t0, z0) to the zero of g (stop turns negative there); the state at the zero, and the
     peak of |monitor| on the way (``_rk.integrate_to_event``)."""
     f = _rhs_sundman
+    u = method.unroll_stages
     t, z, h, reason, _, peak = _rk.integrate_to_event(
         f, t0, z0, args, stop, rtol=method.rtol, atol=method.atol, t_max=THETA_WINDOW,
-        max_steps=method.max_steps, h0=0.01, monitor=monitor)
-    eta = _rk.locate(f, t, z, h, args, g, dg)
-    z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args))[0]  # differentiable in z and args; eta fixed
+        max_steps=method.max_steps, h0=0.01, monitor=monitor, unroll=u)
+    eta = _rk.locate(f, t, z, h, args, g, dg, unroll=u)
+    z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args), u)[0]  # differentiable in z and args; eta fixed
     return t + eta, z_e, reason, peak
 
 

@@ -34,8 +34,14 @@ _B_ERR = (0.001780011052226, 0.000816434459657, -0.007880878010262, 0.1447110071
 EVENT, MAX_STEPS, WINDOW = 0, 1, 2
 
 
-def rk_step(f, t, z, h, args, k1):
-    """One Tsit5 step of size h from (t, z) with k1 = f(t, z): (z_new, error estimate, f(t + h, z_new))."""
+_A_MATRIX = tuple(row + (0.0,) * (len(_C) - len(row)) for row in _A)
+
+
+def rk_step(f, t, z, h, args, k1, unroll=True):
+    """One Tsit5 step of size h from (t, z) with k1 = f(t, z): (z_new, error estimate, f(t + h, z_new)).
+    unroll: the stages written out (fastest to run); False loops over them (``_looped_step``)."""
+    if not unroll:
+        return _looped_step(f, t, z, h, args, k1)
     ks = [k1]
     for i in range(1, 7):
         zi = z + h * sum(a * k for a, k in zip(_A[i], ks))
@@ -45,14 +51,31 @@ def rk_step(f, t, z, h, args, k1):
     return z_new, err, ks[6]
 
 
-def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, h0, monitor=None):
+def _looped_step(f, t, z, h, args, k1):
+    """``rk_step`` looping over the stages with the tableau as a matrix: the same values to rounding, a smaller
+    program. Under the fit's forward-mode derivatives it compiles in about a third of the time of the
+    unrolled step and runs about 3.5x slower (docs/architecture.md, "Measured design choices")."""
+    dtype = z.dtype
+    A, c, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _C, _B_ERR))
+    K = jnp.zeros((len(_C),) + z.shape, dtype).at[0].set(k1)
+
+    def stage(i, K):
+        zi = z + h * jnp.tensordot(A[i], K, axes=1)
+        return K.at[i].set(f(t + c[i] * h, zi, args))
+
+    K = jax.lax.fori_loop(1, len(_C), stage, K)
+    return z + h * jnp.tensordot(A[-1], K, axes=1), h * jnp.tensordot(b_err, K, axes=1), K[-1]
+
+
+def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, h0, monitor=None, unroll=True):
     """Adaptive steps from (t0, z0) until the step on which event(z) turns negative.
 
     Returns (t, z, h, reason, n_steps, peak): the state *before* that step and its size h (the crossing lies
     in (t, t + h]), with reason EVENT, MAX_STEPS or WINDOW (t_max reached without the event). ``monitor``:
     an optional smooth scalar function of z; ``peak`` is the largest |monitor| over the accepted steps, from
     the step ends and the extrema of each step's cubic Hermite interpolant (``hermite_peak``), so a peak
-    between step ends is found to the interpolant's O(h^4) accuracy (0 without a monitor)."""
+    between step ends is found to the interpolant's O(h^4) accuracy (0 without a monitor). unroll: as
+    ``rk_step``."""
     dtype = z0.dtype
     sg = jax.lax.stop_gradient
     use_monitor = monitor is not None
@@ -67,7 +90,7 @@ def integrate_to_event(f, t0, z0, args, event, *, rtol, atol, t_max, max_steps, 
         carry, (w, dw, peak) = carry[:6], carry[6]
         t, z, h, k1, n, reason = carry
         h = jnp.minimum(h, t_max - t)
-        z_new, err, k_new = rk_step(f, t, z, h, args, k1)
+        z_new, err, k_new = rk_step(f, t, z, h, args, k1, unroll)
         scale = atol + rtol * jnp.maximum(jnp.abs(sg(z)), jnp.abs(sg(z_new)))
         en = jnp.sqrt(jnp.mean((sg(err) / scale) ** 2))
         accept = en <= 1.0
@@ -129,19 +152,19 @@ def hermite_root(p0, p1, m0, m1, iterations=4):
     return s
 
 
-def locate(f, t, z, h, args, g, dg, iterations=6):
+def locate(f, t, z, h, args, g, dg, iterations=6, unroll=True):
     """Step size eta in (0, h] with g(z(t + eta)) = 0, by Newton on one Tsit5 step (under stop_gradient).
 
-    g(z) is the event function, dg(z) its derivative along the flow d g / dt."""
+    g(z) is the event function, dg(z) its derivative along the flow d g / dt; unroll: as ``rk_step``."""
     t, z, h, args = jax.lax.stop_gradient((t, z, h, args))
     k1 = f(t, z, args)
     g0 = g(z)
-    z_h = rk_step(f, t, z, h, args, k1)[0]
+    z_h = rk_step(f, t, z, h, args, k1, unroll)[0]
     g_h = g(z_h)
     eta = jnp.clip(h * g0 / jnp.where(g0 - g_h != 0, g0 - g_h, 1.0), 0.0, h)  # secant start
 
     def newton(_, eta):
-        z_e = rk_step(f, t, z, eta, args, k1)[0]
+        z_e = rk_step(f, t, z, eta, args, k1, unroll)[0]
         d = dg(z_e)
         return jnp.clip(eta - g(z_e) / jnp.where(d != 0, d, 1.0), 0.0, h)
 

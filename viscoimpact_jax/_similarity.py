@@ -105,6 +105,11 @@ class Similarity:
         """The variant for programs of values only: unrolled stages (they run about 6x faster)."""
         return dataclasses.replace(self, unroll_stages=True)
 
+    def for_one_run(self) -> "Similarity":
+        """The variant for a program compiled to run once on few rows (the fit's slip check): looped stages,
+        which compile faster; the same values to rounding."""
+        return dataclasses.replace(self, unroll_stages=False)
+
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         def one(m, s, omega_x, omega_s):
             return _single(self, m, s, omega_x, omega_s)

@@ -121,10 +121,12 @@ def _next_event(method, p, c):
     def stop(z):
         return jnp.min(jnp.stack([jnp.where(armed, s(z), 1.0) for s, _, _, armed in events]))
 
+    u = method.unroll_stages
     t, z, h, reason, _, _ = _rk.integrate_to_event(rhs, c["theta"], c["z"], p, stop, rtol=method.rtol,
-                                                   atol=method.atol, t_max=THETA_WINDOW, max_steps=method.max_steps, h0=0.01)
+                                                   atol=method.atol, t_max=THETA_WINDOW, max_steps=method.max_steps,
+                                                   h0=0.01, unroll=u)
     k1 = rhs(t, z, p)
-    z_full = _rk.rk_step(rhs, t, z, h, p, k1)[0]
+    z_full = _rk.rk_step(rhs, t, z, h, p, k1, u)[0]
     g0 = jnp.stack([g(z) for _, g, _, _ in events])
     crossed = jnp.stack([armed & (s(z_full) < 0) for s, _, _, armed in events])
 
@@ -134,15 +136,15 @@ def _next_event(method, p, c):
         est = jnp.where(crossed, span * g0 / jnp.where(g0 != g1, g0 - g1, 1.0), jnp.inf)
         which = jnp.argmin(est)
         g_sel = _selected([g for _, g, _, _ in events], which)
-        return which, _rk.locate(rhs, t, z, span, p, g_sel, lambda y: along_flow(g_sel, y, p))
+        return which, _rk.locate(rhs, t, z, span, p, g_sel, lambda y: along_flow(g_sel, y, p), unroll=u)
 
     which, eta = first(h, z_full)
-    z_e = _rk.rk_step(rhs, t, z, eta, p, k1)[0]
+    z_e = _rk.rk_step(rhs, t, z, eta, p, k1, u)[0]
     earlier = crossed & (jnp.stack([s(z_e) for s, _, _, _ in events]) < 0) & (jnp.arange(len(events)) != which)
     crossed = earlier
     which2, eta2 = first(eta, z_e)
     which, eta = jnp.where(jnp.any(earlier), which2, which), jnp.where(jnp.any(earlier), eta2, eta)
-    z_e = _rk.rk_step(rhs, t, z, eta, p, k1)[0]  # differentiable in z and p
+    z_e = _rk.rk_step(rhs, t, z, eta, p, k1, u)[0]  # differentiable in z and p
     return which, t + eta, _shift(_selected([correct for _, _, correct, _ in events], which), z_e, p), reason
 
 
