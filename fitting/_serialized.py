@@ -83,15 +83,17 @@ def serialised(jitted, static_argnames):
         if (folder is None or jax.device_count() > 1 or not _stable(static)
                 or not _concrete(jax.tree_util.tree_leaves((args, dynamic)))):
             return jitted(*args, **kwargs)
-        key = _key(jitted.__qualname__ if hasattr(jitted, "__qualname__") else repr(jitted), args, dynamic, static)
-        program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, kwargs)
+        key = _key(f"{jitted.__module__}.{jitted.__qualname__}", args, dynamic, static)
+        program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, static, dynamic)
         return program(*args, **dynamic)
 
     call.jitted = jitted
     return call
 
 
-def _load_or_export(folder, key, jitted, args, kwargs):
+def _load_or_export(folder, key, jitted, args, static, dynamic):
+    """The program for ``key``: loaded from ``folder``, else exported there; ``jitted`` itself (with the static
+    arguments bound) where jax.export cannot store it (an effect, an unregistered pytree)."""
     from viscoimpact_jax._io import atomic_path
 
     path = os.path.join(folder, key + ".jax")
@@ -102,10 +104,15 @@ def _load_or_export(folder, key, jitted, args, kwargs):
         except Exception:  # a truncated or foreign file: export it again
             exported = None
     if exported is None:
-        exported = jax.export.export(jitted)(*args, **kwargs)
+        try:
+            exported = jax.export.export(jitted)(*args, **static, **dynamic)
+            blob = exported.serialize()
+        except Exception:
+            _state["loaded"][key] = functools.partial(jitted, **static)
+            return _state["loaded"][key]
         os.makedirs(folder, exist_ok=True)
         with atomic_path(path) as tmp:
-            pathlib.Path(tmp).write_bytes(exported.serialize())
+            pathlib.Path(tmp).write_bytes(blob)
     program = jax.jit(exported.call)
     _state["loaded"][key] = program
     return program

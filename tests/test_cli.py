@@ -70,6 +70,14 @@ def test_serialised_programs_round_trip(tmp_path):
         h = _serialized.serialised(jax.jit(lambda v, *, op: op(v), static_argnames=("op",)), ("op",))
         assert np.array_equal(np.asarray(h(x, op=jnp.sin)), np.asarray(jnp.sin(x)))
         assert len(list((tmp_path / "programs").glob("*.jax"))) == 1  # a callable has no stable key: not stored
+
+        @jax.tree_util.register_static
+        class Tag:  # a pytree node that jax.export has no serialisation for
+            pass
+
+        k = _serialized.serialised(jax.jit(lambda v: (v * 2, Tag())), ())
+        assert np.array_equal(np.asarray(k(x)[0]), 2 * x) and isinstance(k(x)[1], Tag)
+        assert len(list((tmp_path / "programs").glob("*.jax"))) == 1  # run plainly, not stored
     finally:
         _serialized.enable(None)
     assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, got, want))
