@@ -257,6 +257,10 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
     if code == RESULTS.step_below_xtol:
         return FitStatus.STEP_BELOW_XTOL, (f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, "
                                            f"at the rounding floor of this problem) after {steps} steps")
+    if code == RESULTS.decrease_below_ftol:
+        return FitStatus.DECREASE_BELOW_FTOL, (
+            f"converged: no trial step lowered the cost and the Gauss-Newton model predicts less than ftol of it "
+            f"(|grad| = {gnorm:.2e}, at the noise floor of the method) after {steps} steps")
     return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
                                  f"(max_steps = {max_steps})")
 

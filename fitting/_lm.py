@@ -72,6 +72,14 @@ def _gauss_newton(H, g):
     return lam_H, V, c, floor, jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
 
 
+def predicted_decrease(H, g):
+    """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2
+    (H's eigenvalues below 1e-12 of the largest treated as zero, as in ``_gauss_newton``)."""
+    lam_H, _, c, floor, _ = _gauss_newton(H, g)
+    keep = lam_H > floor
+    return 0.5 * jnp.sum(jnp.where(keep, c * c / jnp.where(keep, lam_H, 1.0), 0.0))
+
+
 def trust_region_step(H, g, radius):
     """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
     below 1e-12 of the largest and no gradient are left alone). Returns the step and whether it is the
@@ -100,7 +108,10 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     loss history (max_steps,), like the L-BFGS loop of ``fit``, and whether it converged: the Gauss-Newton
     step from z is below xtol (scipy's ``xtol`` test), or |grad| < tol. It stops when the step is below
     xtol, after max_steps (or ``limit``, a traced cap below it), or when the trust radius collapses (no step
-    lowers the cost). ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable. With ``end_init``
+    lowers the cost). A loop that ends otherwise still counts as converged when the Gauss-Newton model predicts
+    a decrease of at most ``config.ftol`` times the cost for its full step (``predicted_decrease``): the
+    model's own noise (an adaptive integrator's tolerance) then hides any further decrease, and no trial step
+    is accepted. An eighth output says which loops converged that way. ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable. With ``end_init``
     (zeros shaped as (r, J^T leaf by leaf, aux), which the caller knows: tracing the model for them would cost
     as much as tracing the fit) it returns (r, aux), and a seventh output holds (r, J^T, aux) at the returned z:
     the fit's report reads them there instead of compiling another forward-mode pass of the model.
@@ -161,7 +172,8 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
     init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
             jnp.asarray(True), end_init if has_aux else ())
-    z, _, g, cost, _, k, hist, gnorm, still_moving, end = jax.lax.while_loop(cond, step, init)
+    z, H, g, cost, _, k, hist, gnorm, still_moving, end = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
-    out = z, cost / n, gnorm, k, hist, converged
+    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(H, g) <= config.ftol * cost)
+    out = z, cost / n, gnorm, k, hist, converged | by_decrease, by_decrease
     return out + (end,) if has_aux else out

@@ -42,13 +42,14 @@ class FitStatus(enum.Enum):
 
     GRADIENT_BELOW_TOL = "converged: |grad| of the mean loss below tol"
     STEP_BELOW_XTOL = "converged: the Gauss-Newton step below xtol (the rounding floor of the problem)"
+    DECREASE_BELOW_FTOL = "converged: the Gauss-Newton model predicts a decrease below ftol (the model's noise floor)"
     MAX_STEPS = "not converged: max_steps reached"
     RAN_OFF = "not converged: every candidate ran off along an undetermined direction"
     NONFINITE_LOSS = "not converged: the loss is not finite at any start"
 
     @property
     def converged(self) -> bool:
-        return self in (FitStatus.GRADIENT_BELOW_TOL, FitStatus.STEP_BELOW_XTOL)
+        return self in (FitStatus.GRADIENT_BELOW_TOL, FitStatus.STEP_BELOW_XTOL, FitStatus.DECREASE_BELOW_FTOL)
 
 
 @dataclasses.dataclass(frozen=True)

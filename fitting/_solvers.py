@@ -33,13 +33,14 @@ class RESULTS(enum.IntEnum):
 
     successful = 0  # |grad| of the mean loss below tol
     step_below_xtol = 1  # the Gauss-Newton step from the point is below xtol: the rounding floor of the problem
-    max_steps_reached = 2
-    nonfinite = 3  # the loss is not finite at the end point
+    decrease_below_ftol = 2  # the Gauss-Newton model predicts a decrease below ftol: the model's noise floor
+    max_steps_reached = 3
+    nonfinite = 4  # the loss is not finite at the end point
 
     @classmethod
     def converged(cls, code):
         """Whether a code (or an array of codes) means converged."""
-        return code <= cls.step_below_xtol
+        return code <= cls.decrease_below_ftol
 
 
 class Objective(NamedTuple):
@@ -76,12 +77,13 @@ class Solution(NamedTuple):
 jax.export.register_namedtuple_serialization(Solution, serialized_name="viscoimpact.fitting.Solution")
 
 
-def _code(loss, gnorm, tol, converged_by_step):
-    """The RESULTS code from the end point's loss and gradient and the solver's own step test."""
+def _code(loss, gnorm, tol, converged_by_step, converged_by_decrease=False):
+    """The RESULTS code from the end point's loss and gradient and the solver's own step and decrease tests."""
     return jnp.where(~jnp.isfinite(loss), RESULTS.nonfinite,
                      jnp.where(gnorm < tol, RESULTS.successful,
                                jnp.where(converged_by_step, RESULTS.step_below_xtol,
-                                         RESULTS.max_steps_reached))).astype(jnp.int32)
+                                         jnp.where(converged_by_decrease, RESULTS.decrease_below_ftol,
+                                                   RESULTS.max_steps_reached)))).astype(jnp.int32)
 
 
 class _Vmapped:
@@ -101,6 +103,10 @@ class LevenbergMarquardt(_Vmapped):
     moduli of 1e7 Pa) lets the first step jump to a far valley (docs/architecture.md, "Measured design choices").
     xtol: stop when the trust radius falls below xtol (|z| + xtol): no step lowers the cost any more; at
     least 16 eps of the dtype (float32: 1.9e-6).
+    ftol: a loop that stops without passing the tests below (the trust radius collapsed: no trial step lowered
+    the cost) is converged when the Gauss-Newton model predicts at most ftol times the cost for its full step
+    (``RESULTS.decrease_below_ftol``): the model's own noise then hides what is left. scipy's ``least_squares``
+    has the same test with ftol = 1e-8 on the actual and predicted decrease.
     Converged: |grad| < tol, or the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is at most xtol
     (relative), as scipy's ``least_squares`` xtol test (``RESULTS.step_below_xtol``). |grad| < tol alone is not
     enough (along weakly determined directions a small gradient can still leave z ~1e-6 off) and not always
@@ -110,6 +116,7 @@ class LevenbergMarquardt(_Vmapped):
 
     initial_radius: float | None = 1.0
     xtol: float = 1e-10
+    ftol: float = 1e-12
 
     few_steps = True
     polished = False
@@ -120,10 +127,12 @@ class LevenbergMarquardt(_Vmapped):
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         fn, end_init = objective.with_report or (objective.residuals, None)
-        z, loss, gnorm, k, hist, conv, *at_end = _lm.solve(fn, z0, objective.n_residuals, tol, max_steps, self,
-                                                           objective.limit(max_steps), end_init)
-        by_step = conv & ~(gnorm < tol)
-        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step), at_end[0] if at_end else None)
+        z, loss, gnorm, k, hist, conv, by_decrease, *at_end = _lm.solve(fn, z0, objective.n_residuals, tol,
+                                                                        max_steps, self, objective.limit(max_steps),
+                                                                        end_init)
+        by_step = conv & ~(gnorm < tol) & ~by_decrease
+        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step, by_decrease),
+                        at_end[0] if at_end else None)
 
     def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
         if Z0.shape[0] == 1:  # unbatched: no start waits for the slowest one

@@ -91,7 +91,7 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
     z0 = np.array([1.0, 1.5, 0.0])
     ref = least_squares(res_np, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     solve = jax.jit(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, fitting.LevenbergMarquardt()))
-    z, loss, gnorm, steps, _, converged = solve(jnp.asarray(z0))
+    z, loss, gnorm, steps, _, converged, _ = solve(jnp.asarray(z0))
     assert bool(converged) and int(steps) < 30
     np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
     assert float(loss) * t.size == pytest.approx(ref.cost, rel=1e-10)
@@ -154,3 +154,28 @@ def test_solvers_share_one_interface_and_their_results():
         assert np.all(np.asarray(short.result) == R.max_steps_reached)
     bad = fitting.LevenbergMarquardt().minimise_starts(Objective(lambda z: (z * jnp.inf,), loss, 2), Z0, 1e-10, 5)
     assert np.all(np.asarray(bad.result) == R.nonfinite)
+
+
+def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
+    """Residuals with a deterministic noise of 1e-6 that their derivatives do not see (as an adaptive
+    integrator's error): at the least-squares optimum no trial step lowers the cost, the trust radius collapses
+    with |grad| > tol and a Gauss-Newton step above xtol, and the model predicts a decrease far below ftol times
+    the cost. The
+    fit is converged there (RESULTS.decrease_below_ftol) at numpy's lstsq solution; without the noise the
+    gradient test ends it."""
+    from fitting._solvers import Objective
+
+    rng = np.random.default_rng(3)
+    A, b = rng.standard_normal((50, 3)), rng.standard_normal(50)  # inconsistent: the optimum's cost is O(1)
+    z_ls = np.linalg.lstsq(A, b, rcond=None)[0]
+
+    def residuals(z, noise):
+        smooth = jnp.asarray(A) @ z - jnp.asarray(b)
+        return (smooth + noise * jax.lax.stop_gradient(jnp.sin(1e8 * (smooth + jnp.arange(50.0)))),)
+
+    R = fitting.RESULTS
+    for noise, code in ((1e-6, R.decrease_below_ftol), (0.0, R.successful)):
+        obj = Objective(lambda z: residuals(z, noise), None, 50)
+        sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(jnp.zeros((1, 3)))
+        assert int(sol.result[0]) == code, (noise, int(sol.result[0]), float(sol.gnorm[0]))
+        np.testing.assert_allclose(np.asarray(sol.z[0]), z_ls, rtol=0, atol=1e-5)

@@ -83,7 +83,7 @@ def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
     assert "rate-dependent" in stdout  # a suggestion, not a promise
     data = json.loads(out.read_text())
     assert data["converged"] is True and data["adequate"] is False
-    assert data["result"] in ("GRADIENT_BELOW_TOL", "STEP_BELOW_XTOL")
+    assert data["result"] in ("GRADIENT_BELOW_TOL", "STEP_BELOW_XTOL", "DECREASE_BELOW_FTOL")
     assert data["chi2_per_dof"] > 10 and data["p_value"] < 1e-3
     worst = min(data["goodness"]["trends"], key=lambda t: t["p_value"])
     assert worst["observable"] == "restitution" and worst["covariate"] == "v_normal" and worst["rho"] < -0.9
