@@ -116,13 +116,16 @@ def test_matches_an_independent_scipy_event_integration(end):
 
 
 def test_jacobian_matches_central_differences_through_switches():
-    """mu = 0.3: stick, slip, stick again, and a last slip (4 switches), each with its implicit derivative."""
+    """mu = 0.3: stick, slip, stick again, and a last slip (4 switches), each with its implicit derivative;
+    with the looped Runge-Kutta stages of the fit's derivative programs (``for_derivatives``; both variants'
+    values are checked against scipy in tests/test_ode.py), which compile in a third of the time."""
     m, s = _case(0.3)
+    method = dataclasses.replace(FORCE_END, unroll_stages=False)
     names = ("friction", "G_storage", "v_tangential")
 
     def f(p):
         mm = dataclasses.replace(m, friction=p[0], G_storage=p[1])
-        r = vi.simulate(mm, dataclasses.replace(s, v_tangential=p[2]), FORCE_END, throw=False)
+        r = vi.simulate(mm, dataclasses.replace(s, v_tangential=p[2]), method, throw=False)
         return jnp.stack([r.v_tangential_exit, r.spin_exit])
 
     p0 = np.array([float(getattr(m, n)) if n != "v_tangential" else float(s.v_tangential) for n in names])

@@ -87,12 +87,14 @@ def test_jacfwd_matches_central_differences(example, contact_end):
 
 
 def test_reverse_mode_matches_forward_mode(example):
-    """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example."""
+    """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example; the reverse mode
+    with the looped Runge-Kutta stages (a third of the compile time), the forward mode with the default
+    unrolled ones, so that the two variants' derivatives are compared too."""
     p = jnp.asarray(_points(example)[0])
     J = _EXAMPLE_JACOBIAN.get("overlap")
     if J is None:  # run on its own
         J = np.asarray(jax.jit(jax.jacfwd(_observables(vi.Numerical(**TIGHT))))(p))
     fwd = J[[0, 4]]
-    rev_f = _observables(vi.Numerical(mode="reverse", **TIGHT))
+    rev_f = _observables(vi.Numerical(mode="reverse", unroll_stages=False, **TIGHT))
     rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(p)  # restitution + 1e3 v_t_exit
     np.testing.assert_allclose(np.asarray(rev), np.asarray(fwd[0] + 1e3 * fwd[1]), rtol=1e-8, atol=1e-20)

@@ -32,7 +32,10 @@ def _jacobians(S, n):
 POINTS = [dict(), dict(spin=-35.0, v_tangential=2.0), dict(E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0)]
 
 
-@pytest.mark.parametrize("method, rtol", [(vi.ClosedForm(), 1e-6), (vi.Numerical(rtol=1e-10, atol=1e-13), 1e-4)],
+# the numerical method with the looped stages of the fit's derivative programs (they compile in a third of the
+# time; both variants' values are checked against scipy in tests/test_ode.py)
+@pytest.mark.parametrize("method, rtol", [(vi.ClosedForm(), 1e-6),
+                                          (vi.Numerical(rtol=1e-10, atol=1e-13, unroll_stages=False), 1e-4)],
                          ids=["closed_form", "numerical"])
 def test_matches_central_differences(example, method, rtol):
     P = _points(example, POINTS)
