@@ -111,9 +111,10 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     lowers the cost). A loop that ends otherwise still counts as converged when the Gauss-Newton model predicts
     a decrease of at most ``config.ftol`` times the cost for its full step (``predicted_decrease``): the
     model's own noise (an adaptive integrator's tolerance) then hides any further decrease, and no trial step
-    is accepted. An eighth output says which loops converged that way. ``residual_fn(z) -> r`` (an array or a pytree of arrays), traceable. With ``end_init``
-    (zeros shaped as (r, J^T leaf by leaf, aux), which the caller knows: tracing the model for them would cost
-    as much as tracing the fit) it returns (r, aux), and a seventh output holds (r, J^T, aux) at the returned z:
+    is accepted; a seventh output says which loops converged that way. ``residual_fn(z) -> r`` (an array or a
+    pytree of arrays), traceable. With ``end_init`` (zeros shaped as (r, J^T leaf by leaf, aux), which the
+    caller knows: tracing the model for them would cost as much as tracing the fit) it returns (r, aux), and an
+    eighth output holds (r, J^T, aux) at the returned z:
     the fit's report reads them there instead of compiling another forward-mode pass of the model.
 
     Each iteration evaluates the normal equations once, at the trial point, and the first iteration evaluates

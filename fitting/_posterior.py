@@ -198,8 +198,8 @@ def _run_chains(keys, init_values, inverse_mass, base, data, *, spec):
     of every site, (chains, num_samples), and the divergent transitions (chains, num_samples).
 
     One compiled program per ``spec`` and data shape, reused by later calls: numpyro's ``MCMC`` driver builds
-    its kernel and loop afresh in each run, and the process kept every one compiled (about 1200 memory maps
-    and 60 MB per posterior; Linux's limit of 65530 maps ended a process after about 50 posteriors)."""
+    its kernel and loop afresh in each run, and the process kept every one compiled until it ran out of
+    memory maps (measured in docs/fitting.md)."""
     from numpyro.infer.hmc import hmc
     from numpyro.infer.util import constrain_fn, potential_energy, unconstrain_fn
 

@@ -213,3 +213,4 @@ _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
 _finish_local = serialised(_finish_local, ("observables", "method", "param", "optimizer", "runaway"))
+_contact_times = serialised(_contact_times, ())

@@ -16,10 +16,8 @@ from ._goodness import GoodnessOfFit
 from ._identifiability import Identifiability
 from ._serialized import serialised
 from ._transforms import PARAMETERS
-from viscoimpact_jax._scene import SCENE_FIELDS
 
 MATERIAL_FIELDS = PARAMETERS + ("k_h",)
-_MATERIAL_ORDER = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")  # vi.Material's, before friction
 
 
 def _finite_or_none(v):
@@ -117,10 +115,8 @@ class FitResult:
         solution slides. Computed on first use (one more compiled forward run)."""
         if self.scenes is None or not any(o in ("v_tangential_exit", "spin_exit") for o in self.observables):
             return None
-        m, sc = self.material, self.scenes
-        fields = tuple(getattr(m, f) for f in _MATERIAL_ORDER) + (() if m.friction is None else (m.friction,))
         valid, status, required, sliding = jax.device_get(
-            _slip_arrays(fields, tuple(getattr(sc, f) for f in SCENE_FIELDS), method=self.method.for_one_run()))
+            _slip_arrays(self.material, self.scenes, method=self.method.for_one_run()))
         need = required[valid | (status == int(vi.Status.SLIDING))]
         return {"sliding_rows": int(np.sum(sliding)), "friction_required": float(np.max(need)) if need.size else None}
 
@@ -167,10 +163,9 @@ class FitResult:
 
 
 @functools.partial(jax.jit, static_argnames=("method",))
-def _slip_arrays(material_fields, scene_fields, method):
-    """The Coulomb check's per-row arrays (valid, status, friction_required, sliding) of ``vi.simulate`` for a
-    Material and a Scene given by their fields (_MATERIAL_ORDER, then friction where set; SCENE_FIELDS)."""
-    r = vi.simulate(vi.Material(*material_fields), vi.Scene(*scene_fields), method, throw=False)
+def _slip_arrays(material, scenes, method):
+    """The Coulomb check's per-row arrays of ``vi.simulate``: valid, status, friction_required, sliding."""
+    r = vi.simulate(material, scenes, method, throw=False)
     return r.valid, r.status, r.friction_required, r.sliding
 
 

@@ -22,10 +22,22 @@ import pathlib
 import jax
 import numpy as np
 
+import viscoimpact_jax as vi
 from viscoimpact_jax._factored import SceneFactors
 
 # the pytrees in the programs' arguments and results besides dicts and tuples (fitting._solvers: Solution)
 jax.export.register_namedtuple_serialization(SceneFactors, serialized_name="viscoimpact.SceneFactors")
+
+
+def _no_auxdata(aux) -> bytes:
+    if aux != ():  # a dataclass pytree with static fields: export fails, and the program runs plainly
+        raise ValueError(f"unexpected pytree auxdata {aux!r}")
+    return b""
+
+
+for _cls in (vi.Material, vi.Scene):  # jax.tree_util.register_dataclass nodes without static fields
+    jax.export.register_pytree_node_serialization(_cls, serialized_name=f"viscoimpact.{_cls.__name__}",
+                                                  serialize_auxdata=_no_auxdata, deserialize_auxdata=lambda _: ())
 
 _state = {"folder": None, "loaded": {}}
 _SOURCE_DIGEST = None
@@ -87,7 +99,6 @@ def serialised(jitted, static_argnames):
         program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, static, dynamic)
         return program(*args, **dynamic)
 
-    call.jitted = jitted
     return call
 
 
