@@ -75,9 +75,8 @@ def _gauss_newton(H, g):
 def predicted_decrease(H, g):
     """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2
     (H's eigenvalues below 1e-12 of the largest treated as zero, as in ``_gauss_newton``)."""
-    lam_H, _, c, floor, _ = _gauss_newton(H, g)
-    keep = lam_H > floor
-    return 0.5 * jnp.sum(jnp.where(keep, c * c / jnp.where(keep, lam_H, 1.0), 0.0))
+    _, _, c, _, gn = _gauss_newton(H, g)  # the step in H's eigenbasis, gn = -c / lambda where kept
+    return -0.5 * c @ gn
 
 
 def trust_region_step(H, g, radius):
