@@ -2,7 +2,8 @@
 
 Two kinds (Efron and Tibshirani 1993, ch. 9):
   "cases": each resample draws n rows with replacement; a row drawn c times weighs c in the loss (its
-      weighted residuals scale by c^(1/2)), so every resample keeps the data's shape and one program serves all.
+      weighted residuals scale by c^(1/2)). A refit evaluates only the rows its resample draws (about 63 %),
+      padded to one width for all resamples (``slots_for``), so that one program serves all.
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
       weighted residuals drawn with replacement among the same observable's, times the row's own scale.
 Every refit is a Levenberg-Marquardt solve from the point estimate, in the fit's own parameterisation.
@@ -83,11 +84,18 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
 def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps, xtol):
-    """The LM refit from z0 of every resample in ``batch`` (the data leaves that differ between resamples,
-    "obs", "scale" and "mask", with a leading axis): the RESULTS codes (B,) and the five parameters (dict of
-    (B,))."""
+    """The LM refit from z0 of every resample in ``batch``: "rows" (B, m), the rows it uses, "counts" (B, m),
+    their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A row drawn c times
+    weighs c (its weighted residuals scale by c^(1/2)); a cases resample evaluates only the about 63 % of the
+    rows it draws. Returns the RESULTS codes (B,) and the five parameters (dict of (B,))."""
+
     def one(leaves):
-        d = {**data, **leaves}
+        rows, c = leaves["rows"], leaves["counts"]
+        root = jnp.sqrt(c.astype(z0.dtype))
+        d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
+        d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
+        if "obs" in leaves:
+            d["obs"] = leaves["obs"]
         kw = dict(base=base, data=d, observables=observables, method=method, param=param)
         objective = Objective(functools.partial(_residuals_at, **kw), functools.partial(_loss_fn, **kw),
                               jnp.maximum(jnp.sum(d["mask"]), 1))
@@ -98,19 +106,29 @@ def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps
     return code, _parameters_jit(z, base, param=param)
 
 
-def _case_batch(data, rng, b):
-    """Resamples of rows with replacement as weights: scale / c^(1/2), rows drawn c = 0 times masked out."""
-    n = data["mask"].shape[1]
-    counts = np.stack([np.bincount(rng.integers(0, n, n), minlength=n) for _ in range(b)])
-    mask = np.asarray(data["mask"])[None] & (counts[:, None, :] > 0)
-    scale = np.asarray(data["scale"])[None] / np.sqrt(np.maximum(counts, 1))[:, None, :]
-    obs = np.broadcast_to(np.asarray(data["obs"]), mask.shape)
-    return {"obs": obs, "scale": scale, "mask": mask}
+def _case_counts(n_rows, rng, n):
+    """How often each of n resamples draws each row (n, n_rows)."""
+    draws = rng.integers(0, n_rows, (n, n_rows)) + n_rows * np.arange(n)[:, None]  # row numbers, offset per resample
+    return np.bincount(draws.ravel(), minlength=n * n_rows).reshape(n, n_rows)
+
+
+def slots_for(counts) -> int:
+    """Rows per refit: the most distinct rows any resample draws (about 63 % of them), rounded up to a
+    multiple of 1/16 of the next power of two, so that resamples of the same data reuse one program."""
+    n_rows = counts.shape[1]
+    quantum = max(1, 2 ** math.ceil(math.log2(n_rows)) // 16)
+    return min(n_rows, -(-int((counts > 0).sum(axis=1).max()) // quantum) * quantum)
+
+
+def _case_batch(counts, m):
+    """The rows each resample draws, first m of them (padding slots get count 0)."""
+    rows = np.argsort(counts == 0, axis=1, kind="stable")[:, :m]
+    return {"rows": rows.astype(np.int32), "counts": np.take_along_axis(counts, rows, axis=1).astype(np.int32)}
 
 
 def _residual_batch(data, pred, r, rng, b):
     """Observations = prediction + a weighted residual of the same observable drawn with replacement, times
-    the row's scale; the mask is the data's."""
+    the row's scale; every row once."""
     mask = np.asarray(data["mask"])
     scale = np.asarray(data["scale"])
     obs = np.empty((b,) + mask.shape)
@@ -118,8 +136,9 @@ def _residual_batch(data, pred, r, rng, b):
         pool = r[j][np.isfinite(r[j])]
         draws = rng.choice(pool, size=(b, mask.shape[1])) if pool.size else np.zeros((b, mask.shape[1]))
         obs[:, j] = pred[j][None] - draws * scale[j][None]  # residuals are (predicted - measured) / scale
-    obs = np.where(mask[None], obs, 0.0)
-    return {"obs": obs, "scale": np.broadcast_to(scale, obs.shape), "mask": np.broadcast_to(mask, obs.shape)}
+    n = mask.shape[1]
+    return {"rows": np.broadcast_to(np.arange(n, dtype=np.int32), (b, n)), "counts": np.ones((b, n), np.int32),
+            "obs": np.where(mask[None], obs, 0.0)}
 
 
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
@@ -155,20 +174,28 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
     kept = {k: [] for k in PARAMETERS if k in res.parameters}
-    converged = 0
     mesh = _distributed.global_mesh()
     size = -(-CHUNK // mesh.devices.size) * mesh.devices.size  # resamples per call: a multiple of the devices
     rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
+    static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
     z0_d, base_d, data_d, tol_d = _distributed.put_full_tree(
         (z0, problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
+    if kind == "cases":
+        counts = _case_counts(problem.data["mask"].shape[1], rng, n)
+        m = slots_for(counts)
+    pending = []  # every chunk is dispatched before any is fetched: the host builds the next while one runs
     for start in range(0, n, size):
         b = min(size, n - start)
-        batch = _case_batch(problem.data, rng, b) if kind == "cases" else _residual_batch(problem.data, pred, r, rng, b)
-        batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]).astype(problem.data[k].dtype)
-                 for k, v in batch.items()}
-        code, params = _distributed.fetch_full(
-            _refits(z0_d, base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d, observables=problem.observables,
-                    method=method.for_derivatives(), param=problem.param, max_steps=max_steps, xtol=xtol))
+        batch = (_case_batch(counts[start:start + b], m) if kind == "cases"
+                 else _residual_batch(problem.data, pred, r, rng, b))
+        batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]) for k, v in batch.items()}
+        if "obs" in batch:
+            batch["obs"] = batch["obs"].astype(problem.data["obs"].dtype)
+        pending.append((b, _refits(z0_d, base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d,
+                                   max_steps=max_steps, xtol=xtol, **static)))
+    converged = 0
+    for b, out in pending:
+        code, params = _distributed.fetch_full(out)
         ok = RESULTS.converged(code[:b])
         converged += int(ok.sum())
         for k in kept:
