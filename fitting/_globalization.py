@@ -53,7 +53,7 @@ class Globalization:
     candidates: int = 3
     explore_rows: int = 200
     explore_steps: int = 150
-    explore_steps_lm: int = 30
+    explore_steps_lm: int = 12
     normal_steps: int = 300
     runaway: float = 20.0
 
