@@ -485,13 +485,13 @@ def _csv_of(path, sc, obs, sig=None):
 
 def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     """--tie-poisson and --starts reach fit(): the CLI's answer equals the library's on the data of
-    tests/test_fit.py (whose compiled programs these runs share)."""
+    tests/test_fit.py, with the default optimiser (Levenberg-Marquardt: a third of L-BFGS's compile time)."""
     from test_fit import _noisy, fit_cf, truth_observations
 
     sc, obs = truth_observations(vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0)))
     csv, out = _csv_of(tmp_path / "tied.csv", sc, obs), tmp_path / "tied.json"
-    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--optimizer", "lbfgs",
-                          "--tie-poisson", 0.5, "--quiet", "--json", out)
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--tie-poisson", 0.5,
+                          "--quiet", "--json", out)
     assert rc == 0, stdout + err
     p = json.loads(out.read_text())["parameters"]
     assert p["G_storage"] == pytest.approx(p["E_storage"] / 3, rel=1e-12)
@@ -500,10 +500,11 @@ def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     csv = _csv_of(tmp_path / "multi.csv", sc, noisy, sig)
-    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--optimizer", "lbfgs",
-                          "--starts", 20, "--quiet", "--json", out)
+    rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--starts", 20, "--quiet",
+                          "--json", out)
     assert rc in (0, 4), stdout + err
-    ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0)
+    ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0,
+                 optimizer=fitting.LevenbergMarquardt())
     for k, v in json.loads(out.read_text())["parameters"].items():
         if k == "friction":  # inf, the no-slip default, is written as null
             assert v is None and "friction" not in ref.parameters
