@@ -182,3 +182,25 @@ def test_a_second_posterior_of_the_same_shape_compiles_nothing(normal_only):
     finally:
         monitoring.unregister_event_duration_listener(count)
     assert compiles == [] and post.samples["E_storage"].size == 60
+
+
+def test_a_cases_refit_is_the_fit_of_its_resampled_rows():
+    """Each cases refit equals fitting.fit on the rows its resample draws, repeated as drawn (an independent
+    path: no weights, no compaction of the rows into slots), from the point estimate. The resamples are
+    numpy's default_rng(seed).integers(0, n_rows, (n, n_rows)), one row of draws per refit. With sigma columns,
+    so that the resampled data weigh each row as the full data do."""
+    sc, obs = design(40, 3)
+    rng = np.random.default_rng(4)
+    sig = {k: 0.01 * np.abs(v) for k, v in obs.items()}
+    imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                          for k, v in obs.items()})
+    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    b = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
+    assert b.converged_fraction == 1.0
+    draws = np.random.default_rng(5).integers(0, imp.n_rows, (3, imp.n_rows))
+    for i, rows in enumerate(draws):
+        ref = fitting.fit(imp.subset(rows), method=CF, fix={"k_p": 1.2}, init=res.parameters, globalize=False)
+        assert ref.converged
+        for k in MODULI:
+            assert b.samples[k][i] == pytest.approx(ref.parameters[k], rel=1e-7), (i, k)
+        assert b.samples["E_storage"][i] != pytest.approx(res.parameters["E_storage"], rel=1e-6)  # it moved
