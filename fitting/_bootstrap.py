@@ -3,7 +3,7 @@
 Two kinds (Efron and Tibshirani 1993, ch. 9):
   "cases": each resample draws n rows with replacement; a row drawn c times weighs c in the loss (its
       weighted residuals scale by c^(1/2)). A refit evaluates only the rows its resample draws (about 63 %),
-      padded to one width for all resamples (``slots_for``), so that one program serves all.
+      padded to one width for all resamples of the data (``slots_for``), so that one program serves all.
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
       weighted residuals drawn with replacement among the same observable's, times the row's own scale.
 Every refit is a Levenberg-Marquardt solve from the point estimate, in the fit's own parameterisation.
@@ -112,12 +112,16 @@ def _case_counts(n_rows, rng, n):
     return np.bincount(draws.ravel(), minlength=n * n_rows).reshape(n, n_rows)
 
 
-def slots_for(counts) -> int:
-    """Rows per refit: the most distinct rows any resample draws (about 63 % of them), rounded up to a
-    multiple of 1/16 of the next power of two, so that resamples of the same data reuse one program."""
-    n_rows = counts.shape[1]
-    quantum = max(1, 2 ** math.ceil(math.log2(n_rows)) // 16)
-    return min(n_rows, -(-int((counts > 0).sum(axis=1).max()) // quantum) * quantum)
+def slots_for(n_rows: int) -> int:
+    """Rows per cases refit: the mean number of distinct rows among n_rows draws with replacement (about 63 %),
+    plus 6 standard deviations, rounded up to a multiple of 8; one width for every resample and seed of the
+    data, so one program serves them all. A resample beyond it (probability about 1e-9) runs its chunk on all
+    rows."""
+    n = n_rows
+    p1, p2 = (1.0 - 1.0 / n) ** n, (1.0 - 2.0 / n) ** n
+    mean = n * (1.0 - p1)
+    var = max(n * p1 + n * (n - 1) * p2 - n * n * p1 * p1, 0.0)
+    return min(n, 8 * math.ceil((mean + 6.0 * math.sqrt(var) + 1.0) / 8.0))
 
 
 def _case_batch(counts, m):
@@ -180,14 +184,16 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
     z0_d, base_d, data_d, tol_d = _distributed.put_full_tree(
         (z0, problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
-    if kind == "cases":
-        counts = _case_counts(problem.data["mask"].shape[1], rng, n)
-        m = slots_for(counts)
+    n_rows = problem.data["mask"].shape[1]
+    m = slots_for(n_rows)
     pending = []  # every chunk is dispatched before any is fetched: the host builds the next while one runs
     for start in range(0, n, size):
         b = min(size, n - start)
-        batch = (_case_batch(counts[start:start + b], m) if kind == "cases"
-                 else _residual_batch(problem.data, pred, r, rng, b))
+        if kind == "cases":
+            counts = _case_counts(n_rows, rng, b)
+            batch = _case_batch(counts, m if (counts > 0).sum(axis=1).max() <= m else n_rows)
+        else:
+            batch = _residual_batch(problem.data, pred, r, rng, b)
         batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]) for k, v in batch.items()}
         if "obs" in batch:
             batch["obs"] = batch["obs"].astype(problem.data["obs"].dtype)
