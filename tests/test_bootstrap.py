@@ -184,7 +184,7 @@ def test_a_second_posterior_of_the_same_shape_compiles_nothing(normal_only):
     assert compiles == [] and post.samples["E_storage"].size == 60
 
 
-def test_a_cases_refit_is_the_fit_of_its_resampled_rows():
+def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
     """Each cases refit equals fitting.fit on the rows its resample draws, repeated as drawn (an independent
     path: no weights, no compaction of the rows into slots), from the point estimate. The resamples are
     numpy's default_rng(seed).integers(0, n_rows, (n, n_rows)), one row of draws per refit. With sigma columns,
@@ -204,3 +204,9 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows():
         for k in MODULI:
             assert b.samples[k][i] == pytest.approx(ref.parameters[k], rel=1e-7), (i, k)
         assert b.samples["E_storage"][i] != pytest.approx(res.parameters["E_storage"], rel=1e-6)  # it moved
+    # a resample that draws more distinct rows than the width (here: a width of 1) runs its chunk on all rows
+    import fitting._bootstrap as fb
+    monkeypatch.setattr(fb, "slots_for", lambda n_rows: 1)
+    wide = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
+    for k in MODULI:
+        np.testing.assert_allclose(wide.samples[k], b.samples[k], rtol=1e-8, err_msg=k)
