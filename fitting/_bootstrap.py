@@ -6,7 +6,9 @@ Two kinds (Efron and Tibshirani 1993, ch. 9):
       padded to one width for all resamples of the data (``slots_for``), so that one program serves all.
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
       weighted residuals drawn with replacement among the same observable's, times the row's own scale.
-Every refit is a Levenberg-Marquardt solve from the point estimate, in the fit's own parameterisation.
+Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation. It starts one Gauss-Newton step
+from the point estimate for its resample, a step taken from the fit's Jacobian there with no model evaluation
+(``_gauss_newton_starts``), and runs to the fit's own tolerances.
 """
 
 from __future__ import annotations
@@ -83,14 +85,15 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
-def _refits(z0, base, data, batch, tol, *, observables, method, param, max_steps, xtol):
-    """The LM refit from z0 of every resample in ``batch``: "rows" (B, m), the rows it uses, "counts" (B, m),
-    their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A row drawn c times
-    weighs c (its weighted residuals scale by c^(1/2)); a cases resample evaluates only the about 63 % of the
-    rows it draws. Returns the RESULTS codes (B,) and the five parameters (dict of (B,))."""
+def _refits(base, data, batch, tol, *, observables, method, param, max_steps, xtol):
+    """The LM refit of every resample in ``batch``: "start" (B, k), the free slots it starts from, "rows"
+    (B, m), the rows it uses, "counts" (B, m), their weights (0: a padding slot), and for the residuals
+    bootstrap "obs" (B, n_obs, m). A row drawn c times weighs c (its weighted residuals scale by c^(1/2)); a
+    cases resample evaluates only the about 63 % of the rows it draws. Returns the RESULTS codes (B,) and the
+    five parameters (dict of (B,))."""
 
     def one(leaves):
-        rows, c = leaves["rows"], leaves["counts"]
+        z0, rows, c = leaves["start"], leaves["rows"], leaves["counts"]
         root = jnp.sqrt(c.astype(z0.dtype))
         d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
         d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
@@ -145,10 +148,59 @@ def _residual_batch(data, pred, r, rng, b):
             "obs": np.where(mask[None], obs, 0.0)}
 
 
+def _linearization(res, problem):
+    """The fit's weighted residuals and their Jacobian at the optimum, if it fitted the same free slots,
+    observables and rows as ``problem``, else None: "JT" (k, n_obs * n) over the observed cells (the others, and
+    non-finite entries, zeroed), "keep" (n_obs, n), the observed cells, and per row i "P" = J_i^T J_i flattened
+    (n, k * k) and "Q" = J_i^T r_i (n, k)."""
+    lin = getattr(res, "linearization", None)
+    n_obs, n = problem.data["mask"].shape
+    k = len(problem.param.free)
+    if (lin is None or tuple(lin["free"]) != tuple(problem.param.free) or tuple(lin["observables"]) !=
+            tuple(problem.observables) or len(lin["rows"]) != n or lin["JT"].shape != (k, n_obs * n)):
+        return None
+    keep = np.asarray(problem.data["mask"])
+    r = np.where(keep, np.nan_to_num(lin["r"].reshape(n_obs, n), posinf=0.0, neginf=0.0), 0.0)
+    J = np.where(keep[None], np.nan_to_num(lin["JT"].reshape(k, n_obs, n), posinf=0.0, neginf=0.0), 0.0)
+    P, Q = np.einsum("koi,loi->ikl", J, J).reshape(n, k * k), np.einsum("koi,oi->ik", J, r)
+    return {"JT": J.reshape(k, -1), "keep": keep, "P": np.ascontiguousarray(P), "Q": np.ascontiguousarray(Q)}
+
+
+def _case_normal_equations(lin, counts):
+    """H = sum_i c_i J_i^T J_i (b, k, k) and g = sum_i c_i J_i^T r_i (b, k) at the point estimate, for the
+    cases resamples with row counts c (b, n)."""
+    k = lin["Q"].shape[1]
+    c = counts.astype(lin["P"].dtype)  # an integer matrix product would not use BLAS: 6 ms against 0.2 ms
+    return (c @ lin["P"]).reshape(-1, k, k), c @ lin["Q"]
+
+
+def _residual_normal_equations(lin, obs, pred, scale):
+    """H = J^T J and g = J^T r (r = (pred - obs) / scale) at the point estimate, for the residuals resamples
+    with observations obs (b, n_obs, n)."""
+    k = lin["Q"].shape[1]
+    r = np.where(lin["keep"][None], np.nan_to_num((pred[None] - obs) / scale[None]), 0.0)
+    H = lin["P"].sum(axis=0).reshape(k, k)
+    return np.broadcast_to(H, (obs.shape[0], k, k)), r.reshape(obs.shape[0], -1) @ lin["JT"].T
+
+
+def _gauss_newton_starts(z0, H, g):
+    """Each refit's start: the Gauss-Newton step -H^+ g from the point estimate z0 (k,) for its resample, from
+    the fit's Jacobian there (``_case_normal_equations``, ``_residual_normal_equations``): no model evaluation.
+    The start is then about the step's square away from the refit's optimum, so the refit needs one pass of
+    the model fewer (``benchmarks/bench_bootstrap.py``). Directions with an eigenvalue of H below 1e-12 of the
+    largest are left alone, as in the refits' own steps; a step that is not finite starts at z0."""
+    lam, V = np.linalg.eigh(H)
+    kept = lam > 1e-12 * np.maximum(lam[:, -1:], np.finfo(float).tiny)
+    c = np.einsum("bkl,bk->bl", V, g)
+    z = np.asarray(z0, float)[None] - np.einsum("bkl,bl->bk", V, np.where(kept, c / np.where(kept, lam, 1.0), 0.0))
+    return np.where(np.all(np.isfinite(z), axis=1, keepdims=True), z, np.asarray(z0, float)[None])
+
+
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
               tie_poisson=None, max_steps: int = 30, tol: float = 1e-10, xtol: float = 1e-10) -> Intervals:
     """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
-    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from the point estimate.
+    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from one Gauss-Newton step off the
+    point estimate (from the point estimate itself when ``result`` did not fit the same rows and slots).
 
     Args:
         impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or "residuals"
@@ -182,8 +234,9 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     size = -(-CHUNK // mesh.devices.size) * mesh.devices.size  # resamples per call: a multiple of the devices
     rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
     static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
-    z0_d, base_d, data_d, tol_d = _distributed.put_full_tree(
-        (z0, problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
+    base_d, data_d, tol_d = _distributed.put_full_tree((problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
+    lin = _linearization(res, problem)
+    scale = np.asarray(problem.data["scale"])
     n_rows = problem.data["mask"].shape[1]
     m = slots_for(n_rows)
     pending = []  # every chunk is dispatched before any is fetched: the host builds the next while one runs
@@ -192,12 +245,15 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
         if kind == "cases":
             counts = _case_counts(n_rows, rng, b)
             batch = _case_batch(counts, m if (counts > 0).sum(axis=1).max() <= m else n_rows)
+            normal = lin and _case_normal_equations(lin, counts)
         else:
             batch = _residual_batch(problem.data, pred, r, rng, b)
+            normal = lin and _residual_normal_equations(lin, batch["obs"], pred, scale)
+        batch["start"] = np.broadcast_to(np.asarray(z0), (b, z0.shape[0])) if lin is None else \
+            _gauss_newton_starts(z0, *normal)
         batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]) for k, v in batch.items()}
-        if "obs" in batch:
-            batch["obs"] = batch["obs"].astype(problem.data["obs"].dtype)
-        pending.append((b, _refits(z0_d, base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d,
+        batch = {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}
+        pending.append((b, _refits(base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d,
                                    max_steps=max_steps, xtol=xtol, **static)))
     converged = 0
     for b, out in pending:

@@ -342,7 +342,9 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables,
-        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)))
+        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)),
+        linearization={"free": pr.param.free, "observables": pr.observables, "rows": kept,
+                       "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])})
 
 
 def _without_friction(d: dict) -> dict:

@@ -106,6 +106,9 @@ class FitResult:
     optimizer: object = None
     observables: tuple = ()
     scenes: object = None  # the fitted rows' vi.Scene, for slip_check
+    # at the optimum, over the fitted rows: "free" slots, "observables", weighted residuals "r" (n_obs * rows,)
+    # and "JT", their Jacobian over the free slots (k, n_obs * rows); the bootstrap starts its refits from them
+    linearization: dict | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @functools.cached_property
     def slip_check(self) -> dict | None:

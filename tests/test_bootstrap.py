@@ -210,3 +210,54 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
     wide = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
     for k in MODULI:
         np.testing.assert_allclose(wide.samples[k], b.samples[k], rtol=1e-8, err_msg=k)
+
+
+@pytest.mark.parametrize("kind", ["cases", "residuals"])
+def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
+    """A refit's start is z0 - (J^T J)^-1 J^T r for its resample, from the fit's Jacobian at the optimum. The
+    reference forms the resample's own data (its rows, repeated as drawn, or its observations) and takes the
+    step by least squares on their forward-mode Jacobian at z0, with no counts and no stored Jacobian. The start
+    lies far closer to the refit's optimum than z0 does: the step's error is second order."""
+    import jax
+
+    import fitting._bootstrap as fb
+    from fitting._fit import _Problem
+    from fitting._programs import _residuals_at
+
+    sc, obs = design(40, 3)
+    rng = np.random.default_rng(4)
+    sig = {k: 0.01 * np.abs(v) for k, v in obs.items()}
+    noisy = {k: v + sig[k] * rng.standard_normal(v.size) for k, v in obs.items()}
+    imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
+    fix = {"k_p": 1.2}
+    res = fitting.fit(imp, method=CF, fix=fix)
+    pr = _Problem.build(imp, fix, None, dict(res.parameters))
+    slots = pr.param.all_slots_from_parameters(res.parameters)
+    z0 = np.array([slots[s] for s in pr.param.free])
+    lin = fb._linearization(res, pr)
+    assert lin is not None
+    pred = np.stack([res.predictions[o] for o in pr.observables])
+    if kind == "cases":
+        draws = np.random.default_rng(5).integers(0, imp.n_rows, (3, imp.n_rows))
+        starts = fb._gauss_newton_starts(z0, *fb._case_normal_equations(lin, fb._case_counts(
+            imp.n_rows, np.random.default_rng(5), 3)))
+        resampled = [imp.subset(rows) for rows in draws]
+    else:
+        r = np.stack([res.residuals[o] for o in pr.observables])
+        o_b = fb._residual_batch(pr.data, pred, r, np.random.default_rng(5), 3)["obs"]
+        starts = fb._gauss_newton_starts(z0, *fb._residual_normal_equations(lin, o_b, pred, np.asarray(pr.data["scale"])))
+        resampled = [fitting.Impacts.from_arrays(*sc, sigma=sig, **{o: o_b[i, j] for j, o in enumerate(pr.observables)})
+                     for i in range(3)]
+    b = fitting.bootstrap(imp, n=3, kind=kind, result=res, fix=fix, seed=5)
+    for i, data in enumerate(resampled):
+        p = _Problem.build(data, fix, None, dict(res.parameters))
+
+        def f(z):
+            return jax.numpy.concatenate(_residuals_at(z, p.base, p.data, p.observables, CF, p.param))
+
+        J, r_i = np.asarray(jax.jacfwd(f)(z0)), np.asarray(f(z0))
+        ref = z0 - np.linalg.lstsq(J, r_i, rcond=None)[0]
+        np.testing.assert_allclose(starts[i], ref, rtol=1e-9, atol=1e-12, err_msg=str(i))
+        end = p.param.all_slots_from_parameters({k: b.samples[k][i] for k in res.parameters})
+        z_end = np.array([end[s] for s in pr.param.free])
+        assert np.linalg.norm(starts[i] - z_end) < 0.05 * np.linalg.norm(z0 - z_end), i
