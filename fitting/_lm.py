@@ -72,18 +72,19 @@ def _gauss_newton(H, g):
     return lam_H, V, c, floor, jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
 
 
-def predicted_decrease(H, g):
+def predicted_decrease(H, g, decomposition=None):
     """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2
-    (H's eigenvalues below 1e-12 of the largest treated as zero, as in ``_gauss_newton``)."""
-    _, _, c, _, gn = _gauss_newton(H, g)  # the step in H's eigenbasis, gn = -c / lambda where kept
-    return -0.5 * c @ gn
+    (H's eigenvalues below 1e-12 of the largest treated as zero, as in ``_gauss_newton``; ``decomposition``:
+    ``_gauss_newton(H, g)`` where the caller has it)."""
+    _, _, c, _, gn = _gauss_newton(H, g) if decomposition is None else decomposition
+    return -0.5 * c @ gn  # gn = -c / lambda in H's eigenbasis, where kept
 
 
-def trust_region_step(H, g, radius):
+def trust_region_step(H, g, radius, decomposition=None):
     """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
-    below 1e-12 of the largest and no gradient are left alone). Returns the step and whether it is the
-    Gauss-Newton step (inside the region)."""
-    lam_H, V, c, floor, gn = _gauss_newton(H, g)
+    below 1e-12 of the largest and no gradient are left alone). ``decomposition``: ``_gauss_newton(H, g)``
+    where the caller has it. Returns the step and whether it is the Gauss-Newton step (inside the region)."""
+    lam_H, V, c, floor, gn = _gauss_newton(H, g) if decomposition is None else decomposition
     gn_norm = jnp.linalg.norm(gn)
 
     def newton(_, lam):
@@ -128,9 +129,9 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
 
     def step(carry):
-        z, H, g, cost, radius, k, hist, _, _, end = carry
+        z, H, g, cost, radius, k, hist, _, _, end, dec = carry
         first = k < 0  # the evaluation at z0
-        delta, _inside = trust_region_step(H, g, radius)
+        delta, _inside = trust_region_step(H, g, radius, dec)
         delta = jnp.where(first, 0.0, delta)
         step_norm = jnp.linalg.norm(delta)
         predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
@@ -151,14 +152,16 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
                                                     (z_t, H_t, g_t, cost_t, end_t), (z, H, g, cost, end))
         gnorm = jnp.linalg.norm(g) / n
         hist = jnp.where(first, hist, hist.at[jnp.maximum(k, 0)].set(cost / n))
-        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, H, g), end
+        # H's eigenbasis serves the xtol test here and the next trust-region step: one eigh per iteration
+        dec = _gauss_newton(H, g)
+        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, dec), end, dec
 
-    def moving(z, H, g):
+    def moving(z, dec):
         # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
-        return jnp.linalg.norm(_gauss_newton(H, g)[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
+        return jnp.linalg.norm(dec[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
 
     def cond(carry):
-        z, _, _, _, radius, k, _, _, still_moving, _ = carry
+        z, _, _, _, radius, k, _, _, still_moving, _, _ = carry
         alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
         return (k <= 0) | ((k < (max_steps if limit is None else limit)) & still_moving & alive)
 
@@ -171,9 +174,9 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
     init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
-            jnp.asarray(True), end_init if has_aux else ())
-    z, H, g, cost, _, k, hist, gnorm, still_moving, end = jax.lax.while_loop(cond, step, init)
+            jnp.asarray(True), end_init if has_aux else (), _gauss_newton(*zeros))
+    z, H, g, cost, _, k, hist, gnorm, still_moving, end, dec = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
-    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(H, g) <= config.ftol * cost)
+    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(H, g, dec) <= config.ftol * cost)
     out = z, cost / n, gnorm, k, hist, converged | by_decrease, by_decrease
     return out + (end,) if has_aux else out
