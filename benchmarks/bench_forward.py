@@ -1,6 +1,6 @@
 """Forward throughput: jit+vmap closed form against a numpy-vectorised version, same process.
 
-Run: python benchmarks/bench_forward.py [--n 1000000] [--repeat 5]
+Run: python benchmarks/bench_forward.py [--n 1000000] [--repeat 5] [--eager-only]
 Prints impacts per second (run time; compile time separately), float64 and float32, the full model, the
 normal-only model (restitution, contact_time), and single outputs. "Equal precision": each row also gives
 its error against numpy in float64 on the same (rounded) inputs, max over scenes and outputs of
@@ -9,6 +9,8 @@ its error against numpy in float64 on the same (rounded) inputs, max over scenes
   - cache-blocked: the kernel of vi.simulate_batch: jit of a fori_loop over blocks of 2^16 scenes, each
     block a jax.vmap of simulate; n is padded to a multiple of the block and the padding is charged to the
     run time.
+A last table times eager ``vi.simulate`` calls on one scene (the paper's example), as a script calls it: the
+first call and the best of the next ones, against the same model run op by op in the same run.
 """
 
 from __future__ import annotations
@@ -68,6 +70,31 @@ METHODS = {"closed form": vi.ClosedForm(), "Similarity": vi.Similarity()}
 KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
 
 
+def eager_table(repeat):
+    """Eager ``vi.simulate`` of the paper's example, per method: first call and best later call, jitted (as
+    simulate runs it) and op by op (the model without jit)."""
+    import warnings
+
+    from viscoimpact_jax import _example, _simulate
+
+    warnings.simplefilter("ignore", vi.LargeDeformationWarning)
+    material, scene = _example.paper_example()
+    print("\n| eager call, one scene | first call [s] | later call, best [s] | op by op, later call, best [s] |")
+    print("|---|---|---|---|")
+    for name, method in (("closed form", vi.ClosedForm()), ("Similarity", vi.Similarity()), ("Numerical", vi.Numerical())):
+        def call():
+            jax.block_until_ready(vi.simulate(material, scene, method=method))
+
+        def op_by_op():
+            jax.block_until_ready(_simulate._rebound.__wrapped__(material, scene, method, True))
+
+        t0 = time.perf_counter()
+        call()
+        first = time.perf_counter() - t0
+        op_by_op()
+        print(f"| {name} | {first:.2f} | {best_of(call, repeat):.4f} | {best_of(op_by_op, max(2, repeat // 2)):.3f} |")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--n", type=int, default=1_000_000)
@@ -75,7 +102,11 @@ def main(argv=None):
     ap.add_argument("--methods", default="closed form,Similarity",
                     help="comma-separated: closed form, Similarity (errors are against the numpy closed form, so "
                          "Similarity's column shows how far the nonlinear equations are from it)")
+    ap.add_argument("--eager-only", action="store_true", help="only the eager single-scene table")
     args = ap.parse_args(argv)
+    if args.eager_only:
+        eager_table(args.repeat)
+        return
     n = args.n
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores, n = {n:,} impacts\n")
     full = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
@@ -139,6 +170,7 @@ def main(argv=None):
                     cf_normal = by[(d, f"{how}closed form: normal only (restitution, contact_time)")]
                     print(f"  {mname} / closed form run time: full model {full_s / cf_full:.1f}x, "
                           f"normal only {normal_s / cf_normal:.1f}x")
+    eager_table(args.repeat)
 
 
 if __name__ == "__main__":

@@ -58,10 +58,15 @@ def _vmapped(method):
     return jax.jit(jax.vmap(observables_fn(method, OUTPUTS)))
 
 
+REFERENCE_ROWS = 40  # every grid is padded to it: one compile of the reference per contact end, whatever its size
+
+
 def _reference(P, contact_end):
-    y, valid = _vmapped(vi.Numerical(rtol=1e-11, atol=1e-13, contact_end=contact_end))(jnp.asarray(P))
+    n = P.shape[0]
+    padded = np.concatenate([P, np.repeat(P[-1:], -n % REFERENCE_ROWS, axis=0)])
+    y, valid = _vmapped(vi.Numerical(rtol=1e-11, atol=1e-13, contact_end=contact_end))(jnp.asarray(padded))
     assert np.asarray(valid).all()
-    return np.asarray(y)
+    return np.asarray(y)[:n]
 
 
 def _errors(y, ref, P):

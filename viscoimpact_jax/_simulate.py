@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -33,18 +35,33 @@ def simulate(material: Material, scene: Scene, method=None, *, tangential: bool 
     method = ClosedForm() if method is None else method
     if tangential is None:
         tangential = not _domain.concretely_zero(scene.v_tangential, scene.spin)
-    if material.rate_dependent:  # a rate model: its moduli at the self-consistent frequency (Eq. 78)
-        omega = impact_frequency(material, scene)
-        material = material.at(omega)
-        result = method.simulate(material, scene, tangential)
-        result = dataclasses.replace(result, omega_eval=jnp.broadcast_to(omega, result.omega_x.shape))
+    try:
+        hash(method)
+    except TypeError:  # a method jit cannot key its cache on: op by op
+        result, at_omega = _rebound.__wrapped__(material, scene, method, bool(tangential))
     else:
-        result = method.simulate(material, scene, tangential)
+        result, at_omega = _rebound(material, scene, method, bool(tangential))
+    material = material if at_omega is None else at_omega
     if throw and _domain.is_concrete(material, scene, result):
         _raise_if_sliding(material, result, method)
         _raise_if_failed(material, scene, result.status, result.deformation_ratio)
         _domain.warn_large_deformation(result.deformation_ratio)
     return result
+
+
+@functools.partial(jax.jit, static_argnames=("method", "tangential"))
+def _rebound(material, scene, method, tangential: bool) -> Rebound:
+    """``simulate``'s model, compiled once per method, tangential flag and input shapes and dtypes (inlined
+    under an outer jit or vmap). Run op by op, every eager call traced and compiled the slip check's loops
+    anew (``benchmarks/bench_forward.py``, eager rows). A rate model is evaluated at the self-consistent
+    frequency of Eq. (78) first. Returns the ``Rebound`` and the rate model's ``Material`` there (None for a
+    constant ``Material``)."""
+    if not material.rate_dependent:
+        return method.simulate(material, scene, tangential), None
+    omega = impact_frequency(material, scene)
+    at_omega = material.at(omega)
+    result = method.simulate(at_omega, scene, tangential)
+    return dataclasses.replace(result, omega_eval=jnp.broadcast_to(omega, result.omega_x.shape)), at_omega
 
 
 def _raise_if_sliding(material, result: Rebound, method) -> None:
