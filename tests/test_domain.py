@@ -89,3 +89,26 @@ def test_large_deformation_warns_and_flags():
 def test_status_enum_messages():
     for code in vi.Status:
         assert isinstance(code.message, str) and code.message
+
+
+@pytest.mark.parametrize("method", [vi.ClosedForm(), vi.Similarity(), vi.Numerical()], ids=type)
+def test_a_second_eager_call_of_the_same_shapes_compiles_nothing(method):
+    """Eager simulate used to run the model op by op, tracing and compiling its loops (the slip check's
+    bisection, the tangential scan, the adaptive integrator) again at every call: 0.3-5 s per call. A second
+    call with other values of the same shapes and dtypes now compiles nothing, and its values are its own."""
+    from jax import monitoring
+
+    compiles = []
+
+    def count(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    first = vi.simulate(*_make(), method=method)
+    monitoring.register_event_duration_secs_listener(count)
+    try:
+        second = vi.simulate(*_make(E_loss=2e5, v_normal=1.5), method=method)
+    finally:
+        monitoring.unregister_event_duration_listener(count)
+    assert compiles == []
+    assert float(second.restitution) > float(first.restitution)  # half the loss modulus: a livelier rebound
