@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._loss import pack_data
-from ._programs import _grid_losses, _parameters_batch, _solve, ran_off
+from ._programs import _grid_losses, _parameters_batch, _solve, _solve_once, ran_off
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -89,7 +89,7 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     if not (normal_obs and normal_slots):
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
-    zn = _solve(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
+    zn = _solve_once(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
                 method=method, param=param.with_free(normal_slots), optimizer=optimizer.presolver(), max_steps=g.normal_steps,
                 progress=None)[0]
     out = np.array(z0s)

@@ -15,6 +15,7 @@ import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._lm import sum_of_squares, value_and_tangents
+from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._loss import residuals, statuses, weighted
 from ._solvers import RESULTS, LevenbergMarquardt, Objective, Solution
@@ -48,9 +49,11 @@ def _loss_jit(z, base, data, *, observables, method, param):
     return _loss_fn(z, base, data, observables, method, param)
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "max_steps", "progress"))
-def _solve(z0, base, data, tol, step_limit=None, *, observables, method, param, optimizer, max_steps,
-           progress) -> Solution:
+SOLVE_STATIC = ("observables", "method", "param", "optimizer", "max_steps", "progress")
+
+
+def _minimise_starts(z0, base, data, tol, step_limit=None, *, observables, method, param, optimizer, max_steps,
+                     progress) -> Solution:
     """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer`` (``fitting._solvers``),
     for at most max_steps steps (static: the history's length) or step_limit (traced), whichever is smaller.
     ``progress`` has no default: jit keys its cache on which keywords a call names, so a call that left it out
@@ -61,6 +64,13 @@ def _solve(z0, base, data, tol, step_limit=None, *, observables, method, param, 
                           with_report=(functools.partial(_residuals_and_report, **kw),
                                        _report_zeros(z0.shape[-1], data, observables)))
     return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
+
+
+# the multi-start solve of the ranking and the local fit, compiled for run time; the normal presolve's,
+# which runs once, for compile time (fitting._quick_compile)
+_solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
+_solve_once = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC)
+_solve_once.__name__ = _solve_once.__qualname__ = "_solve_once"
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
@@ -94,7 +104,7 @@ def _log_params(z, base, param):
     return jnp.log(jnp.where(p > 0, p, 1.0))
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "rows"))
+@quick_compile_jit(static_argnames=("observables", "method", "param", "rows"))
 def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
     """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence); on the
     first ``rows`` rows only when given (a slot that moves those moves the whole set)."""
@@ -123,7 +133,7 @@ def _report_arrays(z, Z, base, param, T, r, pred, status):
             "starts": jnp.stack([starts[n] for n in PARAMETERS])}
 
 
-@functools.partial(jax.jit, static_argnames=("param",))
+@quick_compile_jit(static_argnames=("param",))
 def _parameters_jit(Z, base, *, param):
     """The five parameters at every point of Z (..., k), each an array (...) of Z's dtype."""
     flat = Z.reshape(-1, Z.shape[-1])
@@ -138,12 +148,12 @@ def _parameters_batch(Z, base, *, param):
     return {n: out[n] for n in PARAMETERS if n in out}
 
 
-@jax.jit
+@quick_compile_jit
 def _contact_times(material, scene):
     return vi.simulate(material, scene, tangential=False, throw=False).contact_time
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
+@quick_compile_jit(static_argnames=("observables", "method", "param"))
 def _grid_losses(Z, base, data, *, observables, method, param):
     """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become inf."""
     def f(z):
@@ -174,7 +184,7 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
                          optimizer=optimizer, runaway=runaway)
 
 
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "optimizer", "runaway"))
+@quick_compile_jit(static_argnames=("observables", "method", "param", "optimizer", "runaway"))
 def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method, param, optimizer, runaway):
     """The local fits' results in one device call: a start whose log-slot moved by more than e^runaway from Z0
     (or ``flagged``) gets an infinite loss; an optax result that passed its test is polished (the polished point
@@ -208,7 +218,8 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
 
 
 # the programs a fit runs from the host: stored and reloaded across processes where the CLI enables it
-_solve = serialised(_solve, ("observables", "method", "param", "optimizer", "max_steps", "progress"))
+_solve = serialised(_solve, SOLVE_STATIC)
+_solve_once = serialised(_solve_once, SOLVE_STATIC)
 _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))

@@ -14,6 +14,7 @@ import viscoimpact_jax as vi
 
 from ._goodness import GoodnessOfFit
 from ._identifiability import Identifiability
+from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._transforms import PARAMETERS
 
@@ -165,7 +166,7 @@ class FitResult:
         }
 
 
-@functools.partial(jax.jit, static_argnames=("method",))
+@quick_compile_jit(static_argnames=("method",))
 def _slip_arrays(material, scenes, method):
     """The Coulomb check's per-row arrays of ``vi.simulate``: valid, status, friction_required, sliding."""
     r = vi.simulate(material, scenes, method, throw=False)

@@ -102,6 +102,11 @@ def serialised(jitted, static_argnames):
     return call
 
 
+def _jax_jit(jitted):
+    """The ``jax.jit`` object behind ``jitted`` (a ``fitting._quick_compile.QuickCompileJit`` holds one)."""
+    return jitted.jitted() if hasattr(jitted, "jitted") else jitted
+
+
 def _load_or_export(folder, key, jitted, args, static, dynamic):
     """The program for ``key``: loaded from ``folder``, else exported there; ``jitted`` itself (with the static
     arguments bound) where jax.export cannot store it (an effect, an unregistered pytree)."""
@@ -116,7 +121,7 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
             exported = None
     if exported is None:
         try:
-            exported = jax.export.export(jitted)(*args, **static, **dynamic)
+            exported = jax.export.export(_jax_jit(jitted))(*args, **static, **dynamic)
             blob = exported.serialize()
         except Exception:
             _state["loaded"][key] = functools.partial(jitted, **static)
@@ -124,6 +129,6 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
         os.makedirs(folder, exist_ok=True)
         with atomic_path(path) as tmp:
             pathlib.Path(tmp).write_bytes(blob)
-    program = jax.jit(exported.call)
+    program = jax.jit(exported.call, compiler_options=getattr(jitted, "compiler_options", lambda: None)())
     _state["loaded"][key] = program
     return program

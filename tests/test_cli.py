@@ -83,6 +83,42 @@ def test_serialised_programs_round_trip(tmp_path):
     assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, got, want))
 
 
+def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
+    """fitting._quick_compile: on the CPU a quick-compile program is compiled with its options (its optimised
+    HLO differs from the default compile's), gives the plain jit's values, runs inside jit, vmap and grad
+    (where JAX admits compiler options only on the outermost jit), and through a stored exported program."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from fitting import _quick_compile, _serialized
+
+    def f(x, *, power):
+        return jnp.sin(x) ** power * 2.0 + jnp.exp(x).sum()
+
+    q = _quick_compile.quick_compile_jit(f, static_argnames=("power",))
+    plain = jax.jit(f, static_argnames=("power",))
+    x = np.linspace(0.0, 1.0, 100)  # at 9 elements both compiles emit the same HLO
+    assert jax.default_backend() == "cpu"
+    assert q.compiler_options() == {"xla_cpu_use_fusion_emitters": False}
+    text = q.jitted().lower(x, power=2).compile().as_text()
+    assert text != plain.lower(x, power=2).compile().as_text()
+    want = np.asarray(plain(x, power=2))
+    np.testing.assert_allclose(np.asarray(q(x, power=2)), want, rtol=1e-15, atol=0.0)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda v: q(v, power=2))(x)), want, rtol=1e-15, atol=0.0)
+    np.testing.assert_allclose(np.asarray(jax.vmap(lambda v: q(v, power=2))(x[:, None]))[:, 0],
+                               [float(plain(v[None], power=2)[0]) for v in x], rtol=1e-15)
+    grad = jax.grad(lambda v: q(v, power=2).sum())(x)
+    np.testing.assert_allclose(grad, 4.0 * np.sin(x) * np.cos(x) + x.size * np.exp(x), rtol=1e-12)
+    g = _serialized.serialised(q, ("power",))
+    try:
+        _serialized.enable(str(tmp_path))
+        np.testing.assert_allclose(np.asarray(g(x, power=2)), want, rtol=1e-15, atol=0.0)
+        assert len(list((tmp_path / "programs").glob("*.jax"))) == 1
+    finally:
+        _serialized.enable(None)
+
+
 def test_example_table_json_and_plot(tmp_path):
     out, png = tmp_path / "ex.json", tmp_path / "fig3.png"
     p = run_cli("example", "--json", str(out), "--plot", str(png))
