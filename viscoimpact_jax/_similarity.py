@@ -200,18 +200,24 @@ def _unrolled_step(z, h, beta, c):
 
 
 def _looped_step(z, h, beta, c):
-    """One Dopri8 step, looping over the stages with the tableau as a matrix (a small program to compile)."""
+    """One Dopri8 step, looping over the stages with the tableau as a matrix (a small program to compile). The
+    weighted sums over the stages are products and sums, not ``tensordot``: XLA fuses them with the
+    right-hand side, where a dot ran as a kernel of its own per stage (docs/architecture.md)."""
     z = jnp.stack(z)
     dtype = z.dtype
     A, b, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _B, _B_ERR))
     h_states = h[None]  # (1, ...) against the (5, ...) state
+    n_stages = len(_B)
+
+    def weighted(w, K):  # sum_j w_j K_j over the leading (stage) axis
+        return jnp.sum(w.reshape((n_stages,) + (1,) * (K.ndim - 1)) * K, axis=0)
 
     def stage(i, K):
-        zi = z + h_states * jnp.tensordot(A[i], K, axes=1)
+        zi = z + h_states * weighted(A[i], K)
         return K.at[i].set(jnp.stack(_rhs(tuple(zi), beta, c)))
 
-    K = jax.lax.fori_loop(0, len(_B), stage, jnp.zeros((len(_B),) + z.shape, dtype))
-    return tuple(z + h_states * jnp.tensordot(b, K, axes=1)), h * jnp.tensordot(b_err, K[:, 4], axes=1)
+    K = jax.lax.fori_loop(0, n_stages, stage, jnp.zeros((n_stages,) + z.shape, dtype))
+    return tuple(z + h_states * weighted(b, K)), h * weighted(b_err, K[:, 4])
 
 
 def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True, check=None):
