@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._loss import pack_data
-from ._programs import _grid_losses, _parameters_batch, _solve, _solve_once, ran_off
+from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_program
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -89,9 +89,9 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     if not (normal_obs and normal_slots):
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
-    zn = _solve_once(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol), observables=normal_obs,
-                method=method, param=param.with_free(normal_slots), optimizer=optimizer.presolver(), max_steps=g.normal_steps,
-                progress=None)[0]
+    zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol),
+                              observables=normal_obs, method=method, param=param.with_free(normal_slots),
+                              optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
     if "log_E" in normal_slots and "log_k_p" in free:
@@ -157,9 +157,9 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     beat the pick (NaN elsewhere). The fits stop after ``steps``; they run in the local fit's program (history of
     ``max_steps``), which the local fit reuses on the same rows."""
     n_s, n_c, k = cands.shape
-    z, loss = _solve(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr, np.asarray(steps, np.int32),
-                     observables=pr.observables, method=method, param=pr.param, optimizer=optimizer,
-                     max_steps=max_steps, progress=None)[:2]
+    z, loss = solve_program(method)(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr,
+                                    np.asarray(steps, np.int32), observables=pr.observables, method=method,
+                                    param=pr.param, optimizer=optimizer, max_steps=max_steps, progress=None)[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate

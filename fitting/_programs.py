@@ -66,11 +66,17 @@ def _minimise_starts(z0, base, data, tol, step_limit=None, *, observables, metho
     return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
 
 
-# the multi-start solve of the ranking and the local fit, compiled for run time; the normal presolve's,
-# which runs once, for compile time (fitting._quick_compile)
+# the multi-start solve compiled for run time (the ranking and the local fit through a method that is cheap to
+# compile), and for compile time (the normal presolve, which runs once, and every solve through a method that
+# is expensive to compile, whose run does not slow down: fitting._quick_compile)
 _solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
-_solve_once = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC)
-_solve_once.__name__ = _solve_once.__qualname__ = "_solve_once"
+_solve_quick_compile = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC)
+_solve_quick_compile.__name__ = _solve_quick_compile.__qualname__ = "_solve_quick_compile"
+
+
+def solve_program(method):
+    """The multi-start solve for the fit's ranking and local fit through ``method``."""
+    return _solve_quick_compile if method.expensive_to_compile else _solve
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
@@ -171,13 +177,14 @@ def ran_off(z, z0, param, runaway):
 
 def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
                progress=None, pad_to=None):
-    """The local fit from each row of Z0: ``_solve``, then ``_finish_local``. With ``pad_to``, the starts are
+    """The local fit from each row of Z0: ``solve_program(method)``, then ``_finish_local``. With ``pad_to``, the starts are
     padded (with copies of the last) to that many rows, so that the fit reuses the globalisation's compiled
     solve of as many candidates on the same rows instead of compiling one of its own."""
     n = Z0.shape[0]
     xp = np if isinstance(Z0, np.ndarray) else jnp  # host starts are padded on the host: no compiled program
     Zp = Z0 if pad_to is None or pad_to <= n else xp.concatenate([Z0, xp.repeat(Z0[-1:], pad_to - n, axis=0)])
-    solution = _solve(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables, method=method,
+    solution = solve_program(method)(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
+                                     method=method,
                       param=param, optimizer=optimizer, max_steps=max_steps,
                       progress=progress if optimizer.reports_progress else None)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
@@ -219,7 +226,7 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
 
 # the programs a fit runs from the host: stored and reloaded across processes where the CLI enables it
 _solve = serialised(_solve, SOLVE_STATIC)
-_solve_once = serialised(_solve_once, SOLVE_STATIC)
+_solve_quick_compile = serialised(_solve_quick_compile, SOLVE_STATIC)
 _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
