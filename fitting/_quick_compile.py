@@ -2,11 +2,11 @@
 a short compile rather than a fast run.
 
 On the CPU backend these programs are compiled with XLA:CPU's elemental fusion emitters
-(``xla_cpu_use_fusion_emitters=False``) instead of the default MLIR ones: they compile in about half the time,
-and a cold ``viscoimpact fit`` waits mostly for XLA's compiler. The multi-start solve through a method
-that is cheap to compile keeps the default emitters: it too compiles faster with the elemental ones, but
-runs slower, and a warm run would pay that every time. The figures are in docs/architecture.md ("Measured design choices"). On other backends no option
-is passed: it names an XLA:CPU setting.
+(``xla_cpu_use_fusion_emitters=False``) instead of the default MLIR ones: they compile in about half the
+time, and a cold ``viscoimpact fit`` waits mostly for XLA's compiler. The multi-start solve through a method
+that is cheap to compile keeps the default emitters: it too compiles faster with the elemental ones, but runs
+slower, and a warm run would pay that every time. The figures are in docs/architecture.md ("Measured design
+choices"). On other backends no option is passed: it names an XLA:CPU setting.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ def quick_compile_options() -> dict | None:
 
 
 class QuickCompileJit:
-    """A function jitted with ``quick_compile_options()``, chosen at its first call (when the backend is known, not
-    at import). ``jitted()`` is the ``jax.jit`` object itself (for ``jax.export``); calling it calls that, or,
+    """A function jitted with ``quick_compile_options()``, chosen at its first call (when the backend is known,
+    not at import). ``jitted()`` is the ``jax.jit`` object itself (for ``jax.export``); calling it calls that, or,
     inside another traced program (where JAX admits compiler options only on the outermost jit), a plain
     ``jax.jit`` of the same function."""
 
