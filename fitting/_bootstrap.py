@@ -30,6 +30,8 @@ from ._transforms import PARAMETERS
 # resamples per device call, rounded up to a multiple of the devices of all processes: one compiled program for
 # every chunk (a chunk runs until its slowest refit ends)
 CHUNK = 100
+# the longest Gauss-Newton step a refit starts from: the first trust radius of its LevenbergMarquardt
+START_RADIUS = LevenbergMarquardt().initial_radius
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,16 +185,22 @@ def _residual_normal_equations(lin, obs, pred, scale):
     return np.broadcast_to(H, (obs.shape[0], k, k)), r.reshape(obs.shape[0], -1) @ lin["JT"].T
 
 
-def _gauss_newton_starts(z0, H, g):
+def _gauss_newton_starts(z0, H, g, radius):
     """Each refit's start: the Gauss-Newton step -H^+ g from the point estimate z0 (k,) for its resample, from
     the fit's Jacobian there (``_case_normal_equations``, ``_residual_normal_equations``): no model evaluation.
     The start is then about the step's square away from the refit's optimum, so the refit needs one pass of
     the model fewer (``benchmarks/bench_bootstrap.py``). Directions with an eigenvalue of H below 1e-12 of the
-    largest are left alone, as in the refits' own steps; a step that is not finite starts at z0."""
+    largest are left alone, as in the refits' own steps; a step that is not finite starts at z0. A step longer
+    than ``radius`` (the refit's first trust radius) is shortened to it: along a direction the data barely
+    determine, the linear model's step is long and wrong, and the refit's own trust region would not take it
+    either (docs/fitting.md, "Cost")."""
     lam, V = np.linalg.eigh(H)
     kept = lam > 1e-12 * np.maximum(lam[:, -1:], np.finfo(float).tiny)
     c = np.einsum("bkl,bk->bl", V, g)
-    z = np.asarray(z0, float)[None] - np.einsum("bkl,bl->bk", V, np.where(kept, c / np.where(kept, lam, 1.0), 0.0))
+    step = -np.einsum("bkl,bl->bk", V, np.where(kept, c / np.where(kept, lam, 1.0), 0.0))
+    norm = np.linalg.norm(step, axis=1, keepdims=True)
+    step = step * np.minimum(1.0, radius / np.where(norm > 0, norm, 1.0))
+    z = np.asarray(z0, float)[None] + step
     return np.where(np.all(np.isfinite(z), axis=1, keepdims=True), z, np.asarray(z0, float)[None])
 
 
@@ -250,7 +258,7 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
             batch = _residual_batch(problem.data, pred, r, rng, b)
             normal = lin and _residual_normal_equations(lin, batch["obs"], pred, scale)
         batch["start"] = np.broadcast_to(np.asarray(z0), (b, z0.shape[0])) if lin is None else \
-            _gauss_newton_starts(z0, *normal)
+            _gauss_newton_starts(z0, *normal, START_RADIUS)
         batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]) for k, v in batch.items()}
         batch = {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}
         pending.append((b, _refits(base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d,

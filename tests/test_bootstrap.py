@@ -212,6 +212,24 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
         np.testing.assert_allclose(wide.samples[k], b.samples[k], rtol=1e-8, err_msg=k)
 
 
+def test_a_gauss_newton_start_is_at_most_the_first_trust_radius_away():
+    """Along a direction the data barely determine (eigenvalue 1e-9 of the largest) the Gauss-Newton step is
+    long: the start takes its direction, shortened to the refit's first trust radius; a short step is the
+    solve's own. Reference: numpy's solve of H delta = -g."""
+    import fitting._bootstrap as fb
+
+    z0 = np.array([1.0, -2.0, 0.5])
+    Q = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
+    H = Q @ np.diag([1.0, 0.3, 1e-9]) @ Q.T
+    g_long, g_short = H @ np.array([0.0, 0.0, 0.0]) + Q[:, 2] * 1e-7, Q @ np.array([0.01, -0.02, 0.0])
+    starts = fb._gauss_newton_starts(z0, np.stack([H, H]), np.stack([g_long, g_short]), fb.START_RADIUS)
+    long_step, short_step = np.linalg.solve(H, -g_long), np.linalg.solve(H, -g_short)
+    assert np.linalg.norm(long_step) > 50 * fb.START_RADIUS
+    np.testing.assert_allclose(starts[0] - z0, long_step / np.linalg.norm(long_step) * fb.START_RADIUS, rtol=1e-6)
+    np.testing.assert_allclose(starts[1] - z0, short_step, rtol=1e-6, atol=1e-12)
+    assert fb.START_RADIUS == fitting.LevenbergMarquardt().initial_radius
+
+
 @pytest.mark.parametrize("kind", ["cases", "residuals"])
 def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
     """A refit's start is z0 - (J^T J)^-1 J^T r for its resample, from the fit's Jacobian at the optimum. The
@@ -240,12 +258,13 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
     if kind == "cases":
         draws = np.random.default_rng(5).integers(0, imp.n_rows, (3, imp.n_rows))
         starts = fb._gauss_newton_starts(z0, *fb._case_normal_equations(lin, fb._case_counts(
-            imp.n_rows, np.random.default_rng(5), 3)))
+            imp.n_rows, np.random.default_rng(5), 3)), fb.START_RADIUS)
         resampled = [imp.subset(rows) for rows in draws]
     else:
         r = np.stack([res.residuals[o] for o in pr.observables])
         o_b = fb._residual_batch(pr.data, pred, r, np.random.default_rng(5), 3)["obs"]
-        starts = fb._gauss_newton_starts(z0, *fb._residual_normal_equations(lin, o_b, pred, np.asarray(pr.data["scale"])))
+        starts = fb._gauss_newton_starts(z0, *fb._residual_normal_equations(lin, o_b, pred, np.asarray(pr.data["scale"])),
+                                          fb.START_RADIUS)
         resampled = [fitting.Impacts.from_arrays(*sc, sigma=sig, **{o: o_b[i, j] for j, o in enumerate(pr.observables)})
                      for i in range(3)]
     b = fitting.bootstrap(imp, n=3, kind=kind, result=res, fix=fix, seed=5)
