@@ -193,7 +193,7 @@ def _gauss_newton_starts(z0, H, g, radius):
     largest are left alone, as in the refits' own steps; a step that is not finite starts at z0. A step longer
     than ``radius`` (the refit's first trust radius) is shortened to it: along a direction the data barely
     determine, the linear model's step is long and wrong, and the refit's own trust region would not take it
-    either (docs/fitting.md, "Cost")."""
+    either (docs/fitting.md, "Calibration")."""
     lam, V = np.linalg.eigh(H)
     kept = lam > 1e-12 * np.maximum(lam[:, -1:], np.finfo(float).tiny)
     c = np.einsum("bkl,bk->bl", V, g)
