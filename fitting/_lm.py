@@ -173,7 +173,10 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     k = z0.shape[0]
     zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
     hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1), hist, jnp.asarray(jnp.inf, z0.dtype),
+    # a strongly typed step count: a weak one made the stored programs fed by this one key apart from those
+    # fed by its loaded copy (jax.export keeps no weak types), so a second CLI run exported them again
+    init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1, jnp.int32), hist,
+            jnp.asarray(jnp.inf, z0.dtype),
             jnp.asarray(True), end_init if has_aux else (), _gauss_newton(*zeros))
     z, H, g, cost, _, k, hist, gnorm, still_moving, end, dec = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)

@@ -143,8 +143,9 @@ class LevenbergMarquardt(_Vmapped):
 
 def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
     """Minimise ``fun`` from z_init with the optax optimiser ``opt`` in one while_loop, until |grad| < tol or
-    ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). Returns the point whose gradient passed where one did,
-    else the latest iterate, with its loss, |grad|, steps and history."""
+    ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). Returns the
+    point whose gradient passed where one did, else the latest iterate, with its loss, |grad|, steps and
+    history."""
     def step(carry):
         z, state, k, hist, _, _ = carry
         value, grad = vg(z, state)
@@ -159,7 +160,7 @@ def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
         return (k == 0) | ((k < limit) & (gnorm >= tol))
 
     hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
-    init = (z_init, opt.init(z_init), jnp.asarray(0), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
+    init = (z_init, opt.init(z_init), jnp.asarray(0, jnp.int32), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
     z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
     z = jnp.where(gnorm_eval < tol, z_eval, z_last)
     value, grad = jax.value_and_grad(fun)(z)

@@ -25,11 +25,14 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
         assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
-    # a second run loads the programs the first stored (fitting._serialized) and must give the same fit
-    assert list((Path(CACHE_DIR) / "programs").glob("*.jax"))
+    # a second run loads the programs the first stored (fitting._serialized) and must give the same fit; it
+    # stores none of its own: a program fed by a loaded one's results gets the same key (no weak types there)
+    stored = set((Path(CACHE_DIR) / "programs").glob("*.jax"))
+    assert stored
     again = tmp_path / "again.json"
     p = run_cli("fit", "data/impacts.csv", "--json", str(again), "--quiet")
     assert p.returncode == 0, p.stderr
+    assert set((Path(CACHE_DIR) / "programs").glob("*.jax")) == stored
     second = json.loads(again.read_text())
     for key in ("parameters", "std_errors", "loss", "chi2", "n_steps"):
         assert second[key] == data[key], key
