@@ -72,11 +72,11 @@ def _gauss_newton(H, g):
     return lam_H, V, c, floor, jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
 
 
-def predicted_decrease(H, g, decomposition=None):
-    """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2
-    (H's eigenvalues below 1e-12 of the largest treated as zero, as in ``_gauss_newton``; ``decomposition``:
-    ``_gauss_newton(H, g)`` where the caller has it)."""
-    _, _, c, _, gn = _gauss_newton(H, g) if decomposition is None else decomposition
+def predicted_decrease(decomposition):
+    """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2,
+    from ``decomposition`` = ``_gauss_newton(H, g)`` (H's eigenvalues below 1e-12 of the largest treated as
+    zero)."""
+    _, _, c, _, gn = decomposition
     return -0.5 * c @ gn  # gn = -c / lambda in H's eigenbasis, where kept
 
 
@@ -176,10 +176,9 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     # a strongly typed step count: a weak one made the stored programs fed by this one key apart from those
     # fed by its loaded copy (jax.export keeps no weak types), so a second CLI run exported them again
     init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1, jnp.int32), hist,
-            jnp.asarray(jnp.inf, z0.dtype),
-            jnp.asarray(True), end_init if has_aux else (), _gauss_newton(*zeros))
+            jnp.asarray(jnp.inf, z0.dtype), jnp.asarray(True), end_init if has_aux else (), _gauss_newton(*zeros))
     z, H, g, cost, _, k, hist, gnorm, still_moving, end, dec = jax.lax.while_loop(cond, step, init)
     converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
-    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(H, g, dec) <= config.ftol * cost)
+    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(dec) <= config.ftol * cost)
     out = z, cost / n, gnorm, k, hist, converged | by_decrease, by_decrease
     return out + (end,) if has_aux else out

@@ -177,16 +177,15 @@ def ran_off(z, z0, param, runaway):
 
 def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
                progress=None, pad_to=None):
-    """The local fit from each row of Z0: ``solve_program(method)``, then ``_finish_local``. With ``pad_to``, the starts are
-    padded (with copies of the last) to that many rows, so that the fit reuses the globalisation's compiled
-    solve of as many candidates on the same rows instead of compiling one of its own."""
+    """The local fit from each row of Z0: ``solve_program(method)``, then ``_finish_local``. With ``pad_to``,
+    the starts are padded (with copies of the last) to that many rows, so that the fit reuses the
+    globalisation's compiled solve of as many candidates on the same rows instead of compiling one of its own."""
     n = Z0.shape[0]
     xp = np if isinstance(Z0, np.ndarray) else jnp  # host starts are padded on the host: no compiled program
     Zp = Z0 if pad_to is None or pad_to <= n else xp.concatenate([Z0, xp.repeat(Z0[-1:], pad_to - n, axis=0)])
     solution = solve_program(method)(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
-                                     method=method,
-                      param=param, optimizer=optimizer, max_steps=max_steps,
-                      progress=progress if optimizer.reports_progress else None)
+                                     method=method, param=param, optimizer=optimizer, max_steps=max_steps,
+                                     progress=progress if optimizer.reports_progress else None)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
                          optimizer=optimizer, runaway=runaway)
 
