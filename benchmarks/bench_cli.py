@@ -4,6 +4,8 @@ plain scipy script (the numpy closed form of benchmarks/numpy_model.py plus scip
 file. Each CLI row runs cold (an empty persistent compilation cache) and then warm (the cache the cold run filled).
 
 Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods similarity,closed-form,numerical]
+    [--optimizers lm]  (lm,optimistix adds each method's fit through optimistix's LevenbergMarquardt, which needs
+    optimistix installed: the end-to-end comparison of the two solvers)
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def main(argv=None):
     ap.add_argument("--csv", default="data/impacts.csv")
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--methods", default="similarity,closed-form,numerical")
+    ap.add_argument("--optimizers", default="lm")
     args = ap.parse_args(argv)
     py = sys.executable
     cli = [py, "-m", "fitting.cli", "fit", args.csv, "--quiet"]
@@ -58,17 +61,19 @@ def main(argv=None):
     scipy_s = min(wall([py, "-c", SCIPY_SCRIPT.format(here=HERE, root=ROOT, csv=args.csv)]) for _ in range(args.repeat))
     rows = [("bare JAX process (floor)", floor), ("plain scipy script (numpy closed form + least_squares)", scipy_s)]
     for method in args.methods.split(","):
-        cold, warm = [], []
-        for _ in range(args.repeat):
-            cache = tempfile.mkdtemp(prefix="viscoimpact-bench-cache-")
-            env = dict(os.environ, VISCOIMPACT_CACHE_DIR=cache)
-            try:
-                cold.append(wall(cli + ["--method", method], env))
-                warm.append(wall(cli + ["--method", method], env))
-            finally:
-                shutil.rmtree(cache, ignore_errors=True)
-        rows.append((f"viscoimpact fit --method {method}, cold cache", min(cold)))
-        rows.append((f"viscoimpact fit --method {method}, warm cache", min(warm)))
+        for optimizer in args.optimizers.split(","):
+            cold, warm = [], []
+            flags = ["--method", method] + ([] if optimizer == "lm" else ["--optimizer", optimizer])
+            for _ in range(args.repeat):
+                cache = tempfile.mkdtemp(prefix="viscoimpact-bench-cache-")
+                env = dict(os.environ, VISCOIMPACT_CACHE_DIR=cache)
+                try:
+                    cold.append(wall(cli + flags, env))
+                    warm.append(wall(cli + flags, env))
+                finally:
+                    shutil.rmtree(cache, ignore_errors=True)
+            rows.append((f"viscoimpact fit {' '.join(flags)}, cold cache", min(cold)))
+            rows.append((f"viscoimpact fit {' '.join(flags)}, warm cache", min(warm)))
     print(f"{args.csv}, best of {args.repeat}, {os.cpu_count()} CPU cores\n")
     print("| process | wall [s] | / bare JAX | / scipy script |")
     print("|---|---|---|---|")

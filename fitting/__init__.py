@@ -27,5 +27,6 @@ from ._result import RowIssue as RowIssue
 from ._solvers import LBFGS as LBFGS
 from ._solvers import RESULTS as RESULTS
 from ._solvers import LevenbergMarquardt as LevenbergMarquardt
+from ._solvers import Optimistix as Optimistix
 from ._solvers import Optax as Optax
 from ._transforms import PARAMETERS as PARAMETERS

@@ -18,7 +18,8 @@ def cmd_fit(args) -> int:
 
     from viscoimpact_jax._io import atomic_write_json
 
-    from . import LBFGS, LevenbergMarquardt, _report, fit, load_impacts
+    from . import LBFGS, LevenbergMarquardt, Optimistix, _report, fit, load_impacts
+    from ._solvers import OPTIMISTIX_INSTALL
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
     from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
     from ._cli_common import method_from_name as _method
@@ -33,9 +34,14 @@ def cmd_fit(args) -> int:
         return cmd_fit_rate(args, impacts, method)
     if method.approximate:
         print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
-    optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt()}
+    optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt(), "optimistix": Optimistix()}
     if args.optimizer not in optimizers:
-        raise UsageError(f"--optimizer must be lbfgs or lm, got {args.optimizer!r}")
+        raise UsageError(f"--optimizer must be lm, lbfgs or optimistix, got {args.optimizer!r}")
+    if args.optimizer == "optimistix":
+        try:
+            import optimistix  # noqa: F401
+        except ImportError:
+            raise UsageError(f"--optimizer optimistix needs optimistix: {OPTIMISTIX_INSTALL}") from None
 
     def progress(step, loss):
         print(f"  step {int(step):5d}  loss {float(loss):.6g}", file=sys.stderr, flush=True)
@@ -128,7 +134,8 @@ def register(sub) -> None:
     p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--optimizer", default="lm",
-                   help="lm (default: trust-region Levenberg-Marquardt) or lbfgs (optax L-BFGS; slower end to end)")
+                   help="lm (default: trust-region Levenberg-Marquardt), lbfgs (optax L-BFGS; slower end to end) "
+                        "or optimistix (optimistix's LevenbergMarquardt, for comparison; slower end to end)")
     p.add_argument("--drop-unreachable", action="store_true",
                    help="leave out rows whose observations the method cannot produce at any parameter value "
                         "(without it, such rows make the fit exit 4)")

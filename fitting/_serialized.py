@@ -39,6 +39,10 @@ for _cls in (vi.Material, vi.Scene):  # jax.tree_util.register_dataclass nodes w
     jax.export.register_pytree_node_serialization(_cls, serialized_name=f"viscoimpact.{_cls.__name__}",
                                                   serialize_auxdata=_no_auxdata, deserialize_auxdata=lambda _: ())
 
+# LAPACK kernels that jax.export does not guarantee across jax versions (lineax's QR, in fitting.Optimistix's
+# solves, applies Q with ormqr): safe here, as a stored program is keyed to the jax version that stored it
+_UNGUARANTEED_CALLS = tuple(jax.export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sdcz")
+
 _state = {"folder": None, "loaded": {}}
 _SOURCE_DIGEST = None
 
@@ -121,7 +125,8 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
             exported = None
     if exported is None:
         try:
-            exported = jax.export.export(_jax_jit(jitted))(*args, **static, **dynamic)
+            exported = jax.export.export(_jax_jit(jitted), disabled_checks=_UNGUARANTEED_CALLS)(
+                *args, **static, **dynamic)
             blob = exported.serialize()
         except Exception:
             _state["loaded"][key] = functools.partial(jitted, **static)

@@ -93,8 +93,26 @@ class _Vmapped:
         return jax.vmap(lambda z: self.minimise(objective, z, tol, max_steps, progress))(Z0)
 
 
+class _LeastSquares(_Vmapped):
+    """A least-squares solver on the residuals' Jacobian: few steps, no polish, no progress, its own presolver;
+    one start runs unbatched (no start waits for the slowest one)."""
+
+    few_steps = True
+    polished = False
+    reports_progress = False
+
+    def presolver(self):
+        return self
+
+    def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
+        if Z0.shape[0] == 1:
+            out = self.minimise(objective, Z0[0], tol, max_steps, progress)
+            return jax.tree_util.tree_map(lambda a: a[None], out)
+        return _Vmapped.minimise_starts(self, objective, Z0, tol, max_steps, progress)
+
+
 @dataclasses.dataclass(frozen=True)
-class LevenbergMarquardt(_Vmapped):
+class LevenbergMarquardt(_LeastSquares):
     """Trust-region Levenberg-Marquardt on the weighted residuals (``fitting._lm``), the default solver.
 
     initial_radius: trust radius of the first step, in the fit's z-space (log moduli, logit tangents): 1 lets
@@ -118,13 +136,6 @@ class LevenbergMarquardt(_Vmapped):
     xtol: float = 1e-10
     ftol: float = 1e-12
 
-    few_steps = True
-    polished = False
-    reports_progress = False
-
-    def presolver(self):
-        return self
-
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         fn, end_init = objective.with_report or (objective.residuals, None)
         z, loss, gnorm, k, hist, conv, by_decrease, *at_end = _lm.solve(fn, z0, objective.n_residuals, tol,
@@ -133,12 +144,6 @@ class LevenbergMarquardt(_Vmapped):
         by_step = conv & ~(gnorm < tol) & ~by_decrease
         return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step, by_decrease),
                         at_end[0] if at_end else None)
-
-    def minimise_starts(self, objective, Z0, tol, max_steps, progress=None) -> Solution:
-        if Z0.shape[0] == 1:  # unbatched: no start waits for the slowest one
-            out = self.minimise(objective, Z0[0], tol, max_steps, progress)
-            return jax.tree_util.tree_map(lambda a: a[None], out)
-        return _Vmapped.minimise_starts(self, objective, Z0, tol, max_steps, progress)
 
 
 def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
@@ -206,6 +211,86 @@ class LBFGS(_Vmapped):
         vg = optax.value_and_grad_from_state(objective.loss)
         return _optax_loop(optax.lbfgs(), lambda z, state: vg(z, state=state), objective.loss, z0, tol, max_steps,
                            progress, objective.limit(max_steps))
+
+
+OPTIMISTIX_INSTALL = "pip install 'viscoimpact-jax[optimistix]'  (or: pip install optimistix)"
+
+
+def _optimistix():
+    try:
+        import optimistix
+    except ImportError:
+        raise ImportError(f"fitting.Optimistix needs optimistix: {OPTIMISTIX_INSTALL}") from None
+    return optimistix
+
+
+class _StepCapped:
+    """An optimistix least-squares solver that also stops after ``limit`` steps (a traced cap: optimistix's own
+    ``max_steps`` is static), so that one compiled solve serves the ranking's short fits and the local fit, as
+    the hand-written solver's ``step_limit`` does. Built on first use: optimistix is an optional dependency."""
+
+    _cls = None
+
+    @classmethod
+    def make(cls, inner, limit):
+        if cls._cls is None:
+            optx = _optimistix()
+
+            class StepCapped(optx.AbstractLeastSquaresSolver):
+                inner: Any
+                limit: Any
+                rtol: float
+                atol: float
+                norm: Callable
+
+                def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+                    state = self.inner.init(fn, y, args, options, f_struct, aux_struct, tags)
+                    return state, jnp.asarray(0, jnp.int32)
+
+                def step(self, fn, y, args, options, state, tags):
+                    y, inner_state, aux = self.inner.step(fn, y, args, options, state[0], tags)
+                    return y, (inner_state, state[1] + 1), aux
+
+                def terminate(self, fn, y, args, options, state, tags):
+                    done, result = self.inner.terminate(fn, y, args, options, state[0], tags)
+                    return done | (state[1] >= self.limit), result
+
+                def postprocess(self, fn, y, aux, args, options, state, tags, result):
+                    return self.inner.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+            cls._cls = StepCapped
+        return cls._cls(inner, limit, inner.rtol, inner.atol, inner.norm)
+
+
+@dataclasses.dataclass(frozen=True)
+class Optimistix(_LeastSquares):
+    """optimistix's ``LevenbergMarquardt`` (``pip install optimistix``) behind the fit's solver interface: the
+    maintained alternative to ``LevenbergMarquardt``, kept for the end-to-end comparison of the two
+    (``benchmarks/bench_cli.py --optimizers lm,optimistix``; README, "Fitting"). It stops when optimistix's
+    Cauchy test passes (the step below rtol |z| + atol and the cost's change below rtol |cost| + atol), or after
+    the objective's step limit. The loss, |grad| and the report's residuals and J^T come from one forward-mode
+    pass at its end point. Converged: |grad| < tol, or optimistix's test passed before the step limit
+    (``RESULTS.step_below_xtol``). No loss history (NaN). rtol = 1e-8: at 1e-10 its test never passed on a
+    closed-form fit of 30 impacts (500 steps at the optimum, where |grad| stayed at 1.2e-10 > tol = 1e-10),
+    while 1e-8 stopped after 10 steps at the same loss to 12 digits (``tests/test_fit.py``)."""
+
+    rtol: float = 1e-8
+    atol: float = 1e-14
+
+    def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        optx = _optimistix()
+        limit = objective.limit(max_steps)
+        solver = _StepCapped.make(optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol), limit)
+        sol = optx.least_squares(lambda z, _: objective.residuals(z), solver, z0, max_steps=max_steps, throw=False)
+        fn, end_init = objective.with_report or (objective.residuals, None)
+        (_, g, cost), end = _lm._evaluate(fn, sol.value, end_init is not None)
+        n = jnp.maximum(jnp.asarray(objective.n_residuals, z0.dtype), 1.0)
+        loss, gnorm = cost / n, jnp.linalg.norm(g) / n
+        steps = sol.stats["num_steps"].astype(jnp.int32)
+        by_step = (sol.result == optx.RESULTS.successful) & (steps < limit)
+        hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
+        return Solution(sol.value, loss, gnorm, steps, hist, _code(loss, gnorm, tol, by_step),
+                        end if end_init is not None else None)
 
 
 def as_solver(optimizer):

@@ -83,3 +83,14 @@ def test_fit_unknown_method_is_exit_2():
 def test_fit_unknown_optimizer_is_exit_2():
     p = run_cli("fit", "data/paper_example.csv", "--optimizer", "adam", "--quiet")
     assert p.returncode == 2 and "Traceback" not in p.stderr and "--optimizer must be" in p.stderr
+
+
+def test_fit_optimistix_without_the_package_is_exit_2_with_the_pip_command(monkeypatch, capsys):
+    import sys
+
+    from helpers import cli_in_process
+
+    monkeypatch.setitem(sys.modules, "optimistix", None)  # as if the [optimistix] extra were not installed
+    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", "data/paper_example.csv", "--optimizer", "optimistix",
+                                "--quiet")
+    assert rc == 2 and "pip install 'viscoimpact-jax[optimistix]'" in err

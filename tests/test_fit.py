@@ -215,6 +215,20 @@ def test_fit_at_the_edges(edge):
 def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
     """The LM option recovers the truth noise-free, and with 2 % noise reaches the optimum that scipy's
     least_squares finds on the independent numpy model (benchmarks/numpy_model.py), same residuals."""
+    lm = fitting.LevenbergMarquardt()
+    sc, obs = truth_observations()
+    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH)
+
+    _assert_at_the_scipy_optimum(lm, sc, obs)
+
+
+def test_optimistix_reaches_the_scipy_optimum():
+    """fitting.Optimistix (optimistix's LM behind the same interface, globalised) reaches the optimum that scipy's
+    least_squares finds on the independent numpy model, with 2 % noise."""
+    _assert_at_the_scipy_optimum(fitting.Optimistix(), *truth_observations())
+
+
+def _assert_at_the_scipy_optimum(optimizer, sc, obs):
     import sys
     from pathlib import Path
 
@@ -223,12 +237,8 @@ def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import numpy_model
 
-    lm = fitting.LevenbergMarquardt()
-    sc, obs = truth_observations()
-    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH)
-
     noisy, sig = _noisy(obs, np.random.default_rng(7))
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=lm)
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=optimizer)
     assert res.converged, res.status
 
     def resid(z):

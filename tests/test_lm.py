@@ -130,8 +130,9 @@ def test_fit_in_float32_converges_by_the_xtol_test():
 
 def test_solvers_share_one_interface_and_their_results():
     """Every solver minimises the same Objective through minimise_starts and reports a RESULTS code: the
-    minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when stopped early,
-    nonfinite where the loss is not finite; a bare optax transformation is wrapped in Optax."""
+    minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when stopped early by
+    max_steps or by the traced step limit, nonfinite where the loss is not finite; a bare optax transformation
+    is wrapped in Optax."""
     import optax
 
     from fitting._solvers import Objective, as_solver
@@ -146,12 +147,17 @@ def test_solvers_share_one_interface_and_their_results():
     Z0 = jnp.array([[-1.2, 1.0], [0.5, 0.5]])
     assert isinstance(as_solver(optax.adam(1e-2)), fitting.Optax)
     R = fitting.RESULTS
-    for solver, steps in ((fitting.LevenbergMarquardt(), 200), (fitting.LBFGS(), 500)):
+    for solver, steps in ((fitting.LevenbergMarquardt(), 200), (fitting.LBFGS(), 500), (fitting.Optimistix(), 200)):
         sol = jax.jit(lambda z: solver.minimise_starts(obj, z, 1e-10, steps))(Z0)
         np.testing.assert_allclose(sol.z, 1.0, atol=1e-6)
         assert np.all(R.converged(np.asarray(sol.result)))
         short = solver.minimise_starts(obj, Z0, 1e-14, 2)
         assert np.all(np.asarray(short.result) == R.max_steps_reached)
+        # a traced step limit below the static max_steps stops the solve there (the globalisation's ranking)
+        capped = jax.jit(lambda z, cap: solver.minimise_starts(obj._replace(step_limit=cap), z, 1e-14, steps))(
+            Z0, jnp.asarray(3, jnp.int32))
+        np.testing.assert_array_equal(np.asarray(capped.steps), 3)
+        assert np.all(np.asarray(capped.result) == R.max_steps_reached)
     bad = fitting.LevenbergMarquardt().minimise_starts(Objective(lambda z: (z * jnp.inf,), loss, 2), Z0, 1e-10, 5)
     assert np.all(np.asarray(bad.result) == R.nonfinite)
 
