@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
 from ._loss import pack_data
@@ -89,7 +88,8 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     if not (normal_obs and normal_slots):
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
-    zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), jnp.asarray(tol),
+    # host arrays (np, not jnp.asarray): jnp.asarray of a host value compiles a program of its own
+    zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), np.asarray(tol, z0s.dtype),
                               observables=normal_obs, method=method, param=param.with_free(normal_slots),
                               optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None)[0]
     out = np.array(z0s)
@@ -137,7 +137,7 @@ def candidates(z0s, impacts, base, data, observables, method, param, tol, optimi
     if not axes or all(o in NORMAL_OBSERVABLES for o in observables):
         return np.concatenate([raw, z0s[:, None, :]], axis=1)
     Z, pts = _grid_points(z0s, free, axes)
-    L = np.asarray(_grid_losses(jnp.asarray(Z), base, data, observables=observables, method=method.for_values(),
+    L = np.asarray(_grid_losses(Z, base, data, observables=observables, method=method.for_values(),
                                 param=param))
     # the best point for each value of the first axis (k_p when free, else G'), so that near-degenerate
     # basins along it are all tried; then the overall best ones
@@ -163,7 +163,7 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
-    kp = np.broadcast_to(np.asarray(_parameters_batch(jnp.asarray(z), pr.base, param=pr.param)["k_p"]), loss.shape)
+    kp = np.broadcast_to(np.asarray(_parameters_batch(z, pr.base, param=pr.param)["k_p"]), loss.shape)
     plausible = g.plausible(kp)
     any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
     pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)

@@ -30,20 +30,13 @@ def pack_data(impacts, observables) -> dict:
         scale[j] = sig if sig is not None else (rms if rms > 0 else 1.0)
     scale = np.where(np.isnan(scale), 1.0, scale)
     dtype = jax.dtypes.canonicalize_dtype(np.float64)  # float64 under x64, else float32
-    table = np.concatenate([np.stack([impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential,
-                                      impacts.spin]), np.where(mask, obs, 0.0), scale]).astype(dtype)
-    return _unpack(table, mask)
-
-
-@jax.jit
-def _unpack(table, mask):
-    """One transfer of the host table (5 scene fields, n_obs observations, n_obs scales; x n_rows) and one
-    call for the scene factors: 24 us per separately transferred array made pack_data cost 0.6 ms."""
-    n_obs = (table.shape[0] - 5) // 2
-    R, m, V, Vy, w = (table[i] for i in range(5))
-    return {"radius": R, "mass": m, "v_normal": V, "v_tangential": Vy, "spin": w,
-            "factors": scene_factors(R, m, V, Vy, w), "obs": table[5:5 + n_obs], "mask": mask,
-            "scale": table[5 + n_obs:]}
+    R, m, V, Vy, w = (np.asarray(v, dtype) for v in (impacts.radius, impacts.mass, impacts.v_normal,
+                                                      impacts.v_tangential, impacts.spin))
+    # on the host and then one device_put: no compiled program (a jitted unpacking cost 0.2 s of XLA compile
+    # per observable set in a cold CLI run)
+    return jax.device_put({"radius": R, "mass": m, "v_normal": V, "v_tangential": Vy, "spin": w,
+                           "factors": scene_factors(R, m, V, Vy, w, xp=np),
+                           "obs": np.where(mask, obs, 0.0).astype(dtype), "mask": mask, "scale": scale.astype(dtype)})
 
 
 def statuses(material, data, observables, method):

@@ -66,19 +66,20 @@ class SceneFactors(NamedTuple):
     radius: jnp.ndarray
 
 
-def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0) -> SceneFactors:
+def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0, xp=jnp) -> SceneFactors:
     """The scene part of Eqs. (41), (31), (57), (62): computed once per data set.
 
     Args: radius R [m], mass m [kg], v_normal V0x [m/s] (all > 0), v_tangential V0y [m/s], spin omega_zi
-    [rad/s]; arrays that broadcast together. Follows the inputs' dtype.
+    [rad/s]; arrays that broadcast together. Follows the inputs' dtype. xp: the array module; numpy computes
+    the factors on the host, without compiling a program (``fitting._loss.pack_data``).
     """
-    radius, mass, v_normal, v_tangential, spin = jnp.broadcast_arrays(
-        *(jnp.asarray(v) for v in (radius, mass, v_normal, v_tangential, spin)))
-    s1 = jnp.exp(0.4 * jnp.log(15.0 * mass * v_normal**2 / (16.0 * jnp.sqrt(radius))))  # Eq. (41)
+    radius, mass, v_normal, v_tangential, spin = xp.broadcast_arrays(
+        *(xp.asarray(v) for v in (radius, mass, v_normal, v_tangential, spin)))
+    s1 = xp.exp(0.4 * xp.log(15.0 * mass * v_normal**2 / (16.0 * xp.sqrt(radius))))  # Eq. (41)
     s2 = v_normal / s1
     m_s2sq = mass * s2**2
     return SceneFactors(
-        s1_over_R=s1 / radius, j=s1 / m_s2sq, h=jnp.sqrt(radius * s1) / m_s2sq, time_scale=jnp.pi / s2,
+        s1_over_R=s1 / radius, j=s1 / m_s2sq, h=xp.sqrt(radius * s1) / m_s2sq, time_scale=xp.pi / s2,
         v_forcing=(5.0 / 7.0) * v_tangential + radius * spin, v_tangential=v_tangential, spin=spin, radius=radius,
     )
 
