@@ -1,4 +1,5 @@
-"""The CSV schema (docs/csv.md), its one reader for impacts and scenes, and the in-memory ``Impacts`` table."""
+"""The CSV schema (docs/csv.md), the impacts reader and the checks it shares with the scene reader, and the
+in-memory ``Impacts`` table."""
 
 from __future__ import annotations
 
@@ -9,7 +10,6 @@ import math
 import os
 
 import numpy as np
-import pandas as pd
 
 # observation column -> Rebound field
 OBSERVATIONS = {
@@ -66,6 +66,7 @@ class Impacts:
     sigma: dict
     source: str = "<arrays>"
     group: np.ndarray | None = None  # labels of the optional "group" column (``viscoimpact sweep``)
+    csv_rows: np.ndarray | None = None  # each row's number in its CSV (header = row 1; blank lines skipped)
 
     @property
     def n_rows(self) -> int:
@@ -96,7 +97,7 @@ class Impacts:
             self, radius=self.radius[rows], mass=self.mass[rows], v_normal=self.v_normal[rows],
             v_tangential=self.v_tangential[rows], spin=self.spin[rows],
             observed={k: v[rows] for k, v in self.observed.items()}, sigma={k: pick(v) for k, v in self.sigma.items()},
-            group=pick(self.group),
+            group=pick(self.group), csv_rows=pick(self.csv_rows),
         )
 
 
@@ -123,34 +124,57 @@ def read_header(path, first_line: str) -> tuple[str, list]:
     return delimiter, header
 
 
-def numeric_column(path, frame, col, first_row, *, required, positive):
-    """The column ``col`` of a frame of strings as floats (NaN where empty), vectorised; DataError naming the
-    first bad row (numbered as a spreadsheet shows it, from ``first_row``) and the column."""
-    cells = frame[col].astype(str).str.strip()
-    values = pd.to_numeric(cells, errors="coerce").to_numpy(dtype=np.float64)
-    empty = (cells == "").to_numpy()
-    spelled = cells.str.lower().isin(["nan", "inf", "-inf", "+inf", "infinity", "-infinity"]).to_numpy()
+def _row_of(rows, i) -> int:
+    """The spreadsheet row of data row i: ``rows`` is the first data row's number, or every data row's."""
+    return int(rows[i]) if isinstance(rows, np.ndarray) else rows + int(i)
+
+
+def numeric_column(path, frame, col, rows, *, required, positive):
+    """The column ``col`` of a table of strings (a dict of columns, or pandas' frame of a scenes CSV) as floats
+    (NaN where empty); DataError naming the first bad row (numbered as a spreadsheet shows it: ``rows``, see
+    ``_row_of``) and the column."""
+    cells = np.strings.strip(np.asarray(frame[col], dtype=str))
+    empty = cells == ""
+    values, unparsed = _floats(cells, empty)
     checks = [
         (required & empty, lambda i: "empty cell (a value is required)"),
-        (~empty & np.isnan(values) & ~spelled, lambda i: f'"{cells.iloc[i]}" is not a number'),
-        (~empty & ~np.isfinite(values), lambda i: f"{cells.iloc[i]} is not finite"),
+        (unparsed, lambda i: f'"{cells[i]}" is not a number'),
+        (~empty & ~unparsed & ~np.isfinite(values), lambda i: f"{cells[i]} is not finite"),
     ]
     if positive:
         checks.append((np.isfinite(values) & ~(values > 0), lambda i: f"{values[i]:g} must be > 0"))
     for bad, message in checks:
         if bad.any():
             i = int(np.argmax(bad))
-            _fail(path, f'row {first_row + i}, column "{col}": {message(i)}')
-    return np.where(empty, np.nan, values)
+            _fail(path, f'row {_row_of(rows, i)}, column "{col}": {message(i)}')
+    return values
 
 
-def scene_columns(path, frame, header, first_row) -> dict:
+def _floats(cells, empty):
+    """(values, unparsed): the non-empty cells as floats (NaN where empty or not a number), in one vectorised
+    conversion unless a cell is not a number; then cell by cell, to find which."""
+    values = np.full(cells.shape, np.nan)
+    try:
+        values[~empty] = cells[~empty].astype(np.float64)
+        return values, np.zeros(cells.shape, bool)
+    except ValueError:
+        pass
+    unparsed = np.zeros(cells.shape, bool)
+    for i in np.flatnonzero(~empty):
+        try:
+            values[i] = float(cells[i])
+        except ValueError:
+            unparsed[i] = True
+    return values, unparsed
+
+
+def scene_columns(path, frame, header, rows) -> dict:
     """radius, mass (or from density), v_normal, v_tangential, spin [SI] of a frame, validated."""
     def col(name, **kw):
-        return numeric_column(path, frame, name, first_row, **kw)
+        return numeric_column(path, frame, name, rows, **kw)
 
     def optional(name):
-        return np.nan_to_num(col(name, required=True, positive=False)) if name in header else np.zeros(len(frame))
+        return np.nan_to_num(col(name, required=True, positive=False)) if name in header else np.zeros(len(radius))
 
     radius = col("radius_m", required=True, positive=True)
     if "mass_kg" in header:
@@ -162,10 +186,10 @@ def scene_columns(path, frame, header, first_row) -> dict:
                 spin=optional("spin_radps"))
 
 
-def _observation(path, frame, col):
+def _observation(path, frame, col, rows):
     """An observation column and its sigma column (or None), validated: restitution in (0, 1], contact time
     > 0, sigmas > 0 wherever the value is observed."""
-    values = numeric_column(path, frame, col, 2, required=False, positive=False)
+    values = numeric_column(path, frame, col, rows, required=False, positive=False)
     bounds = {"restitution": ((values > 0) & (values <= 1), "must lie in (0, 1]"),
               "contact_time_s": (values > 0, "must be > 0")}
     if col in bounds:
@@ -173,14 +197,14 @@ def _observation(path, frame, col):
         bad = ~np.isnan(values) & ~ok
         if bad.any():
             i = int(np.argmax(bad))
-            _fail(path, f'row {i + 2}, column "{col}": {values[i]:g} {text}')
-    if col + SIGMA_SUFFIX not in frame.columns:
+            _fail(path, f'row {_row_of(rows, i)}, column "{col}": {values[i]:g} {text}')
+    if col + SIGMA_SUFFIX not in frame:
         return values, None
-    sig = numeric_column(path, frame, col + SIGMA_SUFFIX, 2, required=False, positive=True)
+    sig = numeric_column(path, frame, col + SIGMA_SUFFIX, rows, required=False, positive=True)
     missing = ~np.isnan(values) & np.isnan(sig)
     if missing.any():
         i = int(np.argmax(missing))
-        _fail(path, f'row {i + 2}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
+        _fail(path, f'row {_row_of(rows, i)}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
     return values, sig
 
 
@@ -199,6 +223,27 @@ def _decoded(path) -> str:
     return text
 
 
+def _columns(path, text, delimiter, header) -> tuple[dict, np.ndarray]:
+    """The data rows of an impacts CSV as columns of strings {name: (n,) str array}, and each one's row number
+    (its line; blank lines are skipped). DataError for a row with more or fewer cells than the header. Python's
+    csv module rather than pandas: an impacts file is small, and importing pandas took 0.27 s of every
+    ``viscoimpact fit``."""
+    rows, numbers = [], []
+    reader = csv.reader(io.StringIO(text), delimiter=delimiter, skipinitialspace=True)
+    next(reader)  # the header (read_header)
+    for cells in reader:
+        if not cells or (len(cells) == 1 and not cells[0].strip()):
+            continue
+        if len(cells) != len(header):
+            _fail(path, f"row {reader.line_num}: {len(cells)} cells, but the header has {len(header)} columns")
+        rows.append(cells)
+        numbers.append(reader.line_num)
+    if not rows:
+        _fail(path, "no data rows (only a header)")
+    table = np.array(rows, dtype=str)
+    return {h: table[:, j] for j, h in enumerate(header)}, np.asarray(numbers)
+
+
 def load_impacts(path) -> Impacts:
     """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM; the columns
     of ``SCHEMA``, docs/csv.md).
@@ -208,22 +253,19 @@ def load_impacts(path) -> Impacts:
     path = os.fspath(path)
     text = _decoded(path)
     delimiter, header = read_header(path, text.splitlines()[0])
-    frame = pd.read_csv(io.StringIO(text), sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True)
-    frame.columns = header
-    if len(frame) == 0:
-        _fail(path, "no data rows (only a header)")
-    obs_cols = [c for c in OBSERVATIONS if c in frame.columns]
+    frame, rows = _columns(path, text, delimiter, header)
+    obs_cols = [c for c in OBSERVATIONS if c in frame]
     if not obs_cols:
         _fail(path, f"row 1: no observation column; expected at least one of {', '.join(OBSERVATIONS)}")
-    for c in frame.columns:
-        if c.endswith(SIGMA_SUFFIX) and c[: -len(SIGMA_SUFFIX)] not in frame.columns:
+    for c in frame:
+        if c.endswith(SIGMA_SUFFIX) and c[: -len(SIGMA_SUFFIX)] not in frame:
             _fail(path, f'row 1: column "{c}" has no observation column "{c[: -len(SIGMA_SUFFIX)]}"')
-    scene = scene_columns(path, frame, header, 2)
+    scene = scene_columns(path, frame, header, rows)
     observed, sigma = {}, {}
     for col in obs_cols:
-        observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col)
+        observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col, rows)
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
-    group = frame["group"].str.strip().to_numpy() if "group" in frame.columns else None
+    group = np.strings.strip(frame["group"]) if "group" in frame else None
     return Impacts(scene["radius"], scene["mass"], scene["v_normal"], scene["v_tangential"], scene["spin"],
-                   observed, sigma, source=path, group=group)
+                   observed, sigma, source=path, group=group, csv_rows=rows)

@@ -19,7 +19,6 @@ import dataclasses
 import math
 
 import numpy as np
-import pandas as pd
 
 from ._covariance import observable_dof
 
@@ -39,12 +38,24 @@ def chi2_sf(chi2: float, dof: float) -> float:
     return float(gammaincc(dof / 2.0, chi2 / 2.0))
 
 
+def average_ranks(v):
+    """Ranks 1..n of v, ties sharing their average rank (scipy.stats.rankdata's default: importing scipy.stats
+    took 0.55 s, in a fit that otherwise does not need it)."""
+    order = np.argsort(v, kind="stable")
+    sorted_v = v[order]
+    group = np.cumsum(np.r_[True, sorted_v[1:] != sorted_v[:-1]]) - 1
+    mean_rank = np.bincount(group, weights=np.arange(1.0, v.size + 1.0)) / np.bincount(group)
+    ranks = np.empty(v.size)
+    ranks[order] = mean_rank[group]
+    return ranks
+
+
 def spearman(x, y) -> tuple[float, float]:
     """Spearman's rank correlation rho of x and y (average ranks for ties) and its two-sided p-value from
     t = rho sqrt((n - 2) / (1 - rho^2)) with n - 2 degrees of freedom."""
     from scipy.special import betainc
 
-    rx, ry = (pd.Series(np.asarray(v, float)).rank().to_numpy() for v in (x, y))
+    rx, ry = (average_ranks(np.asarray(v, float)) for v in (x, y))
     rx, ry = rx - rx.mean(), ry - ry.mean()
     den = math.sqrt(float(np.sum(rx**2) * np.sum(ry**2)))
     if den == 0.0:

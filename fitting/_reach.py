@@ -21,7 +21,7 @@ REACH_SIGMAS = 3.0
 
 def row_number(impacts, index: int) -> int | None:
     """The CSV row (header = row 1) of a 0-based index, or None for impacts built from arrays."""
-    return index + 2 if impacts.source != "<arrays>" else None
+    return None if impacts.csv_rows is None else int(impacts.csv_rows[index])
 
 
 def unreachable_rows(impacts, method) -> tuple:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pandas as pd
@@ -44,9 +45,18 @@ def iter_scenes(path, chunk_rows: int = 100_000):
 
 
 def _reader(path, delimiter, chunksize, skiprows=None):
-    """pandas' chunked reader of a scenes CSV, every cell a string (validated by ``scene_columns``)."""
-    return pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
-                       chunksize=chunksize, encoding="utf-8-sig", skiprows=skiprows)
+    """pandas' chunked reader of a scenes CSV, every cell a string (validated by ``scene_columns``); a row with
+    more cells than the header raises DataError naming it."""
+    reader = pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
+                         chunksize=chunksize, encoding="utf-8-sig", skiprows=skiprows)
+    try:
+        yield from reader
+    except pd.errors.ParserError as e:
+        found = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
+        if found is None:
+            raise DataError(f"{path}: not a CSV table: {e}") from None
+        n, line, saw = found.groups()
+        raise DataError(f"{path}: row {line}: {saw} cells, but the header has {n} columns") from None
 
 
 def iter_scene_share(path, chunk_rows: int, processes, n_rows: int):

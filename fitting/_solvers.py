@@ -23,9 +23,10 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 
 from . import _lm
+
+# optax is imported where an optax solver runs: the default fit does not need it (0.065 s of every CLI run)
 
 
 class RESULTS(enum.IntEnum):
@@ -151,6 +152,8 @@ def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
     ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). Returns the
     point whose gradient passed where one did, else the latest iterate, with its loss, |grad|, steps and
     history."""
+    import optax
+
     def step(carry):
         z, state, k, hist, _, _ = carry
         value, grad = vg(z, state)
@@ -188,6 +191,8 @@ class Optax(_Vmapped):
         return LBFGS()
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        import optax
+
         opt = optax.with_extra_args_support(self.transformation)
         vg = jax.value_and_grad(objective.loss)
         return _optax_loop(opt, lambda z, state: vg(z), objective.loss, z0, tol, max_steps, progress,
@@ -208,6 +213,8 @@ class LBFGS(_Vmapped):
         return self
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
+        import optax
+
         vg = optax.value_and_grad_from_state(objective.loss)
         return _optax_loop(optax.lbfgs(), lambda z, state: vg(z, state=state), objective.loss, z0, tol, max_steps,
                            progress, objective.limit(max_steps))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import fitting
+import viscoimpact_jax as vi
 
 HEADER = "radius_m,mass_kg,v_normal_mps,v_tangential_mps,restitution,contact_time_s"
 GOOD = ["0.01,0.0326726,1.0,1.0,0.68,0.0056", "0.005,0.004,2.0,0.5,0.7,0.002"]
@@ -83,3 +84,35 @@ def test_v_tangential_is_optional_in_both_readers(tmp_path):
     path = write(tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution"))
     assert fitting.load_impacts(path).v_tangential.tolist() == [0.0]
     assert [a["v_tangential"].tolist() for _, a in iter_scenes(path)] == [[0.0]]
+
+
+@pytest.mark.parametrize("extra", [",9", ""])
+def test_a_row_with_more_or_fewer_cells_than_the_header_is_named_in_both_readers(tmp_path, extra):
+    """Too many cells used to end in pandas' traceback (exit 1); too few in the impacts reader used to read as
+    empty cells."""
+    from fitting._scenes import iter_scenes
+
+    short = GOOD[1].rsplit(",", 1)[0] if not extra else GOOD[1] + extra
+    path = write(tmp_path, rows(GOOD[0], short))
+    n = HEADER.count(",") + 1
+    cells = n + 1 if extra else n - 1
+    with pytest.raises(fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"):
+        fitting.load_impacts(path)
+    if extra:
+        with pytest.raises(fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"):
+            list(iter_scenes(path))
+
+
+def test_rows_after_a_blank_line_keep_their_spreadsheet_numbers(tmp_path):
+    """A blank line is skipped, and the rows after it are named by their own line: in the reader's errors and
+    in the fit's row reports (fitting._reach)."""
+    from fitting._reach import unreachable_rows
+
+    path = write(tmp_path, rows(GOOD[0], "", GOOD[1].replace("2.0", "-2.0")))
+    with pytest.raises(fitting.DataError, match='row 4, column "v_normal_mps"'):
+        fitting.load_impacts(path)
+    low = GOOD[1].replace("0.7", "0.01")  # below any restitution the closed form reaches
+    imp = fitting.load_impacts(write(tmp_path, rows(GOOD[0], "", low), name="low.csv"))
+    assert imp.csv_rows.tolist() == [2, 4]
+    assert [r.row for r in unreachable_rows(imp, vi.ClosedForm())] == [4]
+    assert imp.subset([1]).csv_rows.tolist() == [4]
