@@ -130,6 +130,10 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     _numpyro()  # a clear ImportError with the pip command when the extra is missing
     from numpyro.diagnostics import summary
 
+    for name, value, low in (("num_samples", num_samples, 2), ("num_warmup", num_warmup, 0), ("chains", chains, 1)):
+        if not (isinstance(value, int) and value >= low):
+            raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
+
     from ._fit import _Problem, fit
 
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)

@@ -147,6 +147,15 @@ def test_cli_posterior_without_numpyro_exits_2_with_the_pip_command(normal_only,
     assert rc == 2 and "pip install 'viscoimpact-jax[bayes]'" in err
 
 
+@pytest.mark.parametrize("bad", [dict(num_samples=0), dict(num_warmup=-1), dict(chains=0), dict(num_samples=2.5)])
+def test_posterior_sizes_are_checked_before_anything_runs(normal_only, bad):
+    """num_samples = 0 ended in an IndexError inside numpyro's summary."""
+    imp, res = normal_only
+    name, value = next(iter(bad.items()))
+    with pytest.raises(ValueError, match=f"{name} = {value!r} must be an integer"):
+        fitting.sample_posterior(imp, result=res, fix={"k_p": 1.2}, **bad)
+
+
 def test_short_chains_warn_that_the_posterior_is_not_sampled(normal_only):
     """2 chains of 30 samples after 10 warm-up cannot give 100 effective samples: the result says so, in its
     diagnostics and as a PosteriorWarning."""
