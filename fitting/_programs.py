@@ -70,8 +70,7 @@ def _minimise_starts(z0, base, data, tol, step_limit=None, *, observables, metho
 # compile), and for compile time (the normal presolve, which runs once, and every solve through a method that
 # is expensive to compile, whose run does not slow down: fitting._quick_compile)
 _solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
-_solve_quick_compile = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC)
-_solve_quick_compile.__name__ = _solve_quick_compile.__qualname__ = "_solve_quick_compile"
+_solve_quick_compile = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC, name="_solve_quick_compile")
 
 
 def solve_program(method):
@@ -124,8 +123,8 @@ def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
 def _at_optimum(z, Z, base, data, *, observables, method, param):
     """Everything the report needs at the optimum z, in one call and few arrays (each transferred array
     costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions (n_obs, n_rows),
-    observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,)
-    and at every point of Z (5, ...)."""
+    observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the
+    parameters in PARAMETERS order at z (5,) and at every point of Z (5, ...)."""
     T, r, pred, status = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
     return _report_arrays(z, Z, base, param, T, r, pred, status)
 

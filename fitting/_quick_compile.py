@@ -29,8 +29,10 @@ class QuickCompileJit:
     inside another traced program (where JAX admits compiler options only on the outermost jit), a plain
     ``jax.jit`` of the same function."""
 
-    def __init__(self, fun, static_argnames=()):
+    def __init__(self, fun, static_argnames=(), name=None):
         functools.update_wrapper(self, fun)
+        if name is not None:  # the key of its stored programs (fitting._serialized) and its name in JAX's logs
+            self.__name__ = self.__qualname__ = name
         self._fun, self._static = fun, tuple(static_argnames)
         self._jitted = self._plain = None
 
@@ -53,9 +55,10 @@ class QuickCompileJit:
         return self._plain(*args, **kwargs)
 
 
-def quick_compile_jit(fun=None, *, static_argnames=()):
+def quick_compile_jit(fun=None, *, static_argnames=(), name=None):
     """``jax.jit(fun, static_argnames=...)`` with the quick-compile options (module docstring); usable as a
-    decorator, with or without arguments."""
+    decorator, with or without arguments. ``name``: the wrapper's name, where it differs from ``fun``'s (one
+    function compiled both ways)."""
     if fun is None:
-        return functools.partial(quick_compile_jit, static_argnames=static_argnames)
-    return QuickCompileJit(fun, static_argnames)
+        return functools.partial(quick_compile_jit, static_argnames=static_argnames, name=name)
+    return QuickCompileJit(fun, static_argnames, name)
