@@ -10,7 +10,9 @@ Closed form for data and fits (so that only the noise differs between draws); 2 
 Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2) standard errors (Gauss-
 Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
 (bootstrap), or within the posterior's 68 % (95 %) interval (NUTS, with --posterior N samples per chain, 2 chains,
-N/2 warm-up; the [bayes] extra). Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
+N/2 warm-up; the [bayes] extra). A second row per method gives the coverage of the two combinations that the data
+determine at the stiff edge, E' k_p and tan_E (COMBINATIONS): Gauss-Newton from the log-parameter covariance,
+the others from the percentiles of the combination over the samples. Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
 [--points example,edge] [--adapt-mass-matrix auto|on|off]
 """
 
@@ -51,12 +53,36 @@ def design(material, radii, density, n=60, seed=7):
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
+# combinations of the parameters as log-linear forms: name -> {parameter: exponent}. At the stiff edge the data
+# determine these two and little else (docs/fitting.md, "Calibration").
+COMBINATIONS = {"E' k_p": {"E_storage": 1.0, "k_p": 1.0}, "tan_E": {"E_loss": 1.0, "E_storage": -1.0}}
+
+
+def _combination(values, form):
+    """prod_k values[k]^e_k, for floats or arrays of samples."""
+    return math.prod(np.asarray(values[k], float) ** e for k, e in form.items())
+
+
+def _gauss_newton_combination_se(res, form):
+    """The Gauss-Newton standard error of log(combination), from the std errors and the log-parameter
+    correlation; NaN where a parameter in it is undetermined."""
+    names = list(fitting.PARAMETERS)
+    a = np.zeros(len(names))
+    for k, e in form.items():
+        a[names.index(k)] = e
+    sd = np.array([res.std_errors[n] / res.parameters[n] if res.parameters.get(n) else 0.0 for n in names])
+    used = a != 0
+    cov = np.asarray(res.correlation)[np.ix_(used, used)] * np.outer(sd[used], sd[used])
+    return float(np.sqrt(a[used] @ cov @ a[used])) if np.all(np.isfinite(cov)) else math.nan
+
+
 def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=None):
     sc, obs = design(material, radii, density)
     truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"}  # no slip
     kinds = ("cases", "residuals") if n_boot else ()
     names = ("Gauss-Newton",) + tuple(f"bootstrap-{k}" for k in kinds) + (("posterior-nuts",) if n_posterior else ())
     hits = {m: {1: [], 2: []} for m in names}
+    combo_hits = {m: {1: [], 2: []} for m in names}  # the determined combinations (COMBINATIONS)
     flagged = adapted = 0
     for d in range(draws):
         rng = np.random.default_rng(1000 + d)
@@ -79,10 +105,21 @@ def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_
                 q = b.intervals[k]
                 hits[name][1].append(q["p16"] <= t <= q["p84"])
                 hits[name][2].append(q["p2.5"] <= t <= q["p97.5"])
+        for form in COMBINATIONS.values():
+            t = _combination(truth, form)
+            se = _gauss_newton_combination_se(res, form)
+            off = abs(math.log(_combination(res.parameters, form) / t))
+            for z in (1, 2):
+                combo_hits["Gauss-Newton"][z].append(bool(off <= z * se) if math.isfinite(se) else False)
+            for name, b in boots.items():
+                v = _combination(b.samples, form)
+                combo_hits[name][1].append(bool(np.percentile(v, 16) <= t <= np.percentile(v, 84)))
+                combo_hits[name][2].append(bool(np.percentile(v, 2.5) <= t <= np.percentile(v, 97.5)))
     if n_posterior:
         print(f"<!-- posterior: {flagged} of {draws} draws warned (fitting.PosteriorWarning); the warm-up re-estimated "
               f"the mass matrix in {adapted} -->")
-    return {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()}
+    return ({m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in hits.items()},
+            {m: (float(np.mean(h[1])), float(np.mean(h[2]))) for m, h in combo_hits.items()})
 
 
 def main(argv=None):
@@ -104,9 +141,12 @@ def main(argv=None):
         if name not in args.points.split(","):
             continue
         t0 = time.perf_counter()
-        for method, (c1, c2) in coverage(material, radii, density, args.draws, args.boot, args.posterior,
-                                               {"auto": None, "on": True, "off": False}[args.adapt_mass_matrix]).items():
+        params, combos = coverage(material, radii, density, args.draws, args.boot, args.posterior,
+                                  {"auto": None, "on": True, "off": False}[args.adapt_mass_matrix])
+        for method, (c1, c2) in params.items():
             print(f"| {name} | {method} | {c1:.3f} | {c2:.3f} |")
+        for method, (c1, c2) in combos.items():
+            print(f"| {name}, {' and '.join(COMBINATIONS)} | {method} | {c1:.3f} | {c2:.3f} |")
         print(f"<!-- {name}: {time.perf_counter() - t0:.0f} s -->")
 
 

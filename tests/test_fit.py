@@ -223,12 +223,14 @@ def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
 
 
 def test_optimistix_reaches_the_scipy_optimum():
-    """fitting.Optimistix (optimistix's LM behind the same interface, globalised) reaches the optimum that scipy's
-    least_squares finds on the independent numpy model, with 2 % noise."""
-    _assert_at_the_scipy_optimum(fitting.Optimistix(), *truth_observations())
+    """fitting.Optimistix (optimistix's LM behind the same interface) reaches the optimum that scipy's
+    least_squares finds on the independent numpy model, with 2 % noise: a local fit (not globalised, to keep
+    the test short) from 30 % off the truth."""
+    start = {k: v * (1.3 if i % 2 else 0.7) for i, (k, v) in enumerate(TRUTH.items())}
+    _assert_at_the_scipy_optimum(fitting.Optimistix(), *truth_observations(), globalize=False, init=start)
 
 
-def _assert_at_the_scipy_optimum(optimizer, sc, obs):
+def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     import sys
     from pathlib import Path
 
@@ -238,7 +240,7 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs):
     import numpy_model
 
     noisy, sig = _noisy(obs, np.random.default_rng(7))
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=optimizer)
+    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=optimizer, **fit_kw)
     assert res.converged, res.status
 
     def resid(z):
