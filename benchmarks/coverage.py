@@ -11,8 +11,8 @@ Coverage: the fraction of (draw, parameter) pairs whose truth lies within +-1 (2
 Newton; an undetermined parameter, NaN, counts as not covered) or within the 68 % (95 %) percentile interval
 (bootstrap), or within the posterior's 68 % (95 %) interval (NUTS, with --posterior N samples per chain, 2 chains,
 N/2 warm-up; the [bayes] extra). A second row per method gives the coverage of the two combinations that the data
-determine at the stiff edge, E' k_p and tan_E (COMBINATIONS): Gauss-Newton from the log-parameter covariance,
-the others from the percentiles of the combination over the samples. Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
+determine at the stiff edge, E' k_p and tan_E (COMBINATIONS): Gauss-Newton from ``FitResult.combination`` (the
+log-parameter covariance), the others from the percentiles of the combination over the samples. Run: python benchmarks/coverage.py [--draws 100] [--boot 200] [--posterior 0]
 [--points example,edge] [--adapt-mass-matrix auto|on|off]
 """
 
@@ -64,16 +64,10 @@ def _combination(values, form):
 
 
 def _gauss_newton_combination_se(res, form):
-    """The Gauss-Newton standard error of log(combination), from the std errors and the log-parameter
-    correlation; NaN where a parameter in it is undetermined."""
-    names = list(fitting.PARAMETERS)
-    a = np.zeros(len(names))
-    for k, e in form.items():
-        a[names.index(k)] = e
-    sd = np.array([res.std_errors[n] / res.parameters[n] if res.parameters.get(n) else 0.0 for n in names])
-    used = a != 0
-    cov = np.asarray(res.correlation)[np.ix_(used, used)] * np.outer(sd[used], sd[used])
-    return float(np.sqrt(a[used] @ cov @ a[used])) if np.all(np.isfinite(cov)) else math.nan
+    """The Gauss-Newton standard error of log(combination) (``FitResult.combination``); NaN where the data do not
+    determine the combination."""
+    value, se = res.combination(form)
+    return se / abs(value)
 
 
 def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=None):

@@ -314,8 +314,8 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
     ident.warnings.extend(_k_p_warnings(run, best, values, "k_p" in names, g))
     undetermined = {n for n in PARAMETERS if n in pr.structural_zero or (n not in fixed and not ident.determined[n])}
-    std, corr = _covariance.standard_errors(_covariance.log_parameter_covariance(J_z, weights, H), values,
-                                            undetermined, fixed)
+    cov_logp = _covariance.log_parameter_covariance(J_z, weights, H)
+    std, corr = _covariance.standard_errors(cov_logp, values, undetermined, fixed)
     dtype = pr.data["obs"].dtype
     k_h = pr.param.fixed_dict.get("k_h", 1.0)
     friction = None if values["friction"] == math.inf else values["friction"]  # None: the no-slip path
@@ -344,7 +344,8 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         method=user_method, optimizer=optimizer, observables=pr.observables,
         scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)),
         linearization={"free": pr.param.free, "observables": pr.observables, "rows": kept,
-                       "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])})
+                       "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])},
+        log_covariance=cov_logp)
 
 
 def _without_friction(d: dict) -> dict:

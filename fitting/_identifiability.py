@@ -11,6 +11,11 @@ import numpy as np
 from ._transforms import PARAMETERS
 
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
+# the largest component along the undetermined directions of a (unit) combination that still counts as determined.
+# The undetermined direction is known only to the noise: at the stiff edge of benchmarks/coverage.py the
+# components of E' k_p and tan_E scattered over 4e-7 to 8e-5 between noise draws. 1e-3 of a log-spread of a few
+# units along that direction moves the combination by a few 1e-3 in log.
+ROW_SPACE_TOL = 1e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -19,7 +24,9 @@ class Identifiability:
 
     names: the log-parameters analysed (free ones); eigenvalues (ascending) and eigenvectors (columns);
     condition_number: max/min eigenvalue (inf when singular); determined: name -> bool for all five;
-    undetermined_combinations / determined_combinations: plain-language statements; warnings: list.
+    undetermined_combinations / determined_combinations: plain-language statements; warnings: list;
+    determined_forms: each determined combination as parameter -> exponent (``FitResult.combination`` gives its
+    value and standard error).
     """
 
     names: tuple
@@ -30,6 +37,7 @@ class Identifiability:
     determined_combinations: list
     undetermined_combinations: list
     warnings: list
+    determined_forms: list = dataclasses.field(default_factory=list)
 
 
 _PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p", "friction": "mu"}
@@ -57,7 +65,7 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
     for i, n in enumerate(names):
         determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))
-    undetermined, determined_combos, warnings = [], [], []
+    undetermined, determined_combos, forms, warnings = [], [], [], []
     for k in range(null_vecs.shape[1]):
         undetermined.append(f"{_combination_text(null_vecs[:, k], names)} is not determined by the data")
     # determined simple combinations: single parameters, products and ratios of pairs in the row space
@@ -65,19 +73,23 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     for n in names:
         if determined[n]:
             determined_combos.append(_PRETTY[n])
+            forms.append({n: 1.0})
     basis = []
     if null_vecs.shape[1]:
         for (i, a), (j, b) in itertools.combinations(enumerate(names), 2):
             if determined[a] or determined[b]:
                 continue
-            for sign, text in ((1, f"{_PRETTY[a]}*{_PRETTY[b]}"), (-1, f"{_PRETTY[b]}/{_PRETTY[a]}" if a.endswith("storage") else f"{_PRETTY[a]}/{_PRETTY[b]}")):
+            ratio = ((f"{_PRETTY[b]}/{_PRETTY[a]}", {b: 1.0, a: -1.0}) if a.endswith("storage")
+                     else (f"{_PRETTY[a]}/{_PRETTY[b]}", {a: 1.0, b: -1.0}))
+            for sign, (text, form) in ((1, (f"{_PRETTY[a]}*{_PRETTY[b]}", {a: 1.0, b: 1.0})), (-1, ratio)):
                 u = np.zeros(len(names))
                 u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
                 u /= np.linalg.norm(u)
-                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < 1e-5
+                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < ROW_SPACE_TOL
                 if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
                     basis.append(u)
                     determined_combos.append(text)
+                    forms.append(form)
     for n in structural_zero:
         warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value")
     if undetermined:
@@ -88,4 +100,5 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     for n in fixed:
         if n in determined:
             determined[n] = False
-    return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings)
+    return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings,
+                           forms)

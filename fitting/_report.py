@@ -75,6 +75,19 @@ def verdict(result) -> str:
     return "\n".join(lines)
 
 
+def _combination_lines(result) -> list:
+    """Where the data leave a direction undetermined: the combinations they do determine, with their
+    Gauss-Newton standard errors (``FitResult.combination``)."""
+    ident = result.identifiability
+    if not ident.undetermined_combinations:
+        return []
+    parts = []
+    for text, form in zip(ident.determined_combinations, ident.determined_forms):
+        value, se = result.combination(form)
+        parts.append(f"{text} = {value:.6g}" + (f" +- {100 * se / abs(value):.3g} %" if math.isfinite(se) else ""))
+    return ["determined combinations: " + "; ".join(parts)] if parts else []
+
+
 def quality(result) -> str:
     lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}"]
     for o, f in result.goodness.per_observable.items():
@@ -89,6 +102,7 @@ def quality(result) -> str:
     cond = "inf" if not math.isfinite(ident.condition_number) else f"{ident.condition_number:.3g}"
     lines.append(f"identifiability: condition number of J^T J (log-parameters) = {cond}")
     lines += [f"warning: {w}" for w in ident.warnings]
+    lines += _combination_lines(result)
     lines.append(verdict(result))
     return "\n".join(lines)
 

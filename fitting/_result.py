@@ -13,7 +13,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._goodness import GoodnessOfFit
-from ._identifiability import Identifiability
+from ._identifiability import NULL_RTOL, ROW_SPACE_TOL, Identifiability
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._transforms import PARAMETERS
@@ -110,6 +110,31 @@ class FitResult:
     # at the optimum, over the fitted rows: "free" slots, "observables", weighted residuals "r" (n_obs * rows,)
     # and "JT", their Jacobian over the free slots (k, n_obs * rows); the bootstrap starts its refits from them
     linearization: dict | None = dataclasses.field(default=None, repr=False, compare=False)
+    # cov(log p) (5, 5) over PARAMETERS, the Gauss-Newton pseudo-inverse without the undetermined directions
+    log_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+
+    def combination(self, exponents: dict) -> tuple[float, float]:
+        """The combination prod_k p_k^e_k of the fitted parameters (exponents: parameter -> power; e.g.
+        {"E_storage": 1, "k_p": 1} for E' k_p [Pa]) and its Gauss-Newton standard error [the same unit]: the delta
+        method on ``log_covariance``. Finite for a combination the data determine (in the row space of J^T J,
+        ``identifiability``), even where its factors are not: at a stiff material, where the contact stays
+        small, the data determine E' k_p and tan_E but neither E' nor k_p (docs/fitting.md, "Calibration").
+        NaN for a combination with a component above ROW_SPACE_TOL along an undetermined direction (of
+        its unit vector in log-parameter space); fixed parameters contribute no variance."""
+        unknown = set(exponents) - set(self.parameters)
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {sorted(unknown)}; use {', '.join(self.parameters)}")
+        value = math.prod(self.parameters[k] ** e for k, e in exponents.items())
+        names = list(self.identifiability.names)
+        a = np.array([float(exponents.get(n, 0.0)) for n in names])
+        if not a.any():
+            return value, 0.0
+        lam, vec = self.identifiability.eigenvalues, self.identifiability.eigenvectors
+        null = vec[:, lam <= NULL_RTOL * lam.max()]
+        if np.linalg.norm(null.T @ (a / np.linalg.norm(a))) > ROW_SPACE_TOL or self.log_covariance is None:
+            return value, math.nan
+        idx = [PARAMETERS.index(n) for n in names]
+        return value, abs(value) * math.sqrt(max(float(a @ self.log_covariance[np.ix_(idx, idx)] @ a), 0.0))
 
     @functools.cached_property
     def slip_check(self) -> dict | None:
@@ -161,6 +186,11 @@ class FitResult:
             "n_steps": int(self.n_steps),
             "condition_number": _finite_or_none(self.identifiability.condition_number),
             "determined_combinations": self.identifiability.determined_combinations,
+            "determined_combination_values": [
+                {"combination": text, "exponents": form, **dict(zip(("value", "std_error"),
+                                                                     map(_finite_or_none, self.combination(form))))}
+                for text, form in zip(self.identifiability.determined_combinations,
+                                      self.identifiability.determined_forms)],
             "undetermined_combinations": self.identifiability.undetermined_combinations,
             "warnings": self.identifiability.warnings,
         }

@@ -18,12 +18,12 @@ MODULI = ("E_storage", "E_loss", "G_storage", "G_loss")
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 
-def design(n, seed):
+def design(n, seed, material=TRUTH, speeds=(0.3, 2.5)):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
-    speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
+    speed, ang = rng.uniform(*speeds, n), np.deg2rad(rng.uniform(15, 75, n))
     sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
-    r = vi.simulate(TRUTH, vi.Scene(*sc), method=CF, throw=False)
+    r = vi.simulate(material, vi.Scene(*sc), method=CF, throw=False)
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
@@ -79,6 +79,42 @@ def test_bootstrap_coverage_over_noise_draws():
         boot += [b.intervals[k]["p16"] <= t <= b.intervals[k]["p84"] for k, t in truth.items()]
         gn += [abs(res.parameters[k] - t) <= res.std_errors[k] for k, t in truth.items()]
     assert 0.58 <= np.mean(boot) <= 0.78, (np.mean(boot), np.mean(gn))
+
+
+def test_at_the_stiff_edge_the_determined_combinations_are_calibrated():
+    """At the k_p-G' edge (E' = 10 GPa: the contact stays near x_m / R = 1 %, k_p trades against G' through P_x,
+    Eq. 46) the data determine E' k_p and tan_E, and neither E' nor k_p: over 50 noise draws the 68 % intervals
+    of those two combinations hold the truth in 58-78 % of the (draw, combination) pairs, from the cases
+    bootstrap (percentiles of the combination over the refits) and from Gauss-Newton
+    (``FitResult.combination``). The per-parameter coverage is reported, not asserted: no error bar of E', k_p,
+    G' or G'' can be calibrated there (docs/fitting.md, "Calibration"). A combination along the undetermined
+    direction has no Gauss-Newton error bar (NaN)."""
+    E = 10e9
+    edge = vi.Material(E, 0.05 * E, 0.4 * E, 0.08 * E, 1.2)
+    sc, obs = design(60, 7, edge, speeds=(0.5, 2.0))
+    forms = ({"E_storage": 1.0, "k_p": 1.0}, {"E_loss": 1.0, "E_storage": -1.0})
+    truth = {k: float(getattr(edge, k)) for k in fitting.PARAMETERS if k != "friction"}
+    boot, gn, per_parameter, undetermined = [], [], [], []
+    for d in range(50):
+        rng = np.random.default_rng(1000 + d)
+        sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
+        imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                             for k, v in obs.items()})
+        res = fitting.fit(imp, method=CF)
+        b = fitting.bootstrap(imp, n=200, result=res, seed=d)
+        for form in forms:
+            t = np.prod([truth[k] ** e for k, e in form.items()])
+            v = np.prod([np.asarray(b.samples[k]) ** e for k, e in form.items()], axis=0)
+            boot.append(np.percentile(v, 16) <= t <= np.percentile(v, 84))
+            value, se = res.combination(form)
+            gn.append(abs(value - t) <= se)
+        per_parameter += [b.intervals[k]["p16"] <= t <= b.intervals[k]["p84"] for k, t in truth.items()]
+        undetermined.append(np.isnan(res.combination({"k_p": 1.0})[1]) or not res.identifiability.undetermined_combinations)
+    assert 0.58 <= np.mean(boot) <= 0.78, (np.mean(boot), np.mean(gn), np.mean(per_parameter))
+    assert 0.58 <= np.mean(gn) <= 0.78, (np.mean(boot), np.mean(gn), np.mean(per_parameter))
+    assert all(undetermined)
+    print(f"edge coverage at 1 sigma: combinations {np.mean(boot):.3f} (bootstrap), {np.mean(gn):.3f} "
+          f"(Gauss-Newton); single parameters {np.mean(per_parameter):.3f} (bootstrap)")
 
 
 def test_cli_bootstrap_block(tmp_path, monkeypatch, capsys):

@@ -139,6 +139,31 @@ def test_normal_only_reports_what_is_undetermined():
     assert fixed.parameters["E_storage"] == pytest.approx(TRUTH["E_storage"], rel=1e-6)
 
 
+def test_a_determined_combination_has_the_error_bar_of_the_fit_that_fixes_the_rest():
+    """Normal observables depend on E' and k_p only through E' k_p (Eq. 31): a fit with k_p free determines
+    E' k_p and E''/E' but neither E' nor k_p. ``FitResult.combination`` gives E' k_p the standard error that a fit
+    with k_p fixed gives E' (sigma columns: no residual-variance scaling), from the pseudo-inverse of a singular
+    J^T J against the inverse of a regular one; the report names both combinations with their errors, and a
+    combination along the undetermined direction (E' alone) has none."""
+    from fitting import _report
+
+    sc, obs = truth_observations()
+    rng = np.random.default_rng(5)
+    noisy = {k: obs[k] * (1 + 0.01 * rng.standard_normal(obs[k].size)) for k in ("restitution", "contact_time")}
+    imp = fitting.Impacts.from_arrays(*sc, sigma={k: 0.01 * np.abs(obs[k]) for k in noisy}, **noisy)
+    start = dict(TRUTH, E_storage=1e7, E_loss=1e6, G_storage=3.3e6, G_loss=7e5)
+    free = fit_cf(imp, init=start)
+    fixed = fit_cf(imp, init=start, fix={"k_p": TRUTH["k_p"]})
+    value, se = free.combination({"E_storage": 1.0, "k_p": 1.0})
+    assert value == pytest.approx(fixed.parameters["E_storage"] * TRUTH["k_p"], rel=1e-6)
+    assert se / value == pytest.approx(fixed.std_errors["E_storage"] / fixed.parameters["E_storage"], rel=1e-3)
+    tan, tan_se = free.combination({"E_loss": 1.0, "E_storage": -1.0})
+    assert tan_se / tan == pytest.approx(fixed.combination({"E_loss": 1.0, "E_storage": -1.0})[1] / tan, rel=1e-3)
+    assert np.isnan(free.combination({"E_storage": 1.0})[1])
+    line = next(x for x in _report.quality(free).splitlines() if x.startswith("determined combinations"))
+    assert "E'*k_p = " in line and "E''/E' = " in line and " %" in line
+
+
 def test_tie_poisson():
     m = vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0))
     sc, obs = truth_observations(m)
