@@ -63,6 +63,16 @@ def test_seeded_bootstrap_is_reproducible(homoscedastic):
     assert a.intervals["E_loss"] != c.intervals["E_loss"]
 
 
+def _draw_fit_and_bootstrap(sc, obs, seed, boot_seed):
+    """One draw of 2 % noise (sigma columns), its fit (k_p free) and 200 cases-bootstrap refits."""
+    rng = np.random.default_rng(seed)
+    sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
+    imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                         for k, v in obs.items()})
+    res = fitting.fit(imp, method=CF)
+    return imp, res, fitting.bootstrap(imp, n=200, result=res, seed=boot_seed)
+
+
 def test_bootstrap_coverage_over_noise_draws():
     """50 noise draws at 2 % (sigma columns, k_p free, E' = 30 MPa): the 68 % bootstrap interval (cases) holds
     the truth in 58-78 % of the draws and parameters; Gauss-Newton's coverage is computed alongside."""
@@ -70,12 +80,7 @@ def test_bootstrap_coverage_over_noise_draws():
     truth = {"E_storage": 30e6, "E_loss": 1.5e6, "G_storage": 12e6, "G_loss": 1.2e6, "k_p": 1.2}
     boot, gn = [], []
     for d in range(50):
-        rng = np.random.default_rng(100 + d)
-        sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
-        imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
-                                                             for k, v in obs.items()})
-        res = fitting.fit(imp, method=CF)
-        b = fitting.bootstrap(imp, n=200, result=res, seed=d)
+        imp, res, b = _draw_fit_and_bootstrap(sc, obs, 100 + d, boot_seed=d)
         boot += [b.intervals[k]["p16"] <= t <= b.intervals[k]["p84"] for k, t in truth.items()]
         gn += [abs(res.parameters[k] - t) <= res.std_errors[k] for k, t in truth.items()]
     assert 0.58 <= np.mean(boot) <= 0.78, (np.mean(boot), np.mean(gn))
@@ -96,12 +101,7 @@ def test_at_the_stiff_edge_the_determined_combinations_are_calibrated():
     truth = {k: float(getattr(edge, k)) for k in fitting.PARAMETERS if k != "friction"}
     boot, gn, per_parameter, undetermined = [], [], [], []
     for d in range(50):
-        rng = np.random.default_rng(1000 + d)
-        sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
-        imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
-                                                             for k, v in obs.items()})
-        res = fitting.fit(imp, method=CF)
-        b = fitting.bootstrap(imp, n=200, result=res, seed=d)
+        imp, res, b = _draw_fit_and_bootstrap(sc, obs, 1000 + d, boot_seed=d)
         for form in forms:
             t = np.prod([truth[k] ** e for k, e in form.items()])
             v = np.prod([np.asarray(b.samples[k]) ** e for k, e in form.items()], axis=0)
