@@ -133,7 +133,7 @@ def numeric_column(path, frame, col, rows, *, required, positive):
     """The column ``col`` of a table of strings (a dict of columns, or pandas' frame of a scenes CSV) as floats
     (NaN where empty); DataError naming the first bad row (numbered as a spreadsheet shows it: ``rows``, see
     ``_row_of``) and the column."""
-    cells = np.strings.strip(np.asarray(frame[col], dtype=str))
+    cells = np.char.strip(np.asarray(frame[col], dtype=str))
     empty = cells == ""
     values, unparsed = _floats(cells, empty)
     checks = [
@@ -266,6 +266,6 @@ def load_impacts(path) -> Impacts:
         observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col, rows)
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
-    group = np.strings.strip(frame["group"]) if "group" in frame else None
+    group = np.char.strip(frame["group"]) if "group" in frame else None
     return Impacts(scene["radius"], scene["mass"], scene["v_normal"], scene["v_tangential"], scene["spin"],
                    observed, sigma, source=path, group=group, csv_rows=rows)
