@@ -19,7 +19,7 @@ def cmd_fit(args) -> int:
     from viscoimpact_jax._io import atomic_write_json
 
     from . import LBFGS, LevenbergMarquardt, Optimistix, _report, fit, load_impacts
-    from ._solvers import OPTIMISTIX_INSTALL
+    from ._solvers import _optimistix
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
     from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
     from ._cli_common import method_from_name as _method
@@ -39,9 +39,9 @@ def cmd_fit(args) -> int:
         raise UsageError(f"--optimizer must be lm, lbfgs or optimistix, got {args.optimizer!r}")
     if args.optimizer == "optimistix":
         try:
-            import optimistix  # noqa: F401
-        except ImportError:
-            raise UsageError(f"--optimizer optimistix needs optimistix: {OPTIMISTIX_INSTALL}") from None
+            _optimistix()
+        except ImportError as e:
+            raise UsageError(f"--optimizer optimistix: {e}") from None
 
     def progress(step, loss):
         print(f"  step {int(step):5d}  loss {float(loss):.6g}", file=sys.stderr, flush=True)

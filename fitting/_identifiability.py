@@ -39,6 +39,16 @@ class Identifiability:
     warnings: list
     determined_forms: list = dataclasses.field(default_factory=list)
 
+    def null_component(self, u) -> float:
+        """|component| of the unit vector u (over ``names``, in log-parameter space) along the undetermined
+        directions; a combination counts as determined below ROW_SPACE_TOL."""
+        return _null_component(self.eigenvalues, self.eigenvectors, u)
+
+
+def _null_component(lam, vec, u) -> float:
+    null = vec[:, lam <= NULL_RTOL * lam.max()] if lam.size else vec
+    return float(np.linalg.norm(null.T @ u))
+
 
 _PRETTY = {"E_storage": "E'", "E_loss": "E''", "G_storage": "G'", "G_loss": "G''", "k_p": "k_p", "friction": "mu"}
 
@@ -69,7 +79,6 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     for k in range(null_vecs.shape[1]):
         undetermined.append(f"{_combination_text(null_vecs[:, k], names)} is not determined by the data")
     # determined simple combinations: single parameters, products and ratios of pairs in the row space
-    row_space = vec[:, ~null] if lam.size else np.zeros((0, 0))
     for n in names:
         if determined[n]:
             determined_combos.append(_PRETTY[n])
@@ -85,7 +94,7 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
                 u = np.zeros(len(names))
                 u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
                 u /= np.linalg.norm(u)
-                in_rows = row_space.size and np.linalg.norm(u - row_space @ (row_space.T @ u)) < ROW_SPACE_TOL
+                in_rows = _null_component(lam, vec, u) < ROW_SPACE_TOL
                 if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
                     basis.append(u)
                     determined_combos.append(text)

@@ -78,13 +78,11 @@ def verdict(result) -> str:
 def _combination_lines(result) -> list:
     """Where the data leave a direction undetermined: the combinations they do determine, with their
     Gauss-Newton standard errors (``FitResult.combination``)."""
-    ident = result.identifiability
-    if not ident.undetermined_combinations:
+    if not result.identifiability.undetermined_combinations:
         return []
-    parts = []
-    for text, form in zip(ident.determined_combinations, ident.determined_forms):
-        value, se = result.combination(form)
-        parts.append(f"{text} = {value:.6g}" + (f" +- {100 * se / abs(value):.3g} %" if math.isfinite(se) else ""))
+    parts = [f"{d['combination']} = {d['value']:.6g}"
+             + (f" +- {100 * d['std_error'] / abs(d['value']):.3g} %" if math.isfinite(d["std_error"]) else "")
+             for d in result.determined_values()]
     return ["determined combinations: " + "; ".join(parts)] if parts else []
 
 

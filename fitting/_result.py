@@ -13,7 +13,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._goodness import GoodnessOfFit
-from ._identifiability import NULL_RTOL, ROW_SPACE_TOL, Identifiability
+from ._identifiability import ROW_SPACE_TOL, Identifiability
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._transforms import PARAMETERS
@@ -129,12 +129,17 @@ class FitResult:
         a = np.array([float(exponents.get(n, 0.0)) for n in names])
         if not a.any():
             return value, 0.0
-        lam, vec = self.identifiability.eigenvalues, self.identifiability.eigenvectors
-        null = vec[:, lam <= NULL_RTOL * lam.max()]
-        if np.linalg.norm(null.T @ (a / np.linalg.norm(a))) > ROW_SPACE_TOL or self.log_covariance is None:
+        if self.identifiability.null_component(a / np.linalg.norm(a)) > ROW_SPACE_TOL or self.log_covariance is None:
             return value, math.nan
         idx = [PARAMETERS.index(n) for n in names]
         return value, abs(value) * math.sqrt(max(float(a @ self.log_covariance[np.ix_(idx, idx)] @ a), 0.0))
+
+    def determined_values(self) -> list:
+        """Each combination the data determine (``identifiability``) as {"combination": its text, "exponents",
+        "value", "std_error"} (``combination``)."""
+        ident = self.identifiability
+        return [dict(zip(("combination", "exponents", "value", "std_error"), (text, form, *self.combination(form))))
+                for text, form in zip(ident.determined_combinations, ident.determined_forms)]
 
     @functools.cached_property
     def slip_check(self) -> dict | None:
@@ -187,10 +192,8 @@ class FitResult:
             "condition_number": _finite_or_none(self.identifiability.condition_number),
             "determined_combinations": self.identifiability.determined_combinations,
             "determined_combination_values": [
-                {"combination": text, "exponents": form, **dict(zip(("value", "std_error"),
-                                                                     map(_finite_or_none, self.combination(form))))}
-                for text, form in zip(self.identifiability.determined_combinations,
-                                      self.identifiability.determined_forms)],
+                dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
+                for d in self.determined_values()],
             "undetermined_combinations": self.identifiability.undetermined_combinations,
             "warnings": self.identifiability.warnings,
         }
