@@ -7,18 +7,25 @@ so the loss has many local minima in G' and k_p. Each start becomes a set of can
 2. the start after fitting its normal slots (E', tan_E, with k_p E' fixed by the contact times) to the normal
    observables, which determine them uniquely (Eqs. 39, 41, 78);
 3. the best points of a grid over the tangential slots: G' over +-``g_decades`` around the start, k_p over its
-   plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value, then the overall best.
+   plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value (or, with k_p fixed, per G' value:
+   the local minima along G' first, at most ``lead_candidates``), then the overall best. The grid's
+   losses come from ``Globalization.grid_method``, the closed form by default: the grid only proposes
+   candidates, so a fast approximation of the fit's model serves there.
 
-Every candidate gets a short local fit on at most ``explore_rows`` rows; each start keeps its best candidate
-with a plausible k_p (an implausible one only when no other is left) for the full local fit.
+Every candidate gets a short local fit through the fit's own method on at most ``explore_rows`` rows; each
+start keeps its best candidate with a plausible k_p (an implausible one only when no other is left) for the full
+local fit.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
+
+import viscoimpact_jax as vi
 
 from ._loss import pack_data
 from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_program
@@ -36,12 +43,22 @@ class Globalization:
         when no candidate inside is left.
     tan_G_grid: tan_G values of the grid.
     candidates: the overall best grid points kept besides one per k_p value.
+    lead_candidates: at most this many of those per-value candidates (with k_p fixed, one per G' value of the
+        grid, of which there are g_points): the local minima along the axis first, by loss, then the other
+        values by loss. The ranking's cost grows with the candidates: with k_p fixed, 33 of them made it take
+        3.5 s instead of 1.1 s on 60 rows (docs/architecture.md).
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
     explore_steps: optimiser steps per candidate while ranking, for L-BFGS and optax optimisers;
         explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in 5-10 steps).
     normal_steps: optimiser steps of the normal presolve (step 2).
     runaway: a log-parameter that moved by more than e^runaway from its start went off along an undetermined
         direction: such a candidate is dropped, and a fit whose every candidate did is not converged.
+    grid_method: the forward method of the grid's losses (step 3): ``viscoimpact_jax.ClosedForm()`` by default,
+        or None for the fit's own method. The grid only proposes candidates, which are then ranked by short
+        local fits through the fit's own method, so the closed form's bias (docs/accuracy.md) does not reach
+        the result; it computes the grid's losses about 100 times faster than ``Similarity`` and compiles in
+        less time (docs/architecture.md, "Measured design choices"). A fit with a finite or fitted Coulomb
+        friction screens through its own method: the closed form has no sliding.
     """
 
     g_decades: float = 2.0
@@ -50,20 +67,25 @@ class Globalization:
     k_p_points: int = 10
     tan_G_grid: tuple = (0.02, 0.1, 0.3, 0.6, 0.9)
     candidates: int = 3
+    lead_candidates: int = 10
     explore_rows: int = 200
     explore_steps: int = 150
     explore_steps_lm: int = 12
     normal_steps: int = 300
     runaway: float = 20.0
+    grid_method: Any = vi.ClosedForm()
 
     def __post_init__(self):
         lo, hi = self.k_p_range
         checks = [(self.g_decades > 0, "g_decades > 0"), (self.g_points >= 1, "g_points >= 1"),
                   (0 < lo < hi, "0 < k_p_range[0] < k_p_range[1]"), (self.k_p_points >= 2, "k_p_points >= 2"),
                   (all(0 < t < 1 for t in self.tan_G_grid), "every tan_G in (0, 1)"),
-                  (self.candidates >= 1, "candidates >= 1"), (self.explore_rows >= 1, "explore_rows >= 1"),
+                  (self.candidates >= 1, "candidates >= 1"), (self.lead_candidates >= 1, "lead_candidates >= 1"),
+                  (self.explore_rows >= 1, "explore_rows >= 1"),
                   (min(self.explore_steps, self.explore_steps_lm, self.normal_steps) >= 1, "steps >= 1"),
-                  (self.runaway > 0, "runaway > 0")]
+                  (self.runaway > 0, "runaway > 0"),
+                  (self.grid_method is None or hasattr(self.grid_method, "simulate"),
+                   "grid_method None or a forward method (ClosedForm(), Similarity(), Numerical())")]
         bad = [text for ok, text in checks if not ok]
         if bad:
             raise ValueError(f"Globalization needs {', '.join(bad)}")
@@ -77,6 +99,12 @@ class Globalization:
 
     def explore_steps_for(self, optimizer) -> int:
         return self.explore_steps_lm if optimizer.few_steps else self.explore_steps
+
+    def screening_method(self, method, param):
+        """The method of the grid's losses for a fit through ``method`` with parameterisation ``param``: the
+        fit's own where ``grid_method`` is None or the fit slides (a fitted or finite friction)."""
+        sliding = "log_friction" in param.free or param.fixed_dict.get("friction", math.inf) != math.inf
+        return (method if self.grid_method is None or sliding else self.grid_method).for_values()
 
 
 def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g):
@@ -128,6 +156,21 @@ def _grid_points(z0s, free, axes):
     return Z, pts
 
 
+def _lead_candidates(L, lead_values, cap):
+    """Per start, the grid point of lowest loss L (S, P) for each value of the lead axis (``lead_values``, (P,)),
+    (S, min(values, cap)) indices into the grid. Beyond ``cap`` values, the finite local minima along the axis
+    (one per basin) come first, by loss, then the other values by loss."""
+    groups = [np.flatnonzero(lead_values == v) for v in np.unique(lead_values)]  # in the axis' order
+    best = np.stack([grp[np.argmin(L[:, grp], axis=1)] for grp in groups], axis=1)
+    if len(groups) <= cap:
+        return best
+    lb = np.take_along_axis(L, best, axis=1)
+    edged = np.pad(lb, ((0, 0), (1, 1)), constant_values=np.inf)
+    minimum = (lb <= edged[:, :-2]) & (lb <= edged[:, 2:]) & np.isfinite(lb)
+    order = np.lexsort((lb, ~minimum), axis=1)[:, :cap]
+    return np.take_along_axis(best, order, axis=1)
+
+
 def candidates(z0s, impacts, base, data, observables, method, param, tol, optimizer, g: Globalization):
     """Candidates (n_starts, c, k) for each start (module docstring, steps 1-3)."""
     free = list(param.free)
@@ -137,14 +180,13 @@ def candidates(z0s, impacts, base, data, observables, method, param, tol, optimi
     if not axes or all(o in NORMAL_OBSERVABLES for o in observables):
         return np.concatenate([raw, z0s[:, None, :]], axis=1)
     Z, pts = _grid_points(z0s, free, axes)
-    L = np.asarray(_grid_losses(Z, base, data, observables=observables, method=method.for_values(),
+    L = np.asarray(_grid_losses(Z, base, data, observables=observables, method=g.screening_method(method, param),
                                 param=param))
     # the best point for each value of the first axis (k_p when free, else G'), so that near-degenerate
     # basins along it are all tried; then the overall best ones
     lead = next((j for j, a in enumerate(axes) if a[0] == "log_k_p"), 0)
-    groups = [np.flatnonzero(pts[:, lead] == v) for v in np.unique(pts[:, lead])]
-    per_group = np.stack([grp[np.argmin(L[:, grp], axis=1)] for grp in groups], axis=1)
-    order = np.concatenate([per_group, np.argsort(L, axis=1)[:, :g.candidates]], axis=1)
+    per_value = _lead_candidates(L, pts[:, lead], g.lead_candidates)
+    order = np.concatenate([per_value, np.argsort(L, axis=1)[:, :g.candidates]], axis=1)
     cand = Z[np.arange(Z.shape[0])[:, None], order]
     return np.concatenate([raw, z0s[:, None, :], cand], axis=1)
 

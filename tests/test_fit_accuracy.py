@@ -36,10 +36,20 @@ def numerical_impacts():
 
 
 def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impacts):
-    """From the data-driven start (G' = E'/3, tan_G = 0.2: away from the truth), k_p fixed at its value:
-    E', E'', G', G'' within 3 sigma, E' and E'' within 2 %."""
-    res = fitting.fit(numerical_impacts, fix={"k_p": TRUTH["k_p"]})
-    assert res.converged, res.status
+    """From the data-driven start (G' = E'/3, tan_G = 0.2: away from the truth) and 2 starts spread around it
+    (log-uniform +-1 decade in E' and G', +-2 in the logits), k_p fixed at its value: every start reaches the
+    optimum of a plain local fit started at the truth, with E', E'', G', G'' within 3 sigma, E' and E'' within
+    2 %. The globalisation screens its grid with the closed form (``Globalization.grid_method``) and ranks the
+    candidates through Similarity; plain local fits (``globalize=False``) from the two spread starts miss that
+    optimum (measured)."""
+    fix = {"k_p": TRUTH["k_p"]}
+    res = fitting.fit(numerical_impacts, fix=fix, n_starts=3, seed=3)
+    from_truth = fitting.fit(numerical_impacts, fix=fix, init=TRUTH, globalize=False)
+    assert res.converged and from_truth.converged, (res.status, from_truth.status)
+    assert res.loss <= from_truth.loss * (1 + 1e-9)
+    for k in MODULI:
+        reached = np.abs(res.starts["parameters"][k] / from_truth.parameters[k] - 1) < 1e-4
+        assert reached.all(), (k, res.starts["parameters"][k], from_truth.parameters[k])
     for k in MODULI:
         err = abs(res.parameters[k] - TRUTH[k])
         assert err <= 3 * res.std_errors[k], (k, res.parameters[k], res.std_errors[k])

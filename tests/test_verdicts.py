@@ -274,8 +274,37 @@ def test_globalization_is_validated():
     for bad in (dict(k_p_range=(4.0, 0.5)), dict(tan_G_grid=(0.1, 1.0)), dict(g_points=0), dict(runaway=0.0)):
         with pytest.raises(ValueError, match="Globalization needs"):
             fitting.Globalization(**bad)
+    for bad in (dict(lead_candidates=0), dict(grid_method="closed-form")):
+        with pytest.raises(ValueError, match="Globalization needs"):
+            fitting.Globalization(**bad)
     g = fitting.Globalization(k_p_range=(1.0, 2.0), k_p_points=3)
     np.testing.assert_allclose(g.k_p_grid, [1.0, 2**0.5, 2.0])
+
+
+def test_the_grid_screens_with_the_closed_form_unless_the_fit_slides():
+    """The grid's losses come from Globalization.grid_method (the closed form) for a no-slip fit, and from the
+    fit's own method (its values variant) where grid_method is None or the friction is finite or fitted."""
+    from fitting._transforms import Parameterisation
+
+    sim, g = vi.Similarity(), fitting.Globalization()
+    no_slip = Parameterisation.build({"k_p": 1.2})
+    assert g.screening_method(sim, no_slip) == vi.ClosedForm()
+    assert fitting.Globalization(grid_method=None).screening_method(sim, no_slip) == sim.for_values()
+    for param in (Parameterisation.build({"friction": 0.3}), Parameterisation.build(None, fit_friction=True)):
+        assert g.screening_method(vi.Numerical(), param) == vi.Numerical().for_values()
+
+
+def test_with_k_p_fixed_the_grid_proposes_its_local_minima_along_g_first():
+    """Beyond lead_candidates values of the lead axis, the per-value bests that are local minima along the axis
+    come first, by loss, then the others by loss; up to it, every value's best, in the axis' order."""
+    from fitting._globalization import _lead_candidates
+
+    # 6 values of the axis, two grid points each; the bests: 3 (point 1), 2 (3), 1 (5), 7 (6), 0.5 (8), 9 (10)
+    L = np.array([[5.0, 3, 4, 2, 6, 1, 7, 8, 0.5, 9, 9, 9]])
+    values = np.repeat(np.arange(6), 2)
+    # local minima: 1 (point 5, between 2 and 7) and 0.5 (point 8, between 7 and 9); then 2 (point 3)
+    assert _lead_candidates(L, values, 3).tolist() == [[8, 5, 3]]
+    assert _lead_candidates(L, values, 6).tolist() == [[1, 3, 5, 6, 8, 10]]
 
 
 def test_unknown_columns_are_warned_with_a_suggestion(tmp_path):
