@@ -27,8 +27,9 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
-from ._loss import pack_data
+from ._loss import host_data, pack_data
 from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_program
+from ._transforms import TAN_MAX
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
@@ -116,10 +117,12 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     if not (normal_obs and normal_slots):
         return np.asarray(z0s)
     idx = [free.index(s) for s in normal_slots]
-    # host arrays (np, not jnp.asarray): jnp.asarray of a host value compiles a program of its own
-    zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), np.asarray(tol, z0s.dtype),
-                              observables=normal_obs, method=method, param=param.with_free(normal_slots),
-                              optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None)[0]
+    zn = _normal_optimum(z0s[:, idx], impacts, base, normal_obs, method, param, normal_slots)
+    if zn is None:
+        # host arrays (np, not jnp.asarray): jnp.asarray of a host value compiles a program of its own
+        zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), np.asarray(tol, z0s.dtype),
+                                  observables=normal_obs, method=method, param=param.with_free(normal_slots),
+                                  optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
     if "log_E" in normal_slots and "log_k_p" in free:
@@ -154,6 +157,46 @@ def _grid_points(z0s, free, axes):
         if slot == "log_k_p" and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
             Z[:, :, free.index("log_E")] -= Z[:, :, i] - old
     return Z, pts
+
+
+LOGIT_BOUND = 30.0  # the normal optimum's logit tan_E stays within +-LOGIT_BOUND (tan_E within 1e-13 of a bound)
+
+
+def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
+    """Step 2 on the host, without a compiled program, where the method's restitution and contact time follow
+    its ``normal_curves`` (they depend on tan_E and k_p E' alone, Eqs. 25, 39, 41) and both normal slots are
+    free with E'' and tan_E not fixed: the minimum of the normal observables' weighted squares itself, the same
+    for every start. The restitution depends on tan_E alone, so its weighted mean fixes tan_E (bisection in
+    logit tan_E); the contact times are then linear in (k_p E')^(-2/5), a one-parameter linear least squares.
+    A start keeps its own value of a slot whose observable has no row. Returns (S, 2) slots or None (the
+    caller's Levenberg-Marquardt presolve)."""
+    curves = getattr(method, "normal_curves", None)
+    if (curves is None or tuple(slots) != ("log_E", "logit_tan_E")
+            or {"E_storage", "E_loss", "tan_E"} & set(param.fixed_dict)):
+        return None
+    d = host_data(impacts, observables)
+    w = np.where(d["mask"], 1.0 / d["scale"] ** 2, 0.0)
+    rows = {o: j for j, o in enumerate(observables)}
+    out = np.array(zn0, dtype=float)
+    tan_max = TAN_MAX["E"]
+    if "restitution" in rows and w[rows["restitution"]].sum() > 0:
+        j = rows["restitution"]
+        e_mean = np.sum(w[j] * d["obs"][j]) / np.sum(w[j])
+        lo, hi = -LOGIT_BOUND, LOGIT_BOUND  # the restitution falls with tan_E, so with its logit
+        for _ in range(100):
+            mid = 0.5 * (lo + hi)
+            e_mid = curves(tan_max / (1.0 + np.exp(-mid)))[0]
+            lo, hi = (mid, hi) if e_mid > e_mean else (lo, mid)
+        out[:, 1] = 0.5 * (lo + hi)
+    if "contact_time" in rows and w[rows["contact_time"]].sum() > 0:
+        j = rows["contact_time"]
+        k_p = param.fixed_dict.get("k_p", math.exp(float(base["log_k_p"])))
+        tau = curves(tan_max / (1.0 + np.exp(-out[:, 1])))[1]  # (S,)
+        c = d["factors"].time_scale[None] * tau[:, None]  # contact time = c K, K = (k_p E')^(-2/5)
+        K = np.sum(w[j] * c * d["obs"][j], axis=1) / np.sum(w[j] * c * c, axis=1)
+        ok = K > 0
+        out[ok, 0] = -2.5 * np.log(K[ok]) - math.log(k_p)
+    return out
 
 
 def _lead_candidates(L, lead_values, cap):

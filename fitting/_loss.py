@@ -13,8 +13,13 @@ TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit")
 
 
 def pack_data(impacts, observables) -> dict:
-    """Arrays for the jitted loss: scene fields, their closed-form factors, observations (n_obs x n_rows,
-    one row per observable), mask, scales.
+    """``host_data`` on the device: one ``jax.device_put``."""
+    return jax.device_put(host_data(impacts, observables))
+
+
+def host_data(impacts, observables) -> dict:
+    """Arrays for the jitted loss, on the host: scene fields, their closed-form factors, observations
+    (n_obs x n_rows, one row per observable), mask, scales.
 
     Where a sigma is given the residual is (pred - obs) / sigma; elsewhere the column's RMS is the scale,
     so each observable counts by its relative error, and the covariance scales each such observable by its
@@ -32,11 +37,11 @@ def pack_data(impacts, observables) -> dict:
     dtype = jax.dtypes.canonicalize_dtype(np.float64)  # float64 under x64, else float32
     R, m, V, Vy, w = (np.asarray(v, dtype) for v in (impacts.radius, impacts.mass, impacts.v_normal,
                                                       impacts.v_tangential, impacts.spin))
-    # on the host and then one device_put: no compiled program (a jitted unpacking cost 0.2 s of XLA compile
-    # per observable set in a cold CLI run)
-    return jax.device_put({"radius": R, "mass": m, "v_normal": V, "v_tangential": Vy, "spin": w,
-                           "factors": scene_factors(R, m, V, Vy, w, xp=np),
-                           "obs": np.where(mask, obs, 0.0).astype(dtype), "mask": mask, "scale": scale.astype(dtype)})
+    # on the host (moved by pack_data with one device_put): no compiled program (a jitted unpacking cost 0.2 s
+    # of XLA compile per observable set in a cold CLI run)
+    return {"radius": R, "mass": m, "v_normal": V, "v_tangential": Vy, "spin": w,
+            "factors": scene_factors(R, m, V, Vy, w, xp=np),
+            "obs": np.where(mask, obs, 0.0).astype(dtype), "mask": mask, "scale": scale.astype(dtype)}
 
 
 def statuses(material, data, observables, method):

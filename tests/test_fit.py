@@ -279,3 +279,41 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     n_res = 4 * len(sc[0])
     assert res.loss * n_res == pytest.approx(ref.cost, rel=1e-9)
     np.testing.assert_allclose(z, ref.x, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("method", [vi.ClosedForm(), vi.Similarity(contact_end="force")], ids=["closed-form", "similarity"])
+def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(method):
+    """The globalisation's normal presolve (step 2) solves the normal observables' least squares on the host
+    (``_normal_optimum``: tan_E from the weighted mean restitution, then k_p E' from the contact times by linear
+    least squares). It equals the Levenberg-Marquardt presolve it replaces, run as before on the device, from two
+    different starts, and the method's ``normal_curves`` equal its ``simulate`` to rounding."""
+    from fitting import _globalization as G
+    from fitting._fit import _Problem
+    from fitting._solvers import LevenbergMarquardt
+    from viscoimpact_jax._factored import scene_factors
+
+    sc, obs = truth_observations()
+    noisy, sig = _noisy(obs, np.random.default_rng(5))
+    impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
+    pr = _Problem.build(impacts, None, None, None)
+    spread = np.zeros(len(pr.param.free))
+    spread[:2] = (0.7, -1.5)
+    z0s = np.stack([pr.z0, pr.z0 + spread])
+    normal, slots = ("restitution", "contact_time"), ["log_E", "logit_tan_E"]
+    assert list(pr.param.free[:2]) == slots
+    host = G._normal_optimum(z0s[:, :2], impacts, pr.base, normal, method, pr.param, slots)
+    assert host is not None
+    lm = np.asarray(G._solve_quick_compile(
+        z0s[:, :2], pr.base, G.pack_data(impacts, normal), np.asarray(1e-10), observables=normal, method=method,
+        param=pr.param.with_free(slots), optimizer=LevenbergMarquardt(), max_steps=300, progress=None)[0])
+    np.testing.assert_allclose(host, lm, rtol=0, atol=1e-8)
+    assert np.ptp(lm, axis=0).max() < 1e-8  # one optimum from both starts
+
+    tan_E = np.array([1e-4, 0.05, 0.2, 0.33])
+    E, k_p = 3e7, 1.1
+    r = simulate_jit(vi.Material(E, tan_E * E, 0.4 * E, 0.1 * E, k_p), vi.Scene(*(np.full(4, v[0]) for v in sc)),
+                     method=method, throw=False)
+    rho, tau = method.normal_curves(tan_E)
+    contact = scene_factors(*(v[0] for v in sc), xp=np).time_scale * tau * (k_p * E) ** -0.4
+    np.testing.assert_allclose(rho, np.asarray(r.restitution), rtol=1e-13)
+    np.testing.assert_allclose(contact, np.asarray(r.contact_time), rtol=1e-13)

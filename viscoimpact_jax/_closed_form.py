@@ -7,6 +7,7 @@ import math
 from typing import ClassVar
 
 import jax.numpy as jnp
+import numpy as np
 
 from . import _domain
 from ._kinematics import (
@@ -16,7 +17,8 @@ from ._kinematics import (
     total_tangential_velocity,
 )
 from ._material import Material
-from ._normal import normal_displacement, normal_solution, normal_velocity
+from ._normal import (frequency_ratio, normal_displacement, normal_solution, normal_velocity,
+                      restitution_coefficient)
 from ._result import TANGENTIAL_CONSTANTS, TANGENTIAL_FIELDS, Rebound, Status, Trajectory
 from ._scene import Scene
 from ._slip_check import closed_form_friction_required, sliding_status
@@ -57,6 +59,13 @@ class ClosedForm:
     def for_values(self) -> "ClosedForm":
         """The variant for programs of values only (itself)."""
         return self
+
+    def normal_curves(self, tan_E):
+        """On the host (numpy) at tan_E [-]: the restitution k_x [-] (Eq. 39) and tau = k_x^(-1/10) / c_x [-]
+        (Eqs. 41, 78), with which the contact time is time_scale tau (k_p E')^(-2/5) [s] (``scene_factors``)."""
+        tan_E = np.asarray(tan_E, float)
+        k_x = restitution_coefficient(tan_E)
+        return k_x, np.exp(-0.1 * np.log(k_x)) / frequency_ratio(tan_E, 3.0, np)
 
     def for_one_run(self) -> "ClosedForm":
         """The variant for a program compiled to run once on few rows (the fit's slip check): itself."""

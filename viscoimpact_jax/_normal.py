@@ -26,14 +26,16 @@ def max_compression(mass, v_normal, k_p, E_storage, radius, k_x):
     return jnp.exp(0.4 * jnp.log(z))  # z**0.4 (z > 0 in the domain); exp/log is faster than pow on XLA:CPU
 
 
-def frequency_ratio(tan, factor):
+def frequency_ratio(tan, factor, xp=jnp):
     """Eqs. (78), (82) as a ratio: omega / omega_0 = sqrt((1 + sqrt(1 - (factor tan)^2)) / 2) [-].
 
     factor = 3 for the normal motion (78, domain tan_E <= 1/3), 1 for the shear (82, tan_G <= 1).
     ``1 - (f t)^2`` is evaluated as ``(1 - f t)(1 + f t)`` to keep its relative accuracy near the bound.
+    xp: the array module (numpy evaluates it on the host, without compiling a program).
     """
     ft = factor * tan
-    return jnp.sqrt(0.5 * (1.0 + safe_sqrt((1.0 - ft) * (1.0 + ft))))
+    root = safe_sqrt if xp is jnp else (lambda x: xp.sqrt(xp.maximum(x, 0.0)))
+    return xp.sqrt(0.5 * (1.0 + root((1.0 - ft) * (1.0 + ft))))
 
 
 class NormalSolution(NamedTuple):

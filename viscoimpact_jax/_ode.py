@@ -104,6 +104,13 @@ class Numerical:
     def for_values(self) -> "Numerical":
         return self
 
+    def normal_curves(self, tan_E):
+        """The restitution [-] and the scaled contact time tau [-] of Eq. (25) at tan_E [-], on the host, from
+        ``Similarity``'s tables of the same equation (``_similarity.normal_curves``)."""
+        from ._similarity import normal_curves
+
+        return normal_curves(tan_E, self.contact_end)
+
     def for_one_run(self) -> "Numerical":
         """The variant for a program compiled to run once on few rows (the fit's slip check): looped stages,
         which compile faster; the same values to rounding."""

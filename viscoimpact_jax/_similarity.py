@@ -121,22 +121,34 @@ class Similarity:
         beta, and beta is largest at the domain edge tan_E -> 1/3 (``similarity_parameter``)."""
         return restitution_floor(self.contact_end)
 
+    def normal_curves(self, tan_E):
+        """The restitution [-] and the scaled contact time tau [-] at tan_E [-] (``normal_curves``), on the host."""
+        return normal_curves(tan_E, self.contact_end)
+
     def trajectory(self, material: Material, scene: Scene, t):
         raise NotImplementedError(
             "Similarity computes rebounds only (restitution, times, exit velocities); for x(t) and y(t) use "
             "method=Numerical() or ClosedForm()")
 
 
-def similarity_parameter(tan_E):
+def similarity_parameter(tan_E, xp=jnp):
     """beta = 3 tan_E k_x^(-1/10) / c_x [-] of the scaled Eq. (25), for tan_E = E''/E' in [0, 1/3] [-]:
-    3 tan_E V0x / (omega_x x_h), with omega_x (78) and x_m = x_h k_x^(2/5) (41)."""
+    3 tan_E V0x / (omega_x x_h), with omega_x (78) and x_m = x_h k_x^(2/5) (41). xp: the array module."""
     k_x = restitution_coefficient(tan_E)
-    return 3.0 * tan_E * jnp.exp(-0.1 * jnp.log(k_x)) / frequency_ratio(tan_E, 3.0)
+    return 3.0 * tan_E * xp.exp(-0.1 * xp.log(k_x)) / frequency_ratio(tan_E, 3.0, xp)
 
 
-def _chebyshev(series, x):
+def normal_curves(tan_E, contact_end):
+    """Eq. (25) on the host (numpy) at tan_E [-]: the restitution [-] and tau = T_end / pi [-], with which the
+    contact time is time_scale tau (k_p E')^(-2/5) [s] (time_scale [Pa^(2/5) s] of ``scene_factors``, E' [Pa]).
+    Both depend on tan_E alone (module docstring)."""
+    n = scaled_normal(similarity_parameter(np.asarray(tan_E, float), np), contact_end, tangential=False, xp=np)
+    return n["restitution"], n["T_end"] / np.pi
+
+
+def _chebyshev(series, x, xp=jnp):
     """{name: sum_k c_k T_k(x)} at x in [-1, 1] for each coefficient tuple of ``series`` (one basis for all)."""
-    basis = [jnp.ones_like(x), x]
+    basis = [xp.ones_like(x), x]
     for _ in range(2, max(len(c) for c in series.values())):
         basis.append(2.0 * x * basis[-1] - basis[-2])
     return {k: sum(c_k * t_k for c_k, t_k in zip(c, basis)) for k, c in series.items()}
@@ -151,15 +163,17 @@ def restitution_floor(contact_end: str) -> float:
     return float(e)
 
 
-def scaled_normal(beta, contact_end, tangential=True):
+def scaled_normal(beta, contact_end, tangential=True, xp=jnp):
     """Hertz-scaled observables of Eq. (25) at beta [-]: dict restitution, T_end, T_1, X_m and, when
-    ``tangential``, theta_end (the Sundman time of the contact end, the range of the Eq. (53) integration)."""
+    ``tangential``, theta_end (the Sundman time of the contact end, the range of the Eq. (53) integration).
+    xp: the array module (numpy: on the host)."""
     names = _NORMAL + (("theta_end",) if tangential else ())
-    out = _chebyshev({k: _table.OVERLAP[k] for k in names}, 2.0 * beta / _table.BETA_MAX - 1.0)
+    out = _chebyshev({k: _table.OVERLAP[k] for k in names}, 2.0 * beta / _table.BETA_MAX - 1.0, xp)
     if contact_end == "overlap":
         return out
-    u = safe_sqrt(beta / _table.BETA_MAX)  # derivative 0 at beta = 0, where both ends coincide
-    diff = _chebyshev({k: v for k, v in _table.FORCE.items() if k in names}, 2.0 * u - 1.0)
+    # derivative 0 at beta = 0, where both ends coincide
+    u = safe_sqrt(beta / _table.BETA_MAX) if xp is jnp else xp.sqrt(xp.maximum(beta / _table.BETA_MAX, 0.0))
+    diff = _chebyshev({k: v for k, v in _table.FORCE.items() if k in names}, 2.0 * u - 1.0, xp)
     for k, d in diff.items():
         out[k] = out[k] + (u if k == "theta_end" else u * u) * d
     return out
