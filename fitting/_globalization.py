@@ -5,7 +5,8 @@ so the loss has many local minima in G' and k_p. Each start becomes a set of can
 
 1. the start itself (so the result is never worse than a plain local fit);
 2. the start after fitting its normal slots (E', tan_E, with k_p E' fixed by the contact times) to the normal
-   observables, which determine them uniquely (Eqs. 39, 41, 78);
+   observables, which determine them uniquely (Eqs. 39, 41, 78): on the host where the method gives its
+   ``normal_curves`` (``_normal_optimum``), else by a Levenberg-Marquardt presolve;
 3. the best points of a grid over the tangential slots: G' over +-``g_decades`` around the start, k_p over its
    plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value (or, with k_p fixed, per G' value:
    the local minima along G' first, at most ``lead_candidates``), then the overall best. The grid's
@@ -51,7 +52,8 @@ class Globalization:
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
     explore_steps: optimiser steps per candidate while ranking, for L-BFGS and optax optimisers;
         explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in 5-10 steps).
-    normal_steps: optimiser steps of the normal presolve (step 2).
+    normal_steps: optimiser steps of the normal presolve (step 2) where it runs Levenberg-Marquardt (a method
+        without ``normal_curves``, or E', E'' or tan_E fixed).
     runaway: a log-parameter that moved by more than e^runaway from its start went off along an undetermined
         direction: such a candidate is dropped, and a fit whose every candidate did is not converged.
     grid_method: the forward method of the grid's losses (step 3): ``viscoimpact_jax.ClosedForm()`` by default,
