@@ -34,8 +34,7 @@ def frequency_ratio(tan, factor, xp=jnp):
     xp: the array module (numpy evaluates it on the host, without compiling a program).
     """
     ft = factor * tan
-    root = safe_sqrt if xp is jnp else (lambda x: xp.sqrt(xp.maximum(x, 0.0)))
-    return xp.sqrt(0.5 * (1.0 + root((1.0 - ft) * (1.0 + ft))))
+    return xp.sqrt(0.5 * (1.0 + safe_sqrt((1.0 - ft) * (1.0 + ft), xp)))
 
 
 class NormalSolution(NamedTuple):

@@ -13,11 +13,12 @@ import jax
 import jax.numpy as jnp
 
 
-def safe_sqrt(x):
-    """``sqrt(x)`` for ``x > 0`` and ``0`` for ``x <= 0``; the gradient at ``x <= 0`` is ``0``."""
+def safe_sqrt(x, xp=jnp):
+    """``sqrt(x)`` for ``x > 0`` and ``0`` for ``x <= 0``; the gradient at ``x <= 0`` is ``0``. xp: the array
+    module (numpy: on the host)."""
     positive = x > 0
-    x_safe = jnp.where(positive, x, jnp.ones_like(x))
-    return jnp.where(positive, jnp.sqrt(x_safe), jnp.zeros_like(x))
+    x_safe = xp.where(positive, x, xp.ones_like(x))
+    return xp.where(positive, xp.sqrt(x_safe), xp.zeros_like(x))
 
 
 def safe_pow(x, p):

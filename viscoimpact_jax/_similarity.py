@@ -171,8 +171,7 @@ def scaled_normal(beta, contact_end, tangential=True, xp=jnp):
     out = _chebyshev({k: _table.OVERLAP[k] for k in names}, 2.0 * beta / _table.BETA_MAX - 1.0, xp)
     if contact_end == "overlap":
         return out
-    # derivative 0 at beta = 0, where both ends coincide
-    u = safe_sqrt(beta / _table.BETA_MAX) if xp is jnp else xp.sqrt(xp.maximum(beta / _table.BETA_MAX, 0.0))
+    u = safe_sqrt(beta / _table.BETA_MAX, xp)  # derivative 0 at beta = 0, where both ends coincide
     diff = _chebyshev({k: v for k, v in _table.FORCE.items() if k in names}, 2.0 * u - 1.0, xp)
     for k, d in diff.items():
         out[k] = out[k] + (u if k == "theta_end" else u * u) * d
