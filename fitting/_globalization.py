@@ -180,20 +180,23 @@ def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
     w = np.where(d["mask"], 1.0 / d["scale"] ** 2, 0.0)
     rows = {o: j for j, o in enumerate(observables)}
     out = np.array(zn0, dtype=float)
-    tan_max = TAN_MAX["E"]
+
+    def tan_E(logit):  # the slot's map, as in Parameterisation.parameters
+        return TAN_MAX["E"] / (1.0 + np.exp(-logit))
+
     if "restitution" in rows and w[rows["restitution"]].sum() > 0:
         j = rows["restitution"]
         e_mean = np.sum(w[j] * d["obs"][j]) / np.sum(w[j])
         lo, hi = -LOGIT_BOUND, LOGIT_BOUND  # the restitution falls with tan_E, so with its logit
         for _ in range(100):
             mid = 0.5 * (lo + hi)
-            e_mid = curves(tan_max / (1.0 + np.exp(-mid)))[0]
+            e_mid = curves(tan_E(mid))[0]
             lo, hi = (mid, hi) if e_mid > e_mean else (lo, mid)
         out[:, 1] = 0.5 * (lo + hi)
     if "contact_time" in rows and w[rows["contact_time"]].sum() > 0:
         j = rows["contact_time"]
         k_p = param.fixed_dict.get("k_p", math.exp(float(base["log_k_p"])))
-        tau = curves(tan_max / (1.0 + np.exp(-out[:, 1])))[1]  # (S,)
+        tau = curves(tan_E(out[:, 1]))[1]  # (S,)
         c = d["factors"].time_scale[None] * tau[:, None]  # contact time = c K, K = (k_p E')^(-2/5)
         K = np.sum(w[j] * c * d["obs"][j], axis=1) / np.sum(w[j] * c * c, axis=1)
         ok = K > 0
