@@ -165,7 +165,9 @@ class _Problem:
         start = {} if set(init or {}) >= set(PARAMETERS[:5]) else default_initial(impacts, param.fixed_dict, tie_poisson)
         start.update({k: float(v) for k, v in (init or {}).items()})
         slots = param.all_slots_from_parameters(start)
-        base = jax.device_put({s: np.asarray(v) for s, v in slots.items()})
+        param, fixed = param.split()  # fixed values as data: another value runs the same compiled programs
+        base = jax.device_put({**{s: np.asarray(v) for s, v in slots.items()},
+                               "fixed": {n: np.asarray(v) for n, v in fixed.items()}})
         used = _dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
                                 observables, param)
         if not used:
@@ -317,7 +319,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     cov_logp = _covariance.log_parameter_covariance(J_z, weights, H)
     std, corr = _covariance.standard_errors(cov_logp, values, undetermined, fixed)
     dtype = pr.data["obs"].dtype
-    k_h = pr.param.fixed_dict.get("k_h", 1.0)
+    k_h = float(pr.param.fixed_values(pr.base).get("k_h", 1.0))
     friction = None if values["friction"] == math.inf else values["friction"]  # None: the no-slip path
     material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"][:5]), np.asarray(k_h, dtype), friction)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}

@@ -195,7 +195,7 @@ def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
         out[:, 1] = 0.5 * (lo + hi)
     if "contact_time" in rows and w[rows["contact_time"]].sum() > 0:
         j = rows["contact_time"]
-        k_p = param.fixed_dict.get("k_p", math.exp(float(base["log_k_p"])))
+        k_p = float(param.fixed_values(base).get("k_p", math.exp(float(base["log_k_p"]))))
         tau = curves(tan_E(out[:, 1]))[1]  # (S,)
         c = d["factors"].time_scale[None] * tau[:, None]  # contact time = c K, K = (k_p E')^(-2/5)
         K = np.sum(w[j] * c * d["obs"][j], axis=1) / np.sum(w[j] * c * c, axis=1)

@@ -6,6 +6,11 @@ Slots of z (each present only when it is free):
   log_k_p: log k_p           log_friction: log mu (only with ``fit_friction``; otherwise mu is fixed, inf by default)
 Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; a fixed loss modulus turns
 its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
+
+The fit's programs take a parameterisation whose fixed values are data (``Parameterisation.split``): which
+parameters are fixed is static, their values travel in ``base["fixed"]``, so a fit with another fixed value
+runs the programs already compiled. A fixed friction stays static: at inf (no slip) the methods take
+another code path.
 """
 
 from __future__ import annotations
@@ -23,11 +28,13 @@ FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h")  # friction: the Coulomb mu, fi
 SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p", "log_friction")
 FRICTION_START = 0.3  # the start of a fitted mu without init
 TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
+FIXED_AS_DATA = tuple(n for n in FIXABLE if n != "friction")  # fixed values that ``split`` moves into base
 
 
 @dataclasses.dataclass(frozen=True)
 class Parameterisation:
-    """Static description of which parameters are free. Hashable (a jit static argument)."""
+    """Static description of which parameters are free and which fixed. Hashable (a jit static argument); the
+    programs get it from ``split``, with the fixed values (friction's aside) moved into their data."""
 
     fixed: tuple[tuple[str, float], ...] = ()
     tie_poisson: float | None = None
@@ -85,13 +92,25 @@ class Parameterisation:
 
     @property
     def fixed_dict(self) -> dict:
+        """The fixed parameters and their values (None for a value that ``split`` moved into base)."""
         return dict(self.fixed)
+
+    def split(self) -> tuple["Parameterisation", dict]:
+        """(this parameterisation with the fixed values of FIXED_AS_DATA replaced by None, those values): the
+        first is the programs' static argument, the second goes into their base as ``base["fixed"]``."""
+        values = {n: float(v) for n, v in self.fixed if n in FIXED_AS_DATA and v is not None}
+        fixed = tuple((n, None if n in values else v) for n, v in self.fixed)
+        return dataclasses.replace(self, fixed=fixed), values
+
+    def fixed_values(self, base: dict) -> dict:
+        """The fixed parameters and their values, those of a split parameterisation read from base["fixed"]."""
+        return {n: base["fixed"][n] if v is None else v for n, v in self.fixed}
 
     # --- z <-> parameters --------------------------------------------------------------------------
 
     def parameters(self, z, base: dict) -> dict:
         """Map the free slots ``z`` (and ``base`` values for slots not free) to the five parameters."""
-        fix = self.fixed_dict
+        fix = self.fixed_values(base)
         slot = {s: z[i] for i, s in enumerate(self.free)}
         out = {}
         for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
@@ -121,7 +140,7 @@ class Parameterisation:
 
     def material(self, z, base: dict, dtype=None) -> vi.Material:
         p = self.parameters(z, base)
-        k_h = self.fixed_dict.get("k_h", 1.0)
+        k_h = self.fixed_values(base).get("k_h", 1.0)
         cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
         mu = p["friction"]
         friction = (None if mu == math.inf else mu) if isinstance(mu, float) else cast(mu)  # None: no slip

@@ -181,6 +181,34 @@ def test_fix_validation():
         fit_cf(fitting.Impacts.from_arrays(*sc, **obs), fix={"nu": 0.4})
 
 
+def test_another_fixed_value_runs_the_programs_already_compiled():
+    """Fixed values are data of the fit's programs, not constants compiled into them
+    (``Parameterisation.split``): a fit with another fixed k_p, of data made with that k_p, lowers no new
+    program, and recovers that material exactly, so the new value did reach the programs. A fixed value held
+    as a static argument (as before) lowered every program again: about 6 s per fit through the closed form."""
+    from jax import monitoring
+    from jax._src import dispatch
+
+    lowered = []
+
+    def listen(event, _secs, **_kw):
+        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
+            lowered.append(event)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        for k_p in (0.9, 1.25):
+            truth = dict(TRUTH, k_p=k_p)
+            sc, obs = truth_observations(vi.Material(**truth))
+            before = len(lowered)
+            res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": k_p})
+            assert_recovers(res, truth, f"k_p = {k_p}")
+            assert res.fixed == ("k_p",)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert before == len(lowered), "the second fit lowered programs of its own"
+    assert before > 0  # the listener sees the first fit's programs
+
 def test_start_outside_the_domain_is_pulled_inside():
     sc, obs = truth_observations()
     res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"]))
