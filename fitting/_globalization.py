@@ -29,7 +29,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._loss import host_data, pack_data
-from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_program
+from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_starts
 from ._transforms import TAN_MAX
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
@@ -247,9 +247,9 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     beat the pick (NaN elsewhere). The fits stop after ``steps``; they run in the local fit's program (history of
     ``max_steps``), which the local fit reuses on the same rows."""
     n_s, n_c, k = cands.shape
-    z, loss = solve_program(method)(cands.reshape(n_s * n_c, k), pr.base, data_x, tol_arr,
-                                    np.asarray(steps, np.int32), observables=pr.observables, method=method,
-                                    param=pr.param, optimizer=optimizer, max_steps=max_steps, progress=None)[:2]
+    z, loss = solve_starts(np.asarray(cands.reshape(n_s * n_c, k)), pr.base, data_x, tol_arr,
+                           np.asarray(steps, np.int32), observables=pr.observables, method=method, param=pr.param,
+                           optimizer=optimizer, max_steps=max_steps, progress=None)[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate

@@ -1,22 +1,29 @@
 """Trust-region Levenberg-Marquardt on the weighted residuals: the numerics behind ``fitting.LevenbergMarquardt``
 (``fitting._solvers``).
 
-The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each accepted step
-costs one forward-mode pass for the normal equations, H = J^T J and g = J^T r, with the k tangent
-directions batched on the leading axis (no Jacobian of shape (N, k) is formed); a rejected step costs one
-residual evaluation. The step minimises the Gauss-Newton model within a trust region |delta| <= Delta
+The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each iteration
+costs one forward-mode pass for the normal equations at its trial point, H = J^T J and g = J^T r, with the k
+tangent directions batched on the leading axis (no Jacobian of shape (N, k) is formed). The step minimises the Gauss-Newton model within a trust region |delta| <= Delta
 (Levenberg 1944, Marquardt 1963, in the trust-region form of More 1978): delta(lambda) =
 -(H + lambda I)^-1 g with lambda = 0 when the Gauss-Newton step fits, else lambda > 0 such that
 |delta| = Delta, from Newton's method on 1/|delta(lambda)| (Hebden 1973) in H's eigenbasis. The radius
 follows the gain ratio rho = actual / predicted decrease as in scipy's ``least_squares(method="trf")``:
 Delta <- |delta| / 4 when rho < 1/4, Delta <- 2 Delta when rho > 3/4 on the boundary; a step is taken when
 it lowers the cost.
+
+The iteration is written once, for any leading axes and array module (``initial_state``, ``trial_point``,
+``advance``, ``running``, ``outcome``): ``solve`` runs it in a ``lax.while_loop`` inside a compiled program
+(vmapped over starts, or over bootstrap refits), and ``solve_on_host`` runs it in numpy on the host, over all
+starts at once, around one compiled evaluation of the model.
 """
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 XTOL_EPS = 16.0  # the xtol test never asks for less than 16 eps: 1.9e-6 in float32 (float64 keeps xtol = 1e-10)
 NEWTON_ITERATIONS = 12  # for lambda; the trust-region step need not meet |delta| = Delta exactly
@@ -61,46 +68,152 @@ def _evaluate(residual_fn, z, has_aux):
     return _normal_from_tangents(r, T, z), (r, T, aux)
 
 
-def _gauss_newton(H, g):
+def _gauss_newton(H, g, xp=jnp):
     """H's eigenbasis and the Gauss-Newton step -H^+ g in it (eigenvalues below 1e-12 of the largest are
-    treated as zero: those directions are left alone)."""
-    lam_H, V = jnp.linalg.eigh(H)
-    c = V.T @ g
-    floor = 1e-12 * jnp.maximum(jnp.max(lam_H), jnp.finfo(H.dtype).tiny)
-    lam_H = jnp.maximum(lam_H, 0.0)
-    keep = lam_H > floor
-    return lam_H, V, c, floor, jnp.where(keep, -c / jnp.where(keep, lam_H, 1.0), 0.0)
+    treated as zero: those directions are left alone). H (..., k, k), g (..., k); xp: the array module."""
+    lam_H, V = xp.linalg.eigh(H)
+    c = xp.einsum("...ji,...j->...i", V, g)
+    floor = 1e-12 * xp.maximum(xp.max(lam_H, axis=-1), xp.finfo(H.dtype).tiny)
+    lam_H = xp.maximum(lam_H, 0.0)
+    keep = lam_H > floor[..., None]
+    return lam_H, V, c, floor, xp.where(keep, -c / xp.where(keep, lam_H, 1.0), 0.0)
 
 
-def predicted_decrease(decomposition):
+def predicted_decrease(decomposition, xp=jnp):
     """The decrease of the cost 0.5 |r|^2 that the Gauss-Newton model predicts for its full step, g^T H^+ g / 2,
     from ``decomposition`` = ``_gauss_newton(H, g)`` (H's eigenvalues below 1e-12 of the largest treated as
     zero)."""
     _, _, c, _, gn = decomposition
-    return -0.5 * c @ gn  # gn = -c / lambda in H's eigenbasis, where kept
+    return -0.5 * xp.sum(c * gn, axis=-1)  # gn = -c / lambda in H's eigenbasis, where kept
 
 
-def trust_region_step(H, g, radius, decomposition=None):
+def trust_region_step(H, g, radius, decomposition=None, xp=jnp):
     """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's eigenvalue
     below 1e-12 of the largest and no gradient are left alone). ``decomposition``: ``_gauss_newton(H, g)``
-    where the caller has it. Returns the step and whether it is the Gauss-Newton step (inside the region)."""
-    lam_H, V, c, floor, gn = _gauss_newton(H, g) if decomposition is None else decomposition
-    gn_norm = jnp.linalg.norm(gn)
+    where the caller has it. Returns the step and whether it is the Gauss-Newton step (inside the region).
+    H (..., k, k), g (..., k), radius (...); xp: the array module (numpy: on the host)."""
+    lam_H, V, c, floor, gn = _gauss_newton(H, g, xp) if decomposition is None else decomposition
+    gn_norm = xp.linalg.norm(gn, axis=-1)
 
     def newton(_, lam):
-        d2 = lam_H + lam
-        norm = jnp.sqrt(jnp.sum((c / d2) ** 2))
-        slope = jnp.sum(c**2 / d2**3)  # d(1/|d|)/dlam * |d|^3
+        d2 = lam_H + lam[..., None]
+        norm = xp.sqrt(xp.sum((c / d2) ** 2, axis=-1))
+        slope = xp.sum(c**2 / d2**3, axis=-1)  # d(1/|d|)/dlam * |d|^3
         lam_new = lam - (1.0 / norm - 1.0 / radius) * norm**3 / slope
-        return jnp.maximum(lam_new, floor)
+        return xp.maximum(lam_new, floor)
 
-    lam0 = floor  # below the root: Newton on 1/|d(lambda)| then increases monotonically towards it
-    lam = jax.lax.fori_loop(0, NEWTON_ITERATIONS, newton, lam0)
-    constrained = -c / (lam_H + lam)
-    constrained = constrained * jnp.minimum(1.0, radius / jnp.maximum(jnp.linalg.norm(constrained), floor))
+    lam = floor  # below the root: Newton on 1/|d(lambda)| then increases monotonically towards it
+    if xp is jnp:
+        lam = jax.lax.fori_loop(0, NEWTON_ITERATIONS, newton, lam)
+    else:
+        for i in range(NEWTON_ITERATIONS):
+            lam = newton(i, lam)
+    constrained = -c / (lam_H + lam[..., None])
+    shrink = xp.minimum(1.0, radius / xp.maximum(xp.linalg.norm(constrained, axis=-1), floor))
     inside = gn_norm <= radius
-    step = V @ jnp.where(inside, gn, constrained)
-    return jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0), inside
+    step = xp.einsum("...ij,...j->...i", V, xp.where(inside[..., None], gn, constrained * shrink[..., None]))
+    return xp.where(xp.all(xp.isfinite(step), axis=-1, keepdims=True), step, 0.0), inside
+
+
+class State(NamedTuple):
+    """The Levenberg-Marquardt loop's state, per start (leading axes: the starts on the host, none in jit):
+    z, H = J^T J, g = J^T r and cost 0.5 |r|^2 at z, the trust radius, the step count k (-1 before the
+    evaluation at z0), the history of the mean loss, |grad| of the mean loss, whether the next Gauss-Newton step
+    still moves z by more than xtol, the solver's last evaluation at z (``end``: (r, J^T, aux) or ()), and H's
+    eigen-decomposition (``_gauss_newton``)."""
+
+    z: Any
+    H: Any
+    g: Any
+    cost: Any
+    radius: Any
+    k: Any
+    hist: Any
+    gnorm: Any
+    moving: Any
+    end: Any
+    dec: Any
+
+
+def _where(accept, new, old, xp):
+    """``where(accept, new, old)`` leaf by leaf, accept (...) broadcast over each leaf's trailing axes."""
+    def pick(a, b):
+        return xp.where(xp.reshape(accept, xp.shape(accept) + (1,) * (xp.ndim(a) - xp.ndim(accept))), a, b)
+    return jax.tree_util.tree_map(pick, new, old)
+
+
+def initial_state(z0, max_steps: int, config, end_init=(), xp=jnp) -> State:
+    """The state before the evaluation at z0 (..., k); end_init: zeros shaped as the evaluation's end."""
+    batch, k = z0.shape[:-1], z0.shape[-1]
+    if config.initial_radius is None:
+        norm0 = xp.linalg.norm(z0, axis=-1)
+        radius0 = xp.where(norm0 > 0, norm0, 1.0)
+    else:
+        radius0 = xp.full(batch, config.initial_radius, z0.dtype)
+    H0, g0 = xp.zeros(batch + (k, k), z0.dtype), xp.zeros(batch + (k,), z0.dtype)
+    # a strongly typed step count: a weak one made the stored programs fed by this one key apart from those
+    # fed by its loaded copy (jax.export keeps no weak types), so a second CLI run exported them again
+    return State(z0, H0, g0, xp.full(batch, xp.inf, z0.dtype), xp.asarray(radius0, z0.dtype),
+                 xp.full(batch, -1, xp.int32), xp.full(batch + (max_steps,), xp.nan, z0.dtype),
+                 xp.full(batch, xp.inf, z0.dtype), xp.full(batch, True), end_init, _gauss_newton(H0, g0, xp))
+
+
+def trial_point(s: State, xp=jnp):
+    """The trust-region step from s (0 before the first evaluation, which is at z0): (z + delta, delta)."""
+    delta, _inside = trust_region_step(s.H, s.g, s.radius, s.dec, xp)
+    delta = xp.where((s.k < 0)[..., None], 0.0, delta)
+    return s.z + delta, delta
+
+
+def advance(s: State, delta, evaluated, n, xtol, xp=jnp) -> State:
+    """The state after the evaluation ``evaluated`` = ((H, g, cost), end) at the trial point z + delta: the step
+    is taken when it lowers the cost, and the trust radius follows the gain ratio (module docstring)."""
+    (H_t, g_t, cost_t), end_t = evaluated
+    eps = xp.finfo(s.z.dtype).eps
+    first = s.k < 0  # the evaluation at z0
+    step_norm = xp.linalg.norm(delta, axis=-1)
+    predicted = -(xp.sum(s.g * delta, axis=-1) + 0.5 * xp.einsum("...i,...ij,...j->...", delta, s.H, delta))
+    # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative for
+    # 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
+    # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
+    noise = 16.0 * xp.sqrt(n) * eps * xp.where(first, 0.0, s.cost)
+    candidate = cost_t <= s.cost + noise
+    accept = first | (cost_t < s.cost - noise) | (
+        candidate & (xp.linalg.norm(g_t, axis=-1) < xp.linalg.norm(s.g, axis=-1)))
+    rho = xp.where(predicted > 0, (s.cost - cost_t) / xp.where(predicted > 0, predicted, 1.0), -1.0)
+    # below the noise the gain ratio is noise too: judge the model by the gradient test instead
+    rho = xp.where(predicted <= noise, xp.where(accept, 1.0, 0.0), rho)
+    radius = xp.where(first, s.radius, xp.where(rho < 0.25, 0.25 * step_norm, xp.where(
+        (rho > 0.75) & (step_norm > 0.95 * s.radius), 2.0 * s.radius, s.radius)))
+    z, H, g, cost, end = _where(accept, (s.z + delta, H_t, g_t, cost_t, end_t), (s.z, s.H, s.g, s.cost, s.end), xp)
+    steps = xp.arange(s.hist.shape[-1])
+    hist = xp.where(~first[..., None] & (steps == s.k[..., None]), (cost / n)[..., None], s.hist)
+    # H's eigenbasis serves the xtol test here and the next trust-region step: one eigh per iteration
+    dec = _gauss_newton(H, g, xp)
+    moving = xp.linalg.norm(dec[-1], axis=-1) > xtol * (xp.linalg.norm(z, axis=-1) + xtol)
+    return State(z, H, g, cost, xp.asarray(radius, s.z.dtype), s.k + 1, hist, xp.linalg.norm(g, axis=-1) / n,
+                 moving, end, dec)
+
+
+def running(s: State, limit, xtol, xp=jnp):
+    """Whether the loop goes on from s: before the evaluation at z0, and then while fewer than ``limit`` steps
+    are done, the next Gauss-Newton step still moves z by more than xtol and the trust radius has not
+    collapsed (no step lowers the cost)."""
+    alive = s.radius > xtol * (xp.linalg.norm(s.z, axis=-1) + xtol)
+    return (s.k <= 0) | ((s.k < limit) & s.moving & alive)
+
+
+def outcome(s: State, n, tol, config, xp=jnp):
+    """(z, mean loss, |grad| of the mean loss, steps, history, converged, converged by the decrease test) at
+    the end of the loop (``solve``)."""
+    converged = xp.isfinite(s.cost) & ((s.gnorm < tol) | ~s.moving)
+    by_decrease = xp.isfinite(s.cost) & ~converged & (predicted_decrease(s.dec, xp) <= config.ftol * s.cost)
+    return s.z, s.cost / n, s.gnorm, s.k, s.hist, converged | by_decrease, by_decrease
+
+
+def xtol_of(config, dtype) -> float:
+    """The xtol of ``config`` for dtype: at least XTOL_EPS eps (a relative step below it is not representable)."""
+    return max(config.xtol, XTOL_EPS * float(jnp.finfo(dtype).eps))
 
 
 def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
@@ -122,63 +235,45 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     the trial cost and a ``lax.cond``-guarded one for accepted steps made the fit's Similarity programs
     compile 2-3x slower (docs/architecture.md, "Measured design choices"); a rejected step now costs a
     forward-mode pass instead of a residual evaluation, which under ``vmap`` (the multi-start fits) the cond
-    evaluated anyway."""
+    evaluated anyway. ``solve_on_host`` runs the same iterations from the host."""
     n = jnp.maximum(jnp.asarray(n_residuals, z0.dtype), 1.0)
-    eps = jnp.finfo(z0.dtype).eps
     has_aux = end_init is not None
-    xtol = max(config.xtol, XTOL_EPS * float(eps))  # float32: a step below 1e-10 relative is not representable
+    xtol = xtol_of(config, z0.dtype)
 
-    def step(carry):
-        z, H, g, cost, radius, k, hist, _, _, end, dec = carry
-        first = k < 0  # the evaluation at z0
-        delta, _inside = trust_region_step(H, g, radius, dec)
-        delta = jnp.where(first, 0.0, delta)
-        step_norm = jnp.linalg.norm(delta)
-        predicted = -(g @ delta + 0.5 * delta @ (H @ delta))
-        z_t = z + delta
-        (H_t, g_t, cost_t), end_t = _evaluate(residual_fn, z_t, has_aux)
-        # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14 relative
-        # for 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers the
-        # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
-        noise = 16.0 * jnp.sqrt(n) * eps * jnp.where(first, 0.0, cost)
-        candidate = cost_t <= cost + noise
-        accept = first | (cost_t < cost - noise) | (candidate & (jnp.linalg.norm(g_t) < jnp.linalg.norm(g)))
-        rho = jnp.where(predicted > 0, (cost - cost_t) / jnp.where(predicted > 0, predicted, 1.0), -1.0)
-        # below the noise the gain ratio is noise too: judge the model by the gradient test instead
-        rho = jnp.where(predicted <= noise, jnp.where(accept, 1.0, 0.0), rho)
-        radius = jnp.where(first, radius, jnp.where(rho < 0.25, 0.25 * step_norm, jnp.where(
-            (rho > 0.75) & (step_norm > 0.95 * radius), 2.0 * radius, radius)))
-        z, H, g, cost, end = jax.tree_util.tree_map(lambda new, old: jnp.where(accept, new, old),
-                                                    (z_t, H_t, g_t, cost_t, end_t), (z, H, g, cost, end))
-        gnorm = jnp.linalg.norm(g) / n
-        hist = jnp.where(first, hist, hist.at[jnp.maximum(k, 0)].set(cost / n))
-        # H's eigenbasis serves the xtol test here and the next trust-region step: one eigh per iteration
-        dec = _gauss_newton(H, g)
-        return z, H, g, cost, radius, k + 1, hist, gnorm, moving(z, dec), end, dec
+    def step(s):
+        z_t, delta = trial_point(s)
+        return advance(s, delta, _evaluate(residual_fn, z_t, has_aux), n, xtol)
 
-    def moving(z, dec):
-        # the next Gauss-Newton step would still move z by more than xtol: the gradient test passed early
-        return jnp.linalg.norm(dec[-1]) > xtol * (jnp.linalg.norm(z) + xtol)
+    cap = max_steps if limit is None else limit
+    s = jax.lax.while_loop(lambda s: running(s, cap, xtol), step,
+                           initial_state(z0, max_steps, config, end_init if has_aux else ()))
+    out = outcome(s, n, tol, config)
+    return out + (s.end,) if has_aux else out
 
-    def cond(carry):
-        z, _, _, _, radius, k, _, _, still_moving, _, _ = carry
-        alive = radius > xtol * (jnp.linalg.norm(z) + xtol)
-        return (k <= 0) | ((k < (max_steps if limit is None else limit)) & still_moving & alive)
 
-    if config.initial_radius is None:
-        norm0 = jnp.linalg.norm(z0)
-        radius0 = jnp.where(norm0 > 0, norm0, 1.0)
-    else:
-        radius0 = jnp.asarray(config.initial_radius, z0.dtype)
-    k = z0.shape[0]
-    zeros = jnp.zeros((k, k), z0.dtype), jnp.zeros((k,), z0.dtype)
-    hist = jnp.full((max_steps,), jnp.nan, dtype=z0.dtype)
-    # a strongly typed step count: a weak one made the stored programs fed by this one key apart from those
-    # fed by its loaded copy (jax.export keeps no weak types), so a second CLI run exported them again
-    init = (z0, *zeros, jnp.asarray(jnp.inf, z0.dtype), radius0, jnp.asarray(-1, jnp.int32), hist,
-            jnp.asarray(jnp.inf, z0.dtype), jnp.asarray(True), end_init if has_aux else (), _gauss_newton(*zeros))
-    z, H, g, cost, _, k, hist, gnorm, still_moving, end, dec = jax.lax.while_loop(cond, step, init)
-    converged = jnp.isfinite(cost) & ((gnorm < tol) | ~still_moving)
-    by_decrease = jnp.isfinite(cost) & ~converged & (predicted_decrease(dec) <= config.ftol * cost)
-    out = z, cost / n, gnorm, k, hist, converged | by_decrease, by_decrease
-    return out + (end,) if has_aux else out
+def solve_on_host(evaluate, Z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
+    """``solve`` from every row of Z0 (S, k) at once, its iterations run by the host: ``evaluate(Z)`` returns
+    ((H, g, cost), end) at every row of Z (S, k) as host arrays, one compiled program for the model's
+    forward-mode pass; the trust-region steps and the tests run in numpy (microseconds on <= 5 slots). A start
+    that has stopped keeps its state while the others go on, as under ``vmap`` of ``solve``. The program holds
+    no loop of its own: the fit's multi-start solve through ``Similarity`` compiled about 1.5 s faster this
+    way (docs/architecture.md, "Measured design choices"). end_init: zeros shaped as one row's end (None: no
+    end, and ``evaluate`` returns () for it).
+    Returns ``solve``'s outputs, each with a leading axis of starts."""
+    Z0 = np.asarray(Z0)
+    n = max(float(n_residuals), 1.0)
+    xtol = xtol_of(config, Z0.dtype)
+    cap = max_steps if limit is None else min(int(limit), max_steps)
+    batch_end = () if end_init is None else jax.tree_util.tree_map(
+        lambda a: np.zeros((Z0.shape[0],) + np.shape(a), np.asarray(a).dtype), end_init)
+    with np.errstate(all="ignore"):  # the same inf and NaN arithmetic as the compiled loop, without warnings
+        s = initial_state(Z0, max_steps, config, batch_end, np)
+        while True:
+            go = running(s, cap, xtol, np)
+            if not go.any():
+                break
+            z_t, delta = trial_point(s, np)
+            new = advance(s, delta, evaluate(z_t), n, xtol, np)
+            s = State(*_where(go, tuple(new), tuple(s), np))
+        out = outcome(s, n, tol, config, np)
+    return out + (s.end,) if end_init is not None else out

@@ -14,7 +14,7 @@ import numpy as np
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
-from ._lm import sum_of_squares, value_and_tangents
+from ._lm import _evaluate, sum_of_squares, value_and_tangents
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._loss import residuals, statuses, weighted
@@ -78,6 +78,40 @@ def solve_program(method):
     return _solve_quick_compile if method.expensive_to_compile else _solve
 
 
+def _evaluate_starts(Z, base, data, *, observables, method, param):
+    """One Levenberg-Marquardt evaluation at every row of Z (S, k): ((H, g, cost), (r, J^T, (predictions,
+    status))) per row (``fitting._lm._evaluate``), for ``solve_starts``' host loop."""
+    def one(z):
+        return _evaluate(functools.partial(_residuals_and_report, base=base, data=data, observables=observables,
+                                           method=method, param=param), z, True)
+    return jax.vmap(one)(Z)
+
+
+_evaluate_starts_fast = jax.jit(_evaluate_starts, static_argnames=("observables", "method", "param"))
+_evaluate_starts_quick_compile = quick_compile_jit(_evaluate_starts, static_argnames=("observables", "method", "param"),
+                                                   name="_evaluate_starts_quick_compile")
+
+
+def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress):
+    """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution). With
+    ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one compiled program
+    evaluates the model at every start (``LevenbergMarquardt.minimise_starts_on_host``): that program, without
+    the loop, compiles faster than the whole solve. Otherwise (another solver, or starts split over devices)
+    the whole solve is one compiled program (``solve_program``)."""
+    if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
+        return solve_program(method)(Z0, base, data, tol, step_limit, observables=observables, method=method,
+                                     param=param, optimizer=optimizer, max_steps=max_steps, progress=progress)
+    program = _evaluate_starts_quick_compile if method.expensive_to_compile else _evaluate_starts_fast
+
+    def evaluate(Z):
+        return jax.device_get(program(Z, base, data, observables=observables, method=method, param=param))
+
+    end_init = _report_zeros(Z0.shape[-1], data, observables, np)
+    n = int(np.sum(np.asarray(data["mask"])))
+    limit = max_steps if step_limit is None else int(step_limit)
+    return optimizer.minimise_starts_on_host(evaluate, Z0, n, np.asarray(tol).item(), max_steps, limit, end_init)
+
+
 def _residuals_and_report(z, base, data, observables, method, param):
     """The weighted residuals at z and, as aux, what the report needs besides them: the predictions (a tuple,
     one (n_rows,) array per observable) and the rows' Status codes (as floats)."""
@@ -85,11 +119,11 @@ def _residuals_and_report(z, base, data, observables, method, param):
     return weighted(pred, status == 0, data), (pred, status.astype(z.dtype))
 
 
-def _report_zeros(k, data, observables):
+def _report_zeros(k, data, observables, xp=jnp):
     """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``."""
     n, dt = data["obs"].shape[1], data["obs"].dtype
-    rows = tuple(jnp.zeros(n, dt) for _ in observables)
-    return rows, tuple(jnp.zeros((k, n), dt) for _ in observables), (rows, jnp.zeros(n, dt))
+    rows = tuple(xp.zeros(n, dt) for _ in observables)
+    return rows, tuple(xp.zeros((k, n), dt) for _ in observables), (rows, xp.zeros(n, dt))
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -182,9 +216,9 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
     n = Z0.shape[0]
     xp = np if isinstance(Z0, np.ndarray) else jnp  # host starts are padded on the host: no compiled program
     Zp = Z0 if pad_to is None or pad_to <= n else xp.concatenate([Z0, xp.repeat(Z0[-1:], pad_to - n, axis=0)])
-    solution = solve_program(method)(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
-                                     method=method, param=param, optimizer=optimizer, max_steps=max_steps,
-                                     progress=progress if optimizer.reports_progress else None)
+    solution = solve_starts(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
+                            method=method, param=param, optimizer=optimizer, max_steps=max_steps,
+                            progress=progress if optimizer.reports_progress else None)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
                          optimizer=optimizer, runaway=runaway)
 
@@ -225,6 +259,8 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
 # the programs a fit runs from the host: stored and reloaded across processes where the CLI enables it
 _solve = serialised(_solve, SOLVE_STATIC)
 _solve_quick_compile = serialised(_solve_quick_compile, SOLVE_STATIC)
+_evaluate_starts_fast = serialised(_evaluate_starts_fast, ("observables", "method", "param"))
+_evaluate_starts_quick_compile = serialised(_evaluate_starts_quick_compile, ("observables", "method", "param"))
 _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))

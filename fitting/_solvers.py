@@ -23,6 +23,7 @@ from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _lm
 
@@ -78,13 +79,13 @@ class Solution(NamedTuple):
 jax.export.register_namedtuple_serialization(Solution, serialized_name="viscoimpact.fitting.Solution")
 
 
-def _code(loss, gnorm, tol, converged_by_step, converged_by_decrease=False):
+def _code(loss, gnorm, tol, converged_by_step, converged_by_decrease=False, xp=jnp):
     """The RESULTS code from the end point's loss and gradient and the solver's own step and decrease tests."""
-    return jnp.where(~jnp.isfinite(loss), RESULTS.nonfinite,
-                     jnp.where(gnorm < tol, RESULTS.successful,
-                               jnp.where(converged_by_step, RESULTS.step_below_xtol,
-                                         jnp.where(converged_by_decrease, RESULTS.decrease_below_ftol,
-                                                   RESULTS.max_steps_reached)))).astype(jnp.int32)
+    return xp.where(~xp.isfinite(loss), RESULTS.nonfinite,
+                    xp.where(gnorm < tol, RESULTS.successful,
+                             xp.where(converged_by_step, RESULTS.step_below_xtol,
+                                      xp.where(converged_by_decrease, RESULTS.decrease_below_ftol,
+                                               RESULTS.max_steps_reached)))).astype(xp.int32)
 
 
 class _Vmapped:
@@ -139,12 +140,23 @@ class LevenbergMarquardt(_LeastSquares):
 
     def minimise(self, objective, z0, tol, max_steps, progress=None) -> Solution:
         fn, end_init = objective.with_report or (objective.residuals, None)
-        z, loss, gnorm, k, hist, conv, by_decrease, *at_end = _lm.solve(fn, z0, objective.n_residuals, tol,
-                                                                        max_steps, self, objective.limit(max_steps),
-                                                                        end_init)
-        by_step = conv & ~(gnorm < tol) & ~by_decrease
-        return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step, by_decrease),
-                        at_end[0] if at_end else None)
+        out = _lm.solve(fn, z0, objective.n_residuals, tol, max_steps, self, objective.limit(max_steps), end_init)
+        return _lm_solution(out, tol, jnp)
+
+    def minimise_starts_on_host(self, evaluate, Z0, n_residuals, tol, max_steps, limit=None,
+                                end_init=None) -> Solution:
+        """``minimise_starts`` with the iterations run by the host (``fitting._lm.solve_on_host``):
+        ``evaluate(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host arrays."""
+        out = _lm.solve_on_host(evaluate, Z0, n_residuals, tol, max_steps, self, limit, end_init)
+        return _lm_solution(out, tol, np)
+
+
+def _lm_solution(out, tol, xp) -> Solution:
+    """The Solution of ``fitting._lm.solve``'s (or ``solve_on_host``'s) outputs."""
+    z, loss, gnorm, k, hist, conv, by_decrease, *at_end = out
+    by_step = conv & ~(gnorm < tol) & ~by_decrease
+    return Solution(z, loss, gnorm, k, hist, _code(loss, gnorm, tol, by_step, by_decrease, xp),
+                    at_end[0] if at_end else None)
 
 
 def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):

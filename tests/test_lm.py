@@ -97,6 +97,33 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
     assert float(loss) * t.size == pytest.approx(ref.cost, rel=1e-10)
 
 
+def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
+    """``solve_on_host`` (the iterations in numpy around a compiled evaluation, over all starts at once) and
+    ``solve`` (a compiled while_loop, vmapped over the starts) from 4 starts of the textbook problem above: the
+    same optimum as scipy's least_squares and the same steps, the history included. A start that has stopped
+    keeps its state while the others go on (the starts need 2 to 16 steps)."""
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 10.0, 200)
+    y = 3.0 * np.exp(-0.4 * t) + 0.5 + 0.01 * rng.standard_normal(t.size)
+
+    def res_jax(z):
+        return z[0] * jnp.exp(-z[1] * t) + z[2] - y
+
+    Z0 = np.array([[1.0, 1.5, 0.0], [3.0, 0.4, 0.5], [10.0, 0.05, -2.0], [0.5, 3.0, 1.0]])
+    config = fitting.LevenbergMarquardt()
+    compiled = jax.jit(jax.vmap(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, config)))(jnp.asarray(Z0))
+    evaluate = jax.jit(jax.vmap(lambda z: _lm._evaluate(res_jax, z, False)))
+    host = _lm.solve_on_host(lambda Z: jax.device_get(evaluate(Z)), Z0, t.size, 1e-12, 100, config)
+    ref = least_squares(lambda z: z[0] * np.exp(-z[1] * t) + z[2] - y, Z0[0], method="lm", xtol=1e-15, ftol=1e-15,
+                        gtol=1e-15)
+    z, loss, _, steps, hist, converged, _ = (np.asarray(a) for a in host)
+    assert converged.all() and len(set(steps.tolist())) > 1
+    np.testing.assert_allclose(z, np.broadcast_to(ref.x, z.shape), rtol=1e-8)
+    np.testing.assert_array_equal(steps, np.asarray(compiled[3]))
+    np.testing.assert_allclose(z, np.asarray(compiled[0]), rtol=1e-12)
+    np.testing.assert_allclose(hist, np.asarray(compiled[4]), rtol=1e-10)
+
+
 def test_fit_in_float32_converges_by_the_xtol_test():
     """Without x64 (the library follows the dtype) the LM fit stops on its xtol test, floored at 16 eps: a
     Gauss-Newton step below 1e-10 relative is not representable in float32, and |grad| < 1e-10 is out of reach."""
