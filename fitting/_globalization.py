@@ -29,7 +29,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._loss import host_data, pack_data
-from ._programs import _grid_losses, _parameters_batch, _solve_quick_compile, ran_off, solve_starts
+from ._programs import _grid_losses, _parameters_batch, ran_off, solve_starts
 from ._transforms import TAN_MAX
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
@@ -122,9 +122,10 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
     zn = _normal_optimum(z0s[:, idx], impacts, base, normal_obs, method, param, normal_slots)
     if zn is None:
         # host arrays (np, not jnp.asarray): jnp.asarray of a host value compiles a program of its own
-        zn = _solve_quick_compile(z0s[:, idx], base, pack_data(impacts, normal_obs), np.asarray(tol, z0s.dtype),
-                                  observables=normal_obs, method=method, param=param.with_free(normal_slots),
-                                  optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None)[0]
+        zn = solve_starts(np.asarray(z0s[:, idx]), base, pack_data(impacts, normal_obs), np.asarray(tol, z0s.dtype),
+                          None, observables=normal_obs, method=method, param=param.with_free(normal_slots),
+                          optimizer=optimizer.presolver(), max_steps=g.normal_steps, progress=None,
+                          quick_compile=True)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
     if "log_E" in normal_slots and "log_k_p" in free:

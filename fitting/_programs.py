@@ -92,16 +92,20 @@ _evaluate_starts_quick_compile = quick_compile_jit(_evaluate_starts, static_argn
                                                    name="_evaluate_starts_quick_compile")
 
 
-def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress):
+def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress,
+                 quick_compile=None):
     """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution). With
     ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one compiled program
     evaluates the model at every start (``LevenbergMarquardt.minimise_starts_on_host``): that program, without
     the loop, compiles faster than the whole solve. Otherwise (another solver, or starts split over devices)
-    the whole solve is one compiled program (``solve_program``)."""
+    the whole solve is one compiled program (``solve_program``). quick_compile: compile for a short compile
+    (``fitting._quick_compile``); None: where the method is expensive to compile."""
+    quick = method.expensive_to_compile if quick_compile is None else quick_compile
     if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
-        return solve_program(method)(Z0, base, data, tol, step_limit, observables=observables, method=method,
-                                     param=param, optimizer=optimizer, max_steps=max_steps, progress=progress)
-    program = _evaluate_starts_quick_compile if method.expensive_to_compile else _evaluate_starts_fast
+        solve = _solve_quick_compile if quick else _solve
+        return solve(Z0, base, data, tol, step_limit, observables=observables, method=method, param=param,
+                     optimizer=optimizer, max_steps=max_steps, progress=progress)
+    program = _evaluate_starts_quick_compile if quick else _evaluate_starts_fast
 
     def evaluate(Z):
         return jax.device_get(program(Z, base, data, observables=observables, method=method, param=param))

@@ -26,6 +26,7 @@ from ._identifiability import NULL_RTOL
 from ._lm import sum_of_squares
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
 from ._rate_params import MODELS, RateParameterisation, model_name
+from ._serialized import serialised
 from ._solvers import RESULTS, LevenbergMarquardt, Objective
 
 OMEGA_TAU_STARTS = (0.1, 0.3, 1.0, 3.0, 10.0)  # omega_med * tau of the Zener-type starts
@@ -137,6 +138,12 @@ def _at_optimum(z, data, *, param, method, observables):
     (r, (pred, status, omega)), J = value_and_jacfwd(flat, z, has_aux=True)  # one forward-mode pass
     return {"r": r, "pred": jnp.stack(pred), "status": status, "omega": omega, "J": J,
             "D": jax.jacfwd(param.flat_values)(z), "values": param.flat_values(z)}
+
+
+# stored and reloaded across processes where the CLI enables it (fitting._serialized): a warm rate-model fit
+# traced its solve again otherwise
+_solve = serialised(_solve, ("param", "method", "observables", "optimizer", "max_steps"))
+_at_optimum = serialised(_at_optimum, ("param", "method", "observables"))
 
 
 # --- starts -------------------------------------------------------------------------------------------

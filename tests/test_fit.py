@@ -316,6 +316,7 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     least squares). It equals the Levenberg-Marquardt presolve it replaces, run as before on the device, from two
     different starts, and the method's ``normal_curves`` equal its ``simulate`` to rounding."""
     from fitting import _globalization as G
+    from fitting import _programs
     from fitting._fit import _Problem
     from fitting._solvers import LevenbergMarquardt
     from viscoimpact_jax._factored import scene_factors
@@ -331,7 +332,7 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     assert list(pr.param.free[:2]) == slots
     host = G._normal_optimum(z0s[:, :2], impacts, pr.base, normal, method, pr.param, slots)
     assert host is not None
-    lm = np.asarray(G._solve_quick_compile(
+    lm = np.asarray(_programs._solve_quick_compile(
         z0s[:, :2], pr.base, G.pack_data(impacts, normal), np.asarray(1e-10), observables=normal, method=method,
         param=pr.param.with_free(slots), optimizer=LevenbergMarquardt(), max_steps=300, progress=None)[0])
     np.testing.assert_allclose(host, lm, rtol=0, atol=1e-8)
