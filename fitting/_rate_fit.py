@@ -18,16 +18,15 @@ import jax.numpy as jnp
 import numpy as np
 
 import viscoimpact_jax as vi
-from viscoimpact_jax._numerics import value_and_jacfwd
 
 from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
-from ._lm import sum_of_squares
+from ._lm import _evaluate
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._serialized import serialised
-from ._solvers import RESULTS, LevenbergMarquardt, Objective
+from ._solvers import RESULTS, LevenbergMarquardt
 
 OMEGA_TAU_STARTS = (0.1, 0.3, 1.0, 3.0, 10.0)  # omega_med * tau of the Zener-type starts
 ALPHA_START = 0.6  # the fractional order of the FractionalZener starts
@@ -114,36 +113,63 @@ def _rate_residuals(z, data, *, param, method, observables):
     return weighted(pred, r.status == 0, data), pred, r.status, r.omega_eval
 
 
-@functools.partial(jax.jit, static_argnames=("param", "method", "observables", "optimizer", "max_steps"))
-def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
-    def residuals(z):
-        return _rate_residuals(z, data, param=param, method=method, observables=observables)[0]
-
-    n = jnp.maximum(jnp.sum(data["mask"]), 1)
-
-    def loss(z):
-        return 0.5 * sum_of_squares(residuals(z)) / n
-
-    return optimizer.minimise_starts(Objective(residuals, loss, n), Z0, tol, max_steps)
+def _residuals_and_report(z, data, *, param, method, observables):
+    """The weighted residuals at z and, as aux, what the report needs besides them: predictions, statuses
+    (as floats) and omega* per row."""
+    r, pred, status, omega = _rate_residuals(z, data, param=param, method=method, observables=observables)
+    return r, (pred, status.astype(z.dtype), omega)
 
 
 @functools.partial(jax.jit, static_argnames=("param", "method", "observables"))
-def _at_optimum(z, data, *, param, method, observables):
-    """Residuals, predictions, statuses and omega* at z, the Jacobian of the residuals (n_obs * n_rows, k) and
-    d(parameter values)/dz (k, k)."""
-    def flat(zz):
-        r, pred, status, omega = _rate_residuals(zz, data, param=param, method=method, observables=observables)
-        return jnp.concatenate(r), (pred, status, omega)
+def _evaluate_starts(Z, data, *, param, method, observables):
+    """One Levenberg-Marquardt evaluation at every row of Z (S, k), for ``_solve``'s host loop: ((H, g, cost),
+    (r, J^T, (predictions, status, omega*))) per row (``fitting._lm._evaluate``)."""
+    def fn(z):
+        return _residuals_and_report(z, data, param=param, method=method, observables=observables)
 
-    (r, (pred, status, omega)), J = value_and_jacfwd(flat, z, has_aux=True)  # one forward-mode pass
-    return {"r": r, "pred": jnp.stack(pred), "status": status, "omega": omega, "J": J,
-            "D": jax.jacfwd(param.flat_values)(z), "values": param.flat_values(z)}
+    return jax.vmap(lambda z: _evaluate(fn, z, True))(Z)
+
+
+def _end_zeros(k, data, observables):
+    """Zeros shaped as one row's end of ``_evaluate_starts``: (r, J^T, (predictions, status, omega*))."""
+    n, dt = data["obs"].shape[1], data["obs"].dtype
+    rows = tuple(np.zeros(n, dt) for _ in observables)
+    return rows, tuple(np.zeros((k, n), dt) for _ in observables), (rows, np.zeros(n, dt), np.zeros(n, dt))
+
+
+def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
+    """The LM fit from every row of Z0 (S, k), its iterations on the host around one compiled evaluation of
+    the model at every start (``LevenbergMarquardt.minimise_starts_on_host``, as the constant-moduli fit). The
+    Solution's at_end holds each start's last evaluation, which the report reads (``_at_optimum``)."""
+    def evaluate(Z):
+        return jax.device_get(_evaluate_starts(Z, data, param=param, method=method, observables=observables))
+
+    n = int(np.sum(np.asarray(data["mask"])))
+    return optimizer.minimise_starts_on_host(evaluate, np.asarray(Z0), n, float(tol), max_steps,
+                                             end_init=_end_zeros(Z0.shape[-1], data, observables))
+
+
+@functools.partial(jax.jit, static_argnames=("param",))
+def _parameter_map(z, *, param):
+    """The free parameters' values at z and their Jacobian d values / dz (k, k)."""
+    return param.flat_values(z), jax.jacfwd(param.flat_values)(z)
+
+
+def _at_optimum(z, end, param):
+    """What the report needs at z from the solver's last evaluation there, ``end`` = (r, J^T, (predictions,
+    status, omega*)): residuals (n_obs * n_rows,), predictions (n_obs, n_rows), statuses, omega*, the
+    Jacobian of the residuals (n_obs * n_rows, k), d(parameter values)/dz (k, k) and the values. No forward
+    pass of its own: the report's pass compiled in about 13 s for a zener fit."""
+    r, T, (pred, status, omega) = end
+    values, D = jax.device_get(_parameter_map(np.asarray(z), param=param))
+    return {"r": np.concatenate(r), "pred": np.stack(pred), "status": np.rint(status).astype(int), "omega": omega,
+            "J": np.concatenate(T, axis=1).T, "D": D, "values": values}
 
 
 # stored and reloaded across processes where the CLI enables it (fitting._serialized): a warm rate-model fit
 # traced its solve again otherwise
-_solve = serialised(_solve, ("param", "method", "observables", "optimizer", "max_steps"))
-_at_optimum = serialised(_at_optimum, ("param", "method", "observables"))
+_evaluate_starts = serialised(_evaluate_starts, ("param", "method", "observables"))
+_parameter_map = serialised(_parameter_map, ("param",))
 
 
 # --- starts -------------------------------------------------------------------------------------------
@@ -195,13 +221,12 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
-    Z0 = jnp.asarray(Z0, data["obs"].dtype)
-    tol_arr = jnp.asarray(tol, data["obs"].dtype)
-    sol = _solve(Z0, data, tol_arr, param=param, method=method, observables=observables,
+    Z0 = np.asarray(Z0, data["obs"].dtype)
+    sol = _solve(Z0, data, tol, param=param, method=method, observables=observables,
                  optimizer=LevenbergMarquardt(), max_steps=max_steps)
     loss = np.where(np.isfinite(np.asarray(sol.loss)), np.asarray(sol.loss), np.inf)
     best = int(np.argmin(loss))
-    at = jax.device_get(_at_optimum(sol.z[best], data, param=param, method=method, observables=observables))
+    at = _at_optimum(sol.z[best], jax.tree_util.tree_map(lambda a: a[best], sol.at_end), param)
     code = RESULTS(int(sol.result[best]))
     res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
     if unused:
