@@ -59,7 +59,7 @@ def _normal_from_tangents(r, T, z):
     return H, g, jnp.where(ok, cost, jnp.inf)
 
 
-def _evaluate(residual_fn, z, has_aux):
+def evaluate(residual_fn, z, has_aux):
     """H, g, cost at z, and with has_aux (residual_fn returns (r, aux)) also (r, J^T, aux) there, else ()."""
     if not has_aux:
         r, T = value_and_tangents(residual_fn, z)
@@ -242,7 +242,7 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
 
     def step(s):
         z_t, delta = trial_point(s)
-        return advance(s, delta, _evaluate(residual_fn, z_t, has_aux), n, xtol)
+        return advance(s, delta, evaluate(residual_fn, z_t, has_aux), n, xtol)
 
     cap = max_steps if limit is None else limit
     s = jax.lax.while_loop(lambda s: running(s, cap, xtol), step,

@@ -14,7 +14,7 @@ import numpy as np
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
-from ._lm import _evaluate, sum_of_squares, value_and_tangents
+from ._lm import evaluate, sum_of_squares, value_and_tangents
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._loss import residuals, statuses, weighted
@@ -80,11 +80,10 @@ def solve_program(method):
 
 def _evaluate_starts(Z, base, data, *, observables, method, param):
     """One Levenberg-Marquardt evaluation at every row of Z (S, k): ((H, g, cost), (r, J^T, (predictions,
-    status))) per row (``fitting._lm._evaluate``), for ``solve_starts``' host loop."""
-    def one(z):
-        return _evaluate(functools.partial(_residuals_and_report, base=base, data=data, observables=observables,
-                                           method=method, param=param), z, True)
-    return jax.vmap(one)(Z)
+    status))) per row (``fitting._lm.evaluate``), for ``solve_starts``' host loop."""
+    fn = functools.partial(_residuals_and_report, base=base, data=data, observables=observables, method=method,
+                           param=param)
+    return jax.vmap(lambda z: evaluate(fn, z, True))(Z)
 
 
 _evaluate_starts_fast = jax.jit(_evaluate_starts, static_argnames=("observables", "method", "param"))

@@ -22,7 +22,7 @@ import viscoimpact_jax as vi
 from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
-from ._lm import _evaluate
+from ._lm import evaluate
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._serialized import serialised
@@ -123,11 +123,11 @@ def _residuals_and_report(z, data, *, param, method, observables):
 @functools.partial(jax.jit, static_argnames=("param", "method", "observables"))
 def _evaluate_starts(Z, data, *, param, method, observables):
     """One Levenberg-Marquardt evaluation at every row of Z (S, k), for ``_solve``'s host loop: ((H, g, cost),
-    (r, J^T, (predictions, status, omega*))) per row (``fitting._lm._evaluate``)."""
+    (r, J^T, (predictions, status, omega*))) per row (``fitting._lm.evaluate``)."""
     def fn(z):
         return _residuals_and_report(z, data, param=param, method=method, observables=observables)
 
-    return jax.vmap(lambda z: _evaluate(fn, z, True))(Z)
+    return jax.vmap(lambda z: evaluate(fn, z, True))(Z)
 
 
 def _end_zeros(k, data, observables):

@@ -302,7 +302,7 @@ class Optimistix(_LeastSquares):
         solver = _StepCapped.make(optx.LevenbergMarquardt(rtol=self.rtol, atol=self.atol), limit)
         sol = optx.least_squares(lambda z, _: objective.residuals(z), solver, z0, max_steps=max_steps, throw=False)
         fn, end_init = objective.with_report or (objective.residuals, None)
-        (_, g, cost), end = _lm._evaluate(fn, sol.value, end_init is not None)
+        (_, g, cost), end = _lm.evaluate(fn, sol.value, end_init is not None)
         n = jnp.maximum(jnp.asarray(objective.n_residuals, z0.dtype), 1.0)
         loss, gnorm = cost / n, jnp.linalg.norm(g) / n
         steps = sol.stats["num_steps"].astype(jnp.int32)

@@ -112,7 +112,7 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
     Z0 = np.array([[1.0, 1.5, 0.0], [3.0, 0.4, 0.5], [10.0, 0.05, -2.0], [0.5, 3.0, 1.0]])
     config = fitting.LevenbergMarquardt()
     compiled = jax.jit(jax.vmap(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, config)))(jnp.asarray(Z0))
-    evaluate = jax.jit(jax.vmap(lambda z: _lm._evaluate(res_jax, z, False)))
+    evaluate = jax.jit(jax.vmap(lambda z: _lm.evaluate(res_jax, z, False)))
     host = _lm.solve_on_host(lambda Z: jax.device_get(evaluate(Z)), Z0, t.size, 1e-12, 100, config)
     ref = least_squares(lambda z: z[0] * np.exp(-z[1] * t) + z[2] - y, Z0[0], method="lm", xtol=1e-15, ftol=1e-15,
                         gtol=1e-15)
