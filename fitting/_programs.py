@@ -106,13 +106,13 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
                      optimizer=optimizer, max_steps=max_steps, progress=progress)
     program = _evaluate_starts_quick_compile if quick else _evaluate_starts_fast
 
-    def evaluate(Z):
+    def evaluate_at(Z):
         return jax.device_get(program(Z, base, data, observables=observables, method=method, param=param))
 
     end_init = _report_zeros(Z0.shape[-1], data, observables, np)
     n = int(np.sum(np.asarray(data["mask"])))
     limit = max_steps if step_limit is None else int(step_limit)
-    return optimizer.minimise_starts_on_host(evaluate, Z0, n, np.asarray(tol).item(), max_steps, limit, end_init)
+    return optimizer.minimise_starts_on_host(evaluate_at, Z0, n, np.asarray(tol).item(), max_steps, limit, end_init)
 
 
 def _residuals_and_report(z, base, data, observables, method, param):

@@ -141,11 +141,11 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     """The LM fit from every row of Z0 (S, k), its iterations on the host around one compiled evaluation of
     the model at every start (``LevenbergMarquardt.minimise_starts_on_host``, as the constant-moduli fit). The
     Solution's at_end holds each start's last evaluation, which the report reads (``_at_optimum``)."""
-    def evaluate(Z):
+    def evaluate_at(Z):
         return jax.device_get(_evaluate_starts(Z, data, param=param, method=method, observables=observables))
 
     n = int(np.sum(np.asarray(data["mask"])))
-    return optimizer.minimise_starts_on_host(evaluate, np.asarray(Z0), n, float(tol), max_steps,
+    return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps,
                                              end_init=_end_zeros(Z0.shape[-1], data, observables))
 
 
