@@ -3,13 +3,13 @@
 
 The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each iteration
 costs one forward-mode pass for the normal equations at its trial point, H = J^T J and g = J^T r, with the k
-tangent directions batched on the leading axis (no Jacobian of shape (N, k) is formed). The step minimises the Gauss-Newton model within a trust region |delta| <= Delta
-(Levenberg 1944, Marquardt 1963, in the trust-region form of More 1978): delta(lambda) =
--(H + lambda I)^-1 g with lambda = 0 when the Gauss-Newton step fits, else lambda > 0 such that
-|delta| = Delta, from Newton's method on 1/|delta(lambda)| (Hebden 1973) in H's eigenbasis. The radius
-follows the gain ratio rho = actual / predicted decrease as in scipy's ``least_squares(method="trf")``:
-Delta <- |delta| / 4 when rho < 1/4, Delta <- 2 Delta when rho > 3/4 on the boundary; a step is taken when
-it lowers the cost.
+tangent directions batched on the leading axis (no Jacobian of shape (N, k) is formed). The step minimises
+the Gauss-Newton model within a trust region |delta| <= Delta (Levenberg 1944, Marquardt 1963, in the
+trust-region form of More 1978): delta(lambda) = -(H + lambda I)^-1 g with lambda = 0 when the Gauss-Newton
+step fits, else lambda > 0 such that |delta| = Delta, from Newton's method on 1/|delta(lambda)| (Hebden 1973)
+in H's eigenbasis. The radius follows the gain ratio rho = actual / predicted decrease as in scipy's
+``least_squares(method="trf")``: Delta <- |delta| / 4 when rho < 1/4, Delta <- 2 Delta when rho > 3/4 on the
+boundary; a step is taken when it lowers the cost.
 
 The iteration is written once, for any leading axes and array module (``initial_state``, ``trial_point``,
 ``advance``, ``running``, ``outcome``): ``solve`` runs it in a ``lax.while_loop`` inside a compiled program
@@ -251,14 +251,14 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     return out + (s.end,) if has_aux else out
 
 
-def solve_on_host(evaluate, Z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
-    """``solve`` from every row of Z0 (S, k) at once, its iterations run by the host: ``evaluate(Z)`` returns
+def solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
+    """``solve`` from every row of Z0 (S, k) at once, its iterations run by the host: ``evaluate_at(Z)`` returns
     ((H, g, cost), end) at every row of Z (S, k) as host arrays, one compiled program for the model's
     forward-mode pass; the trust-region steps and the tests run in numpy (microseconds on <= 5 slots). A start
     that has stopped keeps its state while the others go on, as under ``vmap`` of ``solve``. The program holds
     no loop of its own: the fit's multi-start solve through ``Similarity`` compiled about 1.5 s faster this
     way (docs/architecture.md, "Measured design choices"). end_init: zeros shaped as one row's end (None: no
-    end, and ``evaluate`` returns () for it).
+    end, and ``evaluate_at`` returns () for it).
     Returns ``solve``'s outputs, each with a leading axis of starts."""
     Z0 = np.asarray(Z0)
     n = max(float(n_residuals), 1.0)
@@ -273,7 +273,6 @@ def solve_on_host(evaluate, Z0, n_residuals, tol, max_steps: int, config, limit=
             if not go.any():
                 break
             z_t, delta = trial_point(s, np)
-            new = advance(s, delta, evaluate(z_t), n, xtol, np)
-            s = State(*_where(go, tuple(new), tuple(s), np))
+            s = _where(go, advance(s, delta, evaluate_at(z_t), n, xtol, np), s, np)
         out = outcome(s, n, tol, config, np)
     return out + (s.end,) if end_init is not None else out

@@ -66,16 +66,11 @@ def _minimise_starts(z0, base, data, tol, step_limit=None, *, observables, metho
     return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
 
 
-# the multi-start solve compiled for run time (the ranking and the local fit through a method that is cheap to
-# compile), and for compile time (the normal presolve, which runs once, and every solve through a method that
-# is expensive to compile, whose run does not slow down: fitting._quick_compile)
+# the whole multi-start solve as one program (``solve_starts`` where the host does not run the loop), compiled
+# for run time, and for compile time (a solve that runs once, and every solve through a method that is
+# expensive to compile, whose run does not slow down: fitting._quick_compile)
 _solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
 _solve_quick_compile = quick_compile_jit(_minimise_starts, static_argnames=SOLVE_STATIC, name="_solve_quick_compile")
-
-
-def solve_program(method):
-    """The multi-start solve for the fit's ranking and local fit through ``method``."""
-    return _solve_quick_compile if method.expensive_to_compile else _solve
 
 
 def _evaluate_starts(Z, base, data, *, observables, method, param):
@@ -97,7 +92,7 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
     ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one compiled program
     evaluates the model at every start (``LevenbergMarquardt.minimise_starts_on_host``): that program, without
     the loop, compiles faster than the whole solve. Otherwise (another solver, or starts split over devices)
-    the whole solve is one compiled program (``solve_program``). quick_compile: compile for a short compile
+    the whole solve is one compiled program (``_solve``). quick_compile: compile for a short compile
     (``fitting._quick_compile``); None: where the method is expensive to compile."""
     quick = method.expensive_to_compile if quick_compile is None else quick_compile
     if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
@@ -109,10 +104,9 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
     def evaluate_at(Z):
         return jax.device_get(program(Z, base, data, observables=observables, method=method, param=param))
 
-    end_init = _report_zeros(Z0.shape[-1], data, observables, np)
     n = int(np.sum(np.asarray(data["mask"])))
-    limit = max_steps if step_limit is None else int(step_limit)
-    return optimizer.minimise_starts_on_host(evaluate_at, Z0, n, np.asarray(tol).item(), max_steps, limit, end_init)
+    return optimizer.minimise_starts_on_host(evaluate_at, Z0, n, float(tol), max_steps, step_limit,
+                                             _report_zeros(Z0.shape[-1], data, observables, np))
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
@@ -122,11 +116,12 @@ def _residuals_and_report(z, base, data, observables, method, param):
     return weighted(pred, status == 0, data), (pred, status.astype(z.dtype))
 
 
-def _report_zeros(k, data, observables, xp=jnp):
-    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``."""
+def _report_zeros(k, data, observables, xp=jnp, per_row=1):
+    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``;
+    ``per_row`` > 1 adds more (n_rows,) arrays after the status (the rate fit's omega*)."""
     n, dt = data["obs"].shape[1], data["obs"].dtype
     rows = tuple(xp.zeros(n, dt) for _ in observables)
-    return rows, tuple(xp.zeros((k, n), dt) for _ in observables), (rows, xp.zeros(n, dt))
+    return rows, tuple(xp.zeros((k, n), dt) for _ in observables), (rows, *(xp.zeros(n, dt) for _ in range(per_row)))
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -213,7 +208,7 @@ def ran_off(z, z0, param, runaway):
 
 def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
                progress=None, pad_to=None):
-    """The local fit from each row of Z0: ``solve_program(method)``, then ``_finish_local``. With ``pad_to``,
+    """The local fit from each row of Z0: ``solve_starts``, then ``_finish_local``. With ``pad_to``,
     the starts are padded (with copies of the last) to that many rows, so that the fit reuses the
     globalisation's compiled solve of as many candidates on the same rows instead of compiling one of its own."""
     n = Z0.shape[0]

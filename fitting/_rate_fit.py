@@ -24,6 +24,7 @@ from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
 from ._lm import evaluate
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
+from ._programs import _report_zeros
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._serialized import serialised
 from ._solvers import RESULTS, LevenbergMarquardt
@@ -130,13 +131,6 @@ def _evaluate_starts(Z, data, *, param, method, observables):
     return jax.vmap(lambda z: evaluate(fn, z, True))(Z)
 
 
-def _end_zeros(k, data, observables):
-    """Zeros shaped as one row's end of ``_evaluate_starts``: (r, J^T, (predictions, status, omega*))."""
-    n, dt = data["obs"].shape[1], data["obs"].dtype
-    rows = tuple(np.zeros(n, dt) for _ in observables)
-    return rows, tuple(np.zeros((k, n), dt) for _ in observables), (rows, np.zeros(n, dt), np.zeros(n, dt))
-
-
 def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     """The LM fit from every row of Z0 (S, k), its iterations on the host around one compiled evaluation of
     the model at every start (``LevenbergMarquardt.minimise_starts_on_host``, as the constant-moduli fit). The
@@ -146,7 +140,7 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
 
     n = int(np.sum(np.asarray(data["mask"])))
     return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps,
-                                             end_init=_end_zeros(Z0.shape[-1], data, observables))
+                                             end_init=_report_zeros(Z0.shape[-1], data, observables, np, per_row=2))
 
 
 @functools.partial(jax.jit, static_argnames=("param",))

@@ -143,11 +143,11 @@ class LevenbergMarquardt(_LeastSquares):
         out = _lm.solve(fn, z0, objective.n_residuals, tol, max_steps, self, objective.limit(max_steps), end_init)
         return _lm_solution(out, tol, jnp)
 
-    def minimise_starts_on_host(self, evaluate, Z0, n_residuals, tol, max_steps, limit=None,
+    def minimise_starts_on_host(self, evaluate_at, Z0, n_residuals, tol, max_steps, limit=None,
                                 end_init=None) -> Solution:
         """``minimise_starts`` with the iterations run by the host (``fitting._lm.solve_on_host``):
-        ``evaluate(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host arrays."""
-        out = _lm.solve_on_host(evaluate, Z0, n_residuals, tol, max_steps, self, limit, end_init)
+        ``evaluate_at(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host arrays."""
+        out = _lm.solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps, self, limit, end_init)
         return _lm_solution(out, tol, np)
 
 
