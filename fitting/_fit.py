@@ -21,10 +21,10 @@ from ._data import Impacts
 from ._globalization import Globalization, candidates, rank_candidates
 from ._identifiability import identifiability
 from ._loss import pack_data
-from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence
+from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence, evaluate_starts
 from ._reach import row_number, unreachable_rows
 from ._result import FitResult, FitStatus, RowIssue
-from ._solvers import RESULTS, as_solver
+from ._solvers import RESULTS, LevenbergMarquardt, as_solver
 from ._transforms import PARAMETERS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
@@ -128,10 +128,18 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         if kept.size == 0:
             raise ValueError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
     fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
-    problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction)
+    if globalize is None:
+        globalize = not method.expensive_to_compile
     g = Globalization() if globalization is None else globalization
-    run = _run(problem, method, optimizer, g, max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed,
-               progress=progress, globalize=globalize)
+    # where the globalisation ranks its candidates through the host loop, that loop's first evaluation (the
+    # Jacobian at every start) shows which slots the data depend on, and no program of its own is compiled
+    in_ranking = globalize and isinstance(optimizer, LevenbergMarquardt)
+    problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction, check_dependence=not in_ranking)
+    kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize)
+    run = _run(problem, method, optimizer, g, **kw)
+    if run is None:  # a slot moves no residual at the starts: drop it (the structural check), and fit again
+        problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction)
+        run = _run(problem, method, optimizer, g, **kw)
     return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
                    max_steps)
 
@@ -139,7 +147,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 @dataclasses.dataclass(frozen=True)
 class _Problem:
     """The packed data and the parameterisation of one fit: observables, device data, the slots' base values,
-    the slots the data depend on (``param``), the start z0 and the parameters no column depends on."""
+    the slots the data depend on (``param``; every free slot where ``dependence_checked`` is False), the start
+    z0 and the parameters no column depends on."""
 
     impacts: Impacts
     observables: tuple
@@ -148,9 +157,12 @@ class _Problem:
     param: Parameterisation
     z0: np.ndarray
     structural_zero: tuple
+    dependence_checked: bool = True
 
     @classmethod
-    def build(cls, impacts, fix, tie_poisson, init, fit_friction=False) -> "_Problem":
+    def build(cls, impacts, fix, tie_poisson, init, fit_friction=False, check_dependence=True) -> "_Problem":
+        """check_dependence False: every free slot is kept, and ``dependence_checked`` is False (the caller
+        checks, ``_every_slot_moves``)."""
         fix = dict(fix or {})
         param = Parameterisation.build(fix, tie_poisson, fit_friction)
         observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
@@ -168,14 +180,14 @@ class _Problem:
         param, fixed = param.split()  # fixed values as data: another value runs the same compiled programs
         base = jax.device_put({**{s: np.asarray(v) for s, v in slots.items()},
                                "fixed": {n: np.asarray(v) for n, v in fixed.items()}})
-        used = _dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
-                                observables, param)
+        used = (_dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
+                                 observables, param) if check_dependence else list(param.free))
         if not used:
             raise ValueError("no free parameter affects the observed columns")
         structural_zero = tuple(_covariance.SLOT_PARAMETER[s] for s in param.free if s not in used)
         param_used = param.with_free(used)
         z0 = np.asarray([slots[s] for s in param_used.free], data["obs"].dtype)
-        return cls(impacts, observables, data, base, param_used, z0, structural_zero)
+        return cls(impacts, observables, data, base, param_used, z0, structural_zero, check_dependence)
 
 
 def _dependent_slots(z, base, data, observables, param) -> list:
@@ -190,6 +202,13 @@ def _dependent_slots(z, base, data, observables, param) -> list:
     return [s for s, d in zip(param.free, dependence) if d or s == "log_friction"]
 
 
+def _every_slot_moves(evaluation) -> bool:
+    """Whether every free slot moves some weighted residual at some start: a nonzero diagonal of J^T J in
+    ``evaluate_starts``' output (structural dependence, as ``_dependent_slots``)."""
+    H = evaluation[0][0]
+    return bool(np.all(np.any(np.diagonal(H, axis1=-2, axis2=-1) != 0, axis=0)))
+
+
 def _starts(z0, free, n_starts, seed) -> np.ndarray:
     """The start z0 and n_starts - 1 random ones around it: log-slots over +-1 decade, logits over +-2."""
     if n_starts <= 1:
@@ -199,13 +218,12 @@ def _starts(z0, free, n_starts, seed) -> np.ndarray:
     return np.concatenate([z0[None], z0[None] + offsets], axis=0).astype(z0.dtype)
 
 
-def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize) -> dict:
+def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize) -> dict | None:
     """Globalise (optionally), rank the candidates and fit locally: the host copy of ``_local_fit``'s output,
-    plus "implausible" (a lower-loss candidate with an implausible k_p was passed over: its loss and k_p)."""
+    plus "implausible" (a lower-loss candidate with an implausible k_p was passed over: its loss and k_p).
+    None where the problem's structural check was left to the ranking and a slot moves no residual there."""
     pr = problem
     z0s = _starts(pr.z0, pr.param.free, n_starts, seed)
-    if globalize is None:
-        globalize = not method.expensive_to_compile
     data_x, impacts_x = pr.data, pr.impacts
     if globalize and pr.impacts.n_rows > g.explore_rows:
         rows = np.random.default_rng(seed).choice(pr.impacts.n_rows, g.explore_rows, replace=False)
@@ -223,8 +241,14 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
         steps = min(max_steps, g.explore_steps_for(optimizer))
+        first = None
+        if not pr.dependence_checked:
+            first = evaluate_starts(cands.reshape(-1, cands.shape[-1]), pr.base, data_x, observables=pr.observables,
+                                    method=method, param=pr.param)
+            if not _every_slot_moves(first):
+                return None
         z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps,
-                                                              max_steps, g)
+                                                              max_steps, g, first)
         sel = np.arange(n_s)
         if data_x is pr.data:  # the ranking's compiled solve fits the same rows: reuse it
             local = functools.partial(local, pad_to=cands.shape[0] * cands.shape[1])

@@ -240,17 +240,20 @@ def candidates(z0s, impacts, base, data, observables, method, param, tol, optimi
     return np.concatenate([raw, z0s[:, None, :], cand], axis=1)
 
 
-def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_steps, g: Globalization):
+def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_steps, g: Globalization,
+                    first_evaluation=None):
     """Short local fits of every candidate on the exploration rows; each start picks its best candidate with a
     plausible k_p (an implausible one only when none is left: the data often cannot tell k_p from G', P_x of
     Eq. 46, and such optima are a trade, not a measurement). Returns the candidates' z and loss, runaway flags,
     the pick per start, and per start (loss, k_p, picked loss) of the lowest, implausible, candidate where it
     beat the pick (NaN elsewhere). The fits stop after ``steps``; they run in the local fit's program (history of
-    ``max_steps``), which the local fit reuses on the same rows."""
+    ``max_steps``), which the local fit reuses on the same rows. ``first_evaluation``: ``solve_starts``' first
+    evaluation at the candidates, where the caller has it."""
     n_s, n_c, k = cands.shape
     z, loss = solve_starts(np.asarray(cands.reshape(n_s * n_c, k)), pr.base, data_x, tol_arr,
                            np.asarray(steps, np.int32), observables=pr.observables, method=method, param=pr.param,
-                           optimizer=optimizer, max_steps=max_steps, progress=None)[:2]
+                           optimizer=optimizer, max_steps=max_steps, progress=None,
+                           first_evaluation=first_evaluation)[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate

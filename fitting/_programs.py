@@ -81,28 +81,40 @@ def _evaluate_starts(Z, base, data, *, observables, method, param):
     return jax.vmap(lambda z: evaluate(fn, z, True))(Z)
 
 
-_evaluate_starts_fast = jax.jit(_evaluate_starts, static_argnames=("observables", "method", "param"))
-_evaluate_starts_quick_compile = quick_compile_jit(_evaluate_starts, static_argnames=("observables", "method", "param"),
-                                                   name="_evaluate_starts_quick_compile")
+# compiled for a short compile (fitting._quick_compile): with the iterations on the host, the model's evaluation
+# is the whole program, and a cold fit waits for its compile more than a warm one for its runs
+# (docs/architecture.md, "Measured design choices")
+_evaluate_starts_program = quick_compile_jit(_evaluate_starts, static_argnames=("observables", "method", "param"))
+
+
+def evaluate_starts(Z, base, data, *, observables, method, param):
+    """``_evaluate_starts`` at every row of the host array Z (S, k), as host arrays: the program of
+    ``solve_starts``' host loop."""
+    return jax.device_get(_evaluate_starts_program(Z, base, data, observables=observables, method=method,
+                                                   param=param))
 
 
 def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress,
-                 quick_compile=None):
+                 quick_compile=None, first_evaluation=None):
     """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution). With
     ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one compiled program
-    evaluates the model at every start (``LevenbergMarquardt.minimise_starts_on_host``): that program, without
-    the loop, compiles faster than the whole solve. Otherwise (another solver, or starts split over devices)
-    the whole solve is one compiled program (``_solve``). quick_compile: compile for a short compile
-    (``fitting._quick_compile``); None: where the method is expensive to compile."""
-    quick = method.expensive_to_compile if quick_compile is None else quick_compile
+    evaluates the model at every start (``evaluate_starts``; ``LevenbergMarquardt.minimise_starts_on_host``):
+    that program, without the loop, compiles faster than the whole solve. ``first_evaluation``: its output at
+    Z0 where the caller has it (the fit's structural-dependence check), used for the first iteration. Otherwise
+    (another solver, or starts split over devices) the whole solve is one compiled program (``_solve``).
+    quick_compile: compile that program for a short compile (``fitting._quick_compile``); None: where the
+    method is expensive to compile."""
     if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
+        quick = method.expensive_to_compile if quick_compile is None else quick_compile
         solve = _solve_quick_compile if quick else _solve
         return solve(Z0, base, data, tol, step_limit, observables=observables, method=method, param=param,
                      optimizer=optimizer, max_steps=max_steps, progress=progress)
-    program = _evaluate_starts_quick_compile if quick else _evaluate_starts_fast
+    pending = [first_evaluation] if first_evaluation is not None else []
 
     def evaluate_at(Z):
-        return jax.device_get(program(Z, base, data, observables=observables, method=method, param=param))
+        if pending:
+            return pending.pop()
+        return evaluate_starts(Z, base, data, observables=observables, method=method, param=param)
 
     n = int(np.sum(np.asarray(data["mask"])))
     return optimizer.minimise_starts_on_host(evaluate_at, Z0, n, float(tol), max_steps, step_limit,
@@ -257,8 +269,7 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
 # the programs a fit runs from the host: stored and reloaded across processes where the CLI enables it
 _solve = serialised(_solve, SOLVE_STATIC)
 _solve_quick_compile = serialised(_solve_quick_compile, SOLVE_STATIC)
-_evaluate_starts_fast = serialised(_evaluate_starts_fast, ("observables", "method", "param"))
-_evaluate_starts_quick_compile = serialised(_evaluate_starts_quick_compile, ("observables", "method", "param"))
+_evaluate_starts_program = serialised(_evaluate_starts_program, ("observables", "method", "param"))
 _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))

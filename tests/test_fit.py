@@ -216,6 +216,27 @@ def test_start_outside_the_domain_is_pulled_inside():
     assert res.parameters["E_loss"] == pytest.approx(TRUTH["E_loss"], rel=1e-6)
 
 
+
+
+def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
+    """Where the globalisation ranks its candidates through the host loop, ``fit`` reads which slots the data
+    depend on from that loop's first evaluation instead of compiling a check of its own. Without a tangential
+    column, G' and G'' move no residual (the closed form's Eq. 39', 41 have no shear modulus): the fit must drop
+    them and say why, as the structural check does where it runs first (no globalisation). With every column,
+    every slot stays free."""
+    sc, obs = truth_observations()
+    normal = fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"])
+    for globalize in (None, False):
+        res = fitting.fit(normal, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, globalize=globalize)
+        assert res.converged, res.status
+        for pretty, name in (("G'", "G_storage"), ("G''", "G_loss")):
+            assert any(f"{pretty} ({name}): no observed column depends on it" in w
+                       for w in res.identifiability.warnings), (globalize, res.identifiability.warnings)
+        for name in ("E_storage", "E_loss"):
+            assert res.parameters[name] == pytest.approx(TRUTH[name], rel=1e-6), (globalize, name)
+    full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
+    assert not any("no observed column" in w for w in full.identifiability.warnings)
+    assert full.fixed == ("k_p",) and all(full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss"))
 # --- the numerical method ------------------------------------------------------------------------------
 
 NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
