@@ -19,6 +19,7 @@ def cmd_fit(args) -> int:
     from viscoimpact_jax._io import atomic_write_json
 
     from . import LBFGS, LevenbergMarquardt, Optimistix, _report, fit, load_impacts
+    from ._result import slip_check_ahead
     from ._solvers import _optimistix
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
     from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
@@ -48,8 +49,8 @@ def cmd_fit(args) -> int:
 
     print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; observed: {', '.join(impacts.observables)})",
           file=sys.stderr)
-    with warnings.catch_warnings():  # printed above as one line
-        warnings.simplefilter("ignore", ClosedFormBiasWarning)
+    with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
+        warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
                      fit_friction=args.fit_friction, n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
                      progress=progress if not args.quiet else None, drop_unreachable=args.drop_unreachable)

@@ -23,7 +23,8 @@ from ._identifiability import identifiability
 from ._loss import pack_data
 from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence, evaluate_starts
 from ._reach import row_number, unreachable_rows
-from ._result import FitResult, FitStatus, RowIssue
+from ._loss import TANGENTIAL_OBSERVABLES
+from ._result import FitResult, FitStatus, RowIssue, _ahead
 from ._solvers import RESULTS, LevenbergMarquardt, as_solver
 from ._transforms import PARAMETERS, Parameterisation
 
@@ -135,7 +136,8 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     # Jacobian at every start) shows which slots the data depend on, and no program of its own is compiled
     in_ranking = globalize and isinstance(optimizer, LevenbergMarquardt)
     problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction, check_dependence=not in_ranking)
-    kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize)
+    kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize,
+              compiled=functools.partial(_slip_check_ahead, user_method))
     run = _run(problem, method, optimizer, g, **kw)
     if run is None:  # a slot moves no residual at the starts: drop it (the structural check), and fit again
         problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction)
@@ -218,10 +220,13 @@ def _starts(z0, free, n_starts, seed) -> np.ndarray:
     return np.concatenate([z0[None], z0[None] + offsets], axis=0).astype(z0.dtype)
 
 
-def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize) -> dict | None:
+def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize,
+         compiled=None) -> dict | None:
     """Globalise (optionally), rank the candidates and fit locally: the host copy of ``_local_fit``'s output,
     plus "implausible" (a lower-loss candidate with an implausible k_p was passed over: its loss and k_p).
-    None where the problem's structural check was left to the ranking and a slot moves no residual there."""
+    None where the problem's structural check was left to the ranking and a slot moves no residual there.
+    ``compiled(problem)``: called once, after the structural check's evaluation where the ranking does that
+    check (its program then compiled), else before the ranking or the local fits."""
     pr = problem
     z0s = _starts(pr.z0, pr.param.free, n_starts, seed)
     data_x, impacts_x = pr.data, pr.impacts
@@ -236,7 +241,9 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
                               method=method, param=pr.param, optimizer=optimizer, max_steps=max_steps,
                               runaway=g.runaway, progress=progress)
     n_s = cands.shape[0]
+    compiled = compiled or (lambda _: None)
     if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
+        compiled(pr)
         out = _starts_over_devices(local, cands[:, 0], np.zeros(n_s, dtype=bool))
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
@@ -247,6 +254,7 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
                                     method=method, param=pr.param)
             if not _every_slot_moves(first):
                 return None
+        compiled(pr)
         z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps,
                                                               max_steps, g, first)
         sel = np.arange(n_s)
@@ -368,10 +376,23 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
                 "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values}},
         goodness=goodness, result=result, invalid_rows=invalid, unreachable_rows=unreachable, dropped_unreachable=dropped,
         method=user_method, optimizer=optimizer, observables=pr.observables,
-        scenes=vi.Scene(*(np.asarray(getattr(pr.impacts, f)) for f in SCENE_FIELDS)),
+        scenes=_fitted_scenes(pr),
         linearization={"free": pr.param.free, "observables": pr.observables, "rows": kept,
                        "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])},
         log_covariance=cov_logp)
+
+
+def _slip_check_ahead(user_method, problem) -> None:
+    """Start compiling the Coulomb check where the result will have one (``_SlipCheckAhead``; off unless the
+    caller turned it on): the scenes, dtype and structure of the no-slip material it will be called with."""
+    no_slip = "log_friction" not in problem.param.free and problem.param.fixed_dict.get("friction", math.inf) == math.inf
+    if no_slip and any(o in TANGENTIAL_OBSERVABLES for o in problem.observables):
+        _ahead.start(_fitted_scenes(problem), problem.data["obs"].dtype, user_method)
+
+
+def _fitted_scenes(problem) -> vi.Scene:
+    """The fitted rows' scenes, as ``FitResult.scenes`` holds them for its Coulomb check."""
+    return vi.Scene(*(np.asarray(getattr(problem.impacts, f)) for f in SCENE_FIELDS))
 
 
 def _without_friction(d: dict) -> dict:

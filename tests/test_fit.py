@@ -218,6 +218,38 @@ def test_start_outside_the_domain_is_pulled_inside():
 
 
 
+def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
+    """Within ``slip_check_ahead`` (the CLI) a fit compiles its Coulomb check on a background thread, on
+    placeholder moduli. That must be the program the result's ``slip_check`` then runs: reading it lowers
+    nothing new, and its friction_required is the largest of the method's own ``simulate`` at the fitted
+    material. A placeholder of another structure or dtype would compile a second program here."""
+    from jax import monitoring
+    from jax._src import dispatch
+
+    from fitting._result import _ahead, slip_check_ahead
+
+    sc, obs = truth_observations(sc=scenes(9, seed=11))
+    with slip_check_ahead():
+        res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
+    assert not _ahead.on
+    _ahead.wait()
+    lowered = []
+
+    def listen(event, _secs, **_kw):
+        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
+            lowered.append(event)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        check = res.slip_check
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert lowered == []
+    r = simulate_jit(res.material, vi.Scene(*sc), method=vi.ClosedForm(), throw=False)
+    assert check["sliding_rows"] == 0
+    assert check["friction_required"] == pytest.approx(float(np.max(np.asarray(r.friction_required))), rel=1e-12)
+
+
 def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
     """Where the globalisation ranks its candidates through the host loop, ``fit`` reads which slots the data
     depend on from that loop's first evaluation instead of compiling a check of its own. Without a tangential
