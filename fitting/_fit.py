@@ -14,16 +14,16 @@ import numpy as np
 
 import viscoimpact_jax as vi
 from viscoimpact_jax import _distributed
+from viscoimpact_jax._factored import scene_factors
 from viscoimpact_jax._scene import SCENE_FIELDS
 
 from . import _covariance, _goodness
 from ._data import Impacts
 from ._globalization import Globalization, candidates, rank_candidates
 from ._identifiability import identifiability
-from ._loss import pack_data
-from ._programs import _at_optimum, _contact_times, _local_fit, _loss_jit, _slot_dependence, evaluate_starts
+from ._loss import TANGENTIAL_OBSERVABLES, pack_data
+from ._programs import _at_optimum, _local_fit, _loss_jit, _slot_dependence, evaluate_starts
 from ._reach import row_number, unreachable_rows
-from ._loss import TANGENTIAL_OBSERVABLES
 from ._result import FitResult, FitStatus, RowIssue, _ahead
 from ._solvers import RESULTS, LevenbergMarquardt, as_solver
 from ._transforms import PARAMETERS, Parameterisation
@@ -55,9 +55,9 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
     E1 = fix.get("E_storage", 1e7)
     if "contact_time" in obs and np.any(~np.isnan(obs["contact_time"])) and "E_storage" not in fix:
         K0 = 1e7 * k_p
-        m0 = vi.Material(K0 / k_p, tan_E * K0 / k_p, K0 / k_p / 3, 0.0, k_p)
-        sc = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal)
-        tau0 = np.asarray(_contact_times(m0, sc))
+        # the closed form's contact times at k_p E' = K0 (Eqs. 41, 78), on the host: no compiled program
+        f = scene_factors(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin, xp=np)
+        tau0 = f.time_scale * vi.ClosedForm().normal_curves(tan_E)[1] * K0**-0.4
         ratio = np.nanmedian(tau0 / obs["contact_time"])
         E1 = K0 * ratio**2.5 / k_p
     params = {"E_storage": E1, "E_loss": tan_E * E1, "k_p": k_p}

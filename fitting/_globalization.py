@@ -29,7 +29,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._loss import host_data, pack_data
-from ._programs import _grid_losses, _parameters_batch, ran_off, solve_starts
+from ._programs import _grid_losses, ran_off, solve_starts
 from ._transforms import TAN_MAX
 
 NORMAL_OBSERVABLES = ("restitution", "contact_time")
@@ -257,7 +257,7 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
-    kp = np.broadcast_to(np.asarray(_parameters_batch(z, pr.base, param=pr.param)["k_p"]), loss.shape)
+    kp = pr.param.k_p_on_host(z, pr.base)
     plausible = g.plausible(kp)
     any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)
     pick = np.argmin(np.where(plausible | ~any_plausible, loss, np.inf), axis=1)

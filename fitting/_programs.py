@@ -11,7 +11,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import reverse_via_forward
 
 from ._lm import evaluate, sum_of_squares, value_and_tangents
@@ -190,18 +189,6 @@ def _parameters_jit(Z, base, *, param):
     return {n: v.reshape(Z.shape[:-1]) for n, v in out.items()}
 
 
-def _parameters_batch(Z, base, *, param):
-    """The five parameters at every point of Z (..., k): dict name -> array (...), in PARAMETERS order
-    (a jitted function returns its dict keys sorted)."""
-    out = _parameters_jit(Z, base, param=param)
-    return {n: out[n] for n in PARAMETERS if n in out}
-
-
-@quick_compile_jit
-def _contact_times(material, scene):
-    return vi.simulate(material, scene, tangential=False, throw=False).contact_time
-
-
 @quick_compile_jit(static_argnames=("observables", "method", "param"))
 def _grid_losses(Z, base, data, *, observables, method, param):
     """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become inf."""
@@ -274,4 +261,3 @@ _slot_dependence = serialised(_slot_dependence, ("observables", "method", "param
 _parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
 _finish_local = serialised(_finish_local, ("observables", "method", "param", "optimizer", "runaway"))
-_contact_times = serialised(_contact_times, ())

@@ -20,6 +20,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import viscoimpact_jax as vi
 
@@ -137,6 +138,15 @@ class Parameterisation:
         # a Python float unless fitted: at inf the methods take their no-slip path
         out["friction"] = jnp.exp(slot["log_friction"]) if "log_friction" in slot else float(fix.get("friction", math.inf))
         return out
+
+    def k_p_on_host(self, z, base: dict) -> np.ndarray:
+        """k_p [-] at every point of z (..., k) as ``parameters`` maps it, on the host (no compiled program)."""
+        fix = self.fixed_values(base)
+        if "k_p" in fix:
+            log_k_p = np.log(np.asarray(fix["k_p"], float))
+        else:
+            log_k_p = z[..., self.free.index("log_k_p")] if "log_k_p" in self.free else np.asarray(base["log_k_p"])
+        return np.broadcast_to(np.exp(log_k_p), np.shape(z)[:-1])
 
     def material(self, z, base: dict, dtype=None) -> vi.Material:
         p = self.parameters(z, base)

@@ -218,6 +218,23 @@ def test_start_outside_the_domain_is_pulled_inside():
 
 
 
+@pytest.mark.parametrize("fix", [{}, {"k_p": 1.3}, {"tan_G": 0.2}], ids=["free", "fixed", "other-fixed"])
+def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
+    """The ranking's plausibility rule reads k_p on the host (``Parameterisation.k_p_on_host``): it must be the
+    k_p that ``parameters`` maps every point to, with k_p free (a slot), fixed (a value in base) or free beside
+    another fixed parameter."""
+    import jax
+
+    from fitting._transforms import Parameterisation
+
+    param, fixed = Parameterisation.build(fix).split()
+    slots = param.all_slots_from_parameters(dict(TRUTH))
+    base = jax.device_put({**{s: np.asarray(v) for s, v in slots.items()}, "fixed": {n: np.asarray(v) for n, v in fixed.items()}})
+    z = np.random.default_rng(3).normal(size=(2, 3, len(param.free)))
+    want = np.array([[float(param.parameters(jax.numpy.asarray(zz), base)["k_p"]) for zz in row] for row in z])
+    np.testing.assert_allclose(param.k_p_on_host(z, base), want, rtol=1e-14)
+
+
 def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
     """Within ``slip_check_ahead`` (the CLI) a fit compiles its Coulomb check on a background thread, on
     placeholder moduli. That must be the program the result's ``slip_check`` then runs: reading it lowers
