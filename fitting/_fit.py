@@ -123,27 +123,41 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
     method = user_method.for_derivatives()
     unreachable = unreachable_rows(impacts, user_method)
+    kept = _kept_rows(impacts, unreachable, drop_unreachable)
+    fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
+    if globalize is None:
+        globalize = not method.expensive_to_compile
+    g = Globalization() if globalization is None else globalization
+    build = functools.partial(_Problem.build, fitted, fix, tie_poisson, init, fit_friction)
+    kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize,
+              compiled=functools.partial(_slip_check_ahead, user_method))
+    problem, run = _build_and_run(build, method, optimizer, g, kw)
+    return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
+                   max_steps)
+
+
+def _kept_rows(impacts, unreachable, drop_unreachable) -> np.ndarray:
+    """The indices of the rows to fit: all, or all but the unreachable ones with ``drop_unreachable``."""
     kept = np.arange(impacts.n_rows)
     if unreachable and drop_unreachable:
         kept = np.setdiff1d(kept, [u.index for u in unreachable])
         if kept.size == 0:
             raise ValueError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
-    fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
-    if globalize is None:
-        globalize = not method.expensive_to_compile
-    g = Globalization() if globalization is None else globalization
-    # where the globalisation ranks its candidates through the host loop, that loop's first evaluation (the
-    # Jacobian at every start) shows which slots the data depend on, and no program of its own is compiled
-    in_ranking = globalize and isinstance(optimizer, LevenbergMarquardt)
-    problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction, check_dependence=not in_ranking)
-    kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize,
-              compiled=functools.partial(_slip_check_ahead, user_method))
+    return kept
+
+
+def _build_and_run(build, method, optimizer, g, kw) -> tuple:
+    """The problem (``build(check_dependence=...)``) and ``_run``'s output. Where the globalisation ranks its
+    candidates through the host loop, that loop's first evaluation (the Jacobian at every start) shows which
+    slots the data depend on, and the structural check compiles no program of its own; only where a slot moves
+    no residual there is the problem built again with the check, and fitted again."""
+    in_ranking = kw["globalize"] and isinstance(optimizer, LevenbergMarquardt)
+    problem = build(check_dependence=not in_ranking)
     run = _run(problem, method, optimizer, g, **kw)
-    if run is None:  # a slot moves no residual at the starts: drop it (the structural check), and fit again
-        problem = _Problem.build(fitted, fix, tie_poisson, init, fit_friction)
+    if run is None:
+        problem = build()
         run = _run(problem, method, optimizer, g, **kw)
-    return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
-                   max_steps)
+    return problem, run
 
 
 @dataclasses.dataclass(frozen=True)
