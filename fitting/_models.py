@@ -12,7 +12,8 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._fit import fit
-from ._rate_fit import RateFitResult, constant_fix, effective_parameters, fit_from_constant, information_criteria
+from ._rate_fit import (RateFitResult, constant_fix, effective_parameters, fit_from_constant, impact_frequencies,
+                        information_criteria)
 from ._rate_params import MODELS
 
 
@@ -81,7 +82,7 @@ def constant_as_rate_result(res, impacts) -> RateFitResult:
     sigma_given = {o: impacts.sigma.get(o) is not None for o in res.observables}
     aic, bic = information_criteria(res.residuals, sigma_given, k)
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
-    omega = np.asarray(vi.impact_frequency(res.material, scenes))
+    omega = np.asarray(impact_frequencies(res.material, scenes))
     return RateFitResult(
         model=res.material, model_name="constant", parameters=dict(res.parameters), std_errors=dict(res.std_errors),
         fixed={n: res.parameters.get(n) for n in res.fixed}, omega=omega, goodness=res.goodness, aic=aic, bic=bic,

@@ -109,7 +109,7 @@ def model_from_json(data: dict):
 
 def _rate_residuals(z, data, *, param, method, observables):
     """Weighted residuals, predictions, statuses and omega* of the model at z."""
-    r = simulated(param.model_at(z), data, observables, method)
+    r = simulated(param.model_at(z, data["fixed"]), data, observables, method)
     pred = tuple(getattr(r, o) for o in observables)
     return weighted(pred, r.status == 0, data), pred, r.status, r.omega_eval
 
@@ -144,18 +144,20 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
-def _parameter_map(z, *, param):
+def _parameter_map(z, fixed, *, param):
     """The free parameters' values at z and their Jacobian d values / dz (k, k)."""
-    return param.flat_values(z), jax.jacfwd(param.flat_values)(z)
+    def flat(zz):
+        return param.flat_values(zz, fixed)
+    return flat(z), jax.jacfwd(flat)(z)
 
 
-def _at_optimum(z, end, param):
+def _at_optimum(z, end, data, param):
     """What the report needs at z from the solver's last evaluation there, ``end`` = (r, J^T, (predictions,
     status, omega*)): residuals (n_obs * n_rows,), predictions (n_obs, n_rows), statuses, omega*, the
     Jacobian of the residuals (n_obs * n_rows, k), d(parameter values)/dz (k, k) and the values. No forward
     pass of its own: the report's pass compiled in about 13 s for a zener fit."""
     r, T, (pred, status, omega) = end
-    values, D = jax.device_get(_parameter_map(np.asarray(z), param=param))
+    values, D = jax.device_get(_parameter_map(np.asarray(z), data["fixed"], param=param))
     return {"r": np.concatenate(r), "pred": np.stack(pred), "status": np.rint(status).astype(int), "omega": omega,
             "J": np.concatenate(T, axis=1).T, "D": D, "values": values}
 
@@ -164,6 +166,10 @@ def _at_optimum(z, end, param):
 # traced its solve again otherwise
 _evaluate_starts = serialised(_evaluate_starts, ("param", "method", "observables"))
 _parameter_map = serialised(_parameter_map, ("param",))
+
+
+# called eagerly, impact_frequency's fixed-point loop was traced and compiled again in every fit
+impact_frequencies = jax.jit(vi.impact_frequency)
 
 
 # --- starts -------------------------------------------------------------------------------------------
@@ -203,7 +209,7 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     fix = dict(fix or {})
     material = base.material
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
-    omega_c = np.asarray(vi.impact_frequency(material, scenes))
+    omega_c = np.asarray(impact_frequencies(material, scenes))
     omega_med = float(np.median(omega_c))
     if model is vi.Prony and "taus" not in fix:
         n = int(n_taus or 3)
@@ -211,16 +217,18 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
     unused = _unused_shear(model, material, omega_med, fix, tie_poisson, observables)
     param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson)
+    programs, fixed = param.split()  # fixed values as data: other values run the same compiled programs
     data = pack_data(impacts, observables)
+    data = {**data, "fixed": jax.device_put({n: np.asarray(v, data["obs"].dtype) for n, v in fixed.items()})}
     Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
     Z0 = np.asarray(Z0, data["obs"].dtype)
-    sol = _solve(Z0, data, tol, param=param, method=method, observables=observables,
+    sol = _solve(Z0, data, tol, param=programs, method=method, observables=observables,
                  optimizer=LevenbergMarquardt(), max_steps=max_steps)
     loss = np.where(np.isfinite(np.asarray(sol.loss)), np.asarray(sol.loss), np.inf)
     best = int(np.argmin(loss))
-    at = _at_optimum(sol.z[best], jax.tree_util.tree_map(lambda a: a[best], sol.at_end), param)
+    at = _at_optimum(sol.z[best], jax.tree_util.tree_map(lambda a: a[best], sol.at_end), data, programs)
     code = RESULTS(int(sol.result[best]))
     res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
     if unused:

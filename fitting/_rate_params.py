@@ -41,7 +41,7 @@ class RateParameterisation:
     """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static argument).
 
     slots: (name, index) per slot of z, index the position in a vector parameter (Prony weights) or -1;
-    fixed: (name, value) of the fixed ones, a vector as a tuple."""
+    fixed: (name, value) of the fixed ones, a vector as a tuple (the value None after ``split``)."""
 
     model: type
     tie_poisson: float | None
@@ -71,19 +71,24 @@ class RateParameterisation:
                        for k, v in sorted(fix.items()))
         return cls(model, tie_poisson, frozen, tuple(slots))
 
+    def split(self) -> tuple["RateParameterisation", dict]:
+        """(this parameterisation with every fixed value replaced by None, those values as arrays): the first is
+        the programs' static argument, the second goes into their data as ``data["fixed"]``, so that a fit with
+        other fixed values (another data set's held shear moduli, other relaxation times) runs the programs
+        already compiled."""
+        values = {n: np.asarray(v, float) for n, v in self.fixed}
+        return dataclasses.replace(self, fixed=tuple((n, None) for n, _ in self.fixed)), values
+
     @property
     def free(self) -> tuple:
         """The free parameters, a vector's entries as name[i]."""
         return tuple(n if i < 0 else f"{n}[{i}]" for n, i in self.slots)
 
-    def _fixed_value(self, name, dtype):
-        v = dict(self.fixed)[name]
-        return jnp.asarray(v, dtype)
-
-    def values(self, z) -> dict:
-        """name -> value of every model parameter at z (vectors as arrays)."""
+    def values(self, z, fixed=None) -> dict:
+        """name -> value of every model parameter at z (vectors as arrays); ``fixed``: the values that ``split``
+        took out (None where this parameterisation holds them)."""
         dtype = z.dtype
-        out = {n: self._fixed_value(n, dtype) for n, _ in self.fixed}
+        out = {n: jnp.asarray(fixed[n] if v is None else v, dtype) for n, v in self.fixed}
         raw = {}
         for j, (n, i) in enumerate(self.slots):
             raw.setdefault(n, []).append(z[j])
@@ -99,13 +104,13 @@ class RateParameterisation:
                 out[n] = out[n.replace("_unrelaxed", "_relaxed")] + jnp.exp(zs[0])
         return out
 
-    def model_at(self, z):
-        """The model instance at z."""
-        return self.model(**self.values(z), tie_poisson=self.tie_poisson)
+    def model_at(self, z, fixed=None):
+        """The model instance at z (``values``)."""
+        return self.model(**self.values(z, fixed), tie_poisson=self.tie_poisson)
 
-    def flat_values(self, z):
-        """The free parameters' values at z, in ``free`` order, (k,)."""
-        v = self.values(z)
+    def flat_values(self, z, fixed=None):
+        """The free parameters' values at z, in ``free`` order, (k,) (``values``)."""
+        v = self.values(z, fixed)
         return jnp.stack([v[n] if i < 0 else v[n][i] for n, i in self.slots])
 
     def z_from(self, params: dict) -> np.ndarray:

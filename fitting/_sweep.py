@@ -15,6 +15,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from ._rate_fit import impact_frequencies
 from ._transforms import PARAMETERS
 
 QUANTITIES = ("E_storage", "E_loss", "tan_E", "G_storage", "G_loss", "tan_G")
@@ -93,7 +94,7 @@ def _point(label, impacts, res, tie_poisson) -> SweepPoint:
     if tie_poisson is not None:  # G' = E' / (2 (1 + nu)) exactly
         std["G_storage"] = std["E_storage"] / (2.0 * (1.0 + tie_poisson))
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
-    w = np.asarray(vi.impact_frequency(res.material, scenes))
+    w = np.asarray(impact_frequencies(res.material, scenes))
     return SweepPoint(label, impacts.n_rows, (float(np.median(w)), float(w.min()), float(w.max())), values, std,
                       res.adequate, res.converged)
 

@@ -169,3 +169,34 @@ def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch
     assert rc == 0 and "slow" in out and "fast" in out
     data = json.loads((tmp_path / "s.json").read_text())
     assert [p["label"] for p in data["points"]] == ["slow", "fast"]
+
+
+def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
+    """A rate model's fixed values (here k_p; also a Prony fit's relaxation times, and the shear moduli held
+    without tangential columns) are data of its programs (``RateParameterisation.split``): a second fit with
+    another value lowers no program. The value reaches them: the fit's predictions are the method's own
+    ``simulate`` of the returned model, whose k_p is the new one."""
+    from jax import monitoring
+    from jax._src import dispatch
+
+    lowered = []
+
+    def listen(event, _secs, **_kw):
+        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
+            lowered.append(event)
+
+    imp = impacts(rebounds, "kelvin-voigt", seed=4)
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        jax.jit(lambda x: x * 1.2345)(1.0)  # the listener sees a lowering (the first fit may compile none:
+        assert lowered                      # the tests before it ran the same programs)
+        for k_p in (1.2, 1.3):
+            before = len(lowered)
+            res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": k_p}, tie_poisson=0.5)
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+    assert len(lowered) == before, "the second fit lowered programs of its own"
+    assert float(res.model.k_p) == 1.3 and res.converged
+    r = vi.simulate(res.model, vi.Scene(R, MASS, jnp.asarray(V)), method=vi.Similarity(), throw=False)
+    np.testing.assert_allclose(res.predictions["restitution"], np.asarray(r.restitution), rtol=1e-10)
+    np.testing.assert_allclose(res.predictions["contact_time"], np.asarray(r.contact_time), rtol=1e-10)
