@@ -249,9 +249,11 @@ _ahead = _SlipCheckAhead()
 @contextlib.contextmanager
 def slip_check_ahead():
     """Within the block, every fit compiles its Coulomb check (``FitResult.slip_check``) on a background thread
-    while it runs (``_SlipCheckAhead``)."""
+    while it runs (``_SlipCheckAhead``). Leaving the block waits for those threads, so that none is still
+    compiling when the process exits (a fit that raised, for instance)."""
     _ahead.on = True
     try:
         yield
     finally:
         _ahead.on = False
+        _ahead.wait()
