@@ -115,9 +115,17 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
             return pending.pop()
         return evaluate_starts(Z, base, data, observables=observables, method=method, param=param)
 
+    return solve_on_host(evaluate_at, Z0, data, tol, observables=observables, optimizer=optimizer,
+                         max_steps=max_steps, step_limit=step_limit)
+
+
+def solve_on_host(evaluate_at, Z0, data, tol, *, observables, optimizer, max_steps, step_limit=None, per_row=1):
+    """``optimizer.minimise_starts_on_host`` from every row of the host array Z0 around ``evaluate_at`` (one
+    compiled evaluation at every row: ((H, g, cost), (r, J^T, aux))), over the observed cells of ``data``,
+    with the report's zeros (``_report_zeros``, ``per_row``) as the evaluation's end before the first one."""
     n = int(np.sum(np.asarray(data["mask"])))
-    return optimizer.minimise_starts_on_host(evaluate_at, Z0, n, float(tol), max_steps, step_limit,
-                                             _report_zeros(Z0.shape[-1], data, observables, np))
+    return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps, step_limit,
+                                             _report_zeros(Z0.shape[-1], data, observables, np, per_row))
 
 
 def _residuals_and_report(z, base, data, observables, method, param):

@@ -23,8 +23,8 @@ from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
 from ._lm import evaluate
-from ._loss import TANGENTIAL_OBSERVABLES, pack_data, simulated, weighted
-from ._programs import _report_zeros
+from ._loss import TANGENTIAL_OBSERVABLES, host_data, simulated, weighted
+from ._programs import solve_on_host
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._serialized import serialised
 from ._solvers import RESULTS, LevenbergMarquardt
@@ -138,9 +138,8 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     def evaluate_at(Z):
         return jax.device_get(_evaluate_starts(Z, data, param=param, method=method, observables=observables))
 
-    n = int(np.sum(np.asarray(data["mask"])))
-    return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps,
-                                             end_init=_report_zeros(Z0.shape[-1], data, observables, np, per_row=2))
+    return solve_on_host(evaluate_at, Z0, data, tol, observables=observables, optimizer=optimizer,
+                         max_steps=max_steps, per_row=2)
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
@@ -218,8 +217,8 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     unused = _unused_shear(model, material, omega_med, fix, tie_poisson, observables)
     param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson)
     programs, fixed = param.split()  # fixed values as data: other values run the same compiled programs
-    data = pack_data(impacts, observables)
-    data = {**data, "fixed": jax.device_put({n: np.asarray(v, data["obs"].dtype) for n, v in fixed.items()})}
+    host = host_data(impacts, observables)
+    data = jax.device_put({**host, "fixed": {n: np.asarray(v, host["obs"].dtype) for n, v in fixed.items()}})
     Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 
@@ -26,6 +27,28 @@ def pack(material, scene):
 def unpack(p):
     n = len(MATERIAL_FIELDS)
     return vi.Material(*[p[i] for i in range(n)]), vi.Scene(*[p[n + i] for i in range(len(SCENE_FIELDS))])
+
+
+LOWERING = "/jax/core/compile/jaxpr_to_mlir_module_duration"  # a program traced and lowered to MLIR
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # XLA's compile of a lowered program
+
+
+@contextlib.contextmanager
+def jax_events(name):
+    """The durations [s] of the JAX monitoring events called ``name`` while the block runs, as a list."""
+    from jax import monitoring
+
+    seen = []
+
+    def listen(event, duration, **_):
+        if event == name:
+            seen.append(duration)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield seen
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
 
 
 simulate_jit = jax.jit(vi.simulate, static_argnames=("method", "tangential", "throw"))

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import cli_in_process
+from helpers import BACKEND_COMPILE, cli_in_process, jax_events
 
 import fitting
 import viscoimpact_jax as vi
@@ -204,28 +204,16 @@ def test_short_chains_warn_that_the_posterior_is_not_sampled(normal_only):
 def test_a_second_posterior_of_the_same_shape_compiles_nothing(normal_only):
     """Each posterior used to compile its sampler afresh and keep it (a process ran out of memory maps after
     about 50): a second call on other observations of the same shape requests no compilation at all."""
-    from jax import monitoring
-
     imp, res = normal_only
     kw = dict(num_samples=30, num_warmup=10, chains=2, fix={"k_p": 1.2})
     rng = np.random.default_rng(7)
     obs = {k: v * (1 + 0.01 * rng.standard_normal(v.size)) for k, v in imp.observed.items()}
     other = fitting.Impacts.from_arrays(imp.radius, imp.mass, imp.v_normal, sigma=imp.sigma, **obs)
     other_fit = fitting.fit(other, method=CF, fix={"k_p": 1.2})
-    compiles = []
-
-    def count(event, duration, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     with pytest.warns(fitting.PosteriorWarning):
         fitting.sample_posterior(imp, result=res, **kw)
-    monitoring.register_event_duration_secs_listener(count)
-    try:
-        with pytest.warns(fitting.PosteriorWarning):
-            post = fitting.sample_posterior(other, result=other_fit, seed=5, **kw)
-    finally:
-        monitoring.unregister_event_duration_listener(count)
+    with jax_events(BACKEND_COMPILE) as compiles, pytest.warns(fitting.PosteriorWarning):
+        post = fitting.sample_posterior(other, result=other_fit, seed=5, **kw)
     assert compiles == [] and post.samples["E_storage"].size == 60
 
 

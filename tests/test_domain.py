@@ -12,7 +12,7 @@ import pytest
 
 import viscoimpact_jax as vi
 
-from helpers import simulate_jit
+from helpers import BACKEND_COMPILE, jax_events, simulate_jit
 
 BASE_M = dict(E_storage=2e6, E_loss=4e5, G_storage=2e6 / 3, G_loss=2e6 / 15, k_p=math.sqrt(2), k_h=1.0)
 BASE_S = dict(radius=0.01, mass=0.0326726, v_normal=1.0, v_tangential=1.0, spin=0.0)
@@ -96,19 +96,8 @@ def test_a_second_eager_call_of_the_same_shapes_compiles_nothing(method):
     """Eager simulate used to run the model op by op, tracing and compiling its loops (the slip check's
     bisection, the tangential scan, the adaptive integrator) again at every call: 0.3-5 s per call. A second
     call with other values of the same shapes and dtypes now compiles nothing, and its values are its own."""
-    from jax import monitoring
-
-    compiles = []
-
-    def count(event, duration, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
     first = vi.simulate(*_make(), method=method)
-    monitoring.register_event_duration_secs_listener(count)
-    try:
+    with jax_events(BACKEND_COMPILE) as compiles:
         second = vi.simulate(*_make(E_loss=2e5, v_normal=1.5), method=method)
-    finally:
-        monitoring.unregister_event_duration_listener(count)
     assert compiles == []
     assert float(second.restitution) > float(first.restitution)  # half the loss modulus: a livelier rebound

@@ -10,7 +10,7 @@ import pytest
 import fitting
 import viscoimpact_jax as vi
 
-from helpers import simulate_jit
+from helpers import LOWERING, jax_events, simulate_jit
 
 # These tests exercise the fitting machinery on closed-form data, with the closed form and L-BFGS they were
 # written for (the defaults before Similarity and LevenbergMarquardt; tests/test_fit_accuracy.py covers the
@@ -186,17 +186,7 @@ def test_another_fixed_value_runs_the_programs_already_compiled():
     (``Parameterisation.split``): a fit with another fixed k_p, of data made with that k_p, lowers no new
     program, and recovers that material exactly, so the new value did reach the programs. A fixed value held
     as a static argument (as before) lowered every program again: about 6 s per fit through the closed form."""
-    from jax import monitoring
-    from jax._src import dispatch
-
-    lowered = []
-
-    def listen(event, _secs, **_kw):
-        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
-            lowered.append(event)
-
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events(LOWERING) as lowered:
         for k_p in (0.9, 1.25):
             truth = dict(TRUTH, k_p=k_p)
             sc, obs = truth_observations(vi.Material(**truth))
@@ -204,8 +194,6 @@ def test_another_fixed_value_runs_the_programs_already_compiled():
             res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": k_p})
             assert_recovers(res, truth, f"k_p = {k_p}")
             assert res.fixed == ("k_p",)
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
     assert before == len(lowered), "the second fit lowered programs of its own"
     assert before > 0  # the listener sees the first fit's programs
 
@@ -240,9 +228,6 @@ def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
     placeholder moduli. That must be the program the result's ``slip_check`` then runs: reading it lowers
     nothing new, and its friction_required is the largest of the method's own ``simulate`` at the fitted
     material. A placeholder of another structure or dtype would compile a second program here."""
-    from jax import monitoring
-    from jax._src import dispatch
-
     from fitting._result import _ahead, slip_check_ahead
 
     sc, obs = truth_observations(sc=scenes(9, seed=11))
@@ -250,17 +235,8 @@ def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
         res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
     assert not _ahead.on
     _ahead.wait()
-    lowered = []
-
-    def listen(event, _secs, **_kw):
-        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
-            lowered.append(event)
-
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events(LOWERING) as lowered:
         check = res.slip_check
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
     assert lowered == []
     r = simulate_jit(res.material, vi.Scene(*sc), method=vi.ClosedForm(), throw=False)
     assert check["sliding_rows"] == 0

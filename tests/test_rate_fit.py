@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import cli_in_process
+from helpers import LOWERING, cli_in_process, jax_events
 
 import fitting
 import viscoimpact_jax as vi
@@ -176,25 +176,13 @@ def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
     without tangential columns) are data of its programs (``RateParameterisation.split``): a second fit with
     another value lowers no program. The value reaches them: the fit's predictions are the method's own
     ``simulate`` of the returned model, whose k_p is the new one."""
-    from jax import monitoring
-    from jax._src import dispatch
-
-    lowered = []
-
-    def listen(event, _secs, **_kw):
-        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT:
-            lowered.append(event)
-
     imp = impacts(rebounds, "kelvin-voigt", seed=4)
-    monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events(LOWERING) as lowered:
         jax.jit(lambda x: x * 1.2345)(1.0)  # the listener sees a lowering (the first fit may compile none:
         assert lowered                      # the tests before it ran the same programs)
         for k_p in (1.2, 1.3):
             before = len(lowered)
             res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": k_p}, tie_poisson=0.5)
-    finally:
-        monitoring.unregister_event_duration_listener(listen)
     assert len(lowered) == before, "the second fit lowered programs of its own"
     assert float(res.model.k_p) == 1.3 and res.converged
     r = vi.simulate(res.model, vi.Scene(R, MASS, jnp.asarray(V)), method=vi.Similarity(), throw=False)
