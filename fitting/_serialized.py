@@ -1,15 +1,18 @@
-"""Serialised programs: the fit's jitted programs stored with ``jax.export`` next to JAX's persistent compilation
-cache, so that a later process loads them instead of tracing and lowering them again.
+"""Serialised programs: the fit's jitted programs stored next to JAX's persistent compilation cache, so that a
+later process loads them instead of tracing, lowering and compiling them again.
 
 JAX's persistent cache skips XLA's compilation, but a process still traces and lowers every program to find
 its cache key; for the CLI's default fit that was about half of a warm run (docs/architecture.md, "Measured
 design choices"). ``serialised(fn)`` wraps a jitted function: once ``enable(folder)`` has been called (the CLI
 does, with its cache folder), a call with concrete arrays looks up the program for its static arguments and
-its arguments' shapes and dtypes in ``folder``, exports and writes it (atomically) when it is missing, and
-runs the stored program. Without ``enable``, under a transformation, with several devices (the multi-start
+its arguments' shapes and dtypes in ``folder``. It keeps two files per program, written atomically: the
+program exported with ``jax.export`` (``.jax``) and its compiled executable (``.xla``,
+``jax.experimental.serialize_executable``). A later call loads the executable; where that fails (another
+machine's CPU features, a damaged file) it compiles the exported program, which needs no tracing, and stores
+the executable again. Without ``enable``, under a transformation, with several devices (the multi-start
 fits are then sharded), or with static arguments that have no stable ``repr`` (a callable), it calls ``fn``
-itself. The key holds a digest of the package's own source files,
-so an edited package never runs a program exported from an older one.
+itself. The key holds the jax and jaxlib versions and a digest of the package's own source files, so an
+edited package never runs a program stored by an older one.
 """
 
 from __future__ import annotations
@@ -56,7 +59,9 @@ def enable(folder) -> None:
 def _source_digest() -> str:
     global _SOURCE_DIGEST
     if _SOURCE_DIGEST is None:
-        h = hashlib.sha256(jax.__version__.encode())
+        from jaxlib import version as jaxlib_version
+
+        h = hashlib.sha256(f"{jax.__version__} {jaxlib_version.__version__}".encode())
         here = pathlib.Path(__file__).resolve().parent
         for pkg in (here, here.parent / "viscoimpact_jax"):
             for f in sorted(pkg.glob("*.py")):
@@ -67,7 +72,9 @@ def _source_digest() -> str:
 
 def _aval(x) -> str:
     a = np.asarray(x) if not hasattr(x, "dtype") else x
-    return f"{a.dtype}{tuple(np.shape(a))}{getattr(getattr(x, 'aval', None), 'weak_type', False)}"
+    # a Python scalar is weakly typed: a stored executable takes only the types it was compiled for
+    weak = isinstance(x, (bool, int, float, complex)) or getattr(getattr(x, "aval", None), "weak_type", False)
+    return f"{a.dtype}{tuple(np.shape(a))}{weak}"
 
 
 def _key(name, args, dynamic, static):
@@ -112,15 +119,22 @@ def _jax_jit(jitted):
 
 
 def _load_or_export(folder, key, jitted, args, static, dynamic):
-    """The program for ``key``: loaded from ``folder``, else exported there; ``jitted`` itself (with the static
-    arguments bound) where jax.export cannot store it (an effect, an unregistered pytree)."""
+    """The program for ``key``: its stored executable where one loads (``_load_executable``); else the stored
+    exported program (exported to ``folder`` first where missing), compiled and its executable stored; else
+    ``jitted`` itself (with the static arguments bound) where jax.export cannot store it (an effect, an
+    unregistered pytree)."""
     from viscoimpact_jax._io import atomic_path
 
-    path = os.path.join(folder, key + ".jax")
+    path = os.path.join(folder, key)
+    executables = jax.default_backend() == "cpu"  # where loading them was tested (_load_executable)
+    compiled = _load_executable(path + ".xla") if executables else None
+    if compiled is not None:
+        _state["loaded"][key] = compiled
+        return compiled
     exported = None
-    if os.path.exists(path):
+    if os.path.exists(path + ".jax"):
         try:
-            exported = jax.export.deserialize(bytearray(pathlib.Path(path).read_bytes()))
+            exported = jax.export.deserialize(bytearray(pathlib.Path(path + ".jax").read_bytes()))
         except Exception:  # a truncated or foreign file: export it again
             exported = None
     if exported is None:
@@ -132,8 +146,58 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
             _state["loaded"][key] = functools.partial(jitted, **static)
             return _state["loaded"][key]
         os.makedirs(folder, exist_ok=True)
-        with atomic_path(path) as tmp:
+        with atomic_path(path + ".jax") as tmp:
             pathlib.Path(tmp).write_bytes(blob)
     program = jax.jit(exported.call, compiler_options=getattr(jitted, "compiler_options", lambda: None)())
-    _state["loaded"][key] = program
-    return program
+    _state["loaded"][key] = _compile_and_store(program, args, dynamic, path + ".xla") if executables else program
+    return _state["loaded"][key]
+
+
+def _load_executable(path):
+    """The compiled executable stored at ``path`` (``_compile_and_store``), or None where there is none or it
+    does not load: a damaged file, another jaxlib, or an XLA:CPU executable for CPU features this machine
+    lacks (XLA's loader refuses it)."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    if not os.path.exists(path) or not _lapack_ready():
+        return None
+    try:
+        payload, in_tree, out_tree = pickle.loads(pathlib.Path(path).read_bytes())
+        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except Exception:
+        return None
+
+
+def _lapack_ready() -> bool:
+    """Whether jaxlib's LAPACK kernels are set up for a loaded executable. jaxlib takes LAPACK's function
+    pointers (from scipy) when it lowers a linear-algebra operation; an executable loaded without any lowering
+    in the process would call null pointers: the multi-start solve's eigh crashed with a segmentation fault."""
+    try:
+        from jax._src.lib import lapack
+
+        lapack._lapack.initialize()
+        return True
+    except Exception:  # another jaxlib: no stored executables, the exported programs still serve
+        return False
+
+
+def _compile_and_store(program, args, dynamic, path):
+    """``program`` compiled for these arguments, its executable stored at ``path`` (atomically): loading it
+    skips the lowering and the compilation cache's lookup, which cost a warm CLI run about 0.35 s for its
+    programs (docs/architecture.md, "Measured design choices"). A backend that cannot serialise its executables
+    stores nothing."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+    from viscoimpact_jax._io import atomic_path
+
+    compiled = program.lower(*args, **dynamic).compile()
+    try:
+        blob = pickle.dumps(serialize_executable.serialize(compiled))
+    except Exception:
+        return compiled
+    with atomic_path(path) as tmp:
+        pathlib.Path(tmp).write_bytes(blob)
+    return compiled

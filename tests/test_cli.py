@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import BACKEND_COMPILE, LOWERING, jax_events
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,8 +39,9 @@ def test_compilation_cache_dir_resolution():
 
 
 def test_serialised_programs_round_trip(tmp_path):
-    """fitting._serialized: a program is exported to the folder on first use and loaded from it later, with the
-    plain jitted function's results; a damaged file is exported again; traced arguments and a callable static
+    """fitting._serialized: a program is exported and compiled to the folder on first use and its executable
+    loaded from it later, with the plain jitted function's results; a damaged executable is compiled again from
+    the exported program, a damaged exported program is exported again; traced arguments and a callable static
     argument bypass it."""
     import functools
 
@@ -60,10 +62,24 @@ def test_serialised_programs_round_trip(tmp_path):
         _serialized.enable(str(tmp_path))
         got = jax.device_get(g(x, d, power=3))
         files = list((tmp_path / "programs").glob("*.jax"))
-        assert len(files) == 1
+        executables = list((tmp_path / "programs").glob("*.xla"))
+        assert len(files) == 1 and len(executables) == 1
         _serialized.enable(str(tmp_path))  # a new process: nothing loaded yet
-        assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, jax.device_get(g(x, d, power=3)), want))
+        with jax_events(LOWERING) as lowered, jax_events(BACKEND_COMPILE) as compiled:
+            again = jax.device_get(g(x, d, power=3))
+        assert lowered == [] and compiled == []  # the stored executable, neither lowered nor compiled again
+        assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, again, want))
+        executables[0].write_bytes(b"damaged")
+        _serialized.enable(str(tmp_path))
+        with jax_events(LOWERING) as lowered:
+            assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
+        assert len(lowered) == 1  # compiled again from the stored exported program, and stored again
+        _serialized.enable(str(tmp_path))
+        with jax_events(LOWERING) as lowered:
+            assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
+        assert lowered == []
         files[0].write_bytes(b"damaged")
+        executables[0].unlink()
         _serialized.enable(str(tmp_path))
         assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
         assert jax.grad(lambda xx: g(xx, d, power=3)["y"])(x) == pytest.approx(3 * x**2)
@@ -81,6 +97,24 @@ def test_serialised_programs_round_trip(tmp_path):
     finally:
         _serialized.enable(None)
     assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, got, want))
+
+
+def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
+    """fitting._serialized: a stored executable that calls LAPACK (eigh, as the multi-start solves do) runs in a
+    process that has lowered nothing. jaxlib takes LAPACK's function pointers only when it lowers a linear-algebra
+    operation; a loaded executable without that crashed (``_lapack_ready``)."""
+    script = (
+        "import sys, jax, jax.numpy as jnp, numpy as np\n"
+        "from fitting import _serialized\n"
+        "f = _serialized.serialised(jax.jit(lambda a: jnp.linalg.eigh(a)[0]), ())\n"
+        "_serialized.enable(sys.argv[1])\n"
+        "print(np.asarray(f(np.array([[2.0, 1.0], [1.0, 2.0]], np.float32))).tolist())\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    runs = [subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True, env=env,
+                           cwd=ROOT, timeout=300) for _ in range(2)]
+    assert [p.returncode for p in runs] == [0, 0], runs[-1].stderr[-2000:]
+    assert len(list((tmp_path / "programs").glob("*.xla"))) == 1  # the second run loaded it
+    assert json.loads(runs[1].stdout) == pytest.approx([1.0, 3.0], rel=1e-6)
 
 
 def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
