@@ -269,11 +269,11 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
             if not _every_slot_moves(first):
                 return None
         compiled(pr)
-        z, loss, runaway, pick, implausible = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps,
-                                                              max_steps, g, first)
+        z, loss, runaway, pick, implausible, last = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer,
+                                                                    steps, max_steps, g, first)
         sel = np.arange(n_s)
-        if data_x is pr.data:  # the ranking's compiled solve fits the same rows: reuse it
-            local = functools.partial(local, pad_to=cands.shape[0] * cands.shape[1])
+        if data_x is pr.data:  # the ranking's compiled solve, and its evaluation at the picks, on the same rows
+            local = functools.partial(local, pad_to=cands.shape[0] * cands.shape[1], first_evaluation=last)
         out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))
     out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out

@@ -24,6 +24,7 @@ import dataclasses
 import math
 from typing import Any
 
+import jax
 import numpy as np
 
 import viscoimpact_jax as vi
@@ -248,12 +249,14 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     the pick per start, and per start (loss, k_p, picked loss) of the lowest, implausible, candidate where it
     beat the pick (NaN elsewhere). The fits stop after ``steps``; they run in the local fit's program (history of
     ``max_steps``), which the local fit reuses on the same rows. ``first_evaluation``: ``solve_starts``' first
-    evaluation at the candidates, where the caller has it."""
+    evaluation at the candidates, where the caller has it. Last: the evaluation at each start's pick (host loop;
+    else None), for a local fit from there on the same rows."""
     n_s, n_c, k = cands.shape
-    z, loss = solve_starts(np.asarray(cands.reshape(n_s * n_c, k)), pr.base, data_x, tol_arr,
-                           np.asarray(steps, np.int32), observables=pr.observables, method=method, param=pr.param,
-                           optimizer=optimizer, max_steps=max_steps, progress=None,
-                           first_evaluation=first_evaluation)[:2]
+    solution, last = solve_starts(np.asarray(cands.reshape(n_s * n_c, k)), pr.base, data_x, tol_arr,
+                                  np.asarray(steps, np.int32), observables=pr.observables, method=method,
+                                  param=pr.param, optimizer=optimizer, max_steps=max_steps, progress=None,
+                                  first_evaluation=first_evaluation, with_evaluation=True)
+    z, loss = solution[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
     loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)  # a fit that ran off is no candidate
@@ -264,4 +267,6 @@ def rank_candidates(cands, pr, data_x, tol_arr, method, optimizer, steps, max_st
     sel, lowest = np.arange(n_s), np.argmin(loss, axis=1)
     better = loss[sel, lowest] < loss[sel, pick] * (1 - 1e-9)
     implausible = np.stack([loss[sel, lowest], kp[sel, lowest], loss[sel, pick]], axis=1)
-    return z, loss, runaway, pick, np.where(better[:, None], implausible, np.nan)
+    if last is not None:
+        last = jax.tree_util.tree_map(lambda a: np.asarray(a)[sel * n_c + pick], last)
+    return z, loss, runaway, pick, np.where(better[:, None], implausible, np.nan), last

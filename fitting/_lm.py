@@ -251,7 +251,8 @@ def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None,
     return out + (s.end,) if has_aux else out
 
 
-def solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):
+def solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None,
+                  with_evaluation=False):
     """``solve`` from every row of Z0 (S, k) at once, its iterations run by the host: ``evaluate_at(Z)`` returns
     ((H, g, cost), end) at every row of Z (S, k) as host arrays, one compiled program for the model's
     forward-mode pass; the trust-region steps and the tests run in numpy (microseconds on <= 5 slots). A start
@@ -259,7 +260,8 @@ def solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps: int, config, lim
     no loop of its own: the fit's multi-start solve through ``Similarity`` compiled about 1.5 s faster this
     way (docs/architecture.md, "Measured design choices"). end_init: zeros shaped as one row's end (None: no
     end, and ``evaluate_at`` returns () for it).
-    Returns ``solve``'s outputs, each with a leading axis of starts."""
+    Returns ``solve``'s outputs, each with a leading axis of starts; with ``with_evaluation``, also the evaluation
+    at every start's returned z, as ``evaluate_at`` gave it (a later solve from those points starts with it)."""
     Z0 = np.asarray(Z0)
     n = max(float(n_residuals), 1.0)
     xtol = xtol_of(config, Z0.dtype)
@@ -275,4 +277,5 @@ def solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps: int, config, lim
             z_t, delta = trial_point(s, np)
             s = _where(go, advance(s, delta, evaluate_at(z_t), n, xtol, np), s, np)
         out = outcome(s, n, tol, config, np)
-    return out + (s.end,) if end_init is not None else out
+    out = out + (s.end,) if end_init is not None else out
+    return (out, ((s.H, s.g, s.cost), s.end)) if with_evaluation else out

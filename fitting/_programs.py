@@ -94,20 +94,22 @@ def evaluate_starts(Z, base, data, *, observables, method, param):
 
 
 def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress,
-                 quick_compile=None, first_evaluation=None):
+                 quick_compile=None, first_evaluation=None, with_evaluation=False):
     """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution). With
     ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one compiled program
     evaluates the model at every start (``evaluate_starts``; ``LevenbergMarquardt.minimise_starts_on_host``):
     that program, without the loop, compiles faster than the whole solve. ``first_evaluation``: its output at
-    Z0 where the caller has it (the fit's structural-dependence check), used for the first iteration. Otherwise
-    (another solver, or starts split over devices) the whole solve is one compiled program (``_solve``).
-    quick_compile: compile that program for a short compile (``fitting._quick_compile``); None: where the
-    method is expensive to compile."""
+    Z0 where the caller has it (the fit's structural-dependence check, or the ranking's end points), used for
+    the first iteration. Otherwise (another solver, or starts split over devices) the whole solve is one
+    compiled program (``_solve``). quick_compile: compile that program for a short compile
+    (``fitting._quick_compile``); None: where the method is expensive to compile. with_evaluation: return
+    (Solution, the evaluation at its z), the latter None where the solve was compiled whole."""
     if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
         quick = method.expensive_to_compile if quick_compile is None else quick_compile
         solve = _solve_quick_compile if quick else _solve
-        return solve(Z0, base, data, tol, step_limit, observables=observables, method=method, param=param,
-                     optimizer=optimizer, max_steps=max_steps, progress=progress)
+        solution = solve(Z0, base, data, tol, step_limit, observables=observables, method=method, param=param,
+                         optimizer=optimizer, max_steps=max_steps, progress=progress)
+        return (solution, None) if with_evaluation else solution
     pending = [first_evaluation] if first_evaluation is not None else []
 
     def evaluate_at(Z):
@@ -116,16 +118,18 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
         return evaluate_starts(Z, base, data, observables=observables, method=method, param=param)
 
     return solve_on_host(evaluate_at, Z0, data, tol, observables=observables, optimizer=optimizer,
-                         max_steps=max_steps, step_limit=step_limit)
+                         max_steps=max_steps, step_limit=step_limit, with_evaluation=with_evaluation)
 
 
-def solve_on_host(evaluate_at, Z0, data, tol, *, observables, optimizer, max_steps, step_limit=None, per_row=1):
+def solve_on_host(evaluate_at, Z0, data, tol, *, observables, optimizer, max_steps, step_limit=None, per_row=1,
+                  with_evaluation=False):
     """``optimizer.minimise_starts_on_host`` from every row of the host array Z0 around ``evaluate_at`` (one
     compiled evaluation at every row: ((H, g, cost), (r, J^T, aux))), over the observed cells of ``data``,
     with the report's zeros (``_report_zeros``, ``per_row``) as the evaluation's end before the first one."""
     n = int(np.sum(np.asarray(data["mask"])))
     return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps, step_limit,
-                                             _report_zeros(Z0.shape[-1], data, observables, np, per_row))
+                                             _report_zeros(Z0.shape[-1], data, observables, np, per_row),
+                                             with_evaluation)
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
@@ -214,16 +218,24 @@ def ran_off(z, z0, param, runaway):
 
 
 def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, optimizer, max_steps, runaway,
-               progress=None, pad_to=None):
+               progress=None, pad_to=None, first_evaluation=None):
     """The local fit from each row of Z0: ``solve_starts``, then ``_finish_local``. With ``pad_to``,
     the starts are padded (with copies of the last) to that many rows, so that the fit reuses the
-    globalisation's compiled solve of as many candidates on the same rows instead of compiling one of its own."""
+    globalisation's compiled solve of as many candidates on the same rows instead of compiling one of its own.
+    ``first_evaluation``: the host loop's evaluation at the rows of Z0 (the ranking's, on the same rows), padded
+    alike and used for the first iteration."""
     n = Z0.shape[0]
     xp = np if isinstance(Z0, np.ndarray) else jnp  # host starts are padded on the host: no compiled program
-    Zp = Z0 if pad_to is None or pad_to <= n else xp.concatenate([Z0, xp.repeat(Z0[-1:], pad_to - n, axis=0)])
-    solution = solve_starts(Zp, base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
+
+    def pad(a):
+        return a if pad_to is None or pad_to <= n else xp.concatenate([a, xp.repeat(a[-1:], pad_to - n, axis=0)])
+
+    if first_evaluation is not None:
+        first_evaluation = jax.tree_util.tree_map(pad, first_evaluation)
+    solution = solve_starts(pad(Z0), base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
                             method=method, param=param, optimizer=optimizer, max_steps=max_steps,
-                            progress=progress if optimizer.reports_progress else None)
+                            progress=progress if optimizer.reports_progress else None,
+                            first_evaluation=first_evaluation)
     return _finish_local(solution, Z0, flagged, base, data, tol, observables=observables, method=method, param=param,
                          optimizer=optimizer, runaway=runaway)
 

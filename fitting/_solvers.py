@@ -144,10 +144,14 @@ class LevenbergMarquardt(_LeastSquares):
         return _lm_solution(out, tol, jnp)
 
     def minimise_starts_on_host(self, evaluate_at, Z0, n_residuals, tol, max_steps, limit=None,
-                                end_init=None) -> Solution:
+                                end_init=None, with_evaluation=False):
         """``minimise_starts`` with the iterations run by the host (``fitting._lm.solve_on_host``):
-        ``evaluate_at(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host arrays."""
-        out = _lm.solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps, self, limit, end_init)
+        ``evaluate_at(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host arrays: the
+        Solution, and with ``with_evaluation`` (Solution, ``evaluate_at``'s output at its z)."""
+        out = _lm.solve_on_host(evaluate_at, Z0, n_residuals, tol, max_steps, self, limit, end_init,
+                                with_evaluation)
+        if with_evaluation:
+            return _lm_solution(out[0], tol, np), out[1]
         return _lm_solution(out, tol, np)
 
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -262,6 +264,38 @@ def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
     full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
     assert not any("no observed column" in w for w in full.identifiability.warnings)
     assert full.fixed == ("k_p",) and all(full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss"))
+def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeypatch):
+    """After the ranking on the same rows, the local fit's first iteration takes the ranking's evaluation at
+    each start's pick instead of evaluating the model there again. It must be that evaluation, bitwise (a fresh
+    evaluation at the local fit's starts), and the fit must end where it ends without it."""
+    from fitting import _fit, _programs
+
+    seen, real = [], _fit._local_fit
+
+    def spy(Z0, flagged, drop=False, **kw):
+        seen.append((np.array(Z0), dict(kw)))
+        if drop:
+            kw["first_evaluation"] = None
+        return real(Z0, flagged, **kw)
+
+    sc, obs = truth_observations()
+    imp = fitting.Impacts.from_arrays(*sc, **obs)
+    fits = []
+    for drop in (False, True):
+        monkeypatch.setattr(_fit, "_local_fit", functools.partial(spy, drop=drop))
+        fits.append(fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}))
+    Z0, kw = seen[0]
+    assert kw["first_evaluation"] is not None and kw["pad_to"] > len(Z0)
+    # the program the ranking ran: its starts padded to pad_to rows (another row count compiles another program)
+    Zp = np.concatenate([Z0, np.repeat(Z0[-1:], kw["pad_to"] - len(Z0), axis=0)])
+    fresh = _programs.evaluate_starts(Zp, kw["base"], kw["data"], observables=kw["observables"],
+                                      method=kw["method"], param=kw["param"])
+    got = jax.tree_util.tree_leaves(kw["first_evaluation"])
+    want = [a[:len(Z0)] for a in jax.tree_util.tree_leaves(fresh)]
+    assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want))
+    assert fits[0].parameters == fits[1].parameters and fits[0].converged
+
+
 # --- the numerical method ------------------------------------------------------------------------------
 
 NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
