@@ -46,7 +46,7 @@ for _cls in (vi.Material, vi.Scene):  # jax.tree_util.register_dataclass nodes w
 # solves, applies Q with ormqr): safe here, as a stored program is keyed to the jax version that stored it
 _UNGUARANTEED_CALLS = tuple(jax.export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sdcz")
 
-_state = {"folder": None, "loaded": {}}
+_state = {"folder": None, "loaded": {}, "unwritable": set()}
 _SOURCE_DIGEST = None
 
 
@@ -123,8 +123,6 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
     exported program (exported to ``folder`` first where missing), compiled and its executable stored; else
     ``jitted`` itself (with the static arguments bound) where jax.export cannot store it (an effect, an
     unregistered pytree)."""
-    from viscoimpact_jax._io import atomic_path
-
     path = os.path.join(folder, key)
     executables = jax.default_backend() == "cpu"  # where loading them was tested (_load_executable)
     compiled = _load_executable(path + ".xla") if executables else None
@@ -145,9 +143,7 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
         except Exception:
             _state["loaded"][key] = functools.partial(jitted, **static)
             return _state["loaded"][key]
-        os.makedirs(folder, exist_ok=True)
-        with atomic_path(path + ".jax") as tmp:
-            pathlib.Path(tmp).write_bytes(blob)
+        _store(path + ".jax", blob)
     program = jax.jit(exported.call, compiler_options=getattr(jitted, "compiler_options", lambda: None)())
     _state["loaded"][key] = _compile_and_store(program, args, dynamic, path + ".xla") if executables else program
     return _state["loaded"][key]
@@ -191,13 +187,35 @@ def _compile_and_store(program, args, dynamic, path):
     import pickle
 
     from jax.experimental import serialize_executable
-    from viscoimpact_jax._io import atomic_path
 
     compiled = program.lower(*args, **dynamic).compile()
     try:
         blob = pickle.dumps(serialize_executable.serialize(compiled))
     except Exception:
         return compiled
-    with atomic_path(path) as tmp:
-        pathlib.Path(tmp).write_bytes(blob)
+    _store(path, blob)
     return compiled
+
+
+class ProgramStoreWarning(UserWarning):
+    """The folder for stored programs cannot be written: the run goes on without storing them."""
+
+
+def _store(path, blob: bytes) -> None:
+    """Write ``blob`` to ``path`` atomically, creating its folder. A folder that cannot be written (a read-only
+    or full disk, a path through a file) only costs the next run its stored programs: one warning per folder,
+    and the run goes on."""
+    import warnings
+
+    from viscoimpact_jax._io import atomic_path
+
+    folder = os.path.dirname(path)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with atomic_path(path) as tmp:
+            pathlib.Path(tmp).write_bytes(blob)
+    except OSError as e:
+        if folder not in _state["unwritable"]:
+            _state["unwritable"].add(folder)
+            warnings.warn(f"cannot store compiled programs in {folder} ({e}); this run goes on without storing "
+                          "them (VISCOIMPACT_CACHE_DIR picks another folder)", ProgramStoreWarning, stacklevel=2)

@@ -82,6 +82,11 @@ def test_serialised_programs_round_trip(tmp_path):
         executables[0].unlink()
         _serialized.enable(str(tmp_path))
         assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
+        blocker = tmp_path / "a-file"
+        blocker.write_text("")
+        _serialized.enable(str(blocker / "cache"))  # a folder that cannot be created: warn, and run anyway
+        with pytest.warns(_serialized.ProgramStoreWarning, match="cannot store compiled programs"):
+            assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
         assert jax.grad(lambda xx: g(xx, d, power=3)["y"])(x) == pytest.approx(3 * x**2)
         h = _serialized.serialised(jax.jit(lambda v, *, op: op(v), static_argnames=("op",)), ("op",))
         assert np.array_equal(np.asarray(h(x, op=jnp.sin)), np.asarray(jnp.sin(x)))
