@@ -38,7 +38,7 @@ class ClosedFormBiasWarning(UserWarning):
 CLOSED_FORM_WARNING = (
     "the closed form is the paper's equal-work approximation of Eqs. (25), (53); fitted to rebounds of the "
     "nonlinear equations it misstates the moduli (E'' by +170 % at tan_E = 0.12, with error bars that do not "
-    "show it; tests/test_fit_accuracy.py). Use the default --method similarity for measured data.")
+    "show it; docs/verdicts.md). Use the default --method similarity for measured data.")
 
 
 # --- initial values -----------------------------------------------------------------------------------
