@@ -230,8 +230,8 @@ def _local_fit(Z0, flagged, base, data, tol, *, observables, method, param, opti
     def pad(a):
         return a if pad_to is None or pad_to <= n else xp.concatenate([a, xp.repeat(a[-1:], pad_to - n, axis=0)])
 
-    if first_evaluation is not None:
-        first_evaluation = jax.tree_util.tree_map(pad, first_evaluation)
+    if first_evaluation is not None:  # the host loop's only: starts split over devices solve in one program
+        first_evaluation = jax.tree_util.tree_map(pad, first_evaluation) if xp is np else None
     solution = solve_starts(pad(Z0), base, data, tol, np.asarray(max_steps, np.int32), observables=observables,
                             method=method, param=param, optimizer=optimizer, max_steps=max_steps,
                             progress=progress if optimizer.reports_progress else None,

@@ -21,9 +21,12 @@ import functools
 import hashlib
 import os
 import pathlib
+import pickle
+import warnings
 
 import jax
 import numpy as np
+from jax.experimental import serialize_executable
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._factored import SceneFactors
@@ -153,10 +156,6 @@ def _load_executable(path):
     """The compiled executable stored at ``path`` (``_compile_and_store``), or None where there is none or it
     does not load: a damaged file, another jaxlib, or an XLA:CPU executable for CPU features this machine
     lacks (XLA's loader refuses it)."""
-    import pickle
-
-    from jax.experimental import serialize_executable
-
     if not os.path.exists(path) or not _lapack_ready():
         return None
     try:
@@ -181,13 +180,8 @@ def _lapack_ready() -> bool:
 
 def _compile_and_store(program, args, dynamic, path):
     """``program`` compiled for these arguments, its executable stored at ``path`` (atomically): loading it
-    skips the lowering and the compilation cache's lookup, which cost a warm CLI run about 0.35 s for its
-    programs (docs/architecture.md, "Measured design choices"). A backend that cannot serialise its executables
-    stores nothing."""
-    import pickle
-
-    from jax.experimental import serialize_executable
-
+    skips the lowering and the compilation cache's lookup (docs/architecture.md, "Measured design choices"). A
+    backend that cannot serialise its executables stores nothing."""
     compiled = program.lower(*args, **dynamic).compile()
     try:
         blob = pickle.dumps(serialize_executable.serialize(compiled))
@@ -205,8 +199,6 @@ def _store(path, blob: bytes) -> None:
     """Write ``blob`` to ``path`` atomically, creating its folder. A folder that cannot be written (a read-only
     or full disk, a path through a file) only costs the next run its stored programs: one warning per folder,
     and the run goes on."""
-    import warnings
-
     from viscoimpact_jax._io import atomic_path
 
     folder = os.path.dirname(path)

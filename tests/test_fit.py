@@ -264,6 +264,8 @@ def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
     full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
     assert not any("no observed column" in w for w in full.identifiability.warnings)
     assert full.fixed == ("k_p",) and all(full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss"))
+
+
 def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeypatch):
     """After the ranking on the same rows, the local fit's first iteration takes the ranking's evaluation at
     each start's pick instead of evaluating the model there again. It must be that evaluation, bitwise (a fresh
