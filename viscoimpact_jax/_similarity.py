@@ -26,7 +26,9 @@ with omega_s of Eq. (82), as in ``Numerical``. The step count is static: each st
 estimate of y_s' (the difference of the 8th- and 7th-order solutions) is summed; over a random grid of the
 domain the true error never exceeded 0.07 times that sum (docs/accuracy.md), so ESTIMATE_SCALE = 0.1 times
 it is the error estimate, and impacts where it exceeds ``tolerance`` (relative to |V0y| + R |omega_zi| +
-V0x) are flagged ``Status.INACCURATE`` rather than returned as a silent approximation.
+V0x) are flagged ``Status.INACCURATE`` rather than returned as a silent approximation. The default of 24
+steps is the fewest that keeps the tangential outputs within 1e-7 of |v| for G'/E' up to 5
+(``benchmarks/bench_similarity_steps.py``, docs/accuracy.md).
 """
 
 from __future__ import annotations
@@ -63,7 +65,8 @@ class Similarity:
     """Eqs. (25) and (53) solved through their similarity structure (module docstring).
 
     contact_end: "overlap" (x returns to 0, the paper's criterion) or "force" (the normal force of Eq. (24)
-    returns to 0), as in ``Numerical``. steps: fixed Dormand-Prince 8 steps for the tangential Eq. (53).
+    returns to 0), as in ``Numerical``. steps: fixed Dormand-Prince 8 steps for the tangential Eq. (53) (the
+    default 24: module docstring).
     tolerance: an impact whose estimated error of y_s' (module docstring) exceeds tolerance * (|V0y| +
     R |omega_zi| + V0x) gets ``Status.INACCURATE`` (use more steps or ``Numerical``).
     unroll_stages: True writes the 14 Runge-Kutta stages out in the step (fastest to run); False loops over
@@ -78,7 +81,7 @@ class Similarity:
     """
 
     contact_end: str = "overlap"
-    steps: int = 16
+    steps: int = 24
     tolerance: float = 1e-6
     unroll_stages: bool = True
     slip_check: bool = True
