@@ -370,7 +370,8 @@ def numerical_rebound(method: Numerical, material: Material, scene: Scene, tange
     return per_impact_rebound(one, material, scene, tangential)
 
 
-def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, elementwise: bool = False) -> Rebound:
+def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, elementwise: bool = False,
+                       own_fillers: bool = False) -> Rebound:
     """A Rebound from ``one(material, scene, omega_x, omega_s)``, a one-impact solver of the nonlinear
     equations (scalar fields; omega_s is None when ``tangential`` is False) returning a dict with
     restitution, contact_time, compression_time, max_compression, v_normal_exit, status and, when
@@ -378,7 +379,10 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
     that are invalid (domain or solver status) keep finite closed-form fillers and are flagged.
     ``elementwise``: ``one`` also works on broadcast arrays, so it is called on the batch directly instead of
     vmapped over the flattened batch (for Similarity: the default fit of 60 rows 21.5 s cold and 3.1 s
-    compiled, against 28.1 s and 8.0 s through the vmap)."""
+    compiled, against 28.1 s and 8.0 s through the vmap). ``own_fillers``, for a solver whose status is always 0:
+    invalid entries keep ``one``'s own finite values (at the stand-in inputs of ``_domain.sanitize`` where an
+    input is out of the domain) instead of the closed form's, so that a program that needs no closed-form field does
+    not compute the closed-form normal solution (Similarity's normal-only program, docs/accuracy.md)."""
     m, s, status = _checked_inputs(material, scene)
     normal, tang, status = _solutions(m, s, status, tangential)
     shape = status.shape
@@ -406,7 +410,7 @@ def per_impact_rebound(one, material: Material, scene: Scene, tangential: bool, 
     ok = status == 0
 
     def fill(v, ref):
-        return jnp.where(ok, v, b(ref))
+        return v if own_fillers else jnp.where(ok, v, b(ref))
 
     zeros = jnp.zeros(shape, normal.x_m.dtype)
     tf = {k: b(getattr(tang, k)) if tangential else zeros for k in TANGENTIAL_CONSTANTS}

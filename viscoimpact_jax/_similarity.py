@@ -117,7 +117,8 @@ class Similarity:
         def one(m, s, omega_x, omega_s):
             return _single(self, m, s, omega_x, omega_s)
 
-        return per_impact_rebound(one, material, scene, tangential, elementwise=True)
+        # normal only, the solution cannot fail: invalid entries keep its values at the sanitised inputs
+        return per_impact_rebound(one, material, scene, tangential, elementwise=True, own_fillers=not tangential)
 
     def restitution_floor(self) -> float:
         """The smallest restitution [-] of Eq. (25) at any material and scene: the restitution falls with
@@ -283,8 +284,10 @@ def _ratio_monitor(beta, c, h, p, level):
 def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     """SI observables, elementwise over broadcast fields; omega_s None: the normal motion only."""
     _, x_h, t_h = _scales(m, s)
-    # = similarity_parameter(tan_E), from the closed form's omega_x (78) at the cost of one division
-    beta = 3.0 * (m.E_loss / m.E_storage) * s.v_normal / (omega_x * x_h)
+    if omega_s is None:  # from tan_E alone: a normal-only program then needs no closed-form field
+        beta = similarity_parameter(m.E_loss / m.E_storage)
+    else:  # = similarity_parameter(tan_E), from the closed form's omega_x (78) at the cost of one division
+        beta = 3.0 * (m.E_loss / m.E_storage) * s.v_normal / (omega_x * x_h)
     n = scaled_normal(beta, method.contact_end, tangential=omega_s is not None)
     V = s.v_normal
     out = dict(restitution=n["restitution"], contact_time=t_h * n["T_end"], compression_time=t_h * n["T_1"],
