@@ -232,3 +232,21 @@ def test_normal_only_invalid_entries_are_flagged_with_the_stand_in_s_values(exam
         assert got[1] == pytest.approx(float(getattr(full, k)[1]), rel=1e-13), k
     closed_form_time = float(vi.simulate(dataclasses.replace(material, E_loss=0.0), scene).contact_time)
     assert abs(float(r.contact_time[0]) / closed_form_time - 1) > 1e-3  # Hertz's time, not the closed form's
+
+
+def test_shipped_tableau_is_diffraxs_dopri8():
+    """viscoimpact_jax/_dopri8.py (generated, so that Similarity needs no diffrax import) holds diffrax.Dopri8's
+    tableau, and it is consistent: each row of A sums to its c, and the weights sum to 1 (the error weights
+    to 0)."""
+    import diffrax
+
+    from viscoimpact_jax import _dopri8
+
+    t = diffrax.Dopri8.tableau
+    assert len(_dopri8.A_LOWER) == len(t.a_lower)
+    for got, want in zip(_dopri8.A_LOWER, t.a_lower):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want, dtype=float))
+    for name, want in (("B_SOL", t.b_sol), ("B_ERROR", t.b_error), ("C", t.c)):
+        np.testing.assert_array_equal(np.asarray(getattr(_dopri8, name)), np.asarray(want, dtype=float))
+    np.testing.assert_allclose([sum(r) for r in _dopri8.A_LOWER], _dopri8.C, rtol=0, atol=1e-14)
+    assert abs(sum(_dopri8.B_SOL) - 1) < 1e-14 and abs(sum(_dopri8.B_ERROR)) < 1e-14
