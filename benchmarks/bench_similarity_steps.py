@@ -3,9 +3,9 @@ closed form, per step count, in one run.
 
 Run: python benchmarks/bench_similarity_steps.py [--steps 16,20,24,32] [--scenes 80] [--n 1000000] [--repeat 3]
 
-Accuracy: --scenes seeded scenes over the domain of tests/test_similarity.py's grid (tan_E in [0, 1/3), tan_G in
-[0, 0.99), G'/E' in [0.05, 5], E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4, k_h 0-2, V0x 0.01-10 m/s, V0y and
-R omega up to +-3 m/s, x_m / R < 0.5), both contact ends. The tangential error is |v_tangential_exit - reference|
+Accuracy: --scenes seeded scenes of tests/test_similarity.py's grid (benchmarks/similarity_grid.py: tan_E in
+[0, 1/3), tan_G in [0, 0.99), G'/E' in [0.05, 5], E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4, k_h 0-2, V0x
+0.01-10 m/s, V0y and R omega up to +-3 m/s, x_m / R < 0.5), both contact ends. The tangential error is |v_tangential_exit - reference|
 / (|V0y| + R |omega_zi| + V0x), taken with the INACCURATE flag off (tolerance = inf), so that it is the steps' own
 error; "flagged" counts the scenes the default tolerance (1e-6) flags INACCURATE.
 Cost: microseconds per impact of the full model (4 outputs) on --n scenes of benchmarks/bench_forward.py's inputs,
@@ -28,35 +28,9 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(__file__))
 import bench_forward  # noqa: E402
 import numpy_model  # noqa: E402
+from similarity_grid import grid, unpack  # noqa: E402
 
 import viscoimpact_jax as vi  # noqa: E402
-
-FIELDS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "radius", "mass", "v_normal", "v_tangential",
-          "spin")
-
-
-def unpack(p):
-    return vi.Material(*(p[..., i] for i in range(6))), vi.Scene(*(p[..., 6 + i] for i in range(5)))
-
-
-def grid(n, seed=7):
-    """Seeded valid scenes (n, 11) over the domain of the module docstring."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    while len(rows) < n:
-        E = math.exp(rng.uniform(math.log(1e5), math.log(1e10)))
-        tan_E, tan_G = rng.uniform(0, 1 / 3), rng.uniform(0, 0.99)
-        G = E * math.exp(rng.uniform(math.log(0.05), math.log(5.0)))
-        R = math.exp(rng.uniform(math.log(1e-4), math.log(0.1)))
-        m = 4 / 3 * math.pi * R**3 * rng.uniform(500, 8000)
-        V = math.exp(rng.uniform(math.log(0.01), math.log(10)))
-        row = [E, tan_E * E, G, tan_G * G, rng.uniform(0.5, 4), rng.uniform(0, 2), R, m, V, rng.uniform(-3, 3),
-               rng.uniform(-3, 3) / R]
-        r = vi.simulate(*unpack(np.asarray(row)), throw=False)
-        if bool(r.valid) and float(r.deformation_ratio) < 0.5:
-            rows.append(row)
-    return np.asarray(rows)
-
 
 def tangential_exit(method):
     def one(p):
@@ -108,7 +82,7 @@ def main(argv=None):
     print("| contact end | steps | worst tangential error, G'/E' <= 2 | worst, G'/E' <= 5 | at G'/E' | flagged "
           "INACCURATE (tolerance 1e-6) |")
     print("|---|---|---|---|---|---|")
-    for end, steps, low, worst, at, flagged in accuracy_rows(grid(args.scenes), steps_list):
+    for end, steps, low, worst, at, flagged in accuracy_rows(grid(args.scenes, seed=7), steps_list):
         print(f"| {end} | {steps} | {low:.1e} | {worst:.1e} | {at:.2f} | {flagged} of {args.scenes} |")
     print("\n| full model | us / impact | / closed form |\n|---|---|---|")
     for name, us, ratio in cost_rows(steps_list, args.n, args.repeat):

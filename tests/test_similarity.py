@@ -24,6 +24,7 @@ from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, observables_f
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import scipy_model  # noqa: E402
+import similarity_grid  # noqa: E402
 
 from test_edges import EDGES, NO_FD, _edge_matrix  # noqa: E402
 
@@ -33,25 +34,9 @@ ENDS = ("overlap", "force")
 
 
 def random_grid(n, seed):
-    """Seeded scenes over the validity domain (11-vectors): tan_E in [0, 1/3), tan_G in [0, 0.99), G'/E' in
-    [0.05, 5] (an isotropic material's Poisson ratio down to -0.9: the stiff shear needs the most steps),
-    E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4, k_h 0-2, V0x 0.01-10 m/s, V0y and R omega up to +-3 m/s;
-    x_m / R < 0.5."""
-    rng = np.random.default_rng(seed)
-    rows = []
-    while len(rows) < n:
-        E = math.exp(rng.uniform(math.log(1e5), math.log(1e10)))
-        tan_E, tan_G = rng.uniform(0, 1 / 3), rng.uniform(0, 0.99)
-        G = E * math.exp(rng.uniform(math.log(0.05), math.log(5.0)))
-        R = math.exp(rng.uniform(math.log(1e-4), math.log(0.1)))
-        m = 4 / 3 * math.pi * R**3 * rng.uniform(500, 8000)
-        V = math.exp(rng.uniform(math.log(0.01), math.log(10)))
-        row = [E, tan_E * E, G, tan_G * G, rng.uniform(0.5, 4), rng.uniform(0, 2), R, m, V,
-               rng.uniform(-3, 3), rng.uniform(-3, 3) / R]
-        r = vi.simulate(*unpack(jnp.asarray(row)), throw=False)
-        if bool(r.valid) and float(r.deformation_ratio) < 0.5:
-            rows.append(row)
-    return np.asarray(rows)
+    """n seeded scenes (11-vectors) over the validity domain, G'/E' up to 5 (``similarity_grid.grid``, whose
+    docstring gives the ranges): the grid of benchmarks/bench_similarity_steps.py."""
+    return similarity_grid.grid(n, seed)
 
 
 @functools.lru_cache(maxsize=None)
