@@ -1,6 +1,8 @@
 """Bootstrap and posterior cost on 1000 impacts (closed form, 4 observables, k_p fixed: 4 parameters).
 
-- fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt program;
+- fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt program, from
+  the Taylor starts (fitting._taylor_start), and without them (every refit one Gauss-Newton step from the point
+  estimate, in one round: ``fitting._bootstrap.TAYLOR_STARTS = False``), each the median of --repeat seeds;
 - the baseline, in the same run: a loop of scipy.optimize.least_squares refits (trf, 2-point finite
   differences) on the numpy closed form (benchmarks/numpy_model.py), each from the same point estimate and
   with the same convergence test (--xtol on the relative step, default 1e-10; ftol and gtol off), on the same resampled
@@ -8,7 +10,7 @@
 - fitting.sample_posterior on the same 1000 rows (NUTS, 2 chains).
 Compile time is reported apart: the bootstrap's first call less a second call with another seed.
 
-Run: python benchmarks/bench_bootstrap.py [--n-rows 1000] [--n 1000] [--scipy-refits 100] [--samples 500]
+Run: python benchmarks/bench_bootstrap.py [--n-rows 1000] [--n 1000] [--scipy-refits 100] [--samples 500] [--repeat 5]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 import numpy_model  # noqa: E402
 
 import fitting  # noqa: E402
+import fitting._bootstrap as fb  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
 
 TRUTH = dict(E_storage=30e6, E_loss=1.5e6, G_storage=12e6, G_loss=1.2e6, k_p=1.2)
@@ -76,30 +79,45 @@ def main(argv=None):
     ap.add_argument("--scipy-refits", type=int, default=100)
     ap.add_argument("--samples", type=int, default=500, help="posterior samples per chain (warm-up: half)")
     ap.add_argument("--xtol", type=float, default=1e-10, help="relative step test of every refit, both sides")
+    ap.add_argument("--repeat", type=int, default=5, help="timed bootstraps (seeds 1..repeat) of each kind")
     ap.add_argument("--no-posterior", action="store_true")
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore", fitting.ClosedFormBiasWarning)
     sc, obs, sig = data(args.n_rows)
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
-    t0 = time.perf_counter()
-    fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0, xtol=args.xtol)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    b = fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=1, xtol=args.xtol)
-    run = time.perf_counter() - t0
+    runs = {}
+    for taylor in (True, False):  # with the Taylor starts (the default), and from one Gauss-Newton step
+        fb.TAYLOR_STARTS = taylor
+        t0 = time.perf_counter()
+        fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0, xtol=args.xtol)
+        first = time.perf_counter() - t0
+        times = []
+        for seed in range(1, args.repeat + 1):
+            t0 = time.perf_counter()
+            b = fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=seed, xtol=args.xtol)
+            times.append(time.perf_counter() - t0)
+        runs[taylor] = (first, times, b, b.diagnostics["refits_in_second_round"])
+    fb.TAYLOR_STARTS = True
     sp_s, sp_E = scipy_refits(sc, obs, sig, res.parameters, args.scipy_refits, seed=1, xtol=args.xtol)
     sp_total = sp_s * args.n / args.scipy_refits
     print(f"{args.n_rows} rows, 4 observables, 4 free parameters (k_p fixed), closed form, float64, "
-          f"{os.cpu_count()} cores, xtol = {args.xtol:g} for every refit\n")
-    print("| job | compile [s] | run [s] | note |")
+          f"{os.cpu_count()} cores, xtol = {args.xtol:g} for every refit; run: median of {args.repeat} seeds\n")
+    print("| job | compile [s] | run [s], median (range) | note |")
     print("|---|---|---|---|")
-    print(f"| fitting.bootstrap(n={args.n}, cases) | {first - run:.2f} | {run:.3f} | converged "
-          f"{100 * b.converged_fraction:.1f} %, std E' = {b.std_errors['E_storage']:.4g} Pa |")
+    for taylor, label in ((True, "Taylor starts (default)"), (False, "one Gauss-Newton step, one round")):
+        first, times, b, left = runs[taylor]
+        run = float(np.median(times))
+        print(f"| fitting.bootstrap(n={args.n}, cases), {label} | {first - run:.2f} | {run:.3f} "
+              f"({min(times):.3f}-{max(times):.3f}) | converged {100 * b.converged_fraction:.1f} %, std E' = "
+              f"{b.std_errors['E_storage']:.4g} Pa" + (f", {left} refits left to round 2 |" if taylor else " |"))
     print(f"| scipy least_squares loop, {args.scipy_refits} refits timed, scaled to {args.n} | - | {sp_total:.2f} | "
           f"std E' = {np.std(sp_E, ddof=1):.4g} Pa |")
-    print(f"\nbootstrap speed-up over the scipy loop: {sp_total / run:.1f}x after compilation, "
-          f"{sp_total / first:.1f}x including it")
+    first, times, _, _ = runs[True]
+    run = float(np.median(times))
+    print(f"\nbootstrap speed-up over the scipy loop: {sp_total / run:.1f}x after compilation (median; "
+          f"{sp_total / min(times):.1f}x-{sp_total / max(times):.1f}x over the seeds), {sp_total / first:.1f}x "
+          f"including it; {float(np.median(runs[False][1])) / run:.2f}x over the Gauss-Newton starts")
     if args.no_posterior:
         return
     t0 = time.perf_counter()

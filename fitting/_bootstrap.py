@@ -6,9 +6,11 @@ Two kinds (Efron and Tibshirani 1993, ch. 9):
       padded to one width for all resamples of the data (``slots_for``), so that one program serves all.
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
       weighted residuals drawn with replacement among the same observable's, times the row's own scale.
-Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation. It starts one Gauss-Newton step
-from the point estimate for its resample, a step taken from the fit's Jacobian there with no model evaluation
-(``_gauss_newton_starts``), and runs to the fit's own tolerances.
+Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation, run to the fit's own tolerances.
+It starts one Gauss-Newton step from the point estimate for its resample, a step taken from the fit's Jacobian
+there with no model evaluation (``_gauss_newton_starts``), and from there at the minimum of its resample's
+Taylor polynomial (``fitting._taylor_start``), which on many rows already passes the refit's xtol test. The
+refits then run in two rounds of the same program (``_refit_all``): one evaluation each, then the rest.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ import numpy as np
 
 from viscoimpact_jax import _distributed
 
-from ._programs import _loss_fn, _parameters_jit, _residuals_at
-from ._solvers import RESULTS, LevenbergMarquardt, Objective
+from . import _lm, _taylor_start
+from ._programs import _parameters_jit, _residuals_at, evaluate_starts
+from ._solvers import RESULTS, LevenbergMarquardt, _lm_solution
 from ._transforms import PARAMETERS
 
 # resamples per device call, rounded up to a multiple of the devices of all processes: one compiled program for
@@ -32,6 +35,9 @@ from ._transforms import PARAMETERS
 CHUNK = 100
 # the longest Gauss-Newton step a refit starts from: the first trust radius of its LevenbergMarquardt
 START_RADIUS = LevenbergMarquardt().initial_radius
+# False: every refit starts one Gauss-Newton step from the point estimate and runs in one round, without the
+# Taylor model (benchmarks/bench_bootstrap.py times both)
+TAYLOR_STARTS = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,29 +92,52 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
     return Intervals(method, n, converged_fraction, intervals, std, corr, samples, diagnostics or {})
 
 
+def _resampled_residuals(leaves, base, data, observables, method, param):
+    """The weighted residuals z -> r of one resample (``_refits``' leaves): its rows, their counts (a row drawn c
+    times weighs c: its weighted residuals scale by c^(1/2)), its observations (residuals bootstrap), and their
+    number."""
+    rows, c = leaves["rows"], leaves["counts"]
+    root = jnp.sqrt(c.astype(leaves["start"].dtype))
+    d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
+    d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
+    if "obs" in leaves:
+        d["obs"] = leaves["obs"]
+    fn = functools.partial(_residuals_at, base=base, data=d, observables=observables, method=method, param=param)
+    return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(leaves["start"].dtype)
+
+
+def _lm_refit(fn, n_res, z0, tol, passes, config, max_steps):
+    """The Levenberg-Marquardt refit from z0 (``fitting._lm``), with at most ``passes`` evaluations of the model:
+    it stops after the first where z0 passes the xtol test. Returns z, the RESULTS code, whether it stopped at
+    ``passes`` with more to do, and the point it would evaluate next."""
+    x = _lm.xtol_of(config, z0.dtype)
+
+    def step(s):
+        z_t, delta = _lm.trial_point(s)
+        return _lm.advance(s, delta, _lm.evaluate(fn, z_t, False), n_res, x)
+
+    s = jax.lax.while_loop(lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k + 1 < passes)), step,
+                           _lm.initial_state(z0, max_steps, config))
+    sol = _lm_solution(_lm.outcome(s, n_res, tol, config), tol, jnp)
+    return sol.z, sol.result, _lm.unfinished(s, max_steps, x), _lm.trial_point(s)[0]
+
+
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
-def _refits(base, data, batch, tol, *, observables, method, param, max_steps, xtol):
-    """The LM refit of every resample in ``batch``: "start" (B, k), the free slots it starts from, "rows"
-    (B, m), the rows it uses, "counts" (B, m), their weights (0: a padding slot), and for the residuals
-    bootstrap "obs" (B, n_obs, m). A row drawn c times weighs c (its weighted residuals scale by c^(1/2)); a
-    cases resample evaluates only the about 63 % of the rows it draws. Returns the RESULTS codes (B,) and the
-    five parameters (dict of (B,))."""
+def _refits(base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol):
+    """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "start" (B, k), the free
+    slots it starts from, "rows" (B, m), the rows it uses, "counts" (B, m), their weights (0: a padding slot),
+    and for the residuals bootstrap "obs" (B, n_obs, m). A cases resample evaluates only the about 63 % of the
+    rows it draws. A refit evaluates the model at most ``passes`` (traced: one program for both of
+    ``bootstrap``'s rounds) times. Returns the RESULTS codes (B,), the five parameters (dict of (B,)), whether
+    each refit stopped at ``passes`` with more to do, and the point it would evaluate next."""
+    config = LevenbergMarquardt(xtol=xtol)
 
     def one(leaves):
-        z0, rows, c = leaves["start"], leaves["rows"], leaves["counts"]
-        root = jnp.sqrt(c.astype(z0.dtype))
-        d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
-        d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
-        if "obs" in leaves:
-            d["obs"] = leaves["obs"]
-        kw = dict(base=base, data=d, observables=observables, method=method, param=param)
-        objective = Objective(functools.partial(_residuals_at, **kw), functools.partial(_loss_fn, **kw),
-                              jnp.maximum(jnp.sum(d["mask"]), 1))
-        sol = LevenbergMarquardt(xtol=xtol).minimise(objective, z0, tol, max_steps)
-        return sol.z, sol.result
+        fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
+        return _lm_refit(fn, n_res, leaves["start"], tol, passes, config, max_steps)
 
-    z, code = jax.vmap(one)(batch)
-    return code, _parameters_jit(z, base, param=param)
+    z, code, more, ahead = jax.vmap(one)(batch)
+    return code, _parameters_jit(z, base, param=param), more, ahead
 
 
 def _case_counts(n_rows, rng, n):
@@ -204,11 +233,127 @@ def _gauss_newton_starts(z0, H, g, radius):
     return np.where(np.all(np.isfinite(z), axis=1, keepdims=True), z, np.asarray(z0, float)[None])
 
 
+def _padded(batch, size):
+    """The batch with its last resample repeated up to ``size`` (one program for every chunk)."""
+    return {k: np.concatenate([v, np.repeat(v[-1:], size - len(v), axis=0)]) for k, v in batch.items()}
+
+
+def _unfinished(chunks, outputs):
+    """The refits that round 1 (``_refits`` with one pass) left with more to do: per width of "rows" (every
+    chunk has the same but one that drew more distinct rows than ``slots_for``), their indices among all refits
+    and their batch, from the points they would evaluate next."""
+    offsets = np.cumsum([0] + [len(c["start"]) for c in chunks])
+    groups = {}
+    for off, c, (_, _, more, ahead) in zip(offsets, chunks, outputs):
+        lanes = np.flatnonzero(more)
+        if lanes.size:
+            part = {k: v[lanes] for k, v in c.items()}
+            part["start"] = ahead[lanes].astype(c["start"].dtype)
+            groups.setdefault(c["rows"].shape[1], []).append((off + lanes, part))
+    for parts in groups.values():
+        yield np.concatenate([p[0] for p in parts]), {k: np.concatenate([p[1][k] for p in parts]) for k in parts[0][1]}
+
+
+class _Calls:
+    """The refits' device calls: one compiled program (``_refits``) for every chunk of both rounds, the data on
+    every device, each chunk split over them (``size`` resamples, a multiple of the devices of all processes)."""
+
+    def __init__(self, problem, static, dtype, tol, max_steps, xtol):
+        mesh = _distributed.global_mesh()
+        self.size = -(-CHUNK // mesh.devices.size) * mesh.devices.size
+        self.rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
+        self.base, self.data, self.tol = _distributed.put_full_tree(
+            (problem.base, problem.data, np.asarray(tol, dtype)), whole)
+        self.static = dict(static, max_steps=max_steps, xtol=xtol)
+
+    def dispatch(self, batch, passes):
+        """Start the refits of ``batch`` (asynchronous: the host builds the next chunk meanwhile)."""
+        return _refits(self.base, self.data, _distributed.put_full_tree(_padded(batch, self.size), self.rows),
+                       self.tol, np.int32(passes), **self.static)
+
+    @staticmethod
+    def fetch(call, batch):
+        """The outputs of a dispatched call, for the resamples of ``batch`` (on the host)."""
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:len(batch["start"])], _distributed.fetch_full(call))
+
+
+def _chunk(kind, data, lin, taylor, z0, rng, b, m):
+    """b resamples of ``kind`` (``_refits``' batch): their rows and counts (and observations), each started one
+    Gauss-Newton step from z0 (at z0 without ``lin``), and from there at the minimum of its Taylor polynomial
+    where there is a ``taylor`` model (``_taylor_start``). Returns the batch and whether it has Taylor starts."""
+    table, pred, r, scale = data
+    n_rows = table["mask"].shape[1]
+    if kind == "cases":
+        counts = _case_counts(n_rows, rng, b)
+        batch = _case_batch(counts, m if (counts > 0).sum(axis=1).max() <= m else n_rows)
+        normal = lin and _case_normal_equations(lin, counts)
+    else:
+        batch = _residual_batch(table, pred, r, rng, b)
+        normal = lin and _residual_normal_equations(lin, batch["obs"], pred, scale)
+    batch["start"] = (np.broadcast_to(np.asarray(z0), (b, z0.shape[0])) if lin is None else
+                      _gauss_newton_starts(z0, *normal, START_RADIUS))
+    if taylor is not None:
+        moments = taylor.moments(counts=counts) if kind == "cases" else taylor.moments(obs=batch["obs"], pred=pred,
+                                                                                        scale=scale)
+        batch["start"] = _taylor_start.refined_starts(taylor.surrogate(kind), moments, batch["start"], START_RADIUS,
+                                                      xp=np)
+    return {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}, taylor is not None
+
+
+def _refit_all(calls, chunks, max_steps):
+    """Every refit of ``chunks`` (``_chunk``'s), in up to two rounds; returns their RESULTS codes and parameters.
+    With the Taylor starts, round 1 gives each refit one evaluation of the model, at its Taylor start, and round
+    2 the refits it left unfinished, gathered into full chunks, from the points they would evaluate next: a
+    chunk runs until its slowest refit ends. Where the first chunk leaves more than half unfinished (few rows,
+    or much noise: the resamples spread so far that the cubic model misses the xtol test), the later chunks
+    run to convergence in round 1 instead. Without the Taylor starts: one round. Also returns how many refits
+    ran on in round 2."""
+    batches, out, probe = [], [], None
+    for i, (batch, taylor) in enumerate(chunks):
+        if i == 0:
+            passes = 1 if taylor else max_steps + 1
+        batches.append(batch)
+        out.append(calls.dispatch(batch, passes))
+        if i == 0 and taylor:
+            probe = calls.fetch(out[0], batch)
+            passes = 1 if probe[2].mean() <= 0.5 else max_steps + 1
+    first = [probe if i == 0 and probe is not None else calls.fetch(o, bt)
+             for i, (o, bt) in enumerate(zip(out, batches))]
+    code = np.concatenate([o[0] for o in first])
+    params = {k: np.concatenate([o[1][k] for o in first]) for k in first[0][1]}
+    left = 0
+    for lanes, batch in _unfinished(batches, first):
+        left += lanes.size
+        parts = [{k: v[i:i + calls.size] for k, v in batch.items()} for i in range(0, lanes.size, calls.size)]
+        second = [calls.fetch(c, bt) for c, bt in zip([calls.dispatch(bt, max_steps) for bt in parts], parts)]
+        code[lanes] = np.concatenate([o[0] for o in second])
+        for k in params:
+            params[k][lanes] = np.concatenate([o[1][k] for o in second])
+    return code, params, left
+
+
+def _taylor_model(z0, problem, static):
+    """The refits' cubic model of the weighted residuals at z0 (``fitting._taylor_start``), from the model's
+    Jacobian at the ``_taylor_start.stencil`` points over every row, from the fit's evaluation program."""
+    dtype = np.asarray(z0).dtype
+    h = float(np.finfo(dtype).eps) ** 0.25  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
+    Z = _taylor_start.stencil(np.asarray(z0, float), h).astype(dtype)
+    # one point per call: the shape of the fit's own local solve, whose program is then compiled already
+    ends = [evaluate_starts(Z[i:i + 1], problem.base, problem.data, **static)[1][:2] for i in range(Z.shape[0])]
+    r, JT = (tuple(np.concatenate(leaf) for leaf in zip(*parts)) for parts in zip(*ends))
+    keep = np.asarray(problem.data["mask"]).reshape(-1)
+    cells_r = np.concatenate([np.asarray(x, float) for x in r], axis=1)  # (P, n_obs * n)
+    cells_J = np.concatenate([np.asarray(x, float) for x in JT], axis=2)  # (P, k, n_obs * n)
+    cells_r = np.where(keep[None], np.nan_to_num(cells_r, posinf=0.0, neginf=0.0), 0.0)
+    cells_J = np.where(keep[None, None], np.nan_to_num(cells_J, posinf=0.0, neginf=0.0), 0.0)
+    return _taylor_start.TaylorStarts(np.asarray(z0, float), cells_r[0], cells_J, h, np.asarray(problem.data["mask"]))
+
+
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
               tie_poisson=None, max_steps: int = 30, tol: float = 1e-10, xtol: float = 1e-10) -> Intervals:
     """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
-    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from one Gauss-Newton step off the
-    point estimate (from the point estimate itself when ``result`` did not fit the same rows and slots).
+    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from its Taylor start (module
+    docstring; from the point estimate itself when ``result`` did not fit the same rows and slots).
 
     Args:
         impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or "residuals"
@@ -220,7 +365,8 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
         xtol: its relative step test (default 1e-10, as the fit's; the intervals need far less: 1e-6 moves a
             refit by 1e-6 relative against spreads of order 1e-3-1e-1).
     Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of the
-    log-parameters and the fraction of refits that converged (only those enter the intervals).
+    log-parameters and the fraction of refits that converged (only those enter the intervals); its
+    diagnostics hold "refits_in_second_round", the refits that one evaluation at their start left unfinished.
     """
     from ._fit import _Problem, fit
 
@@ -237,38 +383,17 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     rng = np.random.default_rng(seed)
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
-    kept = {k: [] for k in PARAMETERS if k in res.parameters}
-    mesh = _distributed.global_mesh()
-    size = -(-CHUNK // mesh.devices.size) * mesh.devices.size  # resamples per call: a multiple of the devices
-    rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
     static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
-    base_d, data_d, tol_d = _distributed.put_full_tree((problem.base, problem.data, np.asarray(tol, z0.dtype)), whole)
     lin = _linearization(res, problem)
-    scale = np.asarray(problem.data["scale"])
+    use_taylor = TAYLOR_STARTS and lin is not None and _taylor_start.TaylorStarts.fits(problem.data["mask"].size,
+                                                                                       z0.shape[0])
+    taylor = _taylor_model(z0, problem, static) if use_taylor else None
+    calls = _Calls(problem, static, z0.dtype, tol, max_steps, xtol)
     n_rows = problem.data["mask"].shape[1]
     m = slots_for(n_rows)
-    pending = []  # every chunk is dispatched before any is fetched: the host builds the next while one runs
-    for start in range(0, n, size):
-        b = min(size, n - start)
-        if kind == "cases":
-            counts = _case_counts(n_rows, rng, b)
-            batch = _case_batch(counts, m if (counts > 0).sum(axis=1).max() <= m else n_rows)
-            normal = lin and _case_normal_equations(lin, counts)
-        else:
-            batch = _residual_batch(problem.data, pred, r, rng, b)
-            normal = lin and _residual_normal_equations(lin, batch["obs"], pred, scale)
-        batch["start"] = np.broadcast_to(np.asarray(z0), (b, z0.shape[0])) if lin is None else \
-            _gauss_newton_starts(z0, *normal, START_RADIUS)
-        batch = {k: np.concatenate([v, np.repeat(v[-1:], size - b, axis=0)]) for k, v in batch.items()}
-        batch = {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}
-        pending.append((b, _refits(base_d, data_d, _distributed.put_full_tree(batch, rows), tol_d,
-                                   max_steps=max_steps, xtol=xtol, **static)))
-    converged = 0
-    for b, out in pending:
-        code, params = _distributed.fetch_full(out)
-        ok = RESULTS.converged(code[:b])
-        converged += int(ok.sum())
-        for k in kept:
-            kept[k].append(np.asarray(params[k][:b])[ok])
-    samples = {k: np.concatenate(v) for k, v in kept.items()}
-    return summarise(samples, f"bootstrap-{kind}", n, converged / n)
+    data = (problem.data, pred, r, np.asarray(problem.data["scale"]))
+    chunks = (_chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m) for i in range(0, n, calls.size))
+    code, params, left = _refit_all(calls, chunks, max_steps)
+    ok = RESULTS.converged(code)
+    samples = {k: params[k][ok] for k in PARAMETERS if k in res.parameters}
+    return summarise(samples, f"bootstrap-{kind}", n, float(ok.mean()), {"refits_in_second_round": left})

@@ -199,8 +199,14 @@ def running(s: State, limit, xtol, xp=jnp):
     """Whether the loop goes on from s: before the evaluation at z0, and then while fewer than ``limit`` steps
     are done, the next Gauss-Newton step still moves z by more than xtol and the trust radius has not
     collapsed (no step lowers the cost)."""
+    return (s.k <= 0) | unfinished(s, limit, xtol, xp)
+
+
+def unfinished(s: State, limit, xtol, xp=jnp):
+    """Whether an evaluated loop has more to do: fewer than ``limit`` steps are done, the next Gauss-Newton step
+    still moves z by more than xtol and the trust radius has not collapsed."""
     alive = s.radius > xtol * (xp.linalg.norm(s.z, axis=-1) + xtol)
-    return (s.k <= 0) | ((s.k < limit) & s.moving & alive)
+    return (s.k < limit) & s.moving & alive
 
 
 def outcome(s: State, n, tol, config, xp=jnp):

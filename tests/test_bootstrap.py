@@ -27,6 +27,15 @@ def design(n, seed, material=TRUTH, speeds=(0.3, 2.5)):
     return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
 
 
+def with_sigma_noise(n, seed, noise_seed):
+    """n impacts of ``design(n, seed)`` with 1 % of each value as its sigma column and as Gaussian noise."""
+    sc, obs = design(n, seed)
+    rng = np.random.default_rng(noise_seed)
+    sig = {k: 0.01 * np.abs(v) for k, v in obs.items()}
+    return fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
+                                                          for k, v in obs.items()})
+
+
 @pytest.fixture(scope="module")
 def homoscedastic():
     """200 impacts, 1 % of each column's RMS as noise, no sigma columns: Gauss-Newton then scales each
@@ -222,11 +231,7 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
     path: no weights, no compaction of the rows into slots), from the point estimate. The resamples are
     numpy's default_rng(seed).integers(0, n_rows, (n, n_rows)), one row of draws per refit. With sigma columns,
     so that the resampled data weigh each row as the full data do."""
-    sc, obs = design(40, 3)
-    rng = np.random.default_rng(4)
-    sig = {k: 0.01 * np.abs(v) for k, v in obs.items()}
-    imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
-                                                          for k, v in obs.items()})
+    imp = with_sigma_noise(40, 3, 4)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
     b = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
     assert b.converged_fraction == 1.0
@@ -313,3 +318,34 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
         end = p.param.all_slots_from_parameters({k: b.samples[k][i] for k in res.parameters})
         z_end = np.array([end[s] for s in pr.param.free])
         assert np.linalg.norm(starts[i] - z_end) < 0.05 * np.linalg.norm(z0 - z_end), i
+
+
+@pytest.mark.parametrize("kind", ["cases", "residuals"])
+def test_taylor_starts_reach_the_same_refits(homoscedastic, kind, monkeypatch):
+    """With the Taylor starts (fitting._taylor_start), every refit ends where the refit from one Gauss-Newton
+    step ends (the path without the Taylor model, ``TAYLOR_STARTS = False``), to the refits' tolerance."""
+    import fitting._bootstrap as fb
+
+    imp, res = homoscedastic
+    taylor = fitting.bootstrap(imp, n=100, kind=kind, result=res, fix={"k_p": 1.2}, seed=7)
+    monkeypatch.setattr(fb, "TAYLOR_STARTS", False)
+    plain = fitting.bootstrap(imp, n=100, kind=kind, result=res, fix={"k_p": 1.2}, seed=7)
+    assert taylor.converged_fraction == plain.converged_fraction == 1.0
+    for k in MODULI:
+        np.testing.assert_allclose(taylor.samples[k], plain.samples[k], rtol=1e-8, err_msg=k)
+
+
+def test_on_many_rows_most_refits_pass_the_xtol_test_at_their_taylor_start(monkeypatch):
+    """1000 impacts with 1 % noise (the benchmark's case): the resamples' spread is small, the cubic model's
+    error (its fourth order) smaller than the refits' xtol, and at least 90 of 100 refits converge after one
+    evaluation of the model, at their start; the rest go on in a second round."""
+    import fitting._bootstrap as fb
+
+    imp = with_sigma_noise(1000, 11, 12)
+    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    b = fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3)
+    assert b.converged_fraction == 1.0
+    assert b.diagnostics["refits_in_second_round"] <= 10, b.diagnostics
+    monkeypatch.setattr(fb, "TAYLOR_STARTS", False)
+    assert fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3).diagnostics == {
+        "refits_in_second_round": 0}  # one round: every refit runs to its end in it

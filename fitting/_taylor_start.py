@@ -1,0 +1,229 @@
+"""Bootstrap refit starts from a third-order Taylor model of the weighted residuals at the point estimate.
+
+A refit minimises sum_c w_c r_c(z)^2 over the cells c (row, observable) of its resample, with weights w (a
+row's count, cases bootstrap) or its own observations (residuals bootstrap). Around the point estimate z0
+each cell's residual is expanded to third order in d = z - z0:
+
+    r_c(z0 + d) ~ sum_|a|<=3 p_ca d^a,   p_ca = D^a r_c(z0) / a!,
+
+with the second and third derivatives from central differences of J at 1 + 2k + 2k(k-1) points (``stencil``),
+evaluated once for all refits by the fit's own evaluation program. The square of that cubic is a polynomial
+of degree 6 in d whose coefficients are linear in the weights (``squared``): a resample's polynomial is one
+product of its moments with the cells' coefficients (``TaylorStarts.surrogate``), and two Newton iterations
+on it (``minimise``) take about a millisecond for 100 refits. Its minimum is the refit's optimum up to the
+cubic's error, O(|d|^4).
+
+On the 1000 rows of ``benchmarks/bench_bootstrap.py`` (|d| ~ 1e-3-6e-3) the starts lay 3e-10 (median) to
+3.6e-9 from the refits' optima, against 6e-6 to 9e-5 for one Gauss-Newton step (the refits' xtol bound there:
+2.4e-9), and 97-98 % of the refits passed the xtol test after one evaluation of the model. Truncating the
+square at degree 4 instead left them 8e-8 (median) to 4e-5 away. On 200 rows without sigma columns (|d| up to
+0.06) the starts lay 3e-6 (median) from the optima: there they save a pass or two, not the whole refit
+(``fitting._bootstrap._refit_all``).
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+
+def monomials(k: int, degree: int) -> np.ndarray:
+    """Exponents (n, k) of the monomials of total degree <= degree in k variables, by degree."""
+    out = []
+    for d in range(degree + 1):
+        for combo in itertools.combinations_with_replacement(range(k), d):
+            out.append(np.bincount(np.asarray(combo, int), minlength=k))
+    return np.asarray(out, int).reshape(-1, k)
+
+
+def stencil(z0, h: float) -> np.ndarray:
+    """The points (1 + 2k + 2k(k-1), k) at which J gives the second and third derivatives at z0: z0, z0 +- h e_j,
+    and z0 + h (+-e_j +- e_l) for j < l (``derivatives``)."""
+    z0 = np.asarray(z0, float)
+    k = z0.shape[0]
+    eye = np.eye(k)
+    pts = [np.zeros(k)] + [s * eye[j] for j in range(k) for s in (1.0, -1.0)]
+    for j, l in itertools.combinations(range(k), 2):
+        pts += [sj * eye[j] + sl * eye[l] for sj in (1.0, -1.0) for sl in (1.0, -1.0)]
+    return z0[None] + h * np.asarray(pts)
+
+
+def derivatives(JT, h: float):
+    """Second (cells, k, k) and third (cells, k, k, k) derivatives of every cell at z0 from JT (P, k, cells), the
+    residuals' Jacobian (transposed) at the ``stencil`` points; errors O(h^2) and O(eps / h^2)."""
+    P, k, cells = JT.shape
+    J0, plus, minus = JT[0], JT[1:2 * k + 1:2], JT[2:2 * k + 1:2]
+    K = np.transpose(plus - minus, (2, 0, 1)) / (2.0 * h)  # K[c, j, l] = d_j J_l
+    K = 0.5 * (K + np.transpose(K, (0, 2, 1)))
+    T = np.zeros((cells, k, k, k))
+    diag = np.transpose(plus - 2.0 * J0[None] + minus, (2, 0, 1)) / (h * h)  # d_j d_j J_l
+    for j in range(k):
+        T[:, j, j, :] = diag[:, j]
+    i = 2 * k + 1
+    for j, l in itertools.combinations(range(k), 2):
+        pp, pm, mp, mm = JT[i:i + 4]
+        mixed = ((pp - pm - mp + mm) / (4.0 * h * h)).T  # d_j d_l J_m, (cells, k)
+        T[:, j, l, :] = T[:, l, j, :] = mixed
+        i += 4
+    perms = itertools.permutations(range(1, 4))
+    T = sum(np.transpose(T, (0,) + p) for p in perms) / 6.0  # symmetric in all three derivative indices
+    return K, T
+
+
+def taylor_coefficients(r, JT0, K, T, exponents) -> np.ndarray:
+    """p (cells, n3): the coefficient D^a r / a! of each monomial a of ``exponents`` (degree <= 3), from r
+    (cells,), J^T (k, cells), K and T (``derivatives``)."""
+    cols = []
+    for a in exponents:
+        idx = np.repeat(np.arange(a.size), a)
+        fact = math.prod(math.factorial(int(x)) for x in a)
+        if idx.size == 0:
+            cols.append(r)
+        elif idx.size == 1:
+            cols.append(JT0[idx[0]])
+        elif idx.size == 2:
+            cols.append(K[:, idx[0], idx[1]] / fact)
+        else:
+            cols.append(T[:, idx[0], idx[1], idx[2]] / fact)
+    return np.stack(cols, axis=1)
+
+
+# the most coefficients (cells x monomials of degree <= 6) the model holds: 134 MB in float64; a larger problem
+# starts its refits one Gauss-Newton step from the point estimate instead (``fitting.bootstrap``)
+MAX_ENTRIES = 2**24
+
+
+def squared(p, k: int):
+    """The coefficients (cells, n6) over ``monomials(k, 6)`` of the square of each cell's cubic model p (cells,
+    n3) (``taylor_coefficients``)."""
+    e3, e6 = monomials(k, 3), monomials(k, 6)
+    index = {tuple(a): i for i, a in enumerate(e6)}
+    pT = np.ascontiguousarray(p.T)  # (n3, cells): each product below runs over contiguous rows
+    phiT = np.zeros((len(e6), p.shape[0]))
+    for i, a in enumerate(e3):
+        phiT[index[tuple(2 * a)]] += pT[i] * pT[i]
+        for j in range(i + 1, len(e3)):
+            phiT[index[tuple(a + e3[j])]] += 2.0 * pT[i] * pT[j]  # p_i p_j and p_j p_i
+    return phiT.T
+
+
+class TaylorStarts:
+    """The refits' starts from the cubic model of every cell at z0 (k,): r0 (cells,), the residuals at z0, JT
+    (P, k, cells), their Jacobian at the ``stencil`` points of step h, keep (n_obs, n), the observed cells."""
+
+    def __init__(self, z0, r0, JT, h: float, keep):
+        k = z0.shape[0]
+        K, T = derivatives(JT, h)
+        self.p = taylor_coefficients(r0, JT[0], K, T, monomials(k, 3))
+        phi = squared(self.p, k)
+        self.per_row = phi.reshape(keep.shape + phi.shape[1:]).sum(axis=0)  # (n, n6): a row's cells together
+        self.total = self.per_row.sum(axis=0)
+        self.z0, self.r0, self.keep = z0, r0, np.asarray(keep).reshape(-1)
+        self._surrogates = {}
+
+    @staticmethod
+    def fits(n_cells: int, k: int) -> bool:
+        """Whether the model of n_cells cells in k slots stays within MAX_ENTRIES coefficients."""
+        return n_cells * math.comb(k + 6, 6) <= MAX_ENTRIES
+
+    def surrogate(self, kind: str) -> dict:
+        """What ``refined_starts`` needs besides a resample's moments: z0, and the polynomial of a resample with
+        moments w, offset + w @ matrix (whose columns are the first of offset's). Cases (w: row counts, (n,)): the rows' squared models summed with
+        their counts. Residuals (w: the resample's weighted residuals at z0, (cells,)): the squared model with
+        each cell's constant shifted from r0 to w."""
+        if kind not in self._surrogates:
+            if kind == "cases":
+                self._surrogates[kind] = {"z0": self.z0, "offset": np.zeros(self.per_row.shape[1]),
+                                          "matrix": self.per_row}
+            else:
+                offset = self.total.copy()
+                offset[:self.p.shape[1]] -= 2.0 * self.r0 @ self.p
+                self._surrogates[kind] = {"z0": self.z0, "offset": offset, "matrix": 2.0 * self.p}
+        return self._surrogates[kind]
+
+    def moments(self, counts=None, obs=None, pred=None, scale=None):
+        """The moments (b, n) of cases resamples with row counts (b, n), or (b, cells) of residuals resamples
+        with observations obs (b, n_obs, n): their weighted residuals at z0 (``surrogate``)."""
+        if counts is not None:
+            return counts.astype(float)
+        with np.errstate(all="ignore"):
+            r = np.nan_to_num((pred[None] - obs) / scale[None]).reshape(obs.shape[0], -1)
+        return np.where(self.keep[None], r, 0.0)
+
+
+def refined_starts(surrogate, moments, z_start, radius: float, xp=jnp):
+    """Each refit's start (b, k): the minimum of its polynomial (``TaylorStarts.surrogate``) by Newton's method
+    from z_start (b, k), or z_start where Newton fails (``minimise``). xp: the array module."""
+    z0, offset = surrogate["z0"], surrogate["offset"]
+    w = moments @ surrogate["matrix"]  # the residuals' matrix holds the cubic's coefficients alone: the rest are 0
+    coef = offset[None] + xp.pad(w, ((0, 0), (0, offset.shape[0] - w.shape[1])))
+    return z0[None] + minimise(coef, z_start - z0[None], z0.shape[0], radius, xp=xp)
+
+
+@functools.lru_cache(maxsize=None)
+def derivative_tables(k: int):
+    """Gathers that give the coefficients of a polynomial's first and second derivatives from its own, over
+    ``monomials(k, 6)``: for the first, per slot a, the source monomial of each monomial b of degree <= 5
+    (index of b + e_a) and its factor (b_a + 1), (k, n5) each; for the second, per pair (a, c), those of each
+    monomial of degree <= 4, (k, k, n4) each."""
+    e6 = monomials(k, 6)
+    index = {tuple(a): i for i, a in enumerate(e6)}
+    n5, n4 = math.comb(k + 5, 5), math.comb(k + 4, 4)
+    eye = np.eye(k, dtype=int)
+    src1 = np.array([[index[tuple(b + eye[a])] for b in e6[:n5]] for a in range(k)])
+    fac1 = np.array([[b[a] + 1 for b in e6[:n5]] for a in range(k)], float)
+    src2 = np.array([[[index[tuple(b + eye[a] + eye[c])] for b in e6[:n4]] for c in range(k)] for a in range(k)])
+    fac2 = np.array([[[(b[a] + 1 + (a == c)) * (b[c] + 1) if a != c else (b[a] + 2) * (b[a] + 1)
+                       for b in e6[:n4]] for c in range(k)] for a in range(k)], float)
+    return src1, fac1, src2, fac2
+
+
+def minimise(coef, d0, k: int, radius: float, iterations: int = 2, xp=jnp):
+    """Newton's method on the polynomials coef (B, n6) over ``monomials(k, 6)`` from d0 (B, k); two iterations
+    take a start one Gauss-Newton step from the point estimate (about |d|^2 from the minimum) to the rounding
+    floor. A refit whose Newton point is not finite, is farther than ``radius`` from the point estimate, or has
+    a larger gradient than d0 keeps d0. xp: the array module."""
+    src1, fac1, src2, fac2 = derivative_tables(k)
+    D1, D2 = coef[:, src1] * fac1[None], coef[:, src2] * fac2[None]  # (B, k, n5), (B, k, k, n4)
+    e5, n4 = monomials(k, 5), src2.shape[2]
+    cols = np.arange(k)[None, :]
+
+    def gradient(d):
+        powers = d[:, :, None] ** xp.arange(6, dtype=d.dtype)[None, None, :]  # (B, k, 6)
+        m = xp.prod(powers[:, cols, e5], axis=-1)  # (B, n5): the monomials of degree <= 5 at d
+        return xp.einsum("bkn,bn->bk", D1, m), m
+
+    d, g0 = d0, None
+    with np.errstate(all="ignore"):  # numpy: the same inf and NaN arithmetic as jax, without warnings
+        for _ in range(iterations):
+            g, m = gradient(d)
+            g0 = g if g0 is None else g0
+            d = d - solve_symmetric(xp.einsum("bkln,bn->bkl", D2, m[:, :n4]), g, xp)
+        g = gradient(d)[0]
+        ok = (xp.all(xp.isfinite(d), axis=1) & (xp.linalg.norm(d, axis=1) <= radius)
+              & (xp.linalg.norm(g, axis=1) <= xp.linalg.norm(g0, axis=1)))
+    return xp.where(ok[:, None], d, d0)
+
+
+def solve_symmetric(H, g, xp=jnp):
+    """x = H^-1 g for symmetric positive definite H (B, k, k), g (B, k), by an unrolled LDL^T factorisation: a few
+    dozen element-wise operations over the batch, which XLA fuses (a batched eigh on 100 4x4 matrices took
+    most of the start's time on XLA:CPU). Not finite where H is singular (``minimise`` then keeps its start)."""
+    k = H.shape[-1]
+    L = [[None] * k for _ in range(k)]
+    D = [None] * k
+    for j in range(k):
+        D[j] = H[:, j, j] - sum(L[j][i] * L[j][i] * D[i] for i in range(j))
+        for r in range(j + 1, k):
+            L[r][j] = (H[:, r, j] - sum(L[r][i] * L[j][i] * D[i] for i in range(j))) / D[j]
+    y = [None] * k
+    for j in range(k):  # L y = g
+        y[j] = g[:, j] - sum(L[j][i] * y[i] for i in range(j))
+    x = [None] * k
+    for j in reversed(range(k)):  # D L^T x = y
+        x[j] = y[j] / D[j] - sum(L[i][j] * x[i] for i in range(j + 1, k))
+    return xp.stack(x, axis=1)
