@@ -132,9 +132,9 @@ class TaylorStarts:
 
     def surrogate(self, kind: str) -> dict:
         """What ``refined_starts`` needs besides a resample's moments: z0, and the polynomial of a resample with
-        moments w, offset + w @ matrix (whose columns are the first of offset's). Cases (w: row counts, (n,)): the rows' squared models summed with
-        their counts. Residuals (w: the resample's weighted residuals at z0, (cells,)): the squared model with
-        each cell's constant shifted from r0 to w."""
+        moments w, offset + w @ matrix (whose columns are the first of offset's). Cases (w: row counts, (n,)):
+        the rows' squared models summed with their counts. Residuals (w: the resample's weighted residuals at
+        z0, (cells,)): the squared model with each cell's constant shifted from r0 to w."""
         if kind not in self._surrogates:
             if kind == "cases":
                 self._surrogates[kind] = {"z0": self.z0, "offset": np.zeros(self.per_row.shape[1]),
