@@ -31,13 +31,16 @@ import jax.numpy as jnp
 import numpy as np
 
 
+@functools.lru_cache(maxsize=None)
 def monomials(k: int, degree: int) -> np.ndarray:
-    """Exponents (n, k) of the monomials of total degree <= degree in k variables, by degree."""
+    """Exponents (n, k) of the monomials of total degree <= degree in k variables, by degree (cached: read-only)."""
     out = []
     for d in range(degree + 1):
         for combo in itertools.combinations_with_replacement(range(k), d):
             out.append(np.bincount(np.asarray(combo, int), minlength=k))
-    return np.asarray(out, int).reshape(-1, k)
+    e = np.asarray(out, int).reshape(-1, k)
+    e.flags.writeable = False
+    return e
 
 
 def stencil(z0, h: float) -> np.ndarray:
