@@ -295,8 +295,7 @@ def _chunk(kind, data, lin, taylor, z0, rng, b, m):
     if taylor is not None:
         moments = taylor.moments(counts=counts) if kind == "cases" else taylor.moments(obs=batch["obs"], pred=pred,
                                                                                         scale=scale)
-        batch["start"] = _taylor_start.refined_starts(taylor.surrogate(kind), moments, batch["start"], START_RADIUS,
-                                                      xp=np)
+        batch["start"] = _taylor_start.refined_starts(taylor.surrogate(kind), moments, batch["start"], START_RADIUS)
     return {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}, taylor is not None
 
 

@@ -10,7 +10,7 @@ with the second and third derivatives from central differences of J at 1 + 2k + 
 evaluated once for all refits by the fit's own evaluation program. The square of that cubic is a polynomial
 of degree 6 in d whose coefficients are linear in the weights (``squared``): a resample's polynomial is one
 product of its moments with the cells' coefficients (``TaylorStarts.surrogate``), and two Newton iterations
-on it (``minimise``) take about a millisecond for 100 refits. Its minimum is the refit's optimum up to the
+on it (``minimise``) take about 1.5 ms for 100 refits, on the host. Its minimum is the refit's optimum up to the
 cubic's error, O(|d|^4).
 
 On the 1000 rows of ``benchmarks/bench_bootstrap.py`` (|d| ~ 1e-3-6e-3) the starts lay 3e-10 (median) to
@@ -27,8 +27,9 @@ import functools
 import itertools
 import math
 
-import jax.numpy as jnp
 import numpy as np
+
+from ._lm import _gauss_newton
 
 
 @functools.lru_cache(maxsize=None)
@@ -58,7 +59,7 @@ def stencil(z0, h: float) -> np.ndarray:
 def derivatives(JT, h: float):
     """Second (cells, k, k) and third (cells, k, k, k) derivatives of every cell at z0 from JT (P, k, cells), the
     residuals' Jacobian (transposed) at the ``stencil`` points; errors O(h^2) and O(eps / h^2)."""
-    P, k, cells = JT.shape
+    _, k, cells = JT.shape
     J0, plus, minus = JT[0], JT[1:2 * k + 1:2], JT[2:2 * k + 1:2]
     K = np.transpose(plus - minus, (2, 0, 1)) / (2.0 * h)  # K[c, j, l] = d_j J_l
     K = 0.5 * (K + np.transpose(K, (0, 2, 1)))
@@ -158,13 +159,13 @@ class TaylorStarts:
         return np.where(self.keep[None], r, 0.0)
 
 
-def refined_starts(surrogate, moments, z_start, radius: float, xp=jnp):
+def refined_starts(surrogate, moments, z_start, radius: float):
     """Each refit's start (b, k): the minimum of its polynomial (``TaylorStarts.surrogate``) by Newton's method
-    from z_start (b, k), or z_start where Newton fails (``minimise``). xp: the array module."""
+    from z_start (b, k), or z_start where Newton fails (``minimise``)."""
     z0, offset = surrogate["z0"], surrogate["offset"]
     w = moments @ surrogate["matrix"]  # the residuals' matrix holds the cubic's coefficients alone: the rest are 0
-    coef = offset[None] + xp.pad(w, ((0, 0), (0, offset.shape[0] - w.shape[1])))
-    return z0[None] + minimise(coef, z_start - z0[None], z0.shape[0], radius, xp=xp)
+    coef = offset[None] + np.pad(w, ((0, 0), (0, offset.shape[0] - w.shape[1])))
+    return z0[None] + minimise(coef, z_start - z0[None], z0.shape[0], radius)
 
 
 @functools.lru_cache(maxsize=None)
@@ -185,48 +186,30 @@ def derivative_tables(k: int):
     return src1, fac1, src2, fac2
 
 
-def minimise(coef, d0, k: int, radius: float, iterations: int = 2, xp=jnp):
+def minimise(coef, d0, k: int, radius: float, iterations: int = 2) -> np.ndarray:
     """Newton's method on the polynomials coef (B, n6) over ``monomials(k, 6)`` from d0 (B, k); two iterations
     take a start one Gauss-Newton step from the point estimate (about |d|^2 from the minimum) to the rounding
-    floor. A refit whose Newton point is not finite, is farther than ``radius`` from the point estimate, or has
-    a larger gradient than d0 keeps d0. xp: the array module."""
+    floor. Each step is the refits' own (``fitting._lm._gauss_newton``: directions with an eigenvalue below
+    1e-12 of the largest are left alone). A refit whose Newton point is not finite, is farther than ``radius``
+    from the point estimate, or has a larger gradient than d0 keeps d0."""
     src1, fac1, src2, fac2 = derivative_tables(k)
     D1, D2 = coef[:, src1] * fac1[None], coef[:, src2] * fac2[None]  # (B, k, n5), (B, k, k, n4)
     e5, n4 = monomials(k, 5), src2.shape[2]
     cols = np.arange(k)[None, :]
 
     def gradient(d):
-        powers = d[:, :, None] ** xp.arange(6, dtype=d.dtype)[None, None, :]  # (B, k, 6)
-        m = xp.prod(powers[:, cols, e5], axis=-1)  # (B, n5): the monomials of degree <= 5 at d
-        return xp.einsum("bkn,bn->bk", D1, m), m
+        powers = d[:, :, None] ** np.arange(6)[None, None, :]  # (B, k, 6)
+        m = np.prod(powers[:, cols, e5], axis=-1)  # (B, n5): the monomials of degree <= 5 at d
+        return np.einsum("bkn,bn->bk", D1, m), m
 
     d, g0 = d0, None
-    with np.errstate(all="ignore"):  # numpy: the same inf and NaN arithmetic as jax, without warnings
+    with np.errstate(all="ignore"):  # a failed start is caught below, without warnings
         for _ in range(iterations):
             g, m = gradient(d)
             g0 = g if g0 is None else g0
-            d = d - solve_symmetric(xp.einsum("bkln,bn->bkl", D2, m[:, :n4]), g, xp)
+            _, V, _, _, step = _gauss_newton(np.einsum("bkln,bn->bkl", D2, m[:, :n4]), g, np)
+            d = d + np.einsum("bkl,bl->bk", V, step)
         g = gradient(d)[0]
-        ok = (xp.all(xp.isfinite(d), axis=1) & (xp.linalg.norm(d, axis=1) <= radius)
-              & (xp.linalg.norm(g, axis=1) <= xp.linalg.norm(g0, axis=1)))
-    return xp.where(ok[:, None], d, d0)
-
-
-def solve_symmetric(H, g, xp=jnp):
-    """x = H^-1 g for symmetric positive definite H (B, k, k), g (B, k), by an unrolled LDL^T factorisation: a few
-    dozen element-wise operations over the batch, which XLA fuses (a batched eigh on 100 4x4 matrices took
-    most of the start's time on XLA:CPU). Not finite where H is singular (``minimise`` then keeps its start)."""
-    k = H.shape[-1]
-    L = [[None] * k for _ in range(k)]
-    D = [None] * k
-    for j in range(k):
-        D[j] = H[:, j, j] - sum(L[j][i] * L[j][i] * D[i] for i in range(j))
-        for r in range(j + 1, k):
-            L[r][j] = (H[:, r, j] - sum(L[r][i] * L[j][i] * D[i] for i in range(j))) / D[j]
-    y = [None] * k
-    for j in range(k):  # L y = g
-        y[j] = g[:, j] - sum(L[j][i] * y[i] for i in range(j))
-    x = [None] * k
-    for j in reversed(range(k)):  # D L^T x = y
-        x[j] = y[j] / D[j] - sum(L[i][j] * x[i] for i in range(j + 1, k))
-    return xp.stack(x, axis=1)
+        ok = (np.all(np.isfinite(d), axis=1) & (np.linalg.norm(d, axis=1) <= radius)
+              & (np.linalg.norm(g, axis=1) <= np.linalg.norm(g0, axis=1)))
+    return np.where(ok[:, None], d, d0)

@@ -1,14 +1,12 @@
 """The bootstrap's Taylor starts (fitting._taylor_start): the stencil's derivatives against jax's nested
 forward mode, the squared polynomial against the square of the cubic evaluated directly, Newton's minimum
-against scipy's least_squares on the same cubic residuals, the unrolled solve against numpy, and the starts
-against the refits' own optima."""
+against scipy's least_squares on the same cubic residuals."""
 
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from scipy.optimize import least_squares
 
 from fitting import _taylor_start as ts
@@ -72,8 +70,7 @@ def test_taylor_coefficients_give_the_cubic_taylor_polynomial_and_its_square():
         np.testing.assert_allclose(phi @ np.prod(d ** e6, axis=1), direct**2, rtol=1e-11, atol=1e-11)
 
 
-@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
-def test_newton_minimum_is_scipys_least_squares_on_the_cubic(xp):
+def test_newton_minimum_is_scipys_least_squares_on_the_cubic():
     """The minimum of sum_c w_c (cubic_c(d))^2 for three weightings, by Newton's method from one Gauss-Newton
     step, against scipy.optimize.least_squares on the cubic residuals sqrt(w) * cubic(d) (tight tolerances).
     These residuals are O(1) at the minimum, far more than a fit's, so Newton gets 8 iterations here instead
@@ -83,11 +80,9 @@ def test_newton_minimum_is_scipys_least_squares_on_the_cubic(xp):
     e3 = ts.monomials(K, 3)
     w = np.random.default_rng(2).integers(0, 3, (3, p.shape[0])).astype(float)
     gn = np.stack([Z0 - np.linalg.lstsq(np.sqrt(wi)[:, None] * J, np.sqrt(wi) * r, rcond=None)[0] for wi in w])
-    got = Z0 + np.asarray(ts.minimise(xp.asarray(w @ phi), xp.asarray(gn - Z0), K, 10.0, iterations=8, xp=xp))
-    sur = {"z0": Z0, "offset": np.zeros(phi.shape[1]), "matrix": phi}
-    wired = ts.refined_starts({k: xp.asarray(v) for k, v in sur.items()}, xp.asarray(w), xp.asarray(gn), 10.0, xp=xp)
-    two = Z0 + np.asarray(ts.minimise(xp.asarray(w @ phi), xp.asarray(gn - Z0), K, 10.0, xp=xp))
-    np.testing.assert_allclose(np.asarray(wired), two, rtol=1e-12)
+    got = Z0 + ts.minimise(w @ phi, gn - Z0, K, 10.0, iterations=8)
+    wired = ts.refined_starts({"z0": Z0, "offset": np.zeros(phi.shape[1]), "matrix": phi}, w, gn, 10.0)
+    np.testing.assert_allclose(wired, Z0 + ts.minimise(w @ phi, gn - Z0, K, 10.0), rtol=1e-12)
     for i, wi in enumerate(w):
         ref = least_squares(lambda d: np.sqrt(wi) * (p @ np.prod(d ** e3, axis=1)), gn[i] - Z0, xtol=1e-15,
                             ftol=1e-15, gtol=1e-15).x + Z0
@@ -100,15 +95,5 @@ def test_a_failed_newton_keeps_its_start():
     p, *_ = cubic_model()
     phi = ts.squared(p, K)
     d0 = np.full((1, K), 0.01)
-    np.testing.assert_array_equal(ts.minimise(phi[:1], d0, K, radius=1e-9, xp=np), d0)
+    np.testing.assert_array_equal(ts.minimise(phi[:1], d0, K, radius=1e-9), d0)
 
-
-@pytest.mark.parametrize("xp", [np, jnp], ids=["numpy", "jax"])
-def test_solve_symmetric_matches_numpy(xp):
-    rng = np.random.default_rng(3)
-    for k in (1, 4, 5):
-        B = rng.standard_normal((6, k, k))
-        H = B @ B.transpose(0, 2, 1) + 1e-3 * np.eye(k)
-        g = rng.standard_normal((6, k))
-        np.testing.assert_allclose(np.asarray(ts.solve_symmetric(xp.asarray(H), xp.asarray(g), xp)),
-                                   np.linalg.solve(H, g[..., None])[..., 0], rtol=1e-9)
