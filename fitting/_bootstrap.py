@@ -22,11 +22,12 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import threadpoolctl
 
 from viscoimpact_jax import _distributed
 
 from . import _lm, _taylor_start
-from ._programs import _parameters_jit, _residuals_at, evaluate_starts
+from ._programs import _parameters_jit, _residuals_at, evaluate_each
 from ._solvers import RESULTS, LevenbergMarquardt, _lm_solution
 from ._transforms import PARAMETERS
 
@@ -337,8 +338,7 @@ def _taylor_model(z0, problem, static):
     dtype = np.asarray(z0).dtype
     h = float(np.finfo(dtype).eps) ** 0.25  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
     Z = _taylor_start.stencil(np.asarray(z0, float), h).astype(dtype)
-    # one point per call: the shape of the fit's own local solve, whose program is then compiled already
-    ends = [evaluate_starts(Z[i:i + 1], problem.base, problem.data, **static)[1][:2] for i in range(Z.shape[0])]
+    ends = [out[1][:2] for out in evaluate_each(Z, problem.base, problem.data, **static)]
     r, JT = (tuple(np.concatenate(leaf) for leaf in zip(*parts)) for parts in zip(*ends))
     keep = np.asarray(problem.data["mask"]).reshape(-1)
     cells_r = np.concatenate([np.asarray(x, float) for x in r], axis=1)  # (P, n_obs * n)
@@ -346,6 +346,14 @@ def _taylor_model(z0, problem, static):
     cells_r = np.where(keep[None], np.nan_to_num(cells_r, posinf=0.0, neginf=0.0), 0.0)
     cells_J = np.where(keep[None, None], np.nan_to_num(cells_J, posinf=0.0, neginf=0.0), 0.0)
     return _taylor_start.TaylorStarts(np.asarray(z0, float), cells_r[0], cells_J, h, np.asarray(problem.data["mask"]))
+
+
+def _blas_on_one_thread():
+    """A context in which numpy's BLAS runs on one thread (threadpoolctl). The host builds each chunk's starts
+    (matrix products of the resamples' counts) while the device runs the previous chunk on the same cores: a
+    multithreaded BLAS's threads then wait for work by spinning, and take those cores from the refits
+    (``benchmarks/bench_bootstrap.py``: docs/fitting.md, "Cost")."""
+    return threadpoolctl.threadpool_limits(1, user_api="blas")
 
 
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
@@ -386,13 +394,15 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     lin = _linearization(res, problem)
     use_taylor = TAYLOR_STARTS and lin is not None and _taylor_start.TaylorStarts.fits(problem.data["mask"].size,
                                                                                        z0.shape[0])
-    taylor = _taylor_model(z0, problem, static) if use_taylor else None
-    calls = _Calls(problem, static, z0.dtype, tol, max_steps, xtol)
-    n_rows = problem.data["mask"].shape[1]
-    m = slots_for(n_rows)
-    data = (problem.data, pred, r, np.asarray(problem.data["scale"]))
-    chunks = (_chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m) for i in range(0, n, calls.size))
-    code, params, left = _refit_all(calls, chunks, max_steps)
+    with _blas_on_one_thread():
+        taylor = _taylor_model(z0, problem, static) if use_taylor else None
+        calls = _Calls(problem, static, z0.dtype, tol, max_steps, xtol)
+        n_rows = problem.data["mask"].shape[1]
+        m = slots_for(n_rows)
+        data = (problem.data, pred, r, np.asarray(problem.data["scale"]))
+        chunks = (_chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m)
+                  for i in range(0, n, calls.size))
+        code, params, left = _refit_all(calls, chunks, max_steps)
     ok = RESULTS.converged(code)
     samples = {k: params[k][ok] for k in PARAMETERS if k in res.parameters}
     return summarise(samples, f"bootstrap-{kind}", n, float(ok.mean()), {"refits_in_second_round": left})

@@ -93,6 +93,14 @@ def evaluate_starts(Z, base, data, *, observables, method, param):
                                                    param=param))
 
 
+def evaluate_each(Z, base, data, *, observables, method, param):
+    """``evaluate_starts`` at each row of Z (S, k) in a call of its own: the shape of the fit's local solve, one
+    start, whose program is then compiled already. The calls are dispatched together and fetched at the end."""
+    calls = [_evaluate_starts_program(Z[i:i + 1], base, data, observables=observables, method=method, param=param)
+             for i in range(Z.shape[0])]
+    return jax.device_get(calls)
+
+
 def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param, optimizer, max_steps, progress,
                  quick_compile=None, first_evaluation=None, with_evaluation=False):
     """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution). With

@@ -6,8 +6,8 @@ each cell's residual is expanded to third order in d = z - z0:
 
     r_c(z0 + d) ~ sum_|a|<=3 p_ca d^a,   p_ca = D^a r_c(z0) / a!,
 
-with the second and third derivatives from central differences of J at 1 + 2k + 2k(k-1) points (``stencil``),
-evaluated once for all refits by the fit's own evaluation program. The square of that cubic is a polynomial
+with the second and third derivatives from central differences of J at 1 + 2k + 2 len(mixed_pairs(k)) points
+(``stencil``: 13 for k = 4), evaluated once for all refits by the fit's own evaluation program. The square of that cubic is a polynomial
 of degree 6 in d whose coefficients are linear in the weights (``squared``): a resample's polynomial is one
 product of its moments with the cells' coefficients (``TaylorStarts.surrogate``), and two Newton iterations
 on it (``minimise``) take about 1.5 ms for 100 refits, on the host. Its minimum is the refit's optimum up to the
@@ -44,37 +44,49 @@ def monomials(k: int, degree: int) -> np.ndarray:
     return e
 
 
+def mixed_pairs(k: int) -> list:
+    """The slot pairs (j, l) whose mixed points the stencil holds: every pair within each half of the slots (the
+    first k // 2, the rest). Any three distinct slots put two in the same half, so each third derivative with
+    three distinct indices, d_j d_l J_m, has a pair among them; one with a repeated index comes from the
+    points on the axes (``derivatives``)."""
+    halves = (range(k // 2), range(k // 2, k))
+    return [pair for half in halves for pair in itertools.combinations(half, 2)]
+
+
 def stencil(z0, h: float) -> np.ndarray:
-    """The points (1 + 2k + 2k(k-1), k) at which J gives the second and third derivatives at z0: z0, z0 +- h e_j,
-    and z0 + h (+-e_j +- e_l) for j < l (``derivatives``)."""
+    """The points (1 + 2k + 2 len(mixed_pairs(k)), k) at which J gives the second and third derivatives at z0:
+    z0, z0 +- h e_j, and z0 +- h (e_j + e_l) for the ``mixed_pairs`` (13 points for k = 4, 19 for k = 5)."""
     z0 = np.asarray(z0, float)
     k = z0.shape[0]
     eye = np.eye(k)
     pts = [np.zeros(k)] + [s * eye[j] for j in range(k) for s in (1.0, -1.0)]
-    for j, l in itertools.combinations(range(k), 2):
-        pts += [sj * eye[j] + sl * eye[l] for sj in (1.0, -1.0) for sl in (1.0, -1.0)]
+    pts += [s * (eye[j] + eye[l]) for j, l in mixed_pairs(k) for s in (1.0, -1.0)]
     return z0[None] + h * np.asarray(pts)
 
 
 def derivatives(JT, h: float):
     """Second (cells, k, k) and third (cells, k, k, k) derivatives of every cell at z0 from JT (P, k, cells), the
-    residuals' Jacobian (transposed) at the ``stencil`` points; errors O(h^2) and O(eps / h^2)."""
+    residuals' Jacobian (transposed) at the ``stencil`` points; errors O(h^2) and O(eps / h^2).
+
+    With S_u = J(z0 + h u) + J(z0 - h u) - 2 J(z0) = h^2 D_u^2 J + O(h^4): d_j d_j J = S_(e_j) / h^2, and
+    d_j d_l J = (S_(e_j + e_l) - S_(e_j) - S_(e_l)) / (2 h^2)."""
     _, k, cells = JT.shape
     J0, plus, minus = JT[0], JT[1:2 * k + 1:2], JT[2:2 * k + 1:2]
     K = np.transpose(plus - minus, (2, 0, 1)) / (2.0 * h)  # K[c, j, l] = d_j J_l
     K = 0.5 * (K + np.transpose(K, (0, 2, 1)))
-    T = np.zeros((cells, k, k, k))
-    diag = np.transpose(plus - 2.0 * J0[None] + minus, (2, 0, 1)) / (h * h)  # d_j d_j J_l
-    for j in range(k):
-        T[:, j, j, :] = diag[:, j]
+    S = plus + minus - 2.0 * J0[None]  # (k, k, cells): S_(e_j), for every J_m
+    T = np.full((cells, k, k, k), np.nan)
+    for j in range(k):  # every third derivative with a repeated index: d_j d_j J_m and its permutations
+        for m in range(k):
+            T[:, j, j, m] = T[:, j, m, j] = T[:, m, j, j] = S[j, m] / (h * h)
     i = 2 * k + 1
-    for j, l in itertools.combinations(range(k), 2):
-        pp, pm, mp, mm = JT[i:i + 4]
-        mixed = ((pp - pm - mp + mm) / (4.0 * h * h)).T  # d_j d_l J_m, (cells, k)
-        T[:, j, l, :] = T[:, l, j, :] = mixed
-        i += 4
-    perms = itertools.permutations(range(1, 4))
-    T = sum(np.transpose(T, (0,) + p) for p in perms) / 6.0  # symmetric in all three derivative indices
+    for j, l in mixed_pairs(k):
+        mixed = (JT[i] + JT[i + 1] - 2.0 * J0 - S[j] - S[l]) / (2.0 * h * h)  # d_j d_l J_m, (k, cells)
+        for m in range(k):
+            if m not in (j, l):
+                for a, b, c in itertools.permutations((j, l, m)):
+                    T[:, a, b, c] = mixed[m]
+        i += 2
     return K, T
 
 

@@ -2,6 +2,7 @@
 forward mode, the squared polynomial against the square of the cubic evaluated directly, Newton's minimum
 against scipy's least_squares on the same cubic residuals."""
 
+import itertools
 import math
 
 import jax
@@ -40,13 +41,38 @@ def test_stencil_derivatives_match_nested_forward_mode():
     twice and three times: within O(h^2) (h = eps^(1/4) = 1.2e-4 in float64)."""
     h = float(np.finfo(float).eps) ** 0.25
     Z = ts.stencil(Z0, h)
-    assert Z.shape == (1 + 2 * K + 2 * K * (K - 1), K)
+    assert Z.shape == (1 + 2 * K + 2 * len(ts.mixed_pairs(K)), K) == (13, K)
     JT = np.stack([np.asarray(jax.jacfwd(residuals)(jnp.asarray(z))).T for z in Z])  # (P, k, cells)
     Kd, Td = ts.derivatives(JT, h)
     K_ref = np.asarray(jax.jacfwd(jax.jacfwd(residuals))(jnp.asarray(Z0)))
     T_ref = np.asarray(jax.jacfwd(jax.jacfwd(jax.jacfwd(residuals)))(jnp.asarray(Z0)))
     np.testing.assert_allclose(Kd, K_ref, atol=1e-7 * np.abs(K_ref).max())
     np.testing.assert_allclose(Td, T_ref, atol=1e-6 * np.abs(T_ref).max())
+
+
+def test_mixed_pairs_reach_every_third_derivative_with_distinct_indices():
+    for k in range(1, 7):
+        pairs = set(ts.mixed_pairs(k))
+        assert all({(a, b), (a, c), (b, c)} & pairs for a, b, c in itertools.combinations(range(k), 3))
+
+
+def test_stencil_derivatives_for_other_slot_counts():
+    """As above for k = 2, 3 and 5 free slots (the stencil's halves differ in size)."""
+    h = float(np.finfo(float).eps) ** 0.25
+    for k in (2, 3, 5):
+        A_k = np.random.default_rng(k).standard_normal((20, k))
+
+        def res_k(z):
+            u = jnp.asarray(A_k) @ z
+            return jnp.exp(u / 4) + jnp.sin(u) - 1.5
+
+        z0 = np.linspace(-0.3, 0.4, k)
+        JT = np.asarray(jax.vmap(jax.jacfwd(res_k))(jnp.asarray(ts.stencil(z0, h)))).transpose(0, 2, 1)
+        Kd, Td = ts.derivatives(JT, h)
+        K_ref = np.asarray(jax.jit(jax.jacfwd(jax.jacfwd(res_k)))(jnp.asarray(z0)))
+        T_ref = np.asarray(jax.jit(jax.jacfwd(jax.jacfwd(jax.jacfwd(res_k))))(jnp.asarray(z0)))
+        np.testing.assert_allclose(Kd, K_ref, atol=1e-7 * np.abs(K_ref).max())
+        np.testing.assert_allclose(Td, T_ref, atol=1e-6 * np.abs(T_ref).max())
 
 
 def cubic_model():
