@@ -2,7 +2,9 @@
 
 - fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt program, from
   the Taylor starts (fitting._taylor_start), and without them (every refit one Gauss-Newton step from the point
-  estimate, in one round: ``fitting._bootstrap.TAYLOR_STARTS = False``), each the median of --repeat seeds;
+  estimate, in one round: ``fitting._bootstrap.TAYLOR_STARTS = False``), and with numpy's BLAS threads left as
+  they are (``fitting._bootstrap.BLAS_THREADS = None``; the default runs it on one thread), each the median of
+  --repeat seeds;
 - the baseline, in the same run: a loop of scipy.optimize.least_squares refits (trf, 2-point finite
   differences) on the numpy closed form (benchmarks/numpy_model.py), each from the same point estimate and
   with the same convergence test (--xtol on the relative step, default 1e-10; ftol and gtol off), on the same resampled
@@ -87,8 +89,8 @@ def main(argv=None):
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
     runs = {}
-    for taylor in (True, False):  # with the Taylor starts (the default), and from one Gauss-Newton step
-        fb.TAYLOR_STARTS = taylor
+    variants = {"default": (True, 1), "gauss-newton": (False, 1), "blas": (True, None)}
+    for name, (fb.TAYLOR_STARTS, fb.BLAS_THREADS) in variants.items():
         t0 = time.perf_counter()
         fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0, xtol=args.xtol)
         first = time.perf_counter() - t0
@@ -97,27 +99,31 @@ def main(argv=None):
             t0 = time.perf_counter()
             b = fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=seed, xtol=args.xtol)
             times.append(time.perf_counter() - t0)
-        runs[taylor] = (first, times, b, b.diagnostics["refits_in_second_round"])
-    fb.TAYLOR_STARTS = True
+        runs[name] = (first, times, b, b.diagnostics["refits_in_second_round"])
+    fb.TAYLOR_STARTS, fb.BLAS_THREADS = variants["default"]
     sp_s, sp_E = scipy_refits(sc, obs, sig, res.parameters, args.scipy_refits, seed=1, xtol=args.xtol)
     sp_total = sp_s * args.n / args.scipy_refits
     print(f"{args.n_rows} rows, 4 observables, 4 free parameters (k_p fixed), closed form, float64, "
           f"{os.cpu_count()} cores, xtol = {args.xtol:g} for every refit; run: median of {args.repeat} seeds\n")
     print("| job | compile [s] | run [s], median (range) | note |")
     print("|---|---|---|---|")
-    for taylor, label in ((True, "Taylor starts (default)"), (False, "one Gauss-Newton step, one round")):
-        first, times, b, left = runs[taylor]
+    labels = {"default": "Taylor starts (default)", "gauss-newton": "one Gauss-Newton step, one round",
+              "blas": "Taylor starts, numpy's BLAS threads left as they are"}
+    for name, label in labels.items():
+        first, times, b, left = runs[name]
         run = float(np.median(times))
         print(f"| fitting.bootstrap(n={args.n}, cases), {label} | {first - run:.2f} | {run:.3f} "
               f"({min(times):.3f}-{max(times):.3f}) | converged {100 * b.converged_fraction:.1f} %, std E' = "
-              f"{b.std_errors['E_storage']:.4g} Pa" + (f", {left} refits left to round 2 |" if taylor else " |"))
+              f"{b.std_errors['E_storage']:.4g} Pa" + (f", {left} refits left to round 2 |" if variants[name][0]
+                                                      else " |"))
     print(f"| scipy least_squares loop, {args.scipy_refits} refits timed, scaled to {args.n} | - | {sp_total:.2f} | "
           f"std E' = {np.std(sp_E, ddof=1):.4g} Pa |")
-    first, times, _, _ = runs[True]
+    first, times, _, _ = runs["default"]
     run = float(np.median(times))
     print(f"\nbootstrap speed-up over the scipy loop: {sp_total / run:.1f}x after compilation (median; "
           f"{sp_total / min(times):.1f}x-{sp_total / max(times):.1f}x over the seeds), {sp_total / first:.1f}x "
-          f"including it; {float(np.median(runs[False][1])) / run:.2f}x over the Gauss-Newton starts")
+          f"including it; {float(np.median(runs['gauss-newton'][1])) / run:.2f}x over the Gauss-Newton starts, "
+          f"{float(np.median(runs['blas'][1])) / run:.2f}x over numpy's BLAS threads left as they are")
     if args.no_posterior:
         return
     t0 = time.perf_counter()

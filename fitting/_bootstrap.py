@@ -39,6 +39,9 @@ START_RADIUS = LevenbergMarquardt().initial_radius
 # False: every refit starts one Gauss-Newton step from the point estimate and runs in one round, without the
 # Taylor model (benchmarks/bench_bootstrap.py times both)
 TAYLOR_STARTS = True
+# numpy's BLAS threads while the bootstrap runs (``_blas_on_one_thread``); None leaves them as they are
+# (benchmarks/bench_bootstrap.py times both)
+BLAS_THREADS = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -311,12 +314,12 @@ def _refit_all(calls, chunks, max_steps):
     batches, out, probe = [], [], None
     for i, (batch, taylor) in enumerate(chunks):
         if i == 0:
-            passes = 1 if taylor else max_steps + 1
+            passes = first_taylor = 1 if taylor else max_steps + 1
+        if i == 1 and first_taylor == 1:  # the second chunk was built while the device ran the first
+            probe = calls.fetch(out[0], batches[0])
+            passes = 1 if probe[2].mean() <= 0.5 else max_steps + 1
         batches.append(batch)
         out.append(calls.dispatch(batch, passes))
-        if i == 0 and taylor:
-            probe = calls.fetch(out[0], batch)
-            passes = 1 if probe[2].mean() <= 0.5 else max_steps + 1
     first = [probe if i == 0 and probe is not None else calls.fetch(o, bt)
              for i, (o, bt) in enumerate(zip(out, batches))]
     code = np.concatenate([o[0] for o in first])
@@ -353,7 +356,7 @@ def _blas_on_one_thread():
     (matrix products of the resamples' counts) while the device runs the previous chunk on the same cores: a
     multithreaded BLAS's threads then wait for work by spinning, and take those cores from the refits
     (``benchmarks/bench_bootstrap.py``: docs/fitting.md, "Cost")."""
-    return threadpoolctl.threadpool_limits(1, user_api="blas")
+    return threadpoolctl.threadpool_limits(BLAS_THREADS, user_api="blas")
 
 
 def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
