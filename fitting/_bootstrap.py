@@ -399,7 +399,8 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
                                                                                        z0.shape[0])
     with _blas_on_one_thread():
         taylor = _taylor_model(z0, problem, static) if use_taylor else None
-        calls = _Calls(problem, static, z0.dtype, tol, max_steps, xtol)
+        calls = _Calls(problem, dict(static, method=method.for_batched_derivatives()), z0.dtype, tol, max_steps,
+                       xtol)
         n_rows = problem.data["mask"].shape[1]
         m = slots_for(n_rows)
         data = (problem.data, pred, r, np.asarray(problem.data["scale"]))

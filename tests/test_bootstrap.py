@@ -72,6 +72,31 @@ def test_seeded_bootstrap_is_reproducible(homoscedastic):
     assert a.intervals["E_loss"] != c.intervals["E_loss"]
 
 
+def test_refits_run_each_methods_batched_derivative_variant(homoscedastic, monkeypatch):
+    """The refits' program gets ``method.for_batched_derivatives()``: for Similarity the unrolled stages (the
+    looped ones' memory traffic grows with the batch) without the slip check, which a derivative program
+    cannot run; the others' derivative variant."""
+    import fitting._bootstrap as fb
+
+    sim = vi.Similarity()
+    assert sim.for_batched_derivatives() == vi.Similarity(unroll_stages=True, slip_check=False)
+    assert sim.for_derivatives().unroll_stages is False
+    for method in (CF, vi.Numerical()):
+        assert method.for_batched_derivatives() == method.for_derivatives()
+    seen, init = [], fb._Calls.__init__
+
+    def spy(self, problem, static, *args):
+        seen.append(static["method"])
+        init(self, problem, static, *args)
+
+    marker = CF.for_derivatives()
+    monkeypatch.setattr(vi.ClosedForm, "for_batched_derivatives", lambda self: marker)
+    monkeypatch.setattr(fb._Calls, "__init__", spy)
+    imp, res = homoscedastic
+    fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=5)
+    assert len(seen) == 1 and seen[0] is marker
+
+
 def _draw_fit_and_bootstrap(sc, obs, seed, boot_seed):
     """One draw of 2 % noise (sigma columns), its fit (k_p free) and 200 cases-bootstrap refits."""
     rng = np.random.default_rng(seed)

@@ -56,6 +56,11 @@ class ClosedForm:
         """The variant for programs that differentiate it: without the slip check."""
         return dataclasses.replace(self, slip_check=False)
 
+    def for_batched_derivatives(self) -> "ClosedForm":
+        """The variant for programs that differentiate it over large batches (the bootstrap's refits): as
+        ``for_derivatives``."""
+        return self.for_derivatives()
+
     def for_values(self) -> "ClosedForm":
         """The variant for programs of values only (itself)."""
         return self

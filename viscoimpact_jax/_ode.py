@@ -101,6 +101,12 @@ class Numerical:
         stages (the fit's programs compile in about a third of the time)."""
         return dataclasses.replace(self, mode="forward", slip_check=False, unroll_stages=False)
 
+    def for_batched_derivatives(self) -> "Numerical":
+        """The variant for programs that differentiate it over large batches (the bootstrap's refits): as
+        ``for_derivatives``, whose derivative programs through the adaptive loop are the costly ones to compile
+        (``expensive_to_compile``)."""
+        return self.for_derivatives()
+
     def for_values(self) -> "Numerical":
         return self
 

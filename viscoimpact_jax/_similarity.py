@@ -104,6 +104,13 @@ class Similarity:
         """The variant for programs that differentiate it: looped stages (they compile 2-5x faster)."""
         return dataclasses.replace(self, unroll_stages=False, slip_check=False)
 
+    def for_batched_derivatives(self) -> "Similarity":
+        """The variant for programs that differentiate it over large batches, pass after pass (the bootstrap's
+        refits): unrolled stages. The looped stages' memory traffic grows with the batch (each stage reads the
+        whole stage buffer), so there the unrolled ones run many times faster, which repays their longer
+        compile (docs/fitting.md, "Cost")."""
+        return dataclasses.replace(self, unroll_stages=True, slip_check=False)
+
     def for_values(self) -> "Similarity":
         """The variant for programs of values only: unrolled stages (they run about 6x faster)."""
         return dataclasses.replace(self, unroll_stages=True)
