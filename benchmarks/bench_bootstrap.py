@@ -2,7 +2,7 @@
 
 - fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt program, from
   the Taylor starts (fitting._taylor_start), and without them (every refit one Gauss-Newton step from the point
-  estimate, in one round: ``fitting._bootstrap.TAYLOR_STARTS = False``), and with numpy's BLAS threads left as
+  estimate: ``fitting._bootstrap.TAYLOR_STARTS = False``), and with numpy's BLAS threads left as
   they are (``fitting._bootstrap.BLAS_THREADS = None``; the default runs it on one thread), each the median of
   --repeat seeds;
 - the baseline, in the same run: a loop of scipy.optimize.least_squares refits (trf, 2-point finite
@@ -107,15 +107,15 @@ def main(argv=None):
           f"{os.cpu_count()} cores, xtol = {args.xtol:g} for every refit; run: median of {args.repeat} seeds\n")
     print("| job | compile [s] | run [s], median (range) | note |")
     print("|---|---|---|---|")
-    labels = {"default": "Taylor starts (default)", "gauss-newton": "one Gauss-Newton step, one round",
+    labels = {"default": "Taylor starts (default)", "gauss-newton": "one Gauss-Newton step, no Taylor model",
               "blas": "Taylor starts, numpy's BLAS threads left as they are"}
     for name, label in labels.items():
         first, times, b, left = runs[name]
         run = float(np.median(times))
         print(f"| fitting.bootstrap(n={args.n}, cases), {label} | {first - run:.2f} | {run:.3f} "
               f"({min(times):.3f}-{max(times):.3f}) | converged {100 * b.converged_fraction:.1f} %, std E' = "
-              f"{b.std_errors['E_storage']:.4g} Pa" + (f", {left} refits left to round 2 |" if variants[name][0]
-                                                      else " |"))
+              f"{b.std_errors['E_storage']:.4g} Pa, {left} refits unfinished after round 1, "
+              f"{b.diagnostics['rounds']} rounds |")
     print(f"| scipy least_squares loop, {args.scipy_refits} refits timed, scaled to {args.n} | - | {sp_total:.2f} | "
           f"std E' = {np.std(sp_E, ddof=1):.4g} Pa |")
     first, times, _, _ = runs["default"]

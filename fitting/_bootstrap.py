@@ -10,7 +10,8 @@ Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation, ru
 It starts one Gauss-Newton step from the point estimate for its resample, a step taken from the fit's Jacobian
 there with no model evaluation (``_gauss_newton_starts``), and from there at the minimum of its resample's
 Taylor polynomial (``fitting._taylor_start``), which on many rows already passes the refit's xtol test. The
-refits then run in two rounds of the same program (``_refit_all``): one evaluation each, then the rest.
+refits then run in rounds of the same program (``_refit_all``): one evaluation each, then the unfinished ones
+gathered into full chunks, each round going on from where the one before stopped.
 """
 
 from __future__ import annotations
@@ -101,47 +102,51 @@ def _resampled_residuals(leaves, base, data, observables, method, param):
     times weighs c: its weighted residuals scale by c^(1/2)), its observations (residuals bootstrap), and their
     number."""
     rows, c = leaves["rows"], leaves["counts"]
-    root = jnp.sqrt(c.astype(leaves["start"].dtype))
+    dtype = leaves["state"].dtype
+    root = jnp.sqrt(c.astype(dtype))
     d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
     d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
     if "obs" in leaves:
         d["obs"] = leaves["obs"]
     fn = functools.partial(_residuals_at, base=base, data=d, observables=observables, method=method, param=param)
-    return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(leaves["start"].dtype)
+    return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(dtype)
 
 
-def _lm_refit(fn, n_res, z0, tol, passes, config, max_steps):
-    """The Levenberg-Marquardt refit from z0 (``fitting._lm``), with at most ``passes`` evaluations of the model:
-    it stops after the first where z0 passes the xtol test. Returns z, the RESULTS code, whether it stopped at
-    ``passes`` with more to do, and the point it would evaluate next."""
-    x = _lm.xtol_of(config, z0.dtype)
+def _lm_refit(fn, n_res, s0, tol, passes, config, max_steps):
+    """The Levenberg-Marquardt refit (``fitting._lm``) from the state s0 (``_lm.initial_state`` at its start, or
+    where an earlier round left it) with at most ``passes`` more evaluations of the model; from its start it
+    stops after the first where the start passes the xtol test. Returns z, the RESULTS code, whether it has more
+    to do, and its state: a round that goes on from it runs the iterations of one uninterrupted loop."""
+    x = _lm.xtol_of(config, s0.z.dtype)
 
     def step(s):
         z_t, delta = _lm.trial_point(s)
         return _lm.advance(s, delta, _lm.evaluate(fn, z_t, False), n_res, x)
 
-    s = jax.lax.while_loop(lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k + 1 < passes)), step,
-                           _lm.initial_state(z0, max_steps, config))
+    last = s0.k + passes
+    s = jax.lax.while_loop(lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k < last)), step, s0)
     sol = _lm_solution(_lm.outcome(s, n_res, tol, config), tol, jnp)
-    return sol.z, sol.result, _lm.unfinished(s, max_steps, x), _lm.trial_point(s)[0]
+    return sol.z, sol.result, _lm.unfinished(s, max_steps, x), s
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
 def _refits(base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol):
-    """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "start" (B, k), the free
-    slots it starts from, "rows" (B, m), the rows it uses, "counts" (B, m), their weights (0: a padding slot),
-    and for the residuals bootstrap "obs" (B, n_obs, m). A cases resample evaluates only the about 63 % of the
-    rows it draws. A refit evaluates the model at most ``passes`` (traced: one program for both of
-    ``bootstrap``'s rounds) times. Returns the RESULTS codes (B,), the five parameters (dict of (B,)), whether
-    each refit stopped at ``passes`` with more to do, and the point it would evaluate next."""
+    """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "state" (B, W), where it
+    starts or stopped (``_lm.packed``), "rows" (B, m), the rows it uses, "counts" (B, m), their
+    weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A cases resample
+    evaluates only the about 63 % of the rows it draws. A refit evaluates the model at most ``passes`` more
+    times (traced: one program for every round of ``_refit_all``). Returns the RESULTS codes (B,), the five
+    parameters (dict of (B,)), whether each refit has more to do, and the refits' states, packed."""
     config = LevenbergMarquardt(xtol=xtol)
 
     def one(leaves):
         fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
-        return _lm_refit(fn, n_res, leaves["start"], tol, passes, config, max_steps)
+        like = _lm.initial_state(jnp.zeros(len(param.free), leaves["state"].dtype), max_steps, config)
+        z, code, more, s = _lm_refit(fn, n_res, _lm.unpacked(leaves["state"], like), tol, passes, config, max_steps)
+        return z, code, more, _lm.packed(s)
 
-    z, code, more, ahead = jax.vmap(one)(batch)
-    return code, _parameters_jit(z, base, param=param), more, ahead
+    z, code, more, state = jax.vmap(one)(batch)
+    return code, _parameters_jit(z, base, param=param), more, state
 
 
 def _case_counts(n_rows, rng, n):
@@ -242,24 +247,23 @@ def _padded(batch, size):
     return {k: np.concatenate([v, np.repeat(v[-1:], size - len(v), axis=0)]) for k, v in batch.items()}
 
 
-def _unfinished(chunks, outputs):
-    """The refits that round 1 (``_refits`` with one pass) left with more to do: per width of "rows" (every
-    chunk has the same but one that drew more distinct rows than ``slots_for``), their indices among all refits
-    and their batch, from the points they would evaluate next."""
-    offsets = np.cumsum([0] + [len(c["start"]) for c in chunks])
+def _unfinished(batches, index, outputs):
+    """The refits of a round (``batches``, with their indices among all refits, and the round's ``outputs``)
+    that have more to do: per width of "rows" (every chunk has the same but one that drew more distinct rows
+    than ``slots_for``), their indices and their batch, with the states where the round left them."""
     groups = {}
-    for off, c, (_, _, more, ahead) in zip(offsets, chunks, outputs):
+    for idx, c, (_, _, more, state) in zip(index, batches, outputs):
         lanes = np.flatnonzero(more)
         if lanes.size:
             part = {k: v[lanes] for k, v in c.items()}
-            part["start"] = ahead[lanes].astype(c["start"].dtype)
-            groups.setdefault(c["rows"].shape[1], []).append((off + lanes, part))
+            part["state"] = state[lanes]
+            groups.setdefault(c["rows"].shape[1], []).append((idx[lanes], part))
     for parts in groups.values():
         yield np.concatenate([p[0] for p in parts]), {k: np.concatenate([p[1][k] for p in parts]) for k in parts[0][1]}
 
 
 class _Calls:
-    """The refits' device calls: one compiled program (``_refits``) for every chunk of both rounds, the data on
+    """The refits' device calls: one compiled program (``_refits``) for every chunk of every round, the data on
     every device, each chunk split over them (``size`` resamples, a multiple of the devices of all processes)."""
 
     def __init__(self, problem, static, dtype, tol, max_steps, xtol):
@@ -269,6 +273,14 @@ class _Calls:
         self.base, self.data, self.tol = _distributed.put_full_tree(
             (problem.base, problem.data, np.asarray(tol, dtype)), whole)
         self.static = dict(static, max_steps=max_steps, xtol=xtol)
+        self.config = LevenbergMarquardt(xtol=xtol)
+
+    def started(self, batch):
+        """``_chunk``'s batch with each refit's "start" replaced by the loop's state before its first evaluation
+        (packed)."""
+        rest = {k: v for k, v in batch.items() if k != "start"}
+        state = _lm.initial_state(batch["start"], self.static["max_steps"], self.config, xp=np)
+        return dict(rest, state=_lm.packed(state, np))
 
     def dispatch(self, batch, passes):
         """Start the refits of ``batch`` (asynchronous: the host builds the next chunk meanwhile)."""
@@ -278,13 +290,13 @@ class _Calls:
     @staticmethod
     def fetch(call, batch):
         """The outputs of a dispatched call, for the resamples of ``batch`` (on the host)."""
-        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:len(batch["start"])], _distributed.fetch_full(call))
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:len(batch["rows"])], _distributed.fetch_full(call))
 
 
 def _chunk(kind, data, lin, taylor, z0, rng, b, m):
     """b resamples of ``kind`` (``_refits``' batch): their rows and counts (and observations), each started one
     Gauss-Newton step from z0 (at z0 without ``lin``), and from there at the minimum of its Taylor polynomial
-    where there is a ``taylor`` model (``_taylor_start``). Returns the batch and whether it has Taylor starts."""
+    where there is a ``taylor`` model (``_taylor_start``)."""
     table, pred, r, scale = data
     n_rows = table["mask"].shape[1]
     if kind == "cases":
@@ -300,39 +312,43 @@ def _chunk(kind, data, lin, taylor, z0, rng, b, m):
         moments = taylor.moments(counts=counts) if kind == "cases" else taylor.moments(obs=batch["obs"], pred=pred,
                                                                                         scale=scale)
         batch["start"] = _taylor_start.refined_starts(taylor.surrogate(kind), moments, batch["start"], START_RADIUS)
-    return {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}, taylor is not None
+    return {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}
 
 
 def _refit_all(calls, chunks, max_steps):
-    """Every refit of ``chunks`` (``_chunk``'s), in up to two rounds; returns their RESULTS codes and parameters.
-    With the Taylor starts, round 1 gives each refit one evaluation of the model, at its Taylor start, and round
-    2 the refits it left unfinished, gathered into full chunks, from the points they would evaluate next: a
-    chunk runs until its slowest refit ends. Where the first chunk leaves more than half unfinished (few rows,
-    or much noise: the resamples spread so far that the cubic model misses the xtol test), the later chunks
-    run to convergence in round 1 instead. Without the Taylor starts: one round. Also returns how many refits
-    ran on in round 2."""
-    batches, out, probe = [], [], None
-    for i, (batch, taylor) in enumerate(chunks):
-        if i == 0:
-            passes = first_taylor = 1 if taylor else max_steps + 1
-        if i == 1 and first_taylor == 1:  # the second chunk was built while the device ran the first
-            probe = calls.fetch(out[0], batches[0])
-            passes = 1 if probe[2].mean() <= 0.5 else max_steps + 1
-        batches.append(batch)
-        out.append(calls.dispatch(batch, passes))
-    first = [probe if i == 0 and probe is not None else calls.fetch(o, bt)
-             for i, (o, bt) in enumerate(zip(out, batches))]
-    code = np.concatenate([o[0] for o in first])
-    params = {k: np.concatenate([o[1][k] for o in first]) for k in first[0][1]}
-    left = 0
-    for lanes, batch in _unfinished(batches, first):
-        left += lanes.size
-        parts = [{k: v[i:i + calls.size] for k, v in batch.items()} for i in range(0, lanes.size, calls.size)]
-        second = [calls.fetch(c, bt) for c, bt in zip([calls.dispatch(bt, max_steps) for bt in parts], parts)]
-        code[lanes] = np.concatenate([o[0] for o in second])
-        for k in params:
-            params[k][lanes] = np.concatenate([o[1][k] for o in second])
-    return code, params, left
+    """Every refit of ``chunks`` (``_chunk``'s), in rounds of one compiled program; returns their RESULTS codes and
+    parameters, how many refits round 1 left unfinished, and the number of rounds. Round 1 gives each refit one
+    evaluation of the model, at its start, which on many rows already passes the xtol test (the Taylor starts).
+    Each later round gathers the unfinished refits into full chunks and gives them twice the passes of the
+    round before, from where they stopped, and a round whose refits fit in one chunk runs them to the end. A
+    chunk runs until its slowest refit ends: so a few late refits do not set the cost of every chunk."""
+    batches, index, out, n = [], [], [], 0
+    for batch in chunks:
+        batches.append(calls.started(batch))
+        index.append(n + np.arange(len(batch["rows"])))
+        n += len(batch["rows"])
+        out.append(calls.dispatch(batches[-1], 1))
+    code, params = None, {}
+    passes, rounds, first_left = 1, 1, None
+    while True:
+        fetched = [calls.fetch(o, b) for o, b in zip(out, batches)]
+        for idx, (c, p, _, _) in zip(index, fetched):
+            code = np.zeros(n, c.dtype) if code is None else code
+            code[idx] = c
+            for k, v in p.items():
+                params.setdefault(k, np.zeros(n, v.dtype))[idx] = v
+        groups = list(_unfinished(batches, index, fetched))
+        left = sum(len(lanes) for lanes, _ in groups)
+        first_left = left if first_left is None else first_left
+        if not left:
+            return code, params, first_left, rounds
+        passes, rounds = (2 * passes if left > calls.size else max_steps + 1), rounds + 1
+        batches, index, out = [], [], []
+        for lanes, batch in groups:
+            for i in range(0, len(lanes), calls.size):
+                batches.append({k: v[i:i + calls.size] for k, v in batch.items()})
+                index.append(lanes[i:i + calls.size])
+                out.append(calls.dispatch(batches[-1], passes))
 
 
 def _taylor_model(z0, problem, static):
@@ -376,7 +392,8 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
             refit by 1e-6 relative against spreads of order 1e-3-1e-1).
     Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of the
     log-parameters and the fraction of refits that converged (only those enter the intervals); its
-    diagnostics hold "refits_in_second_round", the refits that one evaluation at their start left unfinished.
+    diagnostics hold "refits_in_second_round", the refits that one evaluation at their start left unfinished,
+    and "rounds", the rounds of ``_refit_all``.
     """
     from ._fit import _Problem, fit
 
@@ -406,7 +423,8 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
         data = (problem.data, pred, r, np.asarray(problem.data["scale"]))
         chunks = (_chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m)
                   for i in range(0, n, calls.size))
-        code, params, left = _refit_all(calls, chunks, max_steps)
+        code, params, left, rounds = _refit_all(calls, chunks, max_steps)
     ok = RESULTS.converged(code)
     samples = {k: params[k][ok] for k in PARAMETERS if k in res.parameters}
-    return summarise(samples, f"bootstrap-{kind}", n, float(ok.mean()), {"refits_in_second_round": left})
+    return summarise(samples, f"bootstrap-{kind}", n, float(ok.mean()),
+                     {"refits_in_second_round": left, "rounds": rounds})

@@ -158,6 +158,25 @@ def initial_state(z0, max_steps: int, config, end_init=(), xp=jnp) -> State:
                  xp.full(batch, xp.inf, z0.dtype), xp.full(batch, True), end_init, _gauss_newton(H0, g0, xp))
 
 
+def packed(s: State, xp=jnp):
+    """The state's leaves, each flattened over its trailing axes, side by side in one array (..., W) of z's dtype
+    (the step count and flag exactly: W is far below 2^24): one array to move between the host and a device."""
+    lead = s.z.ndim - 1
+    return xp.concatenate([xp.reshape(xp.asarray(a, s.z.dtype), xp.shape(a)[:lead] + (-1,))
+                           for a in jax.tree_util.tree_leaves(s)], axis=-1)
+
+
+def unpacked(a, like: State) -> State:
+    """The state packed (``packed``) in a (W,), with the structure, shapes and dtypes of ``like``."""
+    leaves, tree = jax.tree_util.tree_flatten(like)
+    out, i = [], 0
+    for leaf in leaves:
+        size = int(np.prod(jnp.shape(leaf)))
+        out.append(jnp.reshape(a[i:i + size], jnp.shape(leaf)).astype(jnp.result_type(leaf)))
+        i += size
+    return jax.tree_util.tree_unflatten(tree, out)
+
+
 def trial_point(s: State, xp=jnp):
     """The trust-region step from s (0 before the first evaluation, which is at z0): (z + delta, delta)."""
     delta, _inside = trust_region_step(s.H, s.g, s.radius, s.dec, xp)

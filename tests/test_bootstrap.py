@@ -363,14 +363,42 @@ def test_taylor_starts_reach_the_same_refits(homoscedastic, kind, monkeypatch):
 def test_on_many_rows_most_refits_pass_the_xtol_test_at_their_taylor_start(monkeypatch):
     """1000 impacts with 1 % noise (the benchmark's case): the resamples' spread is small, the cubic model's
     error (its fourth order) smaller than the refits' xtol, and at least 90 of 100 refits converge after one
-    evaluation of the model, at their start; the rest go on in a second round."""
+    evaluation of the model, at their start; the rest go on in a second round. From one Gauss-Newton step
+    (about |d|^2 from the optimum) most refits need a second."""
     import fitting._bootstrap as fb
 
     imp = with_sigma_noise(1000, 11, 12)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
     b = fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3)
     assert b.converged_fraction == 1.0
-    assert b.diagnostics["refits_in_second_round"] <= 10, b.diagnostics
+    assert b.diagnostics["refits_in_second_round"] <= 10 and b.diagnostics["rounds"] == 2, b.diagnostics
     monkeypatch.setattr(fb, "TAYLOR_STARTS", False)
-    assert fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3).diagnostics == {
-        "refits_in_second_round": 0}  # one round: every refit runs to its end in it
+    plain = fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3)
+    assert plain.diagnostics["refits_in_second_round"] >= 50, plain.diagnostics
+
+
+def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic, monkeypatch):
+    """The rounds of ``_refit_all`` go on from each refit's packed state (``_lm.packed``): one pass, then 2,
+    then 4, and then the rest, end where one call that runs every refit to its end does, to rounding; the
+    Levenberg-Marquardt steps are the same."""
+    import fitting._bootstrap as fb
+
+    seen = []
+    whole = fb._refit_all
+    monkeypatch.setattr(fb, "_refit_all", lambda calls, chunks, m: seen.append((calls, list(chunks), m)) or
+                        whole(calls, iter(seen[-1][1]), m))
+    imp, res = homoscedastic
+    fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=9)
+    calls, chunks, max_steps = seen[0]
+    batch = calls.started(chunks[0])
+    at_once = calls.fetch(calls.dispatch(batch, max_steps + 1), batch)
+    state, unfinished = batch, []
+    for passes in (1, 2, 4, max_steps + 1):
+        out = calls.fetch(calls.dispatch(state, passes), state)
+        state = dict(state, state=out[3])
+        unfinished.append(int(out[2].sum()))
+    assert unfinished[0] >= 10 and unfinished[-1] == at_once[2].sum() == 0, unfinished  # rounds went on
+    np.testing.assert_array_equal(out[0], at_once[0])
+    for k in MODULI:
+        np.testing.assert_allclose(out[1][k], at_once[1][k], rtol=1e-13, err_msg=k)
+    np.testing.assert_allclose(out[3], at_once[3], rtol=1e-12, atol=1e-300)

@@ -134,8 +134,12 @@ def test_fit_starts_and_bootstrap_over_two_processes_equal_one(tmp_path):
     """fitting.fit's 4 starts and bootstrap's refits are split over the 4 devices of both processes; the fitted
     parameters and every refit equal the single-process run's to 1e-6 of the refits' spread. Not to rounding
     level as the elementwise forward runs: each solve stops once its relative step falls below xtol = 1e-10,
-    and G'' is poorly determined by these data (its refits span 10 Pa to 0.4 MPa), so rounding differences
-    between the programs move its end points by up to 4e-9 relative (2e-10 of its spread)."""
+    and G'' is poorly determined by these data: the fit puts it at 72 Pa (tan_G = 2e-5), near the tan_G -> 0
+    edge, and its refits span 170 Pa to 0.4 MPa along a valley where the loss barely changes. There the
+    programs' rounding moves where a refit stops: by 3.7e-4 and 2e-6 relative at 529 Pa and 178 Pa (8e-5 and
+    3e-6 with the Taylor model's earlier stencil), by 3e-9 or less for the other 20 refits. So the G'' refits
+    are compared to 1e-3 relative, and their percentiles and standard deviation, which the bootstrap reports,
+    to 1e-6 of the spread, as the other parameters' refits are."""
     from multiprocess_worker import N_RESAMPLES, bootstrap_samples
 
     coordinator = f"127.0.0.1:{_free_port()}"
@@ -153,5 +157,10 @@ def test_fit_starts_and_bootstrap_over_two_processes_equal_one(tmp_path):
         for k in ("E_storage", "E_loss", "G_storage", "G_loss"):
             spread = np.std(reference[k])
             assert spread > 0, k
-            for name in (k, f"fit_{k}"):
-                assert np.max(np.abs(got[name] - reference[name])) <= 1e-6 * spread, name
+            assert np.max(np.abs(got[f"fit_{k}"] - reference[f"fit_{k}"])) <= 1e-6 * spread, k
+            diff = np.abs(got[k] - reference[k])
+            assert np.all(diff <= (1e-3 * reference[k] if k == "G_loss" else 1e-6 * spread)), k
+            q = [2.5, 16, 50, 84, 97.5]
+            np.testing.assert_allclose(np.percentile(got[k], q), np.percentile(reference[k], q), rtol=0,
+                                       atol=1e-6 * spread, err_msg=k)
+            assert abs(np.std(got[k]) - spread) <= 1e-6 * spread, k
