@@ -160,7 +160,8 @@ def initial_state(z0, max_steps: int, config, end_init=(), xp=jnp) -> State:
 
 def packed(s: State, xp=jnp):
     """The state's leaves, each flattened over its trailing axes, side by side in one array (..., W) of z's dtype
-    (the step count and flag exactly: W is far below 2^24): one array to move between the host and a device."""
+    (the step count and the flag exactly, both far below 2^24): one array to move between the host and a
+    device."""
     lead = s.z.ndim - 1
     return xp.concatenate([xp.reshape(xp.asarray(a, s.z.dtype), xp.shape(a)[:lead] + (-1,))
                            for a in jax.tree_util.tree_leaves(s)], axis=-1)
