@@ -8,8 +8,8 @@ does, with its cache folder), a call with concrete arrays looks up the program f
 its arguments' shapes and dtypes in ``folder``. It keeps two files per program, written atomically: the
 program exported with ``jax.export`` (``.jax``) and its compiled executable (``.xla``,
 ``jax.experimental.serialize_executable``). A later call loads the executable; where that fails (another
-machine's CPU features, a damaged file) it compiles the exported program, which needs no tracing, and stores
-the executable again. Without ``enable``, under a transformation, with several devices (the multi-start
+machine's CPU features, a damaged file) or there is none it compiles the exported program, which needs no
+tracing, and stores the executable, unless JAX's persistent cache answered that compile (``_compile_and_store``). Without ``enable``, under a transformation, with several devices (the multi-start
 fits are then sharded), or with static arguments that have no stable ``repr`` (a callable), it calls ``fn``
 itself. The key holds the jax and jaxlib versions and a digest of the package's own source files, so an
 edited package never runs a program stored by an older one.
@@ -147,9 +147,21 @@ def _load_or_export(folder, key, jitted, args, static, dynamic):
             _state["loaded"][key] = functools.partial(jitted, **static)
             return _state["loaded"][key]
         _store(path + ".jax", blob)
-    program = jax.jit(exported.call, compiler_options=getattr(jitted, "compiler_options", lambda: None)())
+    program = jax.jit(_named_for_this_version(exported.call),
+                      compiler_options=getattr(jitted, "compiler_options", lambda: None)())
     _state["loaded"][key] = _compile_and_store(program, args, dynamic, path + ".xla") if executables else program
     return _state["loaded"][key]
+
+
+def _named_for_this_version(call):
+    """``call`` under a name that holds the package's source digest: the name of the program it compiles to,
+    which enters JAX's persistent cache key, so that a new version of the package compiles its stored programs
+    afresh instead of loading the old version's from that cache (``_compile_and_store``)."""
+    def stored(*args, **kwargs):
+        return call(*args, **kwargs)
+
+    stored.__name__ = stored.__qualname__ = f"stored_{_source_digest()[:16]}"
+    return stored
 
 
 def _load_executable(path):
@@ -178,11 +190,30 @@ def _lapack_ready() -> bool:
         return False
 
 
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+
+
 def _compile_and_store(program, args, dynamic, path):
     """``program`` compiled for these arguments, its executable stored at ``path`` (atomically): loading it
     skips the lowering and the compilation cache's lookup (docs/architecture.md, "Measured design choices"). A
-    backend that cannot serialise its executables stores nothing."""
-    compiled = program.lower(*args, **dynamic).compile()
+    backend that cannot serialise its executables stores nothing, and neither does a compile that JAX's
+    persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable serialises without its kernels,
+    and the process that loads it fails when it runs it ("Function add_divide_fusion not found"). That happens
+    after every upgrade of the package: its programs get new keys here, while their compiled code is in JAX's
+    cache already. The next run then compiles the exported program again, which JAX's cache answers."""
+    hits = []
+
+    def listen(event, **_):
+        if event == _CACHE_HIT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(listen)
+    try:
+        compiled = program.lower(*args, **dynamic).compile()
+    finally:
+        jax.monitoring.unregister_event_listener(listen)
+    if hits:
+        return compiled
     try:
         blob = pickle.dumps(serialize_executable.serialize(compiled))
     except Exception:

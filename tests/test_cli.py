@@ -11,6 +11,7 @@ import tempfile
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import BACKEND_COMPILE, LOWERING, jax_events
 
@@ -120,6 +121,40 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
     assert [p.returncode for p in runs] == [0, 0], runs[-1].stderr[-2000:]
     assert len(list((tmp_path / "programs").glob("*.xla"))) == 1  # the second run loaded it
     assert json.loads(runs[1].stdout) == pytest.approx([1.0, 3.0], rel=1e-6)
+
+
+def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(tmp_path):
+    """fitting._serialized after an upgrade, and after a damaged stored executable. An executable that JAX's
+    persistent cache returns serialises without its kernels on XLA:CPU, and storing one made every later run
+    fail ("Function add_divide_fusion not found"). So each version's stored programs compile under a name of
+    their own (a new version's miss JAX's cache and compile afresh), and an executable that cache returned, as
+    it does when a damaged one is compiled again, is not stored. Runs of two versions, then of the second with
+    its executable damaged, then again; reference: numpy."""
+    script = (
+        "import sys, jax, jax.numpy as jnp, numpy as np\n"
+        "from fitting import _serialized\n"
+        "jax.config.update('jax_compilation_cache_dir', sys.argv[1] + '/jax')\n"
+        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
+        "_serialized._SOURCE_DIGEST = sys.argv[2]  # the package's version\n"
+        "f = _serialized.serialised(jax.jit(lambda a: jnp.sin(a) / (a + 2.0)), ())\n"
+        "_serialized.enable(sys.argv[1])\n"
+        "print(np.asarray(f(np.linspace(0.0, 1.0, 5, dtype=np.float32))).tolist())\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def run(version):
+        return subprocess.run([sys.executable, "-c", script, str(tmp_path), version], capture_output=True,
+                              text=True, env=env, cwd=ROOT, timeout=300)
+
+    runs = [run(v) for v in ("old", "new", "new")]
+    stored = sorted((tmp_path / "programs").glob("*.xla"), key=lambda f: f.stat().st_mtime)
+    assert len(stored) == 2  # each version compiled and stored its own
+    stored[-1].write_bytes(stored[-1].read_bytes()[:100])  # the new version's, damaged
+    runs += [run("new"), run("new")]
+    assert [p.returncode for p in runs] == [0] * 5, [p.stderr[-1500:] for p in runs]
+    x = np.linspace(0.0, 1.0, 5, dtype=np.float32)
+    for p in runs:
+        assert json.loads(p.stdout) == pytest.approx((np.sin(x) / (x + 2.0)).tolist(), rel=1e-6)
+    assert stored[-1].stat().st_size == 100  # not replaced by the executable JAX's cache returned
 
 
 def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
