@@ -90,7 +90,8 @@ def main(argv=None):
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
     runs = {}
     variants = {"default": (True, 1), "gauss-newton": (False, 1), "blas": (True, None)}
-    for name, (fb.TAYLOR_STARTS, fb.BLAS_THREADS) in variants.items():
+    for name, (taylor, blas_threads) in variants.items():
+        fb.TAYLOR_STARTS, fb.BLAS_THREADS = taylor, blas_threads
         t0 = time.perf_counter()
         fitting.bootstrap(imp, n=args.n, result=res, fix={"k_p": 1.2}, seed=0, xtol=args.xtol)
         first = time.perf_counter() - t0

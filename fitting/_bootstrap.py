@@ -37,8 +37,8 @@ from ._transforms import PARAMETERS
 CHUNK = 100
 # the longest Gauss-Newton step a refit starts from: the first trust radius of its LevenbergMarquardt
 START_RADIUS = LevenbergMarquardt().initial_radius
-# False: every refit starts one Gauss-Newton step from the point estimate and runs in one round, without the
-# Taylor model (benchmarks/bench_bootstrap.py times both)
+# False: every refit starts one Gauss-Newton step from the point estimate, without the Taylor model
+# (benchmarks/bench_bootstrap.py times both)
 TAYLOR_STARTS = True
 # numpy's BLAS threads while the bootstrap runs (``_blas_on_one_thread``); None leaves them as they are
 # (benchmarks/bench_bootstrap.py times both)

@@ -198,9 +198,10 @@ def _compile_and_store(program, args, dynamic, path):
     skips the lowering and the compilation cache's lookup (docs/architecture.md, "Measured design choices"). A
     backend that cannot serialise its executables stores nothing, and neither does a compile that JAX's
     persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable serialises without its kernels,
-    and the process that loads it fails when it runs it ("Function add_divide_fusion not found"). That happens
-    after every upgrade of the package: its programs get new keys here, while their compiled code is in JAX's
-    cache already. The next run then compiles the exported program again, which JAX's cache answers."""
+    and the process that loads it fails when it runs it ("Function add_divide_fusion not found"). Each
+    version's programs compile under a name of their own (``_named_for_this_version``), so that cache answers
+    only a version's own program again, where its stored executable did not load (a damaged file); a later
+    run then compiles the exported program again, as this one did."""
     hits = []
 
     def listen(event, **_):
