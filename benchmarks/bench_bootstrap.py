@@ -113,7 +113,9 @@ def main(argv=None):
     for name, label in labels.items():
         first, times, b, left = runs[name]
         run = float(np.median(times))
-        print(f"| fitting.bootstrap(n={args.n}, cases), {label} | {first - run:.2f} | {run:.3f} "
+        # every variant runs the programs the first one compiled: its first call is timed as a run
+        compile_s = f"{first - run:.2f}" if name == "default" else "- (compiled above)"
+        print(f"| fitting.bootstrap(n={args.n}, cases), {label} | {compile_s} | {run:.3f} "
               f"({min(times):.3f}-{max(times):.3f}) | converged {100 * b.converged_fraction:.1f} %, std E' = "
               f"{b.std_errors['E_storage']:.4g} Pa, {left} refits unfinished after round 1, "
               f"{b.diagnostics['rounds']} rounds |")
