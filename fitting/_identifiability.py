@@ -16,6 +16,11 @@ NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undet
 # components of E' k_p and tan_E scattered over 4e-7 to 8e-5 between noise draws. 1e-3 of a log-spread of a few
 # units along that direction moves the combination by a few 1e-3 in log.
 ROW_SPACE_TOL = 1e-3
+# A parameter or direction whose Gauss-Newton standard error in log exceeds WEAK_LOG_STD (a factor e^0.5 = 1.65
+# at 1 sigma) is weakly determined; a combination of two such parameters whose standard error in log is below
+# WELL_DETERMINED_LOG_STD (5 %) is reported beside them as well determined.
+WEAK_LOG_STD = 0.5
+WELL_DETERMINED_LOG_STD = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,6 +70,17 @@ def _combination_text(v, names) -> str:
     return text + ("/" + ("*".join(den) if len(den) == 1 else "(" + "*".join(den) + ")") if den else "")
 
 
+def _pair_forms(a, b) -> tuple:
+    """The product and the ratio of two parameters as (text, exponents); a storage modulus goes below."""
+    ratio = ((f"{_PRETTY[b]}/{_PRETTY[a]}", {b: 1.0, a: -1.0}) if a.endswith("storage")
+             else (f"{_PRETTY[a]}/{_PRETTY[b]}", {a: 1.0, b: -1.0}))
+    return (f"{_PRETTY[a]}*{_PRETTY[b]}", {a: 1.0, b: 1.0}), ratio
+
+
+def _exponent_vector(form, names) -> np.ndarray:
+    return np.array([float(form.get(n, 0.0)) for n in names])
+
+
 def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     JTJ = J_theta.T @ J_theta
     lam, vec = np.linalg.eigh(JTJ) if JTJ.size else (np.zeros(0), np.zeros((0, 0)))
@@ -85,14 +101,11 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
             forms.append({n: 1.0})
     basis = []
     if null_vecs.shape[1]:
-        for (i, a), (j, b) in itertools.combinations(enumerate(names), 2):
+        for a, b in itertools.combinations(names, 2):
             if determined[a] or determined[b]:
                 continue
-            ratio = ((f"{_PRETTY[b]}/{_PRETTY[a]}", {b: 1.0, a: -1.0}) if a.endswith("storage")
-                     else (f"{_PRETTY[a]}/{_PRETTY[b]}", {a: 1.0, b: -1.0}))
-            for sign, (text, form) in ((1, (f"{_PRETTY[a]}*{_PRETTY[b]}", {a: 1.0, b: 1.0})), (-1, ratio)):
-                u = np.zeros(len(names))
-                u[i], u[j] = 1.0, float(sign) if sign > 0 else -1.0
+            for text, form in _pair_forms(a, b):
+                u = _exponent_vector(form, names)
                 u /= np.linalg.norm(u)
                 in_rows = _null_component(lam, vec, u) < ROW_SPACE_TOL
                 if in_rows and np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
@@ -111,3 +124,48 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
             determined[n] = False
     return Identifiability(tuple(names), lam, vec, cond, determined, determined_combos, undetermined, warnings,
                            forms)
+
+
+@dataclasses.dataclass(frozen=True)
+class WeakDirections:
+    """What the data determine only loosely, from cov(log p) at the optimum (Gauss-Newton).
+
+    parameters: the determined free parameters whose standard error in log exceeds WEAK_LOG_STD;
+    directions: each eigen-direction of cov(log p) beyond WEAK_LOG_STD as (monomial text, its 1-sigma factor
+    exp(std)); combinations: products and ratios of two of those parameters within WELL_DETERMINED_LOG_STD, as
+    (text, exponents), each independent of those before it (best determined first).
+    """
+
+    parameters: tuple = ()
+    directions: tuple = ()
+    combinations: tuple = ()
+
+
+def weak_directions(cov, names) -> WeakDirections:
+    """The loosely determined parameters, directions and the well-determined pairs among them.
+
+    cov: cov(log p) over ``names`` (k, k) [-], without the undetermined directions (``names``: the determined
+    free parameters). Along a weak direction the loss is rarely quadratic, so the Gauss-Newton error bars of its
+    parameters are only a guide; the pairs tell what the data do pin down (E' k_p and E''/E' where the contact
+    stays small)."""
+    C = np.asarray(cov, dtype=float).reshape(len(names), len(names))
+    sd = np.sqrt(np.clip(np.diag(C), 0.0, None))
+    weak = tuple(n for n, s in zip(names, sd) if s > WEAK_LOG_STD)
+    if not weak:
+        return WeakDirections()
+    lam, vec = np.linalg.eigh(C)
+    directions = tuple((_combination_text(vec[:, i], names), math.exp(math.sqrt(lam[i])))
+                       for i in np.argsort(lam)[::-1] if lam[i] > WEAK_LOG_STD ** 2)
+    pairs = []
+    for a, b in itertools.combinations(weak, 2):
+        for text, form in _pair_forms(a, b):
+            u = _exponent_vector(form, names)
+            s = math.sqrt(max(float(u @ C @ u), 0.0))
+            if s < WELL_DETERMINED_LOG_STD:
+                pairs.append((s, text, form, u))
+    basis, chosen = [], []
+    for _, text, form, u in sorted(pairs, key=lambda t: t[0]):
+        if np.linalg.matrix_rank(np.array(basis + [u]), tol=1e-6) > len(basis):
+            basis.append(u)
+            chosen.append((text, form))
+    return WeakDirections(weak, directions, tuple(chosen))

@@ -20,7 +20,8 @@ def table(result) -> str:
         if n in result.fixed:
             tag = "fixed"
         else:
-            tag = "yes" if result.determined[n] else "NO (undetermined)"
+            tag = ("NO (undetermined)" if not result.determined[n]
+                   else "weakly" if n in result.weak_directions.parameters else "yes")
         se_s = "-" if not math.isfinite(se) or n in result.fixed else f"{se:.4g}"
         rel = "-" if not math.isfinite(se) or n in result.fixed or v == 0 else f"{se / abs(v) * 100:.2f}%"
         lines.append(f"{n:<10} {v:>12.6g} {se_s:>12} {rel:>9}  {UNITS[n]:<4} {tag}")
@@ -86,6 +87,25 @@ def _combination_lines(result) -> list:
     return ["determined combinations: " + "; ".join(parts)] if parts else []
 
 
+def _weak_lines(result) -> list:
+    """Where the data pin determined parameters down only loosely: which, along what, and the pairs they do
+    pin down (``FitResult.weak_directions``)."""
+    weak = result.weak_directions
+    if not weak.parameters:
+        return []
+    from ._identifiability import _PRETTY
+
+    rel = [100 * result.std_errors[n] / abs(result.parameters[n]) for n in weak.parameters]
+    along = "; ".join(f"along {t} a factor {f:.3g} at 1 sigma" for t, f in weak.directions)
+    lines = [f"warning: weakly determined: {', '.join(_PRETTY[n] for n in weak.parameters)} (standard errors "
+             f"{min(rel):.3g}-{max(rel):.3g} %){': ' + along if along else ''}; along so long a valley the "
+             "loss is rarely quadratic, so their error bars are only a guide. Fix one of them (--fix) or add "
+             "observations that separate them."]
+    parts = [f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
+             for d in result.weak_values() if math.isfinite(d["std_error"])]
+    return lines + (["well determined among them: " + "; ".join(parts)] if parts else [])
+
+
 def quality(result) -> str:
     lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}"]
     for o, f in result.goodness.per_observable.items():
@@ -101,6 +121,7 @@ def quality(result) -> str:
     lines.append(f"identifiability: condition number of J^T J (log-parameters) = {cond}")
     lines += [f"warning: {w}" for w in ident.warnings]
     lines += _combination_lines(result)
+    lines += _weak_lines(result)
     lines.append(verdict(result))
     return "\n".join(lines)
 

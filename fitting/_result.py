@@ -15,7 +15,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from ._goodness import GoodnessOfFit
-from ._identifiability import ROW_SPACE_TOL, Identifiability
+from ._identifiability import ROW_SPACE_TOL, Identifiability, WeakDirections, weak_directions
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._transforms import PARAMETERS
@@ -144,6 +144,23 @@ class FitResult:
                 for text, form in zip(ident.determined_combinations, ident.determined_forms)]
 
     @functools.cached_property
+    def weak_directions(self) -> WeakDirections:
+        """The determined parameters the data pin down only loosely (standard error above WEAK_LOG_STD in log),
+        the directions along which they trade, and the well-determined pairs among them
+        (``_identifiability.weak_directions``; ``weak_values`` gives the pairs' values)."""
+        names = [n for n in self.identifiability.names if self.determined.get(n) and n not in self.fixed]
+        if self.log_covariance is None or not names:
+            return WeakDirections()
+        idx = [PARAMETERS.index(n) for n in names]
+        return weak_directions(self.log_covariance[np.ix_(idx, idx)], names)
+
+    def weak_values(self) -> list:
+        """Each well-determined pair of ``weak_directions`` as {"combination", "exponents", "value",
+        "std_error"} (``combination``)."""
+        return [dict(zip(("combination", "exponents", "value", "std_error"), (text, form, *self.combination(form))))
+                for text, form in self.weak_directions.combinations]
+
+    @functools.cached_property
     def slip_check(self) -> dict | None:
         """The Coulomb check at the optimum over the fitted rows (None without a tangential observable):
         "sliding_rows", how many rows slid (always 0 for a no-slip method at friction = inf), and
@@ -198,6 +215,11 @@ class FitResult:
                 dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
                 for d in self.determined_values()],
             "undetermined_combinations": self.identifiability.undetermined_combinations,
+            "weakly_determined": list(self.weak_directions.parameters),
+            "weak_directions": [{"direction": t, "factor_1sigma": f} for t, f in self.weak_directions.directions],
+            "well_determined_combination_values": [
+                dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
+                for d in self.weak_values()],
             "warnings": self.identifiability.warnings,
         }
 

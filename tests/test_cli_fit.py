@@ -23,6 +23,12 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=2**0.5)
     for k, v in truth.items():
         assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
+    # k_p trades against the moduli (standard errors 60-110 %): the report says so and gives the pairs the data
+    # pin down, E''/E' and E' k_p (the contact time, Eq. 31), which hold the truth within 3 standard errors
+    assert set(data["weakly_determined"]) == set(truth) and "weakly determined" in p.stdout
+    pairs = {d["combination"]: d for d in data["well_determined_combination_values"]}
+    for text, true in (("E''/E'", 0.15), ("E'*k_p", 30e6 * 2**0.5)):
+        assert abs(pairs[text]["value"] - true) < 3 * pairs[text]["std_error"], (text, pairs[text])
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
     # a second run loads the programs the first stored (fitting._serialized) and must give the same fit; it

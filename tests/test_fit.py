@@ -91,6 +91,7 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
             assert np.isfinite(se) and se > 0
             if seed == 0:
                 assert abs(res.parameters[k] - v) < 3 * se, (k, res.parameters[k], se)
+                assert not res.weak_directions.parameters, res.weak_directions  # every error 9-22 %
             inside += abs(res.parameters[k] - v) < se
             total += 1
     assert boundary <= 2, boundary
@@ -164,6 +165,24 @@ def test_a_determined_combination_has_the_error_bar_of_the_fit_that_fixes_the_re
     assert np.isnan(free.combination({"E_storage": 1.0})[1])
     line = next(x for x in _report.quality(free).splitlines() if x.startswith("determined combinations"))
     assert "E'*k_p = " in line and "E''/E' = " in line and " %" in line
+
+
+def test_weak_directions_of_a_covariance_built_from_its_eigen_directions():
+    """cov(log p) = V diag(s^2) V^T with one loose direction (E' against k_p, s = 2: a factor e^2 at 1 sigma)
+    and four tight ones (s = 0.01): E' and k_p are weakly determined (standard error 2/sqrt(2) in log), the
+    others not, and E' k_p, across the loose direction, is the well-determined pair (0.01 sqrt(2) in log)."""
+    from fitting._identifiability import weak_directions
+
+    names = ["E_storage", "E_loss", "G_storage", "G_loss", "k_p"]
+    loose = np.array([1.0, 0.0, 0.0, 0.0, -1.0]) / math.sqrt(2.0)
+    V = np.linalg.qr(np.column_stack([loose, np.random.default_rng(0).standard_normal((5, 4))]))[0]
+    cov = V @ np.diag([2.0 ** 2] + [0.01 ** 2] * 4) @ V.T
+    w = weak_directions(cov, names)
+    assert w.parameters == ("E_storage", "k_p")
+    assert len(w.directions) == 1 and w.directions[0][0] in ("E'/k_p", "k_p/E'")
+    assert w.directions[0][1] == pytest.approx(math.exp(2.0), rel=1e-12)
+    assert [t for t, _ in w.combinations] == ["E'*k_p"]
+    assert weak_directions(np.diag([0.3 ** 2] * 5), names).parameters == ()
 
 
 def test_tie_poisson():
