@@ -154,8 +154,9 @@ def weak_directions(cov, names) -> WeakDirections:
     if not weak:
         return WeakDirections()
     lam, vec = np.linalg.eigh(C)
-    directions = tuple((_combination_text(vec[:, i], names), math.exp(math.sqrt(lam[i])))
-                       for i in np.argsort(lam)[::-1] if lam[i] > WEAK_LOG_STD ** 2)
+    spread = np.sqrt(np.clip(lam, 0.0, None))
+    directions = tuple((_combination_text(vec[:, i], names), math.exp(spread[i]) if spread[i] < 700 else math.inf)
+                       for i in np.argsort(lam)[::-1] if spread[i] > WEAK_LOG_STD)
     pairs = []
     for a, b in itertools.combinations(weak, 2):
         for text, form in _pair_forms(a, b):

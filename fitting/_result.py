@@ -216,7 +216,7 @@ class FitResult:
                 for d in self.determined_values()],
             "undetermined_combinations": self.identifiability.undetermined_combinations,
             "weakly_determined": list(self.weak_directions.parameters),
-            "weak_directions": [{"direction": t, "factor_1sigma": f} for t, f in self.weak_directions.directions],
+            "weak_directions": [{"direction": t, "factor_1sigma": _finite_or_none(f)} for t, f in self.weak_directions.directions],
             "well_determined_combination_values": [
                 dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
                 for d in self.weak_values()],

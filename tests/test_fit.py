@@ -183,6 +183,8 @@ def test_weak_directions_of_a_covariance_built_from_its_eigen_directions():
     assert w.directions[0][1] == pytest.approx(math.exp(2.0), rel=1e-12)
     assert [t for t, _ in w.combinations] == ["E'*k_p"]
     assert weak_directions(np.diag([0.3 ** 2] * 5), names).parameters == ()
+    # a spread beyond what exp() holds (few rows, large sigmas) is an infinite factor, not an OverflowError
+    assert weak_directions(np.diag([1e6 ** 2] + [0.01 ** 2] * 4), names).directions == (("E'", math.inf),)
 
 
 def test_tie_poisson():
