@@ -38,6 +38,7 @@ class RESULTS(enum.IntEnum):
     decrease_below_ftol = 2  # the Gauss-Newton model predicts a decrease below ftol: the model's noise floor
     max_steps_reached = 3
     nonfinite = 4  # the loss is not finite at the end point
+    stalled = 5  # LBFGS: its line search failed with a step below xtol in STALLS consecutive steps
 
     @classmethod
     def converged(cls, code):
@@ -79,13 +80,14 @@ class Solution(NamedTuple):
 jax.export.register_namedtuple_serialization(Solution, serialized_name="viscoimpact.fitting.Solution")
 
 
-def _code(loss, gnorm, tol, converged_by_step, converged_by_decrease=False, xp=jnp):
+def _code(loss, gnorm, tol, converged_by_step, converged_by_decrease=False, xp=jnp, stalled=False):
     """The RESULTS code from the end point's loss and gradient and the solver's own step and decrease tests."""
     return xp.where(~xp.isfinite(loss), RESULTS.nonfinite,
                     xp.where(gnorm < tol, RESULTS.successful,
                              xp.where(converged_by_step, RESULTS.step_below_xtol,
                                       xp.where(converged_by_decrease, RESULTS.decrease_below_ftol,
-                                               RESULTS.max_steps_reached)))).astype(xp.int32)
+                                               xp.where(stalled, RESULTS.stalled,
+                                                        RESULTS.max_steps_reached))))).astype(xp.int32)
 
 
 class _Vmapped:
@@ -163,33 +165,56 @@ def _lm_solution(out, tol, xp) -> Solution:
                     at_end[0] if at_end else None)
 
 
-def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit):
+STALLS = 3  # consecutive stalled steps: one failed line search is often followed by steps that succeed
+
+
+def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit, xtol=None, line_search_failed=None):
     """Minimise ``fun`` from z_init with the optax optimiser ``opt`` in one while_loop, until |grad| < tol or
-    ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). Returns the
-    point whose gradient passed where one did, else the latest iterate, with its loss, |grad|, steps and
-    history."""
+    ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). With
+    ``line_search_failed(state)`` it also stops, as ``RESULTS.stalled``, after ``STALLS`` consecutive steps whose
+    line search failed with a step below xtol (|z| + xtol): the loss is flat to its own rounding along the steps
+    (float32, or a method's own noise). Under vmap the body runs for every start until
+    the last one stops, so a start that has stopped gets a zero gradient, whose line search ends at its first
+    trial; with its real gradient a stalled start made every step of the batch run the line search's 20 trials.
+    Returns the point whose gradient passed where one did, else the latest iterate, with its loss, |grad|,
+    steps and history."""
     import optax
 
+    def going(k, gnorm, stalls):
+        return (k == 0) | ((k < limit) & (gnorm >= tol) & (stalls < STALLS))
+
     def step(carry):
-        z, state, k, hist, _, _ = carry
+        z, state, k, hist, _, gnorm_before, stalls = carry
         value, grad = vg(z, state)
+        grad = jnp.where(going(k, gnorm_before, stalls), grad, jnp.zeros_like(grad))
         gnorm = jnp.linalg.norm(grad)
         updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
         if progress is not None:  # filtered on the host: under vmap a lax.cond would run both branches
             jax.debug.callback(lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value)
-        return optax.apply_updates(z, updates), state, k + 1, hist.at[k].set(value), z, gnorm
-
-    def cond(carry):
-        _, _, k, _, _, gnorm = carry
-        return (k == 0) | ((k < limit) & (gnorm >= tol))
+        if line_search_failed is not None:
+            small = jnp.linalg.norm(updates) <= xtol * (jnp.linalg.norm(z) + xtol)
+            stalled = small & line_search_failed(state) & (gnorm >= tol)
+            stalls = jnp.where(stalled, stalls + 1, 0)
+        return optax.apply_updates(z, updates), state, k + 1, hist.at[k].set(value), z, gnorm, stalls
 
     hist = jnp.full((max_steps,), jnp.nan, dtype=z_init.dtype)
-    init = (z_init, opt.init(z_init), jnp.asarray(0, jnp.int32), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype))
-    z_last, _, k, hist, z_eval, gnorm_eval = jax.lax.while_loop(cond, step, init)
+    init = (z_init, opt.init(z_init), jnp.asarray(0, jnp.int32), hist, z_init, jnp.asarray(jnp.inf, z_init.dtype),
+            jnp.asarray(0, jnp.int32))
+    z_last, _, k, hist, z_eval, gnorm_eval, stalls = jax.lax.while_loop(lambda c: going(c[2], c[5], c[6]), step,
+                                                                        init)
     z = jnp.where(gnorm_eval < tol, z_eval, z_last)
     value, grad = jax.value_and_grad(fun)(z)
     gnorm = jnp.linalg.norm(grad)
-    return Solution(z, value, gnorm, k, hist, _code(value, gnorm, tol, False))
+    return Solution(z, value, gnorm, k, hist, _code(value, gnorm, tol, False, stalled=stalls >= STALLS))
+
+
+def _zoom_failed(state):
+    """Whether optax's zoom line search (in ``state``) ended without meeting its sufficient-decrease and its
+    curvature conditions."""
+    import optax
+
+    info = optax.tree.get(state, "info")
+    return (info.decrease_error > 0) | (info.curvature_error > 0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +244,13 @@ class Optax(_Vmapped):
 class LBFGS(_Vmapped):
     """optax.lbfgs() with its zoom line search, in the same jitted loop as ``Optax``; with the closed form its
     result is polished by Gauss-Newton steps. Slower end to end than ``LevenbergMarquardt`` (the default) with
-    the nonlinear methods (README, "Fitting")."""
+    the nonlinear methods (README, "Fitting").
+
+    xtol: stop, not converged (``RESULTS.stalled``), after 3 consecutive steps whose line search failed with a
+    step below xtol (|z| + xtol); at least 16 eps of the dtype (float32: 1.9e-6), as ``LevenbergMarquardt``'s.
+    """
+
+    xtol: float = 1e-10
 
     few_steps = False
     polished = True
@@ -233,7 +264,7 @@ class LBFGS(_Vmapped):
 
         vg = optax.value_and_grad_from_state(objective.loss)
         return _optax_loop(optax.lbfgs(), lambda z, state: vg(z, state=state), objective.loss, z0, tol, max_steps,
-                           progress, objective.limit(max_steps))
+                           progress, objective.limit(max_steps), _lm.xtol_of(self, z0.dtype), _zoom_failed)
 
 
 OPTIMISTIX_INSTALL = "pip install 'viscoimpact-jax[optimistix]'  (or: pip install optimistix)"

@@ -213,3 +213,38 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
         sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(jnp.zeros((1, 3)))
         assert int(sol.result[0]) == code, (noise, int(sol.result[0]), float(sol.gnorm[0]))
         np.testing.assert_allclose(np.asarray(sol.z[0]), z_ls, rtol=0, atol=1e-5)
+
+
+def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
+    """A float32 least-squares loss (column scales 1, 0.1, 0.01) at its optimum: |grad| cannot reach tol, and
+    every line search fails. LBFGS stops there (RESULTS.stalled, not converged) at numpy's float64 lstsq
+    solution to float32 accuracy, well before max_steps. The loss is counted on the host: a start that has
+    stopped must not keep the batch's line searches at their 20 trials (21578 evaluations for these two starts
+    over 300 steps without the stop). In float64 the same problem converges by the gradient test."""
+    from fitting._solvers import Objective
+
+    rng = np.random.default_rng(3)
+    A, b = rng.standard_normal((50, 3)) * np.array([1.0, 0.1, 0.01]), rng.standard_normal(50)
+    z_ls = np.linalg.lstsq(A, b, rcond=None)[0]
+    calls = [0]
+
+    def count(_):
+        calls[0] += 1
+
+    R = fitting.RESULTS
+    for dtype, code in ((np.float32, R.stalled), (np.float64, R.successful)):
+        Ad, bd = jnp.asarray(A, dtype), jnp.asarray(b, dtype)
+
+        def loss(z):
+            jax.debug.callback(count, z)
+            return 0.5 * jnp.sum((Ad @ z - bd) ** 2) / 50
+
+        obj = Objective(lambda z: (Ad @ z - bd,), loss, 50)
+        calls[0] = 0
+        Z0 = jnp.asarray(np.stack([np.zeros(3), z_ls + 1e-3]), dtype)
+        sol = jax.block_until_ready(jax.jit(lambda z: fitting.LBFGS().minimise_starts(obj, z, 1e-13, 300))(Z0))
+        np.testing.assert_array_equal(np.asarray(sol.result), code)
+        assert np.all(np.asarray(sol.steps) < 150), np.asarray(sol.steps)
+        assert calls[0] < 5000, calls[0]
+        err = np.abs(np.asarray(sol.z, np.float64) - z_ls).max(axis=1) / np.abs(z_ls).max()
+        assert np.all(err < (1e-6 if dtype == np.float32 else 1e-12)), err
