@@ -310,10 +310,11 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
             f"converged: no trial step lowered the cost and the Gauss-Newton model predicts less than ftol of it "
             f"(|grad| = {gnorm:.2e}, at the noise floor of the method) after {steps} steps")
     if code == RESULTS.stalled:
+        float32 = np.asarray(run["loss"]).dtype == np.float32
         return FitStatus.STALLED, (
             f"not converged: the line search failed with a step below xtol after {steps} steps, at |grad| = "
-            f"{gnorm:.2e} >= tol = {tol:g}: the loss is flat to its own rounding there (float32 data: use float64 "
-            f"or the default LevenbergMarquardt solver)")
+            f"{gnorm:.2e} >= tol = {tol:g}: the loss is flat to its own rounding there ("
+            + ("float32: use float64 data or " if float32 else "use ") + "the default LevenbergMarquardt solver)")
     return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
                                  f"(max_steps = {max_steps})")
 

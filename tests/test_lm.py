@@ -248,3 +248,14 @@ def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
         assert calls[0] < 5000, calls[0]
         err = np.abs(np.asarray(sol.z, np.float64) - z_ls).max(axis=1) / np.abs(z_ls).max()
         assert np.all(err < (1e-6 if dtype == np.float32 else 1e-12)), err
+
+
+def test_a_stalled_fit_is_reported_as_not_converged_with_what_to_do():
+    from fitting._fit import _status_text
+
+    for dtype, hint in ((np.float32, "float32: use float64 data or the default"), (np.float64, "use the default")):
+        run = {"loss": np.array([2e-4], dtype), "runaway": np.array([False]), "steps": np.array([7]),
+               "gnorm": np.array([6e-7], dtype), "result": np.array([int(fitting.RESULTS.stalled)])}
+        status, text = _status_text(run, 0, 1e-10, 500, 8.0)
+        assert status is fitting.FitStatus.STALLED and not status.converged
+        assert text.startswith("not converged: the line search failed") and hint in text, text
