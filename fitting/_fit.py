@@ -309,12 +309,17 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
         return FitStatus.DECREASE_BELOW_FTOL, (
             f"converged: no trial step lowered the cost and the Gauss-Newton model predicts less than ftol of it "
             f"(|grad| = {gnorm:.2e}, at the noise floor of the method) after {steps} steps")
+    float32 = np.asarray(run["loss"]).dtype == np.float32
     if code == RESULTS.stalled:
-        float32 = np.asarray(run["loss"]).dtype == np.float32
         return FitStatus.STALLED, (
             f"not converged: the line search failed with a step below xtol after {steps} steps, at |grad| = "
             f"{gnorm:.2e} >= tol = {tol:g}: the loss is flat to its own rounding there ("
             + ("float32: use float64 data or " if float32 else "use ") + "the default LevenbergMarquardt solver)")
+    if steps < max_steps:
+        return FitStatus.STALLED, (
+            f"not converged: no trial step lowered the cost after {steps} of max_steps = {max_steps} steps, and "
+            f"no convergence test passed (|grad| = {gnorm:.2e} >= tol = {tol:g})"
+            + ("; float32 data: use float64" if float32 else ""))
     return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
                                  f"(max_steps = {max_steps})")
 

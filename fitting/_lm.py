@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 XTOL_EPS = 16.0  # the xtol test never asks for less than 16 eps: 1.9e-6 in float32 (float64 keeps xtol = 1e-10)
+FTOL_EPS = 16.0  # the ftol test never asks for less than 16 eps: 1.9e-6 in float32 (float64 keeps ftol = 1e-12)
 NEWTON_ITERATIONS = 12  # for lambda; the trust-region step need not meet |delta| = Delta exactly
 
 
@@ -233,13 +234,20 @@ def outcome(s: State, n, tol, config, xp=jnp):
     """(z, mean loss, |grad| of the mean loss, steps, history, converged, converged by the decrease test) at
     the end of the loop (``solve``)."""
     converged = xp.isfinite(s.cost) & ((s.gnorm < tol) | ~s.moving)
-    by_decrease = xp.isfinite(s.cost) & ~converged & (predicted_decrease(s.dec, xp) <= config.ftol * s.cost)
+    ftol = ftol_of(config, s.cost.dtype)
+    by_decrease = xp.isfinite(s.cost) & ~converged & (predicted_decrease(s.dec, xp) <= ftol * s.cost)
     return s.z, s.cost / n, s.gnorm, s.k, s.hist, converged | by_decrease, by_decrease
 
 
 def xtol_of(config, dtype) -> float:
     """The xtol of ``config`` for dtype: at least XTOL_EPS eps (a relative step below it is not representable)."""
     return max(config.xtol, XTOL_EPS * float(jnp.finfo(dtype).eps))
+
+
+def ftol_of(config, dtype) -> float:
+    """The ftol of ``config`` for dtype: at least FTOL_EPS eps (a relative decrease below it is lost in the
+    cost's rounding)."""
+    return max(config.ftol, FTOL_EPS * float(jnp.finfo(dtype).eps))
 
 
 def solve(residual_fn, z0, n_residuals, tol, max_steps: int, config, limit=None, end_init=None):

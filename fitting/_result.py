@@ -45,7 +45,7 @@ class FitStatus(enum.Enum):
     STEP_BELOW_XTOL = "converged: the Gauss-Newton step below xtol (the rounding floor of the problem)"
     DECREASE_BELOW_FTOL = "converged: the Gauss-Newton model predicts a decrease below ftol (the model's noise floor)"
     MAX_STEPS = "not converged: max_steps reached"
-    STALLED = "not converged: the line search failed with a step below xtol (the loss is flat to its rounding)"
+    STALLED = "not converged: the solver stopped before max_steps, as no step lowered the loss, without passing a test"
     RAN_OFF = "not converged: every candidate ran off along an undetermined direction"
     NONFINITE_LOSS = "not converged: the loss is not finite at any start"
 

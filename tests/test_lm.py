@@ -251,11 +251,44 @@ def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
 
 
 def test_a_stalled_fit_is_reported_as_not_converged_with_what_to_do():
+    """An LBFGS stall, and a solver that stopped before max_steps without passing a test (no trial step lowered
+    the cost), are STALLED; only a solver that used all max_steps is MAX_STEPS."""
     from fitting._fit import _status_text
 
-    for dtype, hint in ((np.float32, "float32: use float64 data or the default"), (np.float64, "use the default")):
-        run = {"loss": np.array([2e-4], dtype), "runaway": np.array([False]), "steps": np.array([7]),
-               "gnorm": np.array([6e-7], dtype), "result": np.array([int(fitting.RESULTS.stalled)])}
+    R, S = fitting.RESULTS, fitting.FitStatus
+    cases = ((np.float32, R.stalled, 7, S.STALLED, "the line search failed", "float32: use float64 data or"),
+             (np.float64, R.stalled, 7, S.STALLED, "the line search failed", "use the default"),
+             (np.float32, R.max_steps_reached, 3, S.STALLED, "no trial step lowered the cost after 3 of", "use float64"),
+             (np.float64, R.max_steps_reached, 500, S.MAX_STEPS, "|grad|", "(max_steps = 500)"))
+    for dtype, code, steps, status_expected, words, hint in cases:
+        run = {"loss": np.array([2e-4], dtype), "runaway": np.array([False]), "steps": np.array([steps]),
+               "gnorm": np.array([6e-7], dtype), "result": np.array([int(code)])}
         status, text = _status_text(run, 0, 1e-10, 500, 8.0)
-        assert status is fitting.FitStatus.STALLED and not status.converged
-        assert text.startswith("not converged: the line search failed") and hint in text, text
+        assert status is status_expected and not status.converged
+        assert text.startswith("not converged: ") and words in text and hint in text, text
+
+
+def test_in_float32_the_ftol_test_asks_for_no_less_than_the_costs_rounding():
+    """The noisy least-squares problem above in float32, with a noise of 1e-4 that the derivatives do not see:
+    the model predicts a relative decrease of about 1e-8, below the float32 cost's own rounding, and the trust
+    radius collapses. The ftol test (at least 16 eps) calls that converged, at numpy's float64 lstsq solution
+    to the noise's size; ftol = 1e-12 alone left it 'not converged' after 12 of 200 steps."""
+    from fitting._solvers import Objective
+
+    rng = np.random.default_rng(3)
+    A, b = rng.standard_normal((50, 3)), rng.standard_normal(50)
+    z_ls = np.linalg.lstsq(A, b, rcond=None)[0]
+    Af, bf = jnp.asarray(A, jnp.float32), jnp.asarray(b, jnp.float32)
+    rows = jnp.arange(50.0, dtype=jnp.float32)
+
+    def residuals(z):
+        smooth = Af @ z - bf
+        return (smooth + 1e-4 * jax.lax.stop_gradient(jnp.sin(1e8 * (smooth + rows))),)
+
+    obj = Objective(residuals, None, 50)
+    sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(
+        jnp.zeros((1, 3), jnp.float32))
+    assert int(sol.result[0]) == fitting.RESULTS.decrease_below_ftol, (int(sol.result[0]), int(sol.steps[0]))
+    assert int(sol.steps[0]) < 200
+    np.testing.assert_allclose(np.asarray(sol.z[0], np.float64), z_ls, rtol=0, atol=5e-5)
+    assert fitting._lm.ftol_of(fitting.LevenbergMarquardt(), np.float64) == 1e-12
