@@ -229,6 +229,8 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     best = int(np.argmin(loss))
     at = _at_optimum(sol.z[best], jax.tree_util.tree_map(lambda a: a[best], sol.at_end), data, programs)
     code = RESULTS(int(sol.result[best]))
+    if code == RESULTS.max_steps_reached and int(sol.steps[best]) < max_steps:
+        code = RESULTS.stalled  # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
     res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
     if unused:
         res = dataclasses.replace(res, notes=res.notes + (

@@ -38,7 +38,7 @@ class RESULTS(enum.IntEnum):
     decrease_below_ftol = 2  # the Gauss-Newton model predicts a decrease below ftol: the model's noise floor
     max_steps_reached = 3
     nonfinite = 4  # the loss is not finite at the end point
-    stalled = 5  # LBFGS: its line search failed with a step below xtol in STALLS consecutive steps
+    stalled = 5  # no step lowers the loss and no test passed (LBFGS: STALLS failed line searches below xtol)
 
     @classmethod
     def converged(cls, code):
