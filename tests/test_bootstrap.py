@@ -402,3 +402,16 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
     for k in MODULI:
         np.testing.assert_allclose(out[1][k], at_once[1][k], rtol=1e-13, err_msg=k)
     np.testing.assert_allclose(out[3], at_once[3], rtol=1e-12, atol=1e-300)
+
+
+def test_a_constant_float32_sample_has_no_spread():
+    """numpy's float32 mean of 152 copies of 0.9 is one ulp off, so a float32 std gave a fixed k_p a standard
+    error of 6e-8; the summary's must be 0, as for any constant."""
+    from fitting._bootstrap import summarise
+
+    rng = np.random.default_rng(0)
+    samples = {"E_storage": rng.lognormal(np.log(3e7), 0.01, 152).astype(np.float32),
+               "k_p": np.full(152, 0.9, np.float32)}
+    out = summarise(samples, "bootstrap-cases", 152, 1.0)
+    assert out.std_errors["k_p"] == 0.0
+    assert out.std_errors["E_storage"] == pytest.approx(np.std(samples["E_storage"].astype(np.float64), ddof=1))
