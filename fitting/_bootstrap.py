@@ -86,7 +86,8 @@ def summarise(samples: dict, method: str, n: int, converged_fraction: float, dia
     intervals = {k: {q: float(np.percentile(v, p)) if v.size else math.nan for q, p in qs.items()}
                  for k, v in samples.items()}
     # in float64: numpy's float32 mean of a constant is off by an ulp, which gave a fixed parameter a spread
-    std = {k: float(np.std(np.asarray(v, np.float64), ddof=1)) if v.size > 1 else math.nan for k, v in samples.items()}
+    std = {k: float(np.std(np.asarray(v, np.float64), ddof=1)) if v.size > 1 else math.nan
+           for k, v in samples.items()}
     # a parameter without samples (friction of a no-slip fit) is a constant: log 1 = 0, no correlation
     size = next(iter(samples.values())).size
     logs = np.stack([np.log(np.maximum(samples[k], 1e-300)) if k in samples else np.zeros(size) for k in PARAMETERS])

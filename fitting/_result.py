@@ -27,6 +27,11 @@ def _finite_or_none(v):
     return None if v is None or not math.isfinite(v) else float(v)
 
 
+def _finite_values(values) -> list:
+    """Combination values (``FitResult._combination_values``) with null for a non-finite value or error."""
+    return [dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"])) for d in values]
+
+
 def _json_value(v):
     return v if isinstance(v, (bool, int, float, str, type(None))) else repr(v)
 
@@ -141,8 +146,12 @@ class FitResult:
         """Each combination the data determine (``identifiability``) as {"combination": its text, "exponents",
         "value", "std_error"} (``combination``)."""
         ident = self.identifiability
+        return self._combination_values(zip(ident.determined_combinations, ident.determined_forms))
+
+    def _combination_values(self, pairs) -> list:
+        """{"combination", "exponents", "value", "std_error"} of each (text, exponents) in pairs."""
         return [dict(zip(("combination", "exponents", "value", "std_error"), (text, form, *self.combination(form))))
-                for text, form in zip(ident.determined_combinations, ident.determined_forms)]
+                for text, form in pairs]
 
     @functools.cached_property
     def weak_directions(self) -> WeakDirections:
@@ -158,8 +167,7 @@ class FitResult:
     def weak_values(self) -> list:
         """Each well-determined pair of ``weak_directions`` as {"combination", "exponents", "value",
         "std_error"} (``combination``)."""
-        return [dict(zip(("combination", "exponents", "value", "std_error"), (text, form, *self.combination(form))))
-                for text, form in self.weak_directions.combinations]
+        return self._combination_values(self.weak_directions.combinations)
 
     @functools.cached_property
     def slip_check(self) -> dict | None:
@@ -212,15 +220,12 @@ class FitResult:
             "n_steps": int(self.n_steps),
             "condition_number": _finite_or_none(self.identifiability.condition_number),
             "determined_combinations": self.identifiability.determined_combinations,
-            "determined_combination_values": [
-                dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
-                for d in self.determined_values()],
+            "determined_combination_values": _finite_values(self.determined_values()),
             "undetermined_combinations": self.identifiability.undetermined_combinations,
             "weakly_determined": list(self.weak_directions.parameters),
-            "weak_directions": [{"direction": t, "factor_1sigma": _finite_or_none(f)} for t, f in self.weak_directions.directions],
-            "well_determined_combination_values": [
-                dict(d, value=_finite_or_none(d["value"]), std_error=_finite_or_none(d["std_error"]))
-                for d in self.weak_values()],
+            "weak_directions": [{"direction": t, "factor_1sigma": _finite_or_none(f)}
+                                for t, f in self.weak_directions.directions],
+            "well_determined_combination_values": _finite_values(self.weak_values()),
             "warnings": self.identifiability.warnings,
         }
 

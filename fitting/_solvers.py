@@ -173,9 +173,9 @@ def _optax_loop(opt, vg, fun, z_init, tol, max_steps, progress, limit, xtol=None
     ``limit`` steps (at most max_steps, the history's length); ``vg(z, state)`` gives (value, grad). With
     ``line_search_failed(state)`` it also stops, as ``RESULTS.stalled``, after ``STALLS`` consecutive steps whose
     line search failed with a step below xtol (|z| + xtol): the loss is flat to its own rounding along the steps
-    (float32, or a method's own noise). Under vmap the body runs for every start until
-    the last one stops, so a start that has stopped gets a zero gradient, whose line search ends at its first
-    trial; with its real gradient a stalled start made every step of the batch run the line search's 20 trials.
+    (float32, or a method's own noise). Under vmap the body runs for every start until the last one stops, so a
+    start that has stopped gets a zero gradient, whose line search ends at its first trial; with its real
+    gradient a stalled start made every step of the batch run the line search's 20 trials.
     Returns the point whose gradient passed where one did, else the latest iterate, with its loss, |grad|,
     steps and history."""
     import optax
