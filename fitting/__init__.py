@@ -17,6 +17,8 @@ from ._rate_fit import RateFitResult as RateFitResult
 from ._models import compare_models as compare_models
 from ._models import fit_rate_model as fit_rate_model
 from ._posterior import PosteriorWarning as PosteriorWarning
+from ._priors import Constraints as Constraints
+from ._priors import Prior as Prior
 from ._posterior import sample_posterior as sample_posterior
 from ._result import FitResult as FitResult
 from ._sweep import Sweep as Sweep

@@ -7,11 +7,81 @@ import os
 import sys
 import warnings
 
-from ._cli_common import parse_assignments
+from ._cli_common import parse_assignments, strict_float
 
 
 def _parse_fix(items) -> dict:
     return parse_assignments(items, "--fix")
+
+
+def parse_bounds(items) -> dict:
+    """--bounds k_p=LOW:HIGH (or k_p=none) -> {"k_p": (low, high) or None}; UsageError naming the item."""
+    from ._cli_common import UsageError
+
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name != "k_p":
+            raise UsageError(f"--bounds expects k_p=LOW:HIGH (or k_p=none), got {item!r}; a modulus known from "
+                             "elsewhere takes --prior or --fix")
+        if value.strip().lower() in ("none", "inf", "off"):
+            out[name] = None
+            continue
+        lo, colon, hi = value.partition(":")
+        try:
+            bounds = (strict_float(lo), strict_float(hi))
+        except ValueError:
+            raise UsageError(f"--bounds {name}: {value!r} is not LOW:HIGH with two numbers") from None
+        if not colon or not 0 < bounds[0] < bounds[1] < float("inf"):
+            raise UsageError(f"--bounds {name}={value}: needs 0 < LOW < HIGH < inf")
+        out[name] = bounds
+    return out
+
+
+def parse_priors(items) -> dict:
+    """--prior NAME=VALUE:REL -> {name: (value, rel)}; UsageError naming the item."""
+    from ._cli_common import UsageError
+    from ._priors import PRIOR_NAMES
+
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        v, colon, rel = value.partition(":")
+        try:
+            pair = (strict_float(v), strict_float(rel))
+        except ValueError:
+            pair = None
+        if not sep or not colon or pair is None:
+            raise UsageError(f"--prior expects NAME=VALUE:REL (REL: the relative standard deviation, e.g. "
+                             f"E_storage=63e9:0.2), got {item!r}")
+        if name not in PRIOR_NAMES:
+            raise UsageError(f"--prior {name}: priors apply to {', '.join(PRIOR_NAMES)}")
+        if not (pair[0] > 0 and pair[1] > 0) or not all(abs(x) < float("inf") for x in pair):
+            raise UsageError(f"--prior {name}={value}: VALUE and REL must be finite and > 0")
+        if name in out:
+            raise UsageError(f"--prior {name} is given twice")
+        out[name] = pair
+    return out
+
+
+def parse_max_deformation(text):
+    """--max-deformation X (X > 0) or none -> float or None."""
+    from ._cli_common import UsageError
+
+    if text is None:
+        from ._priors import MAX_DEFORMATION
+        return MAX_DEFORMATION
+    if str(text).strip().lower() in ("none", "inf", "off"):
+        return None
+    try:
+        value = strict_float(text)
+    except ValueError:
+        raise UsageError(f"--max-deformation: {text!r} is not a number (or none)") from None
+    if not 0 < value < float("inf"):
+        raise UsageError(f"--max-deformation {text}: needs a number > 0 (x_m / R), or none")
+    return value
 
 
 def cmd_fit(args) -> int:
@@ -22,7 +92,7 @@ def cmd_fit(args) -> int:
     from ._result import slip_check_ahead
     from ._solvers import _optimistix
     from ._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
-    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
+    from ._cli_common import UsageError
     from ._cli_common import method_from_name as _method
 
     for out in (args.json, args.plot):
@@ -52,8 +122,9 @@ def cmd_fit(args) -> int:
     with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
         warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
-                     fit_friction=args.fit_friction, n_starts=args.starts, max_steps=args.max_steps, optimizer=optimizers[args.optimizer],
-                     progress=progress if not args.quiet else None, drop_unreachable=args.drop_unreachable)
+                     fit_friction=args.fit_friction, n_starts=args.starts, max_steps=args.max_steps,
+                     optimizer=optimizers[args.optimizer], progress=progress if not args.quiet else None,
+                     drop_unreachable=args.drop_unreachable, **constraint_options(args))
     print(_report.table(result))
     print(_report.quality(result))
     data = result.to_json()
@@ -73,6 +144,23 @@ def cmd_fit(args) -> int:
     if args.plot:
         _report.plot(result, impacts, args.plot)
         print(f"wrote {args.plot}")
+    return fit_exit_code(result)
+
+
+def constraint_options(args) -> dict:
+    """fit's bounds, max_deformation, priors and hold from the command line."""
+    return dict(bounds=parse_bounds(args.bounds), max_deformation=parse_max_deformation(args.max_deformation),
+                priors=parse_priors(args.prior), hold=not args.no_hold)
+
+
+def fit_exit_code(result) -> int:
+    """The exit code of a fit: 4 where rows are invalid at the end point (never a plain convergence), 3 where
+    it did not converge, 4 where it converged but the model does not describe the data, else 0."""
+    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK
+    from ._result import FitStatus
+
+    if result.result is FitStatus.INVALID_ROWS:
+        return EXIT_INADEQUATE
     if not result.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_INADEQUATE if result.adequate is False else EXIT_OK
@@ -155,5 +243,17 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int, default=1000, help="posterior samples per chain (default 1000)")
     p.add_argument("--warmup", type=int, default=500, help="posterior warm-up steps per chain (default 500)")
     p.add_argument("--chains", type=int, default=2, help="posterior chains (default 2)")
+    p.add_argument("--bounds", action="append", metavar="k_p=LOW:HIGH",
+                   help="the range of a fitted k_p, a bound through the parameterisation (default k_p=0.5:4); "
+                        "k_p=none: unbounded")
+    p.add_argument("--max-deformation", metavar="X", default=None,
+                   help="the largest max_compression / radius of a valid row (default 0.1, the paper's "
+                        "small-deformation premise); rows beyond it are invalid in the loss; none: no limit")
+    p.add_argument("--prior", action="append", metavar="NAME=VALUE:REL",
+                   help="a log-normal prior (median VALUE, relative standard deviation REL) on E_storage, E_loss, "
+                        "G_storage, G_loss, k_p or friction, e.g. --prior E_storage=63e9:0.2 (repeatable)")
+    p.add_argument("--no-hold", action="store_true",
+                   help="report every free parameter as fitted; by default a parameter the data and priors do "
+                        "not determine is held at a stated value and marked 'held'")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_fit)

@@ -11,7 +11,7 @@ from ._transforms import PARAMETERS
 
 # the parameter a slot moves when nothing else decides it (a saturated logit moves nothing to first order)
 SLOT_PARAMETER = {"log_E": "E_storage", "logit_tan_E": "E_loss", "log_G": "G_storage", "logit_tan_G": "G_loss",
-                  "log_k_p": "k_p", "log_friction": "friction"}
+                  "log_k_p": "k_p", "logit_k_p": "k_p", "log_friction": "friction"}
 
 
 def observable_dof(counts, n_params) -> np.ndarray:

@@ -20,13 +20,17 @@ from viscoimpact_jax._scene import SCENE_FIELDS
 from . import _covariance, _goodness
 from ._data import Impacts
 from ._globalization import Globalization, candidates, rank_candidates
-from ._identifiability import identifiability
+from ._determined import determined
 from ._loss import TANGENTIAL_OBSERVABLES, pack_data
-from ._programs import _at_optimum, _local_fit, _loss_jit, _slot_dependence, evaluate_starts
-from ._reach import row_number, unreachable_rows
+from . import _hold
+from ._advice import Context
+from ._priors import MAX_DEFORMATION, Constraints, as_priors, prior_arrays
+from ._programs import _at_optimum, _local_fit, _loss_jit, _parameters_jit, _slot_dependence, evaluate_starts
+from ._reach import row_issues as _row_issues
+from ._reach import unreachable_rows
 from ._result import FitResult, FitStatus, RowIssue, _ahead
 from ._solvers import RESULTS, LevenbergMarquardt, as_solver
-from ._transforms import PARAMETERS, Parameterisation
+from ._transforms import K_P_BOUNDS, PARAMETERS, SLOTS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
 
@@ -43,9 +47,14 @@ CLOSED_FORM_WARNING = (
 
 # --- initial values -----------------------------------------------------------------------------------
 
-def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
+START_DEFORMATION = 0.5  # without contact times, the start keeps every row within half the deformation limit
+
+
+def default_initial(impacts: Impacts, fix: dict, tie_poisson, max_deformation=math.inf) -> dict:
     """A data-driven start: tan_E from the mean restitution (Eq. 39'), k_p E' from the contact times
-    (contact_time scales as (k_p E')^(-2/5) at fixed tan_E), G' = E'/3, tan_G = 0.2, k_p = sqrt(2)."""
+    (contact_time scales as (k_p E')^(-2/5) at fixed tan_E), G' = E'/3, tan_G = 0.2, k_p = sqrt(2). Without
+    contact times E' = 1e7 Pa, or the softest E' that keeps every row's elastic (Hertz) compression within
+    START_DEFORMATION of ``max_deformation`` (x_m / R)."""
     obs = impacts.observed
     k_p = fix.get("k_p", math.sqrt(2.0))
     tan_E = fix.get("tan_E", 0.1)
@@ -60,6 +69,10 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
         tau0 = f.time_scale * vi.ClosedForm().normal_curves(tan_E)[1] * K0**-0.4
         ratio = np.nanmedian(tau0 / obs["contact_time"])
         E1 = K0 * ratio**2.5 / k_p
+    elif "E_storage" not in fix and math.isfinite(max_deformation):
+        f = scene_factors(impacts.radius, impacts.mass, impacts.v_normal, xp=np)
+        # x_H / R = s_1 / R (k_p E')^(-2/5) (Eq. 41 with k_x = 1)
+        E1 = max(E1, (float(np.max(f.s1_over_R)) / (START_DEFORMATION * max_deformation)) ** 2.5 / k_p)
     params = {"E_storage": E1, "E_loss": tan_E * E1, "k_p": k_p}
     G1 = E1 / 3.0 if tie_poisson is None else E1 / (2 * (1 + tie_poisson))
     G1 = fix.get("G_storage", G1)
@@ -78,7 +91,8 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson) -> dict:
 def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None, optimizer=None,
         max_steps: int = 500, tol: float = 1e-10, n_starts: int = 1, seed: int = 0, progress=None,
         globalize: bool | None = None, globalization: Globalization | None = None,
-        drop_unreachable: bool = False, model=None, fit_friction: bool = False):
+        drop_unreachable: bool = False, model=None, fit_friction: bool = False, bounds=None,
+        max_deformation: float | None = MAX_DEFORMATION, priors=None, hold: bool = True):
     """Fit the material to ``impacts``; see the module and README for the model of the data.
 
     Args:
@@ -108,14 +122,28 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
             ``vi.Prony``): fitted as by ``fitting.fit_rate_model`` (fix and init by the model's field names),
             giving a ``RateFitResult``. None or ``vi.Material``: constant moduli, a ``FitResult``.
+        bounds: {"k_p": (low, high)}: the range of a fitted k_p, a bound through the parameterisation
+            (default (0.5, 4)); {"k_p": None}: unbounded.
+        max_deformation: the largest max_compression / radius of a valid row (default 0.1, the paper's
+            small-deformation premise); rows beyond it are invalid in the loss. None: no limit.
+        priors: name -> (value, rel) or ``fitting.Prior``: log-normal priors (median value, relative standard
+            deviation rel) on E_storage, E_loss, G_storage, G_loss, k_p or friction, in the fit (maximum a
+            posteriori) and its covariance.
+        hold: hold each parameter that the data and priors do not determine (a relative standard error above
+            50 % along some direction) at a stated value (``fitting._hold``); ``FitResult.held`` lists them.
 
     The result says whether the model describes the data (``FitResult.adequate``, ``goodness``), which rows
     are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
     """
+    constraints = _constraints(bounds, max_deformation, priors, hold)
     if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate_fit)
         from ._rate_fit import constant_fix, fit_from_constant
-        base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson)
-        return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init)
+        if constraints.priors:
+            raise ValueError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
+        base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson, bounds=bounds,
+                   max_deformation=max_deformation)
+        return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init,
+                                 constraints=constraints)
     user_method = vi.Similarity() if method is None else method
     _check_friction(fix, user_method, fit_friction)
     optimizer = as_solver(optimizer)
@@ -128,12 +156,99 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     if globalize is None:
         globalize = not method.expensive_to_compile
     g = Globalization() if globalization is None else globalization
-    build = functools.partial(_Problem.build, fitted, fix, tie_poisson, init, fit_friction)
+    build = functools.partial(_Problem.build, fitted, fix, tie_poisson, init, fit_friction,
+                              constraints=constraints)
     kw = dict(max_steps=max_steps, tol=tol, n_starts=n_starts, seed=seed, progress=progress, globalize=globalize,
               compiled=functools.partial(_slip_check_ahead, user_method))
     problem, run = _build_and_run(build, method, optimizer, g, kw)
+    held = {}
+    if constraints.hold:
+        problem, run, held = _hold_undetermined(problem, run, method, optimizer, g, kw)
     return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
-                   max_steps)
+                   max_steps, held)
+
+
+def _constraints(bounds, max_deformation, priors, hold) -> Constraints:
+    """The ``Constraints`` of fit's arguments (bounds: {"k_p": (low, high) or None}, None: the default)."""
+    bounds = dict(bounds or {})
+    unknown = set(bounds) - {"k_p"}
+    if unknown:
+        raise ValueError(f"bounds apply to k_p only, got {sorted(unknown)}; a modulus known from elsewhere takes "
+                         "a prior (priors=) or a fix (fix=)")
+    return Constraints(bounds.get("k_p", K_P_BOUNDS), max_deformation, priors or {}, hold)
+
+
+def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
+    """Hold what the data and priors do not determine (``fitting._hold``), one parameter at a time: move the
+    optimum along the loose direction to the held value, hold the slot there and fit on, with the same
+    compiled programs. Returns the problem (its base holding the held slots), the run, and parameter -> (value,
+    where the value comes from, the direction's 1-sigma spread in log before it was held). Nothing is held at an
+    end point where rows are invalid, and a hold that leaves rows invalid is undone."""
+    held, slots = {}, {}
+    for _ in range(_hold.MAX_HOLDS):
+        at, best, loss = _optimum(problem, run, method)
+        if not np.isfinite(loss[best]) or np.any(np.rint(at["status"]) != 0):
+            break
+        values = dict(zip(PARAMETERS, np.asarray(at["parameters"], float)))
+        free = problem.param.free
+        left_out = [free.index(s) for s in slots]
+        left_out += [free.index(problem.param.k_p_slot)] if _k_p_at_bound(values, problem.param) else []
+        I = _hold.information(at, _cell_weights(problem, at), prior_arrays(problem.priors)["weight"])
+        v, move, spread = _hold.loose_direction(I, at["dlogp_dz"], left_out)
+        name, slot = (None, None) if v is None else _hold.parameter_to_hold(move, free, slots)
+        if name is None:
+            break
+        start = dict(zip(PARAMETERS, np.asarray(jax.device_get(_parameters_at(run["first_candidates"][best],
+                                                                               problem)), float)))
+        value, source = _hold.hold_value(name, problem.priors, start, problem.param.k_p_bounds)
+        z = _hold.along(run["z"][best], v, move, name, value, values[name])
+        trial = problem.holding({**slots, slot: z[free.index(slot)]})
+        refit = _refit(trial, run, method, optimizer, g, kw, z)
+        if not _all_valid(trial, refit, method):
+            break
+        problem, run, slots[slot], held[name] = trial, refit, z[free.index(slot)], (value, source, spread)
+    return problem, run, held
+
+
+def _all_valid(problem, run, method) -> bool:
+    at, best, loss = _optimum(problem, run, method)
+    return bool(np.isfinite(loss[best]) and not np.any(np.rint(at["status"]) != 0))
+
+
+def _k_p_at_bound(values, param) -> bool:
+    return param.k_p_bounds is not None and any(abs(values["k_p"] - b) <= AT_BOUND_RTOL * b
+                                                for b in param.k_p_bounds)
+
+
+def _parameters_at(z, problem):
+    p = _parameters_jit(np.asarray(z), problem.base, param=problem.param)
+    return [p[n] for n in PARAMETERS]
+
+
+def _refit(problem, run, method, optimizer, g, kw, z) -> dict:
+    """The local fit again from z (k,), for ``problem``'s holds, at the shapes of ``run`` (``_run``'s output:
+    as many starts, padded alike), so that it runs the programs compiled for the first."""
+    tol = np.asarray(kw["tol"], problem.z0.dtype)
+    local = functools.partial(_local_fit, base=problem.base, data=problem.data, tol=tol,
+                              observables=problem.observables, method=method, param=problem.param,
+                              optimizer=optimizer, max_steps=kw["max_steps"], runaway=g.runaway,
+                              progress=kw["progress"], pad_to=run.get("pad_to"))
+    Z0 = np.broadcast_to(np.asarray(z, problem.z0.dtype), np.shape(run["z"])).copy()
+    out = _starts_over_devices(local, Z0, np.zeros(Z0.shape[0], bool))
+    out.update(implausible=run["implausible"], first_candidates=run["first_candidates"], pad_to=run.get("pad_to"))
+    return out
+
+
+def _cell_weights(problem, at) -> np.ndarray:
+    """The inverse noise variance of every cell (n_obs * n_rows,), 0 where not observed or invalid at the
+    optimum: 1 with sigma columns, else the observable's own residual variance (``_covariance``)."""
+    n_obs = len(problem.observables)
+    state = np.rint(at["status"]).astype(int)
+    cells = np.asarray(problem.data["mask"]) & (state == 0)[None, :]
+    r = np.where(cells, np.asarray(at["r"]).reshape(n_obs, -1), np.nan)
+    sigma_given = np.array([problem.impacts.sigma.get(o) is not None for o in problem.observables])
+    s2 = _covariance.observable_variances(r, cells, sigma_given, len(problem.param.free))
+    return np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
 
 
 def _kept_rows(impacts, unreachable, drop_unreachable) -> np.ndarray:
@@ -174,13 +289,24 @@ class _Problem:
     z0: np.ndarray
     structural_zero: tuple
     dependence_checked: bool = True
+    priors: dict = dataclasses.field(default_factory=dict)  # name -> Prior (``fitting._priors``)
+    constraints: Constraints = Constraints()
+
+    def holding(self, slots: dict) -> "_Problem":
+        """This problem with the free slots of ``slots`` (slot -> value) held (``fitting._hold``): new values
+        in base, the same programs."""
+        return dataclasses.replace(self, base=dict(self.base, hold=_hold_arrays(slots, self.z0.dtype)))
 
     @classmethod
-    def build(cls, impacts, fix, tie_poisson, init, fit_friction=False, check_dependence=True) -> "_Problem":
+    def build(cls, impacts, fix, tie_poisson, init, fit_friction=False, check_dependence=True,
+              constraints=None) -> "_Problem":
         """check_dependence False: every free slot is kept, and ``dependence_checked`` is False (the caller
-        checks, ``_every_slot_moves``)."""
+        checks, ``_every_slot_moves``). constraints: the bounds, deformation limit and priors (``Constraints``;
+        the defaults where None)."""
         fix = dict(fix or {})
-        param = Parameterisation.build(fix, tie_poisson, fit_friction)
+        c = Constraints() if constraints is None else constraints
+        param = Parameterisation.build(fix, tie_poisson, fit_friction, c.k_p_bounds)
+        priors = as_priors(c.priors, fix, c.k_p_bounds)
         observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
         if not observables:
             raise ValueError("no observed values to fit")
@@ -190,12 +316,17 @@ class _Problem:
         unknown = set(init or {}) - set(PARAMETERS)
         if unknown:
             raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
-        start = {} if set(init or {}) >= set(PARAMETERS[:5]) else default_initial(impacts, param.fixed_dict, tie_poisson)
+        start = ({} if set(init or {}) >= set(PARAMETERS[:5])
+                 else default_initial(impacts, {**{n: p.value for n, p in priors.items()}, **param.fixed_dict},
+                                      tie_poisson, c.deformation_limit))
         start.update({k: float(v) for k, v in (init or {}).items()})
         slots = param.all_slots_from_parameters(start)
         param, fixed = param.split()  # fixed values as data: another value runs the same compiled programs
+        dtype = data["obs"].dtype
         base = jax.device_put({**{s: np.asarray(v) for s, v in slots.items()},
-                               "fixed": {n: np.asarray(v) for n, v in fixed.items()}})
+                               "fixed": {n: np.asarray(v) for n, v in fixed.items()},
+                               "prior": prior_arrays(priors, dtype=dtype),
+                               "max_deformation": np.asarray(c.deformation_limit, dtype)})
         used = (_dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
                                  observables, param) if check_dependence else list(param.free))
         if not used:
@@ -203,13 +334,22 @@ class _Problem:
         structural_zero = tuple(_covariance.SLOT_PARAMETER[s] for s in param.free if s not in used)
         param_used = param.with_free(used)
         z0 = np.asarray([slots[s] for s in param_used.free], data["obs"].dtype)
-        return cls(impacts, observables, data, base, param_used, z0, structural_zero, check_dependence)
+        base = dict(base, hold=_hold_arrays({}, z0.dtype))
+        return cls(impacts, observables, data, base, param_used, z0, structural_zero, check_dependence, priors, c)
+
+
+def _hold_arrays(slots, dtype) -> dict:
+    """base["hold"]: for every slot of SLOTS, whether it is held (``slots``: slot -> value) and at what value."""
+    return jax.device_put({s: {"held": np.asarray(s in slots), "z": np.asarray(slots.get(s, 0.0), dtype)}
+                           for s in SLOTS})
 
 
 def _dependent_slots(z, base, data, observables, param) -> list:
     """The free slots whose Jacobian column is not exactly zero at z (structural dependence; the closed form
     has the same structure as the other methods and compiles in a fraction of their time)."""
-    check = functools.partial(_slot_dependence, z, base, data, observables=observables, method=vi.ClosedForm(),
+    # without the deformation limit: its wall moves no residual but through k_p E'
+    unlimited = dict(base, max_deformation=np.asarray(math.inf, z.dtype))
+    check = functools.partial(_slot_dependence, z, unlimited, data, observables=observables, method=vi.ClosedForm(),
                               param=param)
     dependence = np.asarray(check(rows=DEPENDENCE_ROWS))  # the first rows settle it when every slot matters
     if not dependence.all():
@@ -272,9 +412,12 @@ def _run(problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progr
         z, loss, runaway, pick, implausible, last = rank_candidates(cands, pr, data_x, tol_arr, method, optimizer,
                                                                     steps, max_steps, g, first)
         sel = np.arange(n_s)
+        pad_to = None
         if data_x is pr.data:  # the ranking's compiled solve, and its evaluation at the picks, on the same rows
-            local = functools.partial(local, pad_to=cands.shape[0] * cands.shape[1], first_evaluation=last)
+            pad_to = cands.shape[0] * cands.shape[1]
+            local = functools.partial(local, pad_to=pad_to, first_evaluation=last)
         out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))
+        out["pad_to"] = pad_to
     out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out
 
@@ -290,10 +433,16 @@ def _starts_over_devices(local, Z0, flagged) -> dict:
     return _distributed.fetch_full(local(_distributed.put_full(Z0, rows), _distributed.put_full(flagged, rows)))
 
 
-def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
-    """How the start ``best`` ended, as a ``FitStatus`` and in words."""
+def _status_text(run, best, tol, max_steps, runaway, invalid=(), n_rows=0, at_noise_floor=False
+                 ) -> tuple[FitStatus, str]:
+    """How the start ``best`` ended, as a ``FitStatus`` and in words. An end point where rows are invalid
+    (``invalid``, of ``n_rows``) is never converged. A solver that stopped because no trial step lowered the
+    cost is converged where ``at_noise_floor`` (``_at_noise_floor``): one rule for the status and the exit
+    code."""
     finite = math.isfinite(float(run["loss"][best]))
     steps, gnorm = int(run["steps"][best]), float(run["gnorm"][best])
+    if finite and invalid:
+        return FitStatus.INVALID_ROWS, _invalid_text(invalid, n_rows, gnorm, steps)
     if not finite and run["runaway"][best]:
         return FitStatus.RAN_OFF, ("every candidate ran off along an undetermined direction (a log-parameter moved "
                                    f"by more than e^{runaway:g}); fix a parameter or add observations")
@@ -309,6 +458,10 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
         return FitStatus.DECREASE_BELOW_FTOL, (
             f"converged: no trial step lowered the cost and the Gauss-Newton model predicts less than ftol of it "
             f"(|grad| = {gnorm:.2e}, at the noise floor of the method) after {steps} steps")
+    if at_noise_floor and (code == RESULTS.stalled or steps < max_steps):
+        return FitStatus.DECREASE_BELOW_FTOL, (
+            f"converged: no trial step lowered the cost, and the Gauss-Newton model predicts a decrease within the "
+            f"method's own noise (|grad| = {gnorm:.2e}) after {steps} steps")
     float32 = np.asarray(run["loss"]).dtype == np.float32
     if code == RESULTS.stalled:
         return FitStatus.STALLED, (
@@ -322,6 +475,17 @@ def _status_text(run, best, tol, max_steps, runaway) -> tuple[FitStatus, str]:
             + ("; float32 data: use float64" if float32 else ""))
     return FitStatus.MAX_STEPS, (f"not converged: |grad| = {gnorm:.2e} >= tol = {tol:g} after {steps} steps "
                                  f"(max_steps = {max_steps})")
+
+
+def _invalid_text(invalid, n_rows, gnorm, steps) -> str:
+    """The status of an end point where rows are invalid: how many, why, and a plateau of the wall."""
+    reasons = sorted({r.status for r in invalid})
+    every = len(invalid) >= n_rows
+    where = "every row" if every else f"{len(invalid)} of {n_rows} rows"
+    plateau = (" (a plateau of the validity wall: |grad| = 0, no direction leads back into the domain)"
+               if every and gnorm == 0 else "")
+    return (f"not a fit: {where} invalid at the end point ({', '.join(reasons)}) after {steps} steps{plateau}; "
+            "the model's values there are not compared with the data")
 
 
 def _optimum(problem, run, method):
@@ -340,58 +504,50 @@ def _optimum(problem, run, method):
     return at, best, loss
 
 
-def _row_issues(impacts, kept, status) -> tuple:
-    """``RowIssue``s of the rows whose Status at the optimum is not SUCCESSFUL (indices of ``impacts``)."""
-    out = []
-    for j in np.flatnonzero(status != 0):
-        code = vi.Status(int(status[j]))
-        i = int(kept[j])
-        out.append(RowIssue(i, row_number(impacts, i), code.name, code.message))
-    return tuple(out)
-
-
-def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped, g, tol,
-            max_steps) -> FitResult:
+def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dropped, g, tol, max_steps,
+            held=None) -> FitResult:
     """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
-    pr = problem
+    pr, held = problem, dict(held or {})
     at, best, loss = _optimum(pr, run, user_method.for_derivatives())
-    result, status = _status_text(run, best, tol, max_steps, g.runaway)
-    n_obs = len(pr.observables)
     state = np.rint(at["status"]).astype(int)
+    invalid = _row_issues(impacts, kept, state)
+    weights = _cell_weights(pr, at)
+    result, status = _status_text(run, best, tol, max_steps, g.runaway, invalid, len(kept),
+                                  _at_noise_floor(pr, at, weights, user_method))
+    n_obs = len(pr.observables)
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
     sigma_given = np.array([pr.impacts.sigma.get(o) is not None for o in pr.observables])
-    k = len(pr.param.free)
-    s2 = _covariance.observable_variances(r, cells, sigma_given, k)
-    weights = np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
-    J_z, H = at["JT"].T, at["dlogp_dz"]
-    free_idx = _covariance.slot_parameters(H, pr.param.free)
-    names = [PARAMETERS[i] for i in free_idx]
-    fixed = tuple(p for p in PARAMETERS if not np.any(H[PARAMETERS.index(p)] != 0) and p not in pr.structural_zero)
-    J_theta = J_z @ np.linalg.pinv(H[free_idx])  # structure only: the noise weights do not change what is determined
-    ident = identifiability(J_theta, names, pr.structural_zero, fixed)
+    H = at["dlogp_dz"]
+    names = [PARAMETERS[i] for i in _covariance.slot_parameters(H, pr.param.free)]
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
-    ident.warnings.extend(_k_p_warnings(run, best, values, "k_p" in names, g))
-    undetermined = {n for n in PARAMETERS if n in pr.structural_zero or (n not in fixed and not ident.determined[n])}
-    cov_logp = _covariance.log_parameter_covariance(J_z, weights, H)
-    std, corr = _covariance.standard_errors(cov_logp, values, undetermined, fixed)
-    dtype = pr.data["obs"].dtype
-    k_h = float(pr.param.fixed_values(pr.base).get("k_h", 1.0))
-    friction = None if values["friction"] == math.inf else values["friction"]  # None: the no-slip path
-    material = vi.Material(*(np.asarray(v, dtype) for v in at["parameters"][:5]), np.asarray(k_h, dtype), friction)
+    fixed = tuple(p for p in PARAMETERS if not np.any(H[PARAMETERS.index(p)] != 0) and p not in pr.structural_zero
+                  and p not in held)
+    at_bound = _at_bound(values, pr.param, names, at["deformation_ratio"], state == 0,
+                         pr.constraints.deformation_limit)
+    free = pr.param.free
+    left_out = [i for i, s in enumerate(free) if bool(pr.base["hold"][s]["held"])]
+    left_out += [free.index(pr.param.k_p_slot)] if "k_p" in at_bound and "k_p" in names else []
+    det = determined(at, free, weights, prior_arrays(pr.priors)["weight"], left_out,
+                     fixed + tuple(held) + tuple(n for n in at_bound if n == "k_p"), pr.structural_zero)
+    ident = det.identifiability
+    ident.warnings.extend(_k_p_warnings(run, best, values, "k_p" in names, g, pr.param.k_p_bounds))
+    undetermined = {n for n in PARAMETERS if n in pr.structural_zero or
+                    (n not in fixed and n not in held and not ident.determined[n])}
+    std, corr = _covariance.standard_errors(det.log_covariance, values, undetermined | set(held), fixed)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
-    invalid = _row_issues(impacts, kept, state)
-    goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), k,
+    goodness = _goodness.assess(residuals_, dict(zip(pr.observables, sigma_given)), len(pr.param.free) - len(held),
                                 _goodness.covariates(pr.impacts), approximate_method=user_method.approximate,
-                                unreachable=() if dropped else unreachable, invalid_rows=invalid)
-    h = run["hist"][best]
+                                unreachable=() if dropped else unreachable, invalid_rows=invalid,
+                                noise=user_method.relative_noise, context=_context(pr, user_method, held))
     # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed is listed
     fixed_all = tuple(p for p in fixed if p != "friction") + tuple(k for k in ("k_h", "friction")
                                                                    if k in pr.param.fixed_dict)
     if "friction" not in fixed_all and "friction" not in names:  # the no-slip default: not a parameter of this fit
         values, std = _without_friction(values), _without_friction(std)
+    h = run["hist"][best]
     return FitResult(
-        material=material, parameters=values, std_errors=std, correlation=corr,
+        material=_material(pr, at), parameters=values, std_errors=std, correlation=corr,
         residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
         predictions={o: _all_rows(at["pred"][j], kept, impacts.n_rows) for j, o in enumerate(pr.observables)},
         loss_history=h[~np.isnan(h)],
@@ -404,7 +560,64 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         scenes=_fitted_scenes(pr),
         linearization={"free": pr.param.free, "observables": pr.observables, "rows": kept,
                        "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])},
-        log_covariance=cov_logp)
+        log_covariance=det.log_covariance, constraints=pr.constraints,
+        held={n: {"value": values[n], "source": src, "spread_1sigma": spread} for n, (_, src, spread) in held.items()},
+        sources=det.sources, at_bound=at_bound)
+
+
+def _context(problem, method, held) -> Context:
+    """What the fit had, for the advice (``fitting._advice``)."""
+    fixed = problem.param.fixed_dict
+    friction = ("fitted" if "log_friction" in problem.param.free
+                else "fixed" if fixed.get("friction", math.inf) != math.inf else "no-slip")
+    return Context(problem.observables, tuple(fixed), tuple(held), method.approximate,
+                   method.stick_slip, friction)
+
+
+def _material(problem, at) -> vi.Material:
+    """The fitted ``Material`` at the optimum, in the data's dtype (friction None: the no-slip path)."""
+    dtype = problem.data["obs"].dtype
+    k_h = float(problem.param.fixed_values(problem.base).get("k_h", 1.0))
+    mu = float(at["parameters"][5])
+    return vi.Material(*(np.asarray(v, dtype) for v in at["parameters"][:5]), np.asarray(k_h, dtype),
+                       None if mu == math.inf else mu)
+
+
+AT_BOUND_RTOL = 1e-3  # a fitted k_p within this of a bound is reported at that bound
+
+
+def _at_bound(values, param, names, ratio, valid, limit) -> dict:
+    """name -> the bound, in words, of a free parameter that sits at one (within AT_BOUND_RTOL): k_p at one of
+    its bounds; E' (the stiffness k_p E') where the deepest valid row's max_compression / radius (``ratio``)
+    is at the deformation limit, which then sets the stiffness instead of the data."""
+    out = {}
+    if "k_p" in names and param.k_p_bounds is not None:
+        v = values["k_p"]
+        out.update({"k_p": f"its bound {b:g}" for b in param.k_p_bounds if abs(v - b) <= AT_BOUND_RTOL * b})
+    ratio = np.asarray(ratio, float)[np.asarray(valid)]
+    stiff = next((n for n in ("E_storage", "k_p") if n in names and n not in out), None)
+    if stiff and math.isfinite(limit) and ratio.size and float(ratio.max()) >= (1 - AT_BOUND_RTOL) * limit:
+        out[stiff] = f"the deformation limit (max_compression / radius = {limit:g})"
+    return out
+
+
+def _at_noise_floor(problem, at, weights, method) -> bool:
+    """Whether the Gauss-Newton model's predicted decrease at the optimum, g^T H^+ g / 2 (H = J^T W J, g = J^T W
+    r, the priors' rows included), lies within the method's own noise in the cost: the sum over the valid cells
+    of |r_i| |p_i| / s_i times the method's relative noise (``relative_noise``), plus the cost's rounding.
+    No trial step can then lower the cost, and none is needed."""
+    J = np.asarray(at["JT"], float).T
+    r = np.nan_to_num(np.asarray(at["r"], float))
+    pred = np.asarray(at["pred"], float).reshape(-1)
+    scale = np.asarray(problem.data["scale"], float).reshape(-1)
+    J_p, r_p = np.asarray(at["JT_prior"], float).T, np.asarray(at["r_prior"], float)
+    g = J.T @ (weights * r) + J_p.T @ r_p
+    H = J.T @ (weights[:, None] * J) + J_p.T @ J_p
+    predicted = 0.5 * float(g @ np.linalg.pinv(H, rcond=1e-12, hermitian=True) @ g)
+    cost = 0.5 * float(np.sum(weights * r**2) + np.sum(r_p**2))
+    eps = float(np.finfo(problem.z0.dtype).eps)
+    noise = float(np.sum(weights * np.abs(r) * np.abs(pred) / scale)) * max(method.relative_noise, eps)
+    return predicted <= noise + 16.0 * eps * cost
 
 
 def _slip_check_ahead(user_method, problem) -> None:
@@ -427,10 +640,10 @@ def _without_friction(d: dict) -> dict:
 def _check_friction(fix, method, fit_friction=False) -> None:
     """A finite fixed friction, or a fitted one, is a Coulomb limit, which only a stick-slip method integrates."""
     mu = dict(fix or {}).get("friction", math.inf)
-    if fit_friction and not getattr(method, "stick_slip", False):
+    if fit_friction and not method.stick_slip:
         raise ValueError(f"fit_friction needs method=Numerical() (--method numerical): {type(method).__name__} is a "
                          "no-slip method, on which friction has no effect")
-    if mu != math.inf and not getattr(method, "stick_slip", False):
+    if mu != math.inf and not method.stick_slip:
         raise ValueError(
             f"friction = {mu:g} is a Coulomb limit, which only Numerical() integrates: use method=Numerical() "
             f"(--method numerical). {type(method).__name__} is a no-slip method: it fits friction = inf and reports "
@@ -446,11 +659,16 @@ def _all_rows(values, kept, n_rows) -> np.ndarray:
     return out
 
 
-def _k_p_warnings(run, best, values, k_p_free, g) -> list:
-    """The k_p plausibility rule (``Globalization.k_p_range``) on the final result, and a passed-over
-    lower-loss candidate."""
+def _k_p_warnings(run, best, values, k_p_free, g, k_p_bounds=None) -> list:
+    """The k_p plausibility rule (``Globalization.k_p_range``) on the final result, a passed-over lower-loss
+    candidate, and a k_p at one of its bounds."""
     out = []
     lo, hi = g.k_p_range
+    for b in (k_p_bounds or ()) if k_p_free else ():
+        if abs(values["k_p"] - b) <= AT_BOUND_RTOL * b:
+            out.append(f"k_p = {values['k_p']:.4g} sits at its bound {b:g}: the data would push it further, "
+                       "which a plausible contact does not do; the other parameters are fitted at that bound. "
+                       "Widen the bounds (--bounds k_p=LOW:HIGH) only with a reason.")
     if k_p_free and not lo <= values["k_p"] <= hi:
         out.append(f"the fitted k_p = {values['k_p']:.3g} lies outside the plausible range {lo:g}-{hi:g}: the data "
                    "may trade k_p against G' (Eq. 46) rather than measure it. Fix k_p (--fix k_p=...) if it is known.")

@@ -129,13 +129,16 @@ def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimi
                           quick_compile=True)[0]
     out = np.array(z0s)
     out[:, idx] = np.asarray(zn)
-    if "log_E" in normal_slots and "log_k_p" in free:
-        out[:, free.index("log_E")] += float(base["log_k_p"]) - out[:, free.index("log_k_p")]
+    k_slot = param.k_p_slot
+    if "log_E" in normal_slots and k_slot in free:
+        out[:, free.index("log_E")] += (param.log_k_p(float(base[k_slot]), np)
+                                        - param.log_k_p(out[:, free.index(k_slot)], np))
     return out
 
 
-def _grid_axes(free, g) -> list:
-    """(slot, values, "offset" | "absolute") for each tangential slot that is free."""
+def _grid_axes(free, g, param) -> list:
+    """(slot, values, "offset" | "absolute") for each tangential slot that is free: values of the slot itself
+    (for k_p, the slot values of ``Globalization.k_p_grid`` within the fit's bounds)."""
     axes = []
     for slot in free:
         if slot == "log_G":
@@ -144,12 +147,22 @@ def _grid_axes(free, g) -> list:
         elif slot == "logit_tan_G":
             t = np.asarray(g.tan_G_grid)
             axes.append((slot, np.log(t / (1 - t)), "absolute"))
-        elif slot == "log_k_p":
-            axes.append((slot, np.log(g.k_p_grid), "absolute"))
+        elif slot == param.k_p_slot:
+            axes.append((slot, param.k_p_slot_value(_k_p_grid(g, param)), "absolute"))
     return axes
 
 
-def _grid_points(z0s, free, axes):
+def _k_p_grid(g, param) -> np.ndarray:
+    """``g.k_p_grid`` within the fit's k_p bounds: the bounds' own geometric grid where they are narrower."""
+    grid = g.k_p_grid
+    if param.k_p_bounds is None:
+        return grid
+    lo, hi = param.k_p_bounds
+    inside = grid[(grid >= lo) & (grid <= hi)]
+    return inside if inside.size >= 2 else np.geomspace(lo, hi, g.k_p_points)
+
+
+def _grid_points(z0s, free, axes, param):
     """The grid around every start, (S, P, k), with k_p E' held where k_p moves; and the grid's points (P, a)."""
     mesh = np.meshgrid(*[a[1] for a in axes], indexing="ij")
     pts = np.stack([m.ravel() for m in mesh], axis=1)
@@ -158,8 +171,8 @@ def _grid_points(z0s, free, axes):
         i = free.index(slot)
         old = Z[:, :, i].copy()
         Z[:, :, i] = pts[None, :, j] + (old if kind == "offset" else 0.0)
-        if slot == "log_k_p" and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
-            Z[:, :, free.index("log_E")] -= Z[:, :, i] - old
+        if slot == param.k_p_slot and "log_E" in free:  # keep k_p E' (set by the contact times) fixed
+            Z[:, :, free.index("log_E")] -= param.log_k_p(Z[:, :, i], np) - param.log_k_p(old, np)
     return Z, pts
 
 
@@ -197,7 +210,7 @@ def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
         out[:, 1] = 0.5 * (lo + hi)
     if "contact_time" in rows and w[rows["contact_time"]].sum() > 0:
         j = rows["contact_time"]
-        k_p = float(param.fixed_values(base).get("k_p", math.exp(float(base["log_k_p"]))))
+        k_p = float(param.fixed_values(base).get("k_p", math.exp(param.log_k_p(float(base[param.k_p_slot]), np))))
         tau = curves(tan_E(out[:, 1]))[1]  # (S,)
         c = d["factors"].time_scale[None] * tau[:, None]  # contact time = c K, K = (k_p E')^(-2/5)
         K = np.sum(w[j] * c * d["obs"][j], axis=1) / np.sum(w[j] * c * c, axis=1)
@@ -226,15 +239,15 @@ def candidates(z0s, impacts, base, data, observables, method, param, tol, optimi
     free = list(param.free)
     raw = np.asarray(z0s)[:, None, :]
     z0s = _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g)
-    axes = _grid_axes(free, g)
+    axes = _grid_axes(free, g, param)
     if not axes or all(o in NORMAL_OBSERVABLES for o in observables):
         return np.concatenate([raw, z0s[:, None, :]], axis=1)
-    Z, pts = _grid_points(z0s, free, axes)
+    Z, pts = _grid_points(z0s, free, axes, param)
     L = np.asarray(_grid_losses(Z, base, data, observables=observables, method=g.screening_method(method, param),
                                 param=param))
     # the best point for each value of the first axis (k_p when free, else G'), so that near-degenerate
     # basins along it are all tried; then the overall best ones
-    lead = next((j for j, a in enumerate(axes) if a[0] == "log_k_p"), 0)
+    lead = next((j for j, a in enumerate(axes) if a[0] == param.k_p_slot), 0)
     per_value = _lead_candidates(L, pts[:, lead], g.lead_candidates)
     order = np.concatenate([per_value, np.argsort(L, axis=1)[:, :g.candidates]], axis=1)
     cand = Z[np.arange(Z.shape[0])[:, None], order]

@@ -6,11 +6,15 @@ A fit can converge and still not describe the data. Two tests say so:
   normal, so chi^2 follows the chi^2 distribution with n - k degrees of freedom. Per observable, the k fitted
   parameters are shared out by the observable's share of the observed values.
 - trends (with or without sigmas): residuals of a model that describes the data do not depend on the
-  conditions of the impact. Spearman's rank correlation of each observable's residuals with v_normal, the
-  incidence angle and the radius, with its two-sided p-value (t approximation, n >= MIN_TREND_ROWS).
+  conditions of the impact. For each observable and each of v_normal, the incidence angle and the radius, a
+  weighted straight line through the residuals against the condition is tested against a constant by its
+  likelihood ratio (the drop of chi^2 with the slope, on 1 degree of freedom; without sigmas an F test against
+  the residuals' own scatter). A trend fails the fit only when it is both significant (p < P_INADEQUATE) and
+  material: the line moves by more than TREND_EFFECT sigma across the condition's range (without sigmas, of
+  the residuals' scatter) and by more than NOISE_FACTOR times the method's own relative noise. A trend of
+  residuals far below the sigmas (data at the model's noise floor) is never material.
 
-A p-value below P_INADEQUATE (1e-3) in either test makes ``adequate`` False. With 4 observables and 3
-covariates a fit of correct data raises a false alarm in about 1.5 % of data sets.
+A p-value below P_INADEQUATE (1e-3) in chi^2, or a significant and material trend, makes ``adequate`` False.
 """
 
 from __future__ import annotations
@@ -20,9 +24,12 @@ import math
 
 import numpy as np
 
+from . import _advice
 from ._covariance import observable_dof
 
 P_INADEQUATE = 1e-3  # p-values below this make a fit inadequate (chi^2 or a trend)
+TREND_EFFECT = 0.5  # a trend is material beyond this many sigma (or residual scatters) across the condition's range
+NOISE_FACTOR = 100.0  # ... and beyond this many times the method's relative noise (in the residuals' own units)
 MIN_TREND_ROWS = 10  # fewer observed rows: no trend test
 # residuals whose RMS is below this (in sigmas, or relative to the column's scale) reproduce the data to far better
 # than any measurement: their ranks follow the rounding of the model's evaluation, so they get no trend test
@@ -85,23 +92,36 @@ class ObservableFit:
 
 @dataclasses.dataclass(frozen=True)
 class Trend:
-    """Spearman's rho of one observable's residuals (measured - predicted) against one covariate, and its
-    p-value."""
+    """A straight line through one observable's residuals (measured - predicted) against one covariate:
+    ``effect``, its change across the covariate's range in sigma (or, without sigmas, in the residuals' scatter),
+    ``p_value`` of its likelihood-ratio test against a constant (``delta_chi2`` its statistic), ``material``
+    whether the change exceeds TREND_EFFECT and the method's noise; ``rho``, Spearman's rank correlation, as a
+    description."""
 
     observable: str
     covariate: str
     rho: float
     p_value: float
     n: int
+    effect: float = 0.0
+    delta_chi2: float = 0.0
+    material: bool = True
+
+    @property
+    def significant(self) -> bool:
+        """Both significant (p < P_INADEQUATE) and material: a trend that fails the fit."""
+        return self.p_value < P_INADEQUATE and self.material
 
     @property
     def text(self) -> str:
-        way = "rise" if self.rho > 0 else "fall"
+        way = "rise" if self.effect > 0 else "fall"
+        small = "" if self.material else ", below what is material"
         return (f"{self.observable} residuals (measured - predicted) {way} with {COVARIATE_TEXT[self.covariate]} "
-                f"(Spearman rho = {self.rho:+.2f}, p = {self.p_value:.2g}, n = {self.n})")
+                f"by {abs(self.effect):.2g} sigma across its range (likelihood-ratio p = {self.p_value:.2g}, "
+                f"Spearman rho = {self.rho:+.2f}, n = {self.n}{small})")
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        return dict(dataclasses.asdict(self), significant=self.significant)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +143,9 @@ class GoodnessOfFit:
 
     @property
     def worst_trend(self) -> Trend | None:
-        return min(self.trends, key=lambda t: t.p_value, default=None)
+        """The significant and material trend of lowest p, else the trend of lowest p."""
+        failing = [t for t in self.trends if t.significant]
+        return min(failing or self.trends, key=lambda t: t.p_value, default=None)
 
     def to_json(self) -> dict:
         return {"chi2": self.chi2, "dof": self.dof, "chi2_per_dof": self.chi2_per_dof, "p_value": self.p_value,
@@ -153,7 +175,7 @@ def _observable_fits(residuals, sigma_given, n_params):
     return out
 
 
-def _trends(residuals, covs, per):
+def _trends(residuals, covs, per, sigma_given, noise=0.0):
     out = []
     for o, r in residuals.items():
         if not per[o].rms >= max(TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps):  # NaN (no row) fails too
@@ -163,41 +185,52 @@ def _trends(residuals, covs, per):
             x = covs[c][seen]
             if seen.sum() < MIN_TREND_ROWS or np.unique(x).size < 3:
                 continue
-            rho, p = spearman(x, -r[seen])  # FitResult.residuals are (predicted - measured) / scale
-            out.append(Trend(o, c, rho, p, int(seen.sum())))
+            y = -np.asarray(r[seen], float)  # FitResult.residuals are (predicted - measured) / scale
+            rho, _ = spearman(x, y)
+            out.append(_line_trend(o, c, np.asarray(x, float), y, sigma_given[o], rho, noise))
     return tuple(out)
 
 
-def _suggestions(bad_trends, approximate_method) -> tuple:
-    tips = []
-    if approximate_method:
-        tips.append("the closed form is an approximation of the model's equations: --method similarity may fit "
-                    "better")
-    if any(t.covariate == "v_normal" for t in bad_trends):
-        tips.append("real moduli depend on the loading rate, which rises with v_normal (omega_x ~ v_normal^(1/5), "
-                    "Eq. 78); constant moduli cannot follow that, and a rate-dependent material may")
-    if any(t.covariate == "incidence_angle" and t.observable in ("v_tangential_exit", "spin_exit")
-           for t in bad_trends):
-        tips.append("the model assumes the contact sticks; at large incidence angles real contacts slide "
-                    "(Coulomb friction), which this model does not describe")
-    return tuple(tips)
+def _line_trend(observable, covariate, x, y, with_sigma, rho, noise) -> Trend:
+    """The weighted straight line of y (residuals, in sigma or relative units) against x, tested against a
+    constant: with sigmas, delta chi^2 = chi^2(constant) - chi^2(line) on 1 degree of freedom; without, the F
+    test of the same drop against the line's own residual variance. Its effect across x's range in sigma (or
+    in that residual scatter), and whether it is material (module docstring)."""
+    from scipy.special import fdtrc
+
+    n = y.size
+    u = x - x.mean()
+    slope = float(np.sum(u * (y - y.mean())) / np.sum(u * u))
+    drop = slope**2 * float(np.sum(u * u))  # chi^2(constant) - chi^2(line) at unit variance
+    change = slope * float(np.ptp(x))  # the line's change across the range, in y's units
+    if with_sigma:
+        p, scale = chi2_sf(drop, 1.0), 1.0
+    else:
+        rest = float(np.sum((y - y.mean() - slope * u) ** 2)) / max(n - 2, 1)
+        scale = math.sqrt(max(rest, 1e-300))
+        p = float(fdtrc(1.0, max(n - 2, 1), drop / max(rest, 1e-300)))
+    effect = change / scale
+    material = abs(effect) > TREND_EFFECT and abs(change) > NOISE_FACTOR * max(noise, float(np.finfo(float).eps))
+    return Trend(observable, covariate, rho, p, n, effect, drop / scale**2, material)
 
 
 def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, approximate_method: bool = False,
-           unreachable=(), invalid_rows=()) -> GoodnessOfFit:
+           unreachable=(), invalid_rows=(), noise: float = 0.0, context=None) -> GoodnessOfFit:
     """The verdict from the weighted residuals at the optimum (observable -> (n_rows,), NaN where not
     observed or invalid), whether each observable has sigmas, the number of fitted parameters, the
     covariates (``covariates``), whether the method is an approximation of the model's equations (the closed
-    form), and the rows the method cannot produce or that are invalid at the optimum."""
+    form), the rows the method cannot produce or that are invalid at the optimum, the method's relative noise
+    (``noise``: a trend within NOISE_FACTOR of it is not material) and what the fit had (``context``, a
+    ``fitting._advice.Context``: the suggestions are checked against it)."""
     per = _observable_fits(residuals, sigma_given, n_params)
-    trends = _trends(residuals, covs, per)
+    trends = _trends(residuals, covs, per, sigma_given, noise)
     problems = []
     if unreachable:
-        problems.append(f"{len(unreachable)} row(s) ask for observations the method cannot produce at any "
+        problems.append(f"{len(unreachable)} row(s) ask for observations the model cannot produce at any "
                         "parameter value (see unreachable rows)")
     if invalid_rows:
-        problems.append(f"{len(invalid_rows)} row(s) are outside the model's domain at the optimum "
-                        "(see invalid rows)")
+        problems.append(f"{len(invalid_rows)} row(s) are invalid at the optimum: outside the domain, beyond the "
+                        "deformation limit or a solver status (see invalid rows)")
     judged = [o for o, f in per.items() if f.p_value is not None]
     total = {}
     if judged and len(judged) == len(per):
@@ -207,18 +240,18 @@ def assess(residuals: dict, sigma_given: dict, n_params: int, covs: dict, *, app
         if total["p_value"] < P_INADEQUATE:
             problems.append(f"chi^2 / dof = {chi2 / dof:.3g} (chi^2 = {chi2:.4g}, dof = {dof}, "
                             f"p = {total['p_value']:.2g}): the residuals are larger than the sigmas allow")
+    failing = []
     for o in judged:
         f = per[o]
-        if f.p_value < P_INADEQUATE and (len(judged) > 1 or not total):
-            problems.append(f"{o}: chi^2 / dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.2g}), "
-                            f"RMS residual {f.rms:.3g} sigma")
-    bad_trends = sorted((t for t in trends if t.p_value < P_INADEQUATE), key=lambda t: t.p_value)
+        if f.p_value < P_INADEQUATE:
+            failing.append(o)
+            if len(judged) > 1 or not total:
+                problems.append(f"{o}: chi^2 / dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.2g}), "
+                                f"RMS residual {f.rms:.3g} sigma")
+    bad_trends = sorted((t for t in trends if t.significant), key=lambda t: t.p_value)
     problems += [t.text for t in bad_trends]
-    if problems:
-        adequate = False
-    elif judged:
-        adequate = True
-    else:
-        adequate = None
-    suggestions = _suggestions(bad_trends, approximate_method) if problems else ()
-    return GoodnessOfFit(per, trends, tuple(problems), suggestions, adequate, **total)
+    adequate = False if problems else (True if judged else None)
+    ctx = context if context is not None else _advice.Context(observables=tuple(residuals),
+                                                               approximate=approximate_method)
+    tips = _advice.suggestions(ctx, bad_trends, failing, invalid_rows) if problems else ()
+    return GoodnessOfFit(per, trends, tuple(problems), tips, adequate, **total)

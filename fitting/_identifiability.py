@@ -113,10 +113,10 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
                     determined_combos.append(text)
                     forms.append(form)
     for n in structural_zero:
-        warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value")
+        warnings.append(f"{_PRETTY[n]} ({n}): no observed column depends on it; left at its initial value "
+                        "(not a result)")
     if undetermined:
-        warnings.append("the data determine only " + (", ".join(determined_combos) or "no combination")
-                        + "; " + "; ".join(undetermined) + ". Fix a parameter (--fix) or add observations.")
+        warnings.append("; ".join(undetermined))
     if null_vecs.shape[1] == 0 and cond > 1e12:
         warnings.append(f"J^T J is ill-conditioned (condition number {cond:.3g}): error bars are unreliable")
     for n in fixed:

@@ -44,18 +44,35 @@ def host_data(impacts, observables) -> dict:
             "obs": np.where(mask, obs, 0.0).astype(dtype), "mask": mask, "scale": scale.astype(dtype)}
 
 
-def statuses(material, data, observables, method):
+def statuses(material, data, observables, method, max_deformation=None):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,). The closed form
     runs on the precomputed scene factors (``viscoimpact_jax._factored``); other methods through ``simulate``.
     Kept apart, not stacked: stacking the forward-mode tangents tripled the cost of the normal equations
-    (docs/architecture.md, "Measured design choices")."""
+    (docs/architecture.md, "Measured design choices"). A valid row whose max_compression / radius exceeds
+    ``max_deformation`` (a scalar, inf: no limit) gets ``Status.LARGE_DEFORMATION``. Third: x_m / R per row."""
     if method.scene_factored:
         m = material
         out, status = factored_observables(m.E_storage, m.E_loss, m.G_storage, m.G_loss, m.k_p, m.k_h,
-                                           data["factors"], outputs=observables, return_status=True)
-        return tuple(out[o] for o in observables), status
-    r = simulated(material, data, observables, method)
-    return tuple(getattr(r, o) for o in observables), r.status
+                                           data["factors"], outputs=observables + ("deformation_ratio",),
+                                           return_status=True)
+        pred, ratio = tuple(out[o] for o in observables), out["deformation_ratio"]
+    else:
+        r = simulated(material, data, observables, method)
+        pred, status, ratio = tuple(getattr(r, o) for o in observables), r.status, r.deformation_ratio
+    if max_deformation is not None:
+        status = jnp.where((status == 0) & (ratio > max_deformation), int(vi.Status.LARGE_DEFORMATION), status)
+    return pred, status, ratio
+
+
+def hertz_excess(material, data, max_deformation):
+    """log(x_H / (max_deformation R)) where positive, else 0, per row: x_H = (15 m V0x^2 / (16 k_p E'
+    R^(1/2)))^(2/5) is the elastic (Hertz) maximum compression, Eq. (41) with k_x = 1, an upper bound of every
+    method's x_m. Smooth and finite at any positive material, inside the domain or not: the graded part of the
+    wall that pushes rows beyond the deformation limit back (``weighted``)."""
+    log_ratio = jnp.log(data["factors"].s1_over_R) - 0.4 * jnp.log(material.k_p * material.E_storage)
+    # a finite stand-in for an infinite limit: log(ratio / inf) = -inf has a NaN reverse-mode derivative
+    log_limit = jnp.where(jnp.isfinite(max_deformation), jnp.log(jnp.minimum(max_deformation, 1e30)), 1e30)
+    return jnp.maximum(log_ratio - log_limit, 0.0)
 
 
 def simulated(material, data, observables, method) -> vi.Rebound:
@@ -69,20 +86,33 @@ def simulated(material, data, observables, method) -> vi.Rebound:
 INVALID_RESIDUAL = 1e3  # the weighted residual of each observed value of a row outside the domain
 
 
-def weighted(pred, valid, data):
+def weighted(pred, valid, data, excess=None):
     """(pred - obs) / scale where observed and valid, 0 where not observed: a tuple of (n_rows,) arrays, one
     per observable.
 
     A row that is invalid at this point (outside the domain, or a solver status) is never compared with the
-    data: its predictions are fillers. Each of its observed values contributes INVALID_RESIDUAL instead, a
-    constant wall. Any step that makes a row invalid raises the loss by far more than the residuals of valid
-    rows could lower it, so the optimisers (which accept only steps that lower the loss) stay in the domain,
-    and the grid of the globalisation never picks such a point while a valid one exists."""
-    return tuple(jnp.where(data["mask"][j], jnp.where(valid, (p - data["obs"][j]) / data["scale"][j],
-                                                      INVALID_RESIDUAL), 0.0) for j, p in enumerate(pred))
+    data: its predictions are fillers. Each of its observed values contributes INVALID_RESIDUAL (1 + excess)
+    instead: a wall, graded by ``excess`` (``hertz_excess``, 0 where None) where the row is too deep, so that
+    a point where every row is too deep still has a gradient back towards the limit. Any step that makes a row
+    invalid raises the loss by far more than the residuals of valid rows could lower it, so the optimisers
+    (which accept only steps that lower the loss) stay in the domain, and the grid of the globalisation never
+    picks such a point while a valid one exists."""
+    wall = INVALID_RESIDUAL if excess is None else INVALID_RESIDUAL * (1.0 + excess)
+    return tuple(jnp.where(data["mask"][j], jnp.where(valid, (p - data["obs"][j]) / data["scale"][j], wall), 0.0)
+                 for j, p in enumerate(pred))
 
 
-def residuals(material, data, observables, method):
-    """Weighted residuals of the model for ``material`` (see ``weighted``)."""
-    pred, status = statuses(material, data, observables, method)
-    return weighted(pred, status == 0, data)
+def residuals(material, data, observables, method, max_deformation=None):
+    """Weighted residuals of the model for ``material`` (see ``weighted``), rows beyond ``max_deformation``
+    invalid."""
+    pred, status, _ = statuses(material, data, observables, method, max_deformation)
+    excess = None if max_deformation is None else hertz_excess(material, data, max_deformation)
+    return weighted(pred, status == 0, data, excess)
+
+
+def prior_residuals(log_values, base):
+    """The priors' residuals (log p - log p0) / s per parameter, 0 where a parameter has none: ``log_values``
+    (n,) over PRIOR_NAMES, base["prior"] = {"mean": log p0 (n,), "weight": 1 / s (n,), 0 where none}. A log-normal
+    prior on p with median p0 and log-standard deviation s is a Gaussian residual in log p."""
+    w = base["prior"]["weight"]
+    return jnp.where(w > 0, w * (jnp.where(jnp.isfinite(log_values), log_values, 0.0) - base["prior"]["mean"]), 0.0)

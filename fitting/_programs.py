@@ -16,7 +16,7 @@ from viscoimpact_jax._numerics import reverse_via_forward
 from ._lm import evaluate, sum_of_squares, value_and_tangents
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
-from ._loss import residuals, statuses, weighted
+from ._loss import hertz_excess, prior_residuals, statuses, weighted
 from ._solvers import RESULTS, LevenbergMarquardt, Objective, Solution
 from ._transforms import PARAMETERS
 
@@ -27,8 +27,9 @@ POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _finish_loc
 # --- the jitted solver --------------------------------------------------------------------------------
 
 def _residuals_at(z, base, data, observables, method, param):
-    """Weighted residuals at the free slots z (a tuple, one array per observable)."""
-    return residuals(param.material(z, base, dtype=data["obs"].dtype), data, observables, method)
+    """Weighted residuals at the free slots z (a tuple: one array per observable, then the priors'); only the
+    residuals of ``_residuals_and_report``."""
+    return _residuals_and_report(z, base, data, observables, method, param)[0]
 
 
 def _loss_fn(z, base, data, observables, method, param):
@@ -129,30 +130,40 @@ def solve_starts(Z0, base, data, tol, step_limit, *, observables, method, param,
                          max_steps=max_steps, step_limit=step_limit, with_evaluation=with_evaluation)
 
 
-def solve_on_host(evaluate_at, Z0, data, tol, *, observables, optimizer, max_steps, step_limit=None, per_row=1,
-                  with_evaluation=False):
+def solve_on_host(evaluate_at, Z0, data, tol, *, observables, optimizer, max_steps, step_limit=None, per_row=2,
+                  with_evaluation=False, n_priors=None):
     """``optimizer.minimise_starts_on_host`` from every row of the host array Z0 around ``evaluate_at`` (one
     compiled evaluation at every row: ((H, g, cost), (r, J^T, aux))), over the observed cells of ``data``,
     with the report's zeros (``_report_zeros``, ``per_row``) as the evaluation's end before the first one."""
     n = int(np.sum(np.asarray(data["mask"])))
     return optimizer.minimise_starts_on_host(evaluate_at, np.asarray(Z0), n, float(tol), max_steps, step_limit,
-                                             _report_zeros(Z0.shape[-1], data, observables, np, per_row),
+                                             _report_zeros(Z0.shape[-1], data, observables, np, per_row,
+                                                           n_priors),
                                              with_evaluation)
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
-    """The weighted residuals at z and, as aux, what the report needs besides them: the predictions (a tuple,
-    one (n_rows,) array per observable) and the rows' Status codes (as floats)."""
-    pred, status = statuses(param.material(z, base, dtype=data["obs"].dtype), data, observables, method)
-    return weighted(pred, status == 0, data), (pred, status.astype(z.dtype))
+    """The weighted residuals at z (one (n_rows,) array per observable, then the priors' (n_priors,):
+    ``prior_residuals``) and, as aux, what the report needs besides them: the predictions (a tuple, one
+    (n_rows,) array per observable) and the rows' Status codes (as floats). Rows beyond base["max_deformation"]
+    (x_m / R; inf: no limit) are invalid, behind a graded wall (``fitting._loss.weighted``)."""
+    material = param.material(z, base, dtype=data["obs"].dtype)
+    limit = base["max_deformation"]
+    pred, status, ratio = statuses(material, data, observables, method, limit)
+    r = weighted(pred, status == 0, data, hertz_excess(material, data, limit))
+    return r + (prior_residuals(_log_params(z, base, param), base),), (pred, status.astype(z.dtype), ratio)
 
 
-def _report_zeros(k, data, observables, xp=jnp, per_row=1):
-    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``;
-    ``per_row`` > 1 adds more (n_rows,) arrays after the status (the rate fit's omega*)."""
+def _report_zeros(k, data, observables, xp=jnp, per_row=2, n_priors=None):
+    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of ``_residuals_and_report``
+    (``n_priors``: the priors' residuals after the observables', PRIOR_NAMES by default; 0: none, the rate
+    fit's); ``per_row`` > 1 adds more (n_rows,) arrays after the status (the rate fit's omega*)."""
     n, dt = data["obs"].shape[1], data["obs"].dtype
+    n_p = len(PARAMETERS) if n_priors is None else n_priors
     rows = tuple(xp.zeros(n, dt) for _ in observables)
-    return rows, tuple(xp.zeros((k, n), dt) for _ in observables), (rows, *(xp.zeros(n, dt) for _ in range(per_row)))
+    r = rows + ((xp.zeros(n_p, dt),) if n_p else ())
+    T = tuple(xp.zeros((k, n), dt) for _ in observables) + ((xp.zeros((k, n_p), dt),) if n_p else ())
+    return r, T, (rows, *(xp.zeros(n, dt) for _ in range(per_row)))
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
@@ -162,8 +173,8 @@ def _jacobian_parts(z, base, data, *, observables, method, param):
     predictions at z (tuples of (n_rows,) arrays)."""
     def f(zz):
         return _residuals_and_report(zz, base, data, observables, method, param)
-    (r, (pred, status)), (T, _) = value_and_tangents(f, z)
-    return T, r, pred, status
+    (r, (pred, status, ratio)), (T, _) = value_and_tangents(f, z)
+    return T, r, pred, status, ratio
 
 
 def _log_params(z, base, param):
@@ -188,14 +199,16 @@ def _at_optimum(z, Z, base, data, *, observables, method, param):
     costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions (n_obs, n_rows),
     observable by observable; the rows' Status codes (n_rows,, as floats); d log(parameter) / d z (5, k); the
     parameters in PARAMETERS order at z (5,) and at every point of Z (5, ...)."""
-    T, r, pred, status = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
-    return _report_arrays(z, Z, base, param, T, r, pred, status)
+    T, r, pred, status, ratio = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    return _report_arrays(z, Z, base, param, T, r, pred, status, ratio)
 
 
-def _report_arrays(z, Z, base, param, T, r, pred, status):
-    """``_at_optimum``'s dict from J^T, the residuals, predictions and Status codes at z."""
+def _report_arrays(z, Z, base, param, T, r, pred, status, ratio):
+    """``_at_optimum``'s dict from J^T, the residuals (the observables', then the priors'), predictions and
+    Status codes at z: "JT" and "r" over the observed cells, "JT_prior" and "r_prior" of the priors."""
     at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
-    return {"JT": jnp.concatenate(T, axis=1), "r": jnp.concatenate(r), "pred": jnp.stack(pred), "status": status,
+    return {"JT": jnp.concatenate(T[:-1], axis=1), "r": jnp.concatenate(r[:-1]), "JT_prior": T[-1],
+            "r_prior": r[-1], "pred": jnp.stack(pred), "status": status, "deformation_ratio": ratio,
             "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
             "parameters": jnp.stack([at_z[n] for n in PARAMETERS]),
             "starts": jnp.stack([starts[n] for n in PARAMETERS])}
@@ -275,8 +288,8 @@ def _finish_local(solution, Z0, flagged, base, data, tol, *, observables, method
     if at_end is None:
         report = _at_optimum(z[best], z, base, data, observables=observables, method=method, param=param)
     else:  # the solver's own last evaluation at each start's end point: no model pass of its own here
-        r, T, (pred, status) = jax.tree_util.tree_map(lambda a: a[best], at_end)
-        report = _report_arrays(z[best], z, base, param, T, r, pred, status)
+        r, T, (pred, status, ratio) = jax.tree_util.tree_map(lambda a: a[best], at_end)
+        report = _report_arrays(z[best], z, base, param, T, r, pred, status, ratio)
     return {"z": z, "loss": loss, "gnorm": gnorm, "steps": steps, "hist": hist, "result": code,
             "runaway": off, "report": report}
 

@@ -22,11 +22,15 @@ import viscoimpact_jax as vi
 from . import _covariance, _goodness
 from ._goodness import GoodnessOfFit
 from ._identifiability import NULL_RTOL
+from . import _advice
+from ._advice import Context
 from ._lm import evaluate
+from ._priors import Constraints
 from ._loss import TANGENTIAL_OBSERVABLES, host_data, simulated, weighted
 from ._programs import solve_on_host
 from ._rate_params import MODELS, RateParameterisation, model_name
 from ._serialized import serialised
+from ._reach import row_issues as _row_issues
 from ._solvers import RESULTS, LevenbergMarquardt
 
 OMEGA_TAU_STARTS = (0.1, 0.3, 1.0, 3.0, 10.0)  # omega_med * tau of the Zener-type starts
@@ -57,6 +61,9 @@ class RateFitResult:
     predictions: dict
     method: object = None
     tie_poisson: float | None = None
+    invalid_rows: tuple = ()  # RowIssue of the rows invalid at the end point (then converged is False)
+    at_bound: dict = dataclasses.field(default_factory=dict)  # {"k_p": "its bound b"} where k_p sits at one
+    constraints: Constraints | None = None
 
     @property
     def adequate(self):
@@ -85,7 +92,9 @@ class RateFitResult:
                 "omega_range": list(self.omega_range), "converged": self.converged, "status": self.status,
                 "adequate": g.adequate, "chi2": g.chi2, "dof": g.dof, "chi2_per_dof": g.chi2_per_dof,
                 "p_value": g.p_value, "aic": _finite_or_none(self.aic), "bic": _finite_or_none(self.bic),
-                "notes": list(self.notes), "goodness": g.to_json()}
+                "notes": list(self.notes), "goodness": g.to_json(),
+                "invalid_rows": [r.to_json() for r in self.invalid_rows], "at_bound": dict(self.at_bound),
+                "constraints": None if self.constraints is None else self.constraints.to_json()}
 
 
 def _json_number(v):
@@ -108,10 +117,13 @@ def model_from_json(data: dict):
 # --- the jitted solve ---------------------------------------------------------------------------------
 
 def _rate_residuals(z, data, *, param, method, observables):
-    """Weighted residuals, predictions, statuses and omega* of the model at z."""
+    """Weighted residuals, predictions, statuses and omega* of the model at z; a row whose max_compression /
+    radius exceeds data["max_deformation"] is invalid (``Status.LARGE_DEFORMATION``)."""
     r = simulated(param.model_at(z, data["fixed"]), data, observables, method)
     pred = tuple(getattr(r, o) for o in observables)
-    return weighted(pred, r.status == 0, data), pred, r.status, r.omega_eval
+    status = jnp.where((r.status == 0) & (r.deformation_ratio > data["max_deformation"]),
+                       int(vi.Status.LARGE_DEFORMATION), r.status)
+    return weighted(pred, status == 0, data), pred, status, r.omega_eval
 
 
 def _residuals_and_report(z, data, *, param, method, observables):
@@ -139,7 +151,7 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
         return jax.device_get(_evaluate_starts(Z, data, param=param, method=method, observables=observables))
 
     return solve_on_host(evaluate_at, Z0, data, tol, observables=observables, optimizer=optimizer,
-                         max_steps=max_steps, per_row=2)
+                         max_steps=max_steps, per_row=2, n_priors=0)
 
 
 @functools.partial(jax.jit, static_argnames=("param",))
@@ -201,10 +213,12 @@ def constant_fix(fix) -> dict:
 
 
 def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisson=None, init=None, n_taus=None,
-                      max_steps=200, tol=1e-10) -> RateFitResult:
+                      max_steps=200, tol=1e-10, constraints=None) -> RateFitResult:
     """Fit a rate model (``fitting.fit_rate_model`` documents the arguments) from the constant-modulus fit
-    ``base`` (a ``FitResult`` with the same method, ``constant_fix(fix)`` and tie_poisson)."""
+    ``base`` (a ``FitResult`` with the same method, ``constant_fix(fix)`` and tie_poisson), within the k_p
+    bounds and the deformation limit of ``constraints`` (``fitting.Constraints``; the defaults where None)."""
     method = vi.Similarity() if method is None else method
+    constraints = Constraints() if constraints is None else constraints
     fix = dict(fix or {})
     material = base.material
     scenes = vi.Scene(impacts.radius, impacts.mass, impacts.v_normal, impacts.v_tangential, impacts.spin)
@@ -215,10 +229,12 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
         fix["taus"] = np.geomspace(0.1 / omega_c.max(), 10.0 / omega_c.min(), n)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
     unused = _unused_shear(model, material, omega_med, fix, tie_poisson, observables)
-    param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson)
+    param = RateParameterisation.build(model, {**fix, **unused}, tie_poisson, constraints.k_p_bounds)
     programs, fixed = param.split()  # fixed values as data: other values run the same compiled programs
     host = host_data(impacts, observables)
-    data = jax.device_put({**host, "fixed": {n: np.asarray(v, host["obs"].dtype) for n, v in fixed.items()}})
+    dtype = host["obs"].dtype
+    data = jax.device_put({**host, "fixed": {n: np.asarray(v, dtype) for n, v in fixed.items()},
+                           "max_deformation": np.asarray(constraints.deformation_limit, dtype)})
     Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
@@ -231,7 +247,8 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
     code = RESULTS(int(sol.result[best]))
     if code == RESULTS.max_steps_reached and int(sol.steps[best]) < max_steps:
         code = RESULTS.stalled  # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
-    res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best])
+    res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best],
+                  constraints)
     if unused:
         res = dataclasses.replace(res, notes=res.notes + (
             f"{', '.join(unused)}: no observed column depends on them (no tangential observations); held at "
@@ -277,9 +294,10 @@ def _start_params(param, z) -> dict:
     return {k: np.asarray(x) for k, x in v.items()}
 
 
-def _report(impacts, param, method, observables, data, at, code, steps, z) -> RateFitResult:
+def _report(impacts, param, method, observables, data, at, code, steps, z, constraints=None) -> RateFitResult:
     n_obs = len(observables)
     ok = np.asarray(at["status"]) == 0
+    invalid = _row_issues(impacts, np.arange(impacts.n_rows), np.asarray(at["status"]))
     cells = np.asarray(data["mask"]) & ok[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
     sigma_given = np.array([impacts.sigma.get(o) is not None for o in observables])
@@ -294,29 +312,39 @@ def _report(impacts, param, method, observables, data, at, code, steps, z) -> Ra
     omega = np.where(ok, np.asarray(at["omega"]), np.nan)
     std = {n: float(s) if np.isfinite(s) and not u else math.nan for n, s, u in zip(param.free, sd, lost)}
     residuals = {o: r[j] for j, o in enumerate(observables)}
+    fixed = dict(param.fixed)
+    ctx = Context(observables, tuple(n for n in fixed if n != "k_h" or fixed[n] != 1.0), (), method.approximate,
+                  method.stick_slip, "no-slip", rate_dependent=True)
     goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), rank,
-                                _goodness.covariates(impacts), approximate_method=method.approximate)
+                                _goodness.covariates(impacts), approximate_method=method.approximate,
+                                invalid_rows=invalid, noise=method.relative_noise, context=ctx)
     aic, bic = information_criteria(residuals, dict(zip(observables, sigma_given)), rank)
-    model = param.model_at(z)
+    at_bound = {}
+    if "k_p" in values and param.k_p_bounds is not None:
+        at_bound = {"k_p": f"its bound {b:g}" for b in param.k_p_bounds if abs(values["k_p"] - b) <= 1e-3 * b}
+    converged = bool(RESULTS.converged(code)) and not invalid
+    status = (f"not a fit: {len(invalid)} of {impacts.n_rows} rows invalid at the end point "
+              f"({', '.join(sorted({i.status for i in invalid}))}) after {steps} steps" if invalid
+              else f"{code.name} after {steps} steps")
     return RateFitResult(
-        model=model, model_name=model_name(param.model), parameters=values, std_errors=std,
-        fixed=dict(param.fixed), omega=omega, goodness=goodness, aic=aic, bic=bic, n_params=rank,
-        notes=_notes(values, std, omega, rank), converged=bool(RESULTS.converged(code)), status=f"{code.name} after "
-        f"{steps} steps", residuals=residuals, predictions={o: np.asarray(at["pred"][j]) for j, o in
-                                                            enumerate(observables)},
-        method=method, tie_poisson=param.tie_poisson)
+        model=param.model_at(z), model_name=model_name(param.model), parameters=values, std_errors=std,
+        fixed=fixed, omega=omega, goodness=goodness, aic=aic, bic=bic, n_params=rank,
+        notes=_notes(values, std, omega, rank, ctx, at_bound), converged=converged, status=status,
+        residuals=residuals, predictions={o: np.asarray(at["pred"][j]) for j, o in enumerate(observables)},
+        method=method, tie_poisson=param.tie_poisson, invalid_rows=invalid, at_bound=at_bound,
+        constraints=constraints)
 
 
-def _notes(values, std, omega, rank) -> tuple:
-    """Identifiability in words: how many combinations are determined, and each parameter whose error bar is
-    as large as itself (or undefined)."""
+def _notes(values, std, omega, rank, ctx, at_bound) -> tuple:
+    """Identifiability in words: how many combinations are determined, what would determine the rest (checked
+    against the data and the fixed parameters: ``fitting._advice``), a parameter at its bound, and each
+    parameter whose error bar is as large as itself (or undefined)."""
     w = omega[np.isfinite(omega)]
     span = f"{w.min() / 1e3:.3g}-{w.max() / 1e3:.3g} krad/s" if w.size else "no valid row"
-    out = []
+    out = [f"{n} = {values[n]:.4g} sits at {b}: not a result; the fit is at that bound" for n, b in at_bound.items()]
     if rank < len(values):
-        out.append(f"the data determine only {rank} combination(s) of the {len(values)} free parameters; fix one "
-                   "(k_p, or a modulus known from elsewhere) or add observations (contact_time fixes the stiffness "
-                   "and with it the frequency scale)")
+        out.append(f"the data determine only {rank} combination(s) of the {len(values)} free parameters; to "
+                   f"determine the rest, {_advice.add_or_fix(ctx, [n for n in values if n != 'k_h'])}")
     for n, s in std.items():
         if not s < abs(values[n]):
             why = f"the data span omega = {span} only" if n.startswith(("tau", "alpha", "eta")) or "weights" in n \

@@ -4,6 +4,8 @@ Each free parameter of the model (``model.parameter_names``) gets slots of z:
   alpha_*: alpha = sigmoid(z), in (0, 1);
   *_unrelaxed: E_u = E_r + e^z, above the relaxed modulus;
   *_weights (Prony): E_i = e^(z_i), one slot per relaxation time;
+  k_p: lo (hi / lo)^sigmoid(z) within ``k_p_bounds`` ((0.5, 4) by default, as the constant fit's), or e^z
+      where they are None;
   every other parameter: e^z, > 0.
 ``taus`` (Prony) are given, never fitted; k_h is 1 unless fixed. ``fixed`` holds the rest.
 """
@@ -19,6 +21,8 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from ._transforms import K_P_BOUNDS, check_k_p_bounds
+
 MODELS = {"constant": vi.Material, "kelvin-voigt": vi.KelvinVoigt, "zener": vi.Zener,
           "fractional-zener": vi.FractionalZener, "prony": vi.Prony}
 
@@ -28,7 +32,9 @@ def model_name(model) -> str:
     return next(k for k, v in MODELS.items() if v is model)
 
 
-def _kind(name) -> str:
+def _kind(name, k_p_bounds=None) -> str:
+    if name == "k_p" and k_p_bounds is not None:
+        return "bounded"
     if name.startswith("alpha_"):
         return "fraction"
     if name.endswith("_unrelaxed"):
@@ -47,10 +53,12 @@ class RateParameterisation:
     tie_poisson: float | None
     fixed: tuple
     slots: tuple
+    k_p_bounds: tuple | None = K_P_BOUNDS
 
     @classmethod
-    def build(cls, model, fix=None, tie_poisson=None) -> "RateParameterisation":
+    def build(cls, model, fix=None, tie_poisson=None, k_p_bounds=K_P_BOUNDS) -> "RateParameterisation":
         fix = dict(fix or {})
+        k_p_bounds = check_k_p_bounds(k_p_bounds)
         names = model.parameter_names(tie_poisson)
         unknown = set(fix) - set(names)
         if unknown:
@@ -69,7 +77,7 @@ class RateParameterisation:
             slots += [(n, i) for i in range(n_vec)] if n.endswith("_weights") else [(n, -1)]
         frozen = tuple((k, tuple(float(x) for x in np.ravel(v)) if np.ndim(v) else float(v))
                        for k, v in sorted(fix.items()))
-        return cls(model, tie_poisson, frozen, tuple(slots))
+        return cls(model, tie_poisson, frozen, tuple(slots), k_p_bounds)
 
     def split(self) -> tuple["RateParameterisation", dict]:
         """(this parameterisation with every fixed value replaced by None, those values as arrays): the first is
@@ -95,6 +103,9 @@ class RateParameterisation:
         for n, zs in raw.items():
             if n.endswith("_weights"):
                 out[n] = jnp.exp(jnp.stack(zs))
+            elif _kind(n, self.k_p_bounds) == "bounded":
+                a, b = (math.log(v) for v in self.k_p_bounds)
+                out[n] = jnp.exp(a + (b - a) * jax.nn.sigmoid(zs[0]))
             elif _kind(n) == "fraction":
                 out[n] = jax.nn.sigmoid(zs[0])
             elif _kind(n) == "positive":
@@ -118,7 +129,11 @@ class RateParameterisation:
         z = []
         for n, i in self.slots:
             v = float(np.ravel(params[n])[i]) if i >= 0 else float(params[n])
-            if _kind(n) == "fraction":
+            if _kind(n, self.k_p_bounds) == "bounded":
+                a, b = (math.log(x) for x in self.k_p_bounds)
+                u = min(max((math.log(v) - a) / (b - a), 1e-3), 1 - 1e-3)
+                z.append(math.log(u / (1 - u)))
+            elif _kind(n) == "fraction":
                 u = min(max(v, 1e-3), 1 - 1e-3)
                 z.append(math.log(u / (1 - u)))
             elif _kind(n) == "above":

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import viscoimpact_jax as vi
+
 from ._result import RowIssue
 
 REACH_SIGMAS = 3.0
@@ -40,3 +42,14 @@ def unreachable_rows(impacts, method) -> tuple:
                  f"restitution {e[i]:.4g} is below {floor:.4g}{within}, the lowest that {name} gives at any "
                  "material (tan_E -> 1/3, Eq. 79)")
         for i in np.flatnonzero(~np.isnan(e) & (e + margin < floor)))
+
+
+def row_issues(impacts, kept, status) -> tuple:
+    """``RowIssue``s of the rows whose Status at the optimum is not SUCCESSFUL: ``kept`` maps the status's
+    entries to row indices of ``impacts``."""
+    out = []
+    for j in np.flatnonzero(np.asarray(status) != 0):
+        code = vi.Status(int(status[j]))
+        i = int(kept[j])
+        out.append(RowIssue(i, row_number(impacts, i), code.name, code.message))
+    return tuple(out)

@@ -6,26 +6,42 @@ import math
 
 import numpy as np
 
+from . import _advice
+from ._identifiability import _PRETTY
 from ._transforms import PARAMETERS
 
 UNITS = {"E_storage": "Pa", "E_loss": "Pa", "G_storage": "Pa", "G_loss": "Pa", "k_p": "-", "friction": "-"}
 
 
 def table(result) -> str:
+    """One line per parameter: value, standard error, unit, and whether the data determine it (with the source
+    of a parameter that has a prior), or why it is fixed, held or at a bound."""
     lines = [f"{'parameter':<10} {'value':>12} {'std.error':>12} {'rel.error':>9}  {'unit':<4} determined"]
     for n in PARAMETERS:
         if n not in result.parameters:  # friction of a no-slip fit (inf, the paper's model)
             continue
         v, se = result.parameters[n], result.std_errors[n]
-        if n in result.fixed:
-            tag = "fixed"
-        else:
-            tag = ("NO (undetermined)" if not result.determined[n]
-                   else "weakly" if n in result.weak_directions.parameters else "yes")
-        se_s = "-" if not math.isfinite(se) or n in result.fixed else f"{se:.4g}"
-        rel = "-" if not math.isfinite(se) or n in result.fixed or v == 0 else f"{se / abs(v) * 100:.2f}%"
+        tag = _tag(result, n)
+        shown = math.isfinite(se) and n not in result.fixed and n not in result.held and n not in result.at_bound
+        se_s = f"{se:.4g}" if shown else "-"
+        rel = f"{se / abs(v) * 100:.2f}%" if shown and v != 0 else "-"
         lines.append(f"{n:<10} {v:>12.6g} {se_s:>12} {rel:>9}  {UNITS[n]:<4} {tag}")
     return "\n".join(lines)
+
+
+def _tag(result, n) -> str:
+    """The table's last column for parameter n."""
+    if n in result.fixed:
+        return "fixed"
+    if n in result.held:
+        return f"held: {result.held[n]['source']}"
+    if n in result.at_bound:
+        return f"at {result.at_bound[n]}: not a result"
+    if not result.determined.get(n, False):
+        return "NO (undetermined)"
+    tag = "weakly" if n in result.weak_directions.parameters else "yes"
+    source = result.sources.get(n, "data")
+    return tag if source == "data" else f"{tag} (from the {source})" if source == "prior" else f"{tag} ({source})"
 
 
 def intervals_text(b) -> str:
@@ -64,27 +80,50 @@ def _goodness_lines(g) -> list:
 
 
 def verdict(result) -> str:
-    """One line: does the model describe the data?"""
+    """The verdict: does the model describe the data? Never "describes" for a fit that did not converge."""
     g = result.goodness
+    if not result.converged and result.result.name != "INVALID_ROWS":
+        lines = ["verdict: not judged: the fit did not converge (see the status above)"]
+        if g.adequate is False:
+            lines += ["  at the end point the model does not describe the data:"] + [f"  - {p}" for p in g.problems]
+            lines += [f"  what might help: {t}" for t in result.suggestions]
+        return "\n".join(lines)
     if g.adequate is None:
-        return ("verdict: cannot be judged (no sigma columns: give *_sigma columns for a chi^2 test); no residual "
-                "trend found")
+        return ("verdict: cannot be judged (no sigma columns: give *_sigma columns for a chi^2 test); no material "
+                "residual trend found")
     if g.adequate:
-        return "verdict: the model describes the data (chi^2 and residual trends within p >= 1e-3)"
+        return ("verdict: the model describes the data (chi^2 within p >= 1e-3; no residual trend both "
+                "significant and material)")
     lines = ["verdict: the model does NOT describe the data:"] + [f"  - {p}" for p in g.problems]
-    lines += [f"  what might help: {t}" for t in g.suggestions]
+    lines += [f"  what might help: {t}" for t in result.suggestions]
     return "\n".join(lines)
 
 
+def _held_lines(result) -> list:
+    """Each held parameter: its value, where it comes from, and what would determine it instead."""
+    lines = []
+    ctx = result.context
+    for n, h in result.held.items():
+        spread = h["spread_1sigma"]
+        how = ("the data do not determine it at all" if not math.isfinite(spread)
+               else f"the data leave a direction through it loose by a factor {math.exp(min(spread, 700)):.3g} "
+                    "at 1 sigma")
+        unit = "" if UNITS[n] == "-" else f" {UNITS[n]}"
+        lines.append(f"held: {n} = {result.parameters[n]:.6g}{unit} ({h['source']}): {how}; it is not a result. "
+                     f"To determine it, {_advice.add_or_fix(ctx, (n,))}")
+    return lines
+
+
 def _combination_lines(result) -> list:
-    """Where the data leave a direction undetermined: the combinations they do determine, with their
-    Gauss-Newton standard errors (``FitResult.combination``)."""
+    """Where the data leave a direction undetermined: the combinations they do determine (to a relative
+    standard error of at most 50 %, ``FitResult.determined_values``), and what would determine the rest."""
     if not result.identifiability.undetermined_combinations:
         return []
-    parts = [f"{d['combination']} = {d['value']:.6g}"
-             + (f" +- {100 * d['std_error'] / abs(d['value']):.3g} %" if math.isfinite(d["std_error"]) else "")
-             for d in result.determined_values()]
-    return ["determined combinations: " + "; ".join(parts)] if parts else []
+    parts = [f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
+             for d in result.determined_values() if d["value"]]
+    names = [n for n in result.identifiability.names if not result.determined.get(n, False)]
+    lines = ["determined combinations: " + ("; ".join(parts) if parts else "none to better than 50 %")]
+    return lines + [f"to determine the rest, {_advice.add_or_fix(result.context, names)}"]
 
 
 def _weak_lines(result) -> list:
@@ -93,21 +132,20 @@ def _weak_lines(result) -> list:
     weak = result.weak_directions
     if not weak.parameters:
         return []
-    from ._identifiability import _PRETTY
-
     rel = [100 * result.std_errors[n] / abs(result.parameters[n]) for n in weak.parameters]
     along = "; ".join(f"along {t} a factor {f:.3g} at 1 sigma" for t, f in weak.directions)
     lines = [f"warning: weakly determined: {', '.join(_PRETTY[n] for n in weak.parameters)} (standard errors "
              f"{min(rel):.3g}-{max(rel):.3g} %){': ' + along if along else ''}; along so long a valley the "
-             "loss is rarely quadratic, so their error bars are only a guide. Fix one of them (--fix) or add "
-             "observations that separate them."]
+             "loss is rarely quadratic, so their error bars are only a guide. To separate them, "
+             f"{_advice.add_or_fix(result.context, weak.parameters)}."]
     parts = [f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
-             for d in result.weak_values() if math.isfinite(d["std_error"])]
+             for d in result.weak_values() if d["std_error"] <= 0.5 * abs(d["value"])]
     return lines + (["well determined among them: " + "; ".join(parts)] if parts else [])
 
 
 def quality(result) -> str:
-    lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}"]
+    lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}",
+             result.constraints.text()]
     for o, f in result.goodness.per_observable.items():
         chi = "" if f.chi2 is None else f"  chi^2/dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.3g})"
         lines.append(f"  {o:<18} n = {f.n:<4d} RMS weighted residual = {f.rms:.4g}{chi}")
@@ -120,6 +158,7 @@ def quality(result) -> str:
     cond = "inf" if not math.isfinite(ident.condition_number) else f"{ident.condition_number:.3g}"
     lines.append(f"identifiability: condition number of J^T J (log-parameters) = {cond}")
     lines += [f"warning: {w}" for w in ident.warnings]
+    lines += _held_lines(result)
     lines += _combination_lines(result)
     lines += _weak_lines(result)
     lines.append(verdict(result))
@@ -178,7 +217,8 @@ def _slip_lines(result) -> list:
     need = check["friction_required"]
     need_text = "n/a" if need is None else f"{need:.4g}"
     if math.isinf(mu):
+        tip = _advice.friction_required_tip(result.context, need)
         return [f"sliding: no-slip fit (friction = inf); it holds for friction >= {need_text} (the largest "
-                "friction_required of the rows)"]
+                "friction_required of the rows)" + (f"; {tip}" if tip and result.goodness.adequate else "")]
     return [f"sliding: {check['sliding_rows']} of {result.scenes.radius.size} rows slid at the optimum "
             f"(friction = {mu:.4g}; the no-slip solution needs friction >= {need_text})"]

@@ -14,13 +14,16 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from . import _advice
 from ._goodness import GoodnessOfFit
+from ._priors import Constraints
 from ._identifiability import ROW_SPACE_TOL, Identifiability, WeakDirections, weak_directions
 from ._quick_compile import quick_compile_jit
 from ._serialized import serialised
 from ._transforms import PARAMETERS
 
 MATERIAL_FIELDS = PARAMETERS + ("k_h",)
+COMBINATION_MAX_REL = 0.5  # a combination with a larger relative standard error is not called determined
 
 
 def _finite_or_none(v):
@@ -52,6 +55,7 @@ class FitStatus(enum.Enum):
     MAX_STEPS = "not converged: max_steps reached"
     STALLED = "not converged: the solver stopped before max_steps, as no step lowered the loss, without passing a test"
     RAN_OFF = "not converged: every candidate ran off along an undetermined direction"
+    INVALID_ROWS = "not a fit: rows are invalid (outside the domain, a solver status, too deep) at the end point"
     NONFINITE_LOSS = "not converged: the loss is not finite at any start"
 
     @property
@@ -120,6 +124,12 @@ class FitResult:
     linearization: dict | None = dataclasses.field(default=None, repr=False, compare=False)
     # cov(log p) (5, 5) over PARAMETERS, the Gauss-Newton pseudo-inverse without the undetermined directions
     log_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
+    constraints: Constraints = Constraints()  # the k_p bounds, deformation limit, priors and holding of the fit
+    # name -> {"value", "source": where the value comes from, "spread_1sigma": the 1-sigma factor of the direction
+    # it was held along, in log}: parameters the data and priors do not determine (``fitting._hold``)
+    held: dict = dataclasses.field(default_factory=dict)
+    sources: dict = dataclasses.field(default_factory=dict)  # free parameter -> "data", "prior", "data and prior"
+    at_bound: dict = dataclasses.field(default_factory=dict)  # {"k_p": bound} where the fitted k_p sits at one
 
     def combination(self, exponents: dict) -> tuple[float, float]:
         """The combination prod_k p_k^e_k of the fitted parameters (exponents: parameter -> power; e.g.
@@ -144,9 +154,11 @@ class FitResult:
 
     def determined_values(self) -> list:
         """Each combination the data determine (``identifiability``) as {"combination": its text, "exponents",
-        "value", "std_error"} (``combination``)."""
+        "value", "std_error"} (``combination``): only those whose relative standard error is at most
+        COMBINATION_MAX_REL (50 %); a combination known to worse than that is not determined."""
         ident = self.identifiability
-        return self._combination_values(zip(ident.determined_combinations, ident.determined_forms))
+        values = self._combination_values(zip(ident.determined_combinations, ident.determined_forms))
+        return [d for d in values if d["std_error"] <= COMBINATION_MAX_REL * abs(d["value"])]
 
     def _combination_values(self, pairs) -> list:
         """{"combination", "exponents", "value", "std_error"} of each (text, exponents) in pairs."""
@@ -188,6 +200,26 @@ class FitResult:
         return self.identifiability.determined
 
     @property
+    def suggestions(self) -> tuple:
+        """What might help (``goodness.suggestions``, checked against the data: ``fitting._advice``), and for an
+        oblique no-slip fit whose solution needs an implausible friction, the stick-slip fit."""
+        tips = list(self.goodness.suggestions)
+        check = self.slip_check if self.goodness.adequate is False else None
+        if check is not None:
+            tip = _advice.friction_required_tip(self.context, check["friction_required"])
+            if tip and not any("--fit-friction" in t for t in tips):
+                tips.append(tip)
+        return tuple(tips)
+
+    @property
+    def context(self) -> "_advice.Context":
+        """What the fit had (observables, fixed and held parameters, method, friction), for the advice."""
+        friction = ("fitted" if "friction" in self.parameters and "friction" not in self.fixed
+                    else "fixed" if "friction" in self.fixed else "no-slip")
+        return _advice.Context(tuple(self.observables), tuple(self.fixed), tuple(self.held),
+                               bool(self.method.approximate), bool(self.method.stick_slip), friction)
+
+    @property
     def adequate(self) -> bool | None:
         """True: the model describes the data; False: it does not (``goodness.problems`` say why); None: it
         cannot be judged (no sigmas, no significant trend)."""
@@ -211,13 +243,20 @@ class FitResult:
             "status": self.status,
             "adequate": g.adequate,
             "chi2": g.chi2, "dof": g.dof, "chi2_per_dof": g.chi2_per_dof, "p_value": g.p_value,
-            "goodness": g.to_json(),
+            "goodness": dict(g.to_json(), suggestions=list(self.suggestions)),
             "invalid_rows": [r.to_json() for r in self.invalid_rows],
             "unreachable_rows": [r.to_json() for r in self.unreachable_rows],
             "dropped_unreachable": self.dropped_unreachable,
             "loss": float(self.loss),
             "n_rows": int(self.n_rows),
             "n_steps": int(self.n_steps),
+            "held": {n: {"value": float(h["value"]), "source": h["source"],
+                         "spread_1sigma": _finite_or_none(math.exp(min(h["spread_1sigma"], 700.0)))}
+                     for n, h in self.held.items()},
+            "sources": dict(self.sources),
+            "at_bound": dict(self.at_bound),
+            "constraints": self.constraints.to_json(),
+            "suggestions": list(self.suggestions),
             "condition_number": _finite_or_none(self.identifiability.condition_number),
             "determined_combinations": self.identifiability.determined_combinations,
             "determined_combination_values": _finite_values(self.determined_values()),

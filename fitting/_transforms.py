@@ -3,7 +3,9 @@
 Slots of z (each present only when it is free):
   log_E: log E' [log Pa]     logit_tan_E: tan_E = (1/3) sigmoid(z) (Eq. 79)
   log_G: log G' [log Pa]     logit_tan_G: tan_G = sigmoid(z) (Eq. 83)
-  log_k_p: log k_p           log_friction: log mu (only with ``fit_friction``; otherwise mu is fixed, inf by default)
+  logit_k_p: k_p = lo (hi / lo)^sigmoid(z) within ``k_p_bounds`` (lo, hi), (0.5, 4) by default;
+  log_k_p: log k_p, where the bounds are None (unbounded)
+  log_friction: log mu (only with ``fit_friction``; otherwise mu is fixed, inf by default)
 Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; a fixed loss modulus turns
 its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
 
@@ -26,7 +28,10 @@ import viscoimpact_jax as vi
 
 PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "friction")
 FIXABLE = PARAMETERS + ("tan_E", "tan_G", "k_h")  # friction: the Coulomb mu, fixed at inf (no slip) by default
-SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p", "log_friction")
+SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "logit_k_p", "log_k_p", "log_friction")
+# The plausible range of k_p (Hertz: 1; the paper's example: sqrt(2)): a bound through the transform by default.
+# Outside it the data trade k_p against G' (Eq. 46) rather than measure it.
+K_P_BOUNDS = (0.5, 4.0)
 FRICTION_START = 0.3  # the start of a fitted mu without init
 TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
 FIXED_AS_DATA = tuple(n for n in FIXABLE if n != "friction")  # fixed values that ``split`` moves into base
@@ -39,11 +44,13 @@ class Parameterisation:
 
     fixed: tuple[tuple[str, float], ...] = ()
     tie_poisson: float | None = None
-    free: tuple[str, ...] = SLOTS  # free slots, in SLOTS order
+    free: tuple[str, ...] = tuple(s for s in SLOTS if s != "log_k_p")  # free slots, in SLOTS order
+    k_p_bounds: tuple[float, float] | None = K_P_BOUNDS  # (lo, hi) of a free k_p; None: unbounded
 
     @classmethod
-    def build(cls, fix=None, tie_poisson=None, fit_friction=False) -> "Parameterisation":
+    def build(cls, fix=None, tie_poisson=None, fit_friction=False, k_p_bounds=K_P_BOUNDS) -> "Parameterisation":
         fix = dict(fix or {})
+        k_p_bounds = check_k_p_bounds(k_p_bounds)
         if fit_friction and "friction" in fix:
             raise ValueError("friction cannot be both fixed and fitted (fit_friction)")
         for k, v in fix.items():
@@ -82,11 +89,11 @@ class Parameterisation:
             elif T not in fix and not (storage_given and L in fix):
                 free.append(f"logit_tan_{pair}")
         if "k_p" not in fix:
-            free.append("log_k_p")
+            free.append("log_k_p" if k_p_bounds is None else "logit_k_p")
         if fit_friction:
             free.append("log_friction")
         free = tuple(s for s in SLOTS if s in free)
-        return cls(tuple(sorted(fix.items())), tie_poisson, free)
+        return cls(tuple(sorted(fix.items())), tie_poisson, free, k_p_bounds)
 
     def with_free(self, free) -> "Parameterisation":
         return dataclasses.replace(self, free=tuple(s for s in SLOTS if s in free))
@@ -110,9 +117,13 @@ class Parameterisation:
     # --- z <-> parameters --------------------------------------------------------------------------
 
     def parameters(self, z, base: dict) -> dict:
-        """Map the free slots ``z`` (and ``base`` values for slots not free) to the five parameters."""
-        fix = self.fixed_values(base)
+        """Map the free slots ``z`` (and ``base`` values for slots not free) to the five parameters. Slots that
+        base["hold"] holds (slot -> {"held": bool, "z": value}, ``fitting._hold``) keep their held values,
+        whatever z says: their Jacobian columns are zero, so no solver moves them."""
         slot = {s: z[i] for i, s in enumerate(self.free)}
+        if "hold" in base:
+            slot = {s: jnp.where(base["hold"][s]["held"], base["hold"][s]["z"], v) for s, v in slot.items()}
+        fix = self.fixed_values(base)
         out = {}
         for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
             tan_max = TAN_MAX[pair]
@@ -134,18 +145,43 @@ class Parameterisation:
                 storage = fix[L] / tan if L in fix else jnp.exp(get_slot(f"log_{pair}", base[f"log_{pair}"]))
             out[S] = storage
             out[L] = fix[L] if L in fix else tan * storage
-        out["k_p"] = fix["k_p"] if "k_p" in fix else jnp.exp(slot.get("log_k_p", base["log_k_p"]))
+        out["k_p"] = fix["k_p"] if "k_p" in fix else jnp.exp(self.log_k_p(slot.get(self.k_p_slot,
+                                                                                     base[self.k_p_slot])))
         # a Python float unless fitted: at inf the methods take their no-slip path
         out["friction"] = jnp.exp(slot["log_friction"]) if "log_friction" in slot else float(fix.get("friction", math.inf))
         return out
 
+    @property
+    def k_p_slot(self) -> str:
+        """The slot of k_p: "logit_k_p" within ``k_p_bounds``, "log_k_p" without them."""
+        return "log_k_p" if self.k_p_bounds is None else "logit_k_p"
+
+    def log_k_p(self, u, xp=jnp):
+        """log k_p at the k_p slot's value u (any array module ``xp``)."""
+        if self.k_p_bounds is None:
+            return u
+        a, b = (math.log(v) for v in self.k_p_bounds)
+        return a + (b - a) / (1.0 + xp.exp(-u))
+
+    def k_p_slot_value(self, k_p) -> np.ndarray:
+        """The k_p slot's value for k_p (host arrays), kept off the saturated ends of a bounded slot (a start
+        at the bound has no gradient)."""
+        log_k = np.log(np.asarray(k_p, float))
+        if self.k_p_bounds is None:
+            return log_k
+        a, b = (math.log(v) for v in self.k_p_bounds)
+        u = np.clip((log_k - a) / (b - a), 1e-3, 1.0 - 1e-3)
+        return np.log(u / (1.0 - u))
+
     def k_p_on_host(self, z, base: dict) -> np.ndarray:
         """k_p [-] at every point of z (..., k) as ``parameters`` maps it, on the host (no compiled program)."""
         fix = self.fixed_values(base)
+        slot = self.k_p_slot
         if "k_p" in fix:
             log_k_p = np.log(np.asarray(fix["k_p"], float))
         else:
-            log_k_p = z[..., self.free.index("log_k_p")] if "log_k_p" in self.free else np.asarray(base["log_k_p"])
+            u = z[..., self.free.index(slot)] if slot in self.free else np.asarray(base[slot])
+            log_k_p = self.log_k_p(np.asarray(u, float), np)
         return np.broadcast_to(np.exp(log_k_p), np.shape(z)[:-1])
 
     def material(self, z, base: dict, dtype=None) -> vi.Material:
@@ -171,6 +207,20 @@ class Parameterisation:
             "log_G": math.log(params["G_storage"]),
             "logit_tan_G": logit(clip(tG)),
             "log_k_p": math.log(params["k_p"]),
+            "logit_k_p": float(self.k_p_slot_value(params["k_p"])) if self.k_p_bounds else 0.0,
             "log_friction": math.log(params["friction"] if 0 < params.get("friction", math.inf) < math.inf
                                      else FRICTION_START),
         }
+
+
+def check_k_p_bounds(bounds):
+    """``bounds`` (lo, hi) of a fitted k_p as a tuple of floats, 0 < lo < hi < inf; None: unbounded."""
+    if bounds is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in bounds)
+    except (TypeError, ValueError):
+        raise ValueError(f"k_p bounds must be (low, high) or None, got {bounds!r}") from None
+    if not (0 < lo < hi < math.inf):
+        raise ValueError(f"k_p bounds ({lo:g}, {hi:g}) must satisfy 0 < low < high < inf")
+    return lo, hi

@@ -20,10 +20,18 @@ from helpers import LOWERING, jax_events, simulate_jit
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 
+# the fitting machinery as these tests were written for it: no deformation limit (three of the scenes below
+# reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p unbounded and nothing held,
+# so that the tests see every parameter the optimiser fitted. tests/test_trust.py covers the defaults.
+AS_FITTED = dict(max_deformation=None, hold=False, bounds={"k_p": None})
+
+
 def fit_cf(impacts, **kw):
-    """fitting.fit with the closed form and L-BFGS unless a test names its own."""
+    """fitting.fit with the closed form and L-BFGS unless a test names its own, as fitted (``AS_FITTED``)."""
     kw.setdefault("method", vi.ClosedForm())
     kw.setdefault("optimizer", fitting.LBFGS())
+    for k, v in AS_FITTED.items():
+        kw.setdefault(k, v)
     return fitting.fit(impacts, **kw)
 
 # Away from every default guess (fitting._fit.default_initial: G' = E'/3, tan_G = 0.2, k_p = sqrt(2)): a fit that
@@ -214,7 +222,8 @@ def test_another_fixed_value_runs_the_programs_already_compiled():
             truth = dict(TRUTH, k_p=k_p)
             sc, obs = truth_observations(vi.Material(**truth))
             before = len(lowered)
-            res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": k_p})
+            res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": k_p},
+                              **AS_FITTED)
             assert_recovers(res, truth, f"k_p = {k_p}")
             assert res.fixed == ("k_p",)
     assert before == len(lowered), "the second fit lowered programs of its own"
@@ -275,14 +284,16 @@ def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
     sc, obs = truth_observations()
     normal = fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"])
     for globalize in (None, False):
-        res = fitting.fit(normal, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, globalize=globalize)
+        res = fitting.fit(normal, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, globalize=globalize,
+                          **AS_FITTED)
         assert res.converged, res.status
         for pretty, name in (("G'", "G_storage"), ("G''", "G_loss")):
             assert any(f"{pretty} ({name}): no observed column depends on it" in w
                        for w in res.identifiability.warnings), (globalize, res.identifiability.warnings)
         for name in ("E_storage", "E_loss"):
             assert res.parameters[name] == pytest.approx(TRUTH[name], rel=1e-6), (globalize, name)
-    full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
+    full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]},
+                       **AS_FITTED)
     assert not any("no observed column" in w for w in full.identifiability.warnings)
     assert full.fixed == ("k_p",) and all(full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss"))
 
@@ -306,7 +317,7 @@ def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeyp
     fits = []
     for drop in (False, True):
         monkeypatch.setattr(_fit, "_local_fit", functools.partial(spy, drop=drop))
-        fits.append(fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}))
+        fits.append(fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, **AS_FITTED))
     Z0, kw = seen[0]
     assert kw["first_evaluation"] is not None and kw["pad_to"] > len(Z0)
     # the program the ranking ran: its starts padded to pad_to rows (another row count compiles another program)
@@ -330,9 +341,9 @@ def test_numerical_method_noise_free_and_two_percent_noise():
     scipy's first trust radius, |z0| ~ 25 in log-moduli, the noisy fit's first step left for a far valley
     (E' = 6.8 kPa, k_p = 3850) and ended not converged at 12 times the optimum's loss."""
     sc, obs = truth_observations(sc=scenes(12, seed=5), method=NUMERICAL)
-    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL), TRUTH)
+    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL, **AS_FITTED), TRUTH)
     noisy, sig = _noisy(obs, np.random.default_rng(42))
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL)
+    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL, **AS_FITTED)
     assert res.converged, res.status
     for k, v in TRUTH.items():
         se = res.std_errors[k]
@@ -427,7 +438,7 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(5))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
-    pr = _Problem.build(impacts, None, None, None)
+    pr = _Problem.build(impacts, None, None, None, constraints=fitting.Constraints(None, None, hold=False))
     spread = np.zeros(len(pr.param.free))
     spread[:2] = (0.7, -1.5)
     z0s = np.stack([pr.z0, pr.z0 + spread])

@@ -45,6 +45,8 @@ class ClosedForm:
 
     approximate: ClassVar[bool] = True  # the equal-work approximation of Eqs. (25), (53): docs/model.md C
     expensive_to_compile: ClassVar[bool] = False
+    stick_slip: ClassVar[bool] = False  # a no-slip method: a finite Material.friction flags Status.SLIDING
+    relative_noise: ClassVar[float] = 0.0  # closed formulas: rounding only
     scene_factored: ClassVar[bool] = True  # its observables run on per-scene factors (_factored)
     cache_blocked: ClassVar[bool] = True  # its tangential batches run in cache-sized blocks (_batch._chunking)
     reverse_mode = True  # jax.grad works through it

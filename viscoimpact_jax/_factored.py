@@ -43,7 +43,7 @@ from ._numerics import arctan, sincospi
 from ._result import TANGENTIAL_FIELDS, Status
 from ._tangential import rolling_factor
 
-NORMAL_OUTPUTS = ("restitution", "contact_time")
+NORMAL_OUTPUTS = ("restitution", "contact_time", "deformation_ratio")
 OUTPUTS = NORMAL_OUTPUTS + ("v_tangential_exit", "spin_exit")
 
 
@@ -86,8 +86,9 @@ def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0, xp=jnp) ->
 
 def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors: SceneFactors,
                          outputs=OUTPUTS, return_status=False):
-    """The closed form's ``outputs`` (a subset of restitution [-], contact_time [s], v_tangential_exit [m/s],
-    spin_exit [rad/s]) for one material and the scenes of ``factors``; Eqs. (36), (39), (41), (57)-(74).
+    """The closed form's ``outputs`` (a subset of restitution [-], contact_time [s], deformation_ratio x_m / R
+    [-], v_tangential_exit [m/s], spin_exit [rad/s]) for one material and the scenes of ``factors``; Eqs. (36),
+    (39), (41), (57)-(74).
 
     Args: E_storage E', E_loss E'', G_storage G', G_loss G'' [Pa], k_p, k_h [-] (scalars, or arrays that
     broadcast with the factors). Returns (dict output -> array, valid); only the outputs asked for are computed.
@@ -108,6 +109,8 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
         out["restitution"] = jnp.broadcast_to(k_x, shape)
     if "contact_time" in outputs:
         out["contact_time"] = f.time_scale / b_x  # tau_x = pi / omega_x, docs/model.md A20
+    if "deformation_ratio" in outputs:
+        out["deformation_ratio"] = a * f.s1_over_R  # x_m / R, Eq. (41)
     if not any(o in TANGENTIAL_FIELDS for o in outputs):
         return out, (jnp.zeros(shape, jnp.int32) if return_status else jnp.ones(shape, dtype=bool))
     phi_1 = 0.5 * jnp.pi - arctan(1.5 * tan_E / c_x**2)  # omega_x tau_1, Eq. (36)

@@ -92,6 +92,11 @@ class Numerical:
     cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
 
     @property
+    def relative_noise(self) -> float:
+        """The relative error of its outputs from the adaptive step control: rtol [-]."""
+        return float(self.rtol)
+
+    @property
     def reverse_mode(self) -> bool:
         """Whether jax.grad works through it (mode="reverse")."""
         return self.mode == "reverse"

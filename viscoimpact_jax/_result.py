@@ -22,6 +22,7 @@ class Status(enum.IntEnum):
     NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
     INACCURATE = 9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
     SLIDING = 10  # a no-slip method with friction < friction_required: the contact slides, use Numerical()
+    LARGE_DEFORMATION = 11  # x_m / R above a fit's max_deformation (set by the fit, never by simulate)
 
     @property
     def message(self) -> str:
@@ -42,6 +43,8 @@ _MESSAGES = {
                         "tolerance: raise Similarity(steps=...) or use Numerical()"),
     Status.SLIDING: ("friction is below friction_required: the contact slides, which this no-slip method does "
                      "not model; use Numerical(), which integrates the stick-slip motion"),
+    Status.LARGE_DEFORMATION: ("max_compression / radius exceeds the fit's max_deformation (0.1 by default: the "
+                               "paper's small-deformation premise)"),
 }
 
 

@@ -96,6 +96,10 @@ class Similarity:
 
     approximate: ClassVar[bool] = False
     expensive_to_compile: ClassVar[bool] = False
+    stick_slip: ClassVar[bool] = False  # a no-slip method: a finite Material.friction flags Status.SLIDING
+    # the relative error of its outputs against Numerical(rtol=1e-11): the normal tables 2e-12, the fixed
+    # tangential steps 6.1e-8 of |v| (tests/test_similarity.py); its Status.INACCURATE flags more
+    relative_noise: ClassVar[float] = 1e-7
     scene_factored: ClassVar[bool] = False  # see ClosedForm.scene_factored
     cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
     reverse_mode = True  # jax.grad works through it
