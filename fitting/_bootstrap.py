@@ -359,7 +359,9 @@ def _taylor_model(z0, problem, static):
     dtype = np.asarray(z0).dtype
     h = float(np.finfo(dtype).eps) ** 0.25  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
     Z = _taylor_start.stencil(np.asarray(z0, float), h).astype(dtype)
-    ends = [out[1][:2] for out in evaluate_each(Z, problem.base, problem.data, **static)]
+    # the observables' residuals and tangents; the priors' (the last leaves) are left out of the model
+    ends = [tuple(leaves[:-1] for leaves in out[1][:2]) for out in evaluate_each(Z, problem.base, problem.data,
+                                                                                  **static)]
     r, JT = (tuple(np.concatenate(leaf) for leaf in zip(*parts)) for parts in zip(*ends))
     keep = np.asarray(problem.data["mask"]).reshape(-1)
     cells_r = np.concatenate([np.asarray(x, float) for x in r], axis=1)  # (P, n_obs * n)
@@ -406,7 +408,8 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
     fitted_friction_unsupported(res, "bootstrap")
     method = res.method
-    problem = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters))
+    problem = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints)
+    problem = problem.holding({h["slot"]: h["z"] for h in res.held.values()})
     slots = problem.param.all_slots_from_parameters(res.parameters)
     z0 = jnp.asarray([slots[s] for s in problem.param.free], problem.data["obs"].dtype)
     rng = np.random.default_rng(seed)
@@ -414,8 +417,9 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     r = np.stack([res.residuals[o] for o in problem.observables])
     static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
     lin = _linearization(res, problem)
-    use_taylor = TAYLOR_STARTS and lin is not None and _taylor_start.TaylorStarts.fits(problem.data["mask"].size,
-                                                                                       z0.shape[0])
+    # the Taylor model is the observables' residuals': with priors, the refits start from the Gauss-Newton step
+    use_taylor = (TAYLOR_STARTS and lin is not None and not problem.priors
+                  and _taylor_start.TaylorStarts.fits(problem.data["mask"].size, z0.shape[0]))
     with _blas_on_one_thread():
         taylor = _taylor_model(z0, problem, static) if use_taylor else None
         calls = _Calls(problem, dict(static, method=method.for_batched_derivatives()), z0.dtype, tol, max_steps,

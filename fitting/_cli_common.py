@@ -52,3 +52,68 @@ def parse_assignments(items, option: str, expected: str = "NAME=VALUE") -> dict:
             raise UsageError(f"{option} {name}: {value.strip()} is not a number")
         out[name] = number
     return out
+
+
+def parse_bounds(items) -> dict:
+    """--bounds k_p=LOW:HIGH (or k_p=none) -> {"k_p": (low, high) or None}; UsageError naming the item."""
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name != "k_p":
+            raise UsageError(f"--bounds expects k_p=LOW:HIGH (or k_p=none), got {item!r}; a modulus known from "
+                             "elsewhere takes --prior or --fix")
+        if value.strip().lower() in ("none", "inf", "off"):
+            out[name] = None
+            continue
+        lo, colon, hi = value.partition(":")
+        try:
+            bounds = (strict_float(lo), strict_float(hi))
+        except ValueError:
+            raise UsageError(f"--bounds {name}: {value!r} is not LOW:HIGH with two numbers") from None
+        if not colon or not 0 < bounds[0] < bounds[1] < float("inf"):
+            raise UsageError(f"--bounds {name}={value}: needs 0 < LOW < HIGH < inf")
+        out[name] = bounds
+    return out
+
+
+def parse_priors(items) -> dict:
+    """--prior NAME=VALUE:REL -> {name: (value, rel)}; UsageError naming the item."""
+    from ._priors import PRIOR_NAMES
+
+    out = {}
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        v, colon, rel = value.partition(":")
+        try:
+            pair = (strict_float(v), strict_float(rel))
+        except ValueError:
+            pair = None
+        if not sep or not colon or pair is None:
+            raise UsageError(f"--prior expects NAME=VALUE:REL (REL: the relative standard deviation, e.g. "
+                             f"E_storage=63e9:0.2), got {item!r}")
+        if name not in PRIOR_NAMES:
+            raise UsageError(f"--prior {name}: priors apply to {', '.join(PRIOR_NAMES)}")
+        if not (pair[0] > 0 and pair[1] > 0) or not all(abs(x) < float("inf") for x in pair):
+            raise UsageError(f"--prior {name}={value}: VALUE and REL must be finite and > 0")
+        if name in out:
+            raise UsageError(f"--prior {name} is given twice")
+        out[name] = pair
+    return out
+
+
+def parse_max_deformation(text):
+    """--max-deformation X (X > 0) or none -> float or None."""
+    if text is None:
+        from ._priors import MAX_DEFORMATION
+        return MAX_DEFORMATION
+    if str(text).strip().lower() in ("none", "inf", "off"):
+        return None
+    try:
+        value = strict_float(text)
+    except ValueError:
+        raise UsageError(f"--max-deformation: {text!r} is not a number (or none)") from None
+    if not 0 < value < float("inf"):
+        raise UsageError(f"--max-deformation {text}: needs a number > 0 (x_m / R), or none")
+    return value

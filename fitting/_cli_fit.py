@@ -7,81 +7,11 @@ import os
 import sys
 import warnings
 
-from ._cli_common import parse_assignments, strict_float
+from ._cli_common import parse_assignments, parse_bounds, parse_max_deformation, parse_priors
 
 
 def _parse_fix(items) -> dict:
     return parse_assignments(items, "--fix")
-
-
-def parse_bounds(items) -> dict:
-    """--bounds k_p=LOW:HIGH (or k_p=none) -> {"k_p": (low, high) or None}; UsageError naming the item."""
-    from ._cli_common import UsageError
-
-    out = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or name != "k_p":
-            raise UsageError(f"--bounds expects k_p=LOW:HIGH (or k_p=none), got {item!r}; a modulus known from "
-                             "elsewhere takes --prior or --fix")
-        if value.strip().lower() in ("none", "inf", "off"):
-            out[name] = None
-            continue
-        lo, colon, hi = value.partition(":")
-        try:
-            bounds = (strict_float(lo), strict_float(hi))
-        except ValueError:
-            raise UsageError(f"--bounds {name}: {value!r} is not LOW:HIGH with two numbers") from None
-        if not colon or not 0 < bounds[0] < bounds[1] < float("inf"):
-            raise UsageError(f"--bounds {name}={value}: needs 0 < LOW < HIGH < inf")
-        out[name] = bounds
-    return out
-
-
-def parse_priors(items) -> dict:
-    """--prior NAME=VALUE:REL -> {name: (value, rel)}; UsageError naming the item."""
-    from ._cli_common import UsageError
-    from ._priors import PRIOR_NAMES
-
-    out = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        v, colon, rel = value.partition(":")
-        try:
-            pair = (strict_float(v), strict_float(rel))
-        except ValueError:
-            pair = None
-        if not sep or not colon or pair is None:
-            raise UsageError(f"--prior expects NAME=VALUE:REL (REL: the relative standard deviation, e.g. "
-                             f"E_storage=63e9:0.2), got {item!r}")
-        if name not in PRIOR_NAMES:
-            raise UsageError(f"--prior {name}: priors apply to {', '.join(PRIOR_NAMES)}")
-        if not (pair[0] > 0 and pair[1] > 0) or not all(abs(x) < float("inf") for x in pair):
-            raise UsageError(f"--prior {name}={value}: VALUE and REL must be finite and > 0")
-        if name in out:
-            raise UsageError(f"--prior {name} is given twice")
-        out[name] = pair
-    return out
-
-
-def parse_max_deformation(text):
-    """--max-deformation X (X > 0) or none -> float or None."""
-    from ._cli_common import UsageError
-
-    if text is None:
-        from ._priors import MAX_DEFORMATION
-        return MAX_DEFORMATION
-    if str(text).strip().lower() in ("none", "inf", "off"):
-        return None
-    try:
-        value = strict_float(text)
-    except ValueError:
-        raise UsageError(f"--max-deformation: {text!r} is not a number (or none)") from None
-    if not 0 < value < float("inf"):
-        raise UsageError(f"--max-deformation {text}: needs a number > 0 (x_m / R), or none")
-    return value
 
 
 def cmd_fit(args) -> int:
@@ -98,16 +28,17 @@ def cmd_fit(args) -> int:
     for out in (args.json, args.plot):
         if out and os.path.abspath(out) == os.path.abspath(args.csv):
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
+    check_options(args)
     impacts = load_impacts(args.csv)
     method = _method(args.method)
+    if args.bootstrap:
+        check_bootstrap_rows(impacts, args)
     if args.material_model != "constant":
         from ._cli_rate import cmd_fit_rate
         return cmd_fit_rate(args, impacts, method)
     if method.approximate:
         print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
     optimizers = {"lbfgs": LBFGS(), "lm": LevenbergMarquardt(), "optimistix": Optimistix()}
-    if args.optimizer not in optimizers:
-        raise UsageError(f"--optimizer must be lm, lbfgs or optimistix, got {args.optimizer!r}")
     if args.optimizer == "optimistix":
         try:
             _optimistix()
@@ -122,17 +53,15 @@ def cmd_fit(args) -> int:
     with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
         warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
-                     fit_friction=args.fit_friction, n_starts=args.starts, max_steps=args.max_steps,
-                     optimizer=optimizers[args.optimizer], progress=progress if not args.quiet else None,
+                     fit_friction=args.fit_friction, n_starts=args.starts or 1, max_steps=args.max_steps or 500,
+                     optimizer=optimizers[args.optimizer or "lm"], progress=progress if not args.quiet else None,
                      drop_unreachable=args.drop_unreachable, **constraint_options(args))
     print(_report.table(result))
     print(_report.quality(result))
     data = result.to_json()
     if args.bootstrap:
         from . import bootstrap
-        if args.bootstrap < 2:
-            raise UsageError(f"--bootstrap N needs N >= 2, got {args.bootstrap}")
-        b = bootstrap(impacts, n=args.bootstrap, kind=args.bootstrap_kind, result=result,
+        b = bootstrap(impacts, n=args.bootstrap, kind=args.bootstrap_kind or "cases", result=result,
                       fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
         print(_report.intervals_text(b))
         data["intervals"] = b.to_json()
@@ -145,6 +74,76 @@ def cmd_fit(args) -> int:
         _report.plot(result, impacts, args.plot)
         print(f"wrote {args.plot}")
     return fit_exit_code(result)
+
+
+# option -> the modes it applies to ("constant": constant moduli, "rate": one rate-dependent model, "compare":
+# the comparison of the models), and the default that means "not given"
+MODES = ("constant", "rate", "compare")
+OPTION_MODES = {
+    "fit_friction": (("constant",), False), "starts": (("constant",), None), "optimizer": (("constant",), None),
+    "posterior": (("constant",), False), "prior": (("constant",), None), "no_hold": (("constant",), False),
+    "samples": (("constant",), None), "warmup": (("constant",), None), "chains": (("constant",), None),
+    "plot": (("constant", "rate"), None), "bootstrap": (("constant", "rate"), 0),
+    "bootstrap_kind": (("constant", "rate"), None),
+}
+WHY_NOT = {
+    "rate": "a rate-dependent fit (its own Levenberg-Marquardt starts over omega tau, no slip, no priors)",
+    "compare": "--material-model compare (run one model, --material-model NAME, for that)",
+}
+
+
+def _mode(args) -> str:
+    return {"constant": "constant", "compare": "compare"}.get(args.material_model, "rate")
+
+
+def check_options(args) -> None:
+    """Every option given must apply to the mode (``OPTION_MODES``) and to the options beside it: else a
+    UsageError (exit 2) with a one-line reason, before anything is read or fitted."""
+    from ._cli_common import UsageError
+
+    mode = _mode(args)
+    for name, (modes, default) in OPTION_MODES.items():
+        value = getattr(args, name)
+        if value != default and mode not in modes:
+            raise UsageError(f"--{name.replace('_', '-')} does not apply to {WHY_NOT[mode]}")
+    needs = {"bootstrap_kind": ("bootstrap", 0), "samples": ("posterior", False), "warmup": ("posterior", False),
+             "chains": ("posterior", False)}
+    for name, (other, off) in needs.items():
+        if getattr(args, name) is not None and getattr(args, other) == off:
+            raise UsageError(f"--{name.replace('_', '-')} applies to --{other} only")
+    for name in ("bootstrap", "posterior"):
+        if getattr(args, name) and args.fit_friction:
+            raise UsageError(f"--{name} of a fit with --fit-friction is not implemented; fix the friction "
+                             "(--fix friction=MU) to resample the other parameters")
+    if args.bootstrap and args.bootstrap_kind == "residuals" and mode == "rate":
+        raise UsageError("--bootstrap-kind residuals does not apply to a rate-dependent fit: use cases")
+    if args.optimizer is not None and args.optimizer not in ("lm", "lbfgs", "optimistix"):
+        raise UsageError(f"--optimizer must be lm, lbfgs or optimistix, got {args.optimizer!r}")
+    for name, low in (("starts", 1), ("max_steps", 1), ("samples", 2), ("warmup", 0), ("chains", 1)):
+        value = getattr(args, name)
+        if value is not None and value < low:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
+    if args.bootstrap and args.bootstrap < 2:
+        raise UsageError(f"--bootstrap N needs N >= 2, got {args.bootstrap}")
+
+
+BOOTSTRAP_MIN_ROWS = 10  # resampling fewer rows tells nothing about the error bars
+
+
+def check_bootstrap_rows(impacts, args) -> None:
+    """--bootstrap needs at least BOOTSTRAP_MIN_ROWS rows and at least the free parameters plus 3 (UsageError)."""
+    from ._cli_common import UsageError
+    from ._transforms import Parameterisation
+
+    try:
+        k = len(Parameterisation.build(_parse_fix(args.fix), args.tie_poisson, args.fit_friction).free)
+    except ValueError:
+        k = 5  # the fit itself reports the bad --fix
+    need = max(BOOTSTRAP_MIN_ROWS, k + 3)
+    if impacts.n_rows < need:
+        raise UsageError(f"--bootstrap needs at least {need} rows (10, and the {k} free parameters plus 3): "
+                         f"{args.csv} has {impacts.n_rows}; resampling so few rows gives intervals that mean "
+                         "nothing (a single row resamples to itself)")
 
 
 def constraint_options(args) -> dict:
@@ -175,7 +174,8 @@ def _posterior(args, impacts, result) -> dict:
         from ._posterior import PosteriorWarning, corner_plot, sample_posterior
         with warnings.catch_warnings():  # printed below, with the diagnostics
             warnings.simplefilter("ignore", PosteriorWarning)
-            post = sample_posterior(impacts, num_samples=args.samples, num_warmup=args.warmup, chains=args.chains,
+            post = sample_posterior(impacts, num_samples=args.samples or 1000,
+                                    num_warmup=500 if args.warmup is None else args.warmup, chains=args.chains or 2,
                                     result=result, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
     except ImportError as e:
         raise UsageError(str(e)) from None
@@ -220,9 +220,10 @@ def register(sub) -> None:
                    help="constant (default: the paper's constant moduli), kelvin-voigt, zener, fractional-zener, "
                         "prony:N (N log-spaced relaxation times), or compare (fit them all, recommend the lowest "
                         "BIC among those that describe the data); see docs/rate.md")
-    p.add_argument("--starts", type=int, default=1, help="number of vmapped multi-starts (default 1)")
-    p.add_argument("--max-steps", type=int, default=500)
-    p.add_argument("--optimizer", default="lm",
+    p.add_argument("--starts", type=int, default=None, help="number of vmapped multi-starts (default 1)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="optimiser steps (default 500; 200 for a rate-dependent model)")
+    p.add_argument("--optimizer", default=None,
                    help="lm (default: trust-region Levenberg-Marquardt), lbfgs (optax L-BFGS; slower end to end) "
                         "or optimistix (optimistix's LevenbergMarquardt, for comparison; slower end to end)")
     p.add_argument("--drop-unreachable", action="store_true",
@@ -235,14 +236,14 @@ def register(sub) -> None:
     p.add_argument("--bootstrap", type=int, metavar="N", default=0,
                    help="N bootstrap refits in one vmapped program: 68 %% and 95 %% percentile intervals, in the "
                         "report and the JSON's intervals block (docs/fitting.md)")
-    p.add_argument("--bootstrap-kind", default="cases", choices=("cases", "residuals"),
+    p.add_argument("--bootstrap-kind", default=None, choices=("cases", "residuals"),
                    help="resample rows (cases, default) or the fit's residuals")
     p.add_argument("--posterior", action="store_true",
                    help="NUTS posterior samples (numpyro: pip install 'viscoimpact-jax[bayes]'): intervals, r_hat, "
                         "n_eff, divergences; with --plot also a corner plot FILE.corner.png")
-    p.add_argument("--samples", type=int, default=1000, help="posterior samples per chain (default 1000)")
-    p.add_argument("--warmup", type=int, default=500, help="posterior warm-up steps per chain (default 500)")
-    p.add_argument("--chains", type=int, default=2, help="posterior chains (default 2)")
+    p.add_argument("--samples", type=int, default=None, help="posterior samples per chain (default 1000)")
+    p.add_argument("--warmup", type=int, default=None, help="posterior warm-up steps per chain (default 500)")
+    p.add_argument("--chains", type=int, default=None, help="posterior chains (default 2)")
     p.add_argument("--bounds", action="append", metavar="k_p=LOW:HIGH",
                    help="the range of a fitted k_p, a bound through the parameterisation (default k_p=0.5:4); "
                         "k_p=none: unbounded")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 import sys
 
+import numpy as np
+
 MODEL_CHOICES = "constant, kelvin-voigt, zener, fractional-zener, prony:N or compare"
 
 
@@ -63,42 +65,75 @@ def comparison_text(c) -> str:
     for name, f in c.fits.items():
         values = ", ".join(f"{n} = {v:.4g}" for n, v in f.parameters.items() if not n.startswith("k_h"))
         lines.append(f"  {name:18s} {values}")
+    if c.indistinguishable and len(c.indistinguishable) > 1:
+        lines.append(f"indistinguishable (delta BIC < 2): {', '.join(c.indistinguishable)}")
     lines.append(f"recommended: {c.recommended or 'none'}: {c.reason}")
     return "\n".join(lines)
 
 
 def cmd_fit_rate(args, impacts, method) -> int:
-    """Fit one rate model, or compare them; write --json; the exit code of ``viscoimpact fit``."""
+    """Fit one rate model, or compare them; write --json, --plot, --bootstrap; the exit code of ``viscoimpact
+    fit``."""
     from viscoimpact_jax._io import atomic_write_json
 
     from . import compare_models, fit_rate_model
-    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK, UsageError
-    from ._cli_common import parse_assignments
+    from ._cli_common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK
+    from ._cli_common import parse_assignments, parse_bounds, parse_max_deformation
 
-    if args.plot:
-        raise UsageError("--plot is not available with --material-model (yet); use --json")
     fix = parse_assignments(args.fix, "--fix")
+    kw = dict(method=method, fix=fix, tie_poisson=args.tie_poisson, bounds=parse_bounds(args.bounds),
+              max_deformation=parse_max_deformation(args.max_deformation), max_steps=args.max_steps or 200)
+    impacts = _reachable(impacts, method, args.drop_unreachable)
     print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; material model "
           f"{args.material_model})", file=sys.stderr)
     if args.material_model == "compare":
-        c = compare_models(impacts, method=method, fix=fix, tie_poisson=args.tie_poisson)
+        c = compare_models(impacts, **kw)
         print(comparison_text(c))
         if args.json:
-            atomic_write_json(args.json, {"recommended": c.recommended, "reason": c.reason,
-                                          "fits": {k: f.to_json() for k, f in c.fits.items()
-                                                   if k != "constant"}})
+            atomic_write_json(args.json, c.to_json())
             print(f"wrote {args.json}")
         return EXIT_OK if c.recommended else EXIT_INADEQUATE
     model, n_taus = _parse_model(args.material_model)
-    res = fit_rate_model(impacts, model, method=method, fix=fix, tie_poisson=args.tie_poisson, n_taus=n_taus,
-                         max_steps=args.max_steps)
+    res = fit_rate_model(impacts, model, n_taus=n_taus, **kw)
     print(fit_text(res))
+    data = res.to_json()
+    if args.bootstrap:
+        from ._rate_bootstrap import rate_bootstrap
+        from ._report import intervals_text
+
+        b = rate_bootstrap(res, n=args.bootstrap)
+        print(intervals_text(b))
+        data["intervals"] = b.to_json()
     if args.json:
-        atomic_write_json(args.json, res.to_json())
+        atomic_write_json(args.json, data)
         print(f"wrote {args.json}")
+    if args.plot:
+        from ._rate_plot import plot_rate_fit
+
+        plot_rate_fit(res, impacts, args.plot)
+        print(f"wrote {args.plot}")
+    if res.invalid_rows:
+        return EXIT_INADEQUATE
     if not res.converged:
         return EXIT_NOT_CONVERGED
     return EXIT_INADEQUATE if res.adequate is False else EXIT_OK
+
+
+def _reachable(impacts, method, drop):
+    """The impacts, less the rows no parameter can produce (``fitting._reach``) where ``drop``; those rows named
+    on stderr either way (they make the fit inadequate when kept)."""
+    from ._reach import unreachable_rows
+
+    bad = unreachable_rows(impacts, method)
+    for r in bad:
+        print(f"viscoimpact: warning: {r.where}: unreachable: {r.message}", file=sys.stderr)
+    if not (drop and bad):
+        return impacts
+    keep = np.setdiff1d(np.arange(impacts.n_rows), [r.index for r in bad])
+    if keep.size == 0:
+        from ._cli_common import UsageError
+        raise UsageError("every row is unreachable by the model; nothing to fit")
+    return impacts.subset(keep)
 
 
 SWEEP_MODELS = ("kelvin-voigt", "zener", "fractional-zener")
@@ -114,7 +149,7 @@ def cmd_sweep(args) -> int:
     from . import compare_models, load_impacts
     from ._cli_common import EXIT_OK, UsageError
     from ._cli_common import method_from_name as _method
-    from ._cli_common import parse_assignments
+    from ._cli_common import parse_assignments, parse_bounds, parse_max_deformation
     from ._sweep import frequency_sweep, plot_sweep, sweep_text
 
     for out in (args.json, args.plot):
@@ -123,8 +158,10 @@ def cmd_sweep(args) -> int:
     impacts = load_impacts(args.csv)
     method = _method(args.method)
     fix = parse_assignments(args.fix, "--fix")
+    limits = dict(bounds=parse_bounds(args.bounds), max_deformation=parse_max_deformation(args.max_deformation))
     try:
-        sweep = frequency_sweep(impacts, bins=args.bins, method=method, fix=fix, tie_poisson=args.tie_poisson)
+        sweep = frequency_sweep(impacts, bins=args.bins, method=method, fix=fix, tie_poisson=args.tie_poisson,
+                                **limits)
     except ValueError as e:
         raise UsageError(str(e)) from None
     print(sweep_text(sweep))
@@ -133,7 +170,7 @@ def cmd_sweep(args) -> int:
         print(f"wrote {args.json}")
     if args.plot:
         c = compare_models(impacts, SWEEP_MODELS, method=method, fix={**fix, "k_p": sweep.k_p},
-                           tie_poisson=args.tie_poisson)
+                           tie_poisson=args.tie_poisson, **limits)
         models = {k: f.model for k, f in c.fits.items() if f.converged}
         plot_sweep(sweep, args.plot, models)
         print(f"wrote {args.plot} (curves: {', '.join(models) or 'none converged'})")
@@ -149,6 +186,10 @@ def register(sub) -> None:
     p.add_argument("--fix", action="append", metavar="NAME=VALUE",
                    help="hold a parameter in every group (k_p: else estimated once from all rows)")
     p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU)) in every group")
+    p.add_argument("--bounds", action="append", metavar="k_p=LOW:HIGH",
+                   help="the range of k_p estimated from all rows (default k_p=0.5:4; k_p=none: unbounded)")
+    p.add_argument("--max-deformation", metavar="X", default=None,
+                   help="the largest max_compression / radius of a valid row (default 0.1); none: no limit")
     p.add_argument("--json", metavar="FILE", help="write the sweep as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="E', E'', tan_E against omega*, with the fitted "
                                                       "kelvin-voigt, zener and fractional-zener curves")

@@ -76,6 +76,12 @@ class Impacts:
     def observables(self) -> tuple[str, ...]:
         return tuple(self.observed)
 
+    @property
+    def v_centre(self) -> np.ndarray:
+        """The centre's incoming tangential velocity [m/s]: V0y + R omega_zi (the model's convention, Eq. 14
+        at t = 0)."""
+        return self.v_tangential + self.radius * self.spin
+
     @classmethod
     def from_arrays(cls, radius, mass, v_normal, v_tangential=0.0, spin=0.0, *, sigma=None, **observed) -> "Impacts":
         """Build from arrays (SI units); observations as keyword arguments named like Rebound fields."""

@@ -97,53 +97,35 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
     Args:
         impacts: ``Impacts`` (from ``load_impacts`` or ``Impacts.from_arrays``).
-        method: ``Similarity()`` (default: the nonlinear Eqs. 25 and 53), ``Numerical(...)`` (the same
-            equations, adaptively integrated) or ``ClosedForm()`` (the paper's approximation; biased on
-            measured data, see CLOSED_FORM_WARNING).
+        method: ``Similarity()`` (default: the nonlinear Eqs. 25 and 53), ``Numerical(...)`` (the same, adaptively
+            integrated) or ``ClosedForm()`` (the paper's approximation; biased on measured data).
         init: starting values, a dict of parameter -> value or a ``Material``; default: data-driven.
         fix: parameter -> value to hold (E_storage, E_loss, G_storage, G_loss, k_p, tan_E, tan_G, k_h, friction).
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
-        optimizer: a solver (``fitting._solvers``): ``fitting.LevenbergMarquardt()`` (default: a trust-region
-            Gauss-Newton solver on the residuals' Jacobian), ``fitting.LBFGS()`` (optax L-BFGS; with the closed
-            form its result is polished by at most 5 Gauss-Newton steps), ``fitting.Optax(transformation)``, or a
-            bare optax GradientTransformation (wrapped in ``Optax``).
+        optimizer: ``fitting.LevenbergMarquardt()`` (default), ``fitting.LBFGS()``, ``fitting.Optax(...)`` or a
+            bare optax GradientTransformation.
         max_steps: stop after max_steps optimiser steps.
-        tol: stop when |grad| of the mean loss < tol (in z-space); the LM also stops, converged, when its
-            Gauss-Newton step is below its xtol.
-        n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades) and keeps the best.
+        tol: stop when |grad| of the mean loss < tol (in z-space); the LM also stops when its step is below xtol.
+        n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades).
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
-        globalize: before the local fit, move each start into the best basin (``fitting._globalization``).
-            False: plain local fits. None (default): True for Similarity and the closed form, False for the
-            numerical method.
-        globalization: its grids and thresholds (``Globalization()`` by default).
-        fit_friction: fit the Coulomb mu too (from init or 0.3; Numerical only; docs/fitting.md, "Friction").
-        drop_unreachable: leave out the rows whose observations the method cannot produce at any parameter
-            value (``FitResult.unreachable_rows``); by default they are fitted and make the fit inadequate.
-        model: a rate-dependent material model class (``vi.KelvinVoigt``, ``vi.Zener``, ``vi.FractionalZener``,
-            ``vi.Prony``): fitted as by ``fitting.fit_rate_model`` (fix and init by the model's field names),
-            giving a ``RateFitResult``. None or ``vi.Material``: constant moduli, a ``FitResult``.
-        bounds: {"k_p": (low, high)}: the range of a fitted k_p, a bound through the parameterisation
-            (default (0.5, 4)); {"k_p": None}: unbounded.
+        globalize: move each start into the best basin first (None: True but for the numerical method).
+        globalization: the globalisation's grids and thresholds (``Globalization()`` by default).
+        fit_friction: fit the Coulomb mu too (Numerical only; docs/fitting.md, "Friction").
+        drop_unreachable: leave out the rows the model cannot produce (``FitResult.unreachable_rows``).
+        model: a rate-dependent model class (``vi.Zener``, ...): a ``RateFitResult``, as ``fit_rate_model``.
+        bounds: {"k_p": (low, high)}, the range of a fitted k_p through the parameterisation (default (0.5, 4));
+            {"k_p": None}: unbounded.
         max_deformation: the largest max_compression / radius of a valid row (default 0.1, the paper's
-            small-deformation premise); rows beyond it are invalid in the loss. None: no limit.
-        priors: name -> (value, rel) or ``fitting.Prior``: log-normal priors (median value, relative standard
-            deviation rel) on E_storage, E_loss, G_storage, G_loss, k_p or friction, in the fit (maximum a
-            posteriori) and its covariance.
-        hold: hold each parameter that the data and priors do not determine (a relative standard error above
-            50 % along some direction) at a stated value (``fitting._hold``); ``FitResult.held`` lists them.
+            small-deformation premise); None: no limit.
+        priors: name -> (value, rel) or ``fitting.Prior``: log-normal priors (median, relative standard deviation)
+            on E_storage, E_loss, G_storage, G_loss, k_p or friction, in the fit and its covariance.
+        hold: hold each parameter that the data and priors do not determine (``fitting._hold``).
 
-    The result says whether the model describes the data (``FitResult.adequate``, ``goodness``), which rows
-    are outside the domain at the optimum (``invalid_rows``) and which the method cannot reach.
+    The result says whether the model describes the data (``adequate``), and what is held (``held``).
     """
     constraints = _constraints(bounds, max_deformation, priors, hold)
     if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate_fit)
-        from ._rate_fit import constant_fix, fit_from_constant
-        if constraints.priors:
-            raise ValueError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
-        base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson, bounds=bounds,
-                   max_deformation=max_deformation)
-        return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init,
-                                 constraints=constraints)
+        return _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints)
     user_method = vi.Similarity() if method is None else method
     _check_friction(fix, user_method, fit_friction)
     optimizer = as_solver(optimizer)
@@ -153,8 +135,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
     unreachable = unreachable_rows(impacts, user_method)
     kept = _kept_rows(impacts, unreachable, drop_unreachable)
     fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)
-    if globalize is None:
-        globalize = not method.expensive_to_compile
+    globalize = not method.expensive_to_compile if globalize is None else globalize
     g = Globalization() if globalization is None else globalization
     build = functools.partial(_Problem.build, fitted, fix, tie_poisson, init, fit_friction,
                               constraints=constraints)
@@ -166,6 +147,18 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
         problem, run, held = _hold_undetermined(problem, run, method, optimizer, g, kw)
     return _report(problem, run, impacts, kept, unreachable, user_method, optimizer, drop_unreachable, g, tol,
                    max_steps, held)
+
+
+def _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints):
+    """``fit(model=...)`` of a rate-dependent model: from the constant fit, as ``fitting.fit_rate_model``."""
+    from ._rate_fit import constant_fix, fit_from_constant  # _rate_fit builds on this module
+
+    if constraints.priors:
+        raise ValueError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
+    base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson,
+               bounds={"k_p": constraints.k_p_bounds}, max_deformation=constraints.max_deformation)
+    return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init,
+                             constraints=constraints)
 
 
 def _constraints(bounds, max_deformation, priors, hold) -> Constraints:
@@ -201,12 +194,15 @@ def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
         start = dict(zip(PARAMETERS, np.asarray(jax.device_get(_parameters_at(run["first_candidates"][best],
                                                                                problem)), float)))
         value, source = _hold.hold_value(name, problem.priors, start, problem.param.k_p_bounds)
-        z = _hold.along(run["z"][best], v, move, name, value, values[name])
-        trial = problem.holding({**slots, slot: z[free.index(slot)]})
+        moved = problem.param.all_slots_from_parameters(_hold.along(values, move, name, value))
+        z = np.array([slots.get(s, moved[s]) for s in free])
+        trial = problem.holding({**slots, slot: moved[slot]})
         refit = _refit(trial, run, method, optimizer, g, kw, z)
         if not _all_valid(trial, refit, method):
             break
-        problem, run, slots[slot], held[name] = trial, refit, z[free.index(slot)], (value, source, spread)
+        slots[slot] = moved[slot]
+        problem, run, held[name] = trial, refit, {"source": source, "spread_1sigma": spread, "slot": slot,
+                                                  "z": float(slots[slot])}
     return problem, run, held
 
 
@@ -561,7 +557,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
         linearization={"free": pr.param.free, "observables": pr.observables, "rows": kept,
                        "r": np.asarray(at["r"]).reshape(-1), "JT": np.asarray(at["JT"])},
         log_covariance=det.log_covariance, constraints=pr.constraints,
-        held={n: {"value": values[n], "source": src, "spread_1sigma": spread} for n, (_, src, spread) in held.items()},
+        held={n: dict(h, value=values[n]) for n, h in held.items()},
         sources=det.sources, at_bound=at_bound)
 
 

@@ -63,12 +63,18 @@ def loose_direction(I, H, left_out):
     return (None, None, spread) if spread <= DETERMINED_LOG_STD else (v, move, spread)
 
 
-def along(z, v, move, name, value, current) -> np.ndarray:
-    """z moved along the loose direction v (whose change of the log-parameters is ``move``) until parameter
-    ``name`` goes from ``current`` to ``value``: the data barely feel that move, so the fit goes on from a point
-    as good as its optimum."""
-    step = (math.log(value) - math.log(current)) / move[PARAMETERS.index(name)]
-    return np.asarray(z, float) + step * v
+def along(values, move, name, value) -> dict:
+    """The parameters ``values`` (name -> value) moved along the loose direction, whose change of the
+    log-parameters is ``move`` (over PARAMETERS), until parameter ``name`` reaches ``value``: the data barely feel
+    that move, so the fit goes on from a point as good as its optimum. A parameter that is 0 or inf stays."""
+    step = (math.log(value) - math.log(values[name])) / move[PARAMETERS.index(name)]
+    out = dict(values)
+    for i, n in enumerate(PARAMETERS):
+        v = values[n]
+        if 0 < v < math.inf:
+            out[n] = v * math.exp(step * move[i])
+    out[name] = value
+    return out
 
 
 def parameter_to_hold(move, free, held) -> tuple[str, str] | tuple[None, None]:

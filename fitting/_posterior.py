@@ -31,7 +31,7 @@ from ._transforms import PARAMETERS, TAN_MAX
 PRIOR_BOUNDS = {"E_storage": (1e3, 1e12), "tan_E": (1e-4, 1.0 / 3.0), "G_storage": (1e3, 1e12),
                 "tan_G": (1e-4, 1.0), "k_p": (0.1, 10.0), "noise_scale": (1e-3, 1e3)}
 SLOT_PRIOR = {"log_E": "E_storage", "logit_tan_E": "tan_E", "log_G": "G_storage", "logit_tan_G": "tan_G",
-              "log_k_p": "k_p"}
+              "log_k_p": "k_p", "logit_k_p": "k_p"}
 INSTALL = "pip install 'viscoimpact-jax[bayes]'  (or: pip install numpyro)"
 
 
@@ -72,10 +72,15 @@ def _numpyro():
     return numpyro
 
 
-def _slot_from_log(slot, u):
-    """z of a slot from u = log(parameter) (log modulus, log tangent or log k_p)."""
+def _slot_from_log(slot, u, k_p_bounds=None):
+    """z of a slot from u = log(parameter) (log modulus, log tangent or log k_p; ``k_p_bounds`` those of a
+    "logit_k_p" slot)."""
     if slot.startswith("logit_tan_"):
         t = jnp.exp(u) / TAN_MAX[slot[-1]]
+        return jnp.log(t) - jnp.log1p(-t)
+    if slot == "logit_k_p":
+        a, b = (math.log(v) for v in k_p_bounds)
+        t = (u - a) / (b - a)
         return jnp.log(t) - jnp.log1p(-t)
     return u
 
@@ -87,11 +92,13 @@ def _model(base, data, observables, method, param, sigma_given, bounds):
     z = []
     for slot in param.free:
         lo, hi = bounds[SLOT_PRIOR[slot]]
-        hi = hi * (1 - 1e-9) if slot.startswith("logit_tan_") else hi  # the tangent's bound is open
+        if slot.startswith("logit_"):  # the bounds of a tangent and of a bounded k_p are open
+            lo, hi = lo * (1 + 1e-9), hi * (1 - 1e-9)
         u = numpyro.sample(SLOT_PRIOR[slot], dist.Uniform(math.log(lo), math.log(hi)))
-        z.append(_slot_from_log(slot, u))
+        z.append(_slot_from_log(slot, u, param.k_p_bounds))
     z = jnp.stack(z)
     r = _residuals_at(z, base, data, observables, method, param)
+    numpyro.factor("log_normal_priors", -0.5 * jnp.sum(r[-1] ** 2))  # fitting.fit's priors (0 where none)
     for j, o in enumerate(observables):
         if sigma_given[j]:
             numpyro.factor(f"loglik_{o}", -0.5 * jnp.sum(r[j] ** 2))
@@ -147,7 +154,11 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     unknown = set(priors or {}) - set(PRIOR_BOUNDS)
     if unknown:
         raise ValueError(f"unknown prior(s) {sorted(unknown)}; use {', '.join(PRIOR_BOUNDS)}")
-    pr = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters))
+    pr = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints)
+    pr = pr.holding({h["slot"]: h["z"] for h in res.held.values()})
+    if pr.param.k_p_bounds is not None and "k_p" not in (priors or {}):  # within the fit's bounds of k_p
+        lo, hi = bounds["k_p"]
+        bounds["k_p"] = (max(lo, pr.param.k_p_bounds[0]), min(hi, pr.param.k_p_bounds[1]))
     sigma_given = tuple(impacts.sigma.get(o) is not None for o in pr.observables)
     p = res.parameters
     start = {"E_storage": p["E_storage"], "tan_E": p["E_loss"] / p["E_storage"], "G_storage": p["G_storage"],
@@ -166,7 +177,8 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     grouped, diverging = jax.device_get(_run_chains(keys, init_values, inverse_mass, pr.base, pr.data, spec=spec))
     stats = summary({k: np.asarray(v) for k, v in grouped.items()}, group_by_chain=True)
     flat = {k: np.asarray(v).reshape(-1) for k, v in grouped.items()}
-    Z = np.stack([np.asarray(_slot_from_log(s, jnp.asarray(flat[SLOT_PRIOR[s]]))) for s in pr.param.free], axis=-1)
+    Z = np.stack([np.asarray(_slot_from_log(s, jnp.asarray(flat[SLOT_PRIOR[s]]), pr.param.k_p_bounds))
+                  for s in pr.param.free], axis=-1)
     params = jax.device_get(_parameters_jit(jnp.asarray(Z, pr.z0.dtype), pr.base, param=pr.param))
     samples = {k: np.asarray(params[k], dtype=np.float64) for k in PARAMETERS if k in res.parameters}
     diagnostics = {"r_hat": {k: float(v["r_hat"]) for k, v in stats.items()},
@@ -244,8 +256,8 @@ def _linearised(pr, init, method):
     u0 = jnp.asarray([init[SLOT_PRIOR[s]] for s in free], pr.z0.dtype)
 
     def r_of_u(u):
-        z = jnp.stack([_slot_from_log(s, u[i]) for i, s in enumerate(free)])
-        r = _residuals_at(z, pr.base, pr.data, pr.observables, method, pr.param)
+        z = jnp.stack([_slot_from_log(s, u[i], pr.param.k_p_bounds) for i, s in enumerate(free)])
+        r = _residuals_at(z, pr.base, pr.data, pr.observables, method, pr.param)[:len(pr.observables)]
         return jnp.concatenate(r), r
 
     J, r = jax.jacfwd(r_of_u, has_aux=True)(u0)

@@ -64,6 +64,9 @@ class RateFitResult:
     invalid_rows: tuple = ()  # RowIssue of the rows invalid at the end point (then converged is False)
     at_bound: dict = dataclasses.field(default_factory=dict)  # {"k_p": "its bound b"} where k_p sits at one
     constraints: Constraints | None = None
+    held: dict = dataclasses.field(default_factory=dict)  # a rate fit holds nothing; the constant one may
+    # what a refit of resampled rows needs: the programs' parameterisation, the data, observables, the optimum z
+    refit: dict | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def adequate(self):
@@ -249,6 +252,8 @@ def fit_from_constant(impacts, model, base, *, method=None, fix=None, tie_poisso
         code = RESULTS.stalled  # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
     res = _report(impacts, param, method, observables, data, at, code, int(sol.steps[best]), sol.z[best],
                   constraints)
+    res = dataclasses.replace(res, refit={"param": programs, "data": data, "observables": observables,
+                                          "z": np.asarray(sol.z[best])})
     if unused:
         res = dataclasses.replace(res, notes=res.notes + (
             f"{', '.join(unused)}: no observed column depends on them (no tangential observations); held at "

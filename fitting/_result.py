@@ -250,8 +250,8 @@ class FitResult:
             "loss": float(self.loss),
             "n_rows": int(self.n_rows),
             "n_steps": int(self.n_steps),
-            "held": {n: {"value": float(h["value"]), "source": h["source"],
-                         "spread_1sigma": _finite_or_none(math.exp(min(h["spread_1sigma"], 700.0)))}
+            "held": {n: {"value": float(h["value"]), "source": h["source"], "slot": h["slot"], "z": h["z"],
+                         "factor_1sigma": _finite_or_none(math.exp(min(h["spread_1sigma"], 700.0)))}
                      for n, h in self.held.items()},
             "sources": dict(self.sources),
             "at_bound": dict(self.at_bound),

@@ -15,6 +15,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from ._priors import MAX_DEFORMATION
 from ._rate_fit import impact_frequencies
 from ._transforms import PARAMETERS
 
@@ -99,7 +100,8 @@ def _point(label, impacts, res, tie_poisson) -> SweepPoint:
                       res.adequate, res.converged)
 
 
-def frequency_sweep(impacts, groups=None, *, bins=5, method=None, fix=None, tie_poisson=None) -> Sweep:
+def frequency_sweep(impacts, groups=None, *, bins=5, method=None, fix=None, tie_poisson=None, bounds=None,
+                    max_deformation=MAX_DEFORMATION) -> Sweep:
     """Constant moduli per group of impacts, at the frequencies each group probes: E'(omega), E''(omega),
     tan_E(omega) and the same in shear, as a DMA gives them.
 
@@ -108,22 +110,27 @@ def frequency_sweep(impacts, groups=None, *, bins=5, method=None, fix=None, tie_
             bins of v_normal with equal row counts). method: default ``vi.Similarity()``.
         fix: held parameters; k_p in it is held in every group, else k_p is estimated once from all rows.
         tie_poisson: nu, G' = E' / (2 (1 + nu)) in every group.
+        bounds: as ``fitting.fit`` (the k_p bounds of the estimate from all rows).
+        max_deformation: as ``fitting.fit``, in every group.
     Returns a ``Sweep`` with one ``SweepPoint`` per group, ordered by omega*.
     """
     from ._fit import fit
 
     fix = dict(fix or {})
+    kw = dict(method=method, tie_poisson=tie_poisson, max_deformation=max_deformation)
     if "k_p" in fix:
         k_p, source = float(fix["k_p"]), "fixed"
     else:
-        k_p = float(fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson).parameters["k_p"])
-        source = "estimated from all rows (constant moduli), then held in every group"
+        whole = fit(impacts, fix=fix, bounds=bounds, **kw)
+        k_p = float(whole.parameters["k_p"])
+        source = ("held at the default sqrt(2) (all rows do not determine it), and in every group" if "k_p" in
+                  whole.held else "estimated from all rows (constant moduli), then held in every group")
     labels = group_labels(impacts, groups, bins)
     points = []
     for label in dict.fromkeys(labels):
         rows = np.flatnonzero(labels == label)
         part = impacts.subset(rows)
-        res = fit(part, method=method, fix={**fix, "k_p": k_p}, tie_poisson=tie_poisson)
+        res = fit(part, fix={**fix, "k_p": k_p}, **kw)
         points.append(_point(str(label), part, res, tie_poisson))
     points.sort(key=lambda p: p.omega[0])
     return Sweep(tuple(points), k_p, source)

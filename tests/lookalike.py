@@ -64,3 +64,48 @@ ALUMINA_HERTZ_MODULUS = 1.0 / ((1 - 0.23**2) / 380e9 + (1 - 0.25**2) / 70e9)
 
 # Cellulose acetate spheres (Foerster et al. 1994): e = 0.87, mu = 0.25, beta_0 = 0.43; E = 2.2 GPa
 CELLULOSE_ACETATE = dict(speed=3.0, radius=3.175e-3, density=1280.0, e=0.87, mu=0.25, beta0=0.43)
+
+
+CSV_COLUMNS = {"restitution": "restitution", "contact_time": "contact_time_s",
+               "v_tangential_exit": "v_tangential_exit_mps", "spin_exit": "spin_exit_radps"}
+
+
+def write_csv(path, impacts: fitting.Impacts) -> None:
+    """The impacts as a CSV of the schema (docs/csv.md); unobserved values as empty cells."""
+    cols = {"radius_m": impacts.radius, "mass_kg": impacts.mass, "v_normal_mps": impacts.v_normal,
+            "v_tangential_mps": impacts.v_tangential, "spin_radps": impacts.spin}
+    for k, v in impacts.observed.items():
+        cols[CSV_COLUMNS[k]] = v
+        if impacts.sigma.get(k) is not None:
+            cols[CSV_COLUMNS[k] + "_sigma"] = impacts.sigma[k]
+    lines = [",".join(cols)]
+    for i in range(impacts.n_rows):
+        lines.append(",".join("" if np.isnan(c[i]) else repr(float(c[i])) for c in cols.values()))
+    path.write_text("\n".join(lines) + "\n")
+
+
+# Drop tests of a hard polymer ball (a Zener material: E_r = 0.48 GPa, E_u = 0.57 GPa, tau = 0.1 ms, k_p = 1.5):
+# restitution at 10 speeds, contact time at 2 of them
+HARD_POLYMER = dict(radius=0.0127, density=1150.0, speeds=np.geomspace(0.5, 5.0, 10), timed=(0, 9))
+
+
+def hard_polymer_drops(seed=4) -> fitting.Impacts:
+    """Restitution (sigma 0.004) at 10 drop speeds and contact time (sigma 2 %) at two, of the Zener material of
+    HARD_POLYMER, by the numerical method at each row's impact frequency."""
+    import viscoimpact_jax as vi
+
+    hp = HARD_POLYMER
+    v = hp["speeds"]
+    n = v.size
+    mass = 4.0 / 3.0 * math.pi * hp["radius"] ** 3 * hp["density"]
+    truth = vi.Zener(0.48e9, 0.57e9, 1e-4, 1.5, tie_poisson=0.5)
+    r = vi.simulate(truth, vi.Scene(np.full(n, hp["radius"]), np.full(n, mass), v), method=vi.Numerical(rtol=1e-10,
+                    atol=1e-12), tangential=False)
+    rng = np.random.default_rng(seed)
+    e = np.asarray(r.restitution) + 0.004 * rng.standard_normal(n)
+    tau = np.full(n, np.nan)
+    t = np.asarray(r.contact_time)[list(hp["timed"])]
+    tau[list(hp["timed"])] = t * (1 + 0.02 * rng.standard_normal(t.size))
+    return fitting.Impacts.from_arrays(np.full(n, hp["radius"]), np.full(n, mass), v, restitution=e,
+                                       contact_time=tau, sigma={"restitution": np.full(n, 0.004),
+                                                                "contact_time": 0.02 * tau})

@@ -13,6 +13,9 @@ import fitting
 import viscoimpact_jax as vi
 
 CF = vi.ClosedForm()
+# the design's fastest rows reach max_compression / radius = 0.12, beyond the default deformation limit (0.1);
+# the error bars compared here are those of every fitted parameter, so nothing is held
+WIDE = dict(max_deformation=None, hold=False)
 TRUTH = vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2)  # tan_E = 0.05, tan_G = 0.1: the near-linear regime
 MODULI = ("E_storage", "E_loss", "G_storage", "G_loss")
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
@@ -44,7 +47,7 @@ def homoscedastic():
     rng = np.random.default_rng(1)
     noisy = {k: v + 0.01 * np.sqrt(np.mean(v**2)) * rng.standard_normal(v.size) for k, v in obs.items()}
     imp = fitting.Impacts.from_arrays(*sc, **noisy)
-    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
 
 
 @pytest.mark.parametrize("kind, shear_rel", [("residuals", 0.10), ("cases", 0.25)])
@@ -103,7 +106,7 @@ def _draw_fit_and_bootstrap(sc, obs, seed, boot_seed):
     sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: v + sig[k] * rng.standard_normal(v.size)
                                                          for k, v in obs.items()})
-    res = fitting.fit(imp, method=CF)
+    res = fitting.fit(imp, method=CF, **WIDE)
     return imp, res, fitting.bootstrap(imp, n=200, result=res, seed=boot_seed)
 
 
@@ -160,6 +163,7 @@ def test_cli_bootstrap_block(tmp_path, monkeypatch, capsys):
     csv = tmp_path / "i.csv"
     frame.to_csv(csv, index=False)
     rc, out, _ = cli_in_process(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--fix", "k_p=1.2",
+                                "--max-deformation", "none",
                                 "--bootstrap", "100", "--json", tmp_path / "f.json")
     assert rc == 0 and "intervals (bootstrap-cases, n = 100" in out
     data = json.loads((tmp_path / "f.json").read_text())
@@ -175,7 +179,7 @@ def normal_only():
     rng = np.random.default_rng(1)
     sig = {k: 0.01 * np.abs(obs[k]) for k in ("restitution", "contact_time")}
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **{k: obs[k] + sig[k] * rng.standard_normal(60) for k in sig})
-    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
 
 
 def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
@@ -213,6 +217,7 @@ def test_cli_posterior_without_numpyro_exits_2_with_the_pip_command(normal_only,
                   "restitution": imp.observed["restitution"]}).to_csv(csv, index=False)
     monkeypatch.setitem(sys.modules, "numpyro", None)  # as if the [bayes] extra were not installed
     rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--fix", "k_p=1.2",
+                                "--max-deformation", "none",
                                 "--posterior")
     assert rc == 2 and "pip install 'viscoimpact-jax[bayes]'" in err
 
@@ -243,7 +248,7 @@ def test_a_second_posterior_of_the_same_shape_compiles_nothing(normal_only):
     rng = np.random.default_rng(7)
     obs = {k: v * (1 + 0.01 * rng.standard_normal(v.size)) for k, v in imp.observed.items()}
     other = fitting.Impacts.from_arrays(imp.radius, imp.mass, imp.v_normal, sigma=imp.sigma, **obs)
-    other_fit = fitting.fit(other, method=CF, fix={"k_p": 1.2})
+    other_fit = fitting.fit(other, method=CF, fix={"k_p": 1.2}, **WIDE)
     with pytest.warns(fitting.PosteriorWarning):
         fitting.sample_posterior(imp, result=res, **kw)
     with jax_events(BACKEND_COMPILE) as compiles, pytest.warns(fitting.PosteriorWarning):
@@ -257,12 +262,12 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
     numpy's default_rng(seed).integers(0, n_rows, (n, n_rows)), one row of draws per refit. With sigma columns,
     so that the resampled data weigh each row as the full data do."""
     imp = with_sigma_noise(40, 3, 4)
-    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
     b = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
     assert b.converged_fraction == 1.0
     draws = np.random.default_rng(5).integers(0, imp.n_rows, (3, imp.n_rows))
     for i, rows in enumerate(draws):
-        ref = fitting.fit(imp.subset(rows), method=CF, fix={"k_p": 1.2}, init=res.parameters, globalize=False)
+        ref = fitting.fit(imp.subset(rows), method=CF, fix={"k_p": 1.2}, init=res.parameters, globalize=False, **WIDE)
         assert ref.converged
         for k in MODULI:
             assert b.samples[k][i] == pytest.approx(ref.parameters[k], rel=1e-7), (i, k)
@@ -311,8 +316,8 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
     noisy = {k: v + sig[k] * rng.standard_normal(v.size) for k, v in obs.items()}
     imp = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
     fix = {"k_p": 1.2}
-    res = fitting.fit(imp, method=CF, fix=fix)
-    pr = _Problem.build(imp, fix, None, dict(res.parameters))
+    res = fitting.fit(imp, method=CF, fix=fix, **WIDE)
+    pr = _Problem.build(imp, fix, None, dict(res.parameters), constraints=res.constraints)
     slots = pr.param.all_slots_from_parameters(res.parameters)
     z0 = np.array([slots[s] for s in pr.param.free])
     lin = fb._linearization(res, pr)
@@ -332,7 +337,7 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
                      for i in range(3)]
     b = fitting.bootstrap(imp, n=3, kind=kind, result=res, fix=fix, seed=5)
     for i, data in enumerate(resampled):
-        p = _Problem.build(data, fix, None, dict(res.parameters))
+        p = _Problem.build(data, fix, None, dict(res.parameters), constraints=res.constraints)
 
         def f(z):
             return jax.numpy.concatenate(_residuals_at(z, p.base, p.data, p.observables, CF, p.param))
@@ -368,7 +373,7 @@ def test_on_many_rows_most_refits_pass_the_xtol_test_at_their_taylor_start(monke
     import fitting._bootstrap as fb
 
     imp = with_sigma_noise(1000, 11, 12)
-    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2})
+    res = fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
     b = fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=3)
     assert b.converged_fraction == 1.0
     assert b.diagnostics["refits_in_second_round"] <= 10 and b.diagnostics["rounds"] == 2, b.diagnostics

@@ -19,16 +19,16 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     for key in ("parameters", "std_errors", "determined", "converged", "loss", "n_rows"):
         assert key in data
     assert data["n_rows"] == 60 and data["converged"] is True
-    # the truth of data/make_impacts.py lies within 3 standard errors
-    truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=2**0.5)
+    # k_p trades against the moduli along a direction the data leave loose (a factor 7.6 at 1 sigma): it is
+    # held at the default sqrt(2), marked so, with no standard error; the moduli are then determined, and the
+    # truth of data/make_impacts.py lies within 3 standard errors of each
+    truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6)
+    assert set(data["held"]) == {"k_p"} and abs(data["held"]["k_p"]["value"] - 2**0.5) < 1e-12
+    assert data["std_errors"]["k_p"] is None and "held: the default k_p = sqrt(2)" in p.stdout
     for k, v in truth.items():
         assert abs(data["parameters"][k] - v) < 3 * data["std_errors"][k], k
-    # k_p trades against the moduli (standard errors 60-110 %): the report says so and gives the pairs the data
-    # pin down, E''/E' and E' k_p (the contact time, Eq. 31), which hold the truth within 3 standard errors
-    assert set(data["weakly_determined"]) == set(truth) and "weakly determined" in p.stdout
-    pairs = {d["combination"]: d for d in data["well_determined_combination_values"]}
-    for text, true in (("E''/E'", 0.15), ("E'*k_p", 30e6 * 2**0.5)):
-        assert abs(pairs[text]["value"] - true) < 3 * pairs[text]["std_error"], (text, pairs[text])
+        assert data["std_errors"][k] < 0.5 * v and data["determined"][k], k
+    assert not data["weakly_determined"]
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
     # a second run loads the programs the first stored (fitting._serialized) and must give the same fit; it

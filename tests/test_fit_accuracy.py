@@ -15,6 +15,8 @@ import viscoimpact_jax as vi
 from helpers import simulate_jit
 
 TRUTH = dict(E_storage=5e6, E_loss=0.6e6, G_storage=1.6e6, G_loss=0.56e6, k_p=1.2)
+# 5 MPa at up to 2.5 m/s: the fastest rows reach max_compression / radius beyond the default limit 0.1
+WIDE = dict(max_deformation=None)
 MODULI = ("E_storage", "E_loss", "G_storage", "G_loss")
 
 
@@ -43,8 +45,8 @@ def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impact
     candidates through Similarity; plain local fits (``globalize=False``) from the two spread starts miss that
     optimum (measured)."""
     fix = {"k_p": TRUTH["k_p"]}
-    res = fitting.fit(numerical_impacts, fix=fix, n_starts=3, seed=3)
-    from_truth = fitting.fit(numerical_impacts, fix=fix, init=TRUTH, globalize=False)
+    res = fitting.fit(numerical_impacts, fix=fix, n_starts=3, seed=3, **WIDE)
+    from_truth = fitting.fit(numerical_impacts, fix=fix, init=TRUTH, globalize=False, **WIDE)
     assert res.converged and from_truth.converged, (res.status, from_truth.status)
     assert res.loss <= from_truth.loss * (1 + 1e-9)
     for k in MODULI:
@@ -64,7 +66,7 @@ def test_closed_form_fit_of_the_same_data_is_biased(numerical_impacts):
     """The closed form absorbs its own error into the moduli: E'' comes out more than doubled (+170 % measured),
     many of its own standard errors away, with residuals no worse than the right answer's. The fit warns."""
     with pytest.warns(fitting.ClosedFormBiasWarning, match="E''"):
-        res = fitting.fit(numerical_impacts, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
+        res = fitting.fit(numerical_impacts, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, **WIDE)
     bias = res.parameters["E_loss"] / TRUTH["E_loss"] - 1
     assert 1.2 < bias < 2.2, bias
     assert abs(res.parameters["E_loss"] - TRUTH["E_loss"]) > 20 * res.std_errors["E_loss"]

@@ -217,8 +217,9 @@ def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
     fix = {"E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p), "tan_G": 0.2}
     init = {"G_storage": 1.3 * float(m.G_storage), "G_loss": 0.26 * float(m.G_storage), "friction": 0.42,
             "E_storage": float(m.E_storage), "E_loss": float(m.E_loss), "k_p": float(m.k_p)}
+    # the paper's example at 1.5 m/s: max_compression / radius = 0.14-0.17, beyond the default limit 0.1
     res = fitting.fit(impacts, method=vi.Numerical(contact_end="force", rtol=1e-8, atol=1e-10), fix=fix, init=init,
-                      fit_friction=True)
+                      fit_friction=True, max_deformation=None)
     assert res.converged, res.status
     np.testing.assert_allclose(res.parameters["friction"], 0.3, rtol=1e-4)
     np.testing.assert_allclose(res.parameters["G_storage"], float(m.G_storage), rtol=1e-4)

@@ -138,12 +138,13 @@ def test_fit_in_float32_converges_by_the_xtol_test():
         import jax, numpy as np
         import fitting
         import viscoimpact_jax as vi
-        from test_fit import TRUTH as truth, scenes, truth_observations
+        from test_fit import AS_FITTED, TRUTH as truth, scenes, truth_observations
         assert not jax.config.jax_enable_x64
         sc, obs = truth_observations(sc=scenes(100))
         obs = {k: v.astype(np.float64) for k, v in obs.items()}
         res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), optimizer=fitting.LevenbergMarquardt(), method=vi.ClosedForm(),
-                          globalize=False, init=dict(E_storage=25e6, E_loss=3e6, G_storage=9e6, G_loss=2e6, k_p=1.3))
+                          globalize=False, init=dict(E_storage=25e6, E_loss=3e6, G_storage=9e6, G_loss=2e6, k_p=1.3),
+                          **AS_FITTED)
         assert res.material.E_storage.dtype == np.float32
         assert res.converged, res.status
         worst = max(abs(res.parameters[k] / v - 1) for k, v in truth.items())

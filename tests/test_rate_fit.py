@@ -44,6 +44,11 @@ def rebounds():
     return {name: (e[i], t[i]) for i, name in enumerate(TRUTHS)}
 
 
+# the fastest rows here reach max_compression / radius = 0.16, beyond the default deformation limit (0.1): every
+# fit of these data lifts it
+WIDE = dict(max_deformation=None)
+
+
 def impacts(rebounds, name, seed, v=V):
     e, t = rebounds[name]
     rng = np.random.default_rng(seed)
@@ -62,7 +67,7 @@ def _truth_value(truth, name):
 def test_each_model_recovered_within_three_sigma(rebounds, name):
     truth = TRUTHS[name]
     fix = {"k_p": 1.2, **({"taus": TAUS} if name == "prony" else {})}
-    res = fitting.fit(impacts(rebounds, name, seed=1), model=type(truth), fix=fix, tie_poisson=0.5)
+    res = fitting.fit(impacts(rebounds, name, seed=1), model=type(truth), fix=fix, tie_poisson=0.5, **WIDE)
     assert isinstance(res, fitting.RateFitResult) and res.converged and res.adequate
     for n, v in res.parameters.items():
         t = _truth_value(truth, n)
@@ -76,20 +81,20 @@ def test_compare_picks_the_true_model(rebounds):
     """Zener data: compare recommends zener in at least 9 of 10 seeds; Kelvin-Voigt data likewise."""
     models = ("constant", "kelvin-voigt", "zener", "fractional-zener")
     for name in ("zener", "kelvin-voigt"):
-        picks = [fitting.compare_models(impacts(rebounds, name, seed), models, fix={"k_p": 1.2},
+        picks = [fitting.compare_models(impacts(rebounds, name, seed), models, fix={"k_p": 1.2}, **WIDE,
                                         tie_poisson=0.5).recommended for seed in range(10)]
         assert picks.count(name) >= 9, (name, picks)
 
 
 def test_compare_does_not_prefer_a_rate_model_on_constant_moduli(rebounds):
     for seed in range(3):
-        c = fitting.compare_models(impacts(rebounds, "constant", seed), fix={"k_p": 1.2}, tie_poisson=0.5)
+        c = fitting.compare_models(impacts(rebounds, "constant", seed), fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
         assert c.recommended == "constant", (c.recommended, {k: f.bic for k, f in c.fits.items()})
         assert c.fits["constant"].adequate
 
 
 def test_constant_fit_of_rate_data_is_inadequate_with_a_speed_trend(rebounds):
-    res = fitting.fit(impacts(rebounds, "zener", 3), fix={"k_p": 1.2}, tie_poisson=0.5)
+    res = fitting.fit(impacts(rebounds, "zener", 3), fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
     assert res.adequate is False
     assert any("v_normal" in p for p in res.goodness.problems)
     assert any("rate-dependent" in s for s in res.goodness.suggestions)
@@ -107,7 +112,7 @@ def test_tau_not_determined_over_a_narrow_speed_range(rebounds):
                                       restitution=e * (1 + 0.02 * rng.standard_normal(N)),
                                       contact_time=t * (1 + 0.02 * rng.standard_normal(N)),
                                       sigma={"restitution": 0.02 * e, "contact_time": 0.02 * t})
-    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5)
+    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
     assert any(n.startswith("tau_E is not determined: the data span omega =") for n in res.notes), res.notes
 
 
@@ -119,7 +124,8 @@ def test_cli_rate_fit_json_and_simulate_reproduce_predictions(rebounds, tmp_path
                   "contact_time_s": imp.observed["contact_time"],
                   "contact_time_s_sigma": imp.sigma["contact_time"]}).to_csv(csv, index=False)
     out_json = tmp_path / "fit.json"
-    rc, out, _ = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "zener", "--fix", "k_p=1.2",
+    rc, out, _ = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "zener", "--max-deformation",
+                                "none", "--fix", "k_p=1.2",
                                 "--tie-poisson", "0.5", "--json", out_json)
     assert rc == 0 and "tau_E" in out and "verdict: the model describes the data" in out
     data = json.loads(out_json.read_text())
@@ -130,7 +136,7 @@ def test_cli_rate_fit_json_and_simulate_reproduce_predictions(rebounds, tmp_path
                               tmp_path / "o.csv", "--outputs", "restitution,contact_time", "--quiet")
     assert rc == 0
     o = pd.read_csv(tmp_path / "o.csv")
-    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5)
+    res = fitting.fit_rate_model(imp, vi.Zener, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
     np.testing.assert_allclose(o["restitution"], res.predictions["restitution"], rtol=1e-10)
     rc, _, err = cli_in_process(monkeypatch, capsys, "fit", csv, "--material-model", "maxwell")
     assert rc == 2 and "--material-model must be one of" in err
@@ -145,7 +151,7 @@ def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch
     from fitting._sweep import plot_sweep
 
     imp = impacts(rebounds, "zener", 5)
-    sweep = fitting.frequency_sweep(imp, bins=5, fix={"k_p": 1.2}, tie_poisson=0.5)
+    sweep = fitting.frequency_sweep(imp, bins=5, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
     truth = TRUTHS["zener"]
     assert len(sweep.points) == 5 and sweep.k_p == 1.2
     w = [p.omega[0] for p in sweep.points]
@@ -164,7 +170,8 @@ def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch
                   "contact_time_s": imp.observed["contact_time"],
                   "contact_time_s_sigma": imp.sigma["contact_time"],
                   "group": np.where(V < 1.0, "slow", "fast")}).to_csv(csv, index=False)
-    rc, out, _ = cli_in_process(monkeypatch, capsys, "sweep", csv, "--fix", "k_p=1.2", "--tie-poisson", "0.5",
+    rc, out, _ = cli_in_process(monkeypatch, capsys, "sweep", csv, "--max-deformation", "none", "--fix", "k_p=1.2",
+                                "--tie-poisson", "0.5",
                                 "--json", tmp_path / "s.json")
     assert rc == 0 and "slow" in out and "fast" in out
     data = json.loads((tmp_path / "s.json").read_text())
@@ -182,7 +189,7 @@ def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
         assert lowered                      # the tests before it ran the same programs)
         for k_p in (1.2, 1.3):
             before = len(lowered)
-            res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": k_p}, tie_poisson=0.5)
+            res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": k_p}, tie_poisson=0.5, **WIDE)
     assert len(lowered) == before, "the second fit lowered programs of its own"
     assert float(res.model.k_p) == 1.3 and res.converged
     r = vi.simulate(res.model, vi.Scene(R, MASS, jnp.asarray(V)), method=vi.Similarity(), throw=False)

@@ -19,6 +19,10 @@ pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 from helpers import cli_in_process as cli
 
+# soft_impacts and noisy_normal_impacts (20 MPa, steel balls up to 3 m/s) reach max_compression / radius of
+# 0.1-0.2, beyond the default deformation limit: their fits lift it
+WIDE = dict(max_deformation=None)
+
 
 def write_csv(path, columns: dict) -> None:
     names = list(columns)
@@ -164,12 +168,16 @@ def test_rows_invalid_at_the_optimum_are_listed(tmp_path):
     r = vi.simulate(truth, vi.Scene(R, m, V, Vy), method=vi.ClosedForm(), throw=False)
     impacts = fitting.Impacts.from_arrays(R, m, V, Vy, v_tangential_exit=np.asarray(r.v_tangential_exit))
     res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_storage=20e6, E_loss=5e6, G_storage=12e6, k_p=0.9),
-                      init=dict(E_storage=20e6, E_loss=5e6, G_storage=12e6, G_loss=2e6, k_p=0.9))
-    assert res.converged, res.status
+                      init=dict(E_storage=20e6, E_loss=5e6, G_storage=12e6, G_loss=2e6, k_p=0.9), **WIDE)
+    # an end point with an invalid row is never a plain convergence: exit 4, the row named
+    assert res.result is fitting.FitStatus.INVALID_ROWS and not res.converged, res.status
+    assert res.status.startswith("not a fit: 1 of 12 rows invalid") and "DEFORMATION_TOO_LARGE" in res.status
     assert [(i.index, i.status) for i in res.invalid_rows] == [(5, "DEFORMATION_TOO_LARGE")]
     assert np.isnan(res.residuals["v_tangential_exit"][5])
     assert res.parameters["G_loss"] == pytest.approx(6e6, rel=1e-6)
-    assert res.adequate is False and "outside the model's domain" in res.goodness.problems[0]
+    assert res.adequate is False and "invalid at the optimum" in res.goodness.problems[0]
+    from fitting._cli_fit import fit_exit_code
+    assert fit_exit_code(res) == 4
 
 
 # --- defects of the review ---------------------------------------------------------------------------------
@@ -182,7 +190,7 @@ def test_fix_loss_modulus_zero_is_an_elastic_pair():
     impacts = fitting.Impacts.from_arrays(R, m, V, Vy, contact_time=np.asarray(r.contact_time),
                                           v_tangential_exit=np.asarray(r.v_tangential_exit))
     res = fitting.fit(impacts, method=vi.ClosedForm(), fix=dict(E_loss=0.0, k_p=0.9), globalize=False,
-                      init=dict(E_storage=15e6, E_loss=0.0, G_storage=9e6, G_loss=4e6, k_p=0.9))
+                      init=dict(E_storage=15e6, E_loss=0.0, G_storage=9e6, G_loss=4e6, k_p=0.9), **WIDE)
     assert res.converged, res.status
     assert res.parameters["E_loss"] == 0.0 and "E_loss" in res.fixed
     for k in ("E_storage", "G_storage", "G_loss"):
@@ -204,7 +212,7 @@ def test_per_observable_noise_without_sigmas():
     """No sigma columns: the error bars match those of the same fit given the true sigmas, within 30 % (one
     pooled variance for both observables cannot: their relative noise differs 25-fold)."""
     R, m, V, e, tau = noisy_normal_impacts()
-    kw = dict(method=vi.ClosedForm(), fix={"k_p": 0.9})
+    kw = dict(method=vi.ClosedForm(), fix={"k_p": 0.9}, **WIDE)
     bare = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau), **kw)
     given = fitting.fit(fitting.Impacts.from_arrays(R, m, V, restitution=e, contact_time=tau,
                                                     sigma=dict(restitution=0.002 * e, contact_time=0.05 * tau)), **kw)
@@ -223,18 +231,21 @@ def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, c
     csv = tmp_path / "low.csv"
     write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "restitution": e,
                     "restitution_sigma": 0.002 * e, "contact_time_s": tau, "contact_time_s_sigma": 0.05 * tau})
-    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9")
+    wide = ("--max-deformation", "none")
+    rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
+                        *wide)
     assert rc == 4, stdout
     assert "unreachable rows: 2" in stdout and "row 4:" in stdout and "row 10:" in stdout
     assert "below 0.5171" in stdout
     png, out = tmp_path / "dropped.png", tmp_path / "dropped.json"
     rc, stdout, _ = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--quiet", "--fix", "k_p=0.9",
-                        "--drop-unreachable", "--plot", png, "--json", out)
+                        "--drop-unreachable", "--plot", png, "--json", out, *wide)
     assert rc == 0, stdout
     assert "unreachable rows (dropped): 2" in stdout
     # the per-row arrays keep the CSV's rows (NaN at the dropped ones), so the plot lines them up with the data
     assert png_size(png)[0] > 0
-    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_p": 0.9}, drop_unreachable=True)
+    res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_p": 0.9}, drop_unreachable=True,
+                      **WIDE)
     assert res.predictions["restitution"].shape == (42,) and np.isnan(res.predictions["restitution"][[2, 8]]).all()
     assert np.isfinite(res.predictions["restitution"][[0, 1, 3, 7, 9]]).all()
 
@@ -258,16 +269,21 @@ def test_final_k_p_outside_the_plausible_range_is_warned():
                                           contact_time=np.asarray(r.contact_time),
                                           v_tangential_exit=np.asarray(r.v_tangential_exit),
                                           spin_exit=np.asarray(r.spin_exit))
-    res = fitting.fit(impacts, method=vi.ClosedForm(), globalize=False, fix=dict(G_storage=6e6),
-                      init=dict(E_storage=25e6, E_loss=2e6, G_storage=6e6, G_loss=1e6, k_p=5.0))
+    # unbounded (bounds={"k_p": None}), the plausibility rule of the Globalization warns about k_p = 6
+    kw = dict(method=vi.ClosedForm(), globalize=False, fix=dict(G_storage=6e6), hold=False,
+              init=dict(E_storage=25e6, E_loss=2e6, G_storage=6e6, G_loss=1e6, k_p=5.0), **WIDE)
+    res = fitting.fit(impacts, bounds={"k_p": None}, **kw)
     assert res.converged, res.status
     assert res.parameters["k_p"] == pytest.approx(6.0, rel=1e-5)
     assert any("fitted k_p = 6 lies outside the plausible range" in w for w in res.identifiability.warnings)
     # the range is the Globalization's: widened, the same fit is not warned about
-    wide = fitting.fit(impacts, method=vi.ClosedForm(), globalize=False, fix=dict(G_storage=6e6),
-                       init=dict(E_storage=25e6, E_loss=2e6, G_storage=6e6, G_loss=1e6, k_p=5.0),
-                       globalization=fitting.Globalization(k_p_range=(0.5, 8.0)))
+    wide = fitting.fit(impacts, bounds={"k_p": None}, globalization=fitting.Globalization(k_p_range=(0.5, 8.0)),
+                       **kw)
     assert not any("plausible range" in w for w in wide.identifiability.warnings)
+    # by default k_p is bounded to 0.5-4 through the transform: the fit stops at the bound and says so
+    bounded = fitting.fit(impacts, **kw)
+    assert bounded.parameters["k_p"] == pytest.approx(4.0, rel=1e-3) and "k_p" in bounded.at_bound
+    assert any("sits at its bound 4" in w for w in bounded.identifiability.warnings)
 
 
 def test_globalization_is_validated():
@@ -368,7 +384,8 @@ def test_fit_json_is_complete_and_reproduces_the_predictions(tmp_path, monkeypat
     csv = tmp_path / "impacts.csv"
     write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, **obs})
     res = fitting.fit(fitting.load_impacts(csv), method=vi.ClosedForm(), fix={"k_h": 0.5, "k_p": 0.9},
-                      globalize=False, init=dict(E_storage=25e6, E_loss=4e6, G_storage=10e6, G_loss=5e6, k_p=0.9))
+                      globalize=False, init=dict(E_storage=25e6, E_loss=4e6, G_storage=10e6, G_loss=5e6, k_p=0.9),
+                      **WIDE)
     assert res.converged, res.status
     from viscoimpact_jax._io import atomic_write_json
 
@@ -519,8 +536,10 @@ def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
 
     sc, obs = truth_observations(vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0)))
     csv, out = _csv_of(tmp_path / "tied.csv", sc, obs), tmp_path / "tied.json"
+    # test_fit's scenes reach max_compression / radius = 0.12, its fits run unbounded and hold nothing (AS_FITTED)
+    as_fitted = ("--max-deformation", "none", "--bounds", "k_p=none", "--no-hold")
     rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--tie-poisson", 0.5,
-                          "--quiet", "--json", out)
+                          "--quiet", "--json", out, *as_fitted)
     assert rc == 0, stdout + err
     p = json.loads(out.read_text())["parameters"]
     assert p["G_storage"] == pytest.approx(p["E_storage"] / 3, rel=1e-12)
@@ -530,7 +549,7 @@ def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     csv = _csv_of(tmp_path / "multi.csv", sc, noisy, sig)
     rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "closed-form", "--starts", 20, "--quiet",
-                          "--json", out)
+                          "--json", out, *as_fitted)
     assert rc in (0, 4), stdout + err
     ref = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), n_starts=20, seed=0,
                  optimizer=fitting.LevenbergMarquardt())
@@ -563,7 +582,7 @@ def test_fixed_shear_loss_zero_is_an_elastic_pair():
     param = Parameterisation.build({"G_loss": 0.0}, None)
     assert "logit_tan_G" not in param.free and "log_G" in param.free
     z = np.array([math.log(2e6), 0.0, math.log(7e5), math.log(1.2)])
-    p = param.parameters(z, {s: 0.0 for s in ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "log_k_p")})
+    p = param.parameters(z, {s: 0.0 for s in fitting._transforms.SLOTS})
     assert float(p["G_loss"]) == 0.0 and float(p["G_storage"]) == pytest.approx(7e5)
 
 
@@ -589,7 +608,7 @@ def test_cli_method_numerical(tmp_path, monkeypatch, capsys):
     write_csv(csv, {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "restitution": e,
                     "restitution_sigma": 1e-3 * e, "contact_time_s": tau, "contact_time_s_sigma": 1e-3 * tau})
     rc, stdout, err = cli(monkeypatch, capsys, "fit", csv, "--method", "numerical", "--fix", "k_p=1.2", "--quiet",
-                          "--json", out)
+                          "--json", out, "--max-deformation", "none")  # 5 MPa at 2 m/s: x_m / R = 0.2
     assert rc == 0, stdout + err
     data = json.loads(out.read_text())
     assert data["method"]["name"] == "Numerical" and data["adequate"] is True

@@ -43,8 +43,9 @@ from ._numerics import arctan, sincospi
 from ._result import TANGENTIAL_FIELDS, Status
 from ._tangential import rolling_factor
 
-NORMAL_OUTPUTS = ("restitution", "contact_time", "deformation_ratio")
+NORMAL_OUTPUTS = ("restitution", "contact_time")
 OUTPUTS = NORMAL_OUTPUTS + ("v_tangential_exit", "spin_exit")
+AUXILIARY = ("deformation_ratio",)  # x_m / R (Eq. 41): the fit's deformation limit
 
 
 class SceneFactors(NamedTuple):
@@ -94,9 +95,9 @@ def factored_observables(E_storage, E_loss, G_storage, G_loss, k_p, k_h, factors
     broadcast with the factors). Returns (dict output -> array, valid); only the outputs asked for are computed.
     ``return_status=True`` returns the ``Status`` codes (int32) in place of valid.
     """
-    unknown = set(outputs) - set(OUTPUTS)
+    unknown = set(outputs) - set(OUTPUTS + AUXILIARY)
     if unknown:
-        raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {', '.join(OUTPUTS)}")
+        raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {', '.join(OUTPUTS + AUXILIARY)}")
     f = factors
     shape = f.time_scale.shape
     tan_E = E_loss / E_storage
