@@ -10,6 +10,7 @@ nav:
   - The model: model.md
   - Methods and accuracy: accuracy.md
   - Fitting and identifiability: fitting.md
+  - Plausible answers: plausible.md
   - Verdicts: verdicts.md
   - Rate-dependent materials: rate.md
   - Sensitivities and batches: batches.md

@@ -29,6 +29,7 @@ def cmd_fit(args) -> int:
         if out and os.path.abspath(out) == os.path.abspath(args.csv):
             raise UsageError(f"refusing to overwrite the input file {args.csv}")
     check_options(args)
+    limits = constraint_options(args)  # bad values are refused before the file is read
     impacts = load_impacts(args.csv)
     method = _method(args.method)
     if args.bootstrap:
@@ -55,7 +56,7 @@ def cmd_fit(args) -> int:
         result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
                      fit_friction=args.fit_friction, n_starts=args.starts or 1, max_steps=args.max_steps or 500,
                      optimizer=optimizers[args.optimizer or "lm"], progress=progress if not args.quiet else None,
-                     drop_unreachable=args.drop_unreachable, **constraint_options(args))
+                     drop_unreachable=args.drop_unreachable, **limits)
     print(_report.table(result))
     print(_report.quality(result))
     data = result.to_json()

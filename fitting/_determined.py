@@ -20,6 +20,7 @@ from ._transforms import PARAMETERS
 
 DATA_SHARE = 0.9  # a parameter with a prior counts as determined by the data where they remove 90 % of its
 # prior variance, by the prior where they remove less than 10 %
+DETERMINED_LOG_STD = 0.5  # as fitting._hold's: the data alone determine a parameter to 50 % in log
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,14 +56,24 @@ def determined(at, free, weights, prior_weight, left_out, not_fitted, structural
 
 
 def _sources(names, J_d, cov_theta, prior_weight) -> dict:
-    """Fitted parameter -> "data", "prior" or "data and prior": by the share of its prior variance that the data
-    remove (``DATA_SHARE``); "data" where it has no prior."""
+    """Fitted parameter -> "data", "prior" or "data and prior". "data": the data alone determine it (not along
+    a direction without their information, and to DETERMINED_LOG_STD in log), and they remove at least
+    DATA_SHARE of its own prior's variance. "prior": its own prior, of which the data remove less than
+    1 - DATA_SHARE, or which the data do not determine alone. "data and prior" otherwise (for one without a
+    prior of its own: determined only through another's)."""
+    w = np.array([float(prior_weight[PARAMETERS.index(n)]) for n in names])
+    data_cov = np.linalg.pinv(J_d.T @ J_d, rcond=NULL_RTOL, hermitian=True) if names else np.zeros((0, 0))
+    lam, vec = np.linalg.eigh(J_d.T @ J_d) if names else (np.zeros(0), np.zeros((0, 0)))
+    null = vec[:, lam <= NULL_RTOL * max(float(lam.max()) if lam.size else 0.0, 1e-300)]
     out = {}
     for i, n in enumerate(names):
-        w = float(prior_weight[PARAMETERS.index(n)])
-        if w <= 0:
+        by_data = (not (null.shape[1] and np.any(np.abs(null[i]) > 1e-4))
+                   and data_cov[i, i] <= DETERMINED_LOG_STD**2)
+        share = 1.0 - cov_theta[i, i] * w[i] ** 2 if w[i] > 0 else 1.0  # 1 - posterior / prior variance
+        if by_data and share >= DATA_SHARE:
             out[n] = "data"
-            continue
-        share = 1.0 - cov_theta[i, i] * w**2  # 1 - posterior variance / prior variance (1 / w^2)
-        out[n] = "data" if share >= DATA_SHARE else "prior" if share <= 1.0 - DATA_SHARE else "data and prior"
+        elif w[i] > 0 and (share <= 1.0 - DATA_SHARE or not by_data):
+            out[n] = "prior"
+        else:
+            out[n] = "data and prior"
     return out

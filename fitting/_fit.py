@@ -194,7 +194,8 @@ def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
         start = dict(zip(PARAMETERS, np.asarray(jax.device_get(_parameters_at(run["first_candidates"][best],
                                                                                problem)), float)))
         value, source = _hold.hold_value(name, problem.priors, start, problem.param.k_p_bounds)
-        moved = problem.param.all_slots_from_parameters(_hold.along(values, move, name, value))
+        moved = problem.param.all_slots_from_parameters(
+            _hold.held_tangent(_hold.along(values, move, name, value), name, start))
         z = np.array([slots.get(s, moved[s]) for s in free])
         trial = problem.holding({**slots, slot: moved[slot]})
         refit = _refit(trial, run, method, optimizer, g, kw, z)

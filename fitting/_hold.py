@@ -77,6 +77,15 @@ def along(values, move, name, value) -> dict:
     return out
 
 
+def held_tangent(params, name, start) -> dict:
+    """``params`` with a held loss modulus at its tangent's start value (tan_E or tan_G of ``start``) times the
+    storage modulus of ``params``: a loss modulus is held through its tangent (module docstring)."""
+    if name not in ("E_loss", "G_loss"):
+        return params
+    storage = name.replace("loss", "storage")
+    return dict(params, **{name: start[name] / start[storage] * params[storage]})
+
+
 def parameter_to_hold(move, free, held) -> tuple[str, str] | tuple[None, None]:
     """(parameter, slot) to hold along a direction that moves the log-parameters by ``move`` (over
     PARAMETERS), among the free slots not held (module docstring); (None, None) where none is left."""

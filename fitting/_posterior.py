@@ -157,8 +157,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     pr = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints)
     pr = pr.holding({h["slot"]: h["z"] for h in res.held.values()})
     if pr.param.k_p_bounds is not None and "k_p" not in (priors or {}):  # within the fit's bounds of k_p
-        lo, hi = bounds["k_p"]
-        bounds["k_p"] = (max(lo, pr.param.k_p_bounds[0]), min(hi, pr.param.k_p_bounds[1]))
+        bounds["k_p"] = (max(bounds["k_p"][0], pr.param.k_p_bounds[0]), min(bounds["k_p"][1], pr.param.k_p_bounds[1]))
     sigma_given = tuple(impacts.sigma.get(o) is not None for o in pr.observables)
     p = res.parameters
     start = {"E_storage": p["E_storage"], "tan_E": p["E_loss"] / p["E_storage"], "G_storage": p["G_storage"],

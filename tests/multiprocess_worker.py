@@ -58,7 +58,10 @@ def bootstrap_samples():
     import fitting
 
     data = impacts()
-    result = fitting.fit(data, method=vi.ClosedForm(), fix={"k_p": np.sqrt(2.0)}, n_starts=4, globalize=False)
+    # nothing held: G'' of these data lies along a valley near tan_G -> 0, where a hold's refit ends within xtol
+    # at a point that the processes' rounding moves (the comparison is of the starts and refits themselves)
+    result = fitting.fit(data, method=vi.ClosedForm(), fix={"k_p": np.sqrt(2.0)}, n_starts=4, globalize=False,
+                         hold=False)
     iv = fitting.bootstrap(data, N_RESAMPLES, result=result, fix={"k_p": np.sqrt(2.0)})
     fitted = {f"fit_{k}": np.asarray(v) for k, v in result.parameters.items()}
     return fitted | {k: np.asarray(v) for k, v in iv.samples.items()} | {"converged": np.asarray(iv.converged_fraction)}

@@ -243,3 +243,114 @@ def test_every_option_with_every_mode_applies_or_is_refused(option, mode):
             check_options(args)
     else:
         check_options(args)  # applies: the fit uses it (the tests of each option run it)
+
+
+# --- priors ------------------------------------------------------------------------------------------------------
+
+def _normal_only(n=30, seed=0):
+    """Restitution and contact times (1 % noise, sigma columns) of a closed-form material, k_p = 1.2: they fix
+    E' k_p and tan_E (Eqs. 31, 39), never E' and k_p apart."""
+    rng = np.random.default_rng(seed)
+    R = rng.uniform(0.002, 0.006, n)
+    m, V = 4 / 3 * np.pi * R**3 * 7800, rng.uniform(0.3, 1.5, n)
+    r = vi.simulate(vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2), vi.Scene(R, m, V), method=vi.ClosedForm(),
+                    tangential=False)
+    obs = {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}
+    sig = {k: 0.01 * v for k, v in obs.items()}
+    return fitting.Impacts.from_arrays(R, m, V, sigma=sig, **{k: v * (1 + 0.01 * rng.standard_normal(n))
+                                                             for k, v in obs.items()})
+
+
+def test_a_prior_is_information_and_the_report_says_where_each_value_comes_from():
+    """Normal observations determine E' k_p, not E' or k_p. Without a prior k_p is held; with a log-normal
+    prior k_p = 1.2 +- 5 % it is determined by the prior, E' and E'' by the data and that prior together, and
+    E' k_p keeps the data's own error; the MAP estimate of k_p stays within the prior's width of its median,
+    and the JSON states the prior."""
+    imp = _normal_only()
+    free = fitting.fit(imp, method=vi.ClosedForm())
+    assert "k_p" in free.held
+    res = fitting.fit(imp, method=vi.ClosedForm(), priors={"k_p": (1.2, 0.05)})
+    assert not res.held and res.converged, (res.held, res.status)
+    assert res.sources["k_p"] == "prior" and res.sources["E_storage"] == "data and prior"
+    assert res.sources["E_loss"] == "data and prior"
+    assert abs(math.log(res.parameters["k_p"] / 1.2)) < 0.05
+    assert res.std_errors["k_p"] / res.parameters["k_p"] == pytest.approx(0.05, rel=0.05)
+    value, se = res.combination({"E_storage": 1.0, "k_p": 1.0})
+    fixed = fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": float(res.parameters["k_p"])})
+    assert se / value == pytest.approx(fixed.std_errors["E_storage"] / fixed.parameters["E_storage"], rel=0.02)
+    data = res.to_json()
+    assert data["constraints"]["priors"] == {"k_p": {"value": 1.2, "rel": 0.05}}
+    from fitting import _report
+
+    assert "yes (from the prior)" in _report.table(res)
+    with pytest.raises(ValueError, match="k_p is fixed; a prior on it has no effect"):
+        fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": 1.0}, priors={"k_p": (1.2, 0.05)})
+    with pytest.raises(ValueError, match="priors apply to E_storage"):
+        fitting.fit(imp, method=vi.ClosedForm(), priors={"tan_E": (0.05, 0.1)})
+
+
+def test_the_bootstrap_refits_use_the_fit_s_priors():
+    """With the prior on k_p only it keeps k_p from wandering along E' k_p: the refits' spread of log k_p is
+    the prior's (the data do not move it), that of log(E' k_p) the data's."""
+    imp = _normal_only()
+    res = fitting.fit(imp, method=vi.ClosedForm(), priors={"k_p": (1.2, 0.05)})
+    b = fitting.bootstrap(imp, n=200, result=res, seed=1)
+    assert b.converged_fraction > 0.95
+    s = b.samples
+    assert np.std(np.log(s["k_p"])) < 0.02  # the data alone leave it free: held near the prior's median
+    stiff = np.log(s["E_storage"] * s["k_p"])
+    value, se = res.combination({"E_storage": 1.0, "k_p": 1.0})
+    assert np.std(stiff) == pytest.approx(se / value, rel=0.3)
+
+
+def test_prior_options_are_parsed_strictly(tmp_path, monkeypatch, capsys):
+    csv = tmp_path / "n.csv"
+    L.write_csv(csv, _normal_only(12))
+    for bad, words in ((["--prior", "E_storage=1e9"], "--prior expects NAME=VALUE:REL"),
+                       (["--prior", "nu=0.3:0.1"], "priors apply to"),
+                       (["--prior", "k_p=1_2:0.1"], "--prior expects NAME=VALUE:REL"),
+                       (["--prior", "k_p=-1:0.1"], "must be finite and > 0"),
+                       (["--prior", "k_p=1:0.1", "--prior", "k_p=1.1:0.1"], "given twice"),
+                       (["--bounds", "k_p=4:0.5"], "needs 0 < LOW < HIGH"),
+                       (["--bounds", "E_storage=1:2"], "--bounds expects k_p=LOW:HIGH"),
+                       (["--max-deformation", "-1"], "--max-deformation -1: needs a number > 0")):
+        rc, _, err = cli(monkeypatch, capsys, "fit", csv, "--quiet", *bad)
+        assert rc == 2 and words in err and len(err.strip().splitlines()) == 1, (bad, err)
+
+
+# --- the stick-slip fit of the same charts (the numerical method: the full tier) ----------------------------------
+
+NUMERICAL = vi.Numerical()
+
+
+@pytest.mark.slow
+def test_friction_fit_of_sliding_impacts_finds_mu_and_holds_what_the_chart_cannot_tell():
+    """`--method numerical --fit-friction`, nothing fixed, on the alumina chart: main found the friction (0.0965
+    against 0.092) but reported E' = 556 Pa and k_p = 9326 with 'E'*k_p = 5.18e+06 +- 111 %' as determined.
+    Now mu is found within 3 standard errors of Walton's 0.092, and E' and k_p, which a chart without contact
+    times cannot tell, are held."""
+    res = fitting.fit(alumina(14), method=NUMERICAL, fit_friction=True)
+    assert res.converged and res.adequate, (res.status, res.goodness.problems)
+    mu, se = res.parameters["friction"], res.std_errors["friction"]
+    assert abs(mu - 0.092) < 3 * se and se < 0.05 * mu, (mu, se)
+    assert {"E_storage", "k_p"} <= set(res.held) | set(res.at_bound), res.held
+    _plausible(json.loads(json.dumps(res.to_json())))
+
+
+@pytest.mark.slow
+def test_at_the_noise_floor_converged_and_the_verdict_agree():
+    """E' and k_p fixed at the pair's values (alumina on glass: 63 GPa), friction fitted: main said "not
+    converged: no trial step lowered the cost" (exit 3) and on the next line "the model describes the data".
+    The stick-slip fit stops where the Gauss-Newton model predicts a decrease within the integrator's own noise:
+    converged, by one rule for the status and the exit code. The noise-free cellulose acetate chart, fitted the
+    same way at E' = 2.2 GPa, k_p = 1: main exited 4 for a restitution 'trend' of 9e-5 sigma; it describes the
+    data (exit 0), with mu within 3 standard errors of 0.25."""
+    from fitting._cli_fit import fit_exit_code
+
+    fix = {"E_storage": L.ALUMINA_HERTZ_MODULUS, "k_p": 1.0}
+    res = fitting.fit(alumina(14), method=NUMERICAL, fit_friction=True, fix=fix)
+    assert res.converged and res.adequate is True and fit_exit_code(res) == 0, (res.status, res.goodness.problems)
+    clean = fitting.fit(cellulose(noise=0.0), method=NUMERICAL, fit_friction=True,
+                        fix={"E_storage": 2.2e9, "k_p": 1.0})
+    assert clean.converged and clean.adequate is True and fit_exit_code(clean) == 0, clean.goodness.problems
+    assert abs(clean.parameters["friction"] - 0.25) < 3 * clean.std_errors["friction"]
