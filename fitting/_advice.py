@@ -37,18 +37,20 @@ class Context:
     stick_slip: bool = False
     friction: str = "no-slip"
     rate_dependent: bool = False
+    shear_free: bool = True  # a shear parameter is fitted (not tied by Poisson's ratio, not fixed)
 
     @property
     def oblique(self) -> bool:
         return any(o in TANGENTIAL for o in self.observables)
 
 
-def missing_observations(observables) -> list:
-    """What each observation absent from ``observables`` would add (``ADDS``), in words."""
+def missing_observations(observables, shear_free=True) -> list:
+    """What each observation absent from ``observables`` would add (``ADDS``), in words; the tangential ones
+    only where a shear parameter is fitted."""
     present = set(observables)
-    out = [text for o, text in ADDS.items() if o not in present and not (o == "v_tangential_exit"
-                                                                         and "spin_exit" in present)]
-    return out
+    tangential = "spin_exit" in present or "v_tangential_exit" in present
+    return [text for o, text in ADDS.items()
+            if o not in present and not (o == "v_tangential_exit" and (tangential or not shear_free))]
 
 
 def add_or_fix(ctx: Context, candidates) -> str:
@@ -59,7 +61,7 @@ def add_or_fix(ctx: Context, candidates) -> str:
     if free:
         names = ", ".join(free)
         parts.append(f"give a prior (--prior NAME=VALUE:REL) or fix (--fix NAME=VALUE) one of {names}")
-    missing = missing_observations(ctx.observables)
+    missing = missing_observations(ctx.observables, ctx.shear_free)
     parts.append("add observations: " + "; ".join(missing) if missing
                  else "add impacts over a wider range of speeds, angles and radii")
     return ", or ".join(parts)

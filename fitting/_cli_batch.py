@@ -27,17 +27,6 @@ def _progress_bar(done, total, start):
           flush=True)
 
 
-def count_rows(path) -> int:
-    """Lines after the header of a CSV, counted in binary blocks without parsing (the progress bar's total; a
-    blank line counts too, and the bar is capped at 100 %)."""
-    n, last = 0, b"\n"
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            n += block.count(b"\n")
-            last = block[-1:]
-    return max(n + (last != b"\n") - 1, 0)
-
-
 def material_and_method(args):
     """The --material (a ``Material``, or a rate model from a rate-model fit JSON) and the method: --method when
     given; else the method of the fit JSON given as --material; else the closed form. DomainError (exit 2)
@@ -67,14 +56,15 @@ class _InvalidRows:
     def __init__(self):
         self.count, self.rows, self.by_status = 0, [], {}
 
-    def add(self, first_row, status):
+    def add(self, lines, status):
+        """The chunk's rows: their line numbers and Status codes."""
         import numpy as np
 
         import viscoimpact_jax as vi
 
         bad = np.flatnonzero(status != 0)
         self.count += bad.size
-        self.rows += [int(first_row + i) for i in bad[: max(self.KEEP - len(self.rows), 0)]]
+        self.rows += [int(lines[i]) for i in bad[: max(self.KEEP - len(self.rows), 0)]]
         for code in np.unique(status[bad]):
             name = vi.Status(int(code)).name
             self.by_status[name] = self.by_status.get(name, 0) + int(np.sum(status[bad] == code))
@@ -117,11 +107,11 @@ def cmd_simulate(args) -> int:
     from . import _cli_processes
     from ._cli_common import EXIT_INADEQUATE, EXIT_OK, UsageError
 
-    if os.path.abspath(args.out) == os.path.abspath(args.csv):
-        raise UsageError(f"refusing to overwrite the input file {args.csv}")
     processes = _cli_processes.start(args)
     material, method = material_and_method(args)
     outputs = _outputs(args.outputs)
+    from ._csv import count_rows
+
     start, expected = time.perf_counter(), count_rows(args.csv)
     invalid = _InvalidRows()
     writer = processes.index == 0
@@ -161,24 +151,24 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
     if f is not None:
         f.write(",".join([*columns, *outputs, "valid", "status"]) + "\n")
     several = processes.count > 1
-    chunks = (iter_scene_share(args.csv, args.chunk_rows, processes, expected) if several
+    chunks = (iter_scene_share(args.csv, args.chunk_rows, processes) if several
               else iter_scenes(args.csv, args.chunk_rows))
     total, fmt = 0, ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
-    for first_row, a in chunks:
+    for lines, a in chunks:
         scene = vi.Scene(*(a[c] for c in SCENE_COLUMNS))
         at = _per_scene_material(material, scene) if material.rate_dependent else material
         r = vi.simulate_batch(at, scene, outputs=outputs, method=method, chunk_size=args.chunk_size,
                               process_local=several)
         rows = {**{c: a[c] for c in SCENE_COLUMNS}, **{k: r[k] for k in (*outputs, "valid", "status")}}
         if several:
-            rows = _distributed.gather_rows(rows)
+            rows = _distributed.gather_rows({**rows, "line": lines.astype(np.int64)})
         total += rows["radius"].size
         if f is None:
             continue
         block = np.column_stack([*(rows[c] for c in SCENE_COLUMNS), *(rows[o] for o in outputs),
                                  rows["valid"].astype(int), rows["status"]])
         np.savetxt(f, block, delimiter=",", fmt=fmt)
-        invalid.add(first_row, np.asarray(rows["status"]))
+        invalid.add(rows.get("line", lines), np.asarray(rows["status"]))
         if not args.quiet:
             _progress_bar(total, max(expected, total), start)
     return total

@@ -3,6 +3,8 @@ parsers. Subcommand modules import this one, never ``cli`` (which imports them).
 
 from __future__ import annotations
 
+import os
+
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INADEQUATE = 0, 2, 3, 4
 EXIT_PROCESS_LOST = 5  # a multi-process run lost one of its processes (no output is written)
 
@@ -117,3 +119,44 @@ def parse_max_deformation(text):
     if not 0 < value < float("inf"):
         raise UsageError(f"--max-deformation {text}: needs a number > 0 (x_m / R), or none")
     return value
+
+
+INPUT_OPTIONS = ("csv", "scenes", "material")  # file arguments a subcommand reads (material: where a file)
+OUTPUT_OPTIONS = ("json", "plot", "out", "export_out")  # file arguments it writes
+
+
+def output_paths(args) -> list:
+    """The files a command will write: its output options, and the corner plot beside --plot of a posterior."""
+    out = [getattr(args, o) for o in OUTPUT_OPTIONS if getattr(args, o, None)]
+    if getattr(args, "posterior", False) and getattr(args, "plot", None):
+        out.append(os.path.splitext(args.plot)[0] + ".corner.png")
+    return out
+
+
+def _identity(path):
+    """What a path names: (device, inode) of an existing file (hard links and symbolic links alike), else its
+    fully resolved path."""
+    try:
+        st = os.stat(path)
+        return ("inode", st.st_dev, st.st_ino)
+    except OSError:
+        return ("path", os.path.realpath(path))
+
+
+def guard_files(args) -> None:
+    """UsageError where an output would replace an input (the same file through any symbolic or hard link,
+    compared by os.stat and realpath), or where two outputs name one file."""
+    inputs = [getattr(args, o) for o in INPUT_OPTIONS if getattr(args, o, None)]
+    inputs = [p for p in inputs if os.path.exists(p)]  # --material NAME=VALUE is no file
+    seen = {}
+    for path in inputs:
+        seen.setdefault(_identity(path), ("input", path))
+        seen.setdefault(("path", os.path.realpath(path)), ("input", path))
+    for path in output_paths(args):
+        for key in {_identity(path), ("path", os.path.realpath(path))}:
+            if key in seen:
+                kind, other = seen[key]
+                if kind == "input":
+                    raise UsageError(f"refusing to overwrite the input file {other} with the output {path}")
+                raise UsageError(f"refusing to write two outputs to one file: {other} and {path}")
+        seen[_identity(path)] = seen[("path", os.path.realpath(path))] = ("output", path)

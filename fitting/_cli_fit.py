@@ -25,9 +25,6 @@ def cmd_fit(args) -> int:
     from ._cli_common import UsageError
     from ._cli_common import method_from_name as _method
 
-    for out in (args.json, args.plot):
-        if out and os.path.abspath(out) == os.path.abspath(args.csv):
-            raise UsageError(f"refusing to overwrite the input file {args.csv}")
     check_options(args)
     limits = constraint_options(args)  # bad values are refused before the file is read
     impacts = load_impacts(args.csv)

@@ -152,9 +152,6 @@ def cmd_sweep(args) -> int:
     from ._cli_common import parse_assignments, parse_bounds, parse_max_deformation
     from ._sweep import frequency_sweep, plot_sweep, sweep_text
 
-    for out in (args.json, args.plot):
-        if out and os.path.abspath(out) == os.path.abspath(args.csv):
-            raise UsageError(f"refusing to overwrite the input file {args.csv}")
     impacts = load_impacts(args.csv)
     method = _method(args.method)
     fix = parse_assignments(args.fix, "--fix")

@@ -3,13 +3,13 @@ in-memory ``Impacts`` table."""
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import math
 import os
 
 import numpy as np
+
+from ._csv import MAX_FIT_ROWS, DataError, Rows, count_rows, strict_floats
 
 # observation column -> Rebound field
 OBSERVATIONS = {
@@ -29,8 +29,6 @@ SCHEMA = {
 KNOWN_COLUMNS = set(SCHEMA) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
 
 
-class DataError(ValueError):
-    """A problem with an impacts file; the message names the file, the row (header = row 1) and the column."""
 
 
 class UnknownColumnWarning(UserWarning):
@@ -111,37 +109,29 @@ def _fail(path, msg):
     raise DataError(f"{path}: {msg}")
 
 
-def read_header(path, first_line: str) -> tuple[str, list]:
-    """The delimiter (";" when the first line has more semicolons than commas, else ",") and the stripped
-    header; DataError for a duplicated column. Unknown columns are warned about (``warn_unknown_columns``)."""
-    delimiter = ";" if first_line.count(";") > first_line.count(",") else ","
-    header = [h.strip() for h in next(csv.reader(io.StringIO(first_line), delimiter=delimiter))]
+def check_header(path, header, line=1) -> None:
+    """DataError for a duplicated or missing required column of ``header`` (on row ``line``); unknown columns
+    are warned about (``warn_unknown_columns``)."""
     seen = {}
     for i, h in enumerate(header):
         if h in seen:
-            _fail(path, f'row 1: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
+            _fail(path, f'row {line}: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
         seen[h] = i
     warn_unknown_columns(path, header, KNOWN_COLUMNS)
     missing = [c for c in ("radius_m", "v_normal_mps") if c not in header]
     if "mass_kg" not in header and "density_kgm3" not in header:
         missing.append("mass_kg or density_kgm3")
     if missing:
-        _fail(path, f"row 1: missing required column(s): {', '.join(missing)}")
-    return delimiter, header
-
-
-def _row_of(rows, i) -> int:
-    """The spreadsheet row of data row i: ``rows`` is the first data row's number, or every data row's."""
-    return int(rows[i]) if isinstance(rows, np.ndarray) else rows + int(i)
+        _fail(path, f"row {line}: missing required column(s): {', '.join(missing)}")
 
 
 def numeric_column(path, frame, col, rows, *, required, positive):
-    """The column ``col`` of a table of strings (a dict of columns, or pandas' frame of a scenes CSV) as floats
-    (NaN where empty); DataError naming the first bad row (numbered as a spreadsheet shows it: ``rows``, see
-    ``_row_of``) and the column."""
+    """The column ``col`` of a table of strings (a dict of columns) as floats (NaN where empty), parsed
+    strictly (``_csv.strict_floats``); DataError naming the first bad row (its line: ``rows``) and the
+    column."""
     cells = np.char.strip(np.asarray(frame[col], dtype=str))
     empty = cells == ""
-    values, unparsed = _floats(cells, empty)
+    values, unparsed = strict_floats(cells, empty)
     checks = [
         (required & empty, lambda i: "empty cell (a value is required)"),
         (unparsed, lambda i: f'"{cells[i]}" is not a number'),
@@ -152,26 +142,8 @@ def numeric_column(path, frame, col, rows, *, required, positive):
     for bad, message in checks:
         if bad.any():
             i = int(np.argmax(bad))
-            _fail(path, f'row {_row_of(rows, i)}, column "{col}": {message(i)}')
+            _fail(path, f'row {int(rows[i])}, column "{col}": {message(i)}')
     return values
-
-
-def _floats(cells, empty):
-    """(values, unparsed): the non-empty cells as floats (NaN where empty or not a number), in one vectorised
-    conversion unless a cell is not a number; then cell by cell, to find which."""
-    values = np.full(cells.shape, np.nan)
-    try:
-        values[~empty] = cells[~empty].astype(np.float64)
-        return values, np.zeros(cells.shape, bool)
-    except ValueError:
-        pass
-    unparsed = np.zeros(cells.shape, bool)
-    for i in np.flatnonzero(~empty):
-        try:
-            values[i] = float(cells[i])
-        except ValueError:
-            unparsed[i] = True
-    return values, unparsed
 
 
 def scene_columns(path, frame, header, rows) -> dict:
@@ -203,51 +175,34 @@ def _observation(path, frame, col, rows):
         bad = ~np.isnan(values) & ~ok
         if bad.any():
             i = int(np.argmax(bad))
-            _fail(path, f'row {_row_of(rows, i)}, column "{col}": {values[i]:g} {text}')
+            _fail(path, f'row {int(rows[i])}, column "{col}": {values[i]:g} {text}')
     if col + SIGMA_SUFFIX not in frame:
         return values, None
     sig = numeric_column(path, frame, col + SIGMA_SUFFIX, rows, required=False, positive=True)
     missing = ~np.isnan(values) & np.isnan(sig)
     if missing.any():
         i = int(np.argmax(missing))
-        _fail(path, f'row {_row_of(rows, i)}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
+        _fail(path, f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
     return values, sig
 
 
-def _decoded(path) -> str:
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-    except OSError as e:
-        raise DataError(f"{path}: cannot read: {e.strerror}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        _fail(path, f"not UTF-8 text ({e.reason} at byte {e.start})")
-    if not text.strip():
-        _fail(path, "the file is empty (expected a header row and at least one data row)")
-    return text
-
-
-def _columns(path, text, delimiter, header) -> tuple[dict, np.ndarray]:
-    """The data rows of an impacts CSV as columns of strings {name: (n,) str array}, and each one's row number
-    (its line; blank lines are skipped). DataError for a row with more or fewer cells than the header. Python's
-    csv module rather than pandas: an impacts file is small, and importing pandas took 0.27 s of every
-    ``viscoimpact fit``."""
-    rows, numbers = [], []
-    reader = csv.reader(io.StringIO(text), delimiter=delimiter, skipinitialspace=True)
-    next(reader)  # the header (read_header)
-    for cells in reader:
-        if not cells or (len(cells) == 1 and not cells[0].strip()):
-            continue
-        if len(cells) != len(header):
-            _fail(path, f"row {reader.line_num}: {len(cells)} cells, but the header has {len(header)} columns")
-        rows.append(cells)
-        numbers.append(reader.line_num)
-    if not rows:
+def _table(path) -> tuple[list, dict, np.ndarray]:
+    """The header, the columns of strings {name: (n,) str array} and each row's line number of an impacts CSV,
+    through the one reader (``fitting._csv``). A file of more than MAX_FIT_ROWS rows is refused: a fit holds
+    every row in memory."""
+    lines = count_rows(path)
+    if lines > MAX_FIT_ROWS:
+        _fail(path, f"{lines:,} rows: more than a fit takes ({MAX_FIT_ROWS:,}); fit a sample of the rows, or "
+                    "split the file (viscoimpact simulate streams files of any size)")
+    with Rows(path) as table:
+        if table.header is None:
+            _fail(path, "the file is empty (expected a header row and at least one data row)")
+        check_header(path, table.header, table.header_line)
+        parts = list(table.chunks(MAX_FIT_ROWS + 1))
+    if not parts:
         _fail(path, "no data rows (only a header)")
-    table = np.array(rows, dtype=str)
-    return {h: table[:, j] for j, h in enumerate(header)}, np.asarray(numbers)
+    rows, frame = parts[0]
+    return table.header, frame, rows
 
 
 def load_impacts(path) -> Impacts:
@@ -257,9 +212,7 @@ def load_impacts(path) -> Impacts:
     Raises ``DataError`` naming the file, the row ("row N", the header being row 1) and the column.
     """
     path = os.fspath(path)
-    text = _decoded(path)
-    delimiter, header = read_header(path, text.splitlines()[0])
-    frame, rows = _columns(path, text, delimiter, header)
+    header, frame, rows = _table(path)
     obs_cols = [c for c in OBSERVATIONS if c in frame]
     if not obs_cols:
         _fail(path, f"row 1: no observation column; expected at least one of {', '.join(OBSERVATIONS)}")

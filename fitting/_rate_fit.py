@@ -319,7 +319,8 @@ def _report(impacts, param, method, observables, data, at, code, steps, z, const
     residuals = {o: r[j] for j, o in enumerate(observables)}
     fixed = dict(param.fixed)
     ctx = Context(observables, tuple(n for n in fixed if n != "k_h" or fixed[n] != 1.0), (), method.approximate,
-                  method.stick_slip, "no-slip", rate_dependent=True)
+                  method.stick_slip, "no-slip", rate_dependent=True,
+                  shear_free=any(n.startswith(("G_", "eta_G", "tau_G", "alpha_G")) for n in param.free))
     goodness = _goodness.assess(residuals, dict(zip(observables, sigma_given)), rank,
                                 _goodness.covariates(impacts), approximate_method=method.approximate,
                                 invalid_rows=invalid, noise=method.relative_noise, context=ctx)

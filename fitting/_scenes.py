@@ -5,85 +5,57 @@ from __future__ import annotations
 
 import json
 import os
-import re
 
 import numpy as np
-import pandas as pd
 
-from ._data import DataError, read_header, scene_columns
+from ._csv import DataError, Rows
+from ._data import check_header, scene_columns
 
 MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "friction")
 
 
-def _sniff(path):
-    """The delimiter and header of a scenes CSV, from its first 64 KiB (``_data.read_header``)."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(65536)
-    except OSError as e:
-        raise DataError(f"{path}: cannot read: {e.strerror}") from None
-    text = head.decode("utf-8-sig", errors="replace")
-    if not text.strip():
-        raise DataError(f"{path}: the file is empty (expected a header row and at least one data row)")
-    return read_header(path, text.splitlines()[0])
-
-
 def iter_scenes(path, chunk_rows: int = 100_000):
-    """Yield (first_row, arrays) per chunk: arrays radius, mass, v_normal, v_tangential, spin [SI].
-
-    Rows are numbered as a spreadsheet shows them (header = row 1). Raises DataError with row and column."""
+    """Yield (line numbers, arrays) per chunk of at most ``chunk_rows`` rows: arrays radius, mass, v_normal,
+    v_tangential, spin [SI], validated; each row's line number as a spreadsheet shows it (header = row 1).
+    Through the one reader (``fitting._csv``): memory is bounded by the chunk. DataError with row and column."""
     path = os.fspath(path)
-    delimiter, header = _sniff(path)
-    first_row, any_rows = 2, False
-    for frame in _reader(path, delimiter, chunk_rows):
-        frame.columns = header
-        any_rows = True
-        yield first_row, scene_columns(path, frame, header, first_row)
-        first_row += len(frame)
+    with Rows(path) as table:
+        if table.header is None:
+            raise DataError(f"{path}: the file is empty (expected a header row and at least one data row)")
+        check_header(path, table.header, table.header_line)
+        any_rows = False
+        for lines, frame in table.chunks(chunk_rows):
+            any_rows = True
+            yield lines, scene_columns(path, frame, table.header, lines)
     if not any_rows:
         raise DataError(f"{path}: no data rows (only a header)")
 
 
-def _reader(path, delimiter, chunksize, skiprows=None):
-    """pandas' chunked reader of a scenes CSV, every cell a string (validated by ``scene_columns``); a row with
-    more cells than the header raises DataError naming it."""
-    reader = pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False, skipinitialspace=True,
-                         chunksize=chunksize, encoding="utf-8-sig", skiprows=skiprows)
-    try:
-        yield from reader
-    except pd.errors.ParserError as e:
-        found = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(e))
-        if found is None:
-            raise DataError(f"{path}: not a CSV table: {e}") from None
-        n, line, saw = found.groups()
-        raise DataError(f"{path}: row {line}: {saw} cells, but the header has {n} columns") from None
+EMPTY = ("radius", "mass", "v_normal", "v_tangential", "spin")
 
 
-def iter_scene_share(path, chunk_rows: int, processes, n_rows: int):
+def iter_scene_share(path, chunk_rows: int, processes):
     """``iter_scenes`` for process ``processes.index`` of ``processes.count``: one item per chunk of the CSV,
-    (the chunk's first row, this process's consecutive part of it: ``Processes.share``; empty past the end).
-    Only these rows are parsed; the skipped lines are only scanned for their ends. Every process yields the
+    (the chunk's line numbers of this process's part, that part: ``Processes.share``; empty past the end). Each
+    process reads every row (csv decides where rows end) but converts only its own. Every process yields the
     same number of items, which keeps the processes' collective steps in step."""
-    path = os.fspath(path)
-    delimiter, header = _sniff(path)
-    if n_rows <= 0:
-        raise DataError(f"{path}: no data rows (only a header)")
     total, per_process = processes.share(chunk_rows)
-    p = processes.index
-
-    def skip(line):
-        return line > 0 and ((line - 1) % total) // per_process != p
-
-    reader = _reader(path, delimiter, per_process, skiprows=skip)
-    empty = {k: np.zeros(0) for k in ("radius", "mass", "v_normal", "v_tangential", "spin")}
-    for k in range(-(-n_rows // total)):
-        chunk_first = 2 + k * total
-        frame = next(reader, None)
-        if frame is None:
-            yield chunk_first, empty
-            continue
-        frame.columns = header
-        yield chunk_first, scene_columns(path, frame, header, chunk_first + p * per_process)
+    lo, hi = processes.index * per_process, (processes.index + 1) * per_process
+    path = os.fspath(path)
+    with Rows(path) as table:
+        if table.header is None:
+            raise DataError(f"{path}: the file is empty (expected a header row and at least one data row)")
+        check_header(path, table.header, table.header_line)
+        any_rows = False
+        for lines, frame in table.chunks(total):
+            any_rows = True
+            part = {k: v[lo:hi] for k, v in frame.items()}
+            if not part[table.header[0]].size:
+                yield lines[lo:hi], {k: np.zeros(0) for k in EMPTY}
+                continue
+            yield lines[lo:hi], scene_columns(path, part, table.header, lines[lo:hi])
+    if not any_rows:
+        raise DataError(f"{path}: no data rows (only a header)")
 
 
 def _is_file(spec: str) -> bool:

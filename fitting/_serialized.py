@@ -13,15 +13,24 @@ tracing, and stores the executable, unless JAX's persistent cache answered that 
 fits are then sharded), or with static arguments that have no stable ``repr`` (a callable), it calls ``fn``
 itself. The key holds the jax and jaxlib versions and a digest of the package's own source files, so an
 edited package never runs a program stored by an older one.
+
+Nothing stored can run code that this installation did not write. Each file is sealed with an HMAC-SHA256 of
+its name and content under a key of this cache (``.key``, 32 random bytes, created 0600), and a file whose seal
+does not verify (damaged, foreign, or copied under another name) is never loaded. No file is read with pickle:
+an executable is stored as the bytes of its serialisation, and its argument and result structures come from
+the call and from the exported program beside it. The folder is 0700 and its files 0600, whatever the umask. A
+stored program that fails to load or to run is deleted and built again once, with a warning.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
+import hmac
 import os
 import pathlib
-import pickle
+import secrets
+import stat
 import warnings
 
 import jax
@@ -57,6 +66,65 @@ def enable(folder) -> None:
     """Store and load programs under ``folder``/programs (None: off)."""
     _state["folder"] = None if folder is None else os.path.join(folder, "programs")
     _state["loaded"] = {}
+    _state["key"] = None
+
+
+MAGIC = b"viscoimpact-sealed-1\n"
+
+
+def private_folder(folder) -> None:
+    """Create ``folder`` (and its parents) and make it 0700, whatever the umask."""
+    os.makedirs(folder, mode=0o700, exist_ok=True)
+    os.chmod(folder, 0o700)
+
+
+def _cache_key(folder) -> bytes | None:
+    """This cache's sealing key (``folder``/.key, 32 random bytes), created 0600 where missing; None where it
+    cannot be made or is not private to this user (then nothing is loaded or stored)."""
+    if _state.get("key") is not None:
+        return _state["key"]
+    path = os.path.join(folder, ".key")
+    try:
+        private_folder(folder)
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "wb") as f:
+                f.write(secrets.token_bytes(32))
+        except FileExistsError:
+            pass
+        st = os.lstat(path)
+        if not stat.S_ISREG(st.st_mode) or st.st_mode & 0o077 or st.st_uid != os.getuid():
+            raise OSError(f"{path} is not a private file of this user")
+        _state["key"] = pathlib.Path(path).read_bytes()
+    except OSError as e:
+        _warn_once(folder, f"cannot store compiled programs in {folder}: no private key there ({e}); this run "
+                           "neither loads nor stores them (VISCOIMPACT_CACHE_DIR picks another folder)")
+        return None
+    return _state["key"]
+
+
+def _seal(key: bytes, name: str, blob: bytes) -> bytes:
+    return MAGIC + hmac.new(key, name.encode() + b"\0" + blob, hashlib.sha256).digest() + blob
+
+
+def _unseal(key: bytes, name: str, data: bytes) -> bytes | None:
+    """The content of a sealed file, or None where its seal does not verify."""
+    if not data.startswith(MAGIC) or len(data) < len(MAGIC) + 32:
+        return None
+    mac, blob = data[len(MAGIC):len(MAGIC) + 32], data[len(MAGIC) + 32:]
+    good = hmac.new(key, name.encode() + b"\0" + blob, hashlib.sha256).digest()
+    return blob if hmac.compare_digest(mac, good) else None
+
+
+def _read_sealed(path) -> bytes | None:
+    """The verified content of the sealed file at ``path``; None where it is missing or does not verify."""
+    key = _cache_key(os.path.dirname(path))
+    if key is None or not os.path.exists(path):
+        return None
+    try:
+        return _unseal(key, os.path.basename(path), pathlib.Path(path).read_bytes())
+    except OSError:
+        return None
 
 
 def _source_digest() -> str:
@@ -111,9 +179,25 @@ def serialised(jitted, static_argnames):
             return jitted(*args, **kwargs)
         key = _key(f"{jitted.__module__}.{jitted.__qualname__}", args, dynamic, static)
         program = _state["loaded"].get(key) or _load_or_export(folder, key, jitted, args, static, dynamic)
-        return program(*args, **dynamic)
+        try:
+            return program(*args, **dynamic)
+        except Exception as e:  # a stored program that does not run: built again, once
+            _discard(folder, key, e)
+            return _load_or_export(folder, key, jitted, args, static, dynamic, stored=False)(*args, **dynamic)
 
     return call
+
+
+def _discard(folder, key, error) -> None:
+    """Delete the stored files of program ``key`` after it failed, with a warning."""
+    _state["loaded"].pop(key, None)
+    for ext in (".jax", ".xla"):
+        try:
+            os.unlink(os.path.join(folder, key + ext))
+        except OSError:
+            pass
+    warnings.warn(f"a stored program ({key}) failed to run ({type(error).__name__}: {str(error)[:200]}); it was "
+                  "deleted and is built again", ProgramStoreWarning, stacklevel=3)
 
 
 def _jax_jit(jitted):
@@ -121,23 +205,21 @@ def _jax_jit(jitted):
     return jitted.jitted() if hasattr(jitted, "jitted") else jitted
 
 
-def _load_or_export(folder, key, jitted, args, static, dynamic):
+def _load_or_export(folder, key, jitted, args, static, dynamic, stored=True):
     """The program for ``key``: its stored executable where one loads (``_load_executable``); else the stored
-    exported program (exported to ``folder`` first where missing), compiled and its executable stored; else
-    ``jitted`` itself (with the static arguments bound) where jax.export cannot store it (an effect, an
-    unregistered pytree)."""
+    exported program (exported to ``folder`` first where missing, or where ``stored`` is False), compiled and
+    its executable stored; else ``jitted`` itself (with the static arguments bound) where jax.export cannot
+    store it (an effect, an unregistered pytree) or the folder has no usable key."""
     path = os.path.join(folder, key)
+    if _cache_key(folder) is None:
+        _state["loaded"][key] = functools.partial(jitted, **static)
+        return _state["loaded"][key]
     executables = jax.default_backend() == "cpu"  # where loading them was tested (_load_executable)
-    compiled = _load_executable(path + ".xla") if executables else None
+    exported = _load_exported(path + ".jax") if stored else None
+    compiled = _load_executable(path + ".xla", exported, args, dynamic) if executables else None
     if compiled is not None:
         _state["loaded"][key] = compiled
         return compiled
-    exported = None
-    if os.path.exists(path + ".jax"):
-        try:
-            exported = jax.export.deserialize(bytearray(pathlib.Path(path + ".jax").read_bytes()))
-        except Exception:  # a truncated or foreign file: export it again
-            exported = None
     if exported is None:
         try:
             exported = jax.export.export(_jax_jit(jitted), disabled_checks=_UNGUARANTEED_CALLS)(
@@ -164,15 +246,31 @@ def _named_for_this_version(call):
     return stored
 
 
-def _load_executable(path):
-    """The compiled executable stored at ``path`` (``_compile_and_store``), or None where there is none or it
-    does not load: a damaged file, another jaxlib, or an XLA:CPU executable for CPU features this machine
-    lacks (XLA's loader refuses it)."""
-    if not os.path.exists(path) or not _lapack_ready():
+def _load_exported(path):
+    """The exported program stored (sealed) at ``path``, or None where there is none or it does not verify or
+    deserialise (a truncated or foreign file: it is exported again)."""
+    blob = _read_sealed(path)
+    if blob is None:
         return None
     try:
-        payload, in_tree, out_tree = pickle.loads(pathlib.Path(path).read_bytes())
-        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+        return jax.export.deserialize(bytearray(blob))
+    except Exception:
+        return None
+
+
+def _load_executable(path, exported, args, dynamic):
+    """The compiled executable stored (sealed) at ``path`` (``_compile_and_store``), for arguments of the
+    structure of (args, dynamic) and results of ``exported``'s, or None where there is none, no exported
+    program beside it, or it does not load: a damaged file, another jaxlib, or an XLA:CPU executable for CPU
+    features this machine lacks (XLA's loader refuses it)."""
+    if exported is None or not _lapack_ready():
+        return None
+    payload = _read_sealed(path)
+    if payload is None:
+        return None
+    try:
+        in_tree = jax.tree_util.tree_structure((tuple(args), dict(dynamic)))
+        return serialize_executable.deserialize_and_load(payload, in_tree, exported.out_tree)
     except Exception:
         return None
 
@@ -216,10 +314,12 @@ def _compile_and_store(program, args, dynamic, path):
     if hits:
         return compiled
     try:
-        blob = pickle.dumps(serialize_executable.serialize(compiled))
+        payload, in_tree, _ = serialize_executable.serialize(compiled)
     except Exception:
         return compiled
-    _store(path, blob)
+    if in_tree != jax.tree_util.tree_structure((tuple(args), dict(dynamic))):
+        return compiled  # a structure _load_executable would not rebuild: nothing stored
+    _store(path, payload)
     return compiled
 
 
@@ -228,18 +328,25 @@ class ProgramStoreWarning(UserWarning):
 
 
 def _store(path, blob: bytes) -> None:
-    """Write ``blob`` to ``path`` atomically, creating its folder. A folder that cannot be written (a read-only
-    or full disk, a path through a file) only costs the next run its stored programs: one warning per folder,
-    and the run goes on."""
+    """Write ``blob`` sealed (``_seal``) to ``path`` atomically, 0600, creating its folder 0700. A folder that
+    cannot be written (a read-only or full disk, a path through a file) only costs the next run its stored
+    programs: one warning per folder, and the run goes on."""
     from viscoimpact_jax._io import atomic_path
 
     folder = os.path.dirname(path)
+    key = _cache_key(folder)
+    if key is None:
+        return
     try:
-        os.makedirs(folder, exist_ok=True)
-        with atomic_path(path) as tmp:
-            pathlib.Path(tmp).write_bytes(blob)
+        private_folder(folder)
+        with atomic_path(path, mode=0o600) as tmp:
+            pathlib.Path(tmp).write_bytes(_seal(key, os.path.basename(path), blob))
     except OSError as e:
-        if folder not in _state["unwritable"]:
-            _state["unwritable"].add(folder)
-            warnings.warn(f"cannot store compiled programs in {folder} ({e}); this run goes on without storing "
-                          "them (VISCOIMPACT_CACHE_DIR picks another folder)", ProgramStoreWarning, stacklevel=2)
+        _warn_once(folder, f"cannot store compiled programs in {folder} ({e}); this run goes on without storing "
+                           "them (VISCOIMPACT_CACHE_DIR picks another folder)")
+
+
+def _warn_once(folder, text) -> None:
+    if folder not in _state["unwritable"]:
+        _state["unwritable"].add(folder)
+        warnings.warn(text, ProgramStoreWarning, stacklevel=3)

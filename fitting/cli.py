@@ -16,7 +16,7 @@ import argparse
 import os
 import sys
 
-from ._cli_common import EXIT_BAD_INPUT, EXIT_INADEQUATE, EXIT_OK, EXIT_PROCESS_LOST, UsageError
+from ._cli_common import EXIT_BAD_INPUT, EXIT_INADEQUATE, EXIT_OK, EXIT_PROCESS_LOST, UsageError, guard_files
 from ._cli_processes import ProcessGroupError
 from ._cli_common import method_from_name as _method
 
@@ -50,6 +50,11 @@ def _enable_compilation_cache() -> None:
     from . import _serialized
 
     path = compilation_cache_dir()
+    if path is not None:
+        try:
+            _serialized.private_folder(path)  # 0700: JAX's cache files beside the programs are the user's alone
+        except OSError:
+            pass  # JAX's cache warns for itself; the programs' store says why below
     _serialized.enable(path)  # the fit's programs, stored traced and lowered next to the cache (None: off)
     if path is None:
         return
@@ -140,6 +145,11 @@ def main(argv=None) -> int:
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        guard_files(args)
+    except UsageError as e:
+        print(f"viscoimpact: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     _enable_x64()
     _enable_compilation_cache()
     try:

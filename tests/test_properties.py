@@ -11,6 +11,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -129,3 +130,69 @@ def test_total_displacement_is_shear_plus_rolling(P, fracs):
     y, y_s, y_phi, valid = (np.asarray(a) for a in _traj(jnp.asarray(P), jnp.asarray(fracs)))
     scale = np.maximum(np.abs(y_s), np.abs(y_phi))
     assert np.all(np.abs(y - (y_s + y_phi)) <= 1e-12 * scale + 1e-300)  # Eq. (6); the floor: subnormals
+
+
+# --- extremes: never NaN or inf, never valid beyond what the arithmetic holds ---------------------------------
+
+EXTREME_FIELDS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "radius", "mass", "v_normal",
+                  "v_tangential", "spin")
+_extreme_run = {}
+
+
+def _extremes(dtype, method):
+    """jit(simulate) per (method, dtype), every float field of the Rebound."""
+    key = (type(method).__name__, dtype)
+    if key not in _extreme_run:
+        _extreme_run[key] = jax.jit(lambda m, s: vi.simulate(m, s, method=method, throw=False))
+    return _extreme_run[key]
+
+
+@settings(max_examples=6, deadline=None, derandomize=True, database=None)
+@given(st.lists(st.floats(-300.0, 300.0), min_size=11 * 24, max_size=11 * 24),
+       st.sampled_from(["closed_form", "similarity"]), st.sampled_from([np.float64, np.float32]))
+def test_log_uniform_extremes_are_never_nan_or_valid_beyond_range(exponents, method_name, dtype):
+    """24 scenes whose every field is 10^u, u log-uniform over -300-300 (the sign of v_tangential and spin
+    drawn too), through ClosedForm and Similarity, in float64 and float32: no output of any entry is NaN or
+    inf (friction_required may be +inf), and a valid entry has its fields within the precision's range
+    (``viscoimpact_jax._domain.RANGES``)."""
+    from viscoimpact_jax._domain import range_of
+
+    method = {"closed_form": vi.ClosedForm(), "similarity": vi.Similarity()}[method_name]
+    with np.errstate(over="ignore", under="ignore"):
+        u = np.asarray(exponents, float).reshape(24, 11)
+        values = (10.0 ** u) * np.where(np.arange(11) >= 9, np.sign(np.sin(7 * u)), 1.0)
+        values = values.astype(dtype)  # overflow to inf, underflow to 0: edges the domain must flag too
+    fields = dict(zip(EXTREME_FIELDS, (jnp.asarray(values[:, i]) for i in range(11))))
+    material = vi.Material(*(fields[k] for k in EXTREME_FIELDS[:6]))
+    scene = vi.Scene(*(fields[k] for k in EXTREME_FIELDS[6:]))
+    r = _extremes(dtype, method)(material, scene)
+    for f in r.__dataclass_fields__:
+        v = np.asarray(getattr(r, f))
+        if v.dtype.kind == "f":
+            ok = np.isfinite(v) | ((f == "friction_required") & (v == np.inf))
+            assert ok.all(), (f, method_name, dtype, v[~ok][:3])
+    valid = np.asarray(r.valid)
+    lo, hi = range_of(dtype)
+    positive = values[:, [0, 2, 4, 6, 7, 8]]
+    assert np.all((positive[valid] >= lo) & (positive[valid] <= hi))
+    assert np.all(np.abs(values[valid]) <= hi)
+    assert np.all(np.asarray(r.status)[~valid] != 0)
+
+
+def test_the_cases_that_gave_nan_with_valid_true():
+    """The hostile inputs of the review: a normal speed of 1e-300 (main: valid with NaN tangential outputs),
+    k_p = 1e300 (the CLI wrote NaN rows with valid = 1), v_normal = 1e300 (inf and NaN fillers): each entry is
+    invalid with a status, every output finite, and an eager call names the value and the range."""
+    m = vi.Material(2e6, 4e5, 2e6 / 3, 1e5, 1.4)
+    cases = [(m, vi.Scene(0.005, 0.004, 1e-300, 1.0, 0.0)), (m, vi.Scene(0.005, 0.004, 1e300, 1.0, 0.0)),
+             (vi.Material(2e6, 4e5, 2e6 / 3, 1e5, 1e300), vi.Scene(0.005, 0.004, 1.0, 1.0, 0.0))]
+    for method in (vi.ClosedForm(), vi.Similarity()):
+        for material, scene in cases:
+            r = vi.simulate(material, scene, method=method, throw=False)
+            assert not bool(r.valid) and int(r.status) == vi.Status.OUT_OF_RANGE
+            assert all(np.isfinite(float(getattr(r, o))) for o in OUTPUTS)
+            with pytest.raises(vi.DomainError, match="lies beyond the range 1e-150-1e\\+150"):
+                vi.simulate(material, scene, method=method)
+    with pytest.raises(TypeError, match="float16 inputs are not supported"):
+        vi.simulate(vi.Material(*(jnp.float16(x) for x in (2e6, 4e5, 6e5, 1e5, 1.4, 1.0))),
+                    vi.Scene(*(jnp.float16(x) for x in (0.005, 0.004, 1.0, 1.0, 0.0))))

@@ -146,9 +146,20 @@ def test_comparison_calls_close_models_indistinguishable_and_picks_a_plausible_o
 
 
 def test_a_rate_fit_with_k_p_fixed_never_asks_to_fix_k_p(drops):
-    res = fitting.fit_rate_model(drops, vi.FractionalZener, fix={"k_p": 1.0}, tie_poisson=0.5)
-    assert not any("k_p" in n and "fix" in n for n in res.notes), res.notes
-    assert not any("contact_time_s fixes" in t for t in res.goodness.suggestions)
+    """Restitution only (the contact times left out): the fractional Zener model's four parameters are not all
+    determined. The note asks for a prior or a fix of those that are free and for the contact times the file
+    lacks; main asked to "fix one (k_p, ...)" with k_p fixed. With the contact times it never asks for them."""
+    bare = fitting.Impacts.from_arrays(drops.radius, drops.mass, drops.v_normal,
+                                       restitution=drops.observed["restitution"],
+                                       sigma={"restitution": drops.sigma["restitution"]})
+    res = fitting.fit_rate_model(bare, vi.FractionalZener, fix={"k_p": 1.0}, tie_poisson=0.5)
+    rank_note = [n for n in res.notes if n.startswith("the data determine only")]
+    assert rank_note, res.notes
+    named = rank_note[0].split("one of ")[1].split(", or add")[0]  # the parameters it offers to fix
+    assert "k_p" not in named and "alpha_E" in named and "contact_time_s fixes" in rank_note[0], rank_note
+    assert "v_tangential_exit_mps" not in rank_note[0]  # no shear parameter is free (tie_poisson)
+    timed = fitting.fit_rate_model(drops, vi.FractionalZener, fix={"k_p": 1.0}, tie_poisson=0.5)
+    assert not any("contact_time_s fixes" in n for n in timed.notes), timed.notes
 
 
 def test_rate_fits_plot_and_bootstrap(tmp_path, monkeypatch, capsys, drops):

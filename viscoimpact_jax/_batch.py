@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _distributed
+from . import _distributed, _domain
 from ._material import MATERIAL_FIELDS, Material
 from ._scene import SCENE_FIELDS, Scene
 from ._sensitivity import check_outputs, needs_tangential
@@ -28,9 +28,7 @@ def _kernel(material, scene, *, outputs, method, tangential, n_dev=1, block=None
 
     def run(mat, sc):
         r = method.simulate(mat, sc, tangential)
-        out = {o: getattr(r, o) for o in outputs}
-        out["valid"], out["status"] = r.valid, r.status
-        return out
+        return _domain.finite_outputs({o: getattr(r, o) for o in outputs}, r.valid, r.status)
 
     leaves = jax.tree_util.tree_leaves((material, scene))
     size = max(int(np.prod(v.shape)) for v in leaves)

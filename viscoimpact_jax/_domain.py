@@ -7,6 +7,7 @@ evaluated (so their outputs are finite filler values and their gradients are zer
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import warnings
@@ -37,6 +38,13 @@ _REFERENCE = {
 
 SMALL_DEFORMATION_LIMIT = 0.1  # x_m / R above which the paper's small-deformation premise is stretched
 
+# The magnitudes within which the model's arithmetic stays finite in each precision (powers up to V0x^2 and
+# quotients of several fields): every positive field, and |v_tangential|, |spin|, k_h, E'', G'' and a finite
+# friction, at most RANGES[dtype][1], and the positive fields at least RANGES[dtype][0]. Beyond them the entry
+# is Status.OUT_OF_RANGE; a result that overflows inside them is Status.NONFINITE_RESULT (``finite_or_flagged``).
+RANGES = {"float64": (1e-150, 1e150), "float32": (1e-30, 1e30)}
+UNSUPPORTED_DTYPES = ("float16", "bfloat16")
+
 
 def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
     """Cast every field to one floating dtype (the promotion of the inputs; Python floats are weak)."""
@@ -45,6 +53,9 @@ def as_arrays(material: Material, scene: Scene) -> tuple[Material, Scene]:
     dtype = jnp.result_type(*leaves, 1.0)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
+    if jnp.dtype(dtype).name in UNSUPPORTED_DTYPES:
+        raise TypeError(f"{jnp.dtype(dtype).name} inputs are not supported: the model's arithmetic overflows in "
+                        "them (V0x^2 and the moduli alone leave float16's range); use float32 or float64")
     def cast(v):
         return jnp.asarray(v, dtype=dtype)
     return jax.tree_util.tree_map(cast, material), jax.tree_util.tree_map(cast, scene)
@@ -63,11 +74,17 @@ def input_status(material: Material, scene: Scene):
             m.E_loss >= 0, m.G_loss >= 0, m.k_h >= 0, ~(mu < 0),
         ],
     )
+    lo, hi = range_of(jnp.result_type(m.E_storage, s.v_normal))
+    bounded = [m.E_storage, m.G_storage, m.k_p, s.radius, s.mass, s.v_normal, m.E_loss, m.G_loss, m.k_h,
+               jnp.abs(s.v_tangential), jnp.abs(s.spin), jnp.where(mu < jnp.inf, mu, 0.0)]
+    in_range = functools.reduce(jnp.logical_and, [v <= hi for v in bounded]) & functools.reduce(
+        jnp.logical_and, [v >= lo for v in (m.E_storage, m.G_storage, m.k_p, s.radius, s.mass, s.v_normal)])
     # Compare through the quotient so that the status agrees with ``Material.tan_E`` exactly.
     tan_E_ok = 3.0 * (m.E_loss / jnp.where(m.E_storage > 0, m.E_storage, 1.0)) < 1.0  # Eq. (79)
     tan_G_ok = m.G_loss / jnp.where(m.G_storage > 0, m.G_storage, 1.0) < 1.0  # Eq. (83)
     status = jnp.where(~tan_G_ok, int(Status.TAN_G_OUT_OF_DOMAIN), int(Status.SUCCESSFUL))
     status = jnp.where(~tan_E_ok, int(Status.TAN_E_OUT_OF_DOMAIN), status)
+    status = jnp.where(~in_range, int(Status.OUT_OF_RANGE), status)
     status = jnp.where(~positive, int(Status.NONPOSITIVE_INPUT), status)
     status = jnp.where(~finite, int(Status.NONFINITE_INPUT), status)
     return status.astype(jnp.int32)
@@ -75,6 +92,38 @@ def input_status(material: Material, scene: Scene):
 
 _POSITIVE_FIELDS = ("E_storage", "G_storage", "k_p", "radius", "mass", "v_normal")
 _NONNEGATIVE_FIELDS = ("E_loss", "G_loss", "k_h")
+
+
+def range_of(dtype) -> tuple[float, float]:
+    """RANGES of a floating dtype (float64's for any wider one)."""
+    return RANGES["float32"] if jnp.dtype(dtype).itemsize <= 4 else RANGES["float64"]
+
+
+def finite_outputs(out: dict, valid, status) -> dict:
+    """``out`` (name -> values) with "valid" and "status": an entry with a non-finite value is
+    Status.NONFINITE_RESULT and invalid, and every non-finite value 0 (``finite_or_flagged``, for the outputs a
+    batch keeps). friction_required may be +inf."""
+    fine = {k: jnp.isfinite(v) | ((k == "friction_required") & (v == jnp.inf)) for k, v in out.items()}
+    ok = functools.reduce(jnp.logical_and, fine.values(), jnp.ones_like(valid))
+    cleaned = {k: jnp.where(fine[k], v, jnp.zeros_like(v)) for k, v in out.items()}
+    cleaned["valid"] = valid & ok
+    cleaned["status"] = jnp.where(ok | (status != 0), status, int(Status.NONFINITE_RESULT)).astype(status.dtype)
+    return cleaned
+
+
+def finite_or_flagged(result):
+    """``result`` (a ``Rebound``) with every entry whose outputs are not all finite flagged
+    Status.NONFINITE_RESULT (invalid), and every non-finite float value 0: neither NaN nor inf is ever valid or
+    a filler. friction_required may be +inf (F_n vanishing before F_t)."""
+    fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(result)}
+    floats = {k: v for k, v in fields.items() if jnp.issubdtype(jnp.result_type(v), jnp.floating)}
+    ok = functools.reduce(jnp.logical_and, [jnp.isfinite(v) | ((k == "friction_required") & (v == jnp.inf))
+                                            for k, v in floats.items()])
+    out = {k: jnp.where(jnp.isfinite(v) | ((k == "friction_required") & (v == jnp.inf)), v, jnp.zeros_like(v))
+           for k, v in floats.items()}
+    status = jnp.where(ok | (fields["status"] != 0), fields["status"], int(Status.NONFINITE_RESULT))
+    return dataclasses.replace(result, **out, status=status.astype(fields["status"].dtype),
+                               valid=fields["valid"] & ok)
 
 
 def sanitize(material: Material, scene: Scene) -> tuple[Material, Scene]:
@@ -88,11 +137,12 @@ def sanitize(material: Material, scene: Scene) -> tuple[Material, Scene]:
     """
 
     def clean(name, v):
-        if name == "friction":  # +inf (no slip) is valid; NaN or negative becomes +inf
-            return jnp.where(v >= 0, v, jnp.asarray(math.inf, dtype=v.dtype))
-        finite = jnp.isfinite(v)
+        lo, hi = range_of(v.dtype)
+        if name == "friction":  # +inf (no slip) is valid; NaN, negative or beyond the range becomes +inf
+            return jnp.where((v >= 0) & ((v <= hi) | (v == jnp.inf)), v, jnp.asarray(math.inf, dtype=v.dtype))
+        finite = jnp.isfinite(v) & (jnp.abs(v) <= hi)
         if name in _POSITIVE_FIELDS:
-            return jnp.where(finite & (v > 0), v, jnp.asarray(_REFERENCE[name], dtype=v.dtype))
+            return jnp.where(finite & (v >= lo), v, jnp.asarray(_REFERENCE[name], dtype=v.dtype))
         if name in _NONNEGATIVE_FIELDS:
             return jnp.where(finite & (v >= 0), v, jnp.zeros_like(v))
         return jnp.where(finite, v, jnp.zeros_like(v))
@@ -167,6 +217,17 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
         if get(material, "G_loss") == 0 and np.isfinite(get(material, "friction")):
             raise DomainError(f"G_loss = 0{where} must be > 0 with a finite friction: the stick-slip law of "
                               f"Numerical needs shear damping (docs/model.md, 'Sliding'){suffix}")
+    if code == Status.OUT_OF_RANGE:
+        lo, hi = range_of(np.asarray(get(material, "E_storage")).dtype)
+        for obj, names in ((material, MATERIAL_FIELDS), (scene, SCENE_FIELDS)):
+            for name in names:
+                v = get(obj, name)
+                if name == "friction" and v == math.inf:
+                    continue
+                low = lo if name in _POSITIVE_FIELDS else 0.0
+                if not low <= abs(v) <= hi:
+                    raise DomainError(f"{name} = {v:g}{where} lies beyond the range {low:g}-{hi:g} in which the "
+                                      f"model's arithmetic stays finite in {np.asarray(v).dtype}{suffix}")
     if code == Status.TAN_E_OUT_OF_DOMAIN:
         tan = get(material, "E_loss") / get(material, "E_storage")
         raise DomainError(

@@ -15,22 +15,47 @@ def _umask() -> int:
 
 
 @contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path in the target's folder; on success it replaces ``path`` atomically. The file
-    gets the permissions a plain ``open`` would give it (0o666 less the umask), not mkstemp's 0o600."""
+def atomic_path(path, mode=None):
+    """Yield a temporary path in the target's folder; on success it is flushed to disk (fsync) and replaces
+    ``path`` atomically, and the folder's entry is synced too. The file gets the permissions a plain ``open``
+    would give it (0o666 less the umask), not mkstemp's 0o600, unless ``mode`` names them."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     base, ext = os.path.splitext(os.path.basename(path))
     fd, tmp = tempfile.mkstemp(prefix=f".{base}.", suffix=f".tmp{ext}", dir=folder)
-    os.fchmod(fd, 0o666 & ~_umask())
+    os.fchmod(fd, (0o666 & ~_umask()) if mode is None else mode)
     os.close(fd)
     try:
         yield tmp
+        _fsync_path(tmp)
         os.replace(tmp, path)
+        _fsync_folder(folder)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _fsync_path(path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_folder(folder) -> None:
+    """Sync a folder's entries (the rename of a replaced file); a file system that cannot is left as it is."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 @contextlib.contextmanager
@@ -51,6 +76,7 @@ def atomic_file(path, encoding="utf-8"):
     with open(fd, "w", encoding=encoding, newline="") as f:
         yield f
         f.flush()
+        os.fsync(fd)
         name = os.path.join(folder, f".{os.path.basename(path)}.{os.getpid()}.{id(f):x}.tmp")
         _link_unnamed(fd, name)
         try:
@@ -59,6 +85,7 @@ def atomic_file(path, encoding="utf-8"):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(name)
             raise
+        _fsync_folder(folder)
 
 
 def _link_unnamed(fd: int, name: str) -> None:

@@ -23,6 +23,8 @@ class Status(enum.IntEnum):
     INACCURATE = 9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
     SLIDING = 10  # a no-slip method with friction < friction_required: the contact slides, use Numerical()
     LARGE_DEFORMATION = 11  # x_m / R above a fit's max_deformation (set by the fit, never by simulate)
+    OUT_OF_RANGE = 12  # an input beyond the range in which the arithmetic stays finite (_domain.RANGES)
+    NONFINITE_RESULT = 13  # the arithmetic overflowed or underflowed to a NaN or inf: flagged, filled with 0
 
     @property
     def message(self) -> str:
@@ -45,11 +47,15 @@ _MESSAGES = {
                      "not model; use Numerical(), which integrates the stick-slip motion"),
     Status.LARGE_DEFORMATION: ("max_compression / radius exceeds the fit's max_deformation (0.1 by default: the "
                                "paper's small-deformation premise)"),
+    Status.OUT_OF_RANGE: ("an input lies beyond the range in which the arithmetic stays finite: positive fields "
+                          "within 1e-150-1e150 (float64) or 1e-30-1e30 (float32)"),
+    Status.NONFINITE_RESULT: "the arithmetic of this entry overflowed to NaN or inf; its outputs are 0, flagged",
 }
 
 
 # statuses set by a solver, not by the validity domain
-SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE, Status.SLIDING)
+SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE, Status.SLIDING,
+                   Status.NONFINITE_RESULT)
 
 
 def _pytree(cls):

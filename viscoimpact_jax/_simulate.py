@@ -57,11 +57,12 @@ def _rebound(material, scene, method, tangential: bool) -> Rebound:
     frequency of Eq. (78) first. Returns the ``Rebound`` and the rate model's ``Material`` there (None for a
     constant ``Material``)."""
     if not material.rate_dependent:
-        return method.simulate(material, scene, tangential), None
+        return _domain.finite_or_flagged(method.simulate(material, scene, tangential)), None
     omega = impact_frequency(material, scene)
     at_omega = material.at(omega)
     result = method.simulate(at_omega, scene, tangential)
-    return dataclasses.replace(result, omega_eval=jnp.broadcast_to(omega, result.omega_x.shape)), at_omega
+    result = dataclasses.replace(result, omega_eval=jnp.broadcast_to(omega, result.omega_x.shape))
+    return _domain.finite_or_flagged(result), at_omega
 
 
 def _raise_if_sliding(material, result: Rebound, method) -> None:
