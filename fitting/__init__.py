@@ -3,6 +3,7 @@
 from ._bootstrap import Intervals as Intervals
 from ._bootstrap import bootstrap as bootstrap
 from ._data import DataError as DataError
+from ._errors import FitInputError as FitInputError
 from ._data import Impacts as Impacts
 from ._data import UnknownColumnWarning as UnknownColumnWarning
 from ._data import load_impacts as load_impacts

@@ -27,6 +27,7 @@ import threadpoolctl
 
 from viscoimpact_jax import _distributed
 
+from ._errors import FitInputError
 from . import _lm, _taylor_start
 from ._programs import _parameters_jit, _residuals_at, evaluate_each
 from ._solvers import RESULTS, LevenbergMarquardt, _lm_solution
@@ -402,9 +403,9 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     from ._fit import _Problem, fit
 
     if kind not in ("cases", "residuals"):
-        raise ValueError(f"kind must be 'cases' or 'residuals', got {kind!r}")
+        raise FitInputError(f"kind must be 'cases' or 'residuals', got {kind!r}")
     if n < 2:
-        raise ValueError(f"n = {n} must be >= 2")
+        raise FitInputError(f"n = {n} must be >= 2")
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
     fitted_friction_unsupported(res, "bootstrap")
     method = res.method

@@ -107,10 +107,15 @@ def cmd_simulate(args) -> int:
     from . import _cli_processes
     from ._cli_common import EXIT_INADEQUATE, EXIT_OK, UsageError
 
-    processes = _cli_processes.start(args)
-    material, method = material_and_method(args)
-    outputs = _outputs(args.outputs)
     from ._csv import count_rows
+
+    for name in ("chunk_rows", "chunk_size"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    outputs = _outputs(args.outputs)
+    processes = _cli_processes.start(args)  # before any JAX computation
+    material, method = material_and_method(args)
 
     start, expected = time.perf_counter(), count_rows(args.csv)
     invalid = _InvalidRows()

@@ -27,8 +27,13 @@ def cmd_fit(args) -> int:
 
     check_options(args)
     limits = constraint_options(args)  # bad values are refused before the file is read
-    impacts = load_impacts(args.csv)
+    fix = _parse_fix(args.fix)
     method = _method(args.method)
+    if args.material_model == "constant":  # a rate model's parameterisation checks its own fix
+        from ._transforms import Parameterisation
+
+        Parameterisation.build(fix, args.tie_poisson, args.fit_friction)  # FitInputError: exit 2
+    impacts = load_impacts(args.csv)
     if args.bootstrap:
         check_bootstrap_rows(impacts, args)
     if args.material_model != "constant":
@@ -50,7 +55,7 @@ def cmd_fit(args) -> int:
           file=sys.stderr)
     with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
         warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
-        result = fit(impacts, method=method, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson,
+        result = fit(impacts, method=method, fix=fix, tie_poisson=args.tie_poisson,
                      fit_friction=args.fit_friction, n_starts=args.starts or 1, max_steps=args.max_steps or 500,
                      optimizer=optimizers[args.optimizer or "lm"], progress=progress if not args.quiet else None,
                      drop_unreachable=args.drop_unreachable, **limits)

@@ -68,8 +68,22 @@ def start(args) -> Processes:
         raise UsageError(f"--num-processes and --process-id take integers: {e}") from None
     if n is not None and not (n >= 1 and i is not None and 0 <= i < n):
         raise UsageError(f"--process-id must lie in [0, {n - 1}] for --num-processes {n}, got {i}")
+    coordinator = explicit["coordinator"]
+    if coordinator is not None:
+        check_coordinator(coordinator)
+    if not args.heartbeat_timeout >= 1:
+        raise UsageError(f"--heartbeat-timeout must be >= 1 s, got {args.heartbeat_timeout}")
     _distributed.initialize(explicit["coordinator"], n, i, heartbeat_timeout_s=args.heartbeat_timeout)
     return Processes(jax.process_index(), jax.process_count())
+
+
+def check_coordinator(text: str) -> None:
+    """UsageError unless ``text`` is HOST:PORT with a port in 1-65535 (an IPv6 host in brackets)."""
+    from ._cli_common import UsageError
+
+    host, sep, port = str(text).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535 or any(c.isspace() for c in host):
+        raise UsageError(f"--coordinator must be HOST:PORT (a port in 1-65535), got {text!r}")
 
 
 def lost_process(error: BaseException, processes: Processes) -> ProcessGroupError | None:

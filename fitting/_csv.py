@@ -23,6 +23,7 @@ MAX_FIT_ROWS = 1_000_000  # rows of one fit: beyond, `fit` refuses the file (sim
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
 _NUMBER_CHARS = re.compile(r"[0-9eE+\-. \t]*", re.ASCII)
 _LINE_END = re.compile(r"\r\n|\r|\n")
+_NOT_TEXT = re.compile("[\x00\udc80-\udcff]")
 
 
 class DataError(ValueError):
@@ -62,7 +63,9 @@ class Rows:
     def __init__(self, path):
         self.path = os.fspath(path)
         self.delimiter, self.header_line = sniff(self.path)
-        self._file = open(self.path, encoding="utf-8-sig", newline="", errors="strict")
+        # undecodable bytes become lone surrogates, named with their row by ``_check_text`` (a decoder reads
+        # ahead, so its own error would name a later row)
+        self._file = open(self.path, encoding="utf-8-sig", newline="", errors="surrogateescape")
         self._reader = csv.reader(self._file, delimiter=self.delimiter, skipinitialspace=True)
         self.header = None
         for _, cells in self._rows():
@@ -84,12 +87,18 @@ class Rows:
                 cells = next(self._reader)
             except StopIteration:
                 return
-            except UnicodeDecodeError as e:
-                _fail(self.path, f"row {self._reader.line_num + 1}: not UTF-8 text ({e.reason})")
             except csv.Error as e:
-                _fail(self.path, f"row {self._reader.line_num + 1}: not a CSV row ({e})")
+                _fail(self.path, f"row {self._reader.line_num}: not a CSV row ({e})")
             if cells and any(c.strip() for c in cells):
+                self._check_text(self._reader.line_num, cells)
                 yield self._reader.line_num, cells
+
+    def _check_text(self, line, cells) -> None:
+        """DataError for a row with bytes that are not UTF-8 (lone surrogates here) or a NUL character."""
+        found = _NOT_TEXT.search("".join(cells))
+        if found:
+            what = "a NUL character" if found.group() == "\x00" else "bytes that are not UTF-8 text"
+            _fail(self.path, f"row {line}: {what}")
 
     def __iter__(self):
         n = len(self.header)

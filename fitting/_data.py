@@ -19,6 +19,7 @@ OBSERVATIONS = {
     "spin_exit_radps": "spin_exit",
 }
 SIGMA_SUFFIX = "_sigma"
+SIGMA_RTOL_MIN = 1e-12  # a sigma below this fraction of its value is no measurement (its residuals overflow)
 # The CSV schema, column -> unit: one table for impacts and scenes. docs/csv.md describes each column and is
 # tested against it (tests/test_data.py); each observation may also have a column <observation>_sigma.
 SCHEMA = {
@@ -183,6 +184,11 @@ def _observation(path, frame, col, rows):
     if missing.any():
         i = int(np.argmax(missing))
         _fail(path, f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
+    exact = ~np.isnan(values) & (sig < SIGMA_RTOL_MIN * np.abs(values))
+    if exact.any():
+        i = int(np.argmax(exact))
+        _fail(path, f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": {sig[i]:g} is below {SIGMA_RTOL_MIN:g} '
+                    f'of the value {values[i]:g}: no measurement is that exact')
     return values, sig
 
 

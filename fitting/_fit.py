@@ -17,6 +17,7 @@ from viscoimpact_jax import _distributed
 from viscoimpact_jax._factored import scene_factors
 from viscoimpact_jax._scene import SCENE_FIELDS
 
+from ._errors import FitInputError
 from . import _covariance, _goodness
 from ._data import Impacts
 from ._globalization import Globalization, candidates, rank_candidates
@@ -154,7 +155,7 @@ def _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints):
     from ._rate_fit import constant_fix, fit_from_constant  # _rate_fit builds on this module
 
     if constraints.priors:
-        raise ValueError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
+        raise FitInputError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
     base = fit(impacts, method=method, fix=constant_fix(fix), tie_poisson=tie_poisson,
                bounds={"k_p": constraints.k_p_bounds}, max_deformation=constraints.max_deformation)
     return fit_from_constant(impacts, model, base, method=method, fix=fix, tie_poisson=tie_poisson, init=init,
@@ -166,7 +167,7 @@ def _constraints(bounds, max_deformation, priors, hold) -> Constraints:
     bounds = dict(bounds or {})
     unknown = set(bounds) - {"k_p"}
     if unknown:
-        raise ValueError(f"bounds apply to k_p only, got {sorted(unknown)}; a modulus known from elsewhere takes "
+        raise FitInputError(f"bounds apply to k_p only, got {sorted(unknown)}; a modulus known from elsewhere takes "
                          "a prior (priors=) or a fix (fix=)")
     return Constraints(bounds.get("k_p", K_P_BOUNDS), max_deformation, priors or {}, hold)
 
@@ -249,12 +250,14 @@ def _cell_weights(problem, at) -> np.ndarray:
 
 
 def _kept_rows(impacts, unreachable, drop_unreachable) -> np.ndarray:
-    """The indices of the rows to fit: all, or all but the unreachable ones with ``drop_unreachable``."""
+    """The indices of the rows to fit: all, or all but the unreachable ones with ``drop_unreachable``; never the
+    rows beyond the arithmetic's range (status OUT_OF_RANGE: the model gives them no value)."""
     kept = np.arange(impacts.n_rows)
-    if unreachable and drop_unreachable:
-        kept = np.setdiff1d(kept, [u.index for u in unreachable])
+    dropped = [u.index for u in unreachable if drop_unreachable or u.status == "OUT_OF_RANGE"]
+    if dropped:
+        kept = np.setdiff1d(kept, dropped)
         if kept.size == 0:
-            raise ValueError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
+            raise FitInputError("every row is unreachable by the method (see unreachable_rows); nothing to fit")
     return kept
 
 
@@ -306,13 +309,13 @@ class _Problem:
         priors = as_priors(c.priors, fix, c.k_p_bounds)
         observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
         if not observables:
-            raise ValueError("no observed values to fit")
+            raise FitInputError("no observed values to fit")
         data = pack_data(impacts, observables)
         if isinstance(init, vi.Material):
             init = {n: float(getattr(init, n)) for n in PARAMETERS}
         unknown = set(init or {}) - set(PARAMETERS)
         if unknown:
-            raise ValueError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
+            raise FitInputError(f"unknown init keys {sorted(unknown)}; use {', '.join(PARAMETERS)}")
         start = ({} if set(init or {}) >= set(PARAMETERS[:5])
                  else default_initial(impacts, {**{n: p.value for n, p in priors.items()}, **param.fixed_dict},
                                       tie_poisson, c.deformation_limit))
@@ -327,7 +330,7 @@ class _Problem:
         used = (_dependent_slots(np.asarray([slots[s] for s in param.free], data["obs"].dtype), base, data,
                                  observables, param) if check_dependence else list(param.free))
         if not used:
-            raise ValueError("no free parameter affects the observed columns")
+            raise FitInputError("no free parameter affects the observed columns")
         structural_zero = tuple(_covariance.SLOT_PARAMETER[s] for s in param.free if s not in used)
         param_used = param.with_free(used)
         z0 = np.asarray([slots[s] for s in param_used.free], data["obs"].dtype)
@@ -348,9 +351,11 @@ def _dependent_slots(z, base, data, observables, param) -> list:
     unlimited = dict(base, max_deformation=np.asarray(math.inf, z.dtype))
     check = functools.partial(_slot_dependence, z, unlimited, data, observables=observables, method=vi.ClosedForm(),
                               param=param)
-    dependence = np.asarray(check(rows=DEPENDENCE_ROWS))  # the first rows settle it when every slot matters
-    if not dependence.all():
-        dependence = np.asarray(check())
+    dependence, _ = (np.asarray(a) for a in check(rows=DEPENDENCE_ROWS))  # the first rows settle it when
+    if not dependence.all():  # every slot matters
+        dependence, any_valid = (np.asarray(a) for a in check())
+        if not dependence.any() and not any_valid:  # every row invalid at the start: the fit says so at its end
+            return list(param.free)
     # the closed form has no Coulomb limit: a fitted friction is kept (fit() admits it with Numerical only)
     return [s for s, d in zip(param.free, dependence) if d or s == "log_friction"]
 
@@ -638,10 +643,10 @@ def _check_friction(fix, method, fit_friction=False) -> None:
     """A finite fixed friction, or a fitted one, is a Coulomb limit, which only a stick-slip method integrates."""
     mu = dict(fix or {}).get("friction", math.inf)
     if fit_friction and not method.stick_slip:
-        raise ValueError(f"fit_friction needs method=Numerical() (--method numerical): {type(method).__name__} is a "
+        raise FitInputError(f"fit_friction needs method=Numerical() (--method numerical): {type(method).__name__} is a "
                          "no-slip method, on which friction has no effect")
     if mu != math.inf and not method.stick_slip:
-        raise ValueError(
+        raise FitInputError(
             f"friction = {mu:g} is a Coulomb limit, which only Numerical() integrates: use method=Numerical() "
             f"(--method numerical). {type(method).__name__} is a no-slip method: it fits friction = inf and reports "
             "friction_required, the smallest mu at which its solution does not slide (FitResult.slip_check)")

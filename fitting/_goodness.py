@@ -199,17 +199,19 @@ def _line_trend(observable, covariate, x, y, with_sigma, rho, noise) -> Trend:
     from scipy.special import fdtrc
 
     n = y.size
-    u = x - x.mean()
-    slope = float(np.sum(u * (y - y.mean())) / np.sum(u * u))
-    drop = slope**2 * float(np.sum(u * u))  # chi^2(constant) - chi^2(line) at unit variance
-    change = slope * float(np.ptp(x))  # the line's change across the range, in y's units
-    if with_sigma:
-        p, scale = chi2_sf(drop, 1.0), 1.0
-    else:
-        rest = float(np.sum((y - y.mean() - slope * u) ** 2)) / max(n - 2, 1)
-        scale = math.sqrt(max(rest, 1e-300))
-        p = float(fdtrc(1.0, max(n - 2, 1), drop / max(rest, 1e-300)))
-    effect = change / scale
+    with np.errstate(all="ignore"):  # residuals of 1e200 sigma overflow to inf: a trend of p = 0, not an error
+        u = x - x.mean()
+        slope = np.float64(np.sum(u * (y - y.mean())) / np.sum(u * u))
+        drop = float(slope**2 * np.sum(u * u))  # chi^2(constant) - chi^2(line) at unit variance
+        change = float(slope * np.ptp(x))  # the line's change across the range, in y's units
+        if with_sigma:
+            p, scale = chi2_sf(drop, 1.0) if math.isfinite(drop) else 0.0, 1.0
+        else:
+            rest = float(np.sum((y - y.mean() - slope * u) ** 2)) / max(n - 2, 1)
+            scale = math.sqrt(max(rest, 1e-300)) if math.isfinite(rest) else math.inf
+            p = float(fdtrc(1.0, max(n - 2, 1), drop / max(rest, 1e-300))) if math.isfinite(drop) else 0.0
+        effect = float(np.float64(change) / scale)
+    effect = effect if math.isfinite(effect) else math.copysign(math.inf, change)
     material = abs(effect) > TREND_EFFECT and abs(change) > NOISE_FACTOR * max(noise, float(np.finfo(float).eps))
     return Trend(observable, covariate, rho, p, n, effect, drop / scale**2, material)
 

@@ -71,7 +71,12 @@ def evaluate(residual_fn, z, has_aux):
 
 def _gauss_newton(H, g, xp=jnp):
     """H's eigenbasis and the Gauss-Newton step -H^+ g in it (eigenvalues below 1e-12 of the largest are
-    treated as zero: those directions are left alone). H (..., k, k), g (..., k); xp: the array module."""
+    treated as zero: those directions are left alone). H (..., k, k), g (..., k); xp: the array module. A
+    non-finite H or g (an evaluation that overflowed: its cost is inf, and no step is taken from it) counts as
+    zero: numpy's eigh raises on NaN."""
+    ok = xp.all(xp.isfinite(H), axis=(-2, -1)) & xp.all(xp.isfinite(g), axis=-1)
+    H = xp.where(ok[..., None, None], H, 0.0)
+    g = xp.where(ok[..., None], g, 0.0)
     lam_H, V = xp.linalg.eigh(H)
     c = xp.einsum("...ji,...j->...i", V, g)
     floor = 1e-12 * xp.maximum(xp.max(lam_H, axis=-1), xp.finfo(H.dtype).tiny)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._errors import FitInputError
 from ._bootstrap import summarise
 from ._programs import _parameters_jit, _residuals_at
 from ._transforms import PARAMETERS, TAN_MAX
@@ -139,7 +140,7 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
 
     for name, value, low in (("num_samples", num_samples, 2), ("num_warmup", num_warmup, 0), ("chains", chains, 1)):
         if not (isinstance(value, int) and value >= low):
-            raise ValueError(f"{name} = {value!r} must be an integer >= {low}")
+            raise FitInputError(f"{name} = {value!r} must be an integer >= {low}")
 
     from ._fit import _Problem, fit
 
@@ -149,11 +150,11 @@ def sample_posterior(impacts, *, num_samples: int = 1000, num_warmup: int = 500,
     fitted_friction_unsupported(res, "sample_posterior")
     method = res.method.for_derivatives()
     if not method.reverse_mode:
-        raise ValueError("NUTS needs reverse-mode gradients: use method=Similarity() or ClosedForm()")
+        raise FitInputError("NUTS needs reverse-mode gradients: use method=Similarity() or ClosedForm()")
     bounds = {**PRIOR_BOUNDS, **(priors or {})}
     unknown = set(priors or {}) - set(PRIOR_BOUNDS)
     if unknown:
-        raise ValueError(f"unknown prior(s) {sorted(unknown)}; use {', '.join(PRIOR_BOUNDS)}")
+        raise FitInputError(f"unknown prior(s) {sorted(unknown)}; use {', '.join(PRIOR_BOUNDS)}")
     pr = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints)
     pr = pr.holding({h["slot"]: h["z"] for h in res.held.values()})
     if pr.param.k_p_bounds is not None and "k_p" not in (priors or {}):  # within the fit's bounds of k_p

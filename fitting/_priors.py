@@ -17,6 +17,7 @@ import math
 
 import numpy as np
 
+from ._errors import FitInputError
 from ._transforms import PARAMETERS, check_k_p_bounds, K_P_BOUNDS
 
 PRIOR_NAMES = PARAMETERS  # the parameters a prior may name, in the order of base["prior"]
@@ -32,7 +33,7 @@ class Prior:
     def __post_init__(self):
         for what, v in (("value", self.value), ("relative standard deviation", self.rel)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"a prior's {what} must be a finite number > 0, got {v!r}")
+                raise FitInputError(f"a prior's {what} must be a finite number > 0, got {v!r}")
 
     @property
     def log_sigma(self) -> float:
@@ -50,18 +51,18 @@ def as_priors(priors, fix=None, k_p_bounds=K_P_BOUNDS) -> dict:
     fixed = set(fix or {})
     for name, p in dict(priors or {}).items():
         if name not in PRIOR_NAMES:
-            raise ValueError(f"no prior can be set on {name!r}: priors apply to {', '.join(PRIOR_NAMES)}")
+            raise FitInputError(f"no prior can be set on {name!r}: priors apply to {', '.join(PRIOR_NAMES)}")
         if name in fixed:
-            raise ValueError(f"{name} is fixed; a prior on it has no effect (drop the prior or the fix)")
+            raise FitInputError(f"{name} is fixed; a prior on it has no effect (drop the prior or the fix)")
         try:
             prior = p if isinstance(p, Prior) else Prior(*(float(v) for v in p))
         except TypeError:
-            raise ValueError(f"prior {name}: expected (value, relative standard deviation), got {p!r}") from None
+            raise FitInputError(f"prior {name}: expected (value, relative standard deviation), got {p!r}") from None
         except ValueError as e:
-            raise ValueError(f"prior {name}: {e}") from None
+            raise FitInputError(f"prior {name}: {e}") from None
         bounds = check_k_p_bounds(k_p_bounds)
         if name == "k_p" and bounds and not bounds[0] <= prior.value <= bounds[1]:
-            raise ValueError(f"prior k_p = {prior.value:g} lies outside the k_p bounds {bounds[0]:g}-{bounds[1]:g}; "
+            raise FitInputError(f"prior k_p = {prior.value:g} lies outside the k_p bounds {bounds[0]:g}-{bounds[1]:g}; "
                              "widen them (--bounds k_p=LOW:HIGH)")
         out[name] = prior
     return out
@@ -103,7 +104,7 @@ class Constraints:
         object.__setattr__(self, "k_p_bounds", check_k_p_bounds(self.k_p_bounds))
         d = self.max_deformation
         if d is not None and not (isinstance(d, (int, float)) and 0 < d < math.inf):
-            raise ValueError(f"max_deformation = {d!r} must be a number in (0, inf), or None for no limit")
+            raise FitInputError(f"max_deformation = {d!r} must be a number in (0, inf), or None for no limit")
         object.__setattr__(self, "priors", as_priors(self.priors, k_p_bounds=self.k_p_bounds))
 
     @property

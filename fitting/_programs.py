@@ -185,12 +185,13 @@ def _log_params(z, base, param):
 
 @quick_compile_jit(static_argnames=("observables", "method", "param", "rows"))
 def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
-    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence); on the
-    first ``rows`` rows only when given (a slot that moves those moves the whole set)."""
+    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence), and whether
+    any row is valid there; on the first ``rows`` rows only when given (a slot that moves those moves the whole
+    set)."""
     if rows is not None:
         data = jax.tree_util.tree_map(lambda a: a[..., :rows], data)
-    T = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)[0]
-    return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0)
+    T, _, _, status, _ = _jacobian_parts(z, base, data, observables=observables, method=method, param=param)
+    return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0), jnp.any(status == 0)
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))

@@ -12,6 +12,7 @@ import functools
 import jax
 import numpy as np
 
+from ._errors import FitInputError
 from ._bootstrap import Intervals, summarise
 from ._lm import evaluate
 from ._programs import solve_on_host
@@ -45,7 +46,7 @@ def rate_bootstrap(res, n: int = 100, seed: int = 0, max_steps: int = 50, tol: f
     with replacement (module docstring). Returns ``Intervals`` (method "bootstrap-cases") over the model's free
     parameters."""
     if n < 2:
-        raise ValueError(f"n = {n} must be >= 2")
+        raise FitInputError(f"n = {n} must be >= 2")
     st = res.refit
     data, param, observables = st["data"], st["param"], st["observables"]
     host = jax.device_get(data)

@@ -21,6 +21,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from ._errors import FitInputError
 from ._transforms import K_P_BOUNDS, check_k_p_bounds
 
 MODELS = {"constant": vi.Material, "kelvin-voigt": vi.KelvinVoigt, "zener": vi.Zener,
@@ -62,13 +63,13 @@ class RateParameterisation:
         names = model.parameter_names(tie_poisson)
         unknown = set(fix) - set(names)
         if unknown:
-            raise ValueError(f"cannot fix {sorted(unknown)} for {model.__name__}: its parameters are "
+            raise FitInputError(f"cannot fix {sorted(unknown)} for {model.__name__}: its parameters are "
                              f"{', '.join(names)}")
         if "taus" in names and "taus" not in fix:
-            raise ValueError("a Prony fit needs its relaxation times: fix={'taus': [...]} [s]")
+            raise FitInputError("a Prony fit needs its relaxation times: fix={'taus': [...]} [s]")
         fix.setdefault("k_h", 1.0)
         if tie_poisson is not None and not (-1.0 < tie_poisson <= 0.5):
-            raise ValueError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
+            raise FitInputError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
         n_vec = len(fix["taus"]) if "taus" in fix else 0
         slots = []
         for n in names:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 import viscoimpact_jax as vi
+from viscoimpact_jax._domain import RANGES
 
 from ._result import RowIssue
 
@@ -38,10 +39,24 @@ def unreachable_rows(impacts, method) -> tuple:
     """``RowIssue``s (status "UNREACHABLE") for observed restitutions below ``method.restitution_floor()``
     (by more than REACH_SIGMAS sigma where the sigma is given), and rows whose exit velocity and spin break the
     conservation of angular momentum about the contact point (module docstring)."""
-    rows = {r.index: r for r in _restitution_floor_rows(impacts, method)}
-    for r in momentum_rows(impacts):
+    rows = {r.index: r for r in out_of_range_rows(impacts)}
+    for r in (*_restitution_floor_rows(impacts, method), *momentum_rows(impacts)):
         rows.setdefault(r.index, r)
     return tuple(rows[i] for i in sorted(rows))
+
+
+def out_of_range_rows(impacts) -> tuple:
+    """``RowIssue``s (status "OUT_OF_RANGE") of the rows whose scene lies beyond the range in which the model's
+    arithmetic stays finite (``viscoimpact_jax._domain.RANGES``, float64): no parameter gives them a value, and
+    the fit always leaves them out."""
+    lo, hi = RANGES["float64"]
+    positive = np.stack([impacts.radius, impacts.mass, impacts.v_normal])
+    signed = np.stack([impacts.v_tangential, impacts.spin])
+    bad = np.any((positive < lo) | (positive > hi), axis=0) | np.any(np.abs(signed) > hi, axis=0)
+    return tuple(RowIssue(int(i), row_number(impacts, int(i)), "OUT_OF_RANGE",
+                          f"the scene lies beyond the range {lo:g}-{hi:g} in which the model's arithmetic stays "
+                          "finite (radius, mass, v_normal at least the lower bound; every value at most the upper)")
+                 for i in np.flatnonzero(bad))
 
 
 def momentum_rows(impacts) -> tuple:

@@ -62,14 +62,56 @@ def _is_file(spec: str) -> bool:
     return spec.endswith(".json") or os.path.isfile(spec)
 
 
-def _read_json(spec: str) -> dict:
+MAX_JSON_BYTES = 16 << 20  # a fit's JSON is a few kB
+
+
+def _unique(pairs) -> dict:
+    """json's object hook: a key given twice is an error, not the last value."""
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f'the key "{k}" is given twice')
+        out[k] = v
+    return out
+
+
+def _no_constant(name):
+    raise ValueError(f"{name} is not a JSON number (strict JSON has no NaN or Infinity)")
+
+
+def read_json(spec: str, option: str = "--material") -> dict:
+    """A JSON object from the file ``spec``, strictly: no duplicate keys, no NaN or Infinity, a depth Python can
+    parse, an object at the top. UsageError naming the option and the file otherwise."""
     from ._cli_common import UsageError
 
     try:
+        if os.path.getsize(spec) > MAX_JSON_BYTES:
+            raise UsageError(f"{option} {spec}: larger than {MAX_JSON_BYTES >> 20} MiB: not a fit's JSON")
         with open(spec, encoding="utf-8") as f:
-            return json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise UsageError(f"--material {spec}: cannot read JSON: {e}") from None
+            data = json.loads(f.read(), object_pairs_hook=_unique, parse_constant=_no_constant)
+    except OSError as e:
+        raise UsageError(f"{option} {spec}: cannot read: {e.strerror}") from None
+    except RecursionError:
+        raise UsageError(f"{option} {spec}: cannot read JSON: nested too deeply") from None
+    except (UnicodeDecodeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
+        raise UsageError(f"{option} {spec}: cannot read JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{option} {spec}: expected a JSON object (a fit's JSON), got a {type(data).__name__}")
+    return data
+
+
+def _number(spec, name, value, *, allow_none=False) -> float | None:
+    """A parameter of a JSON as a float: a JSON number (not a bool, string, list or object), finite; None where
+    ``allow_none`` and it is null."""
+    from ._cli_common import UsageError
+
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise UsageError(f"--material {spec}: {name} = {json.dumps(value)[:60]} is not a number")
+    if not np.isfinite(value):
+        raise UsageError(f"--material {spec}: {name} = {value} is not finite")
+    return float(value)
 
 
 def _fit_method(spec: str, entry):
@@ -78,8 +120,10 @@ def _fit_method(spec: str, entry):
 
     import viscoimpact_jax as vi
 
-    if not isinstance(entry, dict):
+    if entry is None:
         return None
+    if not isinstance(entry, dict) or not isinstance(entry.get("options", {}), dict):
+        raise UsageError(f"--material {spec}: \"method\" must be an object with a name and options")
     cls = {"ClosedForm": vi.ClosedForm, "Similarity": vi.Similarity, "Numerical": vi.Numerical}.get(entry.get("name"))
     if cls is None:
         raise UsageError(f"--material {spec}: unknown method {entry.get('name')!r}")
@@ -90,36 +134,74 @@ def _fit_method(spec: str, entry):
 
 
 def _rate_model(spec: str, data: dict):
-    """The model of a rate-model fit JSON (one with "material_model" other than "constant")."""
+    """The model of a rate-model fit JSON (one with "material_model" other than "constant"), its parameters
+    checked (``check_rate_parameters``)."""
     from ._cli_common import UsageError
     from ._rate_fit import model_from_json
+    from ._rate_params import MODELS
 
+    if data.get("material_model") not in MODELS:
+        raise UsageError(f"--material {spec}: unknown material_model {data.get('material_model')!r}; one of "
+                         f"{', '.join(MODELS)}")
+    params = data.get("parameters")
+    if not isinstance(params, dict):
+        raise UsageError(f"--material {spec}: \"parameters\" must be an object")
+    tie = data.get("tie_poisson")
+    if tie is not None and not (-1.0 < _number(spec, "tie_poisson", tie) <= 0.5):
+        raise UsageError(f"--material {spec}: tie_poisson = {tie} must lie in (-1, 0.5]")
+    check_rate_parameters(spec, params)
     try:
         return model_from_json(data)
     except (KeyError, TypeError, ValueError) as e:
         raise UsageError(f"--material {spec}: not a readable rate-model fit: {e}") from None
 
 
+def check_rate_parameters(spec: str, params: dict) -> None:
+    """UsageError for a rate model's parameter outside its model's range: moduli, viscosities, relaxation times
+    and weights > 0 (k_h, friction >= 0), an unrelaxed modulus at least the relaxed one, a fractional order in
+    (0, 1)."""
+    from ._cli_common import UsageError
+
+    for name, value in params.items():
+        values = value if isinstance(value, list) else [value]
+        for x in values:
+            v = _number(spec, f"parameters.{name}", x, allow_none=name == "friction")
+            if v is None:
+                continue
+            ok, bound = ((0 < v < 1), "in (0, 1)") if name.startswith("alpha_") else (
+                (v >= 0, ">= 0") if name in ("k_h", "friction") else (v > 0, "> 0"))
+            if not ok:
+                raise UsageError(f"--material {spec}: parameters.{name} = {v:g} must be {bound}")
+    for pair in ("E", "G"):
+        lo, hi = params.get(f"{pair}_relaxed"), params.get(f"{pair}_unrelaxed")
+        if isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and hi < lo:
+            raise UsageError(f"--material {spec}: parameters.{pair}_unrelaxed = {hi:g} must be at least "
+                             f"{pair}_relaxed = {lo:g}")
+
+
 def parse_material(spec: str):
     """The material of --material, and the method its fit JSON names (None for NAME=VALUE lists and JSON
     without one): a ``Material`` from "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414[,k_h=1]
     [,friction=0.1]" or from the JSON written by `viscoimpact fit --json` (its "parameters", k_h included,
-    friction null for inf: no slip); the rate model of
-    the JSON of `viscoimpact fit --material-model ...`. The JSON is read once."""
+    friction null for inf: no slip); the rate model of the JSON of `viscoimpact fit --material-model ...`. The
+    JSON is read strictly (``read_json``), each parameter a finite number; the domain is checked by the
+    caller."""
     import viscoimpact_jax as vi
 
-    from ._cli_common import UsageError
+    from ._cli_common import UsageError, parse_assignments
 
     method = None
     if _is_file(spec):
-        data = _read_json(spec)
+        data = read_json(spec)
         method = _fit_method(spec, data.get("method"))
         if data.get("material_model", "constant") != "constant":
             return _rate_model(spec, data), method
-        params = data.get("parameters", data)
+        raw = data.get("parameters", data)
+        if not isinstance(raw, dict):
+            raise UsageError(f"--material {spec}: \"parameters\" must be an object")
+        params = {k: _number(spec, f"parameters.{k}", v, allow_none=k == "friction") for k, v in raw.items()
+                  if k in MATERIAL_NAMES or "parameters" not in data}
     else:
-        from ._cli_common import parse_assignments
-
         params = parse_assignments(spec.split(","), "--material", "NAME=VALUE,... or a fit JSON file")
     unknown = set(params) - set(MATERIAL_NAMES)
     missing = [n for n in MATERIAL_NAMES[:5] if n not in params]

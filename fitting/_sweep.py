@@ -15,6 +15,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from ._errors import FitInputError
 from ._priors import MAX_DEFORMATION
 from ._rate_fit import impact_frequencies
 from ._transforms import PARAMETERS
@@ -66,7 +67,7 @@ def group_labels(impacts, groups=None, bins=5) -> np.ndarray:
         return np.asarray(impacts.group).astype(str)
     v = impacts.v_normal
     if bins < 1 or bins > v.size:
-        raise ValueError(f"bins = {bins} must lie in 1..{v.size} (the number of rows)")
+        raise FitInputError(f"bins = {bins} must lie in 1..{v.size} (the number of rows)")
     order = np.argsort(v, kind="stable")
     index = np.empty(v.size, int)
     index[order] = np.arange(v.size) * bins // v.size

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._errors import FitInputError
+
 import viscoimpact_jax as vi
 
 PARAMETERS = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "friction")
@@ -52,31 +54,31 @@ class Parameterisation:
         fix = dict(fix or {})
         k_p_bounds = check_k_p_bounds(k_p_bounds)
         if fit_friction and "friction" in fix:
-            raise ValueError("friction cannot be both fixed and fitted (fit_friction)")
+            raise FitInputError("friction cannot be both fixed and fitted (fit_friction)")
         for k, v in fix.items():
             if k not in FIXABLE:
-                raise ValueError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
+                raise FitInputError(f"cannot fix {k!r}: fixable parameters are {', '.join(FIXABLE)}")
             if k == "friction" and isinstance(v, (int, float)) and v == math.inf:
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v)) or (v <= 0 and k not in ("E_loss", "G_loss", "tan_E", "tan_G", "k_h", "friction")) or v < 0:
-                raise ValueError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli, tangents, k_h "
+                raise FitInputError(f"fixed {k} = {v!r} must be a finite number > 0 (>= 0 for loss moduli, tangents, k_h "
                                  "and friction; friction may also be inf)")
         for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
             if fix.get(L) == 0 and T not in fix:  # an elastic pair: tan = 0 whatever the storage modulus
                 del fix[L]
                 fix[T] = 0.0
         if "tan_E" in fix and not fix["tan_E"] < 1 / 3:
-            raise ValueError(f"fixed tan_E = {fix['tan_E']} must be < 1/3 (Eq. 79)")
+            raise FitInputError(f"fixed tan_E = {fix['tan_E']} must be < 1/3 (Eq. 79)")
         if "tan_G" in fix and not fix["tan_G"] < 1:
-            raise ValueError(f"fixed tan_G = {fix['tan_G']} must be < 1 (Eq. 83)")
+            raise FitInputError(f"fixed tan_G = {fix['tan_G']} must be < 1 (Eq. 83)")
         for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
             if sum(k in fix for k in (S, L, T)) > 2:
-                raise ValueError(f"fix at most two of {S}, {L}, {T}")
+                raise FitInputError(f"fix at most two of {S}, {L}, {T}")
         if tie_poisson is not None:
             if not (-1.0 < tie_poisson <= 0.5):
-                raise ValueError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
+                raise FitInputError(f"tie_poisson = {tie_poisson} must lie in (-1, 0.5]")
             if "G_storage" in fix:
-                raise ValueError("G_storage cannot be both fixed and tied to E_storage by tie_poisson")
+                raise FitInputError("G_storage cannot be both fixed and tied to E_storage by tie_poisson")
         free = []
         for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
             storage_given = S in fix or (pair == "G" and tie_poisson is not None)
@@ -220,7 +222,7 @@ def check_k_p_bounds(bounds):
     try:
         lo, hi = (float(v) for v in bounds)
     except (TypeError, ValueError):
-        raise ValueError(f"k_p bounds must be (low, high) or None, got {bounds!r}") from None
+        raise FitInputError(f"k_p bounds must be (low, high) or None, got {bounds!r}") from None
     if not (0 < lo < hi < math.inf):
-        raise ValueError(f"k_p bounds ({lo:g}, {hi:g}) must satisfy 0 < low < high < inf")
+        raise FitInputError(f"k_p bounds ({lo:g}, {hi:g}) must satisfy 0 < low < high < inf")
     return lo, hi

@@ -134,8 +134,9 @@ def _input_errors() -> tuple:
     import viscoimpact_jax as vi
 
     from ._data import DataError
+    from ._errors import FitInputError
 
-    return (UsageError, DataError, vi.DomainError, OSError)
+    return (UsageError, DataError, FitInputError, vi.DomainError, OSError)
 
 
 def main(argv=None) -> int:

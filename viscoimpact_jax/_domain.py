@@ -65,7 +65,7 @@ def input_status(material: Material, scene: Scene):
     """Status code of each entry from the inputs alone (finite, signs, Eqs. 79 and 83)."""
     m, s = material, scene
     leaves = [getattr(m, f) for f in MATERIAL_FIELDS if f != "friction"] + [getattr(s, f) for f in SCENE_FIELDS]
-    mu = jnp.inf if m.friction is None else m.friction
+    mu = jnp.asarray(jnp.inf if m.friction is None else m.friction)  # an array: ~ of a Python bool is an int
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves]) & ~jnp.isnan(mu)
     positive = functools.reduce(
         jnp.logical_and,

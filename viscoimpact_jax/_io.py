@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import tempfile
 
@@ -104,8 +105,33 @@ def atomic_write_text(path, text: str) -> None:
             f.write(text)
 
 
+def strict_json(data):
+    """``data`` with every non-finite float replaced by null, and a top-level "non_finite" object naming each
+    replaced value's path and what it was ("nan", "inf", "-inf"): JSON that strict parsers read (RFC 8259 has
+    no NaN or Infinity). numpy scalars and arrays become plain numbers and lists."""
+    replaced = {}
+
+    def clean(v, where):
+        if isinstance(v, dict):
+            return {k: clean(x, f"{where}.{k}" if where else str(k)) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x, f"{where}[{i}]") for i, x in enumerate(v)]
+        if hasattr(v, "tolist") and not isinstance(v, (bool, str)):
+            return clean(v.tolist(), where)
+        if isinstance(v, float) and not math.isfinite(v):
+            replaced[where] = "nan" if v != v else ("inf" if v > 0 else "-inf")
+            return None
+        return v
+
+    out = clean(data, "")
+    if replaced and isinstance(out, dict):
+        out["non_finite"] = replaced
+    return out
+
+
 def atomic_write_json(path, data) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+    """``data`` as strict JSON (``strict_json``), written atomically."""
+    atomic_write_text(path, json.dumps(strict_json(data), indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
 def atomic_savefig(fig, path, **kwargs) -> None:
