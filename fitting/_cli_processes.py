@@ -4,6 +4,7 @@ the CSV rows, and what a lost process turns into (docs/batches.md, "Several proc
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 
 ENV = {"coordinator": "VISCOIMPACT_COORDINATOR", "num_processes": "VISCOIMPACT_NUM_PROCESSES",
@@ -73,8 +74,25 @@ def start(args) -> Processes:
         check_coordinator(coordinator)
     if not args.heartbeat_timeout >= 1:
         raise UsageError(f"--heartbeat-timeout must be >= 1 s, got {args.heartbeat_timeout}")
-    _distributed.initialize(explicit["coordinator"], n, i, heartbeat_timeout_s=args.heartbeat_timeout)
+    try:
+        _distributed.initialize(explicit["coordinator"], n, i, heartbeat_timeout_s=args.heartbeat_timeout,
+                                on_lost=functools.partial(_exit_lost, i, n))
+    except Exception as e:  # a peer that never joined within the timeout, an unreachable coordinator
+        text = str(e).splitlines()[0][:300] if str(e) and "bad_cast" not in str(e) else "not every process joined"
+        raise ProcessGroupError(f"process {i} of {n}: the run could not start within --heartbeat-timeout "
+                                f"{args.heartbeat_timeout} s ({text}); no output was written") from None
     return Processes(jax.process_index(), jax.process_count())
+
+
+def _exit_lost(index, count, why) -> None:
+    """Called from the distributed runtime's heartbeat thread when a peer is lost: the one line, exit 5 (no
+    exception can reach the main thread, which may be blocked in a collective)."""
+    import sys
+
+    print(f"viscoimpact: error: process {index} of {count}: another process failed or lost contact ({why}); "
+          "no output was written", file=sys.stderr, flush=True)
+    sys.stdout.flush()
+    os._exit(5)
 
 
 def check_coordinator(text: str) -> None:
@@ -90,7 +108,9 @@ def lost_process(error: BaseException, processes: Processes) -> ProcessGroupErro
     """The ProcessGroupError a runtime error of a multi-process run means, or None for another error."""
     import jax
 
-    if processes.count == 1 or not isinstance(error, jax.errors.JaxRuntimeError):
+    collective = isinstance(error, (ValueError, RuntimeError)) and any(
+        w in str(error).lower() for w in ("gloo", "collective", "barrier", "heartbeat", "unavailable", "connection"))
+    if processes.count == 1 or not (isinstance(error, jax.errors.JaxRuntimeError) or collective):
         return None
     text = str(error).splitlines()[0][:300] if str(error) else type(error).__name__
     return ProcessGroupError(f"process {processes.index} of {processes.count}: another process failed or lost "

@@ -117,14 +117,27 @@ def _unseal(key: bytes, name: str, data: bytes) -> bytes | None:
 
 
 def _read_sealed(path) -> bytes | None:
-    """The verified content of the sealed file at ``path``; None where it is missing or does not verify."""
+    """The verified content of the sealed file at ``path``; None where it is missing or does not verify (then
+    it is deleted, with a warning: it is built again)."""
     key = _cache_key(os.path.dirname(path))
     if key is None or not os.path.exists(path):
         return None
     try:
-        return _unseal(key, os.path.basename(path), pathlib.Path(path).read_bytes())
+        blob = _unseal(key, os.path.basename(path), pathlib.Path(path).read_bytes())
     except OSError:
         return None
+    if blob is None:
+        _delete(path, "does not verify: damaged, or not written by this installation")
+    return blob
+
+
+def _delete(path, why) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+    warnings.warn(f"a stored program {os.path.basename(path)} {why}; it was deleted and is built again",
+                  ProgramStoreWarning, stacklevel=4)
 
 
 def _source_digest() -> str:
@@ -248,13 +261,14 @@ def _named_for_this_version(call):
 
 def _load_exported(path):
     """The exported program stored (sealed) at ``path``, or None where there is none or it does not verify or
-    deserialise (a truncated or foreign file: it is exported again)."""
+    deserialise (deleted then: it is exported again)."""
     blob = _read_sealed(path)
     if blob is None:
         return None
     try:
         return jax.export.deserialize(bytearray(blob))
-    except Exception:
+    except Exception as e:
+        _delete(path, f"does not deserialise ({type(e).__name__})")
         return None
 
 
@@ -271,7 +285,8 @@ def _load_executable(path, exported, args, dynamic):
     try:
         in_tree = jax.tree_util.tree_structure((tuple(args), dict(dynamic)))
         return serialize_executable.deserialize_and_load(payload, in_tree, exported.out_tree)
-    except Exception:
+    except Exception as e:  # another jaxlib, or CPU features this machine lacks
+        _delete(path, f"does not load ({type(e).__name__})")
         return None
 
 

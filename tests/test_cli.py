@@ -154,7 +154,9 @@ def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(t
     x = np.linspace(0.0, 1.0, 5, dtype=np.float32)
     for p in runs:
         assert json.loads(p.stdout) == pytest.approx((np.sin(x) / (x + 2.0)).tolist(), rel=1e-6)
-    assert stored[-1].stat().st_size == 100  # not replaced by the executable JAX's cache returned
+    # the damaged one was deleted (it does not verify), and not replaced by the executable JAX's cache returned
+    assert not stored[-1].exists()
+    assert "does not verify" in runs[3].stderr
 
 
 def test_quick_compile_programs_take_their_options_and_nest(tmp_path):

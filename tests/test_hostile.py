@@ -247,3 +247,66 @@ def test_fit_json_is_strict_json(tmp_path, monkeypatch, capsys):
     data = json.loads(text, parse_constant=lambda c: pytest.fail(c))
     assert data["a"] is None and data["b"] == [1.0, None] and data["c"] is None and data["d"] == 2
     assert data["non_finite"] == {"a": "nan", "b[1]": "inf", "c": "-inf"}
+
+
+# --- the program cache: no code from it, private, self-healing -------------------------------------------------
+
+def _cached_fit(tmp_path, cache, umask=None):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    csv = tmp_path / "in.csv"
+    if not csv.exists():
+        csv.write_text(HEADER + "\n" + "\n".join(GOOD_ROWS) + "\n")
+    env = {**os.environ, "PYTHONPATH": str(root), "VISCOIMPACT_CACHE_DIR": str(cache)}
+    pre = (lambda: os.umask(umask)) if umask is not None else None
+    return subprocess.run([sys.executable, "-m", "fitting.cli", "fit", str(csv), "--method", "closed-form",
+                           "--quiet", "--fix", "k_p=1.4", "--json", str(tmp_path / "fit.json")],
+                          capture_output=True, text=True, env=env, cwd=root, timeout=600, preexec_fn=pre)
+
+
+def test_the_program_cache_runs_no_code_of_its_own_and_is_private(tmp_path):
+    """main read its stored programs with pickle: a crafted programs/*.xla ran a shell command during an
+    ordinary fit, and with umask 000 the cache was world-writable. Now: created 0700 / 0600 under umask 000;
+    every stored file replaced by a pickle that would create a marker file runs nothing (the files do not
+    verify, are deleted with a warning and built again); a valid file copied under another program's name does
+    not verify either; the fit's numbers are the same every time."""
+    import pickle
+    import stat
+
+    cache = tmp_path / "cache"
+    first = _cached_fit(tmp_path, cache, umask=0)
+    assert first.returncode in (0, 4), first.stderr[-2000:]
+    want = json.loads((tmp_path / "fit.json").read_text())["parameters"]
+    programs = cache / "programs"
+    for d in (cache, programs):
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700, d
+    files = sorted(programs.iterdir())
+    assert any(f.suffix == ".xla" for f in files) and (programs / ".key").exists()
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+
+    marker = tmp_path / "pwned"
+
+    class Exploit:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    crafted = pickle.dumps(Exploit())
+    for f in files:
+        if f.suffix in (".xla", ".jax"):
+            f.write_bytes(crafted)
+    second = _cached_fit(tmp_path, cache)
+    assert second.returncode == first.returncode, second.stderr[-2000:]
+    assert not marker.exists()
+    assert "does not verify" in second.stderr
+    assert json.loads((tmp_path / "fit.json").read_text())["parameters"] == want
+
+    xla = sorted(programs.glob("*.xla"))
+    assert len(xla) >= 2
+    xla[1].write_bytes(xla[0].read_bytes())  # a valid program, under another program's name
+    third = _cached_fit(tmp_path, cache)
+    assert third.returncode == first.returncode and "does not verify" in third.stderr, third.stderr[-2000:]
+    assert json.loads((tmp_path / "fit.json").read_text())["parameters"] == want

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 import viscoimpact_jax as vi
 
@@ -33,9 +34,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _launch(commands):
+# one device per process, the default without XLA_FLAGS
+ONE_DEVICE_ENV = {k: v for k, v in ENV.items() if k != "XLA_FLAGS"}
+
+
+def _launch(commands, env=None):
     """Start one process per command (the same coordinator in each); Popen objects."""
-    return [subprocess.Popen(c, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return [subprocess.Popen(c, cwd=ROOT, env=env or ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             for c in commands]
 
 
@@ -104,13 +109,16 @@ def test_cli_simulate_over_two_processes_equals_one(tmp_path, monkeypatch, capsy
     assert sorted(p.name for p in tmp_path.iterdir()) == ["multi.csv", "scenes.csv", "single.csv"]
 
 
-def test_cli_simulate_process_killed_mid_run(tmp_path):
+@pytest.mark.parametrize("env", [ENV, ONE_DEVICE_ENV], ids=["two devices each", "one device each"])
+def test_cli_simulate_process_killed_mid_run(tmp_path, env):
     """Process 1 is killed (SIGKILL) once process 0 has written its first chunk: process 0 must stop with the
-    lost-process error (exit 5) well within the heartbeat timeout, and no output or temporary file remains."""
+    lost-process error (exit 5) well within the heartbeat timeout, and no output or temporary file remains.
+    With one device per process (main aborted there with SIGABRT, exit 134, from the distributed runtime's
+    heartbeat thread, after a Gloo error it did not recognise) as with two."""
     csv, out = tmp_path / "scenes.csv", tmp_path / "out.csv"
     _scenes_csv(csv, 200_003)
     procs = _launch(_cli_commands(csv, out, f"127.0.0.1:{_free_port()}", extra=["--heartbeat-timeout", "20"],
-                                  quiet=(False, True)))
+                                  quiet=(False, True)), env=env)
     try:
         seen, deadline = "", time.monotonic() + TIMEOUT
         while "scenes" not in seen and time.monotonic() < deadline and procs[0].poll() is None:
@@ -127,6 +135,20 @@ def test_cli_simulate_process_killed_mid_run(tmp_path):
     assert rc == 5, err[-3000:]
     assert "another process failed or lost contact" in err and "no output was written" in err, err[-3000:]
     assert waited < 60, waited
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scenes.csv"]
+
+
+def test_cli_simulate_peer_that_never_starts(tmp_path):
+    """Process 1 of 2 never starts: process 0 gives up after --heartbeat-timeout (not after 5 minutes, as
+    main did, and not by aborting): exit 5, the reason, no output."""
+    csv, out = tmp_path / "scenes.csv", tmp_path / "out.csv"
+    _scenes_csv(csv, 1_000)
+    started = time.monotonic()
+    ((rc, _, err),) = _finish(_launch(_cli_commands(csv, out, f"127.0.0.1:{_free_port()}",
+                                                    extra=["--heartbeat-timeout", "10"])[:1], env=ONE_DEVICE_ENV))
+    assert rc == 5, err[-3000:]
+    assert "could not start within --heartbeat-timeout 10 s" in err and "no output was written" in err, err[-2000:]
+    assert time.monotonic() - started < 90
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scenes.csv"]
 
 

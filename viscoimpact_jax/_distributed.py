@@ -118,8 +118,37 @@ def _every_process(value: int) -> np.ndarray:
 
 
 def initialize(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None,
-               *, heartbeat_timeout_s: int = 100) -> None:
+               *, heartbeat_timeout_s: int = 100, on_lost=None) -> None:
     """``jax.distributed.initialize`` for the CLI: with all three arguments on one machine or a fixed cluster;
-    with none on a cluster JAX detects (SLURM's SLURM_* variables, Open MPI, ...)."""
-    jax.distributed.initialize(coordinator_address=coordinator, num_processes=num_processes, process_id=process_id,
-                               heartbeat_timeout_seconds=heartbeat_timeout_s)
+    with none on a cluster JAX detects (SLURM's SLURM_* variables, Open MPI, ...). A peer that does not join
+    within ``heartbeat_timeout_s`` seconds, or that stops sending heartbeats for as long, calls
+    ``on_lost(message)`` (which should end the process) instead of XLA's default, which aborts the process
+    (SIGABRT, exit 134) from its heartbeat thread. Built as JAX's own initialize (jax/_src/distributed.py,
+    jax 0.10), whose public entry point takes no such callback."""
+    from jax._src import clusters
+    from jax._src import distributed as jd
+    from jax._src.lib import _jax
+
+    if None in (coordinator, num_processes, process_id):
+        coordinator, num_processes, process_id, _ = clusters.ClusterEnv.auto_detect_unset_distributed_params(
+            coordinator, num_processes, process_id, None, None, heartbeat_timeout_s)
+    state = jd.global_state
+    if state.client is not None:
+        raise RuntimeError("distributed.initialize should only be called once")
+    state.coordinator_address, state.process_id, state.num_processes = coordinator, process_id, num_processes
+    if process_id == 0:
+        state.service = _jax.get_distributed_runtime_service(
+            "[::]:" + coordinator.rsplit(":", 1)[1], num_processes, heartbeat_timeout=heartbeat_timeout_s,
+            shutdown_timeout=heartbeat_timeout_s)
+
+    def missed(*status):
+        text = " ".join(str(s) for s in status).splitlines()[0][:300] if status else "no heartbeat"
+        if on_lost is not None:
+            on_lost(f"lost contact with the coordination service or a peer ({text})")
+
+    state.client = _jax.get_distributed_runtime_client(
+        coordinator, process_id, init_timeout=heartbeat_timeout_s, shutdown_timeout=heartbeat_timeout_s,
+        heartbeat_timeout=heartbeat_timeout_s, missed_heartbeat_callback=missed, shutdown_on_destruction=False,
+        use_compression=True)
+    state.client.connect()
+    state.initialize_preemption_sync_manager()
