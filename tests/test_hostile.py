@@ -310,3 +310,21 @@ def test_the_program_cache_runs_no_code_of_its_own_and_is_private(tmp_path):
     third = _cached_fit(tmp_path, cache)
     assert third.returncode == first.returncode and "does not verify" in third.stderr, third.stderr[-2000:]
     assert json.loads((tmp_path / "fit.json").read_text())["parameters"] == want
+
+
+def test_atomic_outputs_reach_the_disk_before_the_rename(tmp_path, monkeypatch):
+    """atomic_file and atomic_path fsync the file before the rename and the folder after it (main did not): a
+    power cut leaves the old file or the whole new one."""
+    from viscoimpact_jax import _io
+
+    synced = []
+    real = os.fsync
+    monkeypatch.setattr(_io.os, "fsync", lambda fd: (synced.append(os.fstat(fd).st_mode), real(fd)))
+    import stat
+
+    with _io.atomic_file(tmp_path / "a.csv") as f:
+        f.write("x\n")
+    _io.atomic_write_json(tmp_path / "b.json", {"a": 1})
+    kinds = ["dir" if stat.S_ISDIR(m) else "file" for m in synced]
+    assert kinds == ["file", "dir", "file", "dir"], kinds
+    assert (tmp_path / "a.csv").read_text() == "x\n" and json.loads((tmp_path / "b.json").read_text()) == {"a": 1}

@@ -80,6 +80,7 @@ def test_an_end_point_where_every_row_is_invalid_is_no_fit():
                                                                                     "DEFORMATION_TOO_LARGE"}
     assert fit_exit_code(res) == 4 and res.adequate is False
     assert not res.held  # nothing is held at an invalid end point
+    assert res.fixed == ("E_storage",)  # main called the parameters stuck on the plateau "fixed"
 
 
 # --- case 2: a Walton chart of cellulose acetate spheres ---------------------------------------------------------
