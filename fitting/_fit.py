@@ -523,7 +523,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
     H = at["dlogp_dz"]
     names = [PARAMETERS[i] for i in _covariance.slot_parameters(H, pr.param.free)]
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
-    moved = pr.param.moved()
+    moved = pr.param.moved(pr.base)
     fixed = tuple(p for p in PARAMETERS if p not in moved and p not in pr.structural_zero and p not in held)
     at_bound = _at_bound(values, pr.param, names, at["deformation_ratio"], state == 0,
                          pr.constraints.deformation_limit)

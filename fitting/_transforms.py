@@ -100,16 +100,18 @@ class Parameterisation:
     def with_free(self, free) -> "Parameterisation":
         return dataclasses.replace(self, free=tuple(s for s in SLOTS if s in free))
 
-    def moved(self) -> set:
+    def moved(self, base=None) -> set:
         """The parameters that some free slot moves (``parameters``' structure, whatever the slots' values: a
-        saturated logit at an optimum moves nothing to first order, but its parameter is fitted, not fixed)."""
-        fix, free, out = self.fixed_dict, set(self.free), set()
+        saturated logit at an optimum moves nothing to first order, but its parameter is fitted, not fixed).
+        ``base``: where a split parameterisation keeps its fixed values."""
+        fix = self.fixed_dict if base is None else self.fixed_values(base)
+        free, out = set(self.free), set()
         for pair, (S, L, T) in (("E", ("E_storage", "E_loss", "tan_E")), ("G", ("G_storage", "G_loss", "tan_G"))):
             log, logit = f"log_{pair}" in free, f"logit_tan_{pair}" in free
             tied = pair == "G" and self.tie_poisson is not None and "E_storage" in out
             if log or tied or (L in fix and logit):
                 out.add(S)
-            if L not in fix and (logit or (S in out and fix.get(T, 1.0) != 0)):  # L = tan S; tan = 0: elastic
+            if L not in fix and (logit or (S in out and float(fix.get(T, 1.0)) != 0)):  # L = tan S; 0: elastic
                 out.add(L)
         out |= {"k_p"} if self.k_p_slot in free else set()
         out |= {"friction"} if "log_friction" in free else set()

@@ -163,6 +163,8 @@ BAD_OPTIONS = {
                              "--material k_p is given twice"),
     "--outputs unknown": (["simulate", "{csv}", "--material", MATERIAL, "--out", "{out}", "--outputs", "speed"],
                           "speed"),
+    "--material k_p=1e300": (["simulate", "{csv}", "--material", MATERIAL.replace("k_p=1.414", "k_p=1e300"), "--out",
+                              "{out}"], "k_p = 1e+300 lies beyond the range"),  # main wrote NaN rows, valid = 1
 }
 
 
