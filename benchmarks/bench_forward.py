@@ -30,7 +30,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 import numpy_model  # noqa: E402
 
 import viscoimpact_jax as vi  # noqa: E402
-from viscoimpact_jax import _batch  # noqa: E402
+from viscoimpact_jax import _batch
 
 
 def best_of(fn, repeat):

@@ -24,7 +24,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import viscoimpact_jax as vi  # noqa: E402
-from viscoimpact_jax._example import paper_example  # noqa: E402
+from viscoimpact_jax._example import paper_example
 
 
 def sweep(friction: float, speed: float, angles_deg: np.ndarray) -> dict:

@@ -152,7 +152,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
 def _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints):
     """``fit(model=...)`` of a rate-dependent model: from the constant fit, as ``fitting.fit_rate_model``."""
-    from ._rate_fit import constant_fix, fit_from_constant  # _rate_fit builds on this module
+    from ._rate_fit import constant_fix, fit_from_constant
 
     if constraints.priors:
         raise FitInputError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")

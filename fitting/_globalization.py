@@ -187,8 +187,7 @@ def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
     logit tan_E); the contact times are then linear in (k_p E')^(-2/5), a one-parameter linear least squares.
     A start keeps its own value of a slot whose observable has no row. Returns (S, 2) slots or None (the
     caller's Levenberg-Marquardt presolve)."""
-    curves = getattr(method, "normal_curves", None)
-    if (curves is None or tuple(slots) != ("log_E", "logit_tan_E")
+    if (tuple(slots) != ("log_E", "logit_tan_E")
             or {"E_storage", "E_loss", "tan_E"} & set(param.fixed_dict)):
         return None
     d = host_data(impacts, observables)

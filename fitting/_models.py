@@ -13,8 +13,7 @@ import viscoimpact_jax as vi
 
 from ._fit import _constraints, fit
 from ._priors import MAX_DEFORMATION
-from ._rate_fit import (RateFitResult, constant_fix, effective_parameters, fit_from_constant, impact_frequencies,
-                        information_criteria)
+from ._rate_fit import RateFitResult, constant_fix, effective_parameters, fit_from_constant, impact_frequencies, information_criteria
 from ._rate_params import MODELS
 
 

@@ -107,7 +107,7 @@ def test_bad_options():
 def test_normal_only_integrates_three_states_and_agrees_with_scipy(monkeypatch):
     """tangential=False integrates Eq. (25) alone: Eq. (53) is never traced, the tangential fields are 0,
     and the normal observables agree with DOP853 to 1e-6 on random grid scenes, for both contact ends."""
-    from viscoimpact_jax import _ode
+    from viscoimpact_jax._method import nonlinear as _ode
 
     def boom(*a, **k):
         raise AssertionError("Eq. (53) traced")

@@ -1,5 +1,5 @@
 """Derivatives through the numerical method against central finite differences (float64):
-the Sundman-transformed system of viscoimpact_jax._ode is smooth, so AD must match FD to 1e-4."""
+the Sundman-transformed system of viscoimpact_jax._method.nonlinear is smooth, so AD must match FD to 1e-4."""
 
 from __future__ import annotations
 

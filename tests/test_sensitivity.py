@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import viscoimpact_jax as vi
-from viscoimpact_jax import _closed_form
+from viscoimpact_jax._method import closed_form as _closed_form
 
 from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, rows_with_changes, unpack
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import viscoimpact_jax as vi
-from viscoimpact_jax._similarity import scaled_normal, similarity_parameter
+from viscoimpact_jax._method.similarity import scaled_normal, similarity_parameter
 
 from helpers import ALL_FIELDS, assert_jacobian_close, central_fd, observables_fn, pack, unpack, values_and_jacobian
 
@@ -220,12 +220,12 @@ def test_normal_only_invalid_entries_are_flagged_with_the_stand_in_s_values(exam
 
 
 def test_shipped_tableau_is_diffraxs_dopri8():
-    """viscoimpact_jax/_dopri8.py (generated, so that Similarity needs no diffrax import) holds diffrax.Dopri8's
+    """viscoimpact_jax/_method/dopri8.py (generated, so that Similarity needs no diffrax import) holds diffrax.Dopri8's
     tableau, and it is consistent: each row of A sums to its c, and the weights sum to 1 (the error weights
     to 0)."""
     import diffrax
 
-    from viscoimpact_jax import _dopri8
+    from viscoimpact_jax._method import dopri8 as _dopri8
 
     t = diffrax.Dopri8.tableau
     assert len(_dopri8.A_LOWER) == len(t.a_lower)

@@ -112,7 +112,7 @@ def soft_impacts(n=18, seed=2):
 
 def scaled_restitution_floor(contact_end):
     """Eq. (25) in Hertz units at tan_E = 1/3, integrated by scipy: (4/5) X'' + beta X' X^(1/2) + X^(3/2) = 0."""
-    from viscoimpact_jax._similarity import similarity_parameter
+    from viscoimpact_jax._method.similarity import similarity_parameter
 
     beta = float(similarity_parameter(np.float64(1.0 / 3.0)))
 
@@ -565,7 +565,7 @@ def test_no_separation_status_and_solver_error(monkeypatch):
     throw=False, a one-line SolverError when eager. (Inside the domain the contact always ends within the
     default window of 50, so the window is shortened here; a method option no other test uses keeps the
     compiled program fresh.)"""
-    from viscoimpact_jax import _ode
+    from viscoimpact_jax._method import nonlinear as _ode
 
     monkeypatch.setattr(_ode, "THETA_WINDOW", 0.5)
     method = vi.Numerical(max_steps=777)

@@ -107,7 +107,7 @@ def simulate_batch(material: Material, scenes: Scene, outputs=("restitution", "c
     processes; each process builds only its own devices' shards, and with ``process_local=False`` the results
     are gathered back to every process (``process_allgather``). docs/batches.md gives the launch.
     """
-    from ._closed_form import ClosedForm
+    from ._method.closed_form import ClosedForm
     from ._rate import constant_material_only
 
     constant_material_only(material, "simulate_batch")

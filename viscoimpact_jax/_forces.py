@@ -1,6 +1,6 @@
 """Contact forces on the Sundman state of the numerical method, for the Coulomb limit (docs/model.md, "Sliding").
 
-State z = (S, X', T, Y, Y'[, D]) in Hertz units (``_ode``): S = (x / x_h)^(1/2), X' = x' / V0x, T = t / t_h,
+State z = (S, X', T, Y, Y'[, D]) in Hertz units (``_method.nonlinear``): S = (x / x_h)^(1/2), X' = x' / V0x, T = t / t_h,
 Y = y_s / x_h, Y' = y_s' / V0x and, with friction, D = delta / x_h, the direct-shear deformation of the
 half-space (equal to y_s while the contact sticks). Forces are in units of m V0x / t_h and divided by S:
 both vanish like x^(1/2) where the contact starts, and their quotient, the ratio the Coulomb law limits,

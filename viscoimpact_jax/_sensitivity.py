@@ -99,13 +99,13 @@ def sensitivity(material: Material, scene: Scene, outputs=DEFAULT_OUTPUTS, metho
     relative=True gives log-log elasticities d ln out / d ln p [-]. method: ClosedForm() (default) or
     Numerical(mode="forward"). throw: eager calls raise ValueError for inputs outside the domain.
     """
-    from ._closed_form import ClosedForm
+    from ._method.closed_form import ClosedForm
     from ._simulate import _raise_if_failed
 
     constant_material_only(material, "sensitivity")
     outputs = check_outputs(outputs)
     method = ClosedForm() if method is None else method
-    if getattr(method, "mode", "forward") != "forward":
+    if not method.forward_mode:
         method = dataclasses.replace(method, mode="forward")
     material, scene = _domain.as_arrays(material, scene)
     leaves = [jnp.inf if getattr(material, f) is None else getattr(material, f) for f in MATERIAL_FIELDS]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _domain
-from ._closed_form import ClosedForm
+from ._method.closed_form import ClosedForm
 from ._material import Material
 from ._rate import impact_frequency
 from ._result import SOLVER_STATUSES, Rebound, Status, Trajectory

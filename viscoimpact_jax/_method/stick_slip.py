@@ -11,12 +11,12 @@ Coulomb slider of strength mu max(F_n, 0), F_n of Eq. (24):
   the contact sticks again when v_r reverses.
 
 The sphere obeys m y_s'' = -(7/2) F_t in both (Eqs. 2, 8), so Eqs. (14), (16) still give its exit velocity
-and spin. The state (S, X', T, Y, Y', D) is integrated in the Sundman time of ``_ode`` phase by phase: each
-phase ends at the first of the events maximum compression (X' = 0), end of the checked part (``_ode``),
+and spin. The state (S, X', T, Y, Y', D) is integrated in the Sundman time of ``nonlinear`` phase by phase: each
+phase ends at the first of the events maximum compression (X' = 0), end of the checked part (``nonlinear``),
 end of contact, F_n = 0 (an "overlap" contact, after which the limit is 0), and stick -> slip
 (mu max(F_n, 0) - |F_t| = 0) or slip -> stick (s v_r = 0). Each event
 is located by Newton iteration inside its step and carries its implicit derivative, as the contact end of
-``_ode`` does. Events are detected at step ends: a slip interval shorter than one step is missed (steps are
+``nonlinear`` does. Events are detected at step ends: a slip interval shorter than one step is missed (steps are
 ~1/30 of the contact at rtol 1e-6).
 """
 
@@ -25,8 +25,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import _forces, _rk
-from ._result import Status
+from .. import _forces
+from . import rk as _rk
+from .nonlinear import THETA_WINDOW, _end_functions
+from .._result import Status
 
 STICK, SLIP = 0, 1
 MAX_PHASES = 24  # events per impact: 4 of the normal motion plus up to 20 stick/slip switches
@@ -34,7 +36,7 @@ _COMPRESSION, _CHECK_END, _CONTACT_END, _SWITCH, _PULL = 0, 1, 2, 3, 4
 
 
 def friction_args(args, friction):
-    """The scaled constants of ``_ode._args`` with the Coulomb coefficient: mu (1 where it is inf, never
+    """The scaled constants of ``nonlinear._args`` with the Coulomb coefficient: mu (1 where it is inf, never
     read there) and no_slip = (mu == inf)."""
     no_slip = jnp.isinf(friction)
     return args | {"mu": jnp.where(no_slip, 1.0, friction), "no_slip": no_slip}
@@ -78,7 +80,7 @@ def along_flow(g, z, p):
 
 
 def _shift(g, z, p):
-    """``_ode.implicit_shift`` for the stick-slip flow."""
+    """``nonlinear.implicit_shift`` for the stick-slip flow."""
     sg = jax.lax.stop_gradient
     val, slope = g(z), sg(along_flow(g, z, p))
     return z + sg(rhs(0.0, z, p)) * (-(val - sg(val)) / jnp.where(slope != 0, slope, 1.0))
@@ -86,7 +88,6 @@ def _shift(g, z, p):
 
 def _events(method, p, c):
     """(stop, locate, correct) functions of the four events and whether each is armed, for phase carry c."""
-    from ._ode import _end_functions
 
     end_stop, end_g, _ = _end_functions(method, p)
     force_end = (lambda z: p["beta"] * z[1] + z[0] ** 2) if method.contact_end == "force" else end_g
@@ -114,7 +115,6 @@ def _next_event(method, p, c):
     The event is picked by the secant estimate of each crossing inside the last step, located by Newton's
     method (``_rk.locate``), and picked again if another event turns out to cross before it: two locations
     per phase instead of one per event."""
-    from ._ode import THETA_WINDOW
 
     events = _events(method, p, c)
 

@@ -8,7 +8,7 @@ diffrax remains the integrator for trajectories.
 The loop stops *before* the step on which an event function changes sign; ``locate`` then finds the
 crossing inside that step by Newton iteration on a single Runge-Kutta step (dense-free, exact to the
 solver's local error). Forward-mode autodiff goes through the loop (step sizes are held fixed,
-stop_gradient); reverse mode is provided by the caller (see _ode).
+stop_gradient); reverse mode is provided by the caller (see nonlinear).
 """
 
 from __future__ import annotations

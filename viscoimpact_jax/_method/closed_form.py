@@ -9,30 +9,19 @@ from typing import ClassVar
 import jax.numpy as jnp
 import numpy as np
 
-from . import _domain
-from ._kinematics import (
-    rolling_displacement,
-    rolling_velocity,
-    total_tangential_displacement,
-    total_tangential_velocity,
-)
-from ._material import Material
-from ._normal import (frequency_ratio, normal_displacement, normal_solution, normal_velocity,
-                      restitution_coefficient)
-from ._result import TANGENTIAL_CONSTANTS, TANGENTIAL_FIELDS, Rebound, Status, Trajectory
-from ._scene import Scene
-from ._slip_check import closed_form_friction_required, sliding_status
-from ._tangential import (
-    rolling_factor,
-    shear_displacement,
-    shear_velocity,
-    shear_velocity_at_contact_end,
-    tangential_solution,
-)
+from .base import AbstractMethod
+from .. import _domain
+from .._kinematics import rolling_displacement, rolling_velocity, total_tangential_displacement, total_tangential_velocity
+from .._material import Material
+from .._normal import frequency_ratio, normal_displacement, normal_solution, normal_velocity, restitution_coefficient
+from .._result import TANGENTIAL_CONSTANTS, TANGENTIAL_FIELDS, Rebound, Status, Trajectory
+from .._scene import Scene
+from .._slip_check import closed_form_friction_required, sliding_status
+from .._tangential import rolling_factor, shear_displacement, shear_velocity, shear_velocity_at_contact_end, tangential_solution
 
 
 @dataclasses.dataclass(frozen=True)
-class ClosedForm:
+class ClosedForm(AbstractMethod):
     """The paper's closed form: Eqs. (34)-(44) for x(t), (66)-(74) for y(t). Fast, approximate
     (docs/model.md C); the default of ``simulate``, not of fitting.
 
@@ -49,7 +38,8 @@ class ClosedForm:
     relative_noise: ClassVar[float] = 0.0  # closed formulas: rounding only
     scene_factored: ClassVar[bool] = True  # its observables run on per-scene factors (_factored)
     cache_blocked: ClassVar[bool] = True  # its tangential batches run in cache-sized blocks (_batch._chunking)
-    reverse_mode = True  # jax.grad works through it
+    reverse_mode: ClassVar[bool] = True  # jax.grad works through it
+    forward_mode: ClassVar[bool] = True  # jax.jvp and jacfwd work through it
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return closed_form_rebound(material, scene, tangential, self.slip_check)

@@ -40,28 +40,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _dopri8
-from . import _similarity_table as _table
-from ._kinematics import rolling_velocity, total_tangential_velocity
-from ._material import Material
-from ._normal import frequency_ratio, restitution_coefficient
-from ._numerics import safe_sqrt
-from . import _forces
-from ._ode import _args, _normal_acceleration, _scales, per_impact_rebound
-from ._result import Rebound, Status
-from ._scene import Scene
+from .base import AbstractMethod
+from . import dopri8 as _dopri8
+from . import rk as _rk
+from . import similarity_table as _table
+from .._kinematics import rolling_velocity, total_tangential_velocity
+from .._material import Material
+from .._normal import frequency_ratio, restitution_coefficient
+from .._numerics import safe_sqrt
+from .. import _forces
+from .nonlinear import _args, _normal_acceleration, _scales, per_impact_rebound
+from .._result import Rebound, Status
+from .._scene import Scene
 
 _NORMAL = ("restitution", "T_end", "T_1", "X_m")
 
 ESTIMATE_SCALE = 0.1  # measured bound of (true error) / (summed embedded estimate): 0.07 (module docstring)
-_A = ((),) + _dopri8.A_LOWER  # diffrax.Dopri8's tableau (viscoimpact_jax/_dopri8.py)
+_A = ((),) + _dopri8.A_LOWER  # diffrax.Dopri8's tableau (viscoimpact_jax/_method/dopri8.py)
 _B = _dopri8.B_SOL
 _B_ERR = _dopri8.B_ERROR
 _A_MATRIX = np.array([row + (0.0,) * (len(_B) - len(row)) for row in _A])
 
 
 @dataclasses.dataclass(frozen=True)
-class Similarity:
+class Similarity(AbstractMethod):
     """Eqs. (25) and (53) solved through their similarity structure (module docstring).
 
     contact_end: "overlap" (x returns to 0, the paper's criterion) or "force" (the normal force of Eq. (24)
@@ -102,7 +104,8 @@ class Similarity:
     relative_noise: ClassVar[float] = 1e-7
     scene_factored: ClassVar[bool] = False  # see ClosedForm.scene_factored
     cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
-    reverse_mode = True  # jax.grad works through it
+    reverse_mode: ClassVar[bool] = True  # jax.grad works through it
+    forward_mode: ClassVar[bool] = True  # jax.jvp and jacfwd work through it
 
     def for_derivatives(self) -> "Similarity":
         """The variant for programs that differentiate it: looped stages (they compile 2-5x faster)."""
@@ -271,9 +274,8 @@ def shear_exit(beta, c, theta_end, Yd0, steps, unroll_stages=True, check=None):
 
 def _ratio_monitor(beta, c, h, p, level):
     """The running peak of |F_t| / F_n over the part of the contact before the normal force falls, in
-    restitution, to ``level`` (``_forces``; ``_ode`` takes the same part): per step, the peak of the cubic
+    restitution, to ``level`` (``_forces``; ``nonlinear`` takes the same part): per step, the peak of the cubic
     Hermite interpolant (``_rk.hermite_peak``), cut where the interpolant of F_n - level crosses 0."""
-    from . import _rk
 
     def values(z):
         rate = _rhs(z, beta, c)
