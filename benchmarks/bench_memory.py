@@ -3,8 +3,8 @@
     python benchmarks/bench_memory.py [--rows 1e6,1e7] [--gigabytes 2] [--folder /tmp/vi-memory]
 
 Each run is its own process (the CLI, closed form, two outputs), timed whole, its peak RSS read from the
-kernel (getrusage of the one child). simulate streams its CSV in chunks (``fitting._csv``), so its peak should
-not grow with the file; `fit` holds every row and refuses more than ``fitting._csv.MAX_FIT_ROWS`` before
+kernel (getrusage of the one child). simulate streams its CSV in chunks (``fitting._problem.csv``), so its peak should
+not grow with the file; `fit` holds every row and refuses more than ``fitting._problem.csv.MAX_FIT_ROWS`` before
 reading them. Baseline in the same run: the peak RSS of a bare Python process that imports jax.
 """
 

@@ -22,10 +22,10 @@ import optimistix as optx  # noqa: E402
 
 import fitting  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
-from fitting import _lm
-from fitting._programs import _residuals_at
-from fitting._loss import pack_data
-from fitting._transforms import Parameterisation
+from fitting._solver import levenberg_marquardt as _lm
+from fitting._compile.programs import _residuals_at
+from fitting._problem.loss import pack_data
+from fitting._problem.transforms import Parameterisation
 
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.sqrt(2.0))
 START = dict(E_storage=20e6, E_loss=2e6, G_storage=7e6, G_loss=1e6, k_p=1.2)

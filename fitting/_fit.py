@@ -1,6 +1,6 @@
 """The inverse problem: fit E', E'', G', G'', k_p to impacts. ``fit`` composes named stages: the problem
-(``_Problem``: packed data, parameterisation, start), the globalisation (``fitting._globalization``), the local
-fits (``fitting._programs``) and the report (``_report``: covariance, identifiability, goodness of fit)."""
+(``_Problem``: packed data, parameterisation, start), the globalisation (``fitting._solver.globalization``), the local
+fits (``fitting._compile.programs``) and the report (``_report``: covariance, identifiability, goodness of fit)."""
 
 from __future__ import annotations
 
@@ -17,21 +17,22 @@ from viscoimpact_jax import _distributed
 from viscoimpact_jax._factored import scene_factors
 from viscoimpact_jax._scene import SCENE_FIELDS
 
-from ._errors import FitInputError
-from . import _covariance, _goodness
-from ._data import Impacts
-from ._globalization import Globalization, candidates, rank_candidates
-from ._determined import determined
-from ._loss import TANGENTIAL_OBSERVABLES, pack_data
-from . import _hold
-from ._advice import Context
-from ._priors import MAX_DEFORMATION, Constraints, as_priors, prior_arrays
-from ._programs import _at_optimum, _local_fit, _loss_jit, _parameters_jit, _slot_dependence, evaluate_starts
-from ._reach import row_issues as _row_issues
-from ._reach import unreachable_rows
-from ._result import FitResult, FitStatus, RowIssue, _ahead
-from ._solvers import RESULTS, LevenbergMarquardt, as_solver
-from ._transforms import K_P_BOUNDS, PARAMETERS, SLOTS, Parameterisation
+from ._problem.errors import FitInputError
+from ._uncertainty import covariance as _covariance
+from ._report import goodness as _goodness
+from ._problem.data import Impacts
+from ._solver.globalization import Globalization, candidates, rank_candidates
+from ._uncertainty.determined import determined
+from ._problem.loss import TANGENTIAL_OBSERVABLES, pack_data
+from ._problem import hold as _hold
+from ._report.advice import Context
+from ._problem.priors import MAX_DEFORMATION, Constraints, as_priors, prior_arrays
+from ._compile.programs import _at_optimum, _local_fit, _loss_jit, _parameters_jit, _slot_dependence, evaluate_starts
+from ._problem.reach import row_issues as _row_issues
+from ._problem.reach import unreachable_rows
+from ._report.result import FitResult, FitStatus, _ahead
+from ._solver.solvers import RESULTS, LevenbergMarquardt, as_solver
+from ._problem.transforms import K_P_BOUNDS, PARAMETERS, SLOTS, Parameterisation
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
 
@@ -120,12 +121,12 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
             small-deformation premise); None: no limit.
         priors: name -> (value, rel) or ``fitting.Prior``: log-normal priors (median, relative standard deviation)
             on E_storage, E_loss, G_storage, G_loss, k_p or friction, in the fit and its covariance.
-        hold: hold each parameter that the data and priors do not determine (``fitting._hold``).
+        hold: hold each parameter that the data and priors do not determine (``fitting._problem.hold``).
 
     The result says whether the model describes the data (``adequate``), and what is held (``held``).
     """
     constraints = _constraints(bounds, max_deformation, priors, hold)
-    if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate_fit)
+    if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate.fit)
         return _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints)
     user_method = vi.Similarity() if method is None else method
     _check_friction(fix, user_method, fit_friction)
@@ -152,7 +153,7 @@ def fit(impacts: Impacts, *, method=None, init=None, fix=None, tie_poisson=None,
 
 def _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints):
     """``fit(model=...)`` of a rate-dependent model: from the constant fit, as ``fitting.fit_rate_model``."""
-    from ._rate_fit import constant_fix, fit_from_constant
+    from ._rate.fit import constant_fix, fit_from_constant
 
     if constraints.priors:
         raise FitInputError("priors apply to the constant-moduli fit; a rate model's parameters take fix=")
@@ -173,7 +174,7 @@ def _constraints(bounds, max_deformation, priors, hold) -> Constraints:
 
 
 def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
-    """Hold what the data and priors do not determine (``fitting._hold``), one parameter at a time: move the
+    """Hold what the data and priors do not determine (``fitting._problem.hold``), one parameter at a time: move the
     optimum along the loose direction to the held value, hold the slot there and fit on, with the same
     compiled programs. Returns the problem (its base holding the held slots), the run, and parameter -> (value,
     where the value comes from, the direction's 1-sigma spread in log before it was held). Nothing is held at an
@@ -289,11 +290,11 @@ class _Problem:
     z0: np.ndarray
     structural_zero: tuple
     dependence_checked: bool = True
-    priors: dict = dataclasses.field(default_factory=dict)  # name -> Prior (``fitting._priors``)
+    priors: dict = dataclasses.field(default_factory=dict)  # name -> Prior (``fitting._problem.priors``)
     constraints: Constraints = Constraints()
 
     def holding(self, slots: dict) -> "_Problem":
-        """This problem with the free slots of ``slots`` (slot -> value) held (``fitting._hold``): new values
+        """This problem with the free slots of ``slots`` (slot -> value) held (``fitting._problem.hold``): new values
         in base, the same programs."""
         return dataclasses.replace(self, base=dict(self.base, hold=_hold_arrays(slots, self.z0.dtype)))
 
@@ -568,7 +569,7 @@ def _report(problem, run, impacts, kept, unreachable, user_method, optimizer, dr
 
 
 def _context(problem, method, held) -> Context:
-    """What the fit had, for the advice (``fitting._advice``)."""
+    """What the fit had, for the advice (``fitting._report.advice``)."""
     fixed = problem.param.fixed_dict
     friction = ("fitted" if "log_friction" in problem.param.free
                 else "fixed" if fixed.get("friction", math.inf) != math.inf else "no-slip")

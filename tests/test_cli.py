@@ -40,7 +40,7 @@ def test_compilation_cache_dir_resolution():
 
 
 def test_serialised_programs_round_trip(tmp_path):
-    """fitting._serialized: a program is exported and compiled to the folder on first use and its executable
+    """fitting._compile.stored: a program is exported and compiled to the folder on first use and its executable
     loaded from it later, with the plain jitted function's results; a damaged executable is compiled again from
     the exported program, a damaged exported program is exported again; traced arguments and a callable static
     argument bypass it."""
@@ -50,7 +50,7 @@ def test_serialised_programs_round_trip(tmp_path):
     import jax.numpy as jnp
     import numpy as np
 
-    from fitting import _serialized
+    from fitting._compile import stored as _serialized
 
     @functools.partial(jax.jit, static_argnames=("power",))
     def f(x, d, *, power):
@@ -106,7 +106,7 @@ def test_serialised_programs_round_trip(tmp_path):
 
 
 def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
-    """fitting._serialized: a stored executable that calls LAPACK (eigh, as the multi-start solves do) runs in a
+    """fitting._compile.stored: a stored executable that calls LAPACK (eigh, as the multi-start solves do) runs in a
     process that has lowered nothing. jaxlib takes LAPACK's function pointers only when it lowers a linear-algebra
     operation; a loaded executable without that crashed (``_lapack_ready``)."""
     script = (
@@ -124,7 +124,7 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
 
 
 def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(tmp_path):
-    """fitting._serialized after an upgrade, and after a damaged stored executable. An executable that JAX's
+    """fitting._compile.stored after an upgrade, and after a damaged stored executable. An executable that JAX's
     persistent cache returns serialises without its kernels on XLA:CPU, and storing one made every later run
     fail ("Function add_divide_fusion not found"). So each version's stored programs compile under a name of
     their own (a new version's miss JAX's cache and compile afresh), and an executable that cache returned, as
@@ -160,14 +160,14 @@ def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(t
 
 
 def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
-    """fitting._quick_compile: on the CPU a quick-compile program is compiled with its options (its optimised
+    """fitting._compile.quick: on the CPU a quick-compile program is compiled with its options (its optimised
     HLO differs from the default compile's), gives the plain jit's values, runs inside jit, vmap and grad
     (where JAX admits compiler options only on the outermost jit), and through a stored exported program."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from fitting import _quick_compile, _serialized
+    from fitting._compile import quick as _quick_compile, stored as _serialized
 
     def f(x, *, power):
         return jnp.sin(x) ** power * 2.0 + jnp.exp(x).sum()

@@ -31,7 +31,7 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     assert not data["weakly_determined"]
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
-    # a second run loads the programs the first stored (fitting._serialized) and must give the same fit; it
+    # a second run loads the programs the first stored (fitting._compile.stored) and must give the same fit; it
     # stores none of its own: a program fed by a loaded one's results gets the same key (no weak types there)
     stored = set((Path(CACHE_DIR) / "programs").glob("*.jax"))
     assert stored

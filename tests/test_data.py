@@ -66,11 +66,11 @@ def test_data_errors_name_row_and_column(tmp_path, text, expected):
 
 
 def test_schema_table_in_the_docs_matches_the_reader():
-    """docs/csv.md lists every column of fitting._data.SCHEMA with its unit, and nothing else."""
+    """docs/csv.md lists every column of fitting._problem.data.SCHEMA with its unit, and nothing else."""
     import pathlib
     import re
 
-    from fitting._data import KNOWN_COLUMNS, SCHEMA
+    from fitting._problem.data import KNOWN_COLUMNS, SCHEMA
 
     text = (pathlib.Path(__file__).parents[1] / "docs" / "csv.md").read_text()
     documented = dict(re.findall(r"^\| `([a-z_0-9]+)` \| ([^|]+?) \|", text, flags=re.M))
@@ -79,7 +79,7 @@ def test_schema_table_in_the_docs_matches_the_reader():
 
 
 def test_v_tangential_is_optional_in_both_readers(tmp_path):
-    from fitting._scenes import iter_scenes
+    from fitting._problem.scenes import iter_scenes
 
     path = write(tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution"))
     assert fitting.load_impacts(path).v_tangential.tolist() == [0.0]
@@ -90,7 +90,7 @@ def test_v_tangential_is_optional_in_both_readers(tmp_path):
 def test_a_row_with_more_or_fewer_cells_than_the_header_is_named_in_both_readers(tmp_path, extra):
     """Too many cells used to end in pandas' traceback (exit 1); too few in the impacts reader used to read as
     empty cells."""
-    from fitting._scenes import iter_scenes
+    from fitting._problem.scenes import iter_scenes
 
     short = GOOD[1].rsplit(",", 1)[0] if not extra else GOOD[1] + extra
     path = write(tmp_path, rows(GOOD[0], short))
@@ -105,8 +105,8 @@ def test_a_row_with_more_or_fewer_cells_than_the_header_is_named_in_both_readers
 
 def test_rows_after_a_blank_line_keep_their_spreadsheet_numbers(tmp_path):
     """A blank line is skipped, and the rows after it are named by their own line: in the reader's errors and
-    in the fit's row reports (fitting._reach)."""
-    from fitting._reach import unreachable_rows
+    in the fit's row reports (fitting._problem.reach)."""
+    from fitting._problem.reach import unreachable_rows
 
     path = write(tmp_path, rows(GOOD[0], "", GOOD[1].replace("2.0", "-2.0")))
     with pytest.raises(fitting.DataError, match='row 4, column "v_normal_mps"'):

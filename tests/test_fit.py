@@ -113,7 +113,7 @@ def test_multistart_keeps_the_global_optimum():
 
     The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p trades
     against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20 (measured); fit()
-    globalises each start first (fitting._globalization)."""
+    globalises each start first (fitting._solver.globalization)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
@@ -156,7 +156,7 @@ def test_a_determined_combination_has_the_error_bar_of_the_fit_that_fixes_the_re
     with k_p fixed gives E' (sigma columns: no residual-variance scaling), from the pseudo-inverse of a singular
     J^T J against the inverse of a regular one; the report names both combinations with their errors, and a
     combination along the undetermined direction (E' alone) has none."""
-    from fitting import _report
+    from fitting._report import text as _report
 
     sc, obs = truth_observations()
     rng = np.random.default_rng(5)
@@ -179,7 +179,7 @@ def test_weak_directions_of_a_covariance_built_from_its_eigen_directions():
     """cov(log p) = V diag(s^2) V^T with one loose direction (E' against k_p, s = 2: a factor e^2 at 1 sigma)
     and four tight ones (s = 0.01): E' and k_p are weakly determined (standard error 2/sqrt(2) in log), the
     others not, and E' k_p, across the loose direction, is the well-determined pair (0.01 sqrt(2) in log)."""
-    from fitting._identifiability import weak_directions
+    from fitting._uncertainty.identifiability import weak_directions
 
     names = ["E_storage", "E_loss", "G_storage", "G_loss", "k_p"]
     loose = np.array([1.0, 0.0, 0.0, 0.0, -1.0]) / math.sqrt(2.0)
@@ -245,7 +245,7 @@ def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
     another fixed parameter."""
     import jax
 
-    from fitting._transforms import Parameterisation
+    from fitting._problem.transforms import Parameterisation
 
     param, fixed = Parameterisation.build(fix).split()
     slots = param.all_slots_from_parameters(dict(TRUTH))
@@ -260,7 +260,7 @@ def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
     placeholder moduli. That must be the program the result's ``slip_check`` then runs: reading it lowers
     nothing new, and its friction_required is the largest of the method's own ``simulate`` at the fitted
     material. A placeholder of another structure or dtype would compile a second program here."""
-    from fitting._result import _ahead, slip_check_ahead
+    from fitting._report.result import _ahead, slip_check_ahead
 
     sc, obs = truth_observations(sc=scenes(9, seed=11))
     with slip_check_ahead():
@@ -302,7 +302,8 @@ def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeyp
     """After the ranking on the same rows, the local fit's first iteration takes the ranking's evaluation at
     each start's pick instead of evaluating the model there again. It must be that evaluation, bitwise (a fresh
     evaluation at the local fit's starts), and the fit must end where it ends without it."""
-    from fitting import _fit, _programs
+    from fitting import _fit
+    from fitting._compile import programs as _programs
 
     seen, real = [], _fit._local_fit
 
@@ -429,10 +430,10 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     (``_normal_optimum``: tan_E from the weighted mean restitution, then k_p E' from the contact times by linear
     least squares). It equals the Levenberg-Marquardt presolve it replaces, run as before on the device, from two
     different starts, and the method's ``normal_curves`` equal its ``simulate`` to rounding."""
-    from fitting import _globalization as G
-    from fitting import _programs
+    from fitting._solver import globalization as G
+    from fitting._compile import programs as _programs
     from fitting._fit import _Problem
-    from fitting._solvers import LevenbergMarquardt
+    from fitting._solver.solvers import LevenbergMarquardt
     from viscoimpact_jax._factored import scene_factors
 
     sc, obs = truth_observations()

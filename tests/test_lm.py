@@ -9,7 +9,7 @@ import pytest
 from scipy.optimize import least_squares
 
 import fitting
-from fitting import _lm
+from fitting._solver import levenberg_marquardt as _lm
 
 _step = jax.jit(_lm.trust_region_step)
 
@@ -163,7 +163,7 @@ def test_solvers_share_one_interface_and_their_results():
     is wrapped in Optax."""
     import optax
 
-    from fitting._solvers import Objective, as_solver
+    from fitting._solver.solvers import Objective, as_solver
 
     def residuals(z):
         return (jnp.stack([10.0 * (z[1] - z[0] ** 2), 1.0 - z[0]]),)
@@ -198,7 +198,7 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
     the cost. The
     fit is converged there (RESULTS.decrease_below_ftol) at numpy's lstsq solution; without the noise the
     gradient test ends it."""
-    from fitting._solvers import Objective
+    from fitting._solver.solvers import Objective
 
     rng = np.random.default_rng(3)
     A, b = rng.standard_normal((50, 3)), rng.standard_normal(50)  # inconsistent: the optimum's cost is O(1)
@@ -222,7 +222,7 @@ def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
     solution to float32 accuracy, well before max_steps. The loss is counted on the host: a start that has
     stopped must not keep the batch's line searches at their 20 trials (21578 evaluations for these two starts
     over 300 steps without the stop). In float64 the same problem converges by the gradient test."""
-    from fitting._solvers import Objective
+    from fitting._solver.solvers import Objective
 
     rng = np.random.default_rng(3)
     A, b = rng.standard_normal((50, 3)) * np.array([1.0, 0.1, 0.01]), rng.standard_normal(50)
@@ -274,7 +274,7 @@ def test_in_float32_the_ftol_test_asks_for_no_less_than_the_costs_rounding():
     the model predicts a relative decrease of about 1e-8, below the float32 cost's own rounding, and the trust
     radius collapses. The ftol test (at least 16 eps) calls that converged, at numpy's float64 lstsq solution
     to the noise's size; ftol = 1e-12 alone left it 'not converged' after 12 of 200 steps."""
-    from fitting._solvers import Objective
+    from fitting._solver.solvers import Objective
 
     rng = np.random.default_rng(3)
     A, b = rng.standard_normal((50, 3)), rng.standard_normal(50)
@@ -292,4 +292,4 @@ def test_in_float32_the_ftol_test_asks_for_no_less_than_the_costs_rounding():
     assert int(sol.result[0]) == fitting.RESULTS.decrease_below_ftol, (int(sol.result[0]), int(sol.steps[0]))
     assert int(sol.steps[0]) < 200
     np.testing.assert_allclose(np.asarray(sol.z[0], np.float64), z_ls, rtol=0, atol=5e-5)
-    assert fitting._lm.ftol_of(fitting.LevenbergMarquardt(), np.float64) == 1e-12
+    assert fitting._solver.levenberg_marquardt.ftol_of(fitting.LevenbergMarquardt(), np.float64) == 1e-12

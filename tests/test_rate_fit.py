@@ -148,7 +148,7 @@ def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch
     """Five bins of v_normal on Zener data: each group's E' and E'' lie within 3 sigma (plus the spread of the
     truth over the group's own frequencies) of the Zener moduli at the group's median omega*; the points
     come ordered by omega*; the CLI prints the same table and writes JSON; the plot is written."""
-    from fitting._sweep import plot_sweep
+    from fitting._rate.sweep import plot_sweep
 
     imp = impacts(rebounds, "zener", 5)
     sweep = fitting.frequency_sweep(imp, bins=5, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)

@@ -14,7 +14,7 @@ import pytest
 import fitting
 import lookalike as L
 import viscoimpact_jax as vi
-from fitting import _goodness
+from fitting._report import goodness as _goodness
 from helpers import cli_in_process as cli
 
 
@@ -71,7 +71,7 @@ def test_an_end_point_where_every_row_is_invalid_is_no_fit():
     about 0.3; 0.2 even at k_p's bound), whatever the other parameters do. The fit must say 'not a fit', name
     the rows, and exit 4, never 'converged' (main reported 'converged: |grad| = 0 after 1 steps' on such a
     plateau)."""
-    from fitting._cli_fit import fit_exit_code
+    from fitting.cli.fit import fit_exit_code
 
     res = fitting.fit(alumina(), fix={"E_storage": 3e6}, method=vi.ClosedForm())
     assert res.result is fitting.FitStatus.INVALID_ROWS and not res.converged
@@ -202,10 +202,10 @@ def test_a_row_that_breaks_angular_momentum_is_unreachable(tmp_path):
     """The contact force acts at the contact point: v_t + (2/5) R omega is conserved by any contact law (Walton's
     here, by construction). A row 6 % off (many sigmas) is named before the fit; one that keeps it is not."""
     _, imp = _one_rubber_row(tmp_path)
-    bad = fitting._reach.momentum_rows(imp)
+    bad = fitting._problem.reach.momentum_rows(imp)
     assert len(bad) == 1 and bad[0].status == "UNREACHABLE" and "angular momentum" in bad[0].message
     _, good = _one_rubber_row(tmp_path, broken=0.0)
-    assert fitting._reach.momentum_rows(good) == ()
+    assert fitting._problem.reach.momentum_rows(good) == ()
     res = fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": 1.0})
     assert res.unreachable_rows and res.adequate is False
 
@@ -234,8 +234,8 @@ MODE_ARGS = {"constant": [], "rate": ["--material-model", "zener"], "compare": [
 def test_every_option_with_every_mode_applies_or_is_refused(option, mode):
     """Each option either applies to the mode, or the command line refuses it with one reason (exit 2) before
     any fit: nothing is silently ignored."""
-    from fitting._cli_common import UsageError
-    from fitting._cli_fit import OPTION_MODES, check_options
+    from fitting.cli.common import UsageError
+    from fitting.cli.fit import OPTION_MODES, check_options
     from fitting.cli import build_parser
 
     argv = ["fit", "data.csv", *MODE_ARGS[mode], option, *OPTIONS[option]]
@@ -292,7 +292,7 @@ def test_a_prior_is_information_and_the_report_says_where_each_value_comes_from(
     assert se / value == pytest.approx(fixed.std_errors["E_storage"] / fixed.parameters["E_storage"], rel=0.02)
     data = res.to_json()
     assert data["constraints"]["priors"] == {"k_p": {"value": 1.2, "rel": 0.05}}
-    from fitting import _report
+    from fitting._report import text as _report
 
     assert "yes (from the prior)" in _report.table(res)
     with pytest.raises(ValueError, match="k_p is fixed; a prior on it has no effect"):
@@ -357,7 +357,7 @@ def test_at_the_noise_floor_converged_and_the_verdict_agree():
     converged, by one rule for the status and the exit code. The noise-free cellulose acetate chart, fitted the
     same way at E' = 2.2 GPa, k_p = 1: main exited 4 for a restitution 'trend' of 9e-5 sigma; it describes the
     data (exit 0), with mu within 3 standard errors of 0.25."""
-    from fitting._cli_fit import fit_exit_code
+    from fitting.cli.fit import fit_exit_code
 
     fix = {"E_storage": L.ALUMINA_HERTZ_MODULUS, "k_p": 1.0}
     res = fitting.fit(alumina(14), method=NUMERICAL, fit_friction=True, fix=fix)

@@ -12,7 +12,9 @@ import scipy.stats
 
 import fitting
 import viscoimpact_jax as vi
-from fitting import _covariance, _goodness, _loss
+from fitting._uncertainty import covariance as _covariance
+from fitting._report import goodness as _goodness
+from fitting._problem import loss as _loss
 
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
@@ -176,7 +178,7 @@ def test_rows_invalid_at_the_optimum_are_listed(tmp_path):
     assert np.isnan(res.residuals["v_tangential_exit"][5])
     assert res.parameters["G_loss"] == pytest.approx(6e6, rel=1e-6)
     assert res.adequate is False and "invalid at the optimum" in res.goodness.problems[0]
-    from fitting._cli_fit import fit_exit_code
+    from fitting.cli.fit import fit_exit_code
     assert fit_exit_code(res) == 4
 
 
@@ -300,7 +302,7 @@ def test_globalization_is_validated():
 def test_the_grid_screens_with_the_closed_form_unless_the_fit_slides():
     """The grid's losses come from Globalization.grid_method (the closed form) for a no-slip fit, and from the
     fit's own method (its values variant) where grid_method is None or the friction is finite or fitted."""
-    from fitting._transforms import Parameterisation
+    from fitting._problem.transforms import Parameterisation
 
     sim, g = vi.Similarity(), fitting.Globalization()
     no_slip = Parameterisation.build({"k_p": 1.2})
@@ -313,7 +315,7 @@ def test_the_grid_screens_with_the_closed_form_unless_the_fit_slides():
 def test_with_k_p_fixed_the_grid_proposes_its_local_minima_along_g_first():
     """Beyond lead_candidates values of the lead axis, the per-value bests that are local minima along the axis
     come first, by loss, then the others by loss; up to it, every value's best, in the axis' order."""
-    from fitting._globalization import _lead_candidates
+    from fitting._solver.globalization import _lead_candidates
 
     # 6 values of the axis, two grid points each; the bests: 3 (point 1), 2 (3), 1 (5), 7 (6), 0.5 (8), 9 (10)
     L = np.array([[5.0, 3, 4, 2, 6, 1, 7, 8, 0.5, 9, 9, 9]])
@@ -447,7 +449,7 @@ def test_exit_codes_bad_input_solver_failure_and_bugs(monkeypatch, capsys):
     LinAlgError, a shape error) is a bug and keeps its traceback."""
     import argparse
 
-    from fitting import cli as cli_module
+    import fitting.cli as cli_module
 
     def failing(exc):
         def build_parser():
@@ -492,8 +494,8 @@ def test_resonance_status_in_the_closed_form_and_the_fit_loss():
 
 def test_runaway_flag_and_its_status():
     from fitting._fit import _status_text
-    from fitting._programs import ran_off
-    from fitting._transforms import Parameterisation
+    from fitting._compile.programs import ran_off
+    from fitting._problem.transforms import Parameterisation
 
     RUNAWAY = fitting.Globalization().runaway
     param = Parameterisation.build({}, None)  # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
@@ -577,12 +579,12 @@ def test_no_separation_status_and_solver_error(monkeypatch):
 
 
 def test_fixed_shear_loss_zero_is_an_elastic_pair():
-    from fitting._transforms import Parameterisation
+    from fitting._problem.transforms import Parameterisation
 
     param = Parameterisation.build({"G_loss": 0.0}, None)
     assert "logit_tan_G" not in param.free and "log_G" in param.free
     z = np.array([math.log(2e6), 0.0, math.log(7e5), math.log(1.2)])
-    p = param.parameters(z, {s: 0.0 for s in fitting._transforms.SLOTS})
+    p = param.parameters(z, {s: 0.0 for s in fitting._problem.transforms.SLOTS})
     assert float(p["G_loss"]) == 0.0 and float(p["G_storage"]) == pytest.approx(7e5)
 
 

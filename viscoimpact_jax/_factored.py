@@ -72,7 +72,7 @@ def scene_factors(radius, mass, v_normal, v_tangential=0.0, spin=0.0, xp=jnp) ->
 
     Args: radius R [m], mass m [kg], v_normal V0x [m/s] (all > 0), v_tangential V0y [m/s], spin omega_zi
     [rad/s]; arrays that broadcast together. Follows the inputs' dtype. xp: the array module; numpy computes
-    the factors on the host, without compiling a program (``fitting._loss.pack_data``).
+    the factors on the host, without compiling a program (``fitting._problem.loss.pack_data``).
     """
     radius, mass, v_normal, v_tangential, spin = xp.broadcast_arrays(
         *(xp.asarray(v) for v in (radius, mass, v_normal, v_tangential, spin)))

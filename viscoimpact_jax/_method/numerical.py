@@ -38,8 +38,7 @@ import diffrax
 
 from .base import AbstractMethod
 from .. import _domain, _forces
-from .._kinematics import (rolling_displacement, rolling_velocity, total_tangential_displacement,
-                           total_tangential_velocity)
+from .._kinematics import rolling_displacement, rolling_velocity, total_tangential_displacement, total_tangential_velocity
 from .._material import Material
 from .._numerics import reverse_via_forward
 from .._result import Rebound, Status, Trajectory

@@ -1,0 +1,7 @@
+"""``python -m fitting.cli``: the ``viscoimpact`` command line."""
+
+import sys
+
+from . import main
+
+sys.exit(main())
