@@ -6,16 +6,21 @@ theme:
   name: material
 nav:
   - Getting started: index.md
-  - The CSV schema: csv.md
-  - The model: model.md
-  - Methods and accuracy: accuracy.md
-  - Fitting and identifiability: fitting.md
-  - Plausible answers: plausible.md
-  - Verdicts: verdicts.md
-  - Rate-dependent materials: rate.md
-  - Sensitivities and batches: batches.md
-  - Architecture: architecture.md
-  - API: api.md
+  - Worked examples: examples.md
+  - How-to:
+      - Fit a CSV: fitting.md
+      - Choose a method: accuracy.md
+      - Rate-dependent materials: rate.md
+      - Friction and oblique impacts: friction.md
+      - Uncertainty and held parameters: plausible.md
+      - Verdicts: verdicts.md
+      - Batches, sensitivities and several processes: batches.md
+  - Reference:
+      - The model: model.md
+      - The CSV schema: csv.md
+      - API: api.md
+      - Architecture: architecture.md
+  - Design log: devdocs/design-log.md
 plugins:
   - search
   - mkdocstrings:

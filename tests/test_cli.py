@@ -210,9 +210,11 @@ def test_example_table_json_and_plot(tmp_path):
     assert not list(tmp_path.glob(".*tmp*")), "temporary files left behind"
 
 
-def test_readme_test_command_is_what_ci_runs():
+def test_readme_test_commands_are_what_ci_runs():
+    """The README opens with the fast tier's copy-paste command and names the full suite, which .ci/run runs."""
     readme = (ROOT / "README.md").read_text()
     ci = (ROOT / ".ci" / "run").read_text()
-    test_cmd = ".venv/bin/python -m pytest -q"
-    assert f"&& {test_cmd}\n" in readme
-    assert ci.rstrip().endswith(test_cmd)
+    fast = ".venv/bin/python -m pytest -q"
+    assert f"&& {fast}\n" in readme
+    assert f"`{fast} --full`" in readme
+    assert ci.rstrip().endswith(f"{fast} --full")

@@ -1,6 +1,7 @@
 """viscoimpact_jax: viscoelastic impact of a sphere on a half-space (Goloshchapov 2019) in JAX."""
 
 from ._batch import simulate_batch as simulate_batch
+from ._method.base import AbstractMethod as AbstractMethod
 from ._method.closed_form import ClosedForm as ClosedForm
 from ._domain import DomainError as DomainError
 from ._domain import LargeDeformationWarning as LargeDeformationWarning
@@ -23,3 +24,29 @@ from ._simulate import simulate as simulate
 from ._simulate import trajectory as trajectory
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "AbstractMethod",
+    "ClosedForm",
+    "DomainError",
+    "FractionalZener",
+    "KelvinVoigt",
+    "LargeDeformationWarning",
+    "Material",
+    "Numerical",
+    "Prony",
+    "Rebound",
+    "Scene",
+    "Sensitivity",
+    "Similarity",
+    "SolverError",
+    "Status",
+    "Trajectory",
+    "Zener",
+    "__version__",
+    "impact_frequency",
+    "sensitivity",
+    "simulate",
+    "simulate_batch",
+    "trajectory",
+]
