@@ -1,11 +1,14 @@
-"""Whole-process wall time of `viscoimpact fit`, as a CLI user waits for it, against two baselines run in the same
-session: the bare-JAX floor (`python -c "import jax, jax.numpy as jnp; jnp.zeros(1).block_until_ready()"`) and a
-plain scipy script (the numpy closed form of benchmarks/numpy_model.py plus scipy least_squares) fitting the same
-file. Each CLI row runs cold (an empty persistent compilation cache) and then warm (the cache the cold run filled).
+"""Whole-process wall time of `viscoimpact fit`, as a CLI user waits for it, against two baselines
+run in the same session: the bare-JAX floor (`python -c "import jax, jax.numpy as jnp;
+jnp.zeros(1).block_until_ready()"`) and a plain scipy script (the numpy closed form of
+benchmarks/numpy_model.py plus scipy least_squares) fitting the same file. Each CLI row runs cold
+(an empty persistent compilation cache) and then warm (the cache the cold run filled).
 
-Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods similarity,closed-form,numerical]
-    [--optimizers lm]  (lm,optimistix adds each method's fit through optimistix's LevenbergMarquardt, which needs
-    optimistix installed: the end-to-end comparison of the two solvers)
+Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods
+similarity,closed-form,numerical]
+    [--optimizers lm]  (lm,optimistix adds each method's fit through optimistix's
+    LevenbergMarquardt, which needs optimistix installed: the end-to-end comparison of the two
+    solvers)
 """
 
 from __future__ import annotations
@@ -31,8 +34,9 @@ imp = load_impacts({csv!r})
 obs, sig = imp.observed, imp.sigma
 scenes = (imp.radius, imp.mass, imp.v_normal, imp.v_tangential, imp.spin)
 def resid(z):
-    return numpy_model.weighted_residuals(math.exp(z[0]), 1 / 3 / (1 + math.exp(-z[1])), math.exp(z[2]),
-                                          1 / (1 + math.exp(-z[3])), math.exp(z[4]), scenes, obs, sig)
+    p = (math.exp(z[0]), 1 / 3 / (1 + math.exp(-z[1])), math.exp(z[2]), 1 / (1 + math.exp(-z[3])),
+         math.exp(z[4]))
+    return numpy_model.weighted_residuals(*p, scenes, obs, sig)
 z0 = np.array([math.log(1e7), 0.0, math.log(3e6), -1.4, math.log(1.4)])
 ls = least_squares(resid, z0, method="trf", jac="2-point")
 print("cost", ls.cost, "status", ls.status)
@@ -58,8 +62,14 @@ def main(argv=None):
     py = sys.executable
     cli = [py, "-m", "fitting.cli", "fit", args.csv, "--quiet"]
     floor = min(wall([py, "-c", FLOOR]) for _ in range(args.repeat))
-    scipy_s = min(wall([py, "-c", SCIPY_SCRIPT.format(here=HERE, root=ROOT, csv=args.csv)]) for _ in range(args.repeat))
-    rows = [("bare JAX process (floor)", floor), ("plain scipy script (numpy closed form + least_squares)", scipy_s)]
+    scipy_s = min(
+        wall([py, "-c", SCIPY_SCRIPT.format(here=HERE, root=ROOT, csv=args.csv)])
+        for _ in range(args.repeat)
+    )
+    rows = [
+        ("bare JAX process (floor)", floor),
+        ("plain scipy script (numpy closed form + least_squares)", scipy_s),
+    ]
     for method in args.methods.split(","):
         for optimizer in args.optimizers.split(","):
             cold, warm = [], []

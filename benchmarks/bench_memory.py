@@ -1,11 +1,13 @@
-"""Peak memory of `viscoimpact simulate` on large scene files, and of `fit` on a file too large for it.
+"""Peak memory of `viscoimpact simulate` on large scene files, and of `fit` on a file too large for
+it.
 
     python benchmarks/bench_memory.py [--rows 1e6,1e7] [--gigabytes 2] [--folder /tmp/vi-memory]
 
-Each run is its own process (the CLI, closed form, two outputs), timed whole, its peak RSS read from the
-kernel (getrusage of the one child). simulate streams its CSV in chunks (``fitting._problem.csv``), so its peak should
-not grow with the file; `fit` holds every row and refuses more than ``fitting._problem.csv.MAX_FIT_ROWS`` before
-reading them. Baseline in the same run: the peak RSS of a bare Python process that imports jax.
+Each run is its own process (the CLI, closed form, two outputs), timed whole, its peak RSS read from
+the kernel (getrusage of the one child). simulate streams its CSV in chunks
+(``fitting._problem.csv``), so its peak should not grow with the file; `fit` holds every row and
+refuses more than ``fitting._problem.csv.MAX_FIT_ROWS`` before reading them. Baseline in the same
+run: the peak RSS of a bare Python process that imports jax.
 """
 
 from __future__ import annotations
@@ -31,20 +33,35 @@ def write_scenes(path: Path, rows: int) -> None:
         for start in range(0, rows, 1_000_000):
             n = min(1_000_000, rows - start)
             R = rng.uniform(0.002, 0.01, n)
-            block = np.column_stack([R, 4 / 3 * np.pi * R**3 * 7800, rng.uniform(0.2, 2, n), rng.uniform(0, 2, n),
-                                     rng.uniform(-50, 50, n)])
+            block = np.column_stack(
+                [
+                    R,
+                    4 / 3 * np.pi * R**3 * 7800,
+                    rng.uniform(0.2, 2, n),
+                    rng.uniform(0, 2, n),
+                    rng.uniform(-50, 50, n),
+                ]
+            )
             np.savetxt(f, block, delimiter=",", fmt="%.6g")
 
 
 def measured(argv) -> tuple[float, float, int]:
     """(wall seconds, peak RSS of the child in MiB, exit code) of one process."""
-    probe = ("import resource, subprocess, sys, time\n"
-             "t = time.perf_counter()\n"
-             "rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode\n"
-             "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, rc)")
+    probe = (
+        "import resource, subprocess, sys, time\n"
+        "t = time.perf_counter()\n"
+        "rc = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, "
+        "stderr=subprocess.DEVNULL).returncode\n"
+        "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, rc)"
+    )
     env = {**os.environ, "PYTHONPATH": str(ROOT), "VISCOIMPACT_CACHE_DIR": "off"}
-    out = subprocess.run([sys.executable, "-c", probe, *map(str, argv)], capture_output=True, text=True, env=env,
-                         cwd=ROOT).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", probe, *map(str, argv)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    ).stdout.split()
     return float(out[0]), float(out[1]) / 1024.0, int(out[2])
 
 
@@ -59,7 +76,9 @@ def main() -> None:
     cases = [(f"{int(float(r)):,} rows", int(float(r))) for r in args.rows.split(",") if r]
     if args.gigabytes:
         cases.append((f"{args.gigabytes:g} GB", int(args.gigabytes * 1e9 / 52)))  # ~52 bytes a row
-    wall, rss, _ = measured([sys.executable, "-c", "import jax, numpy; jax.numpy.zeros(3).block_until_ready()"])
+    wall, rss, _ = measured(
+        [sys.executable, "-c", "import jax, numpy; jax.numpy.zeros(3).block_until_ready()"]
+    )
     print(f"{'run':<34} {'file [MB]':>10} {'wall [s]':>9} {'peak RSS [MiB]':>15} {'exit':>5}")
     print(f"{'bare python + jax (baseline)':<34} {'-':>10} {wall:9.1f} {rss:15.0f} {0:5d}")
     for label, rows in cases:
@@ -68,8 +87,22 @@ def main() -> None:
             write_scenes(csv, rows)
         size = csv.stat().st_size / 1e6
         out = folder / "out.csv"
-        wall, rss, rc = measured([sys.executable, "-m", "fitting.cli", "simulate", csv, "--material", MATERIAL,
-                                  "--out", out, "--outputs", "restitution,contact_time", "--quiet"])
+        wall, rss, rc = measured(
+            [
+                sys.executable,
+                "-m",
+                "fitting.cli",
+                "simulate",
+                csv,
+                "--material",
+                MATERIAL,
+                "--out",
+                out,
+                "--outputs",
+                "restitution,contact_time",
+                "--quiet",
+            ]
+        )
         print(f"{'simulate, ' + label:<34} {size:10.0f} {wall:9.1f} {rss:15.0f} {rc:5d}")
         out.unlink(missing_ok=True)
         if rows > 2_000_000:

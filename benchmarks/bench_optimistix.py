@@ -1,5 +1,6 @@
-"""The hand-written trust-region LM (fitting.LevenbergMarquardt) against optimistix's LevenbergMarquardt on the
-fit's own residuals: same data, same start, same parameterisation, compile and run timed separately.
+"""The hand-written trust-region LM (fitting.LevenbergMarquardt) against optimistix's
+LevenbergMarquardt on the fit's own residuals: same data, same start, same parameterisation, compile
+and run timed separately.
 
 Run: python benchmarks/bench_optimistix.py [--rows 60,1000] [--methods similarity,closed-form]
 Needs optimistix (pip install optimistix). Both solvers stop on a relative step below 1e-10.
@@ -22,10 +23,10 @@ import optimistix as optx  # noqa: E402
 
 import fitting  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
-from fitting._solver import levenberg_marquardt as _lm
 from fitting._compile.programs import _residuals_at
 from fitting._problem.loss import pack_data
 from fitting._problem.transforms import Parameterisation
+from fitting._solver import levenberg_marquardt as _lm
 
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.sqrt(2.0))
 START = dict(E_storage=20e6, E_loss=2e6, G_storage=7e6, G_loss=1e6, k_p=1.2)
@@ -36,7 +37,13 @@ def problem(n, method, seed=0):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
     speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
-    sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n))
+    sc = (
+        R,
+        4 / 3 * np.pi * R**3 * 7800,
+        speed * np.sin(ang),
+        speed * np.cos(ang),
+        rng.uniform(-50, 50, n),
+    )
     r = vi.simulate(vi.Material(**TRUTH), vi.Scene(*sc), method=method, throw=False)
     obs = {k: np.asarray(getattr(r, k)) for k in OBSERVABLES}
     sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
@@ -67,9 +74,18 @@ def main(argv=None):
     ap.add_argument("--rows", default="60,1000")
     ap.add_argument("--methods", default="similarity,closed-form")
     args = ap.parse_args(argv)
-    methods = {"similarity": dataclasses.replace(vi.Similarity(), unroll_stages=False), "closed-form": vi.ClosedForm()}
-    print(f"jax {jax.__version__}, optimistix, {os.cpu_count()} CPU cores, float64, 5 free parameters, 4 observables\n")
-    print("| method | rows | solver | compile [s] | run [s] | compile + run [s] | final cost 0.5 sum r^2 | steps |")
+    methods = {
+        "similarity": dataclasses.replace(vi.Similarity(), unroll_stages=False),
+        "closed-form": vi.ClosedForm(),
+    }
+    print(
+        f"jax {jax.__version__}, optimistix, {os.cpu_count()} CPU cores, float64, 5 free "
+        "parameters, 4 observables\n"
+    )
+    print(
+        "| method | rows | solver | compile [s] | run [s] | compile + run [s] | final cost 0.5 sum "
+        "r^2 | steps |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for mname in args.methods.split(","):
         method = methods[mname]
@@ -84,14 +100,25 @@ def main(argv=None):
                 return out[0], out[3]
 
             def theirs(z):
-                sol = optx.least_squares(lambda zz, _: rfun(zz), optx.LevenbergMarquardt(rtol=1e-10, atol=1e-14), z,
-                                         max_steps=500, throw=False)
+                sol = optx.least_squares(
+                    lambda zz, _: rfun(zz),
+                    optx.LevenbergMarquardt(rtol=1e-10, atol=1e-14),
+                    z,
+                    max_steps=500,
+                    throw=False,
+                )
                 return sol.value, sol.stats["num_steps"]
 
-            for label, fn in (("fitting.LevenbergMarquardt", ours), ("optimistix.LevenbergMarquardt", theirs)):
+            for label, fn in (
+                ("fitting.LevenbergMarquardt", ours),
+                ("optimistix.LevenbergMarquardt", theirs),
+            ):
                 c, r, (z, steps) = timed(fn, z0)
                 cost = 0.5 * float(jnp.sum(rfun(z) ** 2))
-                print(f"| {mname} | {n} | {label} | {c:.2f} | {r:.4f} | {c + r:.2f} | {cost:.10g} | {int(steps)} |")
+                print(
+                    f"| {mname} | {n} | {label} | {c:.2f} | {r:.4f} | {c + r:.2f} | {cost:.10g} | "
+                    f"{int(steps)} |"
+                )
 
 
 if __name__ == "__main__":

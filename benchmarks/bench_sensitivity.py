@@ -1,5 +1,5 @@
-"""Sensitivity throughput: forward-mode Jacobians (all 11 fields) against forward runs and against central
-finite differences with the numpy model, in the same run.
+"""Sensitivity throughput: forward-mode Jacobians (all 11 fields) against forward runs and against
+central finite differences with the numpy model, in the same run.
 
 Run: python benchmarks/bench_sensitivity.py [--n 100000] [--n-numerical 1000]
 """
@@ -37,7 +37,8 @@ def best(fn, repeat=3):
 
 
 def numpy_fd(inp, rel=1e-6):
-    """Central-difference Jacobian (n, 4, 11) of the numpy closed form: 22 vectorised evaluations."""
+    """Central-difference Jacobian (n, 4, 11) of the numpy closed form: 22 vectorised
+    evaluations."""
     n = inp["E1"].size
     J = np.empty((n, 4, len(KEYS)))
     for j, k in enumerate(KEYS):
@@ -57,7 +58,10 @@ def main(argv=None):
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__}, backend {jax.default_backend()}, {os.cpu_count()} CPU cores\n")
     rows = []
-    for label, method, n in (("closed form", vi.ClosedForm(), args.n), ("numerical rtol 1e-6", vi.Numerical(), args.n_numerical)):
+    for label, method, n in (
+        ("closed form", vi.ClosedForm(), args.n),
+        ("numerical rtol 1e-6", vi.Numerical(), args.n_numerical),
+    ):
         inp = numpy_model.random_inputs(n, seed=1)
         X = jnp.asarray(np.stack([inp[k] for k in KEYS], axis=1))
         kw = dict(outputs=OUTPUTS, method=method, tangential=True)
@@ -80,7 +84,10 @@ def main(argv=None):
             J_fd, t_fd = best(lambda: numpy_fd(inp))
             rows.append((label, "numpy central FD (22 evaluations)", n, float("nan"), t_fd))
             ok = np.asarray(valid)
-            scale = np.abs(np.asarray(y))[:, :, None] / np.where(np.asarray(X) != 0, np.abs(np.asarray(X)), 1.0)[:, None, :]
+            scale = (
+                np.abs(np.asarray(y))[:, :, None]
+                / np.where(np.asarray(X) != 0, np.abs(np.asarray(X)), 1.0)[:, None, :]
+            )
             el_ad, el_fd = np.asarray(J) / scale, J_fd / scale
             diff = np.nanmax(np.abs(el_ad - el_fd)[ok])
     print("| method | what | scenes | compile [s] | run [s] | scenes / s |")
@@ -89,13 +96,27 @@ def main(argv=None):
         cs = "-" if np.isnan(c) else f"{c:.2f}"
         print(f"| {label} | {what} | {n:,} | {cs} | {t:.4f} | {n / t:.3e} |")
     by = {(a, b): t / n for a, b, n, _, t in rows}
-    cf_j, cf_f = by[("closed form", "jax jacfwd, 11 directions")], by[("closed form", "jax forward run (values only)")]
+    cf_j, cf_f = (
+        by[("closed form", "jax jacfwd, 11 directions")],
+        by[("closed form", "jax forward run (values only)")],
+    )
     fd = by[("closed form", "numpy central FD (22 evaluations)")]
-    print(f"\nclosed form: a full 4 x 11 Jacobian costs {cf_j / cf_f:.1f} forward runs; "
-          f"jax jacfwd is {fd / cf_j:.1f}x faster than numpy central differences")
-    print(f"closed form: max |elasticity(AD) - elasticity(numpy FD, step 1e-6)| = {diff:.2e} (FD truncation/rounding)")
-    nm_j, nm_f = by[("numerical rtol 1e-6", "jax jacfwd, 11 directions")], by[("numerical rtol 1e-6", "jax forward run (values only)")]
-    print(f"numerical: a full Jacobian costs {nm_j / nm_f:.1f} forward runs ({1e6 * nm_j:.1f} us per scene)")
+    print(
+        f"\nclosed form: a full 4 x 11 Jacobian costs {cf_j / cf_f:.1f} forward runs; "
+        f"jax jacfwd is {fd / cf_j:.1f}x faster than numpy central differences"
+    )
+    print(
+        f"closed form: max |elasticity(AD) - elasticity(numpy FD, step 1e-6)| = {diff:.2e} (FD "
+        "truncation/rounding)"
+    )
+    nm_j, nm_f = (
+        by[("numerical rtol 1e-6", "jax jacfwd, 11 directions")],
+        by[("numerical rtol 1e-6", "jax forward run (values only)")],
+    )
+    print(
+        f"numerical: a full Jacobian costs {nm_j / nm_f:.1f} forward runs ({1e6 * nm_j:.1f} us per "
+        "scene)"
+    )
 
 
 if __name__ == "__main__":

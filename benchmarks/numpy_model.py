@@ -28,7 +28,9 @@ def closed_form(E1, E2, G1, G2, k_p, k_h, R, m, V, Vy, w, tangential=True):
     ws = w0s * np.sqrt(0.5 * (1 + np.sqrt((1 - tG) * (1 + tG))))  # (82)
     ds = 3.5 * G2 * qxm / ws / (2 * m)  # (60)
     uxm = Pxm * xm / R * (5 / 7 * Vy + R * w)
-    Fs = uxm * 3.5 / (wx / w0x) * (G1 * tau1 + G2 / ws)  # (62); sin(wx tau1) = wx / w0x, as in the library
+    Fs = (
+        uxm * 3.5 / (wx / w0x) * (G1 * tau1 + G2 / ws)
+    )  # (62); sin(wx tau1) = wx / w0x, as in the library
     det = w0s**2 - wx**2
     D = m * (det**2 + 4 * ds**2 * wx**2)
     A = 2 * Fs * ds * wx / D  # (66)
@@ -47,9 +49,11 @@ OBSERVABLES = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
 
 
 def weighted_residuals(E1, tan_E, G1, tan_G, k_p, scenes, obs, sigma):
-    """(prediction - observed) / sigma for the four OBSERVABLES, flattened; scenes = (R, m, V, Vy, w),
-    obs and sigma dicts of arrays (the residuals fitting.fit minimises, with k_h = 1)."""
-    pred = np.stack(np.broadcast_arrays(*closed_form(E1, tan_E * E1, G1, tan_G * G1, k_p, 1.0, *scenes)))
+    """(prediction - observed) / sigma for the four OBSERVABLES, flattened; scenes = (R, m, V, Vy,
+    w), obs and sigma dicts of arrays (the residuals fitting.fit minimises, with k_h = 1)."""
+    pred = np.stack(
+        np.broadcast_arrays(*closed_form(E1, tan_E * E1, G1, tan_G * G1, k_p, 1.0, *scenes))
+    )
     O = np.stack([obs[k] for k in OBSERVABLES])
     S = np.stack([sigma[k] for k in OBSERVABLES])
     return ((pred - O) / S).ravel()
@@ -63,7 +67,17 @@ def random_inputs(n, seed=0, dtype=np.float64):
     R = 10 ** rng.uniform(-3, -1, n)
     speed = 10 ** rng.uniform(-2, 1, n)
     ang = np.deg2rad(rng.uniform(5, 85, n))
-    d = dict(E1=E1, E2=E1 * rng.uniform(0, 0.33, n), G1=G1, G2=G1 * rng.uniform(0, 0.99, n),
-             k_p=rng.uniform(1.0, 1.6, n), k_h=np.ones(n), R=R, m=4 / 3 * np.pi * R**3 * 7800.0,
-             V=speed * np.sin(ang), Vy=speed * np.cos(ang), w=rng.uniform(-50, 50, n))
+    d = dict(
+        E1=E1,
+        E2=E1 * rng.uniform(0, 0.33, n),
+        G1=G1,
+        G2=G1 * rng.uniform(0, 0.99, n),
+        k_p=rng.uniform(1.0, 1.6, n),
+        k_h=np.ones(n),
+        R=R,
+        m=4 / 3 * np.pi * R**3 * 7800.0,
+        V=speed * np.sin(ang),
+        Vy=speed * np.cos(ang),
+        w=rng.uniform(-50, 50, n),
+    )
     return {k: v.astype(dtype) for k, v in d.items()}

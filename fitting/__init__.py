@@ -1,38 +1,38 @@
 """fitting: recover E', E'', G', G'', k_p from measured rebounds (the inverse problem)."""
 
-from ._uncertainty.bootstrap import Intervals as Intervals
-from ._uncertainty.bootstrap import bootstrap as bootstrap
+from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
+from ._fit import fit as fit
 from ._problem.data import DataError as DataError
-from ._problem.errors import FitInputError as FitInputError
 from ._problem.data import Impacts as Impacts
 from ._problem.data import UnknownColumnWarning as UnknownColumnWarning
 from ._problem.data import load_impacts as load_impacts
-from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
-from ._fit import fit as fit
-from ._solver.globalization import Globalization as Globalization
-from ._report.goodness import GoodnessOfFit as GoodnessOfFit
-from ._report.goodness import Trend as Trend
-from ._uncertainty.identifiability import Identifiability as Identifiability
-from ._rate.models import Comparison as Comparison
-from ._rate.fit import RateFitResult as RateFitResult
-from ._rate.models import compare_models as compare_models
-from ._rate.models import fit_rate_model as fit_rate_model
-from ._uncertainty.posterior import PosteriorWarning as PosteriorWarning
+from ._problem.errors import FitInputError as FitInputError
 from ._problem.priors import Constraints as Constraints
 from ._problem.priors import Prior as Prior
-from ._uncertainty.posterior import sample_posterior as sample_posterior
-from ._report.result import FitResult as FitResult
+from ._problem.transforms import PARAMETERS as PARAMETERS
+from ._rate.fit import RateFitResult as RateFitResult
+from ._rate.models import Comparison as Comparison
+from ._rate.models import compare_models as compare_models
+from ._rate.models import fit_rate_model as fit_rate_model
 from ._rate.sweep import Sweep as Sweep
 from ._rate.sweep import SweepPoint as SweepPoint
 from ._rate.sweep import frequency_sweep as frequency_sweep
+from ._report.goodness import GoodnessOfFit as GoodnessOfFit
+from ._report.goodness import Trend as Trend
+from ._report.result import FitResult as FitResult
 from ._report.result import FitStatus as FitStatus
 from ._report.result import RowIssue as RowIssue
+from ._solver.globalization import Globalization as Globalization
 from ._solver.solvers import LBFGS as LBFGS
 from ._solver.solvers import RESULTS as RESULTS
 from ._solver.solvers import LevenbergMarquardt as LevenbergMarquardt
-from ._solver.solvers import Optimistix as Optimistix
 from ._solver.solvers import Optax as Optax
-from ._problem.transforms import PARAMETERS as PARAMETERS
+from ._solver.solvers import Optimistix as Optimistix
+from ._uncertainty.bootstrap import Intervals as Intervals
+from ._uncertainty.bootstrap import bootstrap as bootstrap
+from ._uncertainty.identifiability import Identifiability as Identifiability
+from ._uncertainty.posterior import PosteriorWarning as PosteriorWarning
+from ._uncertainty.posterior import sample_posterior as sample_posterior
 
 __all__ = [
     "ClosedFormBiasWarning",

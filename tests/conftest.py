@@ -1,4 +1,5 @@
-"""Tests run in float64 with rank promotion raising (diffrax/optimistix style); float32 subsets cast inputs."""
+"""Tests run in float64 with rank promotion raising (diffrax/optimistix style); float32 subsets cast
+inputs."""
 
 import jax
 
@@ -21,8 +22,12 @@ def example():
 
 
 def pytest_addoption(parser):
-    parser.addoption("--full", action="store_true", default=False,
-                     help="run the full suite: also the tests marked slow (minutes of compilation each)")
+    parser.addoption(
+        "--full",
+        action="store_true",
+        default=False,
+        help="run the full suite: also the tests marked slow (minutes of compilation each)",
+    )
 
 
 def pytest_collection_modifyitems(config, items):

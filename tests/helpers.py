@@ -13,20 +13,25 @@ import numpy as np
 import viscoimpact_jax as vi
 from viscoimpact_jax._numerics import value_and_jacfwd
 
-# the paper's six material fields; friction keeps its default (inf, no slip): tests/test_friction.py covers it
+# the paper's six material fields; friction keeps its default (inf, no slip): tests/test_friction.py
+# covers it
 MATERIAL_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Material) if f.name != "friction")
 SCENE_FIELDS = tuple(f.name for f in dataclasses.fields(vi.Scene))
 ALL_FIELDS = MATERIAL_FIELDS + SCENE_FIELDS
 
 
 def pack(material, scene):
-    return jnp.stack([jnp.asarray(getattr(material, f), dtype=float) for f in MATERIAL_FIELDS]
-                     + [jnp.asarray(getattr(scene, f), dtype=float) for f in SCENE_FIELDS])
+    return jnp.stack(
+        [jnp.asarray(getattr(material, f), dtype=float) for f in MATERIAL_FIELDS]
+        + [jnp.asarray(getattr(scene, f), dtype=float) for f in SCENE_FIELDS]
+    )
 
 
 def unpack(p):
     n = len(MATERIAL_FIELDS)
-    return vi.Material(*[p[i] for i in range(n)]), vi.Scene(*[p[n + i] for i in range(len(SCENE_FIELDS))])
+    return vi.Material(*[p[i] for i in range(n)]), vi.Scene(
+        *[p[n + i] for i in range(len(SCENE_FIELDS))]
+    )
 
 
 LOWERING = "/jax/core/compile/jaxpr_to_mlir_module_duration"  # a program traced and lowered to MLIR
@@ -35,7 +40,8 @@ BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"  # XLA's compile 
 
 @contextlib.contextmanager
 def jax_events(name):
-    """The durations [s] of the JAX monitoring events called ``name`` while the block runs, as a list."""
+    """The durations [s] of the JAX monitoring events called ``name`` while the block runs, as a
+    list."""
     from jax import monitoring
 
     seen = []
@@ -56,7 +62,8 @@ trajectory_jit = jax.jit(vi.trajectory, static_argnames=("method", "throw"))
 
 
 def central_fd(f, p, rel_step=1e-5):
-    """Central finite differences of vector-valued f at parameter vector p (float64), relative steps.
+    """Central finite differences of vector-valued f at parameter vector p (float64), relative
+    steps.
 
     Fields that are zero (spin, v_tangential) get an absolute step."""
     p = np.asarray(p, dtype=np.float64)
@@ -65,21 +72,29 @@ def central_fd(f, p, rel_step=1e-5):
         h = rel_step * abs(p[i]) if p[i] != 0 else rel_step
         e = np.zeros_like(p)
         e[i] = h
-        cols.append((np.asarray(f(jnp.asarray(p + e))) - np.asarray(f(jnp.asarray(p - e)))) / (2 * h))
+        cols.append(
+            (np.asarray(f(jnp.asarray(p + e))) - np.asarray(f(jnp.asarray(p - e)))) / (2 * h)
+        )
     return np.stack(cols, axis=-1)
 
 
 def assert_jacobian_close(J_ad, J_fd, p, f, rtol, floor=1e-3, msg=""):
     """Compare Jacobians as elasticities N_ij = J_ij s_j / |f_i| (s_j = |p_j|, or 1 where p_j = 0):
-    |N_ad - N_fd| <= rtol * max(|N_fd|, floor). An exactly-zero derivative is held to rtol * floor."""
+    |N_ad - N_fd| <= rtol * max(|N_fd|, floor). An exactly-zero derivative is held to rtol *
+    floor."""
     p, f = np.asarray(p, dtype=float), np.asarray(f, dtype=float)
     s = np.where(p != 0, np.abs(p), 1.0)
-    norm = lambda J: np.asarray(J, dtype=float) * s / np.maximum(np.abs(f), 1e-300)[..., None]  # noqa: E731
+
+    def norm(J):
+        return np.asarray(J, dtype=float) * s / np.maximum(np.abs(f), 1e-300)[..., None]
+
     a, b = norm(J_ad), norm(J_fd)
     err = np.abs(a - b)
     tol = rtol * np.maximum(np.abs(b), floor)
     bad = err > tol
-    assert not bad.any(), f"{msg}: worst |dN| / tol = {np.max(err / tol):.3g} at {np.argwhere(bad)[:5].tolist()}"
+    assert not bad.any(), (
+        f"{msg}: worst |dN| / tol = {np.max(err / tol):.3g} at {np.argwhere(bad)[:5].tolist()}"
+    )
 
 
 def rows_with_changes(material, scene, changes):
@@ -96,15 +111,18 @@ def rows_with_changes(material, scene, changes):
 
 def observables_fn(method, outputs):
     """p (11-vector, ALL_FIELDS order) -> (stacked outputs, valid), without raising."""
+
     def f(p):
         r = vi.simulate(*unpack(p), method=method, throw=False)
         return jnp.stack([getattr(r, o) for o in outputs]), r.valid
+
     return f
 
 
 @functools.lru_cache(maxsize=None)
 def values_and_jacobian(method, outputs):
-    """jit(vmap(p -> (values, valid, jacfwd of values))), shared across tests (one compile per dtype)."""
+    """jit(vmap(p -> (values, valid, jacfwd of values))), shared across tests (one compile per
+    dtype)."""
     f = observables_fn(method, outputs)
 
     def both(p):
@@ -115,8 +133,8 @@ def values_and_jacobian(method, outputs):
 
 
 def cli_in_process(monkeypatch, capsys, *args):
-    """``viscoimpact`` in this process (its jitted programs are shared with the other tests), without the
-    persistent compilation cache: (exit code, stdout, stderr)."""
+    """``viscoimpact`` in this process (its jitted programs are shared with the other tests),
+    without the persistent compilation cache: (exit code, stdout, stderr)."""
     from fitting.cli import main
 
     monkeypatch.setenv("VISCOIMPACT_CACHE_DIR", "off")

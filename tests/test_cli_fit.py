@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
-
 from pathlib import Path
 
 from test_cli import CACHE_DIR, ROOT, run_cli
 
 
 def test_fit_bundled_data_exit_0_json_plot(tmp_path):
-    """The main job with its defaults (Similarity, Levenberg-Marquardt) on data of the nonlinear equations."""
+    """The main job with its defaults (Similarity, Levenberg-Marquardt) on data of the nonlinear
+    equations."""
     out, png = tmp_path / "fit.json", tmp_path / "fit.png"
     p = run_cli("fit", "data/impacts.csv", "--json", str(out), "--plot", str(png), "--quiet")
     assert p.returncode == 0, p.stderr
@@ -19,8 +19,10 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     for key in ("parameters", "std_errors", "determined", "converged", "loss", "n_rows"):
         assert key in data
     assert data["n_rows"] == 60 and data["converged"] is True
-    # k_p trades against the moduli along a direction the data leave loose (a factor 7.6 at 1 sigma): it is
-    # held at the default sqrt(2), marked so, with no standard error; the moduli are then determined, and the
+    # k_p trades against the moduli along a direction the data leave loose (a factor 7.6 at 1
+    # sigma): it is
+    # held at the default sqrt(2), marked so, with no standard error; the moduli are then
+    # determined, and the
     # truth of data/make_impacts.py lies within 3 standard errors of each
     truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6)
     assert set(data["held"]) == {"k_p"} and abs(data["held"]["k_p"]["value"] - 2**0.5) < 1e-12
@@ -31,8 +33,10 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     assert not data["weakly_determined"]
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
-    # a second run loads the programs the first stored (fitting._compile.stored) and must give the same fit; it
-    # stores none of its own: a program fed by a loaded one's results gets the same key (no weak types there)
+    # a second run loads the programs the first stored (fitting._compile.stored) and must give the
+    # same fit; it
+    # stores none of its own: a program fed by a loaded one's results gets the same key (no weak
+    # types there)
     stored = set((Path(CACHE_DIR) / "programs").glob("*.jax"))
     assert stored
     again = tmp_path / "again.json"
@@ -45,7 +49,8 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
 
 
 def test_fit_closed_form_warns_in_one_line(tmp_path):
-    """--method closed-form: exit 0, and one warning line naming the bias (--optimizer lbfgs: test_fit_not_converged)."""
+    """--method closed-form: exit 0, and one warning line naming the bias (--optimizer lbfgs:
+    test_fit_not_converged)."""
     out = tmp_path / "fit.json"
     p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--json", str(out), "--quiet")
     assert p.returncode == 0, p.stderr
@@ -67,8 +72,17 @@ def test_fit_bad_input_exit_2_one_line(tmp_path):
 
 
 def test_fit_not_converged_exit_3():
-    p = run_cli("fit", "data/impacts.csv", "--method", "closed-form", "--optimizer", "lbfgs", "--max-steps", "2",
-                "--quiet")
+    p = run_cli(
+        "fit",
+        "data/impacts.csv",
+        "--method",
+        "closed-form",
+        "--optimizer",
+        "lbfgs",
+        "--max-steps",
+        "2",
+        "--quiet",
+    )
     assert p.returncode == 3, (p.returncode, p.stderr)
     assert "not converged" in p.stdout
 
@@ -96,7 +110,10 @@ def test_fit_optimistix_without_the_package_is_exit_2_with_the_pip_command(monke
 
     from helpers import cli_in_process
 
-    monkeypatch.setitem(sys.modules, "optimistix", None)  # as if the [optimistix] extra were not installed
-    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", "data/paper_example.csv", "--optimizer", "optimistix",
-                                "--quiet")
+    monkeypatch.setitem(
+        sys.modules, "optimistix", None
+    )  # as if the [optimistix] extra were not installed
+    rc, _, err = cli_in_process(
+        monkeypatch, capsys, "fit", "data/paper_example.csv", "--optimizer", "optimistix", "--quiet"
+    )
     assert rc == 2 and "pip install 'viscoimpact-jax[optimistix]'" in err

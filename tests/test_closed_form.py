@@ -9,21 +9,43 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import (
+    ALL_FIELDS,
+    assert_jacobian_close,
+    central_fd,
+    pack,
+    simulate_jit,
+    trajectory_jit,
+    unpack,
+)
 
 import viscoimpact_jax as vi
 from viscoimpact_jax import _example
 
-from helpers import (
-    ALL_FIELDS, assert_jacobian_close, central_fd, pack, simulate_jit, trajectory_jit, unpack,
-)
-
-# Reference numbers of the worked example from an independent float64 implementation, 6 significant digits.
+# Reference numbers of the worked example from an independent float64 implementation, 6 significant
+# digits.
 REFERENCE = {
-    "restitution": 0.679281, "max_compression": 1.40173e-3, "C_x": 11295.5, "omega_0x": 587.978,
-    "omega_x": 557.805, "B_x": 12.1499, "delta_x": 185.935, "compression_time": 2.23922e-3,
-    "contact_time": 5.63206e-3, "P_xm": 0.0119913, "q_xm": 0.0107907, "C_s": 25178.2, "omega_0s": 877.851,
-    "omega_s": 873.405, "B_s": 5.76552, "delta_s": 88.2319, "u_xm": 1.20061e-3, "F_s": 7.28848,
-    "A": 9.94442e-5, "B": -4.64199e-4, "C": 1.43136e-3,
+    "restitution": 0.679281,
+    "max_compression": 1.40173e-3,
+    "C_x": 11295.5,
+    "omega_0x": 587.978,
+    "omega_x": 557.805,
+    "B_x": 12.1499,
+    "delta_x": 185.935,
+    "compression_time": 2.23922e-3,
+    "contact_time": 5.63206e-3,
+    "P_xm": 0.0119913,
+    "q_xm": 0.0107907,
+    "C_s": 25178.2,
+    "omega_0s": 877.851,
+    "omega_s": 873.405,
+    "B_s": 5.76552,
+    "delta_s": 88.2319,
+    "u_xm": 1.20061e-3,
+    "F_s": 7.28848,
+    "A": 9.94442e-5,
+    "B": -4.64199e-4,
+    "C": 1.43136e-3,
 }
 REF_TABLE_MM = {  # t, x, y_s, y_phi, y at the five sampling times
     "t": (0.89924, 1.79847, 2.23922, 3.59695, 5.63206),
@@ -82,7 +104,9 @@ def test_printed_numbers_as_model_B_says(example):
         assert rows[q].startswith("not reproducible (docs/model.md B"), (q, rows[q])
 
 
-# --- gradients --------------------------------------------------------------------------------------
+# --- gradients
+# --------------------------------------------------------------------------------------
+
 
 def _observables(p):
     r = vi.simulate(*unpack(p), throw=False)
@@ -99,7 +123,9 @@ _jac_jit = jax.jit(jax.jacfwd(_observables))
         dict(),  # the worked example
         dict(spin=-35.0, v_tangential=2.0),  # backspin
         dict(E_loss=1e4, G_loss=2e3, v_normal=5.0),  # nearly elastic, faster
-        dict(E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0, spin=50.0),  # stiff
+        dict(
+            E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0, spin=50.0
+        ),  # stiff
     ],
 )
 def test_jacfwd_matches_central_differences(example, point):
@@ -115,14 +141,20 @@ def test_jacfwd_matches_central_differences(example, point):
 def test_jax_grad_works(example):
     material, scene = example
     g = jax.grad(lambda m: vi.simulate(m, scene).v_tangential_exit)(material)
-    assert all(np.isfinite(float(getattr(g, f))) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p"))
+    assert all(
+        np.isfinite(float(getattr(g, f)))
+        for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p")
+    )
 
 
-# --- trajectory kinematics --------------------------------------------------------------------------
+# --- trajectory kinematics
+# --------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("spin", [0.0, 60.0, -60.0])
 def test_trajectory_velocities_are_derivatives(example, spin):
-    """Analytic velocities vs central differences of the displacements (checks docs/model.md A16)."""
+    """Analytic velocities vs central differences of the displacements (checks docs/model.md
+    A16)."""
     material, scene = example
     scene = vi.Scene(scene.radius, scene.mass, scene.v_normal, scene.v_tangential, spin)
     tau = float(simulate_jit(material, scene).contact_time)
@@ -131,13 +163,27 @@ def test_trajectory_velocities_are_derivatives(example, spin):
     tr, tp, tm = (trajectory_jit(material, scene, t + d) for d in (0.0, h, -h))
     for pos, vel in (("x", "x_dot"), ("y_s", "y_s_dot"), ("y_phi", "y_phi_dot"), ("y", "y_dot")):
         fd = (np.asarray(getattr(tp, pos)) - np.asarray(getattr(tm, pos))) / (2 * h)
-        np.testing.assert_allclose(np.asarray(getattr(tr, vel)), fd, rtol=1e-6, atol=1e-8, err_msg=vel)
+        np.testing.assert_allclose(
+            np.asarray(getattr(tr, vel)), fd, rtol=1e-6, atol=1e-8, err_msg=vel
+        )
     # y = y_s + y_phi (6); Eq. (18) and Eq. (20)
     V, R = float(scene.v_tangential), float(scene.radius)
     tt = np.asarray(t)
-    np.testing.assert_allclose(np.asarray(tr.y), np.asarray(tr.y_s) + np.asarray(tr.y_phi), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(np.asarray(tr.y), 5 / 7 * V * tt + 2 / 7 * np.asarray(tr.y_s) + R * spin * tt, rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(np.asarray(tr.y_phi), 5 / 7 * V * tt - 5 / 7 * np.asarray(tr.y_s) + R * spin * tt, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(tr.y), np.asarray(tr.y_s) + np.asarray(tr.y_phi), rtol=1e-12, atol=1e-15
+    )
+    np.testing.assert_allclose(
+        np.asarray(tr.y),
+        5 / 7 * V * tt + 2 / 7 * np.asarray(tr.y_s) + R * spin * tt,
+        rtol=1e-12,
+        atol=1e-15,
+    )
+    np.testing.assert_allclose(
+        np.asarray(tr.y_phi),
+        5 / 7 * V * tt - 5 / 7 * np.asarray(tr.y_s) + R * spin * tt,
+        rtol=1e-12,
+        atol=1e-15,
+    )
     # initial conditions: x(0) = 0, x'(0) = V0x, y_s'(0) = V0y, spin(0) = omega_zi
     t0 = trajectory_jit(material, scene, jnp.asarray(0.0))
     assert float(t0.x) == 0.0 and float(t0.y_s) == 0.0
@@ -152,17 +198,27 @@ def test_contact_ends_at_tau_x(example):
     assert abs(float(tr.x)) < 1e-15
 
 
-# --- batching ---------------------------------------------------------------------------------------
+# --- batching
+# ---------------------------------------------------------------------------------------
+
 
 def _random_params(n, seed=0):
     rng = np.random.default_rng(seed)
     E1 = 10 ** rng.uniform(5, 11, n)
     G1 = E1 / (2 * (1 + rng.uniform(0.0, 0.5, n)))
     return dict(
-        E_storage=E1, E_loss=E1 * rng.uniform(0, 0.33, n), G_storage=G1, G_loss=G1 * rng.uniform(0, 0.99, n),
-        k_p=rng.uniform(0.8, 2.0, n), k_h=rng.uniform(0.0, 2.0, n), radius=10 ** rng.uniform(-4, -1, n),
-        mass=None, v_normal=10 ** rng.uniform(-2, 1.3, n), v_tangential=rng.uniform(-5, 5, n),
-        spin=rng.uniform(-100, 100, n), density=10 ** rng.uniform(3, 4.3, n),
+        E_storage=E1,
+        E_loss=E1 * rng.uniform(0, 0.33, n),
+        G_storage=G1,
+        G_loss=G1 * rng.uniform(0, 0.99, n),
+        k_p=rng.uniform(0.8, 2.0, n),
+        k_h=rng.uniform(0.0, 2.0, n),
+        radius=10 ** rng.uniform(-4, -1, n),
+        mass=None,
+        v_normal=10 ** rng.uniform(-2, 1.3, n),
+        v_tangential=rng.uniform(-5, 5, n),
+        spin=rng.uniform(-100, 100, n),
+        density=10 ** rng.uniform(3, 4.3, n),
     )
 
 
@@ -170,36 +226,65 @@ def test_vmap_equals_loop():
     n = 10_000
     p = _random_params(n)
     p["mass"] = 4 / 3 * math.pi * p["radius"] ** 3 * p.pop("density")
-    mat = vi.Material(*(jnp.asarray(p[f]) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")))
-    sc = vi.Scene(*(jnp.asarray(p[f]) for f in ("radius", "mass", "v_normal", "v_tangential", "spin")))
+    mat = vi.Material(
+        *(jnp.asarray(p[f]) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h"))
+    )
+    sc = vi.Scene(
+        *(jnp.asarray(p[f]) for f in ("radius", "mass", "v_normal", "v_tangential", "spin"))
+    )
     axes = (vi.Material(0, 0, 0, 0, 0, 0, None), 0)  # friction: the default (no slip) for every row
     batched = jax.jit(jax.vmap(lambda m, s: vi.simulate(m, s, throw=False), in_axes=axes))(mat, sc)
     single = jax.jit(lambda m, s: vi.simulate(m, s, throw=False, tangential=True))
     status = np.asarray(batched.status)
-    assert np.mean(status == 0) > 0.9 and set(np.unique(status)) <= {0, int(vi.Status.DEFORMATION_TOO_LARGE)}
-    fields = ("status", "restitution", "contact_time", "max_compression", "v_tangential_exit", "spin_exit", "compression_time")
-    # one scene at a time: lax.map runs the scalar program sequentially (as a Python loop of `single` would,
+    assert np.mean(status == 0) > 0.9 and set(np.unique(status)) <= {
+        0,
+        int(vi.Status.DEFORMATION_TOO_LARGE),
+    }
+    fields = (
+        "status",
+        "restitution",
+        "contact_time",
+        "max_compression",
+        "v_tangential_exit",
+        "spin_exit",
+        "compression_time",
+    )
+    # one scene at a time: lax.map runs the scalar program sequentially (as a Python loop of
+    # `single` would,
     # 20 s slower)
-    mapped = jax.jit(lambda m, s: jax.lax.map(lambda ms: single(dataclasses.replace(ms[0], friction=math.inf), ms[1]),
-                                              (dataclasses.replace(m, friction=None), s)))(mat, sc)
+    mapped = jax.jit(
+        lambda m, s: jax.lax.map(
+            lambda ms: single(dataclasses.replace(ms[0], friction=math.inf), ms[1]),
+            (dataclasses.replace(m, friction=None), s),
+        )
+    )(mat, sc)
     loop = {f: np.asarray(getattr(mapped, f), dtype=np.float64) for f in fields}
     for f in fields:
-        # vector and scalar code paths of exp/log/sin may differ by an ulp, amplified by cancellation
+        # vector and scalar code paths of exp/log/sin may differ by an ulp, amplified by
+        # cancellation
         scale = np.max(np.abs(loop[f]))
-        np.testing.assert_allclose(np.asarray(getattr(batched, f)), loop[f], rtol=1e-10, atol=1e-13 * scale, err_msg=f)
+        np.testing.assert_allclose(
+            np.asarray(getattr(batched, f)), loop[f], rtol=1e-10, atol=1e-13 * scale, err_msg=f
+        )
     # broadcasting gives the same as vmap
     broadcast = simulate_jit(mat, sc, throw=False)
     np.testing.assert_allclose(np.asarray(broadcast.contact_time), loop["contact_time"], rtol=1e-12)
 
 
-# --- limits and precision ---------------------------------------------------------------------------
+# --- limits and precision
+# ---------------------------------------------------------------------------
+
 
 def test_elastic_limit_values_and_gradients(example):
     material, scene = example
-    elastic = vi.Material(material.E_storage, 0.0, material.G_storage, 0.0, material.k_p, material.k_h)
+    elastic = vi.Material(
+        material.E_storage, 0.0, material.G_storage, 0.0, material.k_p, material.k_h
+    )
     r = simulate_jit(elastic, scene)
     assert float(r.restitution) == 1.0
-    assert float(r.contact_time) == pytest.approx(math.pi * float(r.max_compression) / float(scene.v_normal), rel=1e-12)
+    assert float(r.contact_time) == pytest.approx(
+        math.pi * float(r.max_compression) / float(scene.v_normal), rel=1e-12
+    )
     assert float(r.compression_time) == pytest.approx(float(r.contact_time) / 2, rel=1e-12)
     p = pack(elastic, scene)
     J = np.asarray(_jac_jit(p))
@@ -211,7 +296,10 @@ def test_elastic_limit_values_and_gradients(example):
 def test_float32_matches_float64(example):
     material, scene = example
     r64 = simulate_jit(material, scene)
-    f32 = lambda tree: jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float32), tree)  # noqa: E731
+
+    def f32(tree):
+        return jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float32), tree)
+
     r32 = simulate_jit(f32(material), f32(scene))
     assert r32.restitution.dtype == jnp.float32 and r32.v_tangential_exit.dtype == jnp.float32
     for name in vi.Rebound.__dataclass_fields__:
@@ -224,6 +312,9 @@ def test_float32_matches_float64(example):
 
 def test_follows_input_dtype_without_global_x64_change(example):
     material, scene = example
-    r = simulate_jit(jax.tree_util.tree_map(lambda v: jnp.float32(v), material), jax.tree_util.tree_map(lambda v: jnp.float32(v), scene))
+    r = simulate_jit(
+        jax.tree_util.tree_map(lambda v: jnp.float32(v), material),
+        jax.tree_util.tree_map(lambda v: jnp.float32(v), scene),
+    )
     assert r.contact_time.dtype == jnp.float32
     assert jax.config.jax_enable_x64  # unchanged by the library

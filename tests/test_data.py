@@ -29,7 +29,11 @@ def test_good_file(tmp_path):
 
 
 def test_semicolon_and_bom_and_density(tmp_path):
-    text = rows("0.01;7800;1.0;1.0;0.68;", "0.01;7800;2.0;0.0;;0.004", header="radius_m;density_kgm3;v_normal_mps;v_tangential_mps;restitution;contact_time_s")
+    text = rows(
+        "0.01;7800;1.0;1.0;0.68;",
+        "0.01;7800;2.0;0.0;;0.004",
+        header="radius_m;density_kgm3;v_normal_mps;v_tangential_mps;restitution;contact_time_s",
+    )
     imp = fitting.load_impacts(write(tmp_path, "\ufeff" + text))
     assert imp.mass[0] == pytest.approx(4 / 3 * np.pi * 0.01**3 * 7800)
     assert np.isnan(imp.observed["contact_time"][0]) and np.isnan(imp.observed["restitution"][1])
@@ -38,9 +42,18 @@ def test_semicolon_and_bom_and_density(tmp_path):
 @pytest.mark.parametrize(
     "text,expected",
     [
-        (rows(GOOD[0], header="radius_m,mass_kg,v_tangential_mps,restitution"), ["row 1", "v_normal_mps"]),
-        (rows(GOOD[0], header="radius_m,v_normal_mps,v_tangential_mps,restitution"), ["row 1", "mass_kg or density_kgm3"]),
-        (rows(GOOD[0], "0.01,abc,1.0,1.0,0.68,0.0056"), ["row 3", '"mass_kg"', "abc", "not a number"]),
+        (
+            rows(GOOD[0], header="radius_m,mass_kg,v_tangential_mps,restitution"),
+            ["row 1", "v_normal_mps"],
+        ),
+        (
+            rows(GOOD[0], header="radius_m,v_normal_mps,v_tangential_mps,restitution"),
+            ["row 1", "mass_kg or density_kgm3"],
+        ),
+        (
+            rows(GOOD[0], "0.01,abc,1.0,1.0,0.68,0.0056"),
+            ["row 3", '"mass_kg"', "abc", "not a number"],
+        ),
         (rows(GOOD[0], "0.01,0.03,nan,1.0,0.68,0.0056"), ["row 3", '"v_normal_mps"', "not finite"]),
         (rows("0.01,0.03,1.0,inf,0.68,0.0056"), ["row 2", '"v_tangential_mps"', "not finite"]),
         (rows(GOOD[0], GOOD[1], "-0.01,0.03,1.0,1.0,0.68,0.0056"), ["row 4", '"radius_m"', "> 0"]),
@@ -49,7 +62,10 @@ def test_semicolon_and_bom_and_density(tmp_path):
         (rows(GOOD[0], "0.01,0.03,1.0,1.0,1.2,0.0056"), ["row 3", '"restitution"', "(0, 1]"]),
         (rows("0.01,0.03,1.0,1.0,0.0,0.0056"), ["row 2", '"restitution"', "(0, 1]"]),
         (rows("0.01,0.03,1.0,1.0,0.6,-0.001"), ["row 2", '"contact_time_s"', "> 0"]),
-        (rows("0.01,0.03,1.0,1.0,0.6,0.001,0.7", header=HEADER + ",restitution"), ["row 1", 'duplicated column "restitution"']),
+        (
+            rows("0.01,0.03,1.0,1.0,0.6,0.001,0.7", header=HEADER + ",restitution"),
+            ["row 1", 'duplicated column "restitution"'],
+        ),
         ("", ["empty"]),
         (HEADER + "\n", ["no data rows"]),
         (rows("0.01,0.03,,1.0,0.6,0.001"), ["row 2", '"v_normal_mps"', "empty cell"]),
@@ -66,7 +82,8 @@ def test_data_errors_name_row_and_column(tmp_path, text, expected):
 
 
 def test_schema_table_in_the_docs_matches_the_reader():
-    """docs/csv.md lists every column of fitting._problem.data.SCHEMA with its unit, and nothing else."""
+    """docs/csv.md lists every column of fitting._problem.data.SCHEMA with its unit, and nothing
+    else."""
     import pathlib
     import re
 
@@ -81,31 +98,37 @@ def test_schema_table_in_the_docs_matches_the_reader():
 def test_v_tangential_is_optional_in_both_readers(tmp_path):
     from fitting._problem.scenes import iter_scenes
 
-    path = write(tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution"))
+    path = write(
+        tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution")
+    )
     assert fitting.load_impacts(path).v_tangential.tolist() == [0.0]
     assert [a["v_tangential"].tolist() for _, a in iter_scenes(path)] == [[0.0]]
 
 
 @pytest.mark.parametrize("extra", [",9", ""])
 def test_a_row_with_more_or_fewer_cells_than_the_header_is_named_in_both_readers(tmp_path, extra):
-    """Too many cells used to end in pandas' traceback (exit 1); too few in the impacts reader used to read as
-    empty cells."""
+    """Too many cells used to end in pandas' traceback (exit 1); too few in the impacts reader used
+    to read as empty cells."""
     from fitting._problem.scenes import iter_scenes
 
     short = GOOD[1].rsplit(",", 1)[0] if not extra else GOOD[1] + extra
     path = write(tmp_path, rows(GOOD[0], short))
     n = HEADER.count(",") + 1
     cells = n + 1 if extra else n - 1
-    with pytest.raises(fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"):
+    with pytest.raises(
+        fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"
+    ):
         fitting.load_impacts(path)
     if extra:
-        with pytest.raises(fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"):
+        with pytest.raises(
+            fitting.DataError, match=f"row 3: {cells} cells, but the header has {n} columns"
+        ):
             list(iter_scenes(path))
 
 
 def test_rows_after_a_blank_line_keep_their_spreadsheet_numbers(tmp_path):
-    """A blank line is skipped, and the rows after it are named by their own line: in the reader's errors and
-    in the fit's row reports (fitting._problem.reach)."""
+    """A blank line is skipped, and the rows after it are named by their own line: in the reader's
+    errors and in the fit's row reports (fitting._problem.reach)."""
     from fitting._problem.reach import unreachable_rows
 
     path = write(tmp_path, rows(GOOD[0], "", GOOD[1].replace("2.0", "-2.0")))

@@ -1,4 +1,5 @@
-"""Validity domain: eager errors name parameter, value and bound; under jit, flags and finite fillers."""
+"""Validity domain: eager errors name parameter, value and bound; under jit, flags and finite
+fillers."""
 
 from __future__ import annotations
 
@@ -9,12 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import BACKEND_COMPILE, jax_events, simulate_jit
 
 import viscoimpact_jax as vi
 
-from helpers import BACKEND_COMPILE, jax_events, simulate_jit
-
-BASE_M = dict(E_storage=2e6, E_loss=4e5, G_storage=2e6 / 3, G_loss=2e6 / 15, k_p=math.sqrt(2), k_h=1.0)
+BASE_M = dict(
+    E_storage=2e6, E_loss=4e5, G_storage=2e6 / 3, G_loss=2e6 / 15, k_p=math.sqrt(2), k_h=1.0
+)
 BASE_S = dict(radius=0.01, mass=0.0326726, v_normal=1.0, v_tangential=1.0, spin=0.0)
 
 
@@ -35,7 +37,11 @@ CASES = [
     (dict(k_p=0.0), "NONPOSITIVE_INPUT", ["k_p", "0.0", "> 0"]),
     (dict(G_loss=-1.0), "NONPOSITIVE_INPUT", ["G_loss", "-1.0", ">= 0"]),
     (dict(v_normal=float("nan")), "NONFINITE_INPUT", ["v_normal", "nan", "finite"]),
-    (dict(E_storage=1e3, E_loss=100.0, v_normal=30.0), "DEFORMATION_TOO_LARGE", ["x_m / R", "< 1.4", "q_xm"]),
+    (
+        dict(E_storage=1e3, E_loss=100.0, v_normal=30.0),
+        "DEFORMATION_TOO_LARGE",
+        ["x_m / R", "< 1.4", "q_xm"],
+    ),
 ]
 
 
@@ -59,7 +65,9 @@ def test_under_jit_flag_and_finite_filler(kw, status, words):
 
 
 def test_batch_error_names_index_and_jit_flags_only_bad_entries():
-    m = vi.Material(jnp.array([2e6, 2e6, 2e6]), jnp.array([4e5, 9e5, 4e5]), 2e6 / 3, 2e6 / 15, math.sqrt(2))
+    m = vi.Material(
+        jnp.array([2e6, 2e6, 2e6]), jnp.array([4e5, 9e5, 4e5]), 2e6 / 3, 2e6 / 15, math.sqrt(2)
+    )
     s = vi.Scene(0.01, 0.0326726, 1.0, 1.0)
     with pytest.raises(ValueError, match=r"tan_E = E_loss / E_storage = 0.45 at index 1 .*1 of 3"):
         vi.simulate(m, s)
@@ -69,7 +77,11 @@ def test_batch_error_names_index_and_jit_flags_only_bad_entries():
 
 def test_gradient_of_invalid_entry_is_zero_not_nan():
     s = vi.Scene(0.01, 0.0326726, 1.0, 1.0)
-    f = lambda e2: vi.simulate(vi.Material(2e6, e2, 2e6 / 3, 2e6 / 15, 1.4), s, throw=False).v_tangential_exit  # noqa: E731
+
+    def f(e2):
+        m = vi.Material(2e6, e2, 2e6 / 3, 2e6 / 15, 1.4)
+        return vi.simulate(m, s, throw=False).v_tangential_exit
+
     g = jax.grad(f)(1.5e6)
     assert float(g) == 0.0
 
@@ -93,11 +105,14 @@ def test_status_enum_messages():
 
 @pytest.mark.parametrize("method", [vi.ClosedForm(), vi.Similarity(), vi.Numerical()], ids=type)
 def test_a_second_eager_call_of_the_same_shapes_compiles_nothing(method):
-    """Eager simulate used to run the model op by op, tracing and compiling its loops (the slip check's
-    bisection, the tangential scan, the adaptive integrator) again at every call: 0.3-5 s per call. A second
-    call with other values of the same shapes and dtypes now compiles nothing, and its values are its own."""
+    """Eager simulate used to run the model op by op, tracing and compiling its loops (the slip
+    check's bisection, the tangential scan, the adaptive integrator) again at every call: 0.3-5 s
+    per call. A second call with other values of the same shapes and dtypes now compiles nothing,
+    and its values are its own."""
     first = vi.simulate(*_make(), method=method)
     with jax_events(BACKEND_COMPILE) as compiles:
         second = vi.simulate(*_make(E_loss=2e5, v_normal=1.5), method=method)
     assert compiles == []
-    assert float(second.restitution) > float(first.restitution)  # half the loss modulus: a livelier rebound
+    assert float(second.restitution) > float(
+        first.restitution
+    )  # half the loss modulus: a livelier rebound

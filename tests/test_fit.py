@@ -8,35 +8,44 @@ import math
 import jax
 import numpy as np
 import pytest
+from helpers import LOWERING, jax_events, simulate_jit
 
 import fitting
 import viscoimpact_jax as vi
 
-from helpers import LOWERING, jax_events, simulate_jit
-
-# These tests exercise the fitting machinery on closed-form data, with the closed form and L-BFGS they were
-# written for (the defaults before Similarity and LevenbergMarquardt; tests/test_fit_accuracy.py covers the
+# These tests exercise the fitting machinery on closed-form data, with the closed form and L-BFGS
+# they were
+# written for (the defaults before Similarity and LevenbergMarquardt; tests/test_fit_accuracy.py
+# covers the
 # defaults on data of the nonlinear equations).
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 
-# the fitting machinery as these tests were written for it: no deformation limit (three of the scenes below
-# reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p unbounded and nothing held,
-# so that the tests see every parameter the optimiser fitted. tests/test_trust.py covers the defaults.
+# the fitting machinery as these tests were written for it: no deformation limit (three of the
+# scenes below
+# reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p unbounded and
+# nothing held,
+# so that the tests see every parameter the optimiser fitted. tests/test_trust.py covers the
+# defaults.
 AS_FITTED = dict(max_deformation=None, hold=False, bounds={"k_p": None})
 
 
 def fit_cf(impacts, **kw):
-    """fitting.fit with the closed form and L-BFGS unless a test names its own, as fitted (``AS_FITTED``)."""
+    """fitting.fit with the closed form and L-BFGS unless a test names its own, as fitted
+    (``AS_FITTED``)."""
     kw.setdefault("method", vi.ClosedForm())
     kw.setdefault("optimizer", fitting.LBFGS())
     for k, v in AS_FITTED.items():
         kw.setdefault(k, v)
     return fitting.fit(impacts, **kw)
 
-# Away from every default guess (fitting._fit.default_initial: G' = E'/3, tan_G = 0.2, k_p = sqrt(2)): a fit that
+
+# Away from every default guess (fitting._fit.default_initial: G' = E'/3, tan_G = 0.2, k_p =
+# sqrt(2)): a fit that
 # stays in the start's basin fails these tests.
-TRUTH = dict(E_storage=30e6, E_loss=1.5e6, G_storage=18e6, G_loss=10.8e6, k_p=0.9)  # tan_E 0.05, G' 0.6 E', tan_G 0.6
+TRUTH = dict(
+    E_storage=30e6, E_loss=1.5e6, G_storage=18e6, G_loss=10.8e6, k_p=0.9
+)  # tan_E 0.05, G' 0.6 E', tan_G 0.6
 N_ROWS = 30
 
 
@@ -44,13 +53,22 @@ def scenes(n=N_ROWS, seed=0):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
     speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
-    return R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang), rng.uniform(-50, 50, n)
+    return (
+        R,
+        4 / 3 * np.pi * R**3 * 7800,
+        speed * np.sin(ang),
+        speed * np.cos(ang),
+        rng.uniform(-50, 50, n),
+    )
 
 
 def truth_observations(material=None, sc=None, method=None):
     sc = scenes() if sc is None else sc
     r = simulate_jit(material or vi.Material(**TRUTH), vi.Scene(*sc), method=method, throw=False)
-    return sc, {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")}
+    return sc, {
+        k: np.asarray(getattr(r, k))
+        for k in ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
+    }
 
 
 def assert_recovers(res, truth, label=""):
@@ -72,17 +90,24 @@ def _noisy(obs, rng, level=0.02):
     return {k: v + sig[k] * rng.standard_normal(v.shape) for k, v in obs.items()}, sig
 
 
-# The calibration truth of the coverage test below. At TRUTH (away from the default guesses) 2 % noise leaves
-# k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma coverage was 0.50 and the
-# worst error 28 standard errors, with the fit at a lower loss than the local fit from the truth (measured;
-# Gauss-Newton bars do not describe such a valley, which is issue 16's subject). The coverage test keeps the
+# The calibration truth of the coverage test below. At TRUTH (away from the default guesses) 2 %
+# noise leaves
+# k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma coverage was 0.50
+# and the
+# worst error 28 standard errors, with the fit at a lower loss than the local fit from the truth
+# (measured;
+# Gauss-Newton bars do not describe such a valley, which is issue 16's subject). The coverage test
+# keeps the
 # truth where the valley is straight enough for Gauss-Newton to be calibrated.
-CALIBRATION_TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0))
+CALIBRATION_TRUTH = dict(
+    E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)
+)
 
 
 def test_two_percent_noise_within_three_sigma_and_coverage():
-    """50 seeded 2 % noise draws: the 1-sigma intervals cover the truth 55-80 % of the time. A draw whose
-    optimum lies on the tan_G = 0 boundary reports G'' as undetermined (no error bar); at most 2 may."""
+    """50 seeded 2 % noise draws: the 1-sigma intervals cover the truth 55-80 % of the time. A draw
+    whose optimum lies on the tan_G = 0 boundary reports G'' as undetermined (no error bar); at most
+    2 may."""
     TRUTH = CALIBRATION_TRUTH
     sc, obs = truth_observations(vi.Material(**TRUTH))
     inside, total, boundary = 0, 0, 0
@@ -108,12 +133,13 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
 
 
 def test_multistart_keeps_the_global_optimum():
-    """20 starts spread over two decades around the data-driven start, not the truth (log-uniform +-1 decade in
-    E', G', k_p, +-2 in the logits): at least 19 reach the optimum of a fit started at the truth.
+    """20 starts spread over two decades around the data-driven start, not the truth (log-uniform
+    +-1 decade in E', G', k_p, +-2 in the logits): at least 19 reach the optimum of a fit started at
+    the truth.
 
-    The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p trades
-    against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20 (measured); fit()
-    globalises each start first (fitting._solver.globalization)."""
+    The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p
+    trades against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20
+    (measured); fit() globalises each start first (fitting._solver.globalization)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
@@ -132,67 +158,93 @@ def test_multistart_keeps_the_global_optimum():
 
 def test_normal_only_reports_what_is_undetermined():
     sc, obs = truth_observations()
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
-                      init=dict(TRUTH, E_storage=1e7, E_loss=1e6, G_storage=3.3e6, G_loss=7e5))
+    res = fit_cf(
+        fitting.Impacts.from_arrays(
+            *sc, restitution=obs["restitution"], contact_time=obs["contact_time"]
+        ),
+        init=dict(TRUTH, E_storage=1e7, E_loss=1e6, G_storage=3.3e6, G_loss=7e5),
+    )
     assert res.converged
     assert not res.determined["G_storage"] and not res.determined["G_loss"]
-    assert res.parameters["G_storage"] == pytest.approx(3.3e6) and res.parameters["G_loss"] == pytest.approx(7e5)
+    assert res.parameters["G_storage"] == pytest.approx(3.3e6) and res.parameters[
+        "G_loss"
+    ] == pytest.approx(7e5)
     assert not res.determined["E_storage"] and not res.determined["k_p"]
     combos = res.identifiability.determined_combinations
     assert "E''/E'" in combos and "E'*k_p" in combos
     # the determined combinations are recovered
     p = res.parameters
     assert p["E_storage"] * p["k_p"] == pytest.approx(TRUTH["E_storage"] * TRUTH["k_p"], rel=1e-6)
-    assert p["E_loss"] / p["E_storage"] == pytest.approx(TRUTH["E_loss"] / TRUTH["E_storage"], rel=1e-6)
-    fixed = fit_cf(fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"]),
-                        fix={"k_p": TRUTH["k_p"]})
+    assert p["E_loss"] / p["E_storage"] == pytest.approx(
+        TRUTH["E_loss"] / TRUTH["E_storage"], rel=1e-6
+    )
+    fixed = fit_cf(
+        fitting.Impacts.from_arrays(
+            *sc, restitution=obs["restitution"], contact_time=obs["contact_time"]
+        ),
+        fix={"k_p": TRUTH["k_p"]},
+    )
     assert fixed.determined["E_storage"] and fixed.determined["E_loss"] and "k_p" in fixed.fixed
     assert fixed.parameters["E_storage"] == pytest.approx(TRUTH["E_storage"], rel=1e-6)
 
 
 def test_a_determined_combination_has_the_error_bar_of_the_fit_that_fixes_the_rest():
-    """Normal observables depend on E' and k_p only through E' k_p (Eq. 31): a fit with k_p free determines
-    E' k_p and E''/E' but neither E' nor k_p. ``FitResult.combination`` gives E' k_p the standard error that a fit
-    with k_p fixed gives E' (sigma columns: no residual-variance scaling), from the pseudo-inverse of a singular
-    J^T J against the inverse of a regular one; the report names both combinations with their errors, and a
-    combination along the undetermined direction (E' alone) has none."""
+    """Normal observables depend on E' and k_p only through E' k_p (Eq. 31): a fit with k_p free
+    determines E' k_p and E''/E' but neither E' nor k_p. ``FitResult.combination`` gives E' k_p the
+    standard error that a fit with k_p fixed gives E' (sigma columns: no residual-variance scaling),
+    from the pseudo-inverse of a singular J^T J against the inverse of a regular one; the report
+    names both combinations with their errors, and a combination along the undetermined direction
+    (E' alone) has none."""
     from fitting._report import text as _report
 
     sc, obs = truth_observations()
     rng = np.random.default_rng(5)
-    noisy = {k: obs[k] * (1 + 0.01 * rng.standard_normal(obs[k].size)) for k in ("restitution", "contact_time")}
+    noisy = {
+        k: obs[k] * (1 + 0.01 * rng.standard_normal(obs[k].size))
+        for k in ("restitution", "contact_time")
+    }
     imp = fitting.Impacts.from_arrays(*sc, sigma={k: 0.01 * np.abs(obs[k]) for k in noisy}, **noisy)
     start = dict(TRUTH, E_storage=1e7, E_loss=1e6, G_storage=3.3e6, G_loss=7e5)
     free = fit_cf(imp, init=start)
     fixed = fit_cf(imp, init=start, fix={"k_p": TRUTH["k_p"]})
     value, se = free.combination({"E_storage": 1.0, "k_p": 1.0})
     assert value == pytest.approx(fixed.parameters["E_storage"] * TRUTH["k_p"], rel=1e-6)
-    assert se / value == pytest.approx(fixed.std_errors["E_storage"] / fixed.parameters["E_storage"], rel=1e-3)
+    assert se / value == pytest.approx(
+        fixed.std_errors["E_storage"] / fixed.parameters["E_storage"], rel=1e-3
+    )
     tan, tan_se = free.combination({"E_loss": 1.0, "E_storage": -1.0})
-    assert tan_se / tan == pytest.approx(fixed.combination({"E_loss": 1.0, "E_storage": -1.0})[1] / tan, rel=1e-3)
+    assert tan_se / tan == pytest.approx(
+        fixed.combination({"E_loss": 1.0, "E_storage": -1.0})[1] / tan, rel=1e-3
+    )
     assert np.isnan(free.combination({"E_storage": 1.0})[1])
-    line = next(x for x in _report.quality(free).splitlines() if x.startswith("determined combinations"))
+    line = next(
+        x for x in _report.quality(free).splitlines() if x.startswith("determined combinations")
+    )
     assert "E'*k_p = " in line and "E''/E' = " in line and " %" in line
 
 
 def test_weak_directions_of_a_covariance_built_from_its_eigen_directions():
-    """cov(log p) = V diag(s^2) V^T with one loose direction (E' against k_p, s = 2: a factor e^2 at 1 sigma)
-    and four tight ones (s = 0.01): E' and k_p are weakly determined (standard error 2/sqrt(2) in log), the
-    others not, and E' k_p, across the loose direction, is the well-determined pair (0.01 sqrt(2) in log)."""
+    """cov(log p) = V diag(s^2) V^T with one loose direction (E' against k_p, s = 2: a factor e^2 at
+    1 sigma) and four tight ones (s = 0.01): E' and k_p are weakly determined (standard error
+    2/sqrt(2) in log), the others not, and E' k_p, across the loose direction, is the
+    well-determined pair (0.01 sqrt(2) in log)."""
     from fitting._uncertainty.identifiability import weak_directions
 
     names = ["E_storage", "E_loss", "G_storage", "G_loss", "k_p"]
     loose = np.array([1.0, 0.0, 0.0, 0.0, -1.0]) / math.sqrt(2.0)
     V = np.linalg.qr(np.column_stack([loose, np.random.default_rng(0).standard_normal((5, 4))]))[0]
-    cov = V @ np.diag([2.0 ** 2] + [0.01 ** 2] * 4) @ V.T
+    cov = V @ np.diag([2.0**2] + [0.01**2] * 4) @ V.T
     w = weak_directions(cov, names)
     assert w.parameters == ("E_storage", "k_p")
     assert len(w.directions) == 1 and w.directions[0][0] in ("E'/k_p", "k_p/E'")
     assert w.directions[0][1] == pytest.approx(math.exp(2.0), rel=1e-12)
     assert [t for t, _ in w.combinations] == ["E'*k_p"]
-    assert weak_directions(np.diag([0.3 ** 2] * 5), names).parameters == ()
-    # a spread beyond what exp() holds (few rows, large sigmas) is an infinite factor, not an OverflowError
-    assert weak_directions(np.diag([1e6 ** 2] + [0.01 ** 2] * 4), names).directions == (("E'", math.inf),)
+    assert weak_directions(np.diag([0.3**2] * 5), names).parameters == ()
+    # a spread beyond what exp() holds (few rows, large sigmas) is an infinite factor, not an
+    # OverflowError
+    assert weak_directions(np.diag([1e6**2] + [0.01**2] * 4), names).directions == (
+        ("E'", math.inf),
+    )
 
 
 def test_tie_poisson():
@@ -214,57 +266,78 @@ def test_fix_validation():
 
 def test_another_fixed_value_runs_the_programs_already_compiled():
     """Fixed values are data of the fit's programs, not constants compiled into them
-    (``Parameterisation.split``): a fit with another fixed k_p, of data made with that k_p, lowers no new
-    program, and recovers that material exactly, so the new value did reach the programs. A fixed value held
-    as a static argument (as before) lowered every program again: about 6 s per fit through the closed form."""
+    (``Parameterisation.split``): a fit with another fixed k_p, of data made with that k_p, lowers
+    no new program, and recovers that material exactly, so the new value did reach the programs. A
+    fixed value held as a static argument (as before) lowered every program again: about 6 s per fit
+    through the closed form."""
     with jax_events(LOWERING) as lowered:
         for k_p in (0.9, 1.25):
             truth = dict(TRUTH, k_p=k_p)
             sc, obs = truth_observations(vi.Material(**truth))
             before = len(lowered)
-            res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": k_p},
-                              **AS_FITTED)
+            res = fitting.fit(
+                fitting.Impacts.from_arrays(*sc, **obs),
+                method=vi.ClosedForm(),
+                fix={"k_p": k_p},
+                **AS_FITTED,
+            )
             assert_recovers(res, truth, f"k_p = {k_p}")
             assert res.fixed == ("k_p",)
     assert before == len(lowered), "the second fit lowered programs of its own"
     assert before > 0  # the listener sees the first fit's programs
 
+
 def test_start_outside_the_domain_is_pulled_inside():
     sc, obs = truth_observations()
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"]))
+    res = fit_cf(
+        fitting.Impacts.from_arrays(*sc, **obs), init=dict(TRUTH, E_loss=0.5 * TRUTH["E_storage"])
+    )
     assert res.converged
     assert res.parameters["E_loss"] == pytest.approx(TRUTH["E_loss"], rel=1e-6)
 
 
-
-
-@pytest.mark.parametrize("fix", [{}, {"k_p": 1.3}, {"tan_G": 0.2}], ids=["free", "fixed", "other-fixed"])
+@pytest.mark.parametrize(
+    "fix", [{}, {"k_p": 1.3}, {"tan_G": 0.2}], ids=["free", "fixed", "other-fixed"]
+)
 def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
-    """The ranking's plausibility rule reads k_p on the host (``Parameterisation.k_p_on_host``): it must be the
-    k_p that ``parameters`` maps every point to, with k_p free (a slot), fixed (a value in base) or free beside
-    another fixed parameter."""
+    """The ranking's plausibility rule reads k_p on the host (``Parameterisation.k_p_on_host``): it
+    must be the k_p that ``parameters`` maps every point to, with k_p free (a slot), fixed (a value
+    in base) or free beside another fixed parameter."""
     import jax
 
     from fitting._problem.transforms import Parameterisation
 
     param, fixed = Parameterisation.build(fix).split()
     slots = param.all_slots_from_parameters(dict(TRUTH))
-    base = jax.device_put({**{s: np.asarray(v) for s, v in slots.items()}, "fixed": {n: np.asarray(v) for n, v in fixed.items()}})
+    base = jax.device_put(
+        {
+            **{s: np.asarray(v) for s, v in slots.items()},
+            "fixed": {n: np.asarray(v) for n, v in fixed.items()},
+        }
+    )
     z = np.random.default_rng(3).normal(size=(2, 3, len(param.free)))
-    want = np.array([[float(param.parameters(jax.numpy.asarray(zz), base)["k_p"]) for zz in row] for row in z])
+    want = np.array(
+        [[float(param.parameters(jax.numpy.asarray(zz), base)["k_p"]) for zz in row] for row in z]
+    )
     np.testing.assert_allclose(param.k_p_on_host(z, base), want, rtol=1e-14)
 
 
 def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
-    """Within ``slip_check_ahead`` (the CLI) a fit compiles its Coulomb check on a background thread, on
-    placeholder moduli. That must be the program the result's ``slip_check`` then runs: reading it lowers
-    nothing new, and its friction_required is the largest of the method's own ``simulate`` at the fitted
-    material. A placeholder of another structure or dtype would compile a second program here."""
+    """Within ``slip_check_ahead`` (the CLI) a fit compiles its Coulomb check on a background
+    thread, on placeholder moduli. That must be the program the result's ``slip_check`` then runs:
+    reading it lowers
+    nothing new, and its friction_required is the largest of the method's own ``simulate`` at the
+    fitted material. A placeholder of another structure or dtype would compile a second program
+    here."""
     from fitting._report.result import _ahead, slip_check_ahead
 
     sc, obs = truth_observations(sc=scenes(9, seed=11))
     with slip_check_ahead():
-        res = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]})
+        res = fitting.fit(
+            fitting.Impacts.from_arrays(*sc, **obs),
+            method=vi.ClosedForm(),
+            fix={"k_p": TRUTH["k_p"]},
+        )
     assert not _ahead.on
     _ahead.wait()
     with jax_events(LOWERING) as lowered:
@@ -272,38 +345,56 @@ def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
     assert lowered == []
     r = simulate_jit(res.material, vi.Scene(*sc), method=vi.ClosedForm(), throw=False)
     assert check["sliding_rows"] == 0
-    assert check["friction_required"] == pytest.approx(float(np.max(np.asarray(r.friction_required))), rel=1e-12)
+    assert check["friction_required"] == pytest.approx(
+        float(np.max(np.asarray(r.friction_required))), rel=1e-12
+    )
 
 
 def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
-    """Where the globalisation ranks its candidates through the host loop, ``fit`` reads which slots the data
-    depend on from that loop's first evaluation instead of compiling a check of its own. Without a tangential
-    column, G' and G'' move no residual (the closed form's Eq. 39', 41 have no shear modulus): the fit must drop
-    them and say why, as the structural check does where it runs first (no globalisation). With every column,
-    every slot stays free."""
+    """Where the globalisation ranks its candidates through the host loop, ``fit`` reads which slots
+    the data depend on from that loop's first evaluation instead of compiling a check of its own.
+    Without a tangential column, G' and G'' move no residual (the closed form's Eq. 39', 41 have no
+    shear modulus): the fit must drop them and say why, as the structural check does where it runs
+    first (no globalisation). With every column, every slot stays free."""
     sc, obs = truth_observations()
-    normal = fitting.Impacts.from_arrays(*sc, restitution=obs["restitution"], contact_time=obs["contact_time"])
+    normal = fitting.Impacts.from_arrays(
+        *sc, restitution=obs["restitution"], contact_time=obs["contact_time"]
+    )
     for globalize in (None, False):
-        res = fitting.fit(normal, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, globalize=globalize,
-                          **AS_FITTED)
+        res = fitting.fit(
+            normal,
+            method=vi.ClosedForm(),
+            fix={"k_p": TRUTH["k_p"]},
+            globalize=globalize,
+            **AS_FITTED,
+        )
         assert res.converged, res.status
         for pretty, name in (("G'", "G_storage"), ("G''", "G_loss")):
-            assert any(f"{pretty} ({name}): no observed column depends on it" in w
-                       for w in res.identifiability.warnings), (globalize, res.identifiability.warnings)
+            assert any(
+                f"{pretty} ({name}): no observed column depends on it" in w
+                for w in res.identifiability.warnings
+            ), (globalize, res.identifiability.warnings)
         for name in ("E_storage", "E_loss"):
             assert res.parameters[name] == pytest.approx(TRUTH[name], rel=1e-6), (globalize, name)
-    full = fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]},
-                       **AS_FITTED)
+    full = fitting.fit(
+        fitting.Impacts.from_arrays(*sc, **obs),
+        method=vi.ClosedForm(),
+        fix={"k_p": TRUTH["k_p"]},
+        **AS_FITTED,
+    )
     assert not any("no observed column" in w for w in full.identifiability.warnings)
-    assert full.fixed == ("k_p",) and all(full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss"))
+    assert full.fixed == ("k_p",) and all(
+        full.determined[n] for n in ("E_storage", "E_loss", "G_storage", "G_loss")
+    )
 
 
 def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeypatch):
-    """After the ranking on the same rows, the local fit's first iteration takes the ranking's evaluation at
-    each start's pick instead of evaluating the model there again. It must be that evaluation, bitwise (a fresh
-    evaluation at the local fit's starts), and the fit must end where it ends without it."""
-    from fitting import _fit
+    """After the ranking on the same rows, the local fit's first iteration takes the ranking's
+    evaluation at each start's pick instead of evaluating the model there again. It must be that
+    evaluation, bitwise (a fresh evaluation at the local fit's starts), and the fit must end where
+    it ends without it."""
     from fitting._compile import programs as _programs
+    from fitting._fit import run as _fit
 
     seen, real = [], _fit._local_fit
 
@@ -318,53 +409,80 @@ def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeyp
     fits = []
     for drop in (False, True):
         monkeypatch.setattr(_fit, "_local_fit", functools.partial(spy, drop=drop))
-        fits.append(fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, **AS_FITTED))
+        fits.append(
+            fitting.fit(imp, method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}, **AS_FITTED)
+        )
     Z0, kw = seen[0]
     assert kw["first_evaluation"] is not None and kw["pad_to"] > len(Z0)
-    # the program the ranking ran: its starts padded to pad_to rows (another row count compiles another program)
+    # the program the ranking ran: its starts padded to pad_to rows (another row count compiles
+    # another program)
     Zp = np.concatenate([Z0, np.repeat(Z0[-1:], kw["pad_to"] - len(Z0), axis=0)])
-    fresh = _programs.evaluate_starts(Zp, kw["base"], kw["data"], observables=kw["observables"],
-                                      method=kw["method"], param=kw["param"])
+    fresh = _programs.evaluate_starts(
+        Zp,
+        kw["base"],
+        kw["data"],
+        observables=kw["observables"],
+        method=kw["method"],
+        param=kw["param"],
+    )
     got = jax.tree_util.tree_leaves(kw["first_evaluation"])
-    want = [a[:len(Z0)] for a in jax.tree_util.tree_leaves(fresh)]
+    want = [a[: len(Z0)] for a in jax.tree_util.tree_leaves(fresh)]
     assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want))
     assert fits[0].parameters == fits[1].parameters and fits[0].converged
 
 
-# --- the numerical method ------------------------------------------------------------------------------
+# --- the numerical method
+# ------------------------------------------------------------------------------
 
 NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
 
 
 def test_numerical_method_noise_free_and_two_percent_noise():
-    """Data from the numerical model, fitted with it and the default optimiser (Levenberg-Marquardt, not
-    globalised: Numerical is expensive to compile): exact recovery, then 2 % noise within 3 sigma. With
-    scipy's first trust radius, |z0| ~ 25 in log-moduli, the noisy fit's first step left for a far valley
-    (E' = 6.8 kPa, k_p = 3850) and ended not converged at 12 times the optimum's loss."""
+    """Data from the numerical model, fitted with it and the default optimiser (Levenberg-Marquardt,
+    not globalised: Numerical is expensive to compile): exact recovery, then 2 % noise within 3
+    sigma. With scipy's first trust radius, |z0| ~ 25 in log-moduli, the noisy fit's first step left
+    for a far valley (E' = 6.8 kPa, k_p = 3850) and ended not converged at 12 times the optimum's
+    loss."""
     sc, obs = truth_observations(sc=scenes(12, seed=5), method=NUMERICAL)
-    assert_recovers(fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL, **AS_FITTED), TRUTH)
+    assert_recovers(
+        fitting.fit(fitting.Impacts.from_arrays(*sc, **obs), method=NUMERICAL, **AS_FITTED), TRUTH
+    )
     noisy, sig = _noisy(obs, np.random.default_rng(42))
-    res = fitting.fit(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL, **AS_FITTED)
+    res = fitting.fit(
+        fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), method=NUMERICAL, **AS_FITTED
+    )
     assert res.converged, res.status
     for k, v in TRUTH.items():
         se = res.std_errors[k]
-        assert np.isfinite(se) and se > 0 and abs(res.parameters[k] - v) < 3 * se, (k, res.parameters[k], se)
+        assert np.isfinite(se) and se > 0 and abs(res.parameters[k] - v) < 3 * se, (
+            k,
+            res.parameters[k],
+            se,
+        )
 
 
-# --- the fit at the edges of the domain ----------------------------------------------------------------
+# --- the fit at the edges of the domain
+# ----------------------------------------------------------------
 
 EDGE_TRUTHS = {
-    "tan_E=0.001": dict(E_storage=30e6, E_loss=30e3, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
-    "tan_E=0.33": dict(E_storage=30e6, E_loss=9.9e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)),
-    "E=10GPa": dict(E_storage=1e10, E_loss=5e8, G_storage=6e9, G_loss=3.6e9, k_p=0.9),  # stiff, away from defaults
+    "tan_E=0.001": dict(
+        E_storage=30e6, E_loss=30e3, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)
+    ),
+    "tan_E=0.33": dict(
+        E_storage=30e6, E_loss=9.9e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)
+    ),
+    "E=10GPa": dict(
+        E_storage=1e10, E_loss=5e8, G_storage=6e9, G_loss=3.6e9, k_p=0.9
+    ),  # stiff, away from defaults
 }
 
 
 @pytest.mark.parametrize("edge", list(EDGE_TRUTHS))
 def test_fit_at_the_edges(edge):
-    """Noise-free: recovers the truth to 1e-6. With 2 % noise: converges (or says it did not), no NaN, inside
-    the domain. (Within 3 standard errors is not asserted here: at these edges k_p and G' trade against each
-    other (Eq. 46) and the Gauss-Newton error bars are optimistic; the identifiability report says so.)"""
+    """Noise-free: recovers the truth to 1e-6. With 2 % noise: converges (or says it did not), no
+    NaN, inside the domain. (Within 3 standard errors is not asserted here: at these edges k_p and
+    G' trade against each other (Eq. 46) and the Gauss-Newton error bars are optimistic; the
+    identifiability report says so.)"""
     truth = EDGE_TRUTHS[edge]
     sc, obs = truth_observations(vi.Material(**truth))
     assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs)), truth, edge)
@@ -381,21 +499,26 @@ def test_fit_at_the_edges(edge):
 
 
 def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
-    """The LM option recovers the truth noise-free, and with 2 % noise reaches the optimum that scipy's
-    least_squares finds on the independent numpy model (benchmarks/numpy_model.py), same residuals."""
+    """The LM option recovers the truth noise-free, and with 2 % noise reaches the optimum that
+    scipy's least_squares finds on the independent numpy model (benchmarks/numpy_model.py), same
+    residuals."""
     lm = fitting.LevenbergMarquardt()
     sc, obs = truth_observations()
-    assert_recovers(fit_cf(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH)
+    assert_recovers(
+        fit_cf(fitting.Impacts.from_arrays(*sc, **obs), optimizer=lm, globalize=False), TRUTH
+    )
 
     _assert_at_the_scipy_optimum(lm, sc, obs)
 
 
 def test_optimistix_reaches_the_scipy_optimum():
-    """fitting.Optimistix (optimistix's LM behind the same interface) reaches the optimum that scipy's
-    least_squares finds on the independent numpy model, with 2 % noise: a local fit (not globalised, to keep
-    the test short) from 30 % off the truth."""
+    """fitting.Optimistix (optimistix's LM behind the same interface) reaches the optimum that
+    scipy's least_squares finds on the independent numpy model, with 2 % noise: a local fit (not
+    globalised, to keep the test short) from 30 % off the truth."""
     start = {k: v * (1.3 if i % 2 else 0.7) for i, (k, v) in enumerate(TRUTH.items())}
-    _assert_at_the_scipy_optimum(fitting.Optimistix(), *truth_observations(), globalize=False, init=start)
+    _assert_at_the_scipy_optimum(
+        fitting.Optimistix(), *truth_observations(), globalize=False, init=start
+    )
 
 
 def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
@@ -408,15 +531,26 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     import numpy_model
 
     noisy, sig = _noisy(obs, np.random.default_rng(7))
-    res = fit_cf(fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=optimizer, **fit_kw)
+    res = fit_cf(
+        fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy), optimizer=optimizer, **fit_kw
+    )
     assert res.converged, res.status
 
     def resid(z):
-        return numpy_model.weighted_residuals(np.exp(z[0]), z[1], np.exp(z[2]), z[3], np.exp(z[4]), sc, noisy, sig)
+        return numpy_model.weighted_residuals(
+            np.exp(z[0]), z[1], np.exp(z[2]), z[3], np.exp(z[4]), sc, noisy, sig
+        )
 
     p = res.parameters
-    z = np.array([math.log(p["E_storage"]), p["E_loss"] / p["E_storage"], math.log(p["G_storage"]),
-                  p["G_loss"] / p["G_storage"], math.log(p["k_p"])])
+    z = np.array(
+        [
+            math.log(p["E_storage"]),
+            p["E_loss"] / p["E_storage"],
+            math.log(p["G_storage"]),
+            p["G_loss"] / p["G_storage"],
+            math.log(p["k_p"]),
+        ]
+    )
     ref = least_squares(resid, z * (1 + 0.01), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     assert ref.success
     n_res = 4 * len(sc[0])
@@ -424,22 +558,29 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     np.testing.assert_allclose(z, ref.x, rtol=1e-5, atol=1e-7)
 
 
-@pytest.mark.parametrize("method", [vi.ClosedForm(), vi.Similarity(contact_end="force")], ids=["closed-form", "similarity"])
+@pytest.mark.parametrize(
+    "method",
+    [vi.ClosedForm(), vi.Similarity(contact_end="force")],
+    ids=["closed-form", "similarity"],
+)
 def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(method):
-    """The globalisation's normal presolve (step 2) solves the normal observables' least squares on the host
-    (``_normal_optimum``: tan_E from the weighted mean restitution, then k_p E' from the contact times by linear
-    least squares). It equals the Levenberg-Marquardt presolve it replaces, run as before on the device, from two
-    different starts, and the method's ``normal_curves`` equal its ``simulate`` to rounding."""
-    from fitting._solver import globalization as G
+    """The globalisation's normal presolve (step 2) solves the normal observables' least squares on
+    the host (``_normal_optimum``: tan_E from the weighted mean restitution, then k_p E' from the
+    contact times by linear least squares). It equals the Levenberg-Marquardt presolve it replaces,
+    run as before on the device, from two different starts, and the method's ``normal_curves`` equal
+    its ``simulate`` to rounding."""
     from fitting._compile import programs as _programs
     from fitting._fit import _Problem
+    from fitting._solver import globalization as G
     from fitting._solver.solvers import LevenbergMarquardt
     from viscoimpact_jax._factored import scene_factors
 
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(5))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
-    pr = _Problem.build(impacts, None, None, None, constraints=fitting.Constraints(None, None, hold=False))
+    pr = _Problem.build(
+        impacts, None, None, None, constraints=fitting.Constraints(None, None, hold=False)
+    )
     spread = np.zeros(len(pr.param.free))
     spread[:2] = (0.7, -1.5)
     z0s = np.stack([pr.z0, pr.z0 + spread])
@@ -447,16 +588,31 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     assert list(pr.param.free[:2]) == slots
     host = G._normal_optimum(z0s[:, :2], impacts, pr.base, normal, method, pr.param, slots)
     assert host is not None
-    lm = np.asarray(_programs._solve_quick_compile(
-        z0s[:, :2], pr.base, G.pack_data(impacts, normal), np.asarray(1e-10), observables=normal, method=method,
-        param=pr.param.with_free(slots), optimizer=LevenbergMarquardt(), max_steps=300, progress=None)[0])
+    lm = np.asarray(
+        _programs._solve_quick_compile(
+            z0s[:, :2],
+            pr.base,
+            G.pack_data(impacts, normal),
+            np.asarray(1e-10),
+            observables=normal,
+            method=method,
+            param=pr.param.with_free(slots),
+            optimizer=LevenbergMarquardt(),
+            max_steps=300,
+            progress=None,
+        )[0]
+    )
     np.testing.assert_allclose(host, lm, rtol=0, atol=1e-8)
     assert np.ptp(lm, axis=0).max() < 1e-8  # one optimum from both starts
 
     tan_E = np.array([1e-4, 0.05, 0.2, 0.33])
     E, k_p = 3e7, 1.1
-    r = simulate_jit(vi.Material(E, tan_E * E, 0.4 * E, 0.1 * E, k_p), vi.Scene(*(np.full(4, v[0]) for v in sc)),
-                     method=method, throw=False)
+    r = simulate_jit(
+        vi.Material(E, tan_E * E, 0.4 * E, 0.1 * E, k_p),
+        vi.Scene(*(np.full(4, v[0]) for v in sc)),
+        method=method,
+        throw=False,
+    )
     rho, tau = method.normal_curves(tan_E)
     contact = scene_factors(*(v[0] for v in sc), xp=np).time_scale * tau * (k_p * E) ** -0.4
     np.testing.assert_allclose(rho, np.asarray(r.restitution), rtol=1e-13)

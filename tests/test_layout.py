@@ -1,5 +1,5 @@
-"""The codebase's own rules: no path outside the repository, short functions and modules, no import circle,
-imports at module level, one public API, ruff clean, docs that build."""
+"""The codebase's own rules: no path outside the repository, short functions and modules, no import
+circle, imports at module level, one public API, ruff clean, docs that build."""
 
 from __future__ import annotations
 
@@ -23,7 +23,9 @@ OPTIONAL = ("matplotlib", "numpyro", "optimistix", "lammps")
 
 
 def tracked_files():
-    out = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
     return [ROOT / p for p in out.split()]
 
 
@@ -46,8 +48,8 @@ def _target(importer: str, is_package: bool, node: ast.ImportFrom) -> str | None
 
 
 def import_graph() -> dict:
-    """Module -> the package modules it imports, with the package ``__init__``s that importing them runs (an
-    import of a.b.c runs a.b's ``__init__`` unless the importer is inside a.b)."""
+    """Module -> the package modules it imports, with the package ``__init__``s that importing them
+    runs (an import of a.b.c runs a.b's ``__init__`` unless the importer is inside a.b)."""
     mods = modules()
     graph = {}
     for name, path in mods.items():
@@ -64,14 +66,18 @@ def import_graph() -> dict:
             elif isinstance(node, ast.Import):
                 deps |= {a.name for a in node.names if a.name in mods}
         implicit = {".".join(d.split(".")[:i]) for d in deps for i in range(1, d.count(".") + 1)}
-        implicit = {a for a in implicit if a in mods and not (name == a or name.startswith(a + "."))}
+        implicit = {
+            a for a in implicit if a in mods and not (name == a or name.startswith(a + "."))
+        }
         graph[name] = (deps | implicit) - {name}
     return graph
 
 
 def test_no_reference_to_a_path_outside_the_repository():
     """No ``../`` that climbs above the root, and no absolute path of the machine that wrote it."""
-    roots = "|".join("/" + d for d in ("work/", "home/\\w", "Users/\\w"))  # spelled apart: not a match here
+    roots = "|".join(
+        "/" + d for d in ("work/", "home/\\w", "Users/\\w")
+    )  # spelled apart: not a match here
     outside = re.compile(r"(?<![\w.])\.\./|" + roots + r"|[A-Z]:\\\\")
     bad = []
     for path in tracked_files():
@@ -79,8 +85,10 @@ def test_no_reference_to_a_path_outside_the_repository():
             continue
         for i, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
             for m in outside.finditer(line):
-                rest = line[m.start():].split()[0]
-                if m.group().startswith("..") and (path.parent / rest).resolve().is_relative_to(ROOT):
+                rest = line[m.start() :].split()[0]
+                if m.group().startswith("..") and (path.parent / rest).resolve().is_relative_to(
+                    ROOT
+                ):
                     continue
                 bad.append(f"{path.relative_to(ROOT)}:{i}: {line.strip()[:80]}")
     assert not bad, "\n".join(bad)
@@ -102,7 +110,8 @@ def test_no_function_over_80_lines_and_no_module_over_400():
 
 
 def test_the_layout_checks_can_fail(tmp_path):
-    """The import-graph walk sees a circle through a package ``__init__`` (as a.x -> b -> b.y -> a.x)."""
+    """The import-graph walk sees a circle through a package ``__init__`` (as a.x -> b -> b.y ->
+    a.x)."""
     graph = {"a.x": {"b.y", "b"}, "b": {"b.y"}, "b.y": {"a.x", "a"}, "a": set()}
     with pytest.raises(AssertionError, match="a.x -> b"):
         _assert_acyclic(graph)
@@ -113,7 +122,7 @@ def _assert_acyclic(graph: dict) -> None:
 
     def visit(node):
         if node in stack:
-            raise AssertionError(" -> ".join(stack[stack.index(node):] + [node]))
+            raise AssertionError(" -> ".join(stack[stack.index(node) :] + [node]))
         if node not in seen:
             stack.append(node)
             for dep in sorted(graph.get(node, ())):
@@ -126,15 +135,16 @@ def _assert_acyclic(graph: dict) -> None:
 
 
 def test_no_import_circle_anywhere():
-    """Every import of both packages, at module level or in a function, forms a graph without cycles."""
+    """Every import of both packages, at module level or in a function, forms a graph without
+    cycles."""
     graph = import_graph()
     assert "fitting.cli" in graph and "viscoimpact_jax._method.numerical" in graph
     _assert_acyclic(graph)
 
 
 def test_imports_at_module_level_except_optional_extras():
-    """An import inside a function is one of an optional extra, with a comment on its line or the one above
-    that says why."""
+    """An import inside a function is one of an optional extra, with a comment on its line or above
+    its block of imports that says why."""
     bad = []
     for name, path in modules().items():
         lines = path.read_text().splitlines()
@@ -149,7 +159,10 @@ def test_imports_at_module_level_except_optional_extras():
                 else:
                     roots = [sub.module or ""] if sub.level == 0 else ["."]
                 optional = all(r.split(".")[0] in OPTIONAL for r in roots)
-                commented = "#" in lines[sub.lineno - 1] or lines[sub.lineno - 2].strip().startswith("#")
+                above = sub.lineno - 2  # the comment may head a block of such imports
+                while lines[above].strip().startswith(("import ", "from ")):
+                    above -= 1
+                commented = "#" in lines[sub.lineno - 1] or lines[above].strip().startswith("#")
                 if not (optional and commented):
                     bad.append(f"{name}:{sub.lineno}: {ast.unparse(sub)}")
     assert not bad, "\n".join(bad)
@@ -157,17 +170,27 @@ def test_imports_at_module_level_except_optional_extras():
 
 @pytest.mark.parametrize("package", PACKAGES)
 def test_public_api_is_all_and_imports(package):
-    """Each package's public API is its ``__all__``: every name imports, nothing public is left out of it,
-    and docs/api.md documents each."""
+    """Each package's public API is its ``__all__``: every name imports, nothing public is left out
+    of it, and docs/api.md documents each."""
     module = importlib.import_module(package)
-    public = {n for n in vars(module) if not n.startswith("_") and not isinstance(getattr(module, n), type(os))}
+    public = {
+        n
+        for n in vars(module)
+        if not n.startswith("_") and not isinstance(getattr(module, n), type(os))
+    }
+    public |= {"__version__"} & set(vars(module))
     assert sorted(module.__all__) == sorted(set(module.__all__)), "a name twice in __all__"
     assert public - {"annotations"} == set(module.__all__), public ^ set(module.__all__)
     for name in module.__all__:
         assert getattr(module, name) is not None
     api = (ROOT / "docs" / "api.md").read_text()
-    undocumented = [n for n in module.__all__ if n != "__version__" and f"::: {package}.{n}\n" not in api
-                    and f"`{package}.{n}`" not in api]
+    undocumented = [
+        n
+        for n in module.__all__
+        if n != "__version__"
+        and f"::: {package}.{n}\n" not in api
+        and f"`{package}.{n}`" not in api
+    ]
     assert not undocumented, undocumented
 
 
@@ -175,18 +198,29 @@ def test_ruff_format_and_lint_are_clean():
     """ruff (configured in pyproject.toml: line length 100) formats and lints the packages, tests,
     benchmarks and scripts without a change or a finding."""
     paths = ["viscoimpact_jax", "fitting", "tests", "benchmarks", "scripts"]
-    lint = subprocess.run([sys.executable, "-m", "ruff", "check", *paths], cwd=ROOT, capture_output=True,
-                          text=True)
+    lint = subprocess.run(
+        [sys.executable, "-m", "ruff", "check", *paths], cwd=ROOT, capture_output=True, text=True
+    )
     assert lint.returncode == 0, lint.stdout[-3000:] + lint.stderr
-    fmt = subprocess.run([sys.executable, "-m", "ruff", "format", "--check", *paths], cwd=ROOT,
-                         capture_output=True, text=True)
+    fmt = subprocess.run(
+        [sys.executable, "-m", "ruff", "format", "--check", *paths],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
     assert fmt.returncode == 0, fmt.stdout[-3000:] + fmt.stderr
 
 
 def test_docs_build_strict(tmp_path):
-    """The API reference and the pages build with mkdocs --strict: a broken docstring or link fails here."""
+    """The API reference and the pages build with mkdocs --strict: a broken docstring or link fails
+    here."""
     env = {**os.environ, "NO_MKDOCS_2_WARNING": "1"}
-    p = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
-                       cwd=ROOT, capture_output=True, text=True, env=env)
+    p = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-d", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     assert (tmp_path / "site" / "api" / "index.html").read_text().count("fit") > 10

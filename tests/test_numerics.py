@@ -11,7 +11,9 @@ from viscoimpact_jax._numerics import arctan, safe_pow, safe_sqrt, sincospi
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_safe_sqrt_and_pow_gradients_at_zero(dtype):
     x0 = jnp.asarray(0.0, dtype)
-    assert np.isinf(float(jax.grad(jnp.sqrt)(x0)))  # the pitfall the helpers avoid: d sqrt / dx = inf at 0
+    assert np.isinf(
+        float(jax.grad(jnp.sqrt)(x0))
+    )  # the pitfall the helpers avoid: d sqrt / dx = inf at 0
     for f in (safe_sqrt, lambda x: safe_pow(x, 0.5), lambda x: safe_pow(x, 1.5)):
         assert float(f(x0)) == 0.0
         assert np.isfinite(float(jax.grad(f)(x0)))
@@ -31,7 +33,9 @@ _PI_LD = _LD("3.14159265358979323846264338327950288")
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_sincospi_against_long_double(dtype):
     rng = np.random.default_rng(0)
-    r = np.concatenate([rng.uniform(-9, 9, 4000), np.arange(-20, 21) / 4, rng.uniform(-1e-7, 1e-7, 50), [0.0]])
+    r = np.concatenate(
+        [rng.uniform(-9, 9, 4000), np.arange(-20, 21) / 4, rng.uniform(-1e-7, 1e-7, 50), [0.0]]
+    )
     r = r.astype(dtype)
     s, c = jax.jit(sincospi)(r)
     assert s.dtype == dtype and c.dtype == dtype
@@ -48,7 +52,9 @@ def test_sincospi_against_long_double(dtype):
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_arctan_against_long_double(dtype):
     rng = np.random.default_rng(1)
-    t = np.concatenate([rng.uniform(-3, 3, 3000), 10 ** rng.uniform(-9, 9, 3000), -(10 ** rng.uniform(-9, 9, 300))])
+    t = np.concatenate(
+        [rng.uniform(-3, 3, 3000), 10 ** rng.uniform(-9, 9, 3000), -(10 ** rng.uniform(-9, 9, 300))]
+    )
     t = np.concatenate([t, [0.0, 1.0, -1.0, np.tan(np.pi / 8), np.tan(np.pi / 16)]]).astype(dtype)
     a = jax.jit(arctan)(t)
     assert a.dtype == dtype

@@ -1,4 +1,5 @@
-"""Numerical mode against an independent scipy DOP853 integration (SI units), Hertz, and FD gradients."""
+"""Numerical mode against an independent scipy DOP853 integration (SI units), Hertz, and FD
+gradients."""
 
 from __future__ import annotations
 
@@ -9,10 +10,9 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import simulate_jit
 
 import viscoimpact_jax as vi
-
-from helpers import simulate_jit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import bench_accuracy  # noqa: E402
@@ -48,10 +48,13 @@ def test_hertz_limit():
 
 @pytest.mark.parametrize("unroll", [True, False], ids=["unrolled", "looped"])
 def test_agrees_with_scipy_on_random_scenes(unroll):
-    """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12, to 1e-6;
-    with the Runge-Kutta stages written out (the default) and looped (``for_derivatives``, the fit's)."""
+    """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12,
+    to 1e-6; with the Runge-Kutta stages written out (the default) and looped (``for_derivatives``,
+    the fit's)."""
     mat, sc = random_scenes(200, seed=11)
-    r = simulate_jit(mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12, unroll_stages=unroll), throw=False)
+    r = simulate_jit(
+        mat, sc, method=vi.Numerical(rtol=1e-9, atol=1e-12, unroll_stages=unroll), throw=False
+    )
     valid = np.asarray(r.valid)
     assert valid.mean() > 0.95
     cf = simulate_jit(mat, sc, throw=False)
@@ -64,7 +67,9 @@ def test_agrees_with_scipy_on_random_scenes(unroll):
         assert float(r.restitution[i]) == pytest.approx(ref["restitution"], rel=1e-6), i
         assert float(r.contact_time[i]) == pytest.approx(ref["contact_time"], rel=1e-6), i
         assert float(r.max_compression[i]) == pytest.approx(ref["max_compression"], rel=1e-6), i
-        assert abs(float(r.v_tangential_exit[i]) - ref["v_tangential_exit"]) <= 1e-6 * max(abs(ref["v_tangential_exit"]), speed), i
+        assert abs(float(r.v_tangential_exit[i]) - ref["v_tangential_exit"]) <= 1e-6 * max(
+            abs(ref["v_tangential_exit"]), speed
+        ), i
         checked += 1
     assert checked >= 190
 
@@ -76,17 +81,23 @@ def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
     ref = scipy_reference(material, scene, float(cf.omega_x), float(cf.omega_s))
     for k, v in ref.items():
         assert float(getattr(r, k)) == pytest.approx(v, rel=1e-7), k
-    assert abs(float(r.restitution) - float(cf.restitution)) > 0.1  # docs/model.md C: the gap is real
+    assert (
+        abs(float(r.restitution) - float(cf.restitution)) > 0.1
+    )  # docs/model.md C: the gap is real
 
 
 def test_force_criterion_ends_no_later_than_overlap(example):
     material, scene = example
-    a = simulate_jit(material, scene, method=vi.Numerical(contact_end="force", rtol=1e-10, atol=1e-13))
+    a = simulate_jit(
+        material, scene, method=vi.Numerical(contact_end="force", rtol=1e-10, atol=1e-13)
+    )
     b = simulate_jit(material, scene, method=vi.Numerical())
     assert float(a.contact_time) < float(b.contact_time)
     assert 0 < float(a.restitution) <= 1
     cf = simulate_jit(material, scene)
-    ref = scipy_reference(material, scene, float(cf.omega_x), float(cf.omega_s), contact_end="force")
+    ref = scipy_reference(
+        material, scene, float(cf.omega_x), float(cf.omega_s), contact_end="force"
+    )
     for k, v in ref.items():
         assert float(getattr(a, k)) == pytest.approx(v, rel=1e-7), k
 
@@ -105,8 +116,9 @@ def test_bad_options():
 
 
 def test_normal_only_integrates_three_states_and_agrees_with_scipy(monkeypatch):
-    """tangential=False integrates Eq. (25) alone: Eq. (53) is never traced, the tangential fields are 0,
-    and the normal observables agree with DOP853 to 1e-6 on random grid scenes, for both contact ends."""
+    """tangential=False integrates Eq. (25) alone: Eq. (53) is never traced, the tangential fields
+    are 0, and the normal observables agree with DOP853 to 1e-6 on random grid scenes, for both
+    contact ends."""
     from viscoimpact_jax._method import nonlinear as _ode
 
     def boom(*a, **k):
@@ -123,7 +135,9 @@ def test_normal_only_integrates_three_states_and_agrees_with_scipy(monkeypatch):
         for i in np.flatnonzero(np.asarray(r.valid)):
             mi = jax.tree_util.tree_map(lambda a: a[i], mat)  # friction None: not a leaf
             si = jax.tree_util.tree_map(lambda a: a[i], sc)
-            ref = scipy_reference(mi, si, float(cf.omega_x[i]), float(cf.omega_s[i]), contact_end=end)
+            ref = scipy_reference(
+                mi, si, float(cf.omega_x[i]), float(cf.omega_s[i]), contact_end=end
+            )
             for k in ("restitution", "contact_time", "max_compression"):
                 assert float(getattr(r, k)[i]) == pytest.approx(ref[k], rel=1e-6), (end, k, i)
     with pytest.raises(AssertionError, match="traced"):

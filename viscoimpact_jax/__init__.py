@@ -1,13 +1,14 @@
 """viscoimpact_jax: viscoelastic impact of a sphere on a half-space (Goloshchapov 2019) in JAX."""
 
 from ._batch import simulate_batch as simulate_batch
-from ._method.base import AbstractMethod as AbstractMethod
-from ._method.closed_form import ClosedForm as ClosedForm
 from ._domain import DomainError as DomainError
 from ._domain import LargeDeformationWarning as LargeDeformationWarning
 from ._domain import SolverError as SolverError
 from ._material import Material as Material
+from ._method.base import AbstractMethod as AbstractMethod
+from ._method.closed_form import ClosedForm as ClosedForm
 from ._method.numerical import Numerical as Numerical
+from ._method.similarity import Similarity as Similarity
 from ._rate import FractionalZener as FractionalZener
 from ._rate import KelvinVoigt as KelvinVoigt
 from ._rate import Prony as Prony
@@ -18,7 +19,6 @@ from ._result import Status as Status
 from ._result import Trajectory as Trajectory
 from ._scene import Scene as Scene
 from ._sensitivity import Sensitivity as Sensitivity
-from ._method.similarity import Similarity as Similarity
 from ._sensitivity import sensitivity as sensitivity
 from ._simulate import simulate as simulate
 from ._simulate import trajectory as trajectory

@@ -17,9 +17,10 @@ def _umask() -> int:
 
 @contextlib.contextmanager
 def atomic_path(path, mode=None):
-    """Yield a temporary path in the target's folder; on success it is flushed to disk (fsync) and replaces
-    ``path`` atomically, and the folder's entry is synced too. The file gets the permissions a plain ``open``
-    would give it (0o666 less the umask), not mkstemp's 0o600, unless ``mode`` names them."""
+    """Yield a temporary path in the target's folder; on success it is flushed to disk (fsync) and
+    replaces ``path`` atomically, and the folder's entry is synced too. The file gets the
+    permissions a plain ``open`` would give it (0o666 less the umask), not mkstemp's 0o600, unless
+    ``mode`` names them."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     base, ext = os.path.splitext(os.path.basename(path))
@@ -46,7 +47,8 @@ def _fsync_path(path) -> None:
 
 
 def _fsync_folder(folder) -> None:
-    """Sync a folder's entries (the rename of a replaced file); a file system that cannot is left as it is."""
+    """Sync a folder's entries (the rename of a replaced file); a file system that cannot is left as
+    it is."""
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
@@ -61,15 +63,19 @@ def _fsync_folder(folder) -> None:
 
 @contextlib.contextmanager
 def atomic_file(path, encoding="utf-8"):
-    """Yield a text file open for writing that replaces ``path`` atomically when the block ends without error.
+    """Yield a text file open for writing that replaces ``path`` atomically when the block ends
+    without error.
 
-    On Linux the data go to an unnamed file (O_TMPFILE) that is linked into place only at the end: a process
-    killed before then, even by SIGKILL or an abort, leaves nothing behind. Elsewhere (or on a file system
-    without O_TMPFILE) it falls back to ``atomic_path``'s named temporary file, removed on any exception."""
+    On Linux the data go to an unnamed file (O_TMPFILE) that is linked into place only at the end: a
+    process killed before then, even by SIGKILL or an abort, leaves nothing behind. Elsewhere (or on
+    a file system without O_TMPFILE) it falls back to ``atomic_path``'s named temporary file,
+    removed on any exception."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     try:
-        fd = os.open(folder, getattr(os, "O_TMPFILE") | os.O_WRONLY, 0o666)  # umask applies, as for open()
+        fd = os.open(
+            folder, getattr(os, "O_TMPFILE") | os.O_WRONLY, 0o666
+        )  # umask applies, as for open()
     except (AttributeError, OSError):
         with atomic_path(path) as tmp, open(tmp, "w", encoding=encoding, newline="") as f:
             yield f
@@ -90,8 +96,9 @@ def atomic_file(path, encoding="utf-8"):
 
 
 def _link_unnamed(fd: int, name: str) -> None:
-    """Give the O_TMPFILE file ``fd`` a name: linkat(AT_SYMLINK_FOLLOW) on its /proc/self/fd entry (a dir_fd
-    makes Python call linkat with that flag instead of link, which would not follow the /proc link)."""
+    """Give the O_TMPFILE file ``fd`` a name: linkat(AT_SYMLINK_FOLLOW) on its /proc/self/fd entry
+    (a dir_fd makes Python call linkat with that flag instead of link, which would not follow the
+    /proc link)."""
     root = os.open("/", os.O_RDONLY)
     try:
         os.link(f"/proc/self/fd/{fd}", name, src_dir_fd=root, follow_symlinks=True)
@@ -106,9 +113,10 @@ def atomic_write_text(path, text: str) -> None:
 
 
 def strict_json(data):
-    """``data`` with every non-finite float replaced by null, and a top-level "non_finite" object naming each
-    replaced value's path and what it was ("nan", "inf", "-inf"): JSON that strict parsers read (RFC 8259 has
-    no NaN or Infinity). numpy scalars and arrays become plain numbers and lists."""
+    """``data`` with every non-finite float replaced by null, and a top-level "non_finite" object
+    naming each replaced value's path and what it was ("nan", "inf", "-inf"): JSON that strict
+    parsers read (RFC 8259 has no NaN or Infinity). numpy scalars and arrays become plain numbers
+    and lists."""
     replaced = {}
 
     def clean(v, where):
@@ -131,7 +139,9 @@ def strict_json(data):
 
 def atomic_write_json(path, data) -> None:
     """``data`` as strict JSON (``strict_json``), written atomically."""
-    atomic_write_text(path, json.dumps(strict_json(data), indent=2, sort_keys=False, allow_nan=False) + "\n")
+    atomic_write_text(
+        path, json.dumps(strict_json(data), indent=2, sort_keys=False, allow_nan=False) + "\n"
+    )
 
 
 def atomic_savefig(fig, path, **kwargs) -> None:

@@ -1,8 +1,8 @@
 """NaN-safe elementary functions (the double-where trick).
 
-``jnp.sqrt(x)`` has an infinite derivative at ``x = 0`` and ``jnp.where(x > 0, jnp.sqrt(x), 0)`` still
-propagates NaN through the untaken branch.  Each helper below substitutes a harmless argument in the
-untaken branch first, so both the value and the gradient are finite everywhere.
+``jnp.sqrt(x)`` has an infinite derivative at ``x = 0`` and ``jnp.where(x > 0, jnp.sqrt(x), 0)``
+still propagates NaN through the untaken branch.  Each helper below substitutes a harmless argument
+in the untaken branch first, so both the value and the gradient are finite everywhere.
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import jax.numpy as jnp
 
 
 def safe_sqrt(x, xp=jnp):
-    """``sqrt(x)`` for ``x > 0`` and ``0`` for ``x <= 0``; the gradient at ``x <= 0`` is ``0``. xp: the array
+    """``sqrt(x)`` for ``x > 0`` and ``0`` for ``x <= 0``; the gradient at ``x <= 0`` is ``0``. xp:
+    the array
     module (numpy: on the host)."""
     positive = x > 0
     x_safe = xp.where(positive, x, xp.ones_like(x))
@@ -22,7 +23,8 @@ def safe_sqrt(x, xp=jnp):
 
 
 def safe_pow(x, p):
-    """``x**p`` for ``x > 0`` and ``0`` for ``x <= 0`` (``p > 0``); the gradient at ``x <= 0`` is ``0``.
+    """``x**p`` for ``x > 0`` and ``0`` for ``x <= 0`` (``p > 0``); the gradient at ``x <= 0`` is
+    ``0``.
 
     Used for the contact powers x^(1/2) and x^(3/2) of Eqs. (22)-(28), which start at ``x = 0``.
     """
@@ -32,25 +34,30 @@ def safe_pow(x, p):
 
 
 def value_and_jacfwd(fun, x, has_aux=False):
-    """``(fun(x), d fun / d x)`` from one forward-mode pass (the value rides along as aux). With ``has_aux``,
-    ``fun`` returns ``(y, aux)`` and the result is ``((y, aux), J)``, J the Jacobian of y."""
+    """``(fun(x), d fun / d x)`` from one forward-mode pass (the value rides along as aux). With
+    ``has_aux``, ``fun`` returns ``(y, aux)`` and the result is ``((y, aux), J)``, J the Jacobian of
+    y."""
     if has_aux:
+
         def both(v):
             y, aux = fun(v)
             return y, (y, aux)
     else:
+
         def both(v):
             y = fun(v)
             return y, y
+
     J, value = jax.jacfwd(both, has_aux=True)(x)
     return value, J
 
 
 def reverse_via_forward(fun):
-    """``fun(x, *consts)`` (x a 1-D array) made reverse-differentiable in x through forward mode: the VJP
-    is ``ct . J`` with ``J = jacfwd(fun)(x)``, computed with the primal. For functions that contain a
-    ``lax.while_loop`` (differentiable in forward mode only) and have few inputs. ``consts`` (pytrees of
-    arrays, possibly traced) are passed through and get zero cotangents."""
+    """``fun(x, *consts)`` (x a 1-D array) made reverse-differentiable in x through forward mode:
+    the VJP
+    is ``ct . J`` with ``J = jacfwd(fun)(x)``, computed with the primal. For functions that contain
+    a ``lax.while_loop`` (differentiable in forward mode only) and have few inputs. ``consts``
+    (pytrees of arrays, possibly traced) are passed through and get zero cotangents."""
 
     @jax.custom_vjp
     def wrapped(x, *consts):
@@ -69,16 +76,20 @@ def reverse_via_forward(fun):
     return wrapped
 
 
-# Vectorisable elementary functions. XLA:CPU evaluates sin, cos and atan2 with scalar library calls (about
-# 10 ns each in float64, 4-7 ns in float32, measured in benchmarks/bench_forward.py), which dominated the
-# closed form's run time. The helpers below use exact argument reduction and Taylor polynomials whose length
-# follows the dtype, so they vectorise, stay accurate to a few ulp, and differentiate like any polynomial.
+# Vectorisable elementary functions. XLA:CPU evaluates sin, cos and atan2 with scalar library calls
+# (about
+# 10 ns each in float64, 4-7 ns in float32, measured in benchmarks/bench_forward.py), which
+# dominated the
+# closed form's run time. The helpers below use exact argument reduction and Taylor polynomials
+# whose length
+# follows the dtype, so they vectorise, stay accurate to a few ulp, and differentiate like any
+# polynomial.
 
 
 def _taylor_terms(x_max: float, eps: float, first: int, factorial: bool = True) -> int:
-    """Index k of the last term x^(first + 2k) / d(first + 2k) of a Taylor series to keep, so that the first
-    dropped term is below eps / 16 relative to the series' leading term at |x| = x_max. d(n) = n! for the
-    sine and cosine series, n for atan's."""
+    """Index k of the last term x^(first + 2k) / d(first + 2k) of a Taylor series to keep, so that
+    the first dropped term is below eps / 16 relative to the series' leading term at |x| = x_max.
+    d(n) = n! for the sine and cosine series, n for atan's."""
     k = 0
     while True:
         n = first + 2 * (k + 1)
@@ -105,9 +116,9 @@ def sincospi(r):
     """``(sin(pi r), cos(pi r))`` [-] for real ``r`` [-], elementwise.
 
     ``r`` is reduced exactly to ``f = r - n/2`` with ``|f| <= 1/4`` (``n`` an integer; exact for
-    ``|r| < 2^52`` in float64, ``2^23`` in float32), then ``sin(pi f)`` and ``cos(pi f)`` come from Taylor
-    polynomials and are rotated by the quadrant ``n mod 4``. More accurate than ``sin(pi * r)``: ``pi * r``
-    is never rounded.
+    ``|r| < 2^52`` in float64, ``2^23`` in float32), then ``sin(pi f)`` and ``cos(pi f)`` come from
+    Taylor polynomials and are rotated by the quadrant ``n mod 4``. More accurate than ``sin(pi *
+    r)``: ``pi * r`` is never rounded.
     """
     r = jnp.asarray(r)
     if not jnp.issubdtype(r.dtype, jnp.floating):
@@ -117,8 +128,12 @@ def sincospi(r):
     x = jnp.pi * f
     x2 = x * x
     eps = _eps(x)
-    s = x * _even_series(x2, _taylor_terms(math.pi / 4, eps, 1), lambda k: (-1) ** k / math.factorial(2 * k + 1))
-    c = _even_series(x2, _taylor_terms(math.pi / 4, eps, 0), lambda k: (-1) ** k / math.factorial(2 * k))
+    s = x * _even_series(
+        x2, _taylor_terms(math.pi / 4, eps, 1), lambda k: (-1) ** k / math.factorial(2 * k + 1)
+    )
+    c = _even_series(
+        x2, _taylor_terms(math.pi / 4, eps, 0), lambda k: (-1) ** k / math.factorial(2 * k)
+    )
     q = n - 4.0 * jnp.floor(0.25 * n)  # n mod 4 in {0, 1, 2, 3}
     sin = jnp.where(q == 0, s, jnp.where(q == 1, c, jnp.where(q == 2, -s, -c)))
     cos = jnp.where(q == 0, c, jnp.where(q == 1, -s, jnp.where(q == 2, -c, s)))
@@ -127,8 +142,8 @@ def sincospi(r):
 
 @sincospi.defjvp
 def _sincospi_jvp(primals, tangents):
-    """d sin(pi r) = pi cos(pi r) dr, d cos(pi r) = -pi sin(pi r) dr: from the values, not through the
-    polynomial (which would double the forward-mode work in the fit's normal equations)."""
+    """d sin(pi r) = pi cos(pi r) dr, d cos(pi r) = -pi sin(pi r) dr: from the values, not through
+    the polynomial (which would double the forward-mode work in the fit's normal equations)."""
     (r,), (dr,) = primals, tangents
     sin, cos = sincospi(r)
     return (sin, cos), (jnp.pi * cos * dr, -jnp.pi * sin * dr)
@@ -147,6 +162,8 @@ def arctan(t):
     for _ in range(2):
         u = u / (1.0 + jnp.sqrt(1.0 + u * u))
     k_max = _taylor_terms(math.tan(math.pi / 16), _eps(u), 1, factorial=False)
-    atan_u = 4.0 * u * _even_series(u * u, k_max, lambda k: (-1) ** k / (2 * k + 1))  # not factorial here
+    atan_u = (
+        4.0 * u * _even_series(u * u, k_max, lambda k: (-1) ** k / (2 * k + 1))
+    )  # not factorial here
     result = jnp.where(inverted, 0.5 * jnp.pi - atan_u, atan_u)
     return jnp.where(t < 0, -result, result)

@@ -20,11 +20,20 @@ class Status(enum.IntEnum):
     RESONANCE = 6  # omega_0s == omega_x with G'' = 0: Eqs. (66), (67) divide by zero
     MAX_STEPS_REACHED = 7  # numerical method: the integrator ran out of steps
     NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
-    INACCURATE = 9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
-    SLIDING = 10  # a no-slip method with friction < friction_required: the contact slides, use Numerical()
-    LARGE_DEFORMATION = 11  # x_m / R above a fit's max_deformation (set by the fit, never by simulate)
-    OUT_OF_RANGE = 12  # an input beyond the range in which the arithmetic stays finite (_domain.RANGES)
-    NONFINITE_RESULT = 13  # the arithmetic overflowed or underflowed to a NaN or inf: flagged, filled with 0
+    INACCURATE = (
+        9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
+    )
+    # a no-slip method with friction < friction_required: the contact slides, use Numerical()
+    SLIDING = 10
+    LARGE_DEFORMATION = (
+        11  # x_m / R above a fit's max_deformation (set by the fit, never by simulate)
+    )
+    OUT_OF_RANGE = (
+        12  # an input beyond the range in which the arithmetic stays finite (_domain.RANGES)
+    )
+    NONFINITE_RESULT = (
+        13  # the arithmetic overflowed or underflowed to a NaN or inf: flagged, filled with 0
+    )
 
     @property
     def message(self) -> str:
@@ -34,28 +43,44 @@ class Status(enum.IntEnum):
 _MESSAGES = {
     Status.SUCCESSFUL: "successful",
     Status.NONFINITE_INPUT: "an input is NaN or infinite (friction may be +inf)",
-    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h, friction >= 0",
+    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h, "
+    "friction >= 0",
     Status.TAN_E_OUT_OF_DOMAIN: "tan_E = E''/E' must be < 1/3 (Eq. 79)",
     Status.TAN_G_OUT_OF_DOMAIN: "tan_G = G''/G' must be < 1 (Eq. 83)",
     Status.DEFORMATION_TOO_LARGE: "q_xm = P_xm (1 - 5 x_m / (7 R)) must be > 0, i.e. x_m < 1.4 R",
-    Status.RESONANCE: "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is singular",
+    Status.RESONANCE: "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is "
+    "singular",
     Status.MAX_STEPS_REACHED: "the numerical integration reached max_steps",
     Status.NO_SEPARATION: "the numerical integration found no end of contact",
-    Status.INACCURATE: ("the error estimate of the fixed-step tangential integration exceeds Similarity's "
-                        "tolerance: raise Similarity(steps=...) or use Numerical()"),
-    Status.SLIDING: ("friction is below friction_required: the contact slides, which this no-slip method does "
-                     "not model; use Numerical(), which integrates the stick-slip motion"),
-    Status.LARGE_DEFORMATION: ("max_compression / radius exceeds the fit's max_deformation (0.1 by default: the "
-                               "paper's small-deformation premise)"),
-    Status.OUT_OF_RANGE: ("an input lies beyond the range in which the arithmetic stays finite: positive fields "
-                          "within 1e-150-1e150 (float64) or 1e-30-1e30 (float32)"),
-    Status.NONFINITE_RESULT: "the arithmetic of this entry overflowed to NaN or inf; its outputs are 0, flagged",
+    Status.INACCURATE: (
+        "the error estimate of the fixed-step tangential integration exceeds Similarity's "
+        "tolerance: raise Similarity(steps=...) or use Numerical()"
+    ),
+    Status.SLIDING: (
+        "friction is below friction_required: the contact slides, which this no-slip method does "
+        "not model; use Numerical(), which integrates the stick-slip motion"
+    ),
+    Status.LARGE_DEFORMATION: (
+        "max_compression / radius exceeds the fit's max_deformation (0.1 by default: the "
+        "paper's small-deformation premise)"
+    ),
+    Status.OUT_OF_RANGE: (
+        "an input lies beyond the range in which the arithmetic stays finite: positive fields "
+        "within 1e-150-1e150 (float64) or 1e-30-1e30 (float32)"
+    ),
+    Status.NONFINITE_RESULT: "the arithmetic of this entry overflowed to NaN or inf; its outputs "
+    "are 0, flagged",
 }
 
 
 # statuses set by a solver, not by the validity domain
-SOLVER_STATUSES = (Status.MAX_STEPS_REACHED, Status.NO_SEPARATION, Status.INACCURATE, Status.SLIDING,
-                   Status.NONFINITE_RESULT)
+SOLVER_STATUSES = (
+    Status.MAX_STEPS_REACHED,
+    Status.NO_SEPARATION,
+    Status.INACCURATE,
+    Status.SLIDING,
+    Status.NONFINITE_RESULT,
+)
 
 
 def _pytree(cls):
@@ -73,25 +98,33 @@ class Rebound:
     omega_x, delta_x: normal damped frequency (78) [1/s] and damping factor (43) [1/s].
     omega_s, delta_s: tangential damped frequency (82) [1/s] and damping factor [1/s].
     v_normal_exit: k_x V0x, rebound normal speed [m/s].
-    v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72), docs/model.md A16 [m/s].
+    v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72),
+        docs/model.md A16 [m/s].
     spin_exit: y_phi'(tau_x) / R, exit spin, Eq. (74) [rad/s].
-    friction_required: the smallest Coulomb coefficient mu [-] at which the method's no-slip solution does not
-        slide: the largest |F_t| / F_n over the contact up to the instant in restitution where the normal
-        force has fallen to 1/4 of its value at maximum compression (docs/model.md, "Sliding": past it F_n -> 0
-        while F_t does not, so every finite mu slides in a last, short phase, which this leaves out).
-        inf where F_n vanishes before F_t (E'' = 0 with G'' > 0); 0 without the tangential model.
-    sliding: the solution slid before that instant: mu < friction_required for the no-slip methods (which then
-        flag Status.SLIDING), a slip phase of the stick-slip integration for ``Numerical`` [bool].
-    C_x [N/m], B_x [N s/m], C_s [N/m], B_s [N s/m], F_s [N]: equivalent-work constants (31), (32), (57),
+    friction_required: the smallest Coulomb coefficient mu [-] at which the method's no-slip
+        solution does not
+        slide: the largest |F_t| / F_n over the contact up to the instant in restitution where the
+            normal
+        force has fallen to 1/4 of its value at maximum compression (docs/model.md, "Sliding": past
+        it F_n -> 0 while F_t does not, so every finite mu slides in a last, short phase, which this
+        leaves out). inf where F_n vanishes before F_t (E'' = 0 with G'' > 0); 0 without the
+        tangential model.
+    sliding: the solution slid before that instant: mu < friction_required for the no-slip methods
+        (which then flag Status.SLIDING), a slip phase of the stick-slip integration for
+        ``Numerical`` [bool].
+    C_x [N/m], B_x [N s/m], C_s [N/m], B_s [N s/m], F_s [N]: equivalent-work constants (31), (32),
+    (57),
         (60), (62); A, B, C [m]: coefficients of the tangential solution (66), (67), (69).
-    omega_0x, omega_0s [1/s]; P_xm, q_xm [m]; u_xm [m^2/s]: intermediate quantities of Eqs. (31)-(62).
-    deformation_ratio: x_m / R [-]. small_deformation: x_m / R <= 0.1, the paper's small-strain premise.
-    omega_eval: the frequency at which the moduli were evaluated [rad/s]: for a rate-dependent material model,
-        the self-consistent omega* = omega_x(model.at(omega*)) (Eq. 78, ``viscoimpact_jax._rate``); for a
-        constant ``Material``, omega_x itself.
+    omega_0x, omega_0s [1/s]; P_xm, q_xm [m]; u_xm [m^2/s]: intermediate quantities of Eqs.
+    (31)-(62).
+    deformation_ratio: x_m / R [-]. small_deformation: x_m / R <= 0.1, the paper's small-strain
+        premise.
+    omega_eval: the frequency at which the moduli were evaluated [rad/s]: for a rate-dependent
+        material model, the self-consistent omega* = omega_x(model.at(omega*)) (Eq. 78,
+        ``viscoimpact_jax._rate``); for a constant ``Material``, omega_x itself.
     valid: the inputs lie in the model's domain. status: a ``Status`` code (int).
-    Fields a method does not compute are NaN-free fillers (the numerical method fills the closed-form
-    constants from the closed form).
+    Fields a method does not compute are NaN-free fillers (the numerical method fills the
+    closed-form constants from the closed form).
     """
 
     restitution: jax.Array
@@ -132,8 +165,8 @@ class Trajectory:
     """Displacements [m] and velocities [m/s] of the centre of mass at the requested times.
 
     x: normal approach (34); y_s: direct-shear displacement (69); y_phi: rolling displacement (73);
-    y = y_s + y_phi: total tangential displacement (71). ``*_dot`` are the time derivatives (35), (70),
-    (74), (72). valid / status as in ``Rebound``.
+    y = y_s + y_phi: total tangential displacement (71). ``*_dot`` are the time derivatives (35),
+    (70), (74), (72). valid / status as in ``Rebound``.
     """
 
     t: jax.Array
@@ -150,7 +183,21 @@ class Trajectory:
 
 
 REBOUND_FIELDS = tuple(f.name for f in dataclasses.fields(Rebound))
-# Rebound fields taken from the tangential solution (0 when the tangential model is skipped), and with the
+# Rebound fields taken from the tangential solution (0 when the tangential model is skipped), and
+# with the
 # exit velocities all fields that need the tangential model (Eqs. 45-74)
-TANGENTIAL_CONSTANTS = ("omega_s", "delta_s", "C_s", "B_s", "F_s", "A", "B", "C", "omega_0s", "P_xm", "q_xm", "u_xm")
+TANGENTIAL_CONSTANTS = (
+    "omega_s",
+    "delta_s",
+    "C_s",
+    "B_s",
+    "F_s",
+    "A",
+    "B",
+    "C",
+    "omega_0s",
+    "P_xm",
+    "q_xm",
+    "u_xm",
+)
 TANGENTIAL_FIELDS = TANGENTIAL_CONSTANTS + ("v_tangential_exit", "spin_exit")

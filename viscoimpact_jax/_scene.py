@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 
 
 @jax.tree_util.register_dataclass
@@ -17,15 +18,16 @@ class Scene:
         radius: R, sphere radius [m], > 0.
         mass: m, sphere mass [kg], > 0.
         v_normal: V0x, normal approach speed [m/s], > 0.
-        v_tangential: V0y, the initial tangential velocity of the direct shear, y_s'(0) [m/s] (default 0);
-            without spin it is the tangential speed of the centre of mass.
+        v_tangential: V0y, the initial tangential velocity of the direct shear, y_s'(0) [m/s]
+            (default 0); without spin it is the tangential speed of the centre of mass.
         spin: omega_zi, initial spin about the centre of mass [rad/s]; positive when the surface
             velocity R*omega_zi points along V0y (section 2), negative for backspin (default 0).
 
-    Spin convention (the paper's, stated after its Eq. 10): the rolling part starts at y_phi'(0) = R omega_zi,
-    so the total tangential velocity starts at y'(0) = y_s'(0) + y_phi'(0) = V0y + R omega_zi, and the
-    constant of Eq. (10) is C = V0y + (7/5) R omega_zi. ``Rebound.v_tangential_exit`` is y'(tau_x) in the
-    same convention. tests/test_verdicts.py checks y'(0) and the exit velocities with spin.
+    Spin convention (the paper's, stated after its Eq. 10): the rolling part starts at y_phi'(0) = R
+    omega_zi, so the total tangential velocity starts at y'(0) = y_s'(0) + y_phi'(0) = V0y + R
+    omega_zi, and the constant of Eq. (10) is C = V0y + (7/5) R omega_zi.
+    ``Rebound.v_tangential_exit`` is y'(tau_x) in the same convention. tests/test_verdicts.py checks
+    y'(0) and the exit velocities with spin.
     """
 
     radius: jax.Array | float
@@ -44,8 +46,6 @@ class Scene:
     def from_angle(cls, radius, mass, speed, angle_deg, spin=0.0) -> "Scene":
         """From the speed V0 [m/s] and the angle of attack alpha [deg] to the surface (Fig. 1):
         V0x = V0 sin(alpha), V0y = V0 cos(alpha)."""
-        import jax.numpy as jnp
-
         a = jnp.deg2rad(angle_deg)
         return cls(radius, mass, speed * jnp.sin(a), speed * jnp.cos(a), spin)
 

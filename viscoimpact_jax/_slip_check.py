@@ -1,11 +1,12 @@
-"""The no-slip check of the closed form: friction_required from its forces (docs/model.md, "Sliding").
+"""The no-slip check of the closed form: friction_required from its forces (docs/model.md,
+"Sliding").
 
 The closed form solves the equivalent linear equations m x'' + B_x x' + C_x x = 0 (Eq. 26) and
 m y_s'' + B_s y_s' + C_s y_s = -F_s sin(omega_x t) (Eq. 63), so its contact forces are
-F_n = B_x x' + C_x x and F_t = (2/7) (B_s y_s' + C_s y_s + F_s sin(omega_x t)) (Eqs. 1, 2, 8), on the motion of
-Eqs. (34), (35), (69), (70). Both are finite and F_n = B_x V0x > 0 at t = 0, so |F_t| / F_n is smooth on the
-checked part of the contact, [0, t_c], where t_c is the instant in restitution at which F_n has fallen to
-CHECK_END_FORCE times F_n(tau_1) = C_x x(tau_1).
+F_n = B_x x' + C_x x and F_t = (2/7) (B_s y_s' + C_s y_s + F_s sin(omega_x t)) (Eqs. 1, 2, 8), on
+the motion of Eqs. (34), (35), (69), (70). Both are finite and F_n = B_x V0x > 0 at t = 0, so |F_t|
+/ F_n is smooth on the checked part of the contact, [0, t_c], where t_c is the instant in
+restitution at which F_n has fallen to CHECK_END_FORCE times F_n(tau_1) = C_x x(tau_1).
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._normal import normal_displacement, normal_velocity
 from ._forces import CHECK_END_FORCE
+from ._normal import normal_displacement, normal_velocity
 from ._result import Status
 from ._tangential import shear_displacement, shear_velocity
 
@@ -39,9 +40,11 @@ def _d_dt(f, t):
 
 
 def _check_end(s, normal, tang):
-    """t_c [s]: F_n(t_c) = CHECK_END_FORCE C_x x_m in (tau_1, tau_x), by bisection (F_n decreases there), then one
-    differentiable Newton step (the implicit derivative of t_c)."""
-    level = CHECK_END_FORCE * _forces(normal.tau_1, s, normal, tang)[0]  # C_x x(tau_1): Eq. (34), not x_m of (41)
+    """t_c [s]: F_n(t_c) = CHECK_END_FORCE C_x x_m in (tau_1, tau_x), by bisection (F_n decreases
+    there), then one differentiable Newton step (the implicit derivative of t_c)."""
+    level = (
+        CHECK_END_FORCE * _forces(normal.tau_1, s, normal, tang)[0]
+    )  # C_x x(tau_1): Eq. (34), not x_m of (41)
 
     def excess(t):
         return _forces(t, s, normal, tang)[0] - level
@@ -62,18 +65,23 @@ def _check_end(s, normal, tang):
 
 
 def closed_form_friction_required(s, normal, tang):
-    """Largest |F_t| / F_n of the closed form on [0, t_c] [-] (module docstring): the largest of GRID samples,
-    refined by Newton's method on d ratio / dt = 0 between its neighbours; the value at the refined time is
-    differentiable (the derivative of a maximum is the partial derivative at the argmax)."""
+    """Largest |F_t| / F_n of the closed form on [0, t_c] [-] (module docstring): the largest of
+    GRID samples, refined by Newton's method on d ratio / dt = 0 between its neighbours; the value
+    at the refined time is differentiable (the derivative of a maximum is the partial derivative at
+    the argmax)."""
     t_c = _check_end(s, normal, tang)
 
     def ratio(t):
         return _forces_ratio(t, s, normal, tang)
 
-    shape = jnp.broadcast_shapes(*(jnp.shape(v) for v in jax.tree_util.tree_leaves((t_c, s, normal, tang))))
+    shape = jnp.broadcast_shapes(
+        *(jnp.shape(v) for v in jax.tree_util.tree_leaves((t_c, s, normal, tang)))
+    )
     step = jnp.broadcast_to(t_c / (GRID - 1), shape)
     grid = step[..., None] * jnp.arange(GRID, dtype=step.dtype).reshape((1,) * len(shape) + (GRID,))
-    expand = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, shape)[..., None], (s, normal, tang))
+    expand = jax.tree_util.tree_map(
+        lambda v: jnp.broadcast_to(v, shape)[..., None], (s, normal, tang)
+    )
     samples = jnp.abs(_forces_ratio(grid, *expand))
     best = jnp.argmax(samples, axis=-1)
     sg = jax.lax.stop_gradient
@@ -95,12 +103,12 @@ def _forces_ratio(t, s, normal, tang):
 
 
 def sliding_status(ok, sliding, friction, required, status):
-    """(sliding, status): a stick-slip solver's own ``sliding`` flag, or, for a no-slip solution (sliding
-    None), friction < friction_required, flagged Status.SLIDING (its values stay the no-slip ones)."""
+    """(sliding, status): a stick-slip solver's own ``sliding`` flag, or, for a no-slip solution
+    (sliding None), friction < friction_required, flagged Status.SLIDING (its values stay the
+    no-slip ones)."""
     if sliding is not None:
         return ok & sliding, status
     if friction is None:  # no slip
         return jnp.zeros_like(ok), status
     sliding = ok & (friction < required)
     return sliding, jnp.where(sliding, int(Status.SLIDING), status).astype(jnp.int32)
-

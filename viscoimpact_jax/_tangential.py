@@ -38,15 +38,19 @@ class TangentialSolution(NamedTuple):
     A: jnp.ndarray  # (66) [m]
     B: jnp.ndarray  # (67) [m]
     C: jnp.ndarray  # (69) [m]
-    denominator: jnp.ndarray  # [(omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2] / omega_x^4 of (66), (67) [-]
+    denominator: (
+        jnp.ndarray
+    )  # [(omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2] / omega_x^4 of (66), (67) [-]
 
 
 def tangential_solution(
     normal: NormalSolution, G_storage, G_loss, k_p, k_h, radius, mass, v_tangential, spin
 ) -> TangentialSolution:
-    """Eqs. (57), (60), (62), (66), (67), (69), (82): the forced oscillator (63) of the direct shear y_s.
+    """Eqs. (57), (60), (62), (66), (67), (69), (82): the forced oscillator (63) of the direct shear
+    y_s.
 
-    Args: the normal solution; G_storage G' [Pa], G_loss G'' [Pa], k_p, k_h [-], radius R [m], mass m
+    Args: the normal solution; G_storage G' [Pa], G_loss G'' [Pa], k_p, k_h [-], radius R [m], mass
+        m
     [kg], v_tangential V0y [m/s], spin omega_zi [rad/s]. omega_y = omega_s (plain reading).
     Domain: 0 <= G''/G' < 1 (Eq. 83), q_xm > 0.
     """
@@ -58,16 +62,19 @@ def tangential_solution(
     omega_0s = jnp.sqrt(C_s / mass)
     c_s = frequency_ratio(tan_G, 1.0)  # omega_s / omega_0s, Eq. (82)
     omega_s = c_s * omega_0s
-    # Eq. (60): delta_s = B_s / (2m) = tan_G C_s / (2 m omega_s), so delta_s / omega_s = tan_G / (2 c_s^2).
+    # Eq. (60): delta_s = B_s / (2m) = tan_G C_s / (2 m omega_s), so delta_s / omega_s = tan_G / (2
+    # c_s^2).
     delta_s = 0.5 * tan_G / c_s**2 * omega_s
     B_s = 2.0 * mass * delta_s
     u_xm = P_xm * x_m / radius * ((5.0 / 7.0) * v_tangential + radius * spin)  # after Eq. (62)
-    # Eq. (62), docs/model.md A13. sin(omega_x tau_1) = omega_x / omega_0x exactly, since tan(omega_x tau_1) =
+    # Eq. (62), docs/model.md A13. sin(omega_x tau_1) = omega_x / omega_0x exactly, since
+    # tan(omega_x tau_1) =
     # omega_x / delta_x (36) and omega_x^2 + delta_x^2 = omega_0x^2 (75, solved by 78).
     sin_wx_tau1 = omega_x / normal.omega_0x
     F_s = u_xm * 3.5 * G_storage / sin_wx_tau1 * (tau_1 + tan_G / omega_s)
     # (66), (67) in units of omega_x: without the scaling, the tangent of detuning^2 w.r.t. the mass
-    # overflows float32 for micro-spheres (omega ~ 1e7 1/s, m ~ 1e-12 kg; found by the property tests).
+    # overflows float32 for micro-spheres (omega ~ 1e7 1/s, m ~ 1e-12 kg; found by the property
+    # tests).
     detuning = (omega_0s / omega_x) ** 2 - 1.0  # (omega_0s^2 - omega_x^2) / omega_x^2
     damping = delta_s / omega_x
     denominator = detuning**2 + 4.0 * damping**2
@@ -76,20 +83,29 @@ def tangential_solution(
     A = 2.0 * damping * force_scale  # Eq. (66)
     B = -detuning * force_scale  # Eq. (67)
     C = (v_tangential - A * delta_s - B * omega_x) / omega_s  # after Eq. (68)
-    return TangentialSolution(P_xm, q_xm, C_s, omega_0s, omega_s, B_s, delta_s, u_xm, F_s, A, B, C, denominator)
+    return TangentialSolution(
+        P_xm, q_xm, C_s, omega_0s, omega_s, B_s, delta_s, u_xm, F_s, A, B, C, denominator
+    )
 
 
 def shear_displacement(t, sol: TangentialSolution, omega_x):
-    """Eq. (69): y_s(t) = C e^(-d t) sin(w_s t) + A [cos(w_x t) - e^(-d t) cos(w_s t)] + B sin(w_x t) [m]."""
+    """Eq. (69): y_s(t) = C e^(-d t) sin(w_s t) + A [cos(w_x t) - e^(-d t) cos(w_s t)] + B sin(w_x
+    t) [m]."""
     decay = jnp.exp(-sol.delta_s * t)
     ws_t, wx_t = sol.omega_s * t, omega_x * t
-    return sol.C * decay * jnp.sin(ws_t) + sol.A * (jnp.cos(wx_t) - decay * jnp.cos(ws_t)) + sol.B * jnp.sin(wx_t)
+    return (
+        sol.C * decay * jnp.sin(ws_t)
+        + sol.A * (jnp.cos(wx_t) - decay * jnp.cos(ws_t))
+        + sol.B * jnp.sin(wx_t)
+    )
 
 
 def shear_velocity_at_contact_end(sol: TangentialSolution, omega_x):
-    """Eq. (70) (docs/model.md A16) at t = tau_x = pi / omega_x, where sin(omega_x t) = 0, cos(omega_x t) = -1 [m/s].
+    """Eq. (70) (docs/model.md A16) at t = tau_x = pi / omega_x, where sin(omega_x t) = 0,
+    cos(omega_x t) = -1 [m/s].
 
-    omega_s tau_x = pi omega_s / omega_x, so its sine and cosine come from ``sincospi`` (no rounding of pi).
+    omega_s tau_x = pi omega_s / omega_x, so its sine and cosine come from ``sincospi`` (no rounding
+    of pi).
     """
     d, ws = sol.delta_s, sol.omega_s
     decay = jnp.exp(-jnp.pi * d / omega_x)

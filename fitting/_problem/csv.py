@@ -1,12 +1,13 @@
-"""The one CSV reader of every subcommand: the header, then the rows in chunks of bounded size, each row with
-its line number, all through Python's csv module (so that a line ends where csv says it does: at \\n, \\r\\n or
-a lone \\r, never at U+2028 or another character that ``str.splitlines`` would split on).
+"""The one CSV reader of every subcommand: the header, then the rows in chunks of bounded size, each
+row with its line number, all through Python's csv module (so that a line ends where csv says it
+does: at \\n, \\r\\n or a lone \\r, never at U+2028 or another character that ``str.splitlines``
+    would split on).
 
-A file must be UTF-8 (with or without a byte-order mark); comma or semicolon delimited; blank lines are skipped
-(and keep their numbers: "row N" is the line a spreadsheet shows). Every row must have as many cells as the
-header. A cell of more than 131072 characters (csv's field limit) is refused. Numbers are parsed strictly
-(``strict_floats``): ASCII digits, an optional sign, point and exponent; no underscores, no other scripts'
-digits, no hexadecimal.
+A file must be UTF-8 (with or without a byte-order mark); comma or semicolon delimited; blank lines
+are skipped (and keep their numbers: "row N" is the line a spreadsheet shows). Every row must have
+as many cells as the header. A cell of more than 131072 characters (csv's field limit) is refused.
+Numbers are parsed strictly (``strict_floats``): ASCII digits, an optional sign, point and exponent;
+no underscores, no other scripts' digits, no hexadecimal.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import re
 
 import numpy as np
 
-MAX_FIT_ROWS = 1_000_000  # rows of one fit: beyond, `fit` refuses the file (simulate streams any size)
+MAX_FIT_ROWS = (
+    1_000_000  # rows of one fit: beyond, `fit` refuses the file (simulate streams any size)
+)
 _NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
 _NUMBER_CHARS = re.compile(r"[0-9eE+\-. \t]*", re.ASCII)
 _LINE_END = re.compile(r"\r\n|\r|\n")
@@ -27,7 +30,8 @@ _NOT_TEXT = re.compile("[\x00\udc80-\udcff]")
 
 
 class DataError(ValueError):
-    """A problem with a CSV file; the message names the file, the row (header = row 1) and the column."""
+    """A problem with a CSV file; the message names the file, the row (header = row 1) and the
+    column."""
 
 
 def _fail(path, msg):
@@ -35,7 +39,8 @@ def _fail(path, msg):
 
 
 def _first_line(path) -> tuple[str, int]:
-    """The first non-blank line of the file, decoded, and its line number (lines end as csv's do)."""
+    """The first non-blank line of the file, decoded, and its line number (lines end as csv's
+    do)."""
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 20)
@@ -49,21 +54,22 @@ def _first_line(path) -> tuple[str, int]:
 
 
 def sniff(path) -> tuple[str, int]:
-    """The delimiter (";" where the first non-blank line has more semicolons than commas, else ",") and that
-    line's number (the header's)."""
+    """The delimiter (";" where the first non-blank line has more semicolons than commas, else ",")
+    and that line's number (the header's)."""
     line, number = _first_line(path)
     return (";" if line.count(";") > line.count(",") else ","), number
 
 
 class Rows:
-    """The rows of a CSV after its header: ``header`` (stripped names), ``delimiter``, and iteration over
-    (line number, cells) of every non-blank row, as csv reads them. DataError for a line that is not UTF-8, a
-    cell over csv's limit, or a row whose cell count differs from the header's."""
+    """The rows of a CSV after its header: ``header`` (stripped names), ``delimiter``, and iteration
+    over (line number, cells) of every non-blank row, as csv reads them. DataError for a line that
+    is not UTF-8, a cell over csv's limit, or a row whose cell count differs from the header's."""
 
     def __init__(self, path):
         self.path = os.fspath(path)
         self.delimiter, self.header_line = sniff(self.path)
-        # undecodable bytes become lone surrogates, named with their row by ``_check_text`` (a decoder reads
+        # undecodable bytes become lone surrogates, named with their row by ``_check_text`` (a
+        # decoder reads
         # ahead, so its own error would name a later row)
         self._file = open(self.path, encoding="utf-8-sig", newline="", errors="surrogateescape")
         self._reader = csv.reader(self._file, delimiter=self.delimiter, skipinitialspace=True)
@@ -94,7 +100,8 @@ class Rows:
                 yield self._reader.line_num, cells
 
     def _check_text(self, line, cells) -> None:
-        """DataError for a row with bytes that are not UTF-8 (lone surrogates here) or a NUL character."""
+        """DataError for a row with bytes that are not UTF-8 (lone surrogates here) or a NUL
+        character."""
         found = _NOT_TEXT.search("".join(cells))
         if found:
             what = "a NUL character" if found.group() == "\x00" else "bytes that are not UTF-8 text"
@@ -108,7 +115,8 @@ class Rows:
             yield line, cells
 
     def chunks(self, size: int):
-        """(line numbers (k,), columns {name: (k,) str array}) per chunk of at most ``size`` rows."""
+        """(line numbers (k,), columns {name: (k,) str array}) per chunk of at most ``size``
+        rows."""
         lines, rows = [], []
         for line, cells in self:
             lines.append(line)
@@ -125,8 +133,9 @@ class Rows:
 
 
 def strict_floats(cells, empty):
-    """(values, unparsed): the non-empty cells as floats (NaN where empty or not a number), strictly: a cell
-    outside ``_NUMBER`` (or inf, nan) is unparsed. One vectorised conversion where every character is one a
+    """(values, unparsed): the non-empty cells as floats (NaN where empty or not a number),
+    strictly: a cell outside ``_NUMBER`` (or inf, nan) is unparsed. One vectorised conversion where
+        every character is one a
     number may hold; else cell by cell, to find which."""
     values = np.full(cells.shape, np.nan)
     filled = cells[~empty]
@@ -149,8 +158,8 @@ def strict_floats(cells, empty):
 
 
 def count_rows(path) -> int:
-    """The lines after the first of a file, counted in binary blocks without parsing (a progress bar's total and
-    a fit's size check; blank lines count too)."""
+    """The lines after the first of a file, counted in binary blocks without parsing (a progress
+    bar's total and a fit's size check; blank lines count too)."""
     n, last = 0, b"\n"
     try:
         with open(path, "rb") as f:
@@ -164,4 +173,6 @@ def count_rows(path) -> int:
 
 def text_rows(text: str, delimiter: str):
     """csv's rows of an in-memory text (tests and small tables)."""
-    return list(csv.reader(io.StringIO(text, newline=""), delimiter=delimiter, skipinitialspace=True))
+    return list(
+        csv.reader(io.StringIO(text, newline=""), delimiter=delimiter, skipinitialspace=True)
+    )

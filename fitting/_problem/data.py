@@ -1,11 +1,13 @@
-"""The CSV schema (docs/csv.md), the impacts reader and the checks it shares with the scene reader, and the
-in-memory ``Impacts`` table."""
+"""The CSV schema (docs/csv.md), the impacts reader and the checks it shares with the scene reader,
+and the in-memory ``Impacts`` table."""
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import os
+import warnings
 
 import numpy as np
 
@@ -19,33 +21,44 @@ OBSERVATIONS = {
     "spin_exit_radps": "spin_exit",
 }
 SIGMA_SUFFIX = "_sigma"
-SIGMA_RTOL_MIN = 1e-12  # a sigma below this fraction of its value is no measurement (its residuals overflow)
-# The CSV schema, column -> unit: one table for impacts and scenes. docs/csv.md describes each column and is
-# tested against it (tests/test_data.py); each observation may also have a column <observation>_sigma.
+SIGMA_RTOL_MIN = (
+    1e-12  # a sigma below this fraction of its value is no measurement (its residuals overflow)
+)
+# The CSV schema, column -> unit: one table for impacts and scenes. docs/csv.md describes each
+# column and is
+# tested against it (tests/test_data.py); each observation may also have a column
+# <observation>_sigma.
 SCHEMA = {
-    "radius_m": "m", "mass_kg": "kg", "density_kgm3": "kg/m^3", "v_normal_mps": "m/s", "v_tangential_mps": "m/s",
-    "spin_radps": "rad/s", "restitution": "-", "contact_time_s": "s", "v_tangential_exit_mps": "m/s",
-    "spin_exit_radps": "rad/s", "group": "label",
+    "radius_m": "m",
+    "mass_kg": "kg",
+    "density_kgm3": "kg/m^3",
+    "v_normal_mps": "m/s",
+    "v_tangential_mps": "m/s",
+    "spin_radps": "rad/s",
+    "restitution": "-",
+    "contact_time_s": "s",
+    "v_tangential_exit_mps": "m/s",
+    "spin_exit_radps": "rad/s",
+    "group": "label",
 }
 KNOWN_COLUMNS = set(SCHEMA) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
 
 
-
-
 class UnknownColumnWarning(UserWarning):
-    """A CSV column that no reader uses (often a misspelling); the message suggests the closest known name."""
+    """A CSV column that no reader uses (often a misspelling); the message suggests the closest
+    known name."""
 
 
 def warn_unknown_columns(path, header, known) -> None:
-    """Warn once per column of ``header`` that is not in ``known``, with the closest known name if any."""
-    import difflib
-    import warnings
-
+    """Warn once per column of ``header`` that is not in ``known``, with the closest known name if
+    any."""
     for h in header:
         if h not in known:
             close = difflib.get_close_matches(h, sorted(known), n=1, cutoff=0.6)
             hint = f'; did you mean "{close[0]}"?' if close else ""
-            warnings.warn(f'{path}: row 1: column "{h}" is not used{hint}', UnknownColumnWarning, stacklevel=3)
+            warnings.warn(
+                f'{path}: row 1: column "{h}" is not used{hint}', UnknownColumnWarning, stacklevel=3
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +78,9 @@ class Impacts:
     sigma: dict
     source: str = "<arrays>"
     group: np.ndarray | None = None  # labels of the optional "group" column (``viscoimpact sweep``)
-    csv_rows: np.ndarray | None = None  # each row's number in its CSV (header = row 1; blank lines skipped)
+    csv_rows: np.ndarray | None = (
+        None  # each row's number in its CSV (header = row 1; blank lines skipped)
+    )
 
     @property
     def n_rows(self) -> int:
@@ -77,32 +92,55 @@ class Impacts:
 
     @property
     def v_centre(self) -> np.ndarray:
-        """The centre's incoming tangential velocity [m/s]: V0y + R omega_zi (the model's convention, Eq. 14
-        at t = 0)."""
+        """The centre's incoming tangential velocity [m/s]: V0y + R omega_zi (the model's
+        convention, Eq. 14 at t = 0)."""
         return self.v_tangential + self.radius * self.spin
 
     @classmethod
-    def from_arrays(cls, radius, mass, v_normal, v_tangential=0.0, spin=0.0, *, sigma=None, **observed) -> "Impacts":
-        """Build from arrays (SI units); observations as keyword arguments named like Rebound fields."""
+    def from_arrays(
+        cls, radius, mass, v_normal, v_tangential=0.0, spin=0.0, *, sigma=None, **observed
+    ) -> "Impacts":
+        """Build from arrays (SI units); observations as keyword arguments named like Rebound
+        fields."""
         radius = np.atleast_1d(np.asarray(radius, dtype=np.float64))
         n = radius.shape[0]
+
         def b(v):
             return np.broadcast_to(np.asarray(v, dtype=np.float64), (n,)).copy()
+
         unknown = set(observed) - set(OBSERVATIONS.values())
         if unknown:
-            raise ValueError(f"unknown observations {sorted(unknown)}; use {sorted(OBSERVATIONS.values())}")
+            raise ValueError(
+                f"unknown observations {sorted(unknown)}; use {sorted(OBSERVATIONS.values())}"
+            )
         sig = {k: (None if sigma is None or k not in sigma else b(sigma[k])) for k in observed}
-        return cls(radius, b(mass), b(v_normal), b(v_tangential), b(spin), {k: b(v) for k, v in observed.items()}, sig)
+        return cls(
+            radius,
+            b(mass),
+            b(v_normal),
+            b(v_tangential),
+            b(spin),
+            {k: b(v) for k, v in observed.items()},
+            sig,
+        )
 
     def subset(self, rows) -> "Impacts":
         rows = np.asarray(rows)
+
         def pick(a):
             return None if a is None else a[rows]
+
         return dataclasses.replace(
-            self, radius=self.radius[rows], mass=self.mass[rows], v_normal=self.v_normal[rows],
-            v_tangential=self.v_tangential[rows], spin=self.spin[rows],
-            observed={k: v[rows] for k, v in self.observed.items()}, sigma={k: pick(v) for k, v in self.sigma.items()},
-            group=pick(self.group), csv_rows=pick(self.csv_rows),
+            self,
+            radius=self.radius[rows],
+            mass=self.mass[rows],
+            v_normal=self.v_normal[rows],
+            v_tangential=self.v_tangential[rows],
+            spin=self.spin[rows],
+            observed={k: v[rows] for k, v in self.observed.items()},
+            sigma={k: pick(v) for k, v in self.sigma.items()},
+            group=pick(self.group),
+            csv_rows=pick(self.csv_rows),
         )
 
 
@@ -111,8 +149,8 @@ def _fail(path, msg):
 
 
 def check_header(path, header, line=1) -> None:
-    """DataError for a duplicated or missing required column of ``header`` (on row ``line``); unknown columns
-    are warned about (``warn_unknown_columns``)."""
+    """DataError for a duplicated or missing required column of ``header`` (on row ``line``);
+    unknown columns are warned about (``warn_unknown_columns``)."""
     seen = {}
     for i, h in enumerate(header):
         if h in seen:
@@ -127,8 +165,9 @@ def check_header(path, header, line=1) -> None:
 
 
 def numeric_column(path, frame, col, rows, *, required, positive):
-    """The column ``col`` of a table of strings (a dict of columns) as floats (NaN where empty), parsed
-    strictly (``_csv.strict_floats``); DataError naming the first bad row (its line: ``rows``) and the
+    """The column ``col`` of a table of strings (a dict of columns) as floats (NaN where empty),
+    parsed strictly (``_csv.strict_floats``); DataError naming the first bad row (its line:
+    ``rows``) and the
     column."""
     cells = np.char.strip(np.asarray(frame[col], dtype=str))
     empty = cells == ""
@@ -149,11 +188,16 @@ def numeric_column(path, frame, col, rows, *, required, positive):
 
 def scene_columns(path, frame, header, rows) -> dict:
     """radius, mass (or from density), v_normal, v_tangential, spin [SI] of a frame, validated."""
+
     def col(name, **kw):
         return numeric_column(path, frame, name, rows, **kw)
 
     def optional(name):
-        return np.nan_to_num(col(name, required=True, positive=False)) if name in header else np.zeros(len(radius))
+        return (
+            np.nan_to_num(col(name, required=True, positive=False))
+            if name in header
+            else np.zeros(len(radius))
+        )
 
     radius = col("radius_m", required=True, positive=True)
     if "mass_kg" in header:
@@ -161,16 +205,23 @@ def scene_columns(path, frame, header, rows) -> dict:
     else:
         mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", required=True, positive=True)
     v_normal = col("v_normal_mps", required=True, positive=True)
-    return dict(radius=radius, mass=mass, v_normal=v_normal, v_tangential=optional("v_tangential_mps"),
-                spin=optional("spin_radps"))
+    return dict(
+        radius=radius,
+        mass=mass,
+        v_normal=v_normal,
+        v_tangential=optional("v_tangential_mps"),
+        spin=optional("spin_radps"),
+    )
 
 
 def _observation(path, frame, col, rows):
-    """An observation column and its sigma column (or None), validated: restitution in (0, 1], contact time
-    > 0, sigmas > 0 wherever the value is observed."""
+    """An observation column and its sigma column (or None), validated: restitution in (0, 1],
+    contact time > 0, sigmas > 0 wherever the value is observed."""
     values = numeric_column(path, frame, col, rows, required=False, positive=False)
-    bounds = {"restitution": ((values > 0) & (values <= 1), "must lie in (0, 1]"),
-              "contact_time_s": (values > 0, "must be > 0")}
+    bounds = {
+        "restitution": ((values > 0) & (values <= 1), "must lie in (0, 1]"),
+        "contact_time_s": (values > 0, "must be > 0"),
+    }
     if col in bounds:
         ok, text = bounds[col]
         bad = ~np.isnan(values) & ~ok
@@ -183,23 +234,34 @@ def _observation(path, frame, col, rows):
     missing = ~np.isnan(values) & np.isnan(sig)
     if missing.any():
         i = int(np.argmax(missing))
-        _fail(path, f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed')
+        _fail(
+            path,
+            f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": empty, but "{col}" is observed',
+        )
     exact = ~np.isnan(values) & (sig < SIGMA_RTOL_MIN * np.abs(values))
     if exact.any():
         i = int(np.argmax(exact))
-        _fail(path, f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": {sig[i]:g} is below {SIGMA_RTOL_MIN:g} '
-                    f'of the value {values[i]:g}: no measurement is that exact')
+        _fail(
+            path,
+            f'row {int(rows[i])}, column "{col + SIGMA_SUFFIX}": {sig[i]:g} is below '
+            f"{SIGMA_RTOL_MIN:g} "
+            f"of the value {values[i]:g}: no measurement is that exact",
+        )
     return values, sig
 
 
 def _table(path) -> tuple[list, dict, np.ndarray]:
-    """The header, the columns of strings {name: (n,) str array} and each row's line number of an impacts CSV,
-    through the one reader (``fitting._problem.csv``). A file of more than MAX_FIT_ROWS rows is refused: a fit holds
-    every row in memory."""
+    """The header, the columns of strings {name: (n,) str array} and each row's line number of an
+    impacts CSV, through the one reader (``fitting._problem.csv``). A file of more than MAX_FIT_ROWS
+    rows is refused: a fit holds every row in memory."""
     lines = count_rows(path)
     if lines > MAX_FIT_ROWS:
-        _fail(path, f"{lines:,} rows: more than a fit takes ({MAX_FIT_ROWS:,}); fit a sample of the rows, or "
-                    "split the file (viscoimpact simulate streams files of any size)")
+        _fail(
+            path,
+            f"{lines:,} rows: more than a fit takes ({MAX_FIT_ROWS:,}); fit a sample of the rows, "
+            "or "
+            "split the file (viscoimpact simulate streams files of any size)",
+        )
     with Rows(path) as table:
         if table.header is None:
             _fail(path, "the file is empty (expected a header row and at least one data row)")
@@ -212,8 +274,8 @@ def _table(path) -> tuple[list, dict, np.ndarray]:
 
 
 def load_impacts(path) -> Impacts:
-    """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM; the columns
-    of ``SCHEMA``, docs/csv.md).
+    """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM;
+    the columns of ``SCHEMA``, docs/csv.md).
 
     Raises ``DataError`` naming the file, the row ("row N", the header being row 1) and the column.
     """
@@ -221,10 +283,15 @@ def load_impacts(path) -> Impacts:
     header, frame, rows = _table(path)
     obs_cols = [c for c in OBSERVATIONS if c in frame]
     if not obs_cols:
-        _fail(path, f"row 1: no observation column; expected at least one of {', '.join(OBSERVATIONS)}")
+        _fail(
+            path,
+            f"row 1: no observation column; expected at least one of {', '.join(OBSERVATIONS)}",
+        )
     for c in frame:
         if c.endswith(SIGMA_SUFFIX) and c[: -len(SIGMA_SUFFIX)] not in frame:
-            _fail(path, f'row 1: column "{c}" has no observation column "{c[: -len(SIGMA_SUFFIX)]}"')
+            _fail(
+                path, f'row 1: column "{c}" has no observation column "{c[: -len(SIGMA_SUFFIX)]}"'
+            )
     scene = scene_columns(path, frame, header, rows)
     observed, sigma = {}, {}
     for col in obs_cols:
@@ -232,5 +299,15 @@ def load_impacts(path) -> Impacts:
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
     group = np.char.strip(frame["group"]) if "group" in frame else None
-    return Impacts(scene["radius"], scene["mass"], scene["v_normal"], scene["v_tangential"], scene["spin"],
-                   observed, sigma, source=path, group=group, csv_rows=rows)
+    return Impacts(
+        scene["radius"],
+        scene["mass"],
+        scene["v_normal"],
+        scene["v_tangential"],
+        scene["spin"],
+        observed,
+        sigma,
+        source=path,
+        group=group,
+        csv_rows=rows,
+    )

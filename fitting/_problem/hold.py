@@ -1,20 +1,25 @@
-"""Held parameters: what the data (and the priors) do not determine is held at a stated value, not reported.
+"""Held parameters: what the data (and the priors) do not determine is held at a stated value, not
+reported.
 
-After the fit, the information about the free slots z is I = J^T W J from the data plus the priors' rows. Its
-direction of least information v, at 1 sigma, moves the log-parameters by H v / sqrt(lambda) (H = d log p /
-dz); where that moves some parameter by more than DETERMINED_LOG_STD (a relative error of 50 %), the direction
-is not determined: one parameter along it is held, and the fit goes on from its optimum with the others
-(``fitting._fit._hold_undetermined``), until every direction is determined. A slot at a bound (k_p at one of
-its bounds) is left out: its value is the bound's.
+After the fit, the information about the free slots z is I = J^T W J from the data plus the priors'
+rows. Its direction of least information v, at 1 sigma, moves the log-parameters by H v /
+sqrt(lambda) (H = d log p / dz); where that moves some parameter by more than DETERMINED_LOG_STD (a
+relative error of 50 %), the direction is not determined: one parameter along it is held, and the
+fit goes on from its optimum with the others (``fitting._fit._hold_undetermined``), until every
+direction is determined. A slot at a bound (k_p at one of its bounds) is left out: its value is the
+bound's.
 
-Which parameter: of those that move by at least MIN_COMPONENT of the largest along v, the first in HOLD_ORDER:
-k_p (whose plausible default sqrt(2) is the paper's), then the storage moduli, then the loss moduli (held
-through their tangent, tan_E or tan_G), then the friction. The value: the user's prior (its median), else
-k_p = sqrt(2) (within its bounds), else the parameter's value at the fit's start (for the moduli, a start from
-the data: tan_E from the restitution, E' k_p from the contact times, G' = E'/3).
+Which parameter: of those that move by at least MIN_COMPONENT of the largest along v, the first in
+HOLD_ORDER: k_p (whose plausible default sqrt(2) is the paper's), then the storage moduli, then the
+    loss moduli (held
+through their tangent, tan_E or tan_G), then the friction. The value: the user's prior (its median),
+else k_p = sqrt(2) (within its bounds), else the parameter's value at the fit's start (for the
+moduli, a start from the data: tan_E from the restitution, E' k_p from the contact times, G' =
+E'/3).
 
-A hold is exact and costs no compilation: the slot that stands for the parameter keeps its value through
-base["hold"] (``Parameterisation.parameters``), so its Jacobian column is zero and no solver moves it.
+A hold is exact and costs no compilation: the slot that stands for the parameter keeps its value
+through base["hold"] (``Parameterisation.parameters``), so its Jacobian column is zero and no solver
+moves it.
 """
 
 from __future__ import annotations
@@ -25,29 +30,40 @@ import numpy as np
 
 from .transforms import PARAMETERS
 
-DETERMINED_LOG_STD = 0.5  # a direction moving a log-parameter by more at 1 sigma is not determined (50 %)
-MIN_COMPONENT = 0.3  # a parameter takes part in a direction with at least this share of its largest component
+DETERMINED_LOG_STD = (
+    0.5  # a direction moving a log-parameter by more at 1 sigma is not determined (50 %)
+)
+MIN_COMPONENT = (
+    0.3  # a parameter takes part in a direction with at least this share of its largest component
+)
 HOLD_ORDER = ("k_p", "E_storage", "G_storage", "E_loss", "G_loss", "friction")
 MAX_HOLDS = 5
 K_P_DEFAULT = math.sqrt(2.0)
 # the slot that holds each parameter; a loss modulus is held through its tangent
-HOLD_SLOT = {"k_p": ("logit_k_p", "log_k_p"), "E_storage": ("log_E",), "G_storage": ("log_G",),
-             "E_loss": ("logit_tan_E",), "G_loss": ("logit_tan_G",), "friction": ("log_friction",)}
+HOLD_SLOT = {
+    "k_p": ("logit_k_p", "log_k_p"),
+    "E_storage": ("log_E",),
+    "G_storage": ("log_G",),
+    "E_loss": ("logit_tan_E",),
+    "G_loss": ("logit_tan_G",),
+    "friction": ("log_friction",),
+}
 
 
 def information(at, weights, prior_weight) -> np.ndarray:
-    """I = J^T W J + J_p^T J_p over the free slots (k, k): the data's Jacobian with the cells' inverse noise
-    variances ``weights``, and the rows of the user's priors (``prior_weight`` > 0 over PARAMETERS)."""
+    """I = J^T W J + J_p^T J_p over the free slots (k, k): the data's Jacobian with the cells'
+    inverse noise variances ``weights``, and the rows of the user's priors (``prior_weight`` > 0
+    over PARAMETERS)."""
     J = np.asarray(at["JT"], float).T
     J_p = np.asarray(at["JT_prior"], float).T * (np.asarray(prior_weight) > 0)[:, None]
     return J.T @ (weights[:, None] * J) + J_p.T @ J_p
 
 
 def loose_direction(I, H, left_out):
-    """The slots' direction of least information v (k,), the change of every log-parameter along it, H v
-    (over PARAMETERS), and the largest change of a log-parameter at 1 sigma along it; (None, None, that change)
-    where it is within DETERMINED_LOG_STD. ``left_out``: the slots not analysed (held, or at a bound), by
-    index. A direction without information moves the parameters by inf."""
+    """The slots' direction of least information v (k,), the change of every log-parameter along it,
+    H v (over PARAMETERS), and the largest change of a log-parameter at 1 sigma along it; (None,
+    None, that change) where it is within DETERMINED_LOG_STD. ``left_out``: the slots not analysed
+    (held, or at a bound), by index. A direction without information moves the parameters by inf."""
     keep = [i for i in range(I.shape[0]) if i not in left_out]
     if not keep:
         return None, None, 0.0
@@ -64,9 +80,11 @@ def loose_direction(I, H, left_out):
 
 
 def along(values, move, name, value) -> dict:
-    """The parameters ``values`` (name -> value) moved along the loose direction, whose change of the
-    log-parameters is ``move`` (over PARAMETERS), until parameter ``name`` reaches ``value``: the data barely feel
-    that move, so the fit goes on from a point as good as its optimum. A parameter that is 0 or inf stays."""
+    """The parameters ``values`` (name -> value) moved along the loose direction, whose change of
+    the log-parameters is ``move`` (over PARAMETERS), until parameter ``name`` reaches ``value``:
+    the data barely feel
+    that move, so the fit goes on from a point as good as its optimum. A parameter that is 0 or inf
+    stays."""
     step = (math.log(value) - math.log(values[name])) / move[PARAMETERS.index(name)]
     out = dict(values)
     for i, n in enumerate(PARAMETERS):
@@ -78,8 +96,9 @@ def along(values, move, name, value) -> dict:
 
 
 def held_tangent(params, name, start) -> dict:
-    """``params`` with a held loss modulus at its tangent's start value (tan_E or tan_G of ``start``) times the
-    storage modulus of ``params``: a loss modulus is held through its tangent (module docstring)."""
+    """``params`` with a held loss modulus at its tangent's start value (tan_E or tan_G of
+    ``start``) times the storage modulus of ``params``: a loss modulus is held through its tangent
+    (module docstring)."""
     if name not in ("E_loss", "G_loss"):
         return params
     storage = name.replace("loss", "storage")
@@ -88,7 +107,8 @@ def held_tangent(params, name, start) -> dict:
 
 def parameter_to_hold(move, free, held) -> tuple[str, str] | tuple[None, None]:
     """(parameter, slot) to hold along a direction that moves the log-parameters by ``move`` (over
-    PARAMETERS), among the free slots not held (module docstring); (None, None) where none is left."""
+    PARAMETERS), among the free slots not held (module docstring); (None, None) where none is
+    left."""
     size = np.abs(move)
     part = {n for n, s in zip(PARAMETERS, size) if s >= MIN_COMPONENT * size.max()}
     for name in HOLD_ORDER:

@@ -1,2 +1,2 @@
-"""Rate-dependent material models: their parameterisation, fit, bootstrap, plot and comparison, and the
-frequency sweep."""
+"""Rate-dependent material models: their parameterisation, fit, bootstrap, plot and comparison, and
+the frequency sweep."""

@@ -1,11 +1,12 @@
-"""Parameterisation of a rate-dependent material model for the fit: an unconstrained z onto each model's domain.
+"""Parameterisation of a rate-dependent material model for the fit: an unconstrained z onto each
+model's domain.
 
 Each free parameter of the model (``model.parameter_names``) gets slots of z:
   alpha_*: alpha = sigmoid(z), in (0, 1);
   *_unrelaxed: E_u = E_r + e^z, above the relaxed modulus;
   *_weights (Prony): E_i = e^(z_i), one slot per relaxation time;
-  k_p: lo (hi / lo)^sigmoid(z) within ``k_p_bounds`` ((0.5, 4) by default, as the constant fit's), or e^z
-      where they are None;
+  k_p: lo (hi / lo)^sigmoid(z) within ``k_p_bounds`` ((0.5, 4) by default, as the constant fit's),
+      or e^z where they are None;
   every other parameter: e^z, > 0.
 ``taus`` (Prony) are given, never fitted; k_h is 1 unless fixed. ``fixed`` holds the rest.
 """
@@ -24,8 +25,13 @@ import viscoimpact_jax as vi
 from .._problem.errors import FitInputError
 from .._problem.transforms import K_P_BOUNDS, check_k_p_bounds
 
-MODELS = {"constant": vi.Material, "kelvin-voigt": vi.KelvinVoigt, "zener": vi.Zener,
-          "fractional-zener": vi.FractionalZener, "prony": vi.Prony}
+MODELS = {
+    "constant": vi.Material,
+    "kelvin-voigt": vi.KelvinVoigt,
+    "zener": vi.Zener,
+    "fractional-zener": vi.FractionalZener,
+    "prony": vi.Prony,
+}
 
 
 def model_name(model) -> str:
@@ -45,9 +51,11 @@ def _kind(name, k_p_bounds=None) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class RateParameterisation:
-    """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static argument).
+    """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static
+    argument).
 
-    slots: (name, index) per slot of z, index the position in a vector parameter (Prony weights) or -1;
+    slots: (name, index) per slot of z, index the position in a vector parameter (Prony weights) or
+        -1;
     fixed: (name, value) of the fixed ones, a vector as a tuple (the value None after ``split``)."""
 
     model: type
@@ -57,14 +65,18 @@ class RateParameterisation:
     k_p_bounds: tuple | None = K_P_BOUNDS
 
     @classmethod
-    def build(cls, model, fix=None, tie_poisson=None, k_p_bounds=K_P_BOUNDS) -> "RateParameterisation":
+    def build(
+        cls, model, fix=None, tie_poisson=None, k_p_bounds=K_P_BOUNDS
+    ) -> "RateParameterisation":
         fix = dict(fix or {})
         k_p_bounds = check_k_p_bounds(k_p_bounds)
         names = model.parameter_names(tie_poisson)
         unknown = set(fix) - set(names)
         if unknown:
-            raise FitInputError(f"cannot fix {sorted(unknown)} for {model.__name__}: its parameters are "
-                             f"{', '.join(names)}")
+            raise FitInputError(
+                f"cannot fix {sorted(unknown)} for {model.__name__}: its parameters are "
+                f"{', '.join(names)}"
+            )
         if "taus" in names and "taus" not in fix:
             raise FitInputError("a Prony fit needs its relaxation times: fix={'taus': [...]} [s]")
         fix.setdefault("k_h", 1.0)
@@ -76,15 +88,18 @@ class RateParameterisation:
             if n in fix:
                 continue
             slots += [(n, i) for i in range(n_vec)] if n.endswith("_weights") else [(n, -1)]
-        frozen = tuple((k, tuple(float(x) for x in np.ravel(v)) if np.ndim(v) else float(v))
-                       for k, v in sorted(fix.items()))
+        frozen = tuple(
+            (k, tuple(float(x) for x in np.ravel(v)) if np.ndim(v) else float(v))
+            for k, v in sorted(fix.items())
+        )
         return cls(model, tie_poisson, frozen, tuple(slots), k_p_bounds)
 
     def split(self) -> tuple["RateParameterisation", dict]:
-        """(this parameterisation with every fixed value replaced by None, those values as arrays): the first is
-        the programs' static argument, the second goes into their data as ``data["fixed"]``, so that a fit with
-        other fixed values (another data set's held shear moduli, other relaxation times) runs the programs
-        already compiled."""
+        """(this parameterisation with every fixed value replaced by None, those values as arrays):
+        the first is
+        the programs' static argument, the second goes into their data as ``data["fixed"]``, so that
+        a fit with other fixed values (another data set's held shear moduli, other relaxation times)
+        runs the programs already compiled."""
         values = {n: np.asarray(v, float) for n, v in self.fixed}
         return dataclasses.replace(self, fixed=tuple((n, None) for n, _ in self.fixed)), values
 
@@ -94,8 +109,8 @@ class RateParameterisation:
         return tuple(n if i < 0 else f"{n}[{i}]" for n, i in self.slots)
 
     def values(self, z, fixed=None) -> dict:
-        """name -> value of every model parameter at z (vectors as arrays); ``fixed``: the values that ``split``
-        took out (None where this parameterisation holds them)."""
+        """name -> value of every model parameter at z (vectors as arrays); ``fixed``: the values
+        that ``split`` took out (None where this parameterisation holds them)."""
         dtype = z.dtype
         out = {n: jnp.asarray(fixed[n] if v is None else v, dtype) for n, v in self.fixed}
         raw = {}
@@ -138,8 +153,10 @@ class RateParameterisation:
                 u = min(max(v, 1e-3), 1 - 1e-3)
                 z.append(math.log(u / (1 - u)))
             elif _kind(n) == "above":
-                relaxed = params.get(n.replace("_unrelaxed", "_relaxed"), dict(self.fixed).get(
-                    n.replace("_unrelaxed", "_relaxed")))
+                relaxed = params.get(
+                    n.replace("_unrelaxed", "_relaxed"),
+                    dict(self.fixed).get(n.replace("_unrelaxed", "_relaxed")),
+                )
                 z.append(math.log(max(v - float(relaxed), 1e-3 * float(relaxed))))
             else:
                 z.append(math.log(max(v, 1e-300)))

@@ -1,2 +1,2 @@
-"""What a fit found and how far to trust it: ``FitResult``, the goodness of fit, the advice and the text
-report."""
+"""What a fit found and how far to trust it: ``FitResult``, the goodness of fit, the advice and the
+text report."""

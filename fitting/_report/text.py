@@ -6,23 +6,41 @@ import math
 
 import numpy as np
 
-from . import advice as _advice
-from .._uncertainty.identifiability import _PRETTY
-from .._problem.transforms import PARAMETERS
+from viscoimpact_jax._io import atomic_savefig
 
-UNITS = {"E_storage": "Pa", "E_loss": "Pa", "G_storage": "Pa", "G_loss": "Pa", "k_p": "-", "friction": "-"}
+from .._problem.transforms import PARAMETERS
+from .._uncertainty.identifiability import _PRETTY
+from . import advice as _advice
+from .goodness import COVARIATES, covariates
+
+UNITS = {
+    "E_storage": "Pa",
+    "E_loss": "Pa",
+    "G_storage": "Pa",
+    "G_loss": "Pa",
+    "k_p": "-",
+    "friction": "-",
+}
 
 
 def table(result) -> str:
-    """One line per parameter: value, standard error, unit, and whether the data determine it (with the source
-    of a parameter that has a prior), or why it is fixed, held or at a bound."""
-    lines = [f"{'parameter':<10} {'value':>12} {'std.error':>12} {'rel.error':>9}  {'unit':<4} determined"]
+    """One line per parameter: value, standard error, unit, and whether the data determine it (with
+    the source of a parameter that has a prior), or why it is fixed, held or at a bound."""
+    lines = [
+        f"{'parameter':<10} {'value':>12} {'std.error':>12} {'rel.error':>9}  {'unit':<4} "
+        "determined"
+    ]
     for n in PARAMETERS:
         if n not in result.parameters:  # friction of a no-slip fit (inf, the paper's model)
             continue
         v, se = result.parameters[n], result.std_errors[n]
         tag = _tag(result, n)
-        shown = math.isfinite(se) and n not in result.fixed and n not in result.held and n not in result.at_bound
+        shown = (
+            math.isfinite(se)
+            and n not in result.fixed
+            and n not in result.held
+            and n not in result.at_bound
+        )
         se_s = f"{se:.4g}" if shown else "-"
         rel = f"{se / abs(v) * 100:.2f}%" if shown and v != 0 else "-"
         lines.append(f"{n:<10} {v:>12.6g} {se_s:>12} {rel:>9}  {UNITS[n]:<4} {tag}")
@@ -41,18 +59,28 @@ def _tag(result, n) -> str:
         return "NO (undetermined)"
     tag = "weakly" if n in result.weak_directions.parameters else "yes"
     source = result.sources.get(n, "data")
-    return tag if source == "data" else f"{tag} (from the {source})" if source == "prior" else f"{tag} ({source})"
+    return (
+        tag
+        if source == "data"
+        else f"{tag} (from the {source})"
+        if source == "prior"
+        else f"{tag} ({source})"
+    )
 
 
 def intervals_text(b) -> str:
     """The block of bootstrap (or posterior) intervals."""
-    lines = [f"intervals ({b.method}, n = {b.n}, converged {100 * b.converged_fraction:.1f} %):",
-             f"{'parameter':<10} {'p16':>12} {'p84':>12} {'p2.5':>12} {'p97.5':>12} {'std':>11}"]
+    lines = [
+        f"intervals ({b.method}, n = {b.n}, converged {100 * b.converged_fraction:.1f} %):",
+        f"{'parameter':<10} {'p16':>12} {'p84':>12} {'p2.5':>12} {'p97.5':>12} {'std':>11}",
+    ]
     for n, q in b.intervals.items():
         if not b.std_errors[n] > 1e-12 * abs(q["p50"]):
             continue  # fixed or tied: no spread beyond rounding
-        lines.append(f"{n:<10} {q['p16']:>12.6g} {q['p84']:>12.6g} {q['p2.5']:>12.6g} {q['p97.5']:>12.6g} "
-                     f"{b.std_errors[n]:>11.4g}")
+        lines.append(
+            f"{n:<10} {q['p16']:>12.6g} {q['p84']:>12.6g} {q['p2.5']:>12.6g} {q['p97.5']:>12.6g} "
+            f"{b.std_errors[n]:>11.4g}"
+        )
     return "\n".join(lines)
 
 
@@ -72,7 +100,10 @@ def _rows_text(title, issues) -> list:
 def _goodness_lines(g) -> list:
     lines = []
     if g.chi2 is not None:
-        lines.append(f"chi^2 = {g.chi2:.4g}, dof = {g.dof}, chi^2/dof = {g.chi2_per_dof:.3g}, p = {g.p_value:.3g}")
+        lines.append(
+            f"chi^2 = {g.chi2:.4g}, dof = {g.dof}, chi^2/dof = {g.chi2_per_dof:.3g}, p = "
+            f"{g.p_value:.3g}"
+        )
     worst = g.worst_trend
     if worst is not None:
         lines.append(f"strongest residual trend: {worst.text}")
@@ -80,20 +111,28 @@ def _goodness_lines(g) -> list:
 
 
 def verdict(result) -> str:
-    """The verdict: does the model describe the data? Never "describes" for a fit that did not converge."""
+    """The verdict: does the model describe the data? Never "describes" for a fit that did not
+    converge."""
     g = result.goodness
     if not result.converged and result.result.name != "INVALID_ROWS":
         lines = ["verdict: not judged: the fit did not converge (see the status above)"]
         if g.adequate is False:
-            lines += ["  at the end point the model does not describe the data:"] + [f"  - {p}" for p in g.problems]
+            lines += ["  at the end point the model does not describe the data:"] + [
+                f"  - {p}" for p in g.problems
+            ]
             lines += [f"  what might help: {t}" for t in result.suggestions]
         return "\n".join(lines)
     if g.adequate is None:
-        return ("verdict: cannot be judged (no sigma columns: give *_sigma columns for a chi^2 test); no material "
-                "residual trend found")
+        return (
+            "verdict: cannot be judged (no sigma columns: give *_sigma columns for a chi^2 test); "
+            "no material "
+            "residual trend found"
+        )
     if g.adequate:
-        return ("verdict: the model describes the data (chi^2 within p >= 1e-3; no residual trend both "
-                "significant and material)")
+        return (
+            "verdict: the model describes the data (chi^2 within p >= 1e-3; no residual trend both "
+            "significant and material)"
+        )
     lines = ["verdict: the model does NOT describe the data:"] + [f"  - {p}" for p in g.problems]
     lines += [f"  what might help: {t}" for t in result.suggestions]
     return "\n".join(lines)
@@ -105,47 +144,70 @@ def _held_lines(result) -> list:
     ctx = result.context
     for n, h in result.held.items():
         spread = h["spread_1sigma"]
-        how = ("the data do not determine it at all" if not math.isfinite(spread)
-               else f"the data leave a direction through it loose by a factor {math.exp(min(spread, 700)):.3g} "
-                    "at 1 sigma")
+        how = (
+            "the data do not determine it at all"
+            if not math.isfinite(spread)
+            else "the data leave a direction through it loose by a factor "
+            f"{math.exp(min(spread, 700)):.3g} "
+            "at 1 sigma"
+        )
         unit = "" if UNITS[n] == "-" else f" {UNITS[n]}"
-        lines.append(f"held: {n} = {result.parameters[n]:.6g}{unit} ({h['source']}): {how}; it is not a result. "
-                     f"To determine it, {_advice.add_or_fix(ctx, (n,))}")
+        lines.append(
+            f"held: {n} = {result.parameters[n]:.6g}{unit} ({h['source']}): {how}; it is not a "
+            "result. "
+            f"To determine it, {_advice.add_or_fix(ctx, (n,))}"
+        )
     return lines
 
 
 def _combination_lines(result) -> list:
-    """Where the data leave a direction undetermined: the combinations they do determine (to a relative
-    standard error of at most 50 %, ``FitResult.determined_values``), and what would determine the rest."""
+    """Where the data leave a direction undetermined: the combinations they do determine (to a
+    relative standard error of at most 50 %, ``FitResult.determined_values``), and what would
+    determine the rest."""
     if not result.identifiability.undetermined_combinations:
         return []
-    parts = [f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
-             for d in result.determined_values() if d["value"]]
+    parts = [
+        f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
+        for d in result.determined_values()
+        if d["value"]
+    ]
     names = [n for n in result.identifiability.names if not result.determined.get(n, False)]
-    lines = ["determined combinations: " + ("; ".join(parts) if parts else "none to better than 50 %")]
+    lines = [
+        "determined combinations: " + ("; ".join(parts) if parts else "none to better than 50 %")
+    ]
     return lines + [f"to determine the rest, {_advice.add_or_fix(result.context, names)}"]
 
 
 def _weak_lines(result) -> list:
-    """Where the data pin determined parameters down only loosely: which, along what, and the pairs they do
-    pin down (``FitResult.weak_directions``)."""
+    """Where the data pin determined parameters down only loosely: which, along what, and the pairs
+    they do pin down (``FitResult.weak_directions``)."""
     weak = result.weak_directions
     if not weak.parameters:
         return []
     rel = [100 * result.std_errors[n] / abs(result.parameters[n]) for n in weak.parameters]
     along = "; ".join(f"along {t} a factor {f:.3g} at 1 sigma" for t, f in weak.directions)
-    lines = [f"warning: weakly determined: {', '.join(_PRETTY[n] for n in weak.parameters)} (standard errors "
-             f"{min(rel):.3g}-{max(rel):.3g} %){': ' + along if along else ''}; along so long a valley the "
-             "loss is rarely quadratic, so their error bars are only a guide. To separate them, "
-             f"{_advice.add_or_fix(result.context, weak.parameters)}."]
-    parts = [f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
-             for d in result.weak_values() if d["std_error"] <= 0.5 * abs(d["value"])]
+    lines = [
+        f"warning: weakly determined: {', '.join(_PRETTY[n] for n in weak.parameters)} (standard "
+        "errors "
+        f"{min(rel):.3g}-{max(rel):.3g} %){': ' + along if along else ''}; along so long a valley "
+        "the "
+        "loss is rarely quadratic, so their error bars are only a guide. To separate them, "
+        f"{_advice.add_or_fix(result.context, weak.parameters)}."
+    ]
+    parts = [
+        f"{d['combination']} = {d['value']:.6g} +- {100 * d['std_error'] / abs(d['value']):.3g} %"
+        for d in result.weak_values()
+        if d["std_error"] <= 0.5 * abs(d["value"])
+    ]
     return lines + (["well determined among them: " + "; ".join(parts)] if parts else [])
 
 
 def quality(result) -> str:
-    lines = [f"fit: {result.status}", f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}",
-             result.constraints.text()]
+    lines = [
+        f"fit: {result.status}",
+        f"rows: {result.n_rows}; loss (mean 0.5 r^2): {result.loss:.6g}",
+        result.constraints.text(),
+    ]
     for o, f in result.goodness.per_observable.items():
         chi = "" if f.chi2 is None else f"  chi^2/dof = {f.chi2 / f.dof:.3g} (p = {f.p_value:.3g})"
         lines.append(f"  {o:<18} n = {f.n:<4d} RMS weighted residual = {f.rms:.4g}{chi}")
@@ -166,25 +228,28 @@ def quality(result) -> str:
 
 
 def _figure(n_rows, n_cols, size):
-    """A figure that is not registered with pyplot: the caller's matplotlib backend is left alone."""
+    """A figure that is not registered with pyplot: the caller's matplotlib backend is left
+    alone."""
+    # matplotlib when a figure is drawn: its import would cost every run
     from matplotlib.figure import Figure
 
     return Figure(figsize=(size[0] * n_cols, size[1] * n_rows))
 
 
 def plot(result, impacts, path) -> None:
-    """Measured against predicted (top row), and the weighted residuals against v_normal, the incidence angle
-    and the radius (one row each), one column per observable: trends of the residuals show model error that
-    measured-against-predicted hides."""
-    from viscoimpact_jax._io import atomic_savefig
-
-    from .goodness import COVARIATES, covariates
+    """Measured against predicted (top row), and the weighted residuals against v_normal, the
+    incidence angle and the radius (one row each), one column per observable: trends of the
+    residuals show model error that measured-against-predicted hides."""
 
     obs = list(result.predictions)
     fig = _figure(1 + len(COVARIATES), len(obs), (4, 3))
     axes = fig.subplots(1 + len(COVARIATES), len(obs), squeeze=False)
     covs = covariates(impacts)
-    units = {"v_normal": "v_normal [m/s]", "incidence_angle": "incidence angle [deg]", "radius": "radius [m]"}
+    units = {
+        "v_normal": "v_normal [m/s]",
+        "incidence_angle": "incidence angle [deg]",
+        "radius": "radius [m]",
+    }
     for j, o in enumerate(obs):
         ax = axes[0, j]
         y, p = impacts.observed[o], result.predictions[o]
@@ -203,7 +268,9 @@ def plot(result, impacts, path) -> None:
             ax.set_xlabel(units[c])
             unit = " [sigma]" if impacts.sigma.get(o) is not None else " [rel.]"
             ax.set_ylabel(f"{o}: measured - predicted{unit}")
-    fig.suptitle("viscoimpact fit: measured against predicted; residuals against the impact conditions")
+    fig.suptitle(
+        "viscoimpact fit: measured against predicted; residuals against the impact conditions"
+    )
     fig.tight_layout()
     atomic_savefig(fig, path)
 
@@ -218,7 +285,13 @@ def _slip_lines(result) -> list:
     need_text = "n/a" if need is None else f"{need:.4g}"
     if math.isinf(mu):
         tip = _advice.friction_required_tip(result.context, need)
-        return [f"sliding: no-slip fit (friction = inf); it holds for friction >= {need_text} (the largest "
-                "friction_required of the rows)" + (f"; {tip}" if tip and result.goodness.adequate else "")]
-    return [f"sliding: {check['sliding_rows']} of {result.scenes.radius.size} rows slid at the optimum "
-            f"(friction = {mu:.4g}; the no-slip solution needs friction >= {need_text})"]
+        return [
+            f"sliding: no-slip fit (friction = inf); it holds for friction >= {need_text} (the "
+            "largest "
+            "friction_required of the rows)"
+            + (f"; {tip}" if tip and result.goodness.adequate else "")
+        ]
+    return [
+        f"sliding: {check['sliding_rows']} of {result.scenes.radius.size} rows slid at the optimum "
+        f"(friction = {mu:.4g}; the no-slip solution needs friction >= {need_text})"
+    ]

@@ -1,22 +1,25 @@
 """Bootstrap error bars: refits of resampled impacts, all in one compiled, vmapped program.
 
 Two kinds (Efron and Tibshirani 1993, ch. 9):
-  "cases": each resample draws n rows with replacement; a row drawn c times weighs c in the loss (its
-      weighted residuals scale by c^(1/2)). A refit evaluates only the rows its resample draws (about 63 %),
-      padded to one width for all resamples of the data (``slots_for``), so that one program serves all.
+  "cases": each resample draws n rows with replacement; a row drawn c times weighs c in the loss
+  (its
+      weighted residuals scale by c^(1/2)). A refit evaluates only the rows its resample draws
+      (about 63 %), padded to one width for all resamples of the data (``slots_for``), so that one
+      program serves all.
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
-      weighted residuals drawn with replacement among the same observable's, times the row's own scale.
-Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation, run to the fit's own tolerances.
-It starts one Gauss-Newton step from the point estimate for its resample, a step taken from the fit's Jacobian
-there with no model evaluation (``_gauss_newton_starts``), and from there at the minimum of its resample's
-Taylor polynomial (``fitting._uncertainty.taylor_start``), which on many rows already passes the refit's xtol test. The
-refits then run in rounds of the same program (``_refit_all``): one evaluation each, then the unfinished ones
-gathered into full chunks, each round going on from where the one before stopped.
+      weighted residuals drawn with replacement among the same observable's, times the row's own
+      scale.
+Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation, run to the fit's own
+tolerances. It starts one Gauss-Newton step from the point estimate for its resample, a step taken
+from the fit's Jacobian there with no model evaluation (``_gauss_newton_starts``), and from there at
+the minimum of its resample's Taylor polynomial (``fitting._uncertainty.taylor_start``), which on
+many rows already passes the refit's xtol test. The refits then run in rounds of the same program
+(``_refit_all``): one evaluation each, then the unfinished ones gathered into full chunks, each
+round going on from where the one before stopped.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -27,84 +30,37 @@ import threadpoolctl
 
 from viscoimpact_jax import _distributed
 
-from .._problem.errors import FitInputError
-from .._solver import levenberg_marquardt as _lm
-from . import taylor_start as _taylor_start
 from .._compile.programs import _parameters_jit, _residuals_at, evaluate_each
-from .._solver.solvers import RESULTS, LevenbergMarquardt, _lm_solution
+from .._fit import _Problem, fit
+from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
+from .._solver import levenberg_marquardt as _lm
+from .._solver.solvers import RESULTS, LevenbergMarquardt, _lm_solution
+from . import taylor_start as _taylor_start
+from .intervals import Intervals as Intervals
+from .intervals import fitted_friction_unsupported as fitted_friction_unsupported
+from .intervals import summarise as summarise
 
-# resamples per device call, rounded up to a multiple of the devices of all processes: one compiled program for
+# resamples per device call, rounded up to a multiple of the devices of all processes: one compiled
+# program for
 # every chunk (a chunk runs until its slowest refit ends)
 CHUNK = 100
-# the longest Gauss-Newton step a refit starts from: the first trust radius of its LevenbergMarquardt
+# the longest Gauss-Newton step a refit starts from: the first trust radius of its
+# LevenbergMarquardt
 START_RADIUS = LevenbergMarquardt().initial_radius
 # False: every refit starts one Gauss-Newton step from the point estimate, without the Taylor model
 # (benchmarks/bench_bootstrap.py times both)
 TAYLOR_STARTS = True
-# numpy's BLAS threads while the bootstrap runs (``_blas_on_one_thread``); None leaves them as they are
+# numpy's BLAS threads while the bootstrap runs (``_blas_on_one_thread``); None leaves them as they
+# are
 # (benchmarks/bench_bootstrap.py times both)
 BLAS_THREADS = 1
 
 
-@dataclasses.dataclass(frozen=True)
-class Intervals:
-    """Error bars of a fit from resampling or sampling.
-
-    method: "bootstrap-cases", "bootstrap-residuals" or "posterior-nuts"; n: resamples (or samples);
-    converged_fraction: refits that converged (bootstrap); intervals: parameter -> {"p2.5", "p16", "p50",
-    "p84", "p97.5"} [parameter units]; std_errors: parameter -> standard deviation of the refits; correlation:
-    (5, 5) over PARAMETERS of the log-parameters (NaN for fixed ones); samples: parameter -> (n_used,) values;
-    diagnostics: sampler diagnostics (posterior) or {}."""
-
-    method: str
-    n: int
-    converged_fraction: float
-    intervals: dict
-    std_errors: dict
-    correlation: np.ndarray
-    samples: dict
-    diagnostics: dict = dataclasses.field(default_factory=dict)
-
-    def to_json(self) -> dict:
-        def num(v):
-            return None if not math.isfinite(v) else float(v)
-        return {"method": self.method, "n": self.n, "converged_fraction": self.converged_fraction,
-                "intervals": {k: {q: num(v) for q, v in d.items()} for k, d in self.intervals.items()},
-                "std_errors": {k: num(v) for k, v in self.std_errors.items()},
-                "diagnostics": self.diagnostics}
-
-
-def fitted_friction_unsupported(res, what: str) -> None:
-    """NotImplementedError for a result whose friction was fitted (``fit(fit_friction=True)``)."""
-    if "friction" in res.parameters and "friction" not in res.fixed:
-        raise NotImplementedError(f"{what} of a fit with a fitted friction is not implemented; fix friction "
-                                  "(fix={'friction': ...}) to resample the other parameters")
-
-
-def summarise(samples: dict, method: str, n: int, converged_fraction: float, diagnostics=None) -> Intervals:
-    """Percentile intervals, standard deviations and the log-parameter correlation of parameter samples."""
-    qs = {"p2.5": 2.5, "p16": 16.0, "p50": 50.0, "p84": 84.0, "p97.5": 97.5}
-    intervals = {k: {q: float(np.percentile(v, p)) if v.size else math.nan for q, p in qs.items()}
-                 for k, v in samples.items()}
-    # in float64: numpy's float32 mean of a constant is off by an ulp, which gave a fixed parameter a spread
-    std = {k: float(np.std(np.asarray(v, np.float64), ddof=1)) if v.size > 1 else math.nan
-           for k, v in samples.items()}
-    # a parameter without samples (friction of a no-slip fit) is a constant: log 1 = 0, no correlation
-    size = next(iter(samples.values())).size
-    logs = np.stack([np.log(np.maximum(samples[k], 1e-300)) if k in samples else np.zeros(size) for k in PARAMETERS])
-    varying = np.array([np.ptp(row) > 0 for row in logs]) if logs.shape[1] > 1 else np.zeros(len(PARAMETERS), bool)
-    corr = np.full((len(PARAMETERS), len(PARAMETERS)), np.nan)
-    if varying.sum() >= 1:
-        c = np.corrcoef(logs[varying])
-        corr[np.ix_(varying, varying)] = c
-    return Intervals(method, n, converged_fraction, intervals, std, corr, samples, diagnostics or {})
-
-
 def _resampled_residuals(leaves, base, data, observables, method, param):
-    """The weighted residuals z -> r of one resample (``_refits``' leaves): its rows, their counts (a row drawn c
-    times weighs c: its weighted residuals scale by c^(1/2)), its observations (residuals bootstrap), and their
-    number."""
+    """The weighted residuals z -> r of one resample (``_refits``' leaves): its rows, their counts
+    (a row drawn c times weighs c: its weighted residuals scale by c^(1/2)), its observations
+    (residuals bootstrap), and their number."""
     rows, c = leaves["rows"], leaves["counts"]
     dtype = leaves["state"].dtype
     root = jnp.sqrt(c.astype(dtype))
@@ -112,15 +68,18 @@ def _resampled_residuals(leaves, base, data, observables, method, param):
     d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
     if "obs" in leaves:
         d["obs"] = leaves["obs"]
-    fn = functools.partial(_residuals_at, base=base, data=d, observables=observables, method=method, param=param)
+    fn = functools.partial(
+        _residuals_at, base=base, data=d, observables=observables, method=method, param=param
+    )
     return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(dtype)
 
 
 def _lm_refit(fn, n_res, s0, tol, passes, config, max_steps):
-    """The Levenberg-Marquardt refit (``fitting._solver.levenberg_marquardt``) from the state s0 (``_lm.initial_state`` at its start, or
-    where an earlier round left it) with at most ``passes`` more evaluations of the model; from its start it
-    stops after the first where the start passes the xtol test. Returns z, the RESULTS code, whether it has more
-    to do, and its state: a round that goes on from it runs the iterations of one uninterrupted loop."""
+    """The Levenberg-Marquardt refit (``fitting._solver.levenberg_marquardt``) from the state s0
+    (``_lm.initial_state`` at its start, or where an earlier round left it) with at most ``passes``
+    more evaluations of the model; from its start it stops after the first where the start passes
+    the xtol test. Returns z, the RESULTS code, whether it has more to do, and its state: a round
+    that goes on from it runs the iterations of one uninterrupted loop."""
     x = _lm.xtol_of(config, s0.z.dtype)
 
     def step(s):
@@ -128,25 +87,32 @@ def _lm_refit(fn, n_res, s0, tol, passes, config, max_steps):
         return _lm.advance(s, delta, _lm.evaluate(fn, z_t, False), n_res, x)
 
     last = s0.k + passes
-    s = jax.lax.while_loop(lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k < last)), step, s0)
+    s = jax.lax.while_loop(
+        lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k < last)), step, s0
+    )
     sol = _lm_solution(_lm.outcome(s, n_res, tol, config), tol, jnp)
     return sol.z, sol.result, _lm.unfinished(s, max_steps, x), s
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
 def _refits(base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol):
-    """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "state" (B, W), where it
-    starts or stopped (``_lm.packed``), "rows" (B, m), the rows it uses, "counts" (B, m), their
-    weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A cases resample
-    evaluates only the about 63 % of the rows it draws. A refit evaluates the model at most ``passes`` more
-    times (traced: one program for every round of ``_refit_all``). Returns the RESULTS codes (B,), the five
-    parameters (dict of (B,)), whether each refit has more to do, and the refits' states, packed."""
+    """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "state" (B, W),
+    where it starts or stopped (``_lm.packed``), "rows" (B, m), the rows it uses, "counts" (B, m),
+    their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A cases
+    resample evaluates only the about 63 % of the rows it draws. A refit evaluates the model at most
+    ``passes`` more times (traced: one program for every round of ``_refit_all``). Returns the
+    RESULTS codes (B,), the five parameters (dict of (B,)), whether each refit has more to do, and
+    the refits' states, packed."""
     config = LevenbergMarquardt(xtol=xtol)
 
     def one(leaves):
         fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
-        like = _lm.initial_state(jnp.zeros(len(param.free), leaves["state"].dtype), max_steps, config)
-        z, code, more, s = _lm_refit(fn, n_res, _lm.unpacked(leaves["state"], like), tol, passes, config, max_steps)
+        like = _lm.initial_state(
+            jnp.zeros(len(param.free), leaves["state"].dtype), max_steps, config
+        )
+        z, code, more, s = _lm_refit(
+            fn, n_res, _lm.unpacked(leaves["state"], like), tol, passes, config, max_steps
+        )
         return z, code, more, _lm.packed(s)
 
     z, code, more, state = jax.vmap(one)(batch)
@@ -155,15 +121,17 @@ def _refits(base, data, batch, tol, passes, *, observables, method, param, max_s
 
 def _case_counts(n_rows, rng, n):
     """How often each of n resamples draws each row (n, n_rows)."""
-    draws = rng.integers(0, n_rows, (n, n_rows)) + n_rows * np.arange(n)[:, None]  # row numbers, offset per resample
+    draws = (
+        rng.integers(0, n_rows, (n, n_rows)) + n_rows * np.arange(n)[:, None]
+    )  # row numbers, offset per resample
     return np.bincount(draws.ravel(), minlength=n * n_rows).reshape(n, n_rows)
 
 
 def slots_for(n_rows: int) -> int:
-    """Rows per cases refit: the mean number of distinct rows among n_rows draws with replacement (about 63 %),
-    plus 6 standard deviations, rounded up to a multiple of 8; one width for every resample and seed of the
-    data, so one program serves them all. A resample beyond it (probability about 1e-9) runs its chunk on all
-    rows."""
+    """Rows per cases refit: the mean number of distinct rows among n_rows draws with replacement
+    (about 63 %), plus 6 standard deviations, rounded up to a multiple of 8; one width for every
+    resample and seed of the data, so one program serves them all. A resample beyond it (probability
+    about 1e-9) runs its chunk on all rows."""
     n = n_rows
     p1, p2 = (1.0 - 1.0 / n) ** n, (1.0 - 2.0 / n) ** n
     mean = n * (1.0 - p1)
@@ -174,53 +142,77 @@ def slots_for(n_rows: int) -> int:
 def _case_batch(counts, m):
     """The rows each resample draws, first m of them (padding slots get count 0)."""
     rows = np.argsort(counts == 0, axis=1, kind="stable")[:, :m]
-    return {"rows": rows.astype(np.int32), "counts": np.take_along_axis(counts, rows, axis=1).astype(np.int32)}
+    return {
+        "rows": rows.astype(np.int32),
+        "counts": np.take_along_axis(counts, rows, axis=1).astype(np.int32),
+    }
 
 
 def _residual_batch(data, pred, r, rng, b):
-    """Observations = prediction + a weighted residual of the same observable drawn with replacement, times
-    the row's scale; every row once."""
+    """Observations = prediction + a weighted residual of the same observable drawn with
+    replacement, times the row's scale; every row once."""
     mask = np.asarray(data["mask"])
     scale = np.asarray(data["scale"])
     obs = np.empty((b,) + mask.shape)
     for j in range(mask.shape[0]):
         pool = r[j][np.isfinite(r[j])]
-        draws = rng.choice(pool, size=(b, mask.shape[1])) if pool.size else np.zeros((b, mask.shape[1]))
-        obs[:, j] = pred[j][None] - draws * scale[j][None]  # residuals are (predicted - measured) / scale
+        draws = (
+            rng.choice(pool, size=(b, mask.shape[1])) if pool.size else np.zeros((b, mask.shape[1]))
+        )
+        obs[:, j] = (
+            pred[j][None] - draws * scale[j][None]
+        )  # residuals are (predicted - measured) / scale
     n = mask.shape[1]
-    return {"rows": np.broadcast_to(np.arange(n, dtype=np.int32), (b, n)), "counts": np.ones((b, n), np.int32),
-            "obs": np.where(mask[None], obs, 0.0)}
+    return {
+        "rows": np.broadcast_to(np.arange(n, dtype=np.int32), (b, n)),
+        "counts": np.ones((b, n), np.int32),
+        "obs": np.where(mask[None], obs, 0.0),
+    }
 
 
 def _linearization(res, problem):
-    """The fit's weighted residuals and their Jacobian at the optimum, if it fitted the same free slots,
-    observables and rows as ``problem``, else None: "JT" (k, n_obs * n) over the observed cells (the others, and
-    non-finite entries, zeroed), "keep" (n_obs, n), the observed cells, and per row i "P" = J_i^T J_i flattened
-    (n, k * k) and "Q" = J_i^T r_i (n, k)."""
+    """The fit's weighted residuals and their Jacobian at the optimum, if it fitted the same free
+    slots, observables and rows as ``problem``, else None: "JT" (k, n_obs * n) over the observed
+    cells (the others, and non-finite entries, zeroed), "keep" (n_obs, n), the observed cells, and
+    per row i "P" = J_i^T J_i flattened (n, k * k) and "Q" = J_i^T r_i (n, k)."""
     lin = getattr(res, "linearization", None)
     n_obs, n = problem.data["mask"].shape
     k = len(problem.param.free)
-    if (lin is None or tuple(lin["free"]) != tuple(problem.param.free) or tuple(lin["observables"]) !=
-            tuple(problem.observables) or len(lin["rows"]) != n or lin["JT"].shape != (k, n_obs * n)):
+    if (
+        lin is None
+        or tuple(lin["free"]) != tuple(problem.param.free)
+        or tuple(lin["observables"]) != tuple(problem.observables)
+        or len(lin["rows"]) != n
+        or lin["JT"].shape != (k, n_obs * n)
+    ):
         return None
     keep = np.asarray(problem.data["mask"])
     r = np.where(keep, np.nan_to_num(lin["r"].reshape(n_obs, n), posinf=0.0, neginf=0.0), 0.0)
-    J = np.where(keep[None], np.nan_to_num(lin["JT"].reshape(k, n_obs, n), posinf=0.0, neginf=0.0), 0.0)
+    J = np.where(
+        keep[None], np.nan_to_num(lin["JT"].reshape(k, n_obs, n), posinf=0.0, neginf=0.0), 0.0
+    )
     P, Q = np.einsum("koi,loi->ikl", J, J).reshape(n, k * k), np.einsum("koi,oi->ik", J, r)
-    return {"JT": J.reshape(k, -1), "keep": keep, "P": np.ascontiguousarray(P), "Q": np.ascontiguousarray(Q)}
+    return {
+        "JT": J.reshape(k, -1),
+        "keep": keep,
+        "P": np.ascontiguousarray(P),
+        "Q": np.ascontiguousarray(Q),
+    }
 
 
 def _case_normal_equations(lin, counts):
-    """H = sum_i c_i J_i^T J_i (b, k, k) and g = sum_i c_i J_i^T r_i (b, k) at the point estimate, for the
-    cases resamples with row counts c (b, n)."""
+    """H = sum_i c_i J_i^T J_i (b, k, k) and g = sum_i c_i J_i^T r_i (b, k) at the point estimate,
+    for the cases resamples with row counts c (b, n)."""
     k = lin["Q"].shape[1]
-    c = counts.astype(lin["P"].dtype)  # an integer matrix product would not use BLAS: 6 ms against 0.2 ms
+    c = counts.astype(
+        lin["P"].dtype
+    )  # an integer matrix product would not use BLAS: 6 ms against 0.2 ms
     return (c @ lin["P"]).reshape(-1, k, k), c @ lin["Q"]
 
 
 def _residual_normal_equations(lin, obs, pred, scale):
-    """H = J^T J and g = J^T r (r = (pred - obs) / scale) at the point estimate, for the residuals resamples
-    with observations obs (b, n_obs, n)."""
+    """H = J^T J and g = J^T r (r = (pred - obs) / scale) at the point estimate, for the residuals
+    resamples with observations obs (b, n_obs, n)."""
     k = lin["Q"].shape[1]
     r = np.where(lin["keep"][None], np.nan_to_num((pred[None] - obs) / scale[None]), 0.0)
     H = lin["P"].sum(axis=0).reshape(k, k)
@@ -228,14 +220,15 @@ def _residual_normal_equations(lin, obs, pred, scale):
 
 
 def _gauss_newton_starts(z0, H, g, radius):
-    """Each refit's start: the Gauss-Newton step -H^+ g from the point estimate z0 (k,) for its resample, from
-    the fit's Jacobian there (``_case_normal_equations``, ``_residual_normal_equations``): no model evaluation.
-    The start is then about the step's square away from the refit's optimum, so the refit needs one pass of
-    the model fewer (``benchmarks/bench_bootstrap.py``). Directions with an eigenvalue of H below 1e-12 of the
-    largest are left alone, as in the refits' own steps; a step that is not finite starts at z0. A step longer
-    than ``radius`` (the refit's first trust radius) is shortened to it: along a direction the data barely
-    determine, the linear model's step is long and wrong, and the refit's own trust region would not take it
-    either (docs/fitting.md, "Calibration")."""
+    """Each refit's start: the Gauss-Newton step -H^+ g from the point estimate z0 (k,) for its
+    resample, from the fit's Jacobian there (``_case_normal_equations``,
+    ``_residual_normal_equations``): no model evaluation. The start is then about the step's square
+    away from the refit's optimum, so the refit needs one pass of the model fewer
+    (``benchmarks/bench_bootstrap.py``). Directions with an eigenvalue of H below 1e-12 of the
+    largest are left alone, as in the refits' own steps; a step that is not finite starts at z0. A
+    step longer than ``radius`` (the refit's first trust radius) is shortened to it: along a
+    direction the data barely determine, the linear model's step is long and wrong, and the refit's
+    own trust region would not take it either (docs/fitting.md, "Calibration")."""
     lam, V = np.linalg.eigh(H)
     kept = lam > 1e-12 * np.maximum(lam[:, -1:], np.finfo(float).tiny)
     c = np.einsum("bkl,bk->bl", V, g)
@@ -248,13 +241,16 @@ def _gauss_newton_starts(z0, H, g, radius):
 
 def _padded(batch, size):
     """The batch with its last resample repeated up to ``size`` (one program for every chunk)."""
-    return {k: np.concatenate([v, np.repeat(v[-1:], size - len(v), axis=0)]) for k, v in batch.items()}
+    return {
+        k: np.concatenate([v, np.repeat(v[-1:], size - len(v), axis=0)]) for k, v in batch.items()
+    }
 
 
 def _unfinished(batches, index, outputs):
-    """The refits of a round (``batches``, with their indices among all refits, and the round's ``outputs``)
-    that have more to do: per width of "rows" (every chunk has the same but one that drew more distinct rows
-    than ``slots_for``), their indices and their batch, with the states where the round left them."""
+    """The refits of a round (``batches``, with their indices among all refits, and the round's
+    ``outputs``) that have more to do: per width of "rows" (every chunk has the same but one that
+    drew more distinct rows than ``slots_for``), their indices and their batch, with the states
+    where the round left them."""
     groups = {}
     for idx, c, (_, _, more, state) in zip(index, batches, outputs):
         lanes = np.flatnonzero(more)
@@ -263,44 +259,58 @@ def _unfinished(batches, index, outputs):
             part["state"] = state[lanes]
             groups.setdefault(c["rows"].shape[1], []).append((idx[lanes], part))
     for parts in groups.values():
-        yield np.concatenate([p[0] for p in parts]), {k: np.concatenate([p[1][k] for p in parts]) for k in parts[0][1]}
+        yield (
+            np.concatenate([p[0] for p in parts]),
+            {k: np.concatenate([p[1][k] for p in parts]) for k in parts[0][1]},
+        )
 
 
 class _Calls:
-    """The refits' device calls: one compiled program (``_refits``) for every chunk of every round, the data on
-    every device, each chunk split over them (``size`` resamples, a multiple of the devices of all processes)."""
+    """The refits' device calls: one compiled program (``_refits``) for every chunk of every round,
+    the data on every device, each chunk split over them (``size`` resamples, a multiple of the
+    devices of all processes)."""
 
     def __init__(self, problem, static, dtype, tol, max_steps, xtol):
         mesh = _distributed.global_mesh()
         self.size = -(-CHUNK // mesh.devices.size) * mesh.devices.size
         self.rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
         self.base, self.data, self.tol = _distributed.put_full_tree(
-            (problem.base, problem.data, np.asarray(tol, dtype)), whole)
+            (problem.base, problem.data, np.asarray(tol, dtype)), whole
+        )
         self.static = dict(static, max_steps=max_steps, xtol=xtol)
         self.config = LevenbergMarquardt(xtol=xtol)
 
     def started(self, batch):
-        """``_chunk``'s batch with each refit's "start" replaced by the loop's state before its first evaluation
-        (packed)."""
+        """``_chunk``'s batch with each refit's "start" replaced by the loop's state before its
+        first evaluation (packed)."""
         rest = {k: v for k, v in batch.items() if k != "start"}
         state = _lm.initial_state(batch["start"], self.static["max_steps"], self.config, xp=np)
         return dict(rest, state=_lm.packed(state, np))
 
     def dispatch(self, batch, passes):
-        """Start the refits of ``batch`` (asynchronous: the host builds the next chunk meanwhile)."""
-        return _refits(self.base, self.data, _distributed.put_full_tree(_padded(batch, self.size), self.rows),
-                       self.tol, np.int32(passes), **self.static)
+        """Start the refits of ``batch`` (asynchronous: the host builds the next chunk
+        meanwhile)."""
+        return _refits(
+            self.base,
+            self.data,
+            _distributed.put_full_tree(_padded(batch, self.size), self.rows),
+            self.tol,
+            np.int32(passes),
+            **self.static,
+        )
 
     @staticmethod
     def fetch(call, batch):
         """The outputs of a dispatched call, for the resamples of ``batch`` (on the host)."""
-        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:len(batch["rows"])], _distributed.fetch_full(call))
+        return jax.tree_util.tree_map(
+            lambda a: np.asarray(a)[: len(batch["rows"])], _distributed.fetch_full(call)
+        )
 
 
 def _chunk(kind, data, lin, taylor, z0, rng, b, m):
-    """b resamples of ``kind`` (``_refits``' batch): their rows and counts (and observations), each started one
-    Gauss-Newton step from z0 (at z0 without ``lin``), and from there at the minimum of its Taylor polynomial
-    where there is a ``taylor`` model (``_taylor_start``)."""
+    """b resamples of ``kind`` (``_refits``' batch): their rows and counts (and observations), each
+    started one Gauss-Newton step from z0 (at z0 without ``lin``), and from there at the minimum of
+    its Taylor polynomial where there is a ``taylor`` model (``_taylor_start``)."""
     table, pred, r, scale = data
     n_rows = table["mask"].shape[1]
     if kind == "cases":
@@ -310,22 +320,31 @@ def _chunk(kind, data, lin, taylor, z0, rng, b, m):
     else:
         batch = _residual_batch(table, pred, r, rng, b)
         normal = lin and _residual_normal_equations(lin, batch["obs"], pred, scale)
-    batch["start"] = (np.broadcast_to(np.asarray(z0), (b, z0.shape[0])) if lin is None else
-                      _gauss_newton_starts(z0, *normal, START_RADIUS))
+    batch["start"] = (
+        np.broadcast_to(np.asarray(z0), (b, z0.shape[0]))
+        if lin is None
+        else _gauss_newton_starts(z0, *normal, START_RADIUS)
+    )
     if taylor is not None:
-        moments = taylor.moments(counts=counts) if kind == "cases" else taylor.moments(obs=batch["obs"], pred=pred,
-                                                                                        scale=scale)
-        batch["start"] = _taylor_start.refined_starts(taylor.surrogate(kind), moments, batch["start"], START_RADIUS)
+        moments = (
+            taylor.moments(counts=counts)
+            if kind == "cases"
+            else taylor.moments(obs=batch["obs"], pred=pred, scale=scale)
+        )
+        batch["start"] = _taylor_start.refined_starts(
+            taylor.surrogate(kind), moments, batch["start"], START_RADIUS
+        )
     return {k: v.astype(z0.dtype) if k in ("obs", "start") else v for k, v in batch.items()}
 
 
 def _refit_all(calls, chunks, max_steps):
-    """Every refit of ``chunks`` (``_chunk``'s), in rounds of one compiled program; returns their RESULTS codes and
-    parameters, how many refits round 1 left unfinished, and the number of rounds. Round 1 gives each refit one
-    evaluation of the model, at its start, which on many rows already passes the xtol test (the Taylor starts).
-    Each later round gathers the unfinished refits into full chunks and gives them twice the passes of the
-    round before, from where they stopped, and a round whose refits fit in one chunk runs them to the end. A
-    chunk runs until its slowest refit ends: so a few late refits do not set the cost of every chunk."""
+    """Every refit of ``chunks`` (``_chunk``'s), in rounds of one compiled program; returns their
+    RESULTS codes and parameters, how many refits round 1 left unfinished, and the number of rounds.
+    Round 1 gives each refit one evaluation of the model, at its start, which on many rows already
+    passes the xtol test (the Taylor starts). Each later round gathers the unfinished refits into
+    full chunks and gives them twice the passes of the round before, from where they stopped, and a
+    round whose refits fit in one chunk runs them to the end. A chunk runs until its slowest refit
+    ends: so a few late refits do not set the cost of every chunk."""
     batches, index, out, n = [], [], [], 0
     for batch in chunks:
         batches.append(calls.started(batch))
@@ -350,59 +369,79 @@ def _refit_all(calls, chunks, max_steps):
         batches, index, out = [], [], []
         for lanes, batch in groups:
             for i in range(0, len(lanes), calls.size):
-                batches.append({k: v[i:i + calls.size] for k, v in batch.items()})
-                index.append(lanes[i:i + calls.size])
+                batches.append({k: v[i : i + calls.size] for k, v in batch.items()})
+                index.append(lanes[i : i + calls.size])
                 out.append(calls.dispatch(batches[-1], passes))
 
 
 def _taylor_model(z0, problem, static):
-    """The refits' cubic model of the weighted residuals at z0 (``fitting._uncertainty.taylor_start``), from the model's
-    Jacobian at the ``_taylor_start.stencil`` points over every row, from the fit's evaluation program."""
+    """The refits' cubic model of the weighted residuals at z0
+    (``fitting._uncertainty.taylor_start``), from the model's Jacobian at the
+    ``_taylor_start.stencil`` points over every row, from the fit's evaluation program."""
     dtype = np.asarray(z0).dtype
-    h = float(np.finfo(dtype).eps) ** 0.25  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
+    h = (
+        float(np.finfo(dtype).eps) ** 0.25
+    )  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
     Z = _taylor_start.stencil(np.asarray(z0, float), h).astype(dtype)
-    # the observables' residuals and tangents; the priors' (the last leaves) are left out of the model
-    ends = [tuple(leaves[:-1] for leaves in out[1][:2]) for out in evaluate_each(Z, problem.base, problem.data,
-                                                                                  **static)]
+    # the observables' residuals and tangents; the priors' (the last leaves) are left out of the
+    # model
+    ends = [
+        tuple(leaves[:-1] for leaves in out[1][:2])
+        for out in evaluate_each(Z, problem.base, problem.data, **static)
+    ]
     r, JT = (tuple(np.concatenate(leaf) for leaf in zip(*parts)) for parts in zip(*ends))
     keep = np.asarray(problem.data["mask"]).reshape(-1)
     cells_r = np.concatenate([np.asarray(x, float) for x in r], axis=1)  # (P, n_obs * n)
     cells_J = np.concatenate([np.asarray(x, float) for x in JT], axis=2)  # (P, k, n_obs * n)
     cells_r = np.where(keep[None], np.nan_to_num(cells_r, posinf=0.0, neginf=0.0), 0.0)
     cells_J = np.where(keep[None, None], np.nan_to_num(cells_J, posinf=0.0, neginf=0.0), 0.0)
-    return _taylor_start.TaylorStarts(np.asarray(z0, float), cells_r[0], cells_J, h, np.asarray(problem.data["mask"]))
+    return _taylor_start.TaylorStarts(
+        np.asarray(z0, float), cells_r[0], cells_J, h, np.asarray(problem.data["mask"])
+    )
 
 
 def _blas_on_one_thread():
-    """A context in which numpy's BLAS runs on one thread (threadpoolctl). The host builds each chunk's starts
-    (matrix products of the resamples' counts) while the device runs the previous chunk on the same cores: a
-    multithreaded BLAS's threads then wait for work by spinning, and take those cores from the refits
-    (``benchmarks/bench_bootstrap.py``: docs/fitting.md, "Cost")."""
+    """A context in which numpy's BLAS runs on one thread (threadpoolctl). The host builds each
+    chunk's starts (matrix products of the resamples' counts) while the device runs the previous
+    chunk on the same cores: a multithreaded BLAS's threads then wait for work by spinning, and take
+    those cores from the refits (``benchmarks/bench_bootstrap.py``: docs/fitting.md, "Cost")."""
     return threadpoolctl.threadpool_limits(BLAS_THREADS, user_api="blas")
 
 
-def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, result=None, method=None, fix=None,
-              tie_poisson=None, max_steps: int = 30, tol: float = 1e-10, xtol: float = 1e-10) -> Intervals:
-    """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one compiled,
-    vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from its Taylor start (module
-    docstring; from the point estimate itself when ``result`` did not fit the same rows and slots).
+def bootstrap(
+    impacts,
+    n: int = 1000,
+    kind: str = "cases",
+    seed: int = 0,
+    *,
+    result=None,
+    method=None,
+    fix=None,
+    tie_poisson=None,
+    max_steps: int = 30,
+    tol: float = 1e-10,
+    xtol: float = 1e-10,
+) -> Intervals:
+    """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one
+    compiled, vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from its Taylor
+    start (module docstring; from the point estimate itself when ``result`` did not fit the same
+    rows and slots).
 
     Args:
-        impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or "residuals"
-            (the fit's weighted residuals, per observable, with replacement). seed: the resampling seed.
-        result: the ``FitResult`` to resample around (default: ``fitting.fit`` with method, fix, tie_poisson);
-            pass the fix and tie_poisson it was fitted with.
+        impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or
+            "residuals" (the fit's weighted residuals, per observable, with replacement). seed: the
+            resampling seed.
+        result: the ``FitResult`` to resample around (default: ``fitting.fit`` with method, fix,
+            tie_poisson); pass the fix and tie_poisson it was fitted with.
         max_steps: steps of each refit (``LevenbergMarquardt``).
         tol: its gradient tolerance.
-        xtol: its relative step test (default 1e-10, as the fit's; the intervals need far less: 1e-6 moves a
-            refit by 1e-6 relative against spreads of order 1e-3-1e-1).
-    Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of the
-    log-parameters and the fraction of refits that converged (only those enter the intervals); its
-    diagnostics hold "refits_in_second_round", the refits that one evaluation at their start left unfinished,
-    and "rounds", the rounds of ``_refit_all``.
+        xtol: its relative step test (default 1e-10, as the fit's; the intervals need far less: 1e-6
+            moves a refit by 1e-6 relative against spreads of order 1e-3-1e-1).
+    Returns ``Intervals``: 68 % and 95 % percentile intervals, standard errors, the correlation of
+    the log-parameters and the fraction of refits that converged (only those enter the intervals);
+    its diagnostics hold "refits_in_second_round", the refits that one evaluation at their start
+    left unfinished, and "rounds", the rounds of ``_refit_all``.
     """
-    from .._fit import _Problem, fit
-
     if kind not in ("cases", "residuals"):
         raise FitInputError(f"kind must be 'cases' or 'residuals', got {kind!r}")
     if n < 2:
@@ -410,29 +449,51 @@ def bootstrap(impacts, n: int = 1000, kind: str = "cases", seed: int = 0, *, res
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
     fitted_friction_unsupported(res, "bootstrap")
     method = res.method
-    problem = _Problem.build(impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints)
+    problem = _Problem.build(
+        impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints
+    )
     problem = problem.holding({h["slot"]: h["z"] for h in res.held.values()})
     slots = problem.param.all_slots_from_parameters(res.parameters)
     z0 = jnp.asarray([slots[s] for s in problem.param.free], problem.data["obs"].dtype)
     rng = np.random.default_rng(seed)
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
-    static = dict(observables=problem.observables, method=method.for_derivatives(), param=problem.param)
+    static = dict(
+        observables=problem.observables, method=method.for_derivatives(), param=problem.param
+    )
     lin = _linearization(res, problem)
-    # the Taylor model is the observables' residuals': with priors, the refits start from the Gauss-Newton step
-    use_taylor = (TAYLOR_STARTS and lin is not None and not problem.priors
-                  and _taylor_start.TaylorStarts.fits(problem.data["mask"].size, z0.shape[0]))
+    # the Taylor model is the observables' residuals': with priors, the refits start from the
+    # Gauss-Newton step
+    use_taylor = (
+        TAYLOR_STARTS
+        and lin is not None
+        and not problem.priors
+        and _taylor_start.TaylorStarts.fits(problem.data["mask"].size, z0.shape[0])
+    )
     with _blas_on_one_thread():
         taylor = _taylor_model(z0, problem, static) if use_taylor else None
-        calls = _Calls(problem, dict(static, method=method.for_batched_derivatives()), z0.dtype, tol, max_steps,
-                       xtol)
+        calls = _Calls(
+            problem,
+            dict(static, method=method.for_batched_derivatives()),
+            z0.dtype,
+            tol,
+            max_steps,
+            xtol,
+        )
         n_rows = problem.data["mask"].shape[1]
         m = slots_for(n_rows)
         data = (problem.data, pred, r, np.asarray(problem.data["scale"]))
-        chunks = (_chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m)
-                  for i in range(0, n, calls.size))
+        chunks = (
+            _chunk(kind, data, lin, taylor, z0, rng, min(calls.size, n - i), m)
+            for i in range(0, n, calls.size)
+        )
         code, params, left, rounds = _refit_all(calls, chunks, max_steps)
     ok = RESULTS.converged(code)
     samples = {k: params[k][ok] for k in PARAMETERS if k in res.parameters}
-    return summarise(samples, f"bootstrap-{kind}", n, float(ok.mean()),
-                     {"refits_in_second_round": left, "rounds": rounds})
+    return summarise(
+        samples,
+        f"bootstrap-{kind}",
+        n,
+        float(ok.mean()),
+        {"refits_in_second_round": left, "rounds": rounds},
+    )

@@ -1,9 +1,16 @@
-"""What every ``viscoimpact`` subcommand shares: exit codes, the bad-input error, the method and NAME=VALUE
-parsers. Subcommand modules import this one, never ``cli`` (which imports them)."""
+"""What every ``viscoimpact`` subcommand shares: exit codes, the bad-input error, the method and
+NAME=VALUE parsers. Subcommand modules import this one, never ``cli`` (which imports them)."""
 
 from __future__ import annotations
 
 import os
+
+import viscoimpact_jax as vi
+
+from .._problem.arguments import UsageError as UsageError
+from .._problem.arguments import parse_assignments as parse_assignments
+from .._problem.arguments import strict_float as strict_float
+from .._problem.priors import MAX_DEFORMATION, PRIOR_NAMES
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INADEQUATE = 0, 2, 3, 4
 EXIT_PROCESS_LOST = 5  # a multi-process run lost one of its processes (no output is written)
@@ -11,60 +18,32 @@ EXIT_PROCESS_LOST = 5  # a multi-process run lost one of its processes (no outpu
 METHODS = ("similarity", "numerical", "closed-form")
 
 
-class UsageError(ValueError):
-    """Bad input: printed as one line, exit code 2."""
-
-
 def method_from_name(name: str):
-    """The method a --method value names (similarity, numerical, closed-form), with its default options."""
-    import viscoimpact_jax as vi
-
-    methods = {"similarity": vi.Similarity, "numerical": vi.Numerical, "closed-form": vi.ClosedForm,
-               "closed_form": vi.ClosedForm}
+    """The method a --method value names (similarity, numerical, closed-form), with its default
+    options."""
+    methods = {
+        "similarity": vi.Similarity,
+        "numerical": vi.Numerical,
+        "closed-form": vi.ClosedForm,
+        "closed_form": vi.ClosedForm,
+    }
     if name not in methods:
         raise UsageError(f"--method must be one of {', '.join(METHODS)}, got {name!r}")
     return methods[name]()
 
 
-def strict_float(text) -> float:
-    """A float from text as a person writes it: digits, a sign, a point, an exponent; also inf and nan. No
-    underscores (Python's float reads "1_4" as 14). ValueError otherwise."""
-    t = str(text).strip()
-    if "_" in t or not t:
-        raise ValueError(f"{text!r} is not a number")
-    return float(t)
-
-
-def parse_assignments(items, option: str, expected: str = "NAME=VALUE") -> dict:
-    """NAME=VALUE strings -> {name: float}; UsageError naming the option and the bad item, a repeated name or a
-    value that is not a finite number."""
-    out = {}
-    for item in items or []:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or not name:
-            raise UsageError(f"{option} expects {expected}, got {item!r}")
-        try:
-            number = strict_float(value)
-        except ValueError:
-            raise UsageError(f"{option} {name}: {value!r} is not a number") from None
-        if name in out:
-            raise UsageError(f"{option} {name} is given twice")
-        if number != number:  # NaN
-            raise UsageError(f"{option} {name}: {value.strip()} is not a number")
-        out[name] = number
-    return out
-
-
 def parse_bounds(items) -> dict:
-    """--bounds k_p=LOW:HIGH (or k_p=none) -> {"k_p": (low, high) or None}; UsageError naming the item."""
+    """--bounds k_p=LOW:HIGH (or k_p=none) -> {"k_p": (low, high) or None}; UsageError naming the
+    item."""
     out = {}
     for item in items or []:
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep or name != "k_p":
-            raise UsageError(f"--bounds expects k_p=LOW:HIGH (or k_p=none), got {item!r}; a modulus known from "
-                             "elsewhere takes --prior or --fix")
+            raise UsageError(
+                f"--bounds expects k_p=LOW:HIGH (or k_p=none), got {item!r}; a modulus known from "
+                "elsewhere takes --prior or --fix"
+            )
         if value.strip().lower() in ("none", "inf", "off"):
             out[name] = None
             continue
@@ -72,7 +51,9 @@ def parse_bounds(items) -> dict:
         try:
             bounds = (strict_float(lo), strict_float(hi))
         except ValueError:
-            raise UsageError(f"--bounds {name}: {value!r} is not LOW:HIGH with two numbers") from None
+            raise UsageError(
+                f"--bounds {name}: {value!r} is not LOW:HIGH with two numbers"
+            ) from None
         if not colon or not 0 < bounds[0] < bounds[1] < float("inf"):
             raise UsageError(f"--bounds {name}={value}: needs 0 < LOW < HIGH < inf")
         out[name] = bounds
@@ -81,8 +62,6 @@ def parse_bounds(items) -> dict:
 
 def parse_priors(items) -> dict:
     """--prior NAME=VALUE:REL -> {name: (value, rel)}; UsageError naming the item."""
-    from .._problem.priors import PRIOR_NAMES
-
     out = {}
     for item in items or []:
         name, sep, value = item.partition("=")
@@ -93,8 +72,10 @@ def parse_priors(items) -> dict:
         except ValueError:
             pair = None
         if not sep or not colon or pair is None:
-            raise UsageError(f"--prior expects NAME=VALUE:REL (REL: the relative standard deviation, e.g. "
-                             f"E_storage=63e9:0.2), got {item!r}")
+            raise UsageError(
+                f"--prior expects NAME=VALUE:REL (REL: the relative standard deviation, e.g. "
+                f"E_storage=63e9:0.2), got {item!r}"
+            )
         if name not in PRIOR_NAMES:
             raise UsageError(f"--prior {name}: priors apply to {', '.join(PRIOR_NAMES)}")
         if not (pair[0] > 0 and pair[1] > 0) or not all(abs(x) < float("inf") for x in pair):
@@ -108,7 +89,6 @@ def parse_priors(items) -> dict:
 def parse_max_deformation(text):
     """--max-deformation X (X > 0) or none -> float or None."""
     if text is None:
-        from .._problem.priors import MAX_DEFORMATION
         return MAX_DEFORMATION
     if str(text).strip().lower() in ("none", "inf", "off"):
         return None
@@ -121,12 +101,17 @@ def parse_max_deformation(text):
     return value
 
 
-INPUT_OPTIONS = ("csv", "scenes", "material")  # file arguments a subcommand reads (material: where a file)
+INPUT_OPTIONS = (
+    "csv",
+    "scenes",
+    "material",
+)  # file arguments a subcommand reads (material: where a file)
 OUTPUT_OPTIONS = ("json", "plot", "out", "export_out")  # file arguments it writes
 
 
 def output_paths(args) -> list:
-    """The files a command will write: its output options, and the corner plot beside --plot of a posterior."""
+    """The files a command will write: its output options, and the corner plot beside --plot of a
+    posterior."""
     out = [getattr(args, o) for o in OUTPUT_OPTIONS if getattr(args, o, None)]
     if getattr(args, "posterior", False) and getattr(args, "plot", None):
         out.append(os.path.splitext(args.plot)[0] + ".corner.png")
@@ -134,8 +119,8 @@ def output_paths(args) -> list:
 
 
 def _identity(path):
-    """What a path names: (device, inode) of an existing file (hard links and symbolic links alike), else its
-    fully resolved path."""
+    """What a path names: (device, inode) of an existing file (hard links and symbolic links alike),
+    else its fully resolved path."""
     try:
         st = os.stat(path)
         return ("inode", st.st_dev, st.st_ino)
@@ -144,8 +129,8 @@ def _identity(path):
 
 
 def guard_files(args) -> None:
-    """UsageError where an output would replace an input (the same file through any symbolic or hard link,
-    compared by os.stat and realpath), or where two outputs name one file."""
+    """UsageError where an output would replace an input (the same file through any symbolic or hard
+    link, compared by os.stat and realpath), or where two outputs name one file."""
     inputs = [getattr(args, o) for o in INPUT_OPTIONS if getattr(args, o, None)]
     inputs = [p for p in inputs if os.path.exists(p)]  # --material NAME=VALUE is no file
     seen = {}
@@ -157,6 +142,8 @@ def guard_files(args) -> None:
             if key in seen:
                 kind, other = seen[key]
                 if kind == "input":
-                    raise UsageError(f"refusing to overwrite the input file {other} with the output {path}")
+                    raise UsageError(
+                        f"refusing to overwrite the input file {other} with the output {path}"
+                    )
                 raise UsageError(f"refusing to write two outputs to one file: {other} and {path}")
         seen[_identity(path)] = seen[("path", os.path.realpath(path))] = ("output", path)

@@ -7,7 +7,27 @@ import os
 import sys
 import warnings
 
-from .common import parse_assignments, parse_bounds, parse_max_deformation, parse_priors
+from viscoimpact_jax._io import atomic_write_json
+
+from .. import LBFGS, LevenbergMarquardt, Optimistix, bootstrap, fit, load_impacts
+from .._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
+from .._problem.transforms import Parameterisation
+from .._report import text as _report
+from .._report.result import FitStatus, slip_check_ahead
+from .._solver.solvers import _optimistix
+from .._uncertainty.posterior import PosteriorWarning, corner_plot, sample_posterior
+from .common import (
+    EXIT_INADEQUATE,
+    EXIT_NOT_CONVERGED,
+    EXIT_OK,
+    UsageError,
+    parse_assignments,
+    parse_bounds,
+    parse_max_deformation,
+    parse_priors,
+)
+from .common import method_from_name as _method
+from .rate import cmd_fit_rate
 
 
 def _parse_fix(items) -> dict:
@@ -16,29 +36,16 @@ def _parse_fix(items) -> dict:
 
 def cmd_fit(args) -> int:
 
-    from viscoimpact_jax._io import atomic_write_json
-
-    from .. import LBFGS, LevenbergMarquardt, Optimistix, fit, load_impacts
-    from .._report import text as _report
-    from .._report.result import slip_check_ahead
-    from .._solver.solvers import _optimistix
-    from .._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
-    from .common import UsageError
-    from .common import method_from_name as _method
-
     check_options(args)
     limits = constraint_options(args)  # bad values are refused before the file is read
     fix = _parse_fix(args.fix)
     method = _method(args.method)
     if args.material_model == "constant":  # a rate model's parameterisation checks its own fix
-        from .._problem.transforms import Parameterisation
-
         Parameterisation.build(fix, args.tie_poisson, args.fit_friction)  # FitInputError: exit 2
     impacts = load_impacts(args.csv)
     if args.bootstrap:
         check_bootstrap_rows(impacts, args)
     if args.material_model != "constant":
-        from .rate import cmd_fit_rate
         return cmd_fit_rate(args, impacts, method)
     if method.approximate:
         print(f"viscoimpact: warning: {CLOSED_FORM_WARNING}", file=sys.stderr)
@@ -52,21 +59,38 @@ def cmd_fit(args) -> int:
     def progress(step, loss):
         print(f"  step {int(step):5d}  loss {float(loss):.6g}", file=sys.stderr, flush=True)
 
-    print(f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; observed: {', '.join(impacts.observables)})",
-          file=sys.stderr)
+    print(
+        f"fitting {impacts.n_rows} impacts from {args.csv} ({args.method}; observed: "
+        f"{', '.join(impacts.observables)})",
+        file=sys.stderr,
+    )
     with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
         warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
-        result = fit(impacts, method=method, fix=fix, tie_poisson=args.tie_poisson,
-                     fit_friction=args.fit_friction, n_starts=args.starts or 1, max_steps=args.max_steps or 500,
-                     optimizer=optimizers[args.optimizer or "lm"], progress=progress if not args.quiet else None,
-                     drop_unreachable=args.drop_unreachable, **limits)
+        result = fit(
+            impacts,
+            method=method,
+            fix=fix,
+            tie_poisson=args.tie_poisson,
+            fit_friction=args.fit_friction,
+            n_starts=args.starts or 1,
+            max_steps=args.max_steps or 500,
+            optimizer=optimizers[args.optimizer or "lm"],
+            progress=progress if not args.quiet else None,
+            drop_unreachable=args.drop_unreachable,
+            **limits,
+        )
     print(_report.table(result))
     print(_report.quality(result))
     data = result.to_json()
     if args.bootstrap:
-        from .. import bootstrap
-        b = bootstrap(impacts, n=args.bootstrap, kind=args.bootstrap_kind or "cases", result=result,
-                      fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
+        b = bootstrap(
+            impacts,
+            n=args.bootstrap,
+            kind=args.bootstrap_kind or "cases",
+            result=result,
+            fix=_parse_fix(args.fix),
+            tie_poisson=args.tie_poisson,
+        )
         print(_report.intervals_text(b))
         data["intervals"] = b.to_json()
     if args.posterior:
@@ -80,18 +104,27 @@ def cmd_fit(args) -> int:
     return fit_exit_code(result)
 
 
-# option -> the modes it applies to ("constant": constant moduli, "rate": one rate-dependent model, "compare":
+# option -> the modes it applies to ("constant": constant moduli, "rate": one rate-dependent model,
+# "compare":
 # the comparison of the models), and the default that means "not given"
 MODES = ("constant", "rate", "compare")
 OPTION_MODES = {
-    "fit_friction": (("constant",), False), "starts": (("constant",), None), "optimizer": (("constant",), None),
-    "posterior": (("constant",), False), "prior": (("constant",), None), "no_hold": (("constant",), False),
-    "samples": (("constant",), None), "warmup": (("constant",), None), "chains": (("constant",), None),
-    "plot": (("constant", "rate"), None), "bootstrap": (("constant", "rate"), 0),
+    "fit_friction": (("constant",), False),
+    "starts": (("constant",), None),
+    "optimizer": (("constant",), None),
+    "posterior": (("constant",), False),
+    "prior": (("constant",), None),
+    "no_hold": (("constant",), False),
+    "samples": (("constant",), None),
+    "warmup": (("constant",), None),
+    "chains": (("constant",), None),
+    "plot": (("constant", "rate"), None),
+    "bootstrap": (("constant", "rate"), 0),
     "bootstrap_kind": (("constant", "rate"), None),
 }
 WHY_NOT = {
-    "rate": "a rate-dependent fit (its own Levenberg-Marquardt starts over omega tau, no slip, no priors)",
+    "rate": "a rate-dependent fit (its own Levenberg-Marquardt starts over omega tau, no slip, no "
+    "priors)",
     "compare": "--material-model compare (run one model, --material-model NAME, for that)",
 }
 
@@ -101,29 +134,42 @@ def _mode(args) -> str:
 
 
 def check_options(args) -> None:
-    """Every option given must apply to the mode (``OPTION_MODES``) and to the options beside it: else a
+    """Every option given must apply to the mode (``OPTION_MODES``) and to the options beside it:
+    else a
     UsageError (exit 2) with a one-line reason, before anything is read or fitted."""
-    from .common import UsageError
-
     mode = _mode(args)
     for name, (modes, default) in OPTION_MODES.items():
         value = getattr(args, name)
         if value != default and mode not in modes:
             raise UsageError(f"--{name.replace('_', '-')} does not apply to {WHY_NOT[mode]}")
-    needs = {"bootstrap_kind": ("bootstrap", 0), "samples": ("posterior", False), "warmup": ("posterior", False),
-             "chains": ("posterior", False)}
+    needs = {
+        "bootstrap_kind": ("bootstrap", 0),
+        "samples": ("posterior", False),
+        "warmup": ("posterior", False),
+        "chains": ("posterior", False),
+    }
     for name, (other, off) in needs.items():
         if getattr(args, name) is not None and getattr(args, other) == off:
             raise UsageError(f"--{name.replace('_', '-')} applies to --{other} only")
     for name in ("bootstrap", "posterior"):
         if getattr(args, name) and args.fit_friction:
-            raise UsageError(f"--{name} of a fit with --fit-friction is not implemented; fix the friction "
-                             "(--fix friction=MU) to resample the other parameters")
+            raise UsageError(
+                f"--{name} of a fit with --fit-friction is not implemented; fix the friction "
+                "(--fix friction=MU) to resample the other parameters"
+            )
     if args.bootstrap and args.bootstrap_kind == "residuals" and mode == "rate":
-        raise UsageError("--bootstrap-kind residuals does not apply to a rate-dependent fit: use cases")
+        raise UsageError(
+            "--bootstrap-kind residuals does not apply to a rate-dependent fit: use cases"
+        )
     if args.optimizer is not None and args.optimizer not in ("lm", "lbfgs", "optimistix"):
         raise UsageError(f"--optimizer must be lm, lbfgs or optimistix, got {args.optimizer!r}")
-    for name, low in (("starts", 1), ("max_steps", 1), ("samples", 2), ("warmup", 0), ("chains", 1)):
+    for name, low in (
+        ("starts", 1),
+        ("max_steps", 1),
+        ("samples", 2),
+        ("warmup", 0),
+        ("chains", 1),
+    ):
         value = getattr(args, name)
         if value is not None and value < low:
             raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
@@ -135,33 +181,37 @@ BOOTSTRAP_MIN_ROWS = 10  # resampling fewer rows tells nothing about the error b
 
 
 def check_bootstrap_rows(impacts, args) -> None:
-    """--bootstrap needs at least BOOTSTRAP_MIN_ROWS rows and at least the free parameters plus 3 (UsageError)."""
-    from .common import UsageError
-    from .._problem.transforms import Parameterisation
-
+    """--bootstrap needs at least BOOTSTRAP_MIN_ROWS rows and at least the free parameters plus 3
+    (UsageError)."""
     try:
-        k = len(Parameterisation.build(_parse_fix(args.fix), args.tie_poisson, args.fit_friction).free)
+        k = len(
+            Parameterisation.build(_parse_fix(args.fix), args.tie_poisson, args.fit_friction).free
+        )
     except ValueError:
         k = 5  # the fit itself reports the bad --fix
     need = max(BOOTSTRAP_MIN_ROWS, k + 3)
     if impacts.n_rows < need:
-        raise UsageError(f"--bootstrap needs at least {need} rows (10, and the {k} free parameters plus 3): "
-                         f"{args.csv} has {impacts.n_rows}; resampling so few rows gives intervals that mean "
-                         "nothing (a single row resamples to itself)")
+        raise UsageError(
+            f"--bootstrap needs at least {need} rows (10, and the {k} free parameters plus 3): "
+            f"{args.csv} has {impacts.n_rows}; resampling so few rows gives intervals that mean "
+            "nothing (a single row resamples to itself)"
+        )
 
 
 def constraint_options(args) -> dict:
     """fit's bounds, max_deformation, priors and hold from the command line."""
-    return dict(bounds=parse_bounds(args.bounds), max_deformation=parse_max_deformation(args.max_deformation),
-                priors=parse_priors(args.prior), hold=not args.no_hold)
+    return dict(
+        bounds=parse_bounds(args.bounds),
+        max_deformation=parse_max_deformation(args.max_deformation),
+        priors=parse_priors(args.prior),
+        hold=not args.no_hold,
+    )
 
 
 def fit_exit_code(result) -> int:
-    """The exit code of a fit: 4 where rows are invalid at the end point (never a plain convergence), 3 where
-    it did not converge, 4 where it converged but the model does not describe the data, else 0."""
-    from .common import EXIT_INADEQUATE, EXIT_NOT_CONVERGED, EXIT_OK
-    from .._report.result import FitStatus
-
+    """The exit code of a fit: 4 where rows are invalid at the end point (never a plain
+    convergence), 3 where it did not converge, 4 where it converged but the model does not describe
+    the data, else 0."""
     if result.result is FitStatus.INVALID_ROWS:
         return EXIT_INADEQUATE
     if not result.converged:
@@ -170,25 +220,32 @@ def fit_exit_code(result) -> int:
 
 
 def _posterior(args, impacts, result) -> dict:
-    """--posterior: NUTS samples (numpyro), the intervals block, a corner plot next to --plot; its JSON."""
-    from .._report import text as _report
-    from .common import UsageError
-
+    """--posterior: NUTS samples (numpyro), the intervals block, a corner plot next to --plot; its
+    JSON."""
     try:
-        from .._uncertainty.posterior import PosteriorWarning, corner_plot, sample_posterior
         with warnings.catch_warnings():  # printed below, with the diagnostics
             warnings.simplefilter("ignore", PosteriorWarning)
-            post = sample_posterior(impacts, num_samples=args.samples or 1000,
-                                    num_warmup=500 if args.warmup is None else args.warmup, chains=args.chains or 2,
-                                    result=result, fix=_parse_fix(args.fix), tie_poisson=args.tie_poisson)
+            post = sample_posterior(
+                impacts,
+                num_samples=args.samples or 1000,
+                num_warmup=500 if args.warmup is None else args.warmup,
+                chains=args.chains or 2,
+                result=result,
+                fix=_parse_fix(args.fix),
+                tie_poisson=args.tie_poisson,
+            )
     except ImportError as e:
         raise UsageError(str(e)) from None
     except ValueError as e:
         raise UsageError(f"--posterior: {e}") from None
     print(_report.intervals_text(post))
     d = post.diagnostics
-    print(f"NUTS: {d['chains']} chains x {d['num_samples']} samples after {d['num_warmup']} warm-up; divergences "
-          f"{d['divergences']}; r_hat max {max(d['r_hat'].values()):.3f}; n_eff min {min(d['n_eff'].values()):.0f}")
+    print(
+        f"NUTS: {d['chains']} chains x {d['num_samples']} samples after {d['num_warmup']} warm-up; "
+        "divergences "
+        f"{d['divergences']}; r_hat max {max(d['r_hat'].values()):.3f}; n_eff min "
+        f"{min(d['n_eff'].values()):.0f}"
+    )
     for w in d["warnings"]:
         print(f"warning: {w}")
     if args.plot:
@@ -199,7 +256,7 @@ def _posterior(args, impacts, result) -> dict:
 
 
 FIT_EPILOG = """exit codes:
-  0  converged, and the model describes the data (or it cannot be judged: no sigma columns, no trend)
+  0  converged, and the model describes the data (or it cannot be judged: no sigmas, no trend)
   2  bad input (one line naming the file, row and column)
   3  not converged
   4  converged, but the model does not describe the data: chi^2 (p < 1e-3), a residual trend against
@@ -208,57 +265,137 @@ FIT_EPILOG = """exit codes:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("fit", help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)",
-                       epilog=FIT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sub.add_parser(
+        "fit",
+        help="fit E', E'', G', G'', k_p to a CSV of impacts (see data/README.md)",
+        epilog=FIT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("csv", help="impacts CSV")
-    p.add_argument("--method", default="similarity",
-                   help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), numerical "
-                        "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
-                        "biased, see docs/accuracy.md)")
-    p.add_argument("--fix", action="append", metavar="NAME=VALUE", help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable); "
-                   "--fix friction=0.09 holds a Coulomb limit (needs --method numerical)")
-    p.add_argument("--fit-friction", action="store_true", help="fit the Coulomb coefficient mu too (needs --method numerical)")
-    p.add_argument("--tie-poisson", type=float, metavar="NU", help="tie G' = E' / (2 (1 + NU)); with a rate model "
-                                                                   "G*(omega) = E*(omega) / (2 (1 + NU))")
-    p.add_argument("--material-model", default="constant",
-                   help="constant (default: the paper's constant moduli), kelvin-voigt, zener, fractional-zener, "
-                        "prony:N (N log-spaced relaxation times), or compare (fit them all, recommend the lowest "
-                        "BIC among those that describe the data); see docs/rate.md")
-    p.add_argument("--starts", type=int, default=None, help="number of vmapped multi-starts (default 1)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="optimiser steps (default 500; 200 for a rate-dependent model)")
-    p.add_argument("--optimizer", default=None,
-                   help="lm (default: trust-region Levenberg-Marquardt), lbfgs (optax L-BFGS; slower end to end) "
-                        "or optimistix (optimistix's LevenbergMarquardt, for comparison; slower end to end)")
-    p.add_argument("--drop-unreachable", action="store_true",
-                   help="leave out rows whose observations the method cannot produce at any parameter value "
-                        "(without it, such rows make the fit exit 4)")
-    p.add_argument("--json", metavar="FILE", help="write the whole result: parameters (k_h included), std errors, "
-                                                  "fixed, method, optimizer, chi2, p_value, adequate, invalid rows")
-    p.add_argument("--plot", metavar="FILE.png", help="measured against predicted, and the residuals against "
-                                                      "v_normal, the incidence angle and the radius")
-    p.add_argument("--bootstrap", type=int, metavar="N", default=0,
-                   help="N bootstrap refits in one vmapped program: 68 %% and 95 %% percentile intervals, in the "
-                        "report and the JSON's intervals block (docs/fitting.md)")
-    p.add_argument("--bootstrap-kind", default=None, choices=("cases", "residuals"),
-                   help="resample rows (cases, default) or the fit's residuals")
-    p.add_argument("--posterior", action="store_true",
-                   help="NUTS posterior samples (numpyro: pip install 'viscoimpact-jax[bayes]'): intervals, r_hat, "
-                        "n_eff, divergences; with --plot also a corner plot FILE.corner.png")
-    p.add_argument("--samples", type=int, default=None, help="posterior samples per chain (default 1000)")
-    p.add_argument("--warmup", type=int, default=None, help="posterior warm-up steps per chain (default 500)")
+    p.add_argument(
+        "--method",
+        default="similarity",
+        help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), "
+        "numerical "
+        "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
+        "biased, see docs/accuracy.md)",
+    )
+    p.add_argument(
+        "--fix",
+        action="append",
+        metavar="NAME=VALUE",
+        help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable); "
+        "--fix friction=0.09 holds a Coulomb limit (needs --method numerical)",
+    )
+    p.add_argument(
+        "--fit-friction",
+        action="store_true",
+        help="fit the Coulomb coefficient mu too (needs --method numerical)",
+    )
+    p.add_argument(
+        "--tie-poisson",
+        type=float,
+        metavar="NU",
+        help="tie G' = E' / (2 (1 + NU)); with a rate model G*(omega) = E*(omega) / (2 (1 + NU))",
+    )
+    p.add_argument(
+        "--material-model",
+        default="constant",
+        help="constant (default: the paper's constant moduli), kelvin-voigt, zener, "
+        "fractional-zener, "
+        "prony:N (N log-spaced relaxation times), or compare (fit them all, recommend the lowest "
+        "BIC among those that describe the data); see docs/rate.md",
+    )
+    p.add_argument(
+        "--starts", type=int, default=None, help="number of vmapped multi-starts (default 1)"
+    )
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="optimiser steps (default 500; 200 for a rate-dependent model)",
+    )
+    p.add_argument(
+        "--optimizer",
+        default=None,
+        help="lm (default: trust-region Levenberg-Marquardt), lbfgs (optax L-BFGS; slower end to "
+        "end) "
+        "or optimistix (optimistix's LevenbergMarquardt, for comparison; slower end to end)",
+    )
+    p.add_argument(
+        "--drop-unreachable",
+        action="store_true",
+        help="leave out rows whose observations the method cannot produce at any parameter value "
+        "(without it, such rows make the fit exit 4)",
+    )
+    p.add_argument(
+        "--json",
+        metavar="FILE",
+        help="write the whole result: parameters (k_h included), std errors, "
+        "fixed, method, optimizer, chi2, p_value, adequate, invalid rows",
+    )
+    p.add_argument(
+        "--plot",
+        metavar="FILE.png",
+        help="measured against predicted, and the residuals against "
+        "v_normal, the incidence angle and the radius",
+    )
+    p.add_argument(
+        "--bootstrap",
+        type=int,
+        metavar="N",
+        default=0,
+        help="N bootstrap refits in one vmapped program: 68 %% and 95 %% percentile intervals, in "
+        "the "
+        "report and the JSON's intervals block (docs/fitting.md)",
+    )
+    p.add_argument(
+        "--bootstrap-kind",
+        default=None,
+        choices=("cases", "residuals"),
+        help="resample rows (cases, default) or the fit's residuals",
+    )
+    p.add_argument(
+        "--posterior",
+        action="store_true",
+        help="NUTS posterior samples (numpyro: pip install 'viscoimpact-jax[bayes]'): intervals, "
+        "r_hat, "
+        "n_eff, divergences; with --plot also a corner plot FILE.corner.png",
+    )
+    p.add_argument(
+        "--samples", type=int, default=None, help="posterior samples per chain (default 1000)"
+    )
+    p.add_argument(
+        "--warmup", type=int, default=None, help="posterior warm-up steps per chain (default 500)"
+    )
     p.add_argument("--chains", type=int, default=None, help="posterior chains (default 2)")
-    p.add_argument("--bounds", action="append", metavar="k_p=LOW:HIGH",
-                   help="the range of a fitted k_p, a bound through the parameterisation (default k_p=0.5:4); "
-                        "k_p=none: unbounded")
-    p.add_argument("--max-deformation", metavar="X", default=None,
-                   help="the largest max_compression / radius of a valid row (default 0.1, the paper's "
-                        "small-deformation premise); rows beyond it are invalid in the loss; none: no limit")
-    p.add_argument("--prior", action="append", metavar="NAME=VALUE:REL",
-                   help="a log-normal prior (median VALUE, relative standard deviation REL) on E_storage, E_loss, "
-                        "G_storage, G_loss, k_p or friction, e.g. --prior E_storage=63e9:0.2 (repeatable)")
-    p.add_argument("--no-hold", action="store_true",
-                   help="report every free parameter as fitted; by default a parameter the data and priors do "
-                        "not determine is held at a stated value and marked 'held'")
+    p.add_argument(
+        "--bounds",
+        action="append",
+        metavar="k_p=LOW:HIGH",
+        help="the range of a fitted k_p, a bound through the parameterisation (default k_p=0.5:4); "
+        "k_p=none: unbounded",
+    )
+    p.add_argument(
+        "--max-deformation",
+        metavar="X",
+        default=None,
+        help="the largest max_compression / radius of a valid row (default 0.1, the paper's "
+        "small-deformation premise); rows beyond it are invalid in the loss; none: no limit",
+    )
+    p.add_argument(
+        "--prior",
+        action="append",
+        metavar="NAME=VALUE:REL",
+        help="a log-normal prior (median VALUE, relative standard deviation REL) on E_storage, "
+        "E_loss, "
+        "G_storage, G_loss, k_p or friction, e.g. --prior E_storage=63e9:0.2 (repeatable)",
+    )
+    p.add_argument(
+        "--no-hold",
+        action="store_true",
+        help="report every free parameter as fitted; by default a parameter the data and priors do "
+        "not determine is held at a stated value and marked 'held'",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=cmd_fit)

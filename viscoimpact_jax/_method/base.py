@@ -1,4 +1,5 @@
-"""The contract every solution method of the impact keeps (``ClosedForm``, ``Similarity``, ``Numerical``)."""
+"""The contract every solution method of the impact keeps (``ClosedForm``, ``Similarity``,
+``Numerical``)."""
 
 from __future__ import annotations
 
@@ -13,13 +14,16 @@ from .._scene import Scene
 class AbstractMethod(abc.ABC):
     """A way to solve the impact of Eqs. (24)-(74) for a ``Material`` and a ``Scene``.
 
-    Each subclass declares every class-level flag below; callers read them directly, never with defaults.
+    Each subclass declares every class-level flag below; callers read them directly, never with
+    defaults.
     """
 
     approximate: ClassVar[bool]
-    """True when the method solves the equal-work approximation (Eqs. 25', 53') instead of Eqs. (25), (53)."""
+    """True when the method solves the equal-work approximation (Eqs. 25', 53') instead of Eqs.
+    (25), (53)."""
     stick_slip: ClassVar[bool]
-    """True when a finite ``Material.friction`` is integrated (Coulomb slip); False flags it Status.SLIDING."""
+    """True when a finite ``Material.friction`` is integrated (Coulomb slip); False flags it
+    Status.SLIDING."""
     expensive_to_compile: ClassVar[bool]
     """True when its derivative programs take minutes to compile (adaptive loops under jacfwd)."""
     scene_factored: ClassVar[bool]
@@ -30,7 +34,8 @@ class AbstractMethod(abc.ABC):
     @property
     @abc.abstractmethod
     def relative_noise(self) -> float:
-        """The relative error [-] of its outputs against the exact solution of the same equations."""
+        """The relative error [-] of its outputs against the exact solution of the same
+        equations."""
 
     @property
     @abc.abstractmethod
@@ -44,7 +49,8 @@ class AbstractMethod(abc.ABC):
 
     @abc.abstractmethod
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
-        """The rebound of each impact: restitution [-], times [s], exit velocities [m/s], spin [rad/s]."""
+        """The rebound of each impact: restitution [-], times [s], exit velocities [m/s], spin
+        [rad/s]."""
 
     @abc.abstractmethod
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
@@ -56,5 +62,5 @@ class AbstractMethod(abc.ABC):
 
     @abc.abstractmethod
     def normal_curves(self, tan_E):
-        """On the host at tan_E [-]: the restitution [-] and the scaled contact time tau [-], with which the
-        contact time is time_scale tau (k_p E')^(-2/5) [s]."""
+        """On the host at tan_E [-]: the restitution [-] and the scaled contact time tau [-], with
+        which the contact time is time_scale tau (k_p E')^(-2/5) [s]."""

@@ -1,0 +1,260 @@
+"""The fit's report at its optimum: the material, the context for advice, the rows and the result
+object."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+
+import viscoimpact_jax as vi
+
+from .._compile.programs import _at_optimum, _loss_jit
+from .._problem.loss import TANGENTIAL_OBSERVABLES
+from .._problem.priors import prior_arrays
+from .._problem.reach import row_issues as _row_issues
+from .._problem.transforms import PARAMETERS
+from .._report import goodness as _goodness
+from .._report.advice import Context
+from .._report.result import FitResult, _ahead
+from .._solver.solvers import RESULTS
+from .._uncertainty import covariance as _covariance
+from .._uncertainty.determined import determined
+from .problem import _fitted_scenes, _without_friction
+from .status import _at_bound, _at_noise_floor, _k_p_warnings, _status_text
+
+
+def _cell_weights(problem, at) -> np.ndarray:
+    """The inverse noise variance of every cell (n_obs * n_rows,), 0 where not observed or invalid
+    at the
+    optimum: 1 with sigma columns, else the observable's own residual variance (``_covariance``)."""
+    n_obs = len(problem.observables)
+    state = np.rint(at["status"]).astype(int)
+    cells = np.asarray(problem.data["mask"]) & (state == 0)[None, :]
+    r = np.where(cells, np.asarray(at["r"]).reshape(n_obs, -1), np.nan)
+    sigma_given = np.array([problem.impacts.sigma.get(o) is not None for o in problem.observables])
+    s2 = _covariance.observable_variances(r, cells, sigma_given, len(problem.param.free))
+    return np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
+
+
+def _optimum(problem, run, method):
+    """The report arrays at the best start (``_at_optimum``), recomputed at that start's initial
+    candidate when no start reached a finite loss; and the index of the best start and its loss."""
+    loss = np.array(run["loss"])
+    best = int(np.argmin(loss))
+    at = run["report"]
+    if not np.isfinite(loss[best]):
+        pr = problem
+        z_best = run["first_candidates"][best]
+        loss[best] = float(
+            _loss_jit(
+                z_best, pr.base, pr.data, observables=pr.observables, method=method, param=pr.param
+            )
+        )
+        at = jax.device_get(
+            _at_optimum(
+                z_best,
+                run["z"],
+                pr.base,
+                pr.data,
+                observables=pr.observables,
+                method=method,
+                param=pr.param,
+            )
+        )
+    return at, best, loss
+
+
+def _report(
+    problem,
+    run,
+    impacts,
+    kept,
+    unreachable,
+    user_method,
+    optimizer,
+    dropped,
+    g,
+    tol,
+    max_steps,
+    held=None,
+) -> FitResult:
+    """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
+    pr, held = problem, dict(held or {})
+    at, best, loss = _optimum(pr, run, user_method.for_derivatives())
+    state = np.rint(at["status"]).astype(int)
+    invalid = _row_issues(impacts, kept, state)
+    weights = _cell_weights(pr, at)
+    result, status = _status_text(
+        run,
+        best,
+        tol,
+        max_steps,
+        g.runaway,
+        invalid,
+        len(kept),
+        _at_noise_floor(pr, at, weights, user_method),
+    )
+    n_obs = len(pr.observables)
+    cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
+    r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
+    sigma_given = np.array([pr.impacts.sigma.get(o) is not None for o in pr.observables])
+    H = at["dlogp_dz"]
+    names = [PARAMETERS[i] for i in _covariance.slot_parameters(H, pr.param.free)]
+    values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
+    moved = pr.param.moved(pr.base)
+    fixed = tuple(
+        p for p in PARAMETERS if p not in moved and p not in pr.structural_zero and p not in held
+    )
+    at_bound = _at_bound(
+        values,
+        pr.param,
+        names,
+        at["deformation_ratio"],
+        state == 0,
+        pr.constraints.deformation_limit,
+    )
+    free = pr.param.free
+    left_out = [i for i, s in enumerate(free) if bool(pr.base["hold"][s]["held"])]
+    left_out += [free.index(pr.param.k_p_slot)] if "k_p" in at_bound and "k_p" in names else []
+    det = determined(
+        at,
+        free,
+        weights,
+        prior_arrays(pr.priors)["weight"],
+        left_out,
+        fixed + tuple(held) + tuple(n for n in at_bound if n == "k_p"),
+        pr.structural_zero,
+    )
+    ident = det.identifiability
+    ident.warnings.extend(_k_p_warnings(run, best, values, "k_p" in names, g, pr.param.k_p_bounds))
+    undetermined = {
+        n
+        for n in PARAMETERS
+        if n in pr.structural_zero or (n not in fixed and n not in held and not ident.determined[n])
+    }
+    std, corr = _covariance.standard_errors(
+        det.log_covariance, values, undetermined | set(held), fixed
+    )
+    residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
+    goodness = _goodness.assess(
+        residuals_,
+        dict(zip(pr.observables, sigma_given)),
+        len(pr.param.free) - len(held),
+        _goodness.covariates(pr.impacts),
+        approximate_method=user_method.approximate,
+        unreachable=() if dropped else unreachable,
+        invalid_rows=invalid,
+        noise=user_method.relative_noise,
+        context=_context(pr, user_method, held),
+    )
+    # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed is
+    # listed
+    fixed_all = tuple(p for p in fixed if p != "friction") + tuple(
+        k for k in ("k_h", "friction") if k in pr.param.fixed_dict
+    )
+    if (
+        "friction" not in fixed_all and "friction" not in names
+    ):  # the no-slip default: not a parameter of this fit
+        values, std = _without_friction(values), _without_friction(std)
+    h = run["hist"][best]
+    return FitResult(
+        material=_material(pr, at),
+        parameters=values,
+        std_errors=std,
+        correlation=corr,
+        residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
+        predictions={
+            o: _all_rows(at["pred"][j], kept, impacts.n_rows) for j, o in enumerate(pr.observables)
+        },
+        loss_history=h[~np.isnan(h)],
+        loss=float(loss[best]),
+        converged=result.converged,
+        status=status,
+        identifiability=ident,
+        fixed=fixed_all,
+        n_rows=impacts.n_rows,
+        n_steps=int(run["steps"][best]),
+        starts={
+            "loss": loss,
+            "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
+            "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values},
+        },
+        goodness=goodness,
+        result=result,
+        invalid_rows=invalid,
+        unreachable_rows=unreachable,
+        dropped_unreachable=dropped,
+        method=user_method,
+        optimizer=optimizer,
+        observables=pr.observables,
+        scenes=_fitted_scenes(pr),
+        linearization={
+            "free": pr.param.free,
+            "observables": pr.observables,
+            "rows": kept,
+            "r": np.asarray(at["r"]).reshape(-1),
+            "JT": np.asarray(at["JT"]),
+        },
+        log_covariance=det.log_covariance,
+        constraints=pr.constraints,
+        held={n: dict(h, value=values[n]) for n, h in held.items()},
+        sources=det.sources,
+        at_bound=at_bound,
+    )
+
+
+def _context(problem, method, held) -> Context:
+    """What the fit had, for the advice (``fitting._report.advice``)."""
+    fixed = problem.param.fixed_dict
+    friction = (
+        "fitted"
+        if "log_friction" in problem.param.free
+        else "fixed"
+        if fixed.get("friction", math.inf) != math.inf
+        else "no-slip"
+    )
+    return Context(
+        problem.observables,
+        tuple(fixed),
+        tuple(held),
+        method.approximate,
+        method.stick_slip,
+        friction,
+    )
+
+
+def _material(problem, at) -> vi.Material:
+    """The fitted ``Material`` at the optimum, in the data's dtype (friction None: the no-slip
+    path)."""
+    dtype = problem.data["obs"].dtype
+    k_h = float(problem.param.fixed_values(problem.base).get("k_h", 1.0))
+    mu = float(at["parameters"][5])
+    return vi.Material(
+        *(np.asarray(v, dtype) for v in at["parameters"][:5]),
+        np.asarray(k_h, dtype),
+        None if mu == math.inf else mu,
+    )
+
+
+def _slip_check_ahead(user_method, problem) -> None:
+    """Start compiling the Coulomb check where the result will have one (``_SlipCheckAhead``; off
+    unless the caller turned it on): the scenes, dtype and structure of the no-slip material it will
+    be called with."""
+    no_slip = (
+        "log_friction" not in problem.param.free
+        and problem.param.fixed_dict.get("friction", math.inf) == math.inf
+    )
+    if no_slip and any(o in TANGENTIAL_OBSERVABLES for o in problem.observables):
+        _ahead.start(_fitted_scenes(problem), problem.data["obs"].dtype, user_method)
+
+
+def _all_rows(values, kept, n_rows) -> np.ndarray:
+    """Per-row values of the fitted rows, at their places among all n_rows rows (NaN where a row was
+    dropped)."""
+    if kept.size == n_rows:
+        return values
+    out = np.full(n_rows, np.nan, dtype=np.result_type(values, np.float32))
+    out[kept] = values
+    return out
