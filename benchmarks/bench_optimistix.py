@@ -23,7 +23,7 @@ import optimistix as optx  # noqa: E402
 
 import fitting  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
-from fitting._compile.programs import _residuals_at
+from fitting._compile.objective import _residuals_at
 from fitting._problem.loss import pack_data
 from fitting._problem.transforms import Parameterisation
 from fitting._solver import levenberg_marquardt as _lm

@@ -70,8 +70,7 @@ def design(material, radii, density, n=60, seed=7):
 
 
 # combinations of the parameters as log-linear forms: name -> {parameter: exponent}. At the stiff
-# edge the data
-# determine these two and little else (docs/fitting.md, "Calibration").
+# edge the data determine these two and little else (docs/fitting.md, "Calibration").
 COMBINATIONS = {
     "E' k_p": {"E_storage": 1.0, "k_p": 1.0},
     "tan_E": {"E_loss": 1.0, "E_storage": -1.0},
@@ -92,9 +91,8 @@ def _gauss_newton_combination_se(res, form):
 
 def coverage(material, radii, density, draws, n_boot, n_posterior=0, adapt_mass_matrix=None):
     sc, obs = design(material, radii, density)
-    truth = {
-        k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"
-    }  # no slip
+    # no slip
+    truth = {k: float(getattr(material, k)) for k in fitting.PARAMETERS if k != "friction"}
     kinds = ("cases", "residuals") if n_boot else ()
     names = (
         ("Gauss-Newton",)

@@ -28,9 +28,8 @@ def closed_form(E1, E2, G1, G2, k_p, k_h, R, m, V, Vy, w, tangential=True):
     ws = w0s * np.sqrt(0.5 * (1 + np.sqrt((1 - tG) * (1 + tG))))  # (82)
     ds = 3.5 * G2 * qxm / ws / (2 * m)  # (60)
     uxm = Pxm * xm / R * (5 / 7 * Vy + R * w)
-    Fs = (
-        uxm * 3.5 / (wx / w0x) * (G1 * tau1 + G2 / ws)
-    )  # (62); sin(wx tau1) = wx / w0x, as in the library
+    # (62); sin(wx tau1) = wx / w0x, as in the library
+    Fs = uxm * 3.5 / (wx / w0x) * (G1 * tau1 + G2 / ws)
     det = w0s**2 - wx**2
     D = m * (det**2 + 4 * ds**2 * wx**2)
     A = 2 * Fs * ds * wx / D  # (66)

@@ -67,9 +67,8 @@ def oblique_chart(
 
 
 # Aluminium oxide spheres (5 mm) on a glass anvil at 3.9 m/s, as Kharaz, Gorham and Salman (2001)
-# measured them:
-# e about 0.98, mu = 0.092; the pair's Hertz modulus (alumina 380 GPa, nu 0.23; glass 70 GPa, nu
-# 0.25) is 63 GPa
+# measured them: e about 0.98, mu = 0.092; the pair's Hertz modulus (alumina 380 GPa, nu 0.23; glass
+# 70 GPa, nu 0.25) is 63 GPa
 ALUMINA_ON_GLASS = dict(speed=3.9, radius=2.5e-3, density=3950.0, e=0.98, mu=0.092, beta0=0.4)
 ALUMINA_HERTZ_MODULUS = 1.0 / ((1 - 0.23**2) / 380e9 + (1 - 0.25**2) / 70e9)
 
@@ -105,8 +104,7 @@ def write_csv(path, impacts: fitting.Impacts) -> None:
 
 
 # Drop tests of a hard polymer ball (a Zener material: E_r = 0.48 GPa, E_u = 0.57 GPa, tau = 0.1 ms,
-# k_p = 1.5):
-# restitution at 10 speeds, contact time at 2 of them
+# k_p = 1.5): restitution at 10 speeds, contact time at 2 of them
 HARD_POLYMER = dict(radius=0.0127, density=1150.0, speeds=np.geomspace(0.5, 5.0, 10), timed=(0, 9))
 
 

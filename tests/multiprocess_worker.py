@@ -75,9 +75,8 @@ def bootstrap_samples():
 
     data = impacts()
     # nothing held: G'' of these data lies along a valley near tan_G -> 0, where a hold's refit ends
-    # within xtol
-    # at a point that the processes' rounding moves (the comparison is of the starts and refits
-    # themselves)
+    # within xtol at a point that the processes' rounding moves (the comparison is of the starts and
+    # refits themselves)
     result = fitting.fit(
         data,
         method=vi.ClosedForm(),

@@ -15,12 +15,10 @@ import viscoimpact_jax as vi
 
 CF = vi.ClosedForm()
 # the design's fastest rows reach max_compression / radius = 0.12, beyond the default deformation
-# limit (0.1);
-# the error bars compared here are those of every fitted parameter, so nothing is held
+# limit (0.1); the error bars compared here are those of every fitted parameter, so nothing is held
 WIDE = dict(max_deformation=None, hold=False)
-TRUTH = vi.Material(
-    30e6, 1.5e6, 12e6, 1.2e6, 1.2
-)  # tan_E = 0.05, tan_G = 0.1: the near-linear regime
+# tan_E = 0.05, tan_G = 0.1: the near-linear regime
+TRUTH = vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2)
 MODULI = ("E_storage", "E_loss", "G_storage", "G_loss")
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
@@ -367,9 +365,8 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
         assert ref.converged
         for k in MODULI:
             assert b.samples[k][i] == pytest.approx(ref.parameters[k], rel=1e-7), (i, k)
-        assert b.samples["E_storage"][i] != pytest.approx(
-            res.parameters["E_storage"], rel=1e-6
-        )  # it moved
+        # it moved
+        assert b.samples["E_storage"][i] != pytest.approx(res.parameters["E_storage"], rel=1e-6)
     # a resample that draws more distinct rows than the width (here: a width of 1) runs its chunk on
     # all rows
     import fitting._uncertainty.bootstrap as fb
@@ -415,7 +412,7 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
     import jax
 
     import fitting._uncertainty.bootstrap as fb
-    from fitting._compile.programs import _residuals_at
+    from fitting._compile.objective import _residuals_at
     from fitting._fit import _Problem
 
     sc, obs = design(40, 3)
@@ -532,9 +529,8 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
         out = calls.fetch(calls.dispatch(state, passes), state)
         state = dict(state, state=out[3])
         unfinished.append(int(out[2].sum()))
-    assert unfinished[0] >= 10 and unfinished[-1] == at_once[2].sum() == 0, (
-        unfinished
-    )  # rounds went on
+    # rounds went on
+    assert unfinished[0] >= 10 and unfinished[-1] == at_once[2].sum() == 0, unfinished
     np.testing.assert_array_equal(out[0], at_once[0])
     for k in MODULI:
         np.testing.assert_allclose(out[1][k], at_once[1][k], rtol=1e-13, err_msg=k)

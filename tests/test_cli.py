@@ -79,17 +79,15 @@ def test_serialised_programs_round_trip(tmp_path):
         _serialized.enable(str(tmp_path))  # a new process: nothing loaded yet
         with jax_events(LOWERING) as lowered, jax_events(BACKEND_COMPILE) as compiled:
             again = jax.device_get(g(x, d, power=3))
-        assert (
-            lowered == [] and compiled == []
-        )  # the stored executable, neither lowered nor compiled again
+        # the stored executable, neither lowered nor compiled again
+        assert lowered == [] and compiled == []
         assert jax.tree_util.tree_all(jax.tree_util.tree_map(np.array_equal, again, want))
         executables[0].write_bytes(b"damaged")
         _serialized.enable(str(tmp_path))
         with jax_events(LOWERING) as lowered:
             assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
-        assert (
-            len(lowered) == 1
-        )  # compiled again from the stored exported program, and stored again
+        # compiled again from the stored exported program, and stored again
+        assert len(lowered) == 1
         _serialized.enable(str(tmp_path))
         with jax_events(LOWERING) as lowered:
             assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
@@ -100,9 +98,8 @@ def test_serialised_programs_round_trip(tmp_path):
         assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
         blocker = tmp_path / "a-file"
         blocker.write_text("")
-        _serialized.enable(
-            str(blocker / "cache")
-        )  # a folder that cannot be created: warn, and run anyway
+        # a folder that cannot be created: warn, and run anyway
+        _serialized.enable(str(blocker / "cache"))
         with pytest.warns(_serialized.ProgramStoreWarning, match="cannot store compiled programs"):
             assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
         assert jax.grad(lambda xx: g(xx, d, power=3)["y"])(x) == pytest.approx(3 * x**2)
@@ -110,9 +107,8 @@ def test_serialised_programs_round_trip(tmp_path):
             jax.jit(lambda v, *, op: op(v), static_argnames=("op",)), ("op",)
         )
         assert np.array_equal(np.asarray(h(x, op=jnp.sin)), np.asarray(jnp.sin(x)))
-        assert (
-            len(list((tmp_path / "programs").glob("*.jax"))) == 1
-        )  # a callable has no stable key: not stored
+        # a callable has no stable key: not stored
+        assert len(list((tmp_path / "programs").glob("*.jax"))) == 1
 
         @jax.tree_util.register_static
         class Tag:  # a pytree node that jax.export has no serialisation for

@@ -20,10 +20,8 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
         assert key in data
     assert data["n_rows"] == 60 and data["converged"] is True
     # k_p trades against the moduli along a direction the data leave loose (a factor 7.6 at 1
-    # sigma): it is
-    # held at the default sqrt(2), marked so, with no standard error; the moduli are then
-    # determined, and the
-    # truth of data/make_impacts.py lies within 3 standard errors of each
+    # sigma): it is held at the default sqrt(2), marked so, with no standard error; the moduli are
+    # then determined, and the truth of data/make_impacts.py lies within 3 standard errors of each
     truth = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6)
     assert set(data["held"]) == {"k_p"} and abs(data["held"]["k_p"]["value"] - 2**0.5) < 1e-12
     assert data["std_errors"]["k_p"] is None and "held: the default k_p = sqrt(2)" in p.stdout
@@ -34,9 +32,8 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     assert png.read_bytes()[:4] == b"\x89PNG"
     assert "warning" not in p.stderr
     # a second run loads the programs the first stored (fitting._compile.stored) and must give the
-    # same fit; it
-    # stores none of its own: a program fed by a loaded one's results gets the same key (no weak
-    # types there)
+    # same fit; it stores none of its own: a program fed by a loaded one's results gets the same key
+    # (no weak types there)
     stored = set((Path(CACHE_DIR) / "programs").glob("*.jax"))
     assert stored
     again = tmp_path / "again.json"
@@ -110,9 +107,8 @@ def test_fit_optimistix_without_the_package_is_exit_2_with_the_pip_command(monke
 
     from helpers import cli_in_process
 
-    monkeypatch.setitem(
-        sys.modules, "optimistix", None
-    )  # as if the [optimistix] extra were not installed
+    # as if the [optimistix] extra were not installed
+    monkeypatch.setitem(sys.modules, "optimistix", None)
     rc, _, err = cli_in_process(
         monkeypatch, capsys, "fit", "data/paper_example.csv", "--optimizer", "optimistix", "--quiet"
     )

@@ -123,9 +123,8 @@ _jac_jit = jax.jit(jax.jacfwd(_observables))
         dict(),  # the worked example
         dict(spin=-35.0, v_tangential=2.0),  # backspin
         dict(E_loss=1e4, G_loss=2e3, v_normal=5.0),  # nearly elastic, faster
-        dict(
-            E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0, spin=50.0
-        ),  # stiff
+        # stiff
+        dict(E_storage=2e9, E_loss=5e8, G_storage=8e8, G_loss=4e8, v_normal=10.0, spin=50.0),
     ],
 )
 def test_jacfwd_matches_central_differences(example, point):
@@ -250,8 +249,7 @@ def test_vmap_equals_loop():
         "compression_time",
     )
     # one scene at a time: lax.map runs the scalar program sequentially (as a Python loop of
-    # `single` would,
-    # 20 s slower)
+    # `single` would, 20 s slower)
     mapped = jax.jit(
         lambda m, s: jax.lax.map(
             lambda ms: single(dataclasses.replace(ms[0], friction=math.inf), ms[1]),

@@ -113,6 +113,5 @@ def test_a_second_eager_call_of_the_same_shapes_compiles_nothing(method):
     with jax_events(BACKEND_COMPILE) as compiles:
         second = vi.simulate(*_make(E_loss=2e5, v_normal=1.5), method=method)
     assert compiles == []
-    assert float(second.restitution) > float(
-        first.restitution
-    )  # half the loss modulus: a livelier rebound
+    # half the loss modulus: a livelier rebound
+    assert float(second.restitution) > float(first.restitution)

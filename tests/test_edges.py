@@ -107,17 +107,15 @@ def test_edge_grid_float64(example, name):
         if edge == "tan_E=0":
             assert row["restitution"] == pytest.approx(1.0, abs=1e-9)
             x_m = row["max_compression"]  # = Hertz's x_max here
-            hertz = (
-                2.9432752 if name == "numerical" else math.pi
-            )  # closed form: pi x_m / V (docs/model.md C)
+            # closed form: pi x_m / V (docs/model.md C)
+            hertz = 2.9432752 if name == "numerical" else math.pi
             assert row["contact_time"] == pytest.approx(hertz * x_m / V, rel=1e-6)
         if edge == "tan_E=1e-12":
             assert 1 - 1e-10 < row["restitution"] < 1
             assert J[i, 0, ALL_FIELDS.index("E_loss")] < 0
         if edge == "tan_E=1/3-1e-9" and name == "closed_form":
-            assert row["restitution"] == pytest.approx(
-                (math.pi - 1) / (math.pi + 1), rel=1e-8
-            )  # Eq. (39)
+            # Eq. (39)
+            assert row["restitution"] == pytest.approx((math.pi - 1) / (math.pi + 1), rel=1e-8)
         if edge == "normal_incidence":
             assert row["v_tangential_exit"] == 0.0 and row["spin_exit"] == 0.0
         if edge not in NO_FD:
@@ -173,8 +171,7 @@ def test_trajectory_at_contact_start_and_end(example, name):
     J = np.asarray(jax.jit(jax.jacfwd(traj))(jnp.asarray(p0)))
     assert np.isfinite(v).all() and np.isfinite(J).all()
     x_m = float(vi.simulate(*unpack(jnp.asarray(p0)), method=method).max_compression)
-    assert (
-        v[0, 0] == 0.0 and abs(v[0, 2]) < 1e-6 * x_m
-    )  # x(tau) = 0 on the method's own contact end
+    # x(tau) = 0 on the method's own contact end
+    assert v[0, 0] == 0.0 and abs(v[0, 2]) < 1e-6 * x_m
     assert v[1, 0] == pytest.approx(float(example[1].v_normal))  # x'(0) = V0x
     np.testing.assert_allclose(v[2], v[4] + v[6], rtol=1e-12, atol=1e-18)  # y = y_s + y_phi

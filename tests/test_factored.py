@@ -68,9 +68,8 @@ def test_matches_closed_form_at_the_edges(dtype, rtol):
         vi.Material(*(d[k] for k in KEYS[:6])), vi.Scene(*(d[k] for k in KEYS[6:])), throw=False
     )
     out, valid = _factored(*(jnp.asarray(d[k]) for k in KEYS))
-    ok = np.asarray(
-        r.valid
-    )  # float32 rounds tan_E = 1/3 - 1e-9 onto the bound: outside the domain there
+    # float32 rounds tan_E = 1/3 - 1e-9 onto the bound: outside the domain there
+    ok = np.asarray(r.valid)
     assert ok.sum() >= len(ok) - 3
     assert not ok[10] and not np.asarray(valid)[10]  # too deep: flagged by both
     assert np.all(np.asarray(valid)[ok])

@@ -14,19 +14,15 @@ import fitting
 import viscoimpact_jax as vi
 
 # These tests exercise the fitting machinery on closed-form data, with the closed form and L-BFGS
-# they were
-# written for (the defaults before Similarity and LevenbergMarquardt; tests/test_fit_accuracy.py
-# covers the
-# defaults on data of the nonlinear equations).
+# they were written for (the defaults before Similarity and LevenbergMarquardt;
+# tests/test_fit_accuracy.py covers the defaults on data of the nonlinear equations).
 pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 
 # the fitting machinery as these tests were written for it: no deformation limit (three of the
-# scenes below
-# reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p unbounded and
-# nothing held,
-# so that the tests see every parameter the optimiser fitted. tests/test_trust.py covers the
-# defaults.
+# scenes below reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p
+# unbounded and nothing held, so that the tests see every parameter the optimiser fitted.
+# tests/test_trust.py covers the defaults.
 AS_FITTED = dict(max_deformation=None, hold=False, bounds={"k_p": None})
 
 
@@ -41,11 +37,9 @@ def fit_cf(impacts, **kw):
 
 
 # Away from every default guess (fitting._fit.default_initial: G' = E'/3, tan_G = 0.2, k_p =
-# sqrt(2)): a fit that
-# stays in the start's basin fails these tests.
-TRUTH = dict(
-    E_storage=30e6, E_loss=1.5e6, G_storage=18e6, G_loss=10.8e6, k_p=0.9
-)  # tan_E 0.05, G' 0.6 E', tan_G 0.6
+# sqrt(2)): a fit that stays in the start's basin fails these tests. tan_E 0.05, G' 0.6 E', tan_G
+# 0.6
+TRUTH = dict(E_storage=30e6, E_loss=1.5e6, G_storage=18e6, G_loss=10.8e6, k_p=0.9)
 N_ROWS = 30
 
 
@@ -91,14 +85,11 @@ def _noisy(obs, rng, level=0.02):
 
 
 # The calibration truth of the coverage test below. At TRUTH (away from the default guesses) 2 %
-# noise leaves
-# k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma coverage was 0.50
-# and the
-# worst error 28 standard errors, with the fit at a lower loss than the local fit from the truth
-# (measured;
-# Gauss-Newton bars do not describe such a valley, which is issue 16's subject). The coverage test
-# keeps the
-# truth where the valley is straight enough for Gauss-Newton to be calibrated.
+# noise leaves k_p trading against G' (Eq. 46) along a curved valley: over 12 draws the 1-sigma
+# coverage was 0.50 and the worst error 28 standard errors, with the fit at a lower loss than the
+# local fit from the truth (measured; Gauss-Newton bars do not describe such a valley, which is
+# issue 16's subject). The coverage test keeps the truth where the valley is straight enough for
+# Gauss-Newton to be calibrated.
 CALIBRATION_TRUTH = dict(
     E_storage=30e6, E_loss=4.5e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)
 )
@@ -471,9 +462,8 @@ EDGE_TRUTHS = {
     "tan_E=0.33": dict(
         E_storage=30e6, E_loss=9.9e6, G_storage=10e6, G_loss=2.5e6, k_p=math.sqrt(2.0)
     ),
-    "E=10GPa": dict(
-        E_storage=1e10, E_loss=5e8, G_storage=6e9, G_loss=3.6e9, k_p=0.9
-    ),  # stiff, away from defaults
+    # stiff, away from defaults
+    "E=10GPa": dict(E_storage=1e10, E_loss=5e8, G_storage=6e9, G_loss=3.6e9, k_p=0.9),
 }
 
 

@@ -171,9 +171,8 @@ def test_friction_required_is_where_the_no_slip_solution_starts_to_slide():
     m0, s0 = paper_example()
     r0 = vi.simulate(m0, s0, FORCE_END, throw=False)
     dense = scipy_model.force_ratio_peak(m0, s0, _float(r0, "omega_x"), _float(r0, "omega_s"))
-    np.testing.assert_allclose(
-        required, dense, rtol=1e-7
-    )  # |F_t| / F_n of the no-slip solution, densely
+    # |F_t| / F_n of the no-slip solution, densely
+    np.testing.assert_allclose(required, dense, rtol=1e-7)
     above = _force_end(dataclasses.replace(m, friction=jnp.asarray(required * (1 + 1e-6))), s)
     below = _force_end(dataclasses.replace(m, friction=jnp.asarray(required * (1 - 1e-3))), s)
     assert not bool(above.sliding) and bool(below.sliding)
@@ -191,9 +190,8 @@ def test_closed_form_friction_required_from_its_own_forces():
     F_t = -(2.0 / 7.0) * float(s.mass) * np.gradient(np.asarray(tr.y_s_dot), t)
     t1 = _float(r, "compression_time")
     level = 0.25 * np.interp(t1, t, F_n)
-    k = np.argmax(
-        (t > t1) & (F_n < level)
-    )  # the first sample past t_c; t_c by linear interpolation
+    # the first sample past t_c; t_c by linear interpolation
+    k = np.argmax((t > t1) & (F_n < level))
     w = (F_n[k - 1] - level) / (F_n[k - 1] - F_n[k])
     ratio = np.abs(F_t / F_n)
     at_t_c = ratio[k - 1] + w * (ratio[k] - ratio[k - 1])
@@ -255,9 +253,8 @@ def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
         s, v_normal=jnp.asarray(1.5 * np.cos(theta)), v_tangential=jnp.asarray(1.5 * np.sin(theta))
     )
     r = _force_end(*_arrays(dataclasses.replace(truth, friction=jnp.full(n, 0.3)), scenes))
-    assert (
-        np.all(np.asarray(r.status) == 0) and 0 < np.asarray(r.sliding).sum() < n
-    )  # sticking and sliding rows
+    # sticking and sliding rows
+    assert np.all(np.asarray(r.status) == 0) and 0 < np.asarray(r.sliding).sum() < n
     impacts = fitting.Impacts.from_arrays(
         np.full(n, float(s.radius)),
         np.full(n, float(s.mass)),

@@ -124,9 +124,8 @@ def test_line_endings_and_separators_the_csv_module_reads_are_read_alike(
         if command == "fit":
             from fitting import load_impacts
 
-            imp = load_impacts(
-                path
-            )  # a U+2028 in a cell is white space around its number, never a line end
+            # a U+2028 in a cell is white space around its number, never a line end
+            imp = load_impacts(path)
             assert imp.n_rows == 12, name
             first = 3 if name == "blank first" else 2
             assert imp.csv_rows.tolist() == list(range(first, first + 12)), (name, imp.csv_rows)

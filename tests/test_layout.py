@@ -75,9 +75,8 @@ def import_graph() -> dict:
 
 def test_no_reference_to_a_path_outside_the_repository():
     """No ``../`` that climbs above the root, and no absolute path of the machine that wrote it."""
-    roots = "|".join(
-        "/" + d for d in ("work/", "home/\\w", "Users/\\w")
-    )  # spelled apart: not a match here
+    # spelled apart: not a match here
+    roots = "|".join("/" + d for d in ("work/", "home/\\w", "Users/\\w"))
     outside = re.compile(r"(?<![\w.])\.\./|" + roots + r"|[A-Z]:\\\\")
     bad = []
     for path in tracked_files():

@@ -208,9 +208,8 @@ def test_solvers_share_one_interface_and_their_results():
         sol = jax.jit(lambda z: solver.minimise_starts(obj, z, 1e-10, steps))(Z0)
         np.testing.assert_allclose(sol.z, 1.0, atol=1e-6)
         assert np.all(R.converged(np.asarray(sol.result)))
-        if not isinstance(
-            solver, fitting.Optimistix
-        ):  # the traced limit below covers it (one compile fewer)
+        # the traced limit below covers it (one compile fewer)
+        if not isinstance(solver, fitting.Optimistix):
             short = solver.minimise_starts(obj, Z0, 1e-14, 2)
             assert np.all(np.asarray(short.result) == R.max_steps_reached)
         # a traced step limit below the static max_steps stops the solve there (the globalisation's

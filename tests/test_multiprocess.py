@@ -83,14 +83,12 @@ def test_simulate_batch_over_two_processes_equals_one(tmp_path):
     for rc, so, se in runs:
         assert rc == 0, se[-3000:]
     reference = vi.simulate_batch(material(), vi.Scene(**scenes(N_SCENES)), outputs=OUTPUTS)
-    assert (
-        not reference["valid"].all() and reference["valid"].mean() > 0.99
-    )  # the deep rows are flagged
+    # the deep rows are flagged
+    assert not reference["valid"].all() and reference["valid"].mean() > 0.99
     for f in files:
         got = np.load(f)
-        assert (
-            int(got["devices"]) == 4 and int(got["local_devices"]) == 2
-        )  # one global mesh over both processes
+        # one global mesh over both processes
+        assert int(got["devices"]) == 4 and int(got["local_devices"]) == 2
         np.testing.assert_array_equal(got["status"], reference["status"])
         np.testing.assert_array_equal(got["valid"], reference["valid"])
         for k in OUTPUTS:

@@ -11,9 +11,8 @@ from viscoimpact_jax._numerics import arctan, safe_pow, safe_sqrt, sincospi
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_safe_sqrt_and_pow_gradients_at_zero(dtype):
     x0 = jnp.asarray(0.0, dtype)
-    assert np.isinf(
-        float(jax.grad(jnp.sqrt)(x0))
-    )  # the pitfall the helpers avoid: d sqrt / dx = inf at 0
+    # the pitfall the helpers avoid: d sqrt / dx = inf at 0
+    assert np.isinf(float(jax.grad(jnp.sqrt)(x0)))
     for f in (safe_sqrt, lambda x: safe_pow(x, 0.5), lambda x: safe_pow(x, 1.5)):
         assert float(f(x0)) == 0.0
         assert np.isfinite(float(jax.grad(f)(x0)))

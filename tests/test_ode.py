@@ -81,9 +81,8 @@ def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
     ref = scipy_reference(material, scene, float(cf.omega_x), float(cf.omega_s))
     for k, v in ref.items():
         assert float(getattr(r, k)) == pytest.approx(v, rel=1e-7), k
-    assert (
-        abs(float(r.restitution) - float(cf.restitution)) > 0.1
-    )  # docs/model.md C: the gap is real
+    # docs/model.md C: the gap is real
+    assert abs(float(r.restitution) - float(cf.restitution)) > 0.1
 
 
 def test_force_criterion_ends_no_later_than_overlap(example):

@@ -71,8 +71,7 @@ def _fd_from(out, H):
 
 
 # jax.jacfwd at the worked example (the first row of _points), per contact end, from the test below:
-# the
-# reverse-mode test compares with it instead of compiling another forward-mode program of the
+# the reverse-mode test compares with it instead of compiling another forward-mode program of the
 # integrator
 _EXAMPLE_JACOBIAN = {}
 
@@ -93,9 +92,8 @@ def test_jacfwd_matches_central_differences(example, contact_end):
     J_ad = np.asarray(jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.asarray(rows)))
     _EXAMPLE_JACOBIAN[contact_end] = J_ad[0]
     perturbed, H = _fd_points(P)
-    out = np.asarray(
-        jax.jit(jax.vmap(f))(jnp.asarray(np.vstack([rows, perturbed])))
-    )  # one program for both
+    # one program for both
+    out = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(np.vstack([rows, perturbed]))))
     values, J_fd = out[: len(rows)], _fd_from(out[len(rows) :], H)
     assert np.isfinite(J_ad).all() and np.isfinite(values).all()
     assert values[len(P), 0] == pytest.approx(1.0, abs=1e-9)
@@ -115,9 +113,8 @@ def test_reverse_mode_matches_forward_mode(example):
         J = np.asarray(jax.jit(jax.jacfwd(_observables(vi.Numerical(**TIGHT))))(p))
     fwd = J[[0, 4]]
     rev_f = _observables(vi.Numerical(mode="reverse", unroll_stages=False, **TIGHT))
-    rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(
-        p
-    )  # restitution + 1e3 v_t_exit
+    # restitution + 1e3 v_t_exit
+    rev = jax.jit(jax.grad(lambda q: rev_f(q)[0] + 1e3 * rev_f(q)[4]))(p)
     np.testing.assert_allclose(
         np.asarray(rev), np.asarray(fwd[0] + 1e3 * fwd[1]), rtol=1e-8, atol=1e-20
     )

@@ -70,9 +70,8 @@ def _with(P, field, values):
 
 def _check_batch(name, P, dtype):
     y, valid, J = evaluate(name, P, dtype)
-    assert (
-        np.isfinite(y).all() and np.isfinite(J).all()
-    )  # valid or not: finite values and gradients
+    # valid or not: finite values and gradients
+    assert np.isfinite(y).all() and np.isfinite(J).all()
     ok = valid
     assert np.all((y[ok, 0] > 0) & (y[ok, 0] <= 1 + 1e-6))  # restitution in (0, 1]
     assert np.all(y[ok, 1] > 0)  # contact_time > 0
@@ -144,9 +143,8 @@ def _traj_one(p, frac):
 def test_total_displacement_is_shear_plus_rolling(P, fracs):
     y, y_s, y_phi, valid = (np.asarray(a) for a in _traj(jnp.asarray(P), jnp.asarray(fracs)))
     scale = np.maximum(np.abs(y_s), np.abs(y_phi))
-    assert np.all(
-        np.abs(y - (y_s + y_phi)) <= 1e-12 * scale + 1e-300
-    )  # Eq. (6); the floor: subnormals
+    # Eq. (6); the floor: subnormals
+    assert np.all(np.abs(y - (y_s + y_phi)) <= 1e-12 * scale + 1e-300)
 
 
 # --- extremes: never NaN or inf, never valid beyond what the arithmetic holds
@@ -193,9 +191,8 @@ def test_log_uniform_extremes_are_never_nan_or_valid_beyond_range(exponents, met
     with np.errstate(over="ignore", under="ignore"):
         u = np.asarray(exponents, float).reshape(24, 11)
         values = (10.0**u) * np.where(np.arange(11) >= 9, np.sign(np.sin(7 * u)), 1.0)
-        values = values.astype(
-            dtype
-        )  # overflow to inf, underflow to 0: edges the domain must flag too
+        # overflow to inf, underflow to 0: edges the domain must flag too
+        values = values.astype(dtype)
     fields = dict(zip(EXTREME_FIELDS, (jnp.asarray(values[:, i]) for i in range(11))))
     material = vi.Material(*(fields[k] for k in EXTREME_FIELDS[:6]))
     scene = vi.Scene(*(fields[k] for k in EXTREME_FIELDS[6:]))

@@ -52,8 +52,7 @@ def rebounds():
 
 
 # the fastest rows here reach max_compression / radius = 0.16, beyond the default deformation limit
-# (0.1): every
-# fit of these data lifts it
+# (0.1): every fit of these data lifts it
 WIDE = dict(max_deformation=None)
 
 
@@ -269,9 +268,8 @@ def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
     whose k_p is the new one."""
     imp = impacts(rebounds, "kelvin-voigt", seed=4)
     with jax_events(LOWERING) as lowered:
-        jax.jit(lambda x: x * 1.2345)(
-            1.0
-        )  # the listener sees a lowering (the first fit may compile none:
+        # the listener sees a lowering (the first fit may compile none:
+        jax.jit(lambda x: x * 1.2345)(1.0)
         assert lowered  # the tests before it ran the same programs)
         for k_p in (1.2, 1.3):
             before = len(lowered)

@@ -45,8 +45,7 @@ POINTS = [
 
 
 # the numerical method with the looped stages of the fit's derivative programs (they compile in a
-# third of the
-# time; both variants' values are checked against scipy in tests/test_ode.py)
+# third of the time; both variants' values are checked against scipy in tests/test_ode.py)
 @pytest.mark.parametrize(
     "method, rtol",
     [(vi.ClosedForm(), 1e-6), (vi.Numerical(rtol=1e-10, atol=1e-13, unroll_stages=False), 1e-4)],
@@ -56,9 +55,8 @@ def test_matches_central_differences(example, method, rtol):
     P = _points(example, POINTS)
     S = vi.sensitivity(*_as_inputs(P), outputs=OUTPUTS, method=method, relative=False)
     assert tuple(p for p in S.parameters if p != "friction") == ALL_FIELDS
-    assert all(
-        np.all(S.derivatives[o]["friction"] == 0) for o in OUTPUTS
-    )  # no slip: mu = inf does not act
+    # no slip: mu = inf does not act
+    assert all(np.all(S.derivatives[o]["friction"] == 0) for o in OUTPUTS)
     J_ad = _jacobians(S, len(P))
     f = jax.jit(
         jax.vmap(
@@ -105,9 +103,8 @@ def test_exact_scaling_laws_of_the_closed_form():
     np.testing.assert_allclose(e["E_storage"] + e["E_loss"], 0.0, atol=1e-10)
     for p, want in (("k_p", -0.4), ("v_normal", -0.2), ("mass", 0.4), ("radius", -0.2)):
         np.testing.assert_allclose(t[p], want, atol=1e-10, err_msg=p)
-    np.testing.assert_allclose(
-        t["E_storage"] + t["E_loss"], -0.4, atol=1e-10
-    )  # tau ~ (k_p E')^(-2/5) f(tan_E)
+    # tau ~ (k_p E')^(-2/5) f(tan_E)
+    np.testing.assert_allclose(t["E_storage"] + t["E_loss"], -0.4, atol=1e-10)
     for out in (e, t):
         for p in ("G_storage", "G_loss", "k_h", "v_tangential", "spin"):
             assert np.all(out[p] == 0.0), p  # exactly: the tangential model is not even traced
@@ -121,9 +118,8 @@ def test_to_frame_and_undefined_elasticity(example):
     assert list(df.columns) == ["value", *ALL_FIELDS[:6], "friction", *ALL_FIELDS[6:]]
     assert df.shape == (2, 13)
     assert df.loc[(0, "v_tangential_exit"), "value"] == 0.0
-    assert np.isnan(
-        df.loc[(0, "v_tangential_exit"), "E_storage"]
-    )  # ln(0) undefined: NaN, documented
+    # ln(0) undefined: NaN, documented
+    assert np.isnan(df.loc[(0, "v_tangential_exit"), "E_storage"])
     assert df.loc[(0, "restitution"), "spin"] == 0.0  # p = 0: elasticity 0
 
 
@@ -139,9 +135,10 @@ def test_tangential_model_not_traced_when_not_needed(example, monkeypatch):
     vi.simulate_batch(
         material, vi.Scene(np.full(9, 0.01), 0.03, 1.0, 1.0), outputs=("contact_time",)
     )
+    # V0y = spin = 0
     vi.simulate_batch(
         material, vi.Scene(np.full(11, 0.01), 0.03, 1.0), outputs=("v_tangential_exit",)
-    )  # V0y = spin = 0
+    )
     with pytest.raises(AssertionError, match="tangential model traced"):
         vi.simulate_batch(
             material, vi.Scene(np.full(13, 0.01), 0.03, 1.0, 1.0), outputs=("v_tangential_exit",)

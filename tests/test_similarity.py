@@ -269,9 +269,8 @@ def test_normal_only_invalid_entries_are_flagged_with_the_stand_in_s_values(exam
     closed_form_time = float(
         vi.simulate(dataclasses.replace(material, E_loss=0.0), scene).contact_time
     )
-    assert (
-        abs(float(r.contact_time[0]) / closed_form_time - 1) > 1e-3
-    )  # Hertz's time, not the closed form's
+    # Hertz's time, not the closed form's
+    assert abs(float(r.contact_time[0]) / closed_form_time - 1) > 1e-3
 
 
 def test_shipped_tableau_is_diffraxs_dopri8():

@@ -13,9 +13,8 @@ from scipy.optimize import least_squares
 from fitting._uncertainty import taylor_start as ts
 
 K = 4
-A = np.random.default_rng(0).standard_normal(
-    (30, K)
-)  # a smooth, non-polynomial residual function of 4 slots
+# a smooth, non-polynomial residual function of 4 slots
+A = np.random.default_rng(0).standard_normal((30, K))
 
 
 def residuals(z):

@@ -158,14 +158,12 @@ def test_a_trend_far_below_the_sigmas_does_not_fail_the_fit():
         (3.0, False, True),
         (1e-7, False, False),
     ):
-        r = size * (v - v.mean()) / np.ptp(v) + 1e-2 * size * np.sin(
-            7 * v
-        )  # measured - predicted = -r
+        # measured - predicted = -r
+        r = size * (v - v.mean()) / np.ptp(v) + 1e-2 * size * np.sin(7 * v)
         g = _goodness.assess({"restitution": -r}, {"restitution": sigma}, 2, covs, noise=1e-7)
         worst = max(g.trends, key=lambda t: abs(t.rho))
-        assert (
-            worst.covariate == "v_normal" and worst.rho > 0.99
-        )  # a perfect rank trend, whatever its size
+        # a perfect rank trend, whatever its size
+        assert worst.covariate == "v_normal" and worst.rho > 0.99
         assert worst.significant == failed and (g.adequate is False) == failed, (size, sigma, worst)
         if sigma:
             assert worst.effect == pytest.approx(size, rel=0.05)
@@ -436,9 +434,8 @@ def test_the_bootstrap_refits_use_the_fit_s_priors():
     b = fitting.bootstrap(imp, n=200, result=res, seed=1)
     assert b.converged_fraction > 0.95
     s = b.samples
-    assert (
-        np.std(np.log(s["k_p"])) < 0.02
-    )  # the data alone leave it free: held near the prior's median
+    # the data alone leave it free: held near the prior's median
+    assert np.std(np.log(s["k_p"])) < 0.02
     stiff = np.log(s["E_storage"] * s["k_p"])
     value, se = res.combination({"E_storage": 1.0, "k_p": 1.0})
     assert np.std(stiff) == pytest.approx(se / value, rel=0.3)

@@ -23,8 +23,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 from helpers import cli_in_process as cli
 
 # soft_impacts and noisy_normal_impacts (20 MPa, steel balls up to 3 m/s) reach max_compression /
-# radius of
-# 0.1-0.2, beyond the default deformation limit: their fits lift it
+# radius of 0.1-0.2, beyond the default deformation limit: their fits lift it
 WIDE = dict(max_deformation=None)
 
 
@@ -171,9 +170,8 @@ def scaled_restitution_floor(contact_end):
         events=end,
         first_step=1e-8,
     )
-    if (
-        contact_end == "force"
-    ):  # the force end: the first zero of the force after the maximum compression
+    # the force end: the first zero of the force after the maximum compression
+    if contact_end == "force":
         assert sol.t_events[0].size
     return abs(sol.y_events[0][0][1])
 
@@ -670,9 +668,8 @@ def test_simulate_counts_invalid_rows_strict_progress_and_umask(tmp_path, monkey
         os.umask(old)
     assert rc == 0
     assert "2 of 9 scenes are invalid (DEFORMATION_TOO_LARGE: 2; rows 5, 8)" in err
-    assert (
-        " 33% 3 of 9 scenes" in err and "100% 9 of 9 scenes" in err
-    )  # the bar moves with the chunks
+    # the bar moves with the chunks
+    assert " 33% 3 of 9 scenes" in err and "100% 9 of 9 scenes" in err
     assert (tmp_path / "o.csv").stat().st_mode & 0o777 == 0o640
     rc, _, err = cli(
         monkeypatch,
@@ -752,9 +749,8 @@ def test_resonance_status_in_the_closed_form_and_the_fit_loss():
     impacts = fitting.Impacts.from_arrays(0.01, 0.0327, 1.0, 1.0, v_tangential_exit=0.5)
     data = _loss.pack_data(impacts, ("v_tangential_exit",))
     found = set()
-    for ulps in range(
-        -4, 5
-    ):  # the fit's factored closed form rounds omega_0s / omega_x its own way
+    # the fit's factored closed form rounds omega_0s / omega_x its own way
+    for ulps in range(-4, 5):
         mu = vi.Material(2e6, 4e5, G * (1 + ulps * 2.2e-16), 0.0, 1.4)
         found.add(int(_loss.statuses(mu, data, ("v_tangential_exit",), vi.ClosedForm())[1][0]))
     assert int(vi.Status.RESONANCE) in found
@@ -766,17 +762,14 @@ def test_runaway_flag_and_its_status():
     from fitting._problem.transforms import Parameterisation
 
     RUNAWAY = fitting.Globalization().runaway
-    param = Parameterisation.build(
-        {}, None
-    )  # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
+    # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
+    param = Parameterisation.build({}, None)
     z0 = np.zeros((1, 5))
     assert not ran_off(z0 + RUNAWAY * 0.9, z0, param, RUNAWAY).any()
-    assert ran_off(
-        z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param, RUNAWAY
-    ).all()  # log G' ran off
-    assert not ran_off(
-        z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param, RUNAWAY
-    ).any()  # a logit may saturate
+    # log G' ran off
+    assert ran_off(z0 + np.array([0, 0, RUNAWAY + 1, 0, 0]), z0, param, RUNAWAY).all()
+    # a logit may saturate
+    assert not ran_off(z0 + np.array([0, RUNAWAY + 1, 0, 0, 0]), z0, param, RUNAWAY).any()
     run = {
         "loss": np.array([np.inf]),
         "runaway": np.array([True]),

@@ -15,14 +15,11 @@ from ._rate import constant_material_only
 from ._scene import SCENE_FIELDS, Scene
 from ._sensitivity import check_outputs, needs_tangential
 
-DEFAULT_CHUNK = (
-    1 << 17
-)  # scenes per chunk: about 100 MB of float64 intermediates for the full model
+# scenes per chunk: about 100 MB of float64 intermediates for the full model
+DEFAULT_CHUNK = 1 << 17
 # Scenes per cache block inside a chunk. XLA:CPU writes each of the closed form's ~30 fused
-# intermediates to
-# memory; at 2^16 scenes (512 KiB per float64 array) they stay in L2 and the full model runs about
-# 1.5x
-# faster than on one flat 10^6 batch (benchmarks/bench_forward.py).
+# intermediates to memory; at 2^16 scenes (512 KiB per float64 array) they stay in L2 and the full
+# model runs about 1.5x faster than on one flat 10^6 batch (benchmarks/bench_forward.py).
 DEFAULT_BLOCK = 1 << 16
 
 

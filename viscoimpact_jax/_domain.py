@@ -42,13 +42,10 @@ SMALL_DEFORMATION_LIMIT = (
 )
 
 # The magnitudes within which the model's arithmetic stays finite in each precision (powers up to
-# V0x^2 and
-# quotients of several fields): every positive field, and |v_tangential|, |spin|, k_h, E'', G'' and
-# a finite
-# friction, at most RANGES[dtype][1], and the positive fields at least RANGES[dtype][0]. Beyond them
-# the entry
-# is Status.OUT_OF_RANGE; a result that overflows inside them is Status.NONFINITE_RESULT
-# (``finite_or_flagged``).
+# V0x^2 and quotients of several fields): every positive field, and |v_tangential|, |spin|, k_h,
+# E'', G'' and a finite friction, at most RANGES[dtype][1], and the positive fields at least
+# RANGES[dtype][0]. Beyond them the entry is Status.OUT_OF_RANGE; a result that overflows inside
+# them is Status.NONFINITE_RESULT (``finite_or_flagged``).
 RANGES = {"float64": (1e-150, 1e150), "float32": (1e-30, 1e30)}
 UNSUPPORTED_DTYPES = ("float16", "bfloat16")
 
@@ -80,9 +77,8 @@ def input_status(material: Material, scene: Scene):
     leaves = [getattr(m, f) for f in MATERIAL_FIELDS if f != "friction"] + [
         getattr(s, f) for f in SCENE_FIELDS
     ]
-    mu = jnp.asarray(
-        jnp.inf if m.friction is None else m.friction
-    )  # an array: ~ of a Python bool is an int
+    # an array: ~ of a Python bool is an int
+    mu = jnp.asarray(jnp.inf if m.friction is None else m.friction)
     finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in leaves]) & ~jnp.isnan(mu)
     positive = functools.reduce(
         jnp.logical_and,
@@ -192,9 +188,8 @@ def sanitize(material: Material, scene: Scene) -> tuple[Material, Scene]:
 
     def clean(name, v):
         lo, hi = range_of(v.dtype)
-        if (
-            name == "friction"
-        ):  # +inf (no slip) is valid; NaN, negative or beyond the range becomes +inf
+        # +inf (no slip) is valid; NaN, negative or beyond the range becomes +inf
+        if name == "friction":
             return jnp.where(
                 (v >= 0) & ((v <= hi) | (v == jnp.inf)), v, jnp.asarray(math.inf, dtype=v.dtype)
             )
@@ -314,9 +309,8 @@ def raise_for_status(material: Material, scene: Scene, status, deformation_ratio
         )
     if code == Status.DEFORMATION_TOO_LARGE:
         ratio = _value(np.broadcast_to(np.asarray(deformation_ratio), shape), idx)
-        value = (
-            f" = {ratio:.6g}" if np.isfinite(ratio) else ""
-        )  # callers without a Rebound pass NaN
+        # callers without a Rebound pass NaN
+        value = f" = {ratio:.6g}" if np.isfinite(ratio) else ""
         raise DomainError(
             f"max_compression / radius = x_m / R{value}{where} must be < 1.4 "
             f"(q_xm = P_xm (1 - 5 x_m / (7 R)) > 0, Eq. 57){suffix}"

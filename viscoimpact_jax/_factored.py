@@ -149,18 +149,16 @@ def factored_observables(
     depth = jnp.where(too_deep, 0.1, depth)
     roll = rolling_factor(depth, 1.0)  # q_x / P_x, Eq. (52), with x / R = depth
     q = (k_h * a * f.j + 2.0 * k_p * jnp.sqrt(a) * f.h) * roll  # q_xm / (m s_2^2), Eqs. (46), (57)
-    r2 = (
-        3.5 * G_storage * c_s**2 / b_x**2
-    ) * q  # (omega_s / omega_x)^2, Eqs. (57), (82), docs/model.md A14
+    # (omega_s / omega_x)^2, Eqs. (57), (82), docs/model.md A14
+    r2 = (3.5 * G_storage * c_s**2 / b_x**2) * q
     r = jnp.sqrt(r2)
     rs2 = r2 / c_s**2  # (omega_0s / omega_x)^2
     detuning = rs2 - 1.0
     den = detuning**2 + 4.0 * g**2 * r2  # Eqs. (66), (67) / omega_x^4
     resonant = den <= jnp.finfo(den.dtype).eps ** 2
     den = jnp.where(resonant, jnp.ones_like(den), den)
-    force = (
-        f.v_forcing * depth / roll * rs2 * (phi_1 + tan_G / r) / (c_x * den)
-    )  # Eq. (62), docs/model.md A13
+    # Eq. (62), docs/model.md A13
+    force = f.v_forcing * depth / roll * rs2 * (phi_1 + tan_G / r) / (c_x * den)
     s, c = sincospi(r)  # omega_s tau_x = pi r
     C_ws = f.v_tangential - 2.0 * g**2 * r2 * force + detuning * force  # after Eq. (68)
     y_s_dot = (
@@ -168,13 +166,13 @@ def factored_observables(
         + detuning * force
     )
     if "v_tangential_exit" in outputs:
+        # Eq. (72)
         out["v_tangential_exit"] = total_tangential_velocity(
             y_s_dot, f.v_tangential, f.radius, f.spin
-        )  # Eq. (72)
+        )
     if "spin_exit" in outputs:
-        out["spin_exit"] = (
-            rolling_velocity(y_s_dot, f.v_tangential, f.radius, f.spin) / f.radius
-        )  # Eq. (74)
+        # Eq. (74)
+        out["spin_exit"] = rolling_velocity(y_s_dot, f.v_tangential, f.radius, f.spin) / f.radius
     if return_status:
         status = jnp.where(
             too_deep,

@@ -73,9 +73,8 @@ def atomic_file(path, encoding="utf-8"):
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     try:
-        fd = os.open(
-            folder, getattr(os, "O_TMPFILE") | os.O_WRONLY, 0o666
-        )  # umask applies, as for open()
+        # umask applies, as for open()
+        fd = os.open(folder, getattr(os, "O_TMPFILE") | os.O_WRONLY, 0o666)
     except (AttributeError, OSError):
         with atomic_path(path) as tmp, open(tmp, "w", encoding=encoding, newline="") as f:
             yield f

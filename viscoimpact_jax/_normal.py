@@ -23,9 +23,8 @@ def max_compression(mass, v_normal, k_p, E_storage, radius, k_x):
     Args: mass m [kg], v_normal V0x [m/s], k_p [-], E_storage E' [Pa], radius R [m], k_x [-].
     """
     z = 15.0 * mass * v_normal**2 * k_x / (16.0 * k_p * E_storage * jnp.sqrt(radius))
-    return jnp.exp(
-        0.4 * jnp.log(z)
-    )  # z**0.4 (z > 0 in the domain); exp/log is faster than pow on XLA:CPU
+    # z**0.4 (z > 0 in the domain); exp/log is faster than pow on XLA:CPU
+    return jnp.exp(0.4 * jnp.log(z))
 
 
 def frequency_ratio(tan, factor, xp=jnp):
@@ -76,9 +75,8 @@ def normal_solution(E_storage, E_loss, k_p, radius, mass, v_normal) -> NormalSol
     delta_x = rho_x * omega_x
     B_x = 2.0 * mass * delta_x
     # Eq. (36): tau_1 = atan2(omega_x, delta_x) / omega_x = (pi/2 - atan(delta_x / omega_x)) /
-    # omega_x, as
-    # omega_x > 0; = pi/(2 omega_x) at E'' = 0. The polynomial arctan vectorises (XLA:CPU's atan2
-    # does not).
+    # omega_x, as omega_x > 0; = pi/(2 omega_x) at E'' = 0. The polynomial arctan vectorises
+    # (XLA:CPU's atan2 does not).
     tau_1 = (0.5 * jnp.pi - arctan(rho_x)) / omega_x
     tau_x = jnp.pi / omega_x  # zero of Eq. (34), docs/model.md A20
     return NormalSolution(k_x, x_m, C_x, omega_0x, omega_x, B_x, delta_x, tau_1, tau_x)

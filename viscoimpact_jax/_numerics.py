@@ -77,13 +77,10 @@ def reverse_via_forward(fun):
 
 
 # Vectorisable elementary functions. XLA:CPU evaluates sin, cos and atan2 with scalar library calls
-# (about
-# 10 ns each in float64, 4-7 ns in float32, measured in benchmarks/bench_forward.py), which
-# dominated the
-# closed form's run time. The helpers below use exact argument reduction and Taylor polynomials
-# whose length
-# follows the dtype, so they vectorise, stay accurate to a few ulp, and differentiate like any
-# polynomial.
+# (about 10 ns each in float64, 4-7 ns in float32, measured in benchmarks/bench_forward.py), which
+# dominated the closed form's run time. The helpers below use exact argument reduction and Taylor
+# polynomials whose length follows the dtype, so they vectorise, stay accurate to a few ulp, and
+# differentiate like any polynomial.
 
 
 def _taylor_terms(x_max: float, eps: float, first: int, factorial: bool = True) -> int:
@@ -162,8 +159,7 @@ def arctan(t):
     for _ in range(2):
         u = u / (1.0 + jnp.sqrt(1.0 + u * u))
     k_max = _taylor_terms(math.tan(math.pi / 16), _eps(u), 1, factorial=False)
-    atan_u = (
-        4.0 * u * _even_series(u * u, k_max, lambda k: (-1) ** k / (2 * k + 1))
-    )  # not factorial here
+    # not factorial here
+    atan_u = 4.0 * u * _even_series(u * u, k_max, lambda k: (-1) ** k / (2 * k + 1))
     result = jnp.where(inverted, 0.5 * jnp.pi - atan_u, atan_u)
     return jnp.where(t < 0, -result, result)

@@ -23,10 +23,9 @@ from ._material import Material
 from ._normal import frequency_ratio, max_compression, restitution_coefficient
 
 # Safeguarded Newton in u = log omega: a Newton step where it stays inside the bracket, else
-# bisection. The root
-# lies within the range of the map u -> log omega_x(model.at(e^u)), which spans 0.4 log(E_u / E_r)
-# plus the
-# loss-tangent terms: BRACKET = 20 covers E_u / E_r up to e^40. ITERATIONS bisections alone narrow 2
+# bisection. The root lies within the range of the map u -> log omega_x(model.at(e^u)), which spans
+# 0.4 log(E_u / E_r) plus the loss-tangent terms: BRACKET = 20 covers E_u / E_r up to e^40.
+# ITERATIONS bisections alone narrow 2
 # * BRACKET
 # to 40 / 2^48 ~ 1e-13 in u, so the relative error in omega is below 1e-12 even where Newton never
 # helps.
@@ -43,9 +42,8 @@ class _RateModel:
 
     rate_dependent: ClassVar[bool] = True  # simulate evaluates it at impact_frequency
     relaxation_time: ClassVar[bool] = False  # it has a fitted relaxation time tau (Zener types)
-    FORM: ClassVar[
-        tuple[str, ...]
-    ]  # parameter names of one complex modulus, "{}" standing for E or G
+    # parameter names of one complex modulus, "{}" standing for E or G
+    FORM: ClassVar[tuple[str, ...]]
     SHARED: ClassVar[tuple[str, ...]] = ()  # parameters shared by E and G (Prony's taus)
 
     @classmethod
@@ -302,9 +300,8 @@ def _solve_log_frequency(model, scene):
         g = f - u
         lo, hi = jnp.where(g > 0, u, lo), jnp.where(g > 0, hi, u)
         newton = u + g / (1.0 - slope)
-        inside = (newton >= lo) & (
-            newton <= hi
-        )  # at the root (g = 0) the bracket closes on u itself
+        # at the root (g = 0) the bracket closes on u itself
+        inside = (newton >= lo) & (newton <= hi)
         return jnp.where(inside, newton, 0.5 * (lo + hi)), lo, hi
 
     return jax.lax.fori_loop(0, ITERATIONS, newton_or_bisect, (u0, lo, hi))[0]

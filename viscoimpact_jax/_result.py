@@ -184,8 +184,7 @@ class Trajectory:
 
 REBOUND_FIELDS = tuple(f.name for f in dataclasses.fields(Rebound))
 # Rebound fields taken from the tangential solution (0 when the tangential model is skipped), and
-# with the
-# exit velocities all fields that need the tangential model (Eqs. 45-74)
+# with the exit velocities all fields that need the tangential model (Eqs. 45-74)
 TANGENTIAL_CONSTANTS = (
     "omega_s",
     "delta_s",

@@ -151,9 +151,8 @@ def sensitivity(
         with np.errstate(divide="ignore", invalid="ignore"):
             Jn, Xn, yn = np.asarray(J), np.asarray(X), np.asarray(y)
             E = Jn * Xn[:, None, :] / yn[:, :, None]
-            E = np.where(
-                (Xn[:, None, :] == 0) | np.isinf(Xn[:, None, :]), 0.0, E
-            )  # inf: friction, no slip
+            # inf: friction, no slip
+            E = np.where((Xn[:, None, :] == 0) | np.isinf(Xn[:, None, :]), 0.0, E)
             E = np.where(yn[:, :, None] == 0, np.nan, E)
         J = E
     J = np.asarray(J)

@@ -42,9 +42,8 @@ def _d_dt(f, t):
 def _check_end(s, normal, tang):
     """t_c [s]: F_n(t_c) = CHECK_END_FORCE C_x x_m in (tau_1, tau_x), by bisection (F_n decreases
     there), then one differentiable Newton step (the implicit derivative of t_c)."""
-    level = (
-        CHECK_END_FORCE * _forces(normal.tau_1, s, normal, tang)[0]
-    )  # C_x x(tau_1): Eq. (34), not x_m of (41)
+    # C_x x(tau_1): Eq. (34), not x_m of (41)
+    level = CHECK_END_FORCE * _forces(normal.tau_1, s, normal, tang)[0]
 
     def excess(t):
         return _forces(t, s, normal, tang)[0] - level

@@ -38,9 +38,8 @@ class TangentialSolution(NamedTuple):
     A: jnp.ndarray  # (66) [m]
     B: jnp.ndarray  # (67) [m]
     C: jnp.ndarray  # (69) [m]
-    denominator: (
-        jnp.ndarray
-    )  # [(omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2] / omega_x^4 of (66), (67) [-]
+    # [(omega_0s^2 - omega_x^2)^2 + 4 delta_s^2 omega_x^2] / omega_x^4 of (66), (67) [-]
+    denominator: jnp.ndarray
 
 
 def tangential_solution(

@@ -12,12 +12,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from viscoimpact_jax._numerics import reverse_via_forward
-
-from .._problem.loss import hertz_excess, prior_residuals, statuses, weighted
-from .._problem.transforms import PARAMETERS
-from .._solver.levenberg_marquardt import evaluate, sum_of_squares, value_and_tangents
+from .._solver.levenberg_marquardt import evaluate
 from .._solver.solvers import RESULTS, LevenbergMarquardt, Objective, Solution
+from .objective import _loss_fn, _loss_jit, _residuals_at
+from .optimum import _at_optimum, _report_arrays, _report_zeros, _residuals_and_report
 from .quick import quick_compile_jit
 from .stored import serialised
 
@@ -27,31 +25,6 @@ POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _finish_loc
 
 # --- the jitted solver
 # --------------------------------------------------------------------------------
-
-
-def _residuals_at(z, base, data, observables, method, param):
-    """Weighted residuals at the free slots z (a tuple: one array per observable, then the priors');
-    only the residuals of ``_residuals_and_report``."""
-    return _residuals_and_report(z, base, data, observables, method, param)[0]
-
-
-def _loss_fn(z, base, data, observables, method, param):
-    r = _residuals_at(z, base, data, observables, method, param)
-    n = jnp.maximum(jnp.sum(data["mask"]), 1)
-    return 0.5 * sum_of_squares(r) / n
-
-
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _loss_jit(z, base, data, *, observables, method, param):
-    """The loss as its own jitted function: traced once however often the optimiser calls it."""
-    if not method.reverse_mode:
-        # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5
-        # slots
-        def f(zz, b, d):
-            return _loss_fn(zz, b, d, observables, method, param)[None]
-
-        return reverse_via_forward(f)(z, base, data)[0]
-    return _loss_fn(z, base, data, observables, method, param)
 
 
 SOLVE_STATIC = ("observables", "method", "param", "optimizer", "max_steps", "progress")
@@ -91,10 +64,9 @@ def _minimise_starts(
 
 
 # the whole multi-start solve as one program (``solve_starts`` where the host does not run the
-# loop), compiled
-# for run time, and for compile time (a solve that runs once, and every solve through a method that
-# is
-# expensive to compile, whose run does not slow down: fitting._compile.quick)
+# loop), compiled for run time, and for compile time (a solve that runs once, and every solve
+# through a method that is expensive to compile, whose run does not slow down:
+# fitting._compile.quick)
 _solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
 _solve_quick_compile = quick_compile_jit(
     _minimise_starts, static_argnames=SOLVE_STATIC, name="_solve_quick_compile"
@@ -117,9 +89,8 @@ def _evaluate_starts(Z, base, data, *, observables, method, param):
 
 
 # compiled for a short compile (fitting._compile.quick): with the iterations on the host, the
-# model's evaluation
-# is the whole program, and a cold fit waits for its compile more than a warm one for its runs
-# (docs/architecture.md, "Measured design choices")
+# model's evaluation is the whole program, and a cold fit waits for its compile more than a warm one
+# for its runs (docs/architecture.md, "Measured design choices")
 _evaluate_starts_program = quick_compile_jit(
     _evaluate_starts, static_argnames=("observables", "method", "param")
 )
@@ -242,115 +213,6 @@ def solve_on_host(
     )
 
 
-def _residuals_and_report(z, base, data, observables, method, param):
-    """The weighted residuals at z (one (n_rows,) array per observable, then the priors'
-    (n_priors,): ``prior_residuals``) and, as aux, what the report needs besides them: the
-    predictions (a tuple, one (n_rows,) array per observable) and the rows' Status codes (as
-    floats). Rows beyond base["max_deformation"] (x_m / R; inf: no limit) are invalid, behind a
-    graded wall (``fitting._problem.loss.weighted``)."""
-    material = param.material(z, base, dtype=data["obs"].dtype)
-    limit = base["max_deformation"]
-    pred, status, ratio = statuses(material, data, observables, method, limit)
-    r = weighted(pred, status == 0, data, hertz_excess(material, data, limit))
-    return r + (prior_residuals(_log_params(z, base, param), base),), (
-        pred,
-        status.astype(z.dtype),
-        ratio,
-    )
-
-
-def _report_zeros(k, data, observables, xp=jnp, per_row=2, n_priors=None):
-    """Zeros shaped as (residuals, their tangents J^T, (predictions, status)) of
-    ``_residuals_and_report`` (``n_priors``: the priors' residuals after the observables',
-    PRIOR_NAMES by default; 0: none, the rate fit's); ``per_row`` > 1 adds more (n_rows,) arrays
-    after the status (the rate fit's omega*)."""
-    n, dt = data["obs"].shape[1], data["obs"].dtype
-    n_p = len(PARAMETERS) if n_priors is None else n_priors
-    rows = tuple(xp.zeros(n, dt) for _ in observables)
-    r = rows + ((xp.zeros(n_p, dt),) if n_p else ())
-    T = tuple(xp.zeros((k, n), dt) for _ in observables) + (
-        (xp.zeros((k, n_p), dt),) if n_p else ()
-    )
-    return r, T, (rows, *(xp.zeros(n, dt) for _ in range(per_row)))
-
-
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _jacobian_parts(z, base, data, *, observables, method, param):
-    """J^T of the weighted residuals w.r.t. the free slots, observable by observable (a tuple of (k,
-    n_rows) arrays; forward mode, the k tangents batched on the leading axis), with the residuals
-    and the predictions at z (tuples of (n_rows,) arrays)."""
-
-    def f(zz):
-        return _residuals_and_report(zz, base, data, observables, method, param)
-
-    (r, (pred, status, ratio)), (T, _) = value_and_tangents(f, z)
-    return T, r, pred, status, ratio
-
-
-def _log_params(z, base, param):
-    """log of the five parameters at z; a loss modulus fixed at 0 (an elastic pair) gives log 1 = 0,
-    a constant."""
-    p = jnp.stack(
-        [jnp.asarray(v, dtype=z.dtype) for v in (param.parameters(z, base)[n] for n in PARAMETERS)]
-    )
-    return jnp.log(jnp.where(p > 0, p, 1.0))
-
-
-@quick_compile_jit(static_argnames=("observables", "method", "param", "rows"))
-def _slot_dependence(z, base, data, *, observables, method, param, rows=None):
-    """Whether each free slot moves any weighted residual at z, (k,) bool (structural dependence),
-    and whether any row is valid there; on the first ``rows`` rows only when given (a slot that
-    moves those moves the whole set)."""
-    if rows is not None:
-        data = jax.tree_util.tree_map(lambda a: a[..., :rows], data)
-    T, _, _, status, _ = _jacobian_parts(
-        z, base, data, observables=observables, method=method, param=param
-    )
-    return jnp.any(jnp.stack([jnp.any(t != 0, axis=1) for t in T]), axis=0), jnp.any(status == 0)
-
-
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
-def _at_optimum(z, Z, base, data, *, observables, method, param):
-    """Everything the report needs at the optimum z, in one call and few arrays (each transferred
-    array costs ~20 us): J^T (k, n_obs * n_rows), the residuals (n_obs * n_rows,) and predictions
-    (n_obs, n_rows), observable by observable; the rows' Status codes (n_rows,, as floats); d
-    log(parameter) / d z (5, k); the parameters in PARAMETERS order at z (5,) and at every point of
-    Z (5, ...)."""
-    T, r, pred, status, ratio = _jacobian_parts(
-        z, base, data, observables=observables, method=method, param=param
-    )
-    return _report_arrays(z, Z, base, param, T, r, pred, status, ratio)
-
-
-def _report_arrays(z, Z, base, param, T, r, pred, status, ratio):
-    """``_at_optimum``'s dict from J^T, the residuals (the observables', then the priors'),
-    predictions and Status codes at z: "JT" and "r" over the observed cells, "JT_prior" and
-    "r_prior" of the priors."""
-    at_z, starts = (_parameters_jit(zz, base, param=param) for zz in (z, Z))
-    return {
-        "JT": jnp.concatenate(T[:-1], axis=1),
-        "r": jnp.concatenate(r[:-1]),
-        "JT_prior": T[-1],
-        "r_prior": r[-1],
-        "pred": jnp.stack(pred),
-        "status": status,
-        "deformation_ratio": ratio,
-        "dlogp_dz": jax.jacfwd(_log_params)(z, base, param),
-        "parameters": jnp.stack([at_z[n] for n in PARAMETERS]),
-        "starts": jnp.stack([starts[n] for n in PARAMETERS]),
-    }
-
-
-@quick_compile_jit(static_argnames=("param",))
-def _parameters_jit(Z, base, *, param):
-    """The five parameters at every point of Z (..., k), each an array (...) of Z's dtype."""
-    flat = Z.reshape(-1, Z.shape[-1])
-    out = jax.vmap(
-        lambda zz: {n: jnp.asarray(v, zz.dtype) for n, v in param.parameters(zz, base).items()}
-    )(flat)
-    return {n: v.reshape(Z.shape[:-1]) for n, v in out.items()}
-
-
 @quick_compile_jit(static_argnames=("observables", "method", "param"))
 def _grid_losses(Z, base, data, *, observables, method, param):
     """Loss at every point of Z (starts x grid points x slots), NaN-free: non-finite losses become
@@ -393,9 +255,8 @@ def _local_fit(
     of its own. ``first_evaluation``: the host loop's evaluation at the rows of Z0 (the ranking's,
     on the same rows), padded alike and used for the first iteration."""
     n = Z0.shape[0]
-    xp = (
-        np if isinstance(Z0, np.ndarray) else jnp
-    )  # host starts are padded on the host: no compiled program
+    # host starts are padded on the host: no compiled program
+    xp = np if isinstance(Z0, np.ndarray) else jnp
 
     def pad(a):
         return (
@@ -404,9 +265,8 @@ def _local_fit(
             else xp.concatenate([a, xp.repeat(a[-1:], pad_to - n, axis=0)])
         )
 
-    if (
-        first_evaluation is not None
-    ):  # the host loop's only: starts split over devices solve in one program
+    # the host loop's only: starts split over devices solve in one program
+    if first_evaluation is not None:
         first_evaluation = jax.tree_util.tree_map(pad, first_evaluation) if xp is np else None
     solution = solve_starts(
         pad(Z0),
@@ -454,10 +314,8 @@ def _finish_local(
     loss = jnp.where(off | ~jnp.isfinite(loss), jnp.inf, loss)
     if optimizer.polished and not method.expensive_to_compile:
         # at most POLISH_STEPS trust-region Gauss-Newton steps, with the LM's xtol test: with J^T
-        # J's condition
-        # number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can pass |grad| < tol
-        # ~1e-6
-        # away from the optimum
+        # J's condition number ~1e9 (stiff materials, where k_p and G' trade, Eq. 46) L-BFGS can
+        # pass |grad| < tol ~1e-6 away from the optimum
         zp, lp, gp, kp, _, cp, _ = _solve(
             z,
             base,
@@ -505,8 +363,6 @@ def _finish_local(
 _solve = serialised(_solve, SOLVE_STATIC)
 _solve_quick_compile = serialised(_solve_quick_compile, SOLVE_STATIC)
 _evaluate_starts_program = serialised(_evaluate_starts_program, ("observables", "method", "param"))
-_slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
-_parameters_jit = serialised(_parameters_jit, ("param",))
 _grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
 _finish_local = serialised(
     _finish_local, ("observables", "method", "param", "optimizer", "runaway")

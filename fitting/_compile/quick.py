@@ -34,9 +34,8 @@ class QuickCompileJit:
 
     def __init__(self, fun, static_argnames=(), name=None):
         functools.update_wrapper(self, fun)
-        if (
-            name is not None
-        ):  # the key of its stored programs (fitting._compile.stored) and its name in JAX's logs
+        # the key of its stored programs (fitting._compile.stored) and its name in JAX's logs
+        if name is not None:
             self.__name__ = self.__qualname__ = name
         self._fun, self._static = fun, tuple(static_argnames)
         self._jitted = self._plain = None

@@ -54,9 +54,8 @@ jax.export.register_namedtuple_serialization(
 
 
 def _no_auxdata(aux) -> bytes:
-    if (
-        aux != ()
-    ):  # a dataclass pytree with static fields: export fails, and the program runs plainly
+    # a dataclass pytree with static fields: export fails, and the program runs plainly
+    if aux != ():
         raise ValueError(f"unexpected pytree auxdata {aux!r}")
     return b""
 
@@ -70,9 +69,8 @@ for _cls in (vi.Material, vi.Scene):  # jax.tree_util.register_dataclass nodes w
     )
 
 # LAPACK kernels that jax.export does not guarantee across jax versions (lineax's QR, in
-# fitting.Optimistix's
-# solves, applies Q with ormqr): safe here, as a stored program is keyed to the jax version that
-# stored it
+# fitting.Optimistix's solves, applies Q with ormqr): safe here, as a stored program is keyed to the
+# jax version that stored it
 _UNGUARANTEED_CALLS = tuple(
     jax.export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sdcz"
 )

@@ -14,7 +14,7 @@ import viscoimpact_jax as vi
 from viscoimpact_jax._factored import scene_factors
 from viscoimpact_jax._scene import SCENE_FIELDS
 
-from .._compile.programs import _slot_dependence
+from .._compile.optimum import _slot_dependence
 from .._problem.data import Impacts
 from .._problem.errors import FitInputError
 from .._problem.loss import pack_data
@@ -90,9 +90,8 @@ class _Problem:
     z0: np.ndarray
     structural_zero: tuple
     dependence_checked: bool = True
-    priors: dict = dataclasses.field(
-        default_factory=dict
-    )  # name -> Prior (``fitting._problem.priors``)
+    # name -> Prior (``fitting._problem.priors``)
+    priors: dict = dataclasses.field(default_factory=dict)
     constraints: Constraints = Constraints()
 
     def holding(self, slots: dict) -> "_Problem":
@@ -143,9 +142,8 @@ class _Problem:
         )
         start.update({k: float(v) for k, v in (init or {}).items()})
         slots = param.all_slots_from_parameters(start)
-        param, fixed = (
-            param.split()
-        )  # fixed values as data: another value runs the same compiled programs
+        # fixed values as data: another value runs the same compiled programs
+        param, fixed = param.split()
         dtype = data["obs"].dtype
         base = jax.device_put(
             {
@@ -212,14 +210,12 @@ def _dependent_slots(z, base, data, observables, param) -> list:
         method=vi.ClosedForm(),
         param=param,
     )
-    dependence, _ = (
-        np.asarray(a) for a in check(rows=DEPENDENCE_ROWS)
-    )  # the first rows settle it when
+    # the first rows settle it when
+    dependence, _ = (np.asarray(a) for a in check(rows=DEPENDENCE_ROWS))
     if not dependence.all():  # every slot matters
         dependence, any_valid = (np.asarray(a) for a in check())
-        if (
-            not dependence.any() and not any_valid
-        ):  # every row invalid at the start: the fit says so at its end
+        # every row invalid at the start: the fit says so at its end
+        if not dependence.any() and not any_valid:
             return list(param.free)
     # the closed form has no Coulomb limit: a fitted friction is kept (fit() admits it with
     # Numerical only)

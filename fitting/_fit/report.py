@@ -10,7 +10,8 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
-from .._compile.programs import _at_optimum, _loss_jit
+from .._compile.objective import _loss_jit
+from .._compile.optimum import _at_optimum
 from .._problem.loss import TANGENTIAL_OBSERVABLES
 from .._problem.priors import prior_arrays
 from .._problem.reach import row_issues as _row_issues
@@ -154,9 +155,8 @@ def _report(
     fixed_all = tuple(p for p in fixed if p != "friction") + tuple(
         k for k in ("k_h", "friction") if k in pr.param.fixed_dict
     )
-    if (
-        "friction" not in fixed_all and "friction" not in names
-    ):  # the no-slip default: not a parameter of this fit
+    # the no-slip default: not a parameter of this fit
+    if "friction" not in fixed_all and "friction" not in names:
         values, std = _without_friction(values), _without_friction(std)
     h = run["hist"][best]
     return FitResult(

@@ -11,7 +11,8 @@ import numpy as np
 
 from viscoimpact_jax import _distributed
 
-from .._compile.programs import _local_fit, _parameters_jit, evaluate_starts
+from .._compile.optimum import _parameters_jit
+from .._compile.programs import _local_fit, evaluate_starts
 from .._problem import hold as _hold
 from .._problem.loss import pack_data
 from .._problem.priors import prior_arrays
@@ -218,9 +219,8 @@ def _run(
         )
         sel = np.arange(n_s)
         pad_to = None
-        if (
-            data_x is pr.data
-        ):  # the ranking's compiled solve, and its evaluation at the picks, on the same rows
+        # the ranking's compiled solve, and its evaluation at the picks, on the same rows
+        if data_x is pr.data:
             pad_to = cands.shape[0] * cands.shape[1]
             local = functools.partial(local, pad_to=pad_to, first_evaluation=last)
         out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))

@@ -69,8 +69,7 @@ class Rows:
         self.path = os.fspath(path)
         self.delimiter, self.header_line = sniff(self.path)
         # undecodable bytes become lone surrogates, named with their row by ``_check_text`` (a
-        # decoder reads
-        # ahead, so its own error would name a later row)
+        # decoder reads ahead, so its own error would name a later row)
         self._file = open(self.path, encoding="utf-8-sig", newline="", errors="surrogateescape")
         self._reader = csv.reader(self._file, delimiter=self.delimiter, skipinitialspace=True)
         self.header = None

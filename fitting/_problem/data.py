@@ -25,8 +25,7 @@ SIGMA_RTOL_MIN = (
     1e-12  # a sigma below this fraction of its value is no measurement (its residuals overflow)
 )
 # The CSV schema, column -> unit: one table for impacts and scenes. docs/csv.md describes each
-# column and is
-# tested against it (tests/test_data.py); each observation may also have a column
+# column and is tested against it (tests/test_data.py); each observation may also have a column
 # <observation>_sigma.
 SCHEMA = {
     "radius_m": "m",

@@ -46,8 +46,7 @@ def host_data(impacts, observables) -> dict:
         )
     )
     # on the host (moved by pack_data with one device_put): no compiled program (a jitted unpacking
-    # cost 0.2 s
-    # of XLA compile per observable set in a cold CLI run)
+    # cost 0.2 s of XLA compile per observable set in a cold CLI run)
     return {
         "radius": R,
         "mass": m,

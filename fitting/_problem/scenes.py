@@ -232,6 +232,5 @@ def parse_material(spec: str):
         for k, v in params.items()
         if not (k == "friction" and (v is None or float(v) == float("inf")))
     }
-    return vi.Material(
-        **{k: float(v) for k, v in params.items()}
-    ), method  # no friction: None, no slip
+    # no friction: None, no slip
+    return vi.Material(**{k: float(v) for k, v in params.items()}), method

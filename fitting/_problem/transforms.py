@@ -37,14 +37,12 @@ FIXABLE = PARAMETERS + (
 )  # friction: the Coulomb mu, fixed at inf (no slip) by default
 SLOTS = ("log_E", "logit_tan_E", "log_G", "logit_tan_G", "logit_k_p", "log_k_p", "log_friction")
 # The plausible range of k_p (Hertz: 1; the paper's example: sqrt(2)): a bound through the transform
-# by default.
-# Outside it the data trade k_p against G' (Eq. 46) rather than measure it.
+# by default. Outside it the data trade k_p against G' (Eq. 46) rather than measure it.
 K_P_BOUNDS = (0.5, 4.0)
 FRICTION_START = 0.3  # the start of a fitted mu without init
 TAN_MAX = {"E": 1.0 / 3.0, "G": 1.0}
-FIXED_AS_DATA = tuple(
-    n for n in FIXABLE if n != "friction"
-)  # fixed values that ``split`` moves into base
+# fixed values that ``split`` moves into base
+FIXED_AS_DATA = tuple(n for n in FIXABLE if n != "friction")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,9 +82,8 @@ class Parameterisation:
                     "and friction; friction may also be inf)"
                 )
         for S, L, T in (("E_storage", "E_loss", "tan_E"), ("G_storage", "G_loss", "tan_G")):
-            if (
-                fix.get(L) == 0 and T not in fix
-            ):  # an elastic pair: tan = 0 whatever the storage modulus
+            # an elastic pair: tan = 0 whatever the storage modulus
+            if fix.get(L) == 0 and T not in fix:
                 del fix[L]
                 fix[T] = 0.0
         if "tan_E" in fix and not fix["tan_E"] < 1 / 3:
@@ -142,9 +139,8 @@ class Parameterisation:
             tied = pair == "G" and self.tie_poisson is not None and "E_storage" in out
             if log or tied or (L in fix and logit):
                 out.add(S)
-            if L not in fix and (
-                logit or (S in out and float(fix.get(T, 1.0)) != 0)
-            ):  # L = tan S; 0: elastic
+            # L = tan S; 0: elastic
+            if L not in fix and (logit or (S in out and float(fix.get(T, 1.0)) != 0)):
                 out.add(L)
         out |= {"k_p"} if self.k_p_slot in free else set()
         out |= {"friction"} if "log_friction" in free else set()
@@ -268,9 +264,8 @@ class Parameterisation:
         k_h = self.fixed_values(base).get("k_h", 1.0)
         cast = (lambda v: jnp.asarray(v, dtype)) if dtype is not None else jnp.asarray
         mu = p["friction"]
-        friction = (
-            (None if mu == math.inf else mu) if isinstance(mu, float) else cast(mu)
-        )  # None: no slip
+        # None: no slip
+        friction = (None if mu == math.inf else mu) if isinstance(mu, float) else cast(mu)
         return vi.Material(*(cast(p[n]) for n in PARAMETERS[:5]), cast(k_h), friction)
 
     def all_slots_from_parameters(self, params: dict) -> dict:

@@ -66,9 +66,8 @@ def rate_bootstrap(
     codes, values = [], []
     for start in range(0, n, CHUNK):
         b = min(CHUNK, n - start)
-        picks = rng.integers(
-            0, n_rows, (CHUNK, n_rows)
-        )  # a full chunk: one program for every chunk
+        # a full chunk: one program for every chunk
+        picks = rng.integers(0, n_rows, (CHUNK, n_rows))
         rows = jax.device_put(_resampled(host, picks))
 
         def evaluate_at(Z, rows=rows):

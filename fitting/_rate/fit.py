@@ -71,13 +71,11 @@ class RateFitResult:
     tie_poisson: float | None = None
     # RowIssue of the rows invalid at the end point (then converged is False)
     invalid_rows: tuple = ()
-    at_bound: dict = dataclasses.field(
-        default_factory=dict
-    )  # {"k_p": "its bound b"} where k_p sits at one
+    # {"k_p": "its bound b"} where k_p sits at one
+    at_bound: dict = dataclasses.field(default_factory=dict)
     constraints: Constraints | None = None
-    held: dict = dataclasses.field(
-        default_factory=dict
-    )  # a rate fit holds nothing; the constant one may
+    # a rate fit holds nothing; the constant one may
+    held: dict = dataclasses.field(default_factory=dict)
     # what a refit of resampled rows needs: the programs' parameterisation, the data, observables,
     # the optimum z
     refit: dict | None = dataclasses.field(default=None, repr=False, compare=False)
@@ -242,8 +240,7 @@ def _at_optimum(z, end, data, param):
 
 
 # stored and reloaded across processes where the CLI enables it (fitting._compile.stored): a warm
-# rate-model fit
-# traced its solve again otherwise
+# rate-model fit traced its solve again otherwise
 _evaluate_starts = serialised(_evaluate_starts, ("param", "method", "observables"))
 _parameter_map = serialised(_parameter_map, ("param",))
 
@@ -327,9 +324,8 @@ def fit_from_constant(
     param = RateParameterisation.build(
         model, {**fix, **unused}, tie_poisson, constraints.k_p_bounds
     )
-    programs, fixed = (
-        param.split()
-    )  # fixed values as data: other values run the same compiled programs
+    # fixed values as data: other values run the same compiled programs
+    programs, fixed = param.split()
     host = host_data(impacts, observables)
     dtype = host["obs"].dtype
     data = jax.device_put(
@@ -360,9 +356,8 @@ def fit_from_constant(
     )
     code = RESULTS(int(sol.result[best]))
     if code == RESULTS.max_steps_reached and int(sol.steps[best]) < max_steps:
-        code = (
-            RESULTS.stalled
-        )  # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
+        # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
+        code = RESULTS.stalled
     res = _report(
         impacts,
         param,

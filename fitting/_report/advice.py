@@ -97,8 +97,7 @@ def suggestions(ctx: Context, failing_trends, failing_observables, invalid_rows)
             "better"
         )
     # a normal observable's trend with the speed: the tangential ones follow the incidence angle,
-    # with which
-    # v_normal varies at one speed
+    # with which v_normal varies at one speed
     if not ctx.rate_dependent and any(
         t.covariate == "v_normal" and t.observable not in TANGENTIAL for t in failing_trends
     ):

@@ -39,9 +39,8 @@ TREND_EFFECT = 0.5
 NOISE_FACTOR = 100.0
 MIN_TREND_ROWS = 10  # fewer observed rows: no trend test
 # residuals whose RMS is below this (in sigmas, or relative to the column's scale) reproduce the
-# data to far better
-# than any measurement: their ranks follow the rounding of the model's evaluation, so they get no
-# trend test
+# data to far better than any measurement: their ranks follow the rounding of the model's
+# evaluation, so they get no trend test
 TREND_FLOOR = 1e-9
 COVARIATES = ("v_normal", "incidence_angle", "radius")
 COVARIATE_TEXT = {
@@ -203,18 +202,16 @@ def _observable_fits(residuals, sigma_given, n_params):
 def _trends(residuals, covs, per, sigma_given, noise=0.0):
     out = []
     for o, r in residuals.items():
-        if not per[o].rms >= max(
-            TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps
-        ):  # NaN (no row) fails too
+        # NaN (no row) fails too
+        if not per[o].rms >= max(TREND_FLOOR, 1e3 * np.finfo(r.dtype).eps):
             continue
         seen = ~np.isnan(r)
         for c in COVARIATES:
             x = covs[c][seen]
             if seen.sum() < MIN_TREND_ROWS or np.unique(x).size < 3:
                 continue
-            y = -np.asarray(
-                r[seen], float
-            )  # FitResult.residuals are (predicted - measured) / scale
+            # FitResult.residuals are (predicted - measured) / scale
+            y = -np.asarray(r[seen], float)
             rho, _ = spearman(x, y)
             out.append(_line_trend(o, c, np.asarray(x, float), y, sigma_given[o], rho, noise))
     return tuple(out)
@@ -228,9 +225,8 @@ def _line_trend(observable, covariate, x, y, with_sigma, rho, noise) -> Trend:
     test of the same drop against the line's own residual variance. Its effect across x's range in
     sigma (or in that residual scatter), and whether it is material (module docstring)."""
     n = y.size
-    with np.errstate(
-        all="ignore"
-    ):  # residuals of 1e200 sigma overflow to inf: a trend of p = 0, not an error
+    # residuals of 1e200 sigma overflow to inf: a trend of p = 0, not an error
+    with np.errstate(all="ignore"):
         u = x - x.mean()
         slope = np.float64(np.sum(u * (y - y.mean())) / np.sum(u * u))
         drop = float(slope**2 * np.sum(u * u))  # chi^2(constant) - chi^2(line) at unit variance

@@ -155,27 +155,22 @@ class FitResult:
     observables: tuple = ()
     scenes: object = None  # the fitted rows' vi.Scene, for slip_check
     # at the optimum, over the fitted rows: "free" slots, "observables", weighted residuals "r"
-    # (n_obs * rows,)
-    # and "JT", their Jacobian over the free slots (k, n_obs * rows); the bootstrap starts its
-    # refits from them
+    # (n_obs * rows,) and "JT", their Jacobian over the free slots (k, n_obs * rows); the bootstrap
+    # starts its refits from them
     linearization: dict | None = dataclasses.field(default=None, repr=False, compare=False)
     # cov(log p) (5, 5) over PARAMETERS, the Gauss-Newton pseudo-inverse without the undetermined
     # directions
     log_covariance: np.ndarray | None = dataclasses.field(default=None, repr=False, compare=False)
-    constraints: Constraints = (
-        Constraints()
-    )  # the k_p bounds, deformation limit, priors and holding of the fit
+    # the k_p bounds, deformation limit, priors and holding of the fit
+    constraints: Constraints = Constraints()
     # name -> {"value", "source": where the value comes from, "spread_1sigma": the 1-sigma factor of
-    # the direction
-    # it was held along, in log}: parameters the data and priors do not determine
+    # the direction it was held along, in log}: parameters the data and priors do not determine
     # (``fitting._problem.hold``)
     held: dict = dataclasses.field(default_factory=dict)
-    sources: dict = dataclasses.field(
-        default_factory=dict
-    )  # free parameter -> "data", "prior", "data and prior"
-    at_bound: dict = dataclasses.field(
-        default_factory=dict
-    )  # {"k_p": bound} where the fitted k_p sits at one
+    # free parameter -> "data", "prior", "data and prior"
+    sources: dict = dataclasses.field(default_factory=dict)
+    # {"k_p": bound} where the fitted k_p sits at one
+    at_bound: dict = dataclasses.field(default_factory=dict)
 
     def combination(self, exponents: dict) -> tuple[float, float]:
         """The combination prod_k p_k^e_k of the fitted parameters (exponents: parameter -> power;

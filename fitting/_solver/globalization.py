@@ -205,9 +205,8 @@ def _grid_points(z0s, free, axes, param):
         i = free.index(slot)
         old = Z[:, :, i].copy()
         Z[:, :, i] = pts[None, :, j] + (old if kind == "offset" else 0.0)
-        if (
-            slot == param.k_p_slot and "log_E" in free
-        ):  # keep k_p E' (set by the contact times) fixed
+        # keep k_p E' (set by the contact times) fixed
+        if slot == param.k_p_slot and "log_E" in free:
             Z[:, :, free.index("log_E")] -= param.log_k_p(Z[:, :, i], np) - param.log_k_p(old, np)
     return Z, pts
 
@@ -267,9 +266,8 @@ def _lead_candidates(L, lead_values, cap):
     (``lead_values``, (P,)), (S, min(values, cap)) indices into the grid. Beyond ``cap`` values, the
     finite local minima along the axis (one per basin) come first, by loss, then the other values by
     loss."""
-    groups = [
-        np.flatnonzero(lead_values == v) for v in np.unique(lead_values)
-    ]  # in the axis' order
+    # in the axis' order
+    groups = [np.flatnonzero(lead_values == v) for v in np.unique(lead_values)]
     best = np.stack([grp[np.argmin(L[:, grp], axis=1)] for grp in groups], axis=1)
     if len(groups) <= cap:
         return best
@@ -302,8 +300,7 @@ def candidates(
         )
     )
     # the best point for each value of the first axis (k_p when free, else G'), so that
-    # near-degenerate
-    # basins along it are all tried; then the overall best ones
+    # near-degenerate basins along it are all tried; then the overall best ones
     lead = next((j for j, a in enumerate(axes) if a[0] == param.k_p_slot), 0)
     per_value = _lead_candidates(L, pts[:, lead], g.lead_candidates)
     order = np.concatenate([per_value, np.argsort(L, axis=1)[:, : g.candidates]], axis=1)
@@ -351,9 +348,8 @@ def rank_candidates(
     z, loss = solution[:2]
     z, loss = (np.asarray(a).reshape((n_s, n_c) + np.shape(a)[1:]) for a in (z, loss))
     runaway = ran_off(z, cands, pr.param, g.runaway)
-    loss = np.where(
-        runaway | ~np.isfinite(loss), np.inf, loss
-    )  # a fit that ran off is no candidate
+    # a fit that ran off is no candidate
+    loss = np.where(runaway | ~np.isfinite(loss), np.inf, loss)
     kp = pr.param.k_p_on_host(z, pr.base)
     plausible = g.plausible(kp)
     any_plausible = np.any(plausible & np.isfinite(loss), axis=1, keepdims=True)

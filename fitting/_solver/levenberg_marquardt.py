@@ -173,9 +173,8 @@ def initial_state(z0, max_steps: int, config, end_init=(), xp=jnp) -> State:
         radius0 = xp.full(batch, config.initial_radius, z0.dtype)
     H0, g0 = xp.zeros(batch + (k, k), z0.dtype), xp.zeros(batch + (k,), z0.dtype)
     # a strongly typed step count: a weak one made the stored programs fed by this one key apart
-    # from those
-    # fed by its loaded copy (jax.export keeps no weak types), so a second CLI run exported them
-    # again
+    # from those fed by its loaded copy (jax.export keeps no weak types), so a second CLI run
+    # exported them again
     return State(
         z0,
         H0,
@@ -237,10 +236,9 @@ def advance(s: State, delta, evaluated, n, xtol, xp=jnp) -> State:
         xp.sum(s.g * delta, axis=-1) + 0.5 * xp.einsum("...i,...ij,...j->...", delta, s.H, delta)
     )
     # Near the optimum the predicted decrease falls below the rounding noise of the cost (~1e-14
-    # relative for
-    # 4000 residuals): a step that leaves the cost equal within that noise is taken when it lowers
-    # the
-    # gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the stiff directions.
+    # relative for 4000 residuals): a step that leaves the cost equal within that noise is taken
+    # when it lowers the gradient (and only then), or the loop stalls with |grad| ~ 1e-7 along the
+    # stiff directions.
     noise = 16.0 * xp.sqrt(n) * eps * xp.where(first, 0.0, s.cost)
     candidate = cost_t <= s.cost + noise
     accept = (
@@ -394,9 +392,8 @@ def solve_on_host(
             lambda a: np.zeros((Z0.shape[0],) + np.shape(a), np.asarray(a).dtype), end_init
         )
     )
-    with np.errstate(
-        all="ignore"
-    ):  # the same inf and NaN arithmetic as the compiled loop, without warnings
+    # the same inf and NaN arithmetic as the compiled loop, without warnings
+    with np.errstate(all="ignore"):
         s = initial_state(Z0, max_steps, config, batch_end, np)
         while True:
             go = running(s, cap, xtol, np)

@@ -258,9 +258,8 @@ def _optax_loop(
         grad = jnp.where(going(k, gnorm_before, stalls), grad, jnp.zeros_like(grad))
         gnorm = jnp.linalg.norm(grad)
         updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=fun)
-        if (
-            progress is not None
-        ):  # filtered on the host: under vmap a lax.cond would run both branches
+        # filtered on the host: under vmap a lax.cond would run both branches
+        if progress is not None:
             jax.debug.callback(
                 lambda kk, vv: progress(kk, vv) if int(kk) % 25 == 0 else None, k, value
             )

@@ -30,7 +30,9 @@ import threadpoolctl
 
 from viscoimpact_jax import _distributed
 
-from .._compile.programs import _parameters_jit, _residuals_at, evaluate_each
+from .._compile.objective import _residuals_at
+from .._compile.optimum import _parameters_jit
+from .._compile.programs import evaluate_each
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
@@ -42,8 +44,7 @@ from .intervals import fitted_friction_unsupported as fitted_friction_unsupporte
 from .intervals import summarise as summarise
 
 # resamples per device call, rounded up to a multiple of the devices of all processes: one compiled
-# program for
-# every chunk (a chunk runs until its slowest refit ends)
+# program for every chunk (a chunk runs until its slowest refit ends)
 CHUNK = 100
 # the longest Gauss-Newton step a refit starts from: the first trust radius of its
 # LevenbergMarquardt
@@ -52,8 +53,7 @@ START_RADIUS = LevenbergMarquardt().initial_radius
 # (benchmarks/bench_bootstrap.py times both)
 TAYLOR_STARTS = True
 # numpy's BLAS threads while the bootstrap runs (``_blas_on_one_thread``); None leaves them as they
-# are
-# (benchmarks/bench_bootstrap.py times both)
+# are (benchmarks/bench_bootstrap.py times both)
 BLAS_THREADS = 1
 
 
@@ -121,9 +121,8 @@ def _refits(base, data, batch, tol, passes, *, observables, method, param, max_s
 
 def _case_counts(n_rows, rng, n):
     """How often each of n resamples draws each row (n, n_rows)."""
-    draws = (
-        rng.integers(0, n_rows, (n, n_rows)) + n_rows * np.arange(n)[:, None]
-    )  # row numbers, offset per resample
+    # row numbers, offset per resample
+    draws = rng.integers(0, n_rows, (n, n_rows)) + n_rows * np.arange(n)[:, None]
     return np.bincount(draws.ravel(), minlength=n * n_rows).reshape(n, n_rows)
 
 
@@ -159,9 +158,8 @@ def _residual_batch(data, pred, r, rng, b):
         draws = (
             rng.choice(pool, size=(b, mask.shape[1])) if pool.size else np.zeros((b, mask.shape[1]))
         )
-        obs[:, j] = (
-            pred[j][None] - draws * scale[j][None]
-        )  # residuals are (predicted - measured) / scale
+        # residuals are (predicted - measured) / scale
+        obs[:, j] = pred[j][None] - draws * scale[j][None]
     n = mask.shape[1]
     return {
         "rows": np.broadcast_to(np.arange(n, dtype=np.int32), (b, n)),
@@ -204,9 +202,8 @@ def _case_normal_equations(lin, counts):
     """H = sum_i c_i J_i^T J_i (b, k, k) and g = sum_i c_i J_i^T r_i (b, k) at the point estimate,
     for the cases resamples with row counts c (b, n)."""
     k = lin["Q"].shape[1]
-    c = counts.astype(
-        lin["P"].dtype
-    )  # an integer matrix product would not use BLAS: 6 ms against 0.2 ms
+    # an integer matrix product would not use BLAS: 6 ms against 0.2 ms
+    c = counts.astype(lin["P"].dtype)
     return (c @ lin["P"]).reshape(-1, k, k), c @ lin["Q"]
 
 
@@ -379,9 +376,8 @@ def _taylor_model(z0, problem, static):
     (``fitting._uncertainty.taylor_start``), from the model's Jacobian at the
     ``_taylor_start.stencil`` points over every row, from the fit's evaluation program."""
     dtype = np.asarray(z0).dtype
-    h = (
-        float(np.finfo(dtype).eps) ** 0.25
-    )  # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
+    # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
+    h = float(np.finfo(dtype).eps) ** 0.25
     Z = _taylor_start.stencil(np.asarray(z0, float), h).astype(dtype)
     # the observables' residuals and tangents; the priors' (the last leaves) are left out of the
     # model

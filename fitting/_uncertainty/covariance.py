@@ -38,9 +38,8 @@ def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
     observed, valid cells; sigma_given: (n_obs,) bool."""
     dof = observable_dof(cells.sum(axis=1), n_params)
     own = np.where(cells, r, 0.0) ** 2
-    floor = (
-        np.finfo(np.float64).eps ** 2
-    )  # noise-free data: error bars of zero size, not a division by zero
+    # noise-free data: error bars of zero size, not a division by zero
+    floor = np.finfo(np.float64).eps ** 2
     return np.where(sigma_given, 1.0, np.maximum(own.sum(axis=1) / dof, floor))
 
 

@@ -83,9 +83,8 @@ def _sources(names, J_d, cov_theta, prior_weight) -> dict:
             not (null.shape[1] and np.any(np.abs(null[i]) > 1e-4))
             and data_cov[i, i] <= DETERMINED_LOG_STD**2
         )
-        share = (
-            1.0 - cov_theta[i, i] * w[i] ** 2 if w[i] > 0 else 1.0
-        )  # 1 - posterior / prior variance
+        # 1 - posterior / prior variance
+        share = 1.0 - cov_theta[i, i] * w[i] ** 2 if w[i] > 0 else 1.0
         if by_data and share >= DATA_SHARE:
             out[n] = "data"
         elif w[i] > 0 and (share <= 1.0 - DATA_SHARE or not by_data):

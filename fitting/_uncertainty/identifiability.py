@@ -13,18 +13,14 @@ from .._problem.transforms import PARAMETERS
 
 NULL_RTOL = 1e-9  # eigenvalues below NULL_RTOL * max are treated as zero (undetermined directions)
 # the largest component along the undetermined directions of a (unit) combination that still counts
-# as determined.
-# The undetermined direction is known only to the noise: at the stiff edge of benchmarks/coverage.py
-# the
-# components of E' k_p and tan_E scattered over 4e-7 to 8e-5 between noise draws. 1e-3 of a
-# log-spread of a few
-# units along that direction moves the combination by a few 1e-3 in log.
+# as determined. The undetermined direction is known only to the noise: at the stiff edge of
+# benchmarks/coverage.py the components of E' k_p and tan_E scattered over 4e-7 to 8e-5 between
+# noise draws. 1e-3 of a log-spread of a few units along that direction moves the combination by a
+# few 1e-3 in log.
 ROW_SPACE_TOL = 1e-3
 # A parameter or direction whose Gauss-Newton standard error in log exceeds WEAK_LOG_STD (a factor
-# e^0.5 = 1.65
-# at 1 sigma) is weakly determined; a combination of two such parameters whose standard error in log
-# is below
-# WELL_DETERMINED_LOG_STD (5 %) is reported beside them as well determined.
+# e^0.5 = 1.65 at 1 sigma) is weakly determined; a combination of two such parameters whose standard
+# error in log is below WELL_DETERMINED_LOG_STD (5 %) is reported beside them as well determined.
 WEAK_LOG_STD = 0.5
 WELL_DETERMINED_LOG_STD = 0.05
 
@@ -110,9 +106,8 @@ def identifiability(J_theta, names, structural_zero, fixed) -> Identifiability:
     lam_max = float(lam.max()) if lam.size else 0.0
     null = lam <= NULL_RTOL * lam_max if lam.size else np.zeros(0, bool)
     cond = float(lam_max / lam.min()) if lam.size and lam.min() > 0 else math.inf
-    determined = {
-        p: False for p in PARAMETERS if p != "friction" or p in names
-    }  # friction: only when fitted
+    # friction: only when fitted
+    determined = {p: False for p in PARAMETERS if p != "friction" or p in names}
     null_vecs = vec[:, null] if lam.size else np.zeros((0, 0))
     for i, n in enumerate(names):
         determined[n] = not (null_vecs.shape[1] and np.any(np.abs(null_vecs[i]) > 1e-4))

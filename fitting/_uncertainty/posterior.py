@@ -30,7 +30,8 @@ import numpy as np
 
 from viscoimpact_jax._io import atomic_path
 
-from .._compile.programs import _parameters_jit, _residuals_at
+from .._compile.objective import _residuals_at
+from .._compile.optimum import _parameters_jit
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS, TAN_MAX
@@ -130,9 +131,8 @@ def _model(base, data, observables, method, param, sigma_given, bounds):
         z.append(_slot_from_log(slot, u, param.k_p_bounds))
     z = jnp.stack(z)
     r = _residuals_at(z, base, data, observables, method, param)
-    numpyro.factor(
-        "log_normal_priors", -0.5 * jnp.sum(r[-1] ** 2)
-    )  # fitting.fit's priors (0 where none)
+    # fitting.fit's priors (0 where none)
+    numpyro.factor("log_normal_priors", -0.5 * jnp.sum(r[-1] ** 2))
     for j, o in enumerate(observables):
         if sigma_given[j]:
             numpyro.factor(f"loglik_{o}", -0.5 * jnp.sum(r[j] ** 2))
@@ -214,9 +214,8 @@ def sample_posterior(
         impacts, fix, tie_poisson, dict(res.parameters), constraints=res.constraints
     )
     pr = pr.holding({h["slot"]: h["z"] for h in res.held.values()})
-    if pr.param.k_p_bounds is not None and "k_p" not in (
-        priors or {}
-    ):  # within the fit's bounds of k_p
+    # within the fit's bounds of k_p
+    if pr.param.k_p_bounds is not None and "k_p" not in (priors or {}):
         bounds["k_p"] = (
             max(bounds["k_p"][0], pr.param.k_p_bounds[0]),
             min(bounds["k_p"][1], pr.param.k_p_bounds[1]),

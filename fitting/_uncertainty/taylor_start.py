@@ -82,16 +82,14 @@ def derivatives(JT, h: float):
     K = 0.5 * (K + np.transpose(K, (0, 2, 1)))
     S = plus + minus - 2.0 * J0[None]  # (k, k, cells): S_(e_j), for every J_m
     T = np.full((cells, k, k, k), np.nan)
-    for j in range(
-        k
-    ):  # every third derivative with a repeated index: d_j d_j J_m and its permutations
+    # every third derivative with a repeated index: d_j d_j J_m and its permutations
+    for j in range(k):
         for m in range(k):
             T[:, j, j, m] = T[:, j, m, j] = T[:, m, j, j] = S[j, m] / (h * h)
     i = 2 * k + 1
     for j, l in mixed_pairs(k):
-        mixed = (JT[i] + JT[i + 1] - 2.0 * J0 - S[j] - S[l]) / (
-            2.0 * h * h
-        )  # d_j d_l J_m, (k, cells)
+        # d_j d_l J_m, (k, cells)
+        mixed = (JT[i] + JT[i + 1] - 2.0 * J0 - S[j] - S[l]) / (2.0 * h * h)
         for m in range(k):
             if m not in (j, l):
                 for a, b, c in itertools.permutations((j, l, m)):
@@ -148,9 +146,8 @@ class TaylorStarts:
         K, T = derivatives(JT, h)
         self.p = taylor_coefficients(r0, JT[0], K, T, monomials(k, 3))
         phi = squared(self.p, k)
-        self.per_row = phi.reshape(keep.shape + phi.shape[1:]).sum(
-            axis=0
-        )  # (n, n6): a row's cells together
+        # (n, n6): a row's cells together
+        self.per_row = phi.reshape(keep.shape + phi.shape[1:]).sum(axis=0)
         self.total = self.per_row.sum(axis=0)
         self.z0, self.r0, self.keep = z0, r0, np.asarray(keep).reshape(-1)
         self._surrogates = {}
@@ -194,9 +191,8 @@ def refined_starts(surrogate, moments, z_start, radius: float):
     """Each refit's start (b, k): the minimum of its polynomial (``TaylorStarts.surrogate``) by
     Newton's method from z_start (b, k), or z_start where Newton fails (``minimise``)."""
     z0, offset = surrogate["z0"], surrogate["offset"]
-    w = (
-        moments @ surrogate["matrix"]
-    )  # the residuals' matrix holds the cubic's coefficients alone: the rest are 0
+    # the residuals' matrix holds the cubic's coefficients alone: the rest are 0
+    w = moments @ surrogate["matrix"]
     coef = offset[None] + np.pad(w, ((0, 0), (0, offset.shape[0] - w.shape[1])))
     return z0[None] + minimise(coef, z_start - z0[None], z0.shape[0], radius)
 

@@ -68,14 +68,12 @@ def _enable_compilation_cache() -> None:
     path = compilation_cache_dir()
     if path is not None:
         try:
-            _serialized.private_folder(
-                path
-            )  # 0700: JAX's cache files beside the programs are the user's alone
+            # 0700: JAX's cache files beside the programs are the user's alone
+            _serialized.private_folder(path)
         except OSError:
             pass  # JAX's cache warns for itself; the programs' store says why below
-    _serialized.enable(
-        path
-    )  # the fit's programs, stored traced and lowered next to the cache (None: off)
+    # the fit's programs, stored traced and lowered next to the cache (None: off)
+    _serialized.enable(path)
     if path is None:
         return
     jax.config.update("jax_compilation_cache_dir", path)

@@ -50,9 +50,8 @@ def material_and_method(args):
 
     material, fit_method = parse_material(args.material)
     if not material.rate_dependent:
-        scene = vi.Scene(
-            0.01, 0.01, 1.0
-        )  # any valid scene: only the material's own bounds are checked here
+        # any valid scene: only the material's own bounds are checked here
+        scene = vi.Scene(0.01, 0.01, 1.0)
         _domain.raise_for_status(
             material, scene, np.asarray(_domain.input_status(material, scene)), np.nan
         )
@@ -122,9 +121,8 @@ def cmd_simulate(args) -> int:
     invalid = _InvalidRows()
     writer = processes.index == 0
     try:
-        with (
-            atomic_file(args.out) if writer else contextlib.nullcontext() as f
-        ):  # process 0 writes every row
+        # process 0 writes every row
+        with atomic_file(args.out) if writer else contextlib.nullcontext() as f:
             total = _simulate_rows(
                 args, processes, material, method, outputs, f, invalid, start, expected
             )

@@ -105,8 +105,7 @@ def cmd_fit(args) -> int:
 
 
 # option -> the modes it applies to ("constant": constant moduli, "rate": one rate-dependent model,
-# "compare":
-# the comparison of the models), and the default that means "not given"
+# "compare": the comparison of the models), and the default that means "not given"
 MODES = ("constant", "rate", "compare")
 OPTION_MODES = {
     "fit_friction": (("constant",), False),

@@ -116,9 +116,8 @@ def start(args) -> Processes:
             heartbeat_timeout_s=args.heartbeat_timeout,
             on_lost=functools.partial(_exit_lost, i, n),
         )
-    except (
-        Exception
-    ) as e:  # a peer that never joined within the timeout, an unreachable coordinator
+    # a peer that never joined within the timeout, an unreachable coordinator
+    except Exception as e:
         text = (
             str(e).splitlines()[0][:300]
             if str(e) and "bad_cast" not in str(e)

@@ -136,9 +136,8 @@ def _solutions(m: Material, s: Scene, status, tangential: bool):
             s.spin,
         )
         # Exact resonance without shear damping: (66), (67) divide by zero.
-        resonant = (
-            tang.denominator <= jnp.finfo(tang.denominator.dtype).eps ** 2
-        )  # scaled by omega_x^4
+        # scaled by omega_x^4
+        resonant = tang.denominator <= jnp.finfo(tang.denominator.dtype).eps ** 2
         status = jnp.where((status == 0) & resonant, int(Status.RESONANCE), status).astype(
             jnp.int32
         )
@@ -161,12 +160,10 @@ def closed_form_rebound(
 
     if tang is not None:
         y_s_dot_end = shear_velocity_at_contact_end(tang, normal.omega_x)
-        v_t_exit = total_tangential_velocity(
-            y_s_dot_end, s.v_tangential, s.radius, s.spin
-        )  # Eq. (72)
-        spin_exit = (
-            rolling_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
-        )  # Eq. (74)
+        # Eq. (72)
+        v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin)
+        # Eq. (74)
+        spin_exit = rolling_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
         tangential_fields = {k: getattr(tang, k) for k in TANGENTIAL_CONSTANTS}
         tangential_fields.update(v_tangential_exit=v_t_exit, spin_exit=spin_exit)
     else:

@@ -144,9 +144,8 @@ def _phase(method, args, z0, t0, stop, g, dg, monitor=None):
         unroll=u,
     )
     eta = _rk.locate(f, t, z, h, args, g, dg, unroll=u)
-    z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args), u)[
-        0
-    ]  # differentiable in z and args; eta fixed
+    # differentiable in z and args; eta fixed
+    z_e = _rk.rk_step(f, t, z, eta, args, f(t, z, args), u)[0]
     return t + eta, z_e, reason, peak
 
 
@@ -223,9 +222,8 @@ def _scaled_observables(method, args, z0):
         peak = jnp.maximum(peak1, peak2) if checked else peak
     th_e, z_e, r2, _ = _phase(method, args, z_c, th_c, stop, g, dg)
     if method.contact_end == "overlap":
-        z_e = implicit_shift(
-            lambda z: z[0], z_e, args
-        )  # S = 0 with d S / d theta = X' = -restitution
+        # S = 0 with d S / d theta = X' = -restitution
+        z_e = implicit_shift(lambda z: z[0], z_e, args)
     else:
         # g = beta X' + X = 0 with dg/dT = beta X'' + X' = X' at the root (X'' is proportional to g)
         gF = args["beta"] * z_e[1] + z_e[0] ** 2

@@ -195,9 +195,8 @@ def _observables(method, args, z0, friction):
                 jnp.full_like(slipping[:1], jnp.inf),
             ]
         )
-    flagged = (args["c3"] <= 0) & jnp.isfinite(
-        friction
-    )  # G'' = 0 with a Coulomb limit (Numerical docstring)
+    # G'' = 0 with a Coulomb limit (Numerical docstring)
+    flagged = (args["c3"] <= 0) & jnp.isfinite(friction)
     status = jnp.where(
         flagged, int(Status.NONPOSITIVE_INPUT), jnp.where(no_slip[5] != 0, no_slip[5], slipping[5])
     )

@@ -356,9 +356,8 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
     if omega_s is None:
         return out
     c = _shear_constants(m, s, x_h, t_h, omega_s)
-    level = (
-        _forces.CHECK_END_FORCE * 1.25 * n["X_m"] ** 1.5
-    )  # F_n(tau_1) = (5/4) X_m^(3/2) in Hertz units
+    # F_n(tau_1) = (5/4) X_m^(3/2) in Hertz units
+    level = _forces.CHECK_END_FORCE * 1.25 * n["X_m"] ** 1.5
     p = _args(m, s, omega_x, omega_s)
     Yd_end, err, peak = shear_exit(
         beta,
