@@ -1,13 +1,14 @@
 """Generate data/impacts.csv: synthetic rebounds of steel balls on a rubber-like half-space.
 
 Known truth, made with the nonlinear Eqs. (25) and (53) themselves (``Numerical(rtol=1e-10)``, the
-physics a measurement sees, not the closed-form approximation): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5 MPa),
-G' = 12 MPa (0.4 E', away from the fit's default guess E'/3), tan_G = 0.25 (G'' = 3 MPa), k_p = sqrt(2),
-k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3,
-speed 0.3-2.5 m/s at 15-75 degrees to the surface, spin -50..50 rad/s. Each observed value gets Gaussian
-noise of a relative level drawn per row in 1-5 %, recorded in the *_sigma columns.
+physics a measurement sees, not the closed-form approximation): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5
+MPa), G' = 12 MPa (0.4 E', away from the fit's default guess E'/3), tan_G = 0.25 (G'' = 3 MPa), k_p
+= sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3,
+speed 0.3-2.5 m/s at 15-75 degrees to the surface, spin -50..50 rad/s. Each observed value gets
+Gaussian noise of a relative level drawn per row in 1-5 %, recorded in the *_sigma columns.
 
-Run: python data/make_impacts.py  (writes data/impacts.csv and data/paper_example.csv; seed 20261214)
+Run: python data/make_impacts.py  (writes data/impacts.csv and data/paper_example.csv; seed
+    20261214)
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.
 METHOD = vi.Numerical(rtol=1e-10, atol=1e-12)
 HERE = os.path.dirname(os.path.abspath(__file__))
 
+
 def make(n=60, seed=20261214):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.010, n)
@@ -37,9 +39,21 @@ def make(n=60, seed=20261214):
     spin = rng.uniform(-50, 50, n)
     mass = 4 / 3 * math.pi * R**3 * rho
     r = vi.simulate(vi.Material(**TRUTH), vi.Scene(R, mass, V, Vy, spin), method=METHOD)
-    frame = pd.DataFrame({"radius_m": R, "density_kgm3": rho, "v_normal_mps": V, "v_tangential_mps": Vy, "spin_radps": spin})
-    for col, field in (("restitution", "restitution"), ("contact_time_s", "contact_time"),
-                       ("v_tangential_exit_mps", "v_tangential_exit"), ("spin_exit_radps", "spin_exit")):
+    frame = pd.DataFrame(
+        {
+            "radius_m": R,
+            "density_kgm3": rho,
+            "v_normal_mps": V,
+            "v_tangential_mps": Vy,
+            "spin_radps": spin,
+        }
+    )
+    for col, field in (
+        ("restitution", "restitution"),
+        ("contact_time_s", "contact_time"),
+        ("v_tangential_exit_mps", "v_tangential_exit"),
+        ("spin_exit_radps", "spin_exit"),
+    ):
         true = np.asarray(getattr(r, field))
         level = rng.uniform(0.01, 0.05, n)
         sigma = level * np.abs(true)
@@ -48,17 +62,30 @@ def make(n=60, seed=20261214):
     frame["restitution"] = frame["restitution"].clip(upper=1.0)
     return frame
 
+
 def paper_example_frame():
     from viscoimpact_jax._example import paper_example
 
     material, scene = paper_example()
     r = vi.simulate(material, scene, throw=False)  # x_m / R = 0.14: computed, flagged
-    return pd.DataFrame({"radius_m": [0.01], "density_kgm3": [7800.0], "v_normal_mps": [1.0], "v_tangential_mps": [1.0],
-                         "spin_radps": [0.0], "restitution": [float(r.restitution)], "contact_time_s": [float(r.contact_time)],
-                         "v_tangential_exit_mps": [float(r.v_tangential_exit)], "spin_exit_radps": [float(r.spin_exit)]})
+    return pd.DataFrame(
+        {
+            "radius_m": [0.01],
+            "density_kgm3": [7800.0],
+            "v_normal_mps": [1.0],
+            "v_tangential_mps": [1.0],
+            "spin_radps": [0.0],
+            "restitution": [float(r.restitution)],
+            "contact_time_s": [float(r.contact_time)],
+            "v_tangential_exit_mps": [float(r.v_tangential_exit)],
+            "spin_exit_radps": [float(r.spin_exit)],
+        }
+    )
+
 
 if __name__ == "__main__":
-
     make().to_csv(os.path.join(HERE, "impacts.csv"), index=False, float_format="%.10g")
-    paper_example_frame().to_csv(os.path.join(HERE, "paper_example.csv"), index=False, float_format="%.10g")
+    paper_example_frame().to_csv(
+        os.path.join(HERE, "paper_example.csv"), index=False, float_format="%.10g"
+    )
     print("wrote data/impacts.csv and data/paper_example.csv")

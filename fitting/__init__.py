@@ -10,10 +10,10 @@ from ._problem.errors import FitInputError as FitInputError
 from ._problem.priors import Constraints as Constraints
 from ._problem.priors import Prior as Prior
 from ._problem.transforms import PARAMETERS as PARAMETERS
-from ._rate.fit import RateFitResult as RateFitResult
 from ._rate.models import Comparison as Comparison
 from ._rate.models import compare_models as compare_models
 from ._rate.models import fit_rate_model as fit_rate_model
+from ._rate.result import RateFitResult as RateFitResult
 from ._rate.sweep import Sweep as Sweep
 from ._rate.sweep import SweepPoint as SweepPoint
 from ._rate.sweep import frequency_sweep as frequency_sweep

@@ -129,7 +129,7 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
     (``_lapack_ready``)."""
     script = (
         "import sys, jax, jax.numpy as jnp, numpy as np\n"
-        "from fitting import _serialized\n"
+        "from fitting._compile import stored as _serialized\n"
         "f = _serialized.serialised(jax.jit(lambda a: jnp.linalg.eigh(a)[0]), ())\n"
         "_serialized.enable(sys.argv[1])\n"
         "print(np.asarray(f(np.array([[2.0, 1.0], [1.0, 2.0]], np.float32))).tolist())\n"
@@ -161,10 +161,11 @@ def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(t
     damaged, then again; reference: numpy."""
     script = (
         "import sys, jax, jax.numpy as jnp, numpy as np\n"
-        "from fitting import _serialized\n"
+        "from fitting._compile import stored as _serialized\n"
+        "from fitting._compile.cache import CACHE\n"
         "jax.config.update('jax_compilation_cache_dir', sys.argv[1] + '/jax')\n"
         "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
-        "_serialized._SOURCE_DIGEST = sys.argv[2]  # the package's version\n"
+        "CACHE.digest = sys.argv[2]  # the package's version\n"
         "f = _serialized.serialised(jax.jit(lambda a: jnp.sin(a) / (a + 2.0)), ())\n"
         "_serialized.enable(sys.argv[1])\n"
         "print(np.asarray(f(np.linspace(0.0, 1.0, 5, dtype=np.float32))).tolist())\n"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 
 import jax
 import numpy as np
@@ -313,27 +314,22 @@ def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
     np.testing.assert_allclose(param.k_p_on_host(z, base), want, rtol=1e-14)
 
 
-def test_the_coulomb_check_compiled_ahead_is_the_one_the_result_runs():
-    """Within ``slip_check_ahead`` (the CLI) a fit compiles its Coulomb check on a background
-    thread, on placeholder moduli. That must be the program the result's ``slip_check`` then runs:
-    reading it lowers
-    nothing new, and its friction_required is the largest of the method's own ``simulate`` at the
-    fitted material. A placeholder of another structure or dtype would compile a second program
-    here."""
-    from fitting._report.result import _ahead, slip_check_ahead
-
+def test_the_coulomb_check_is_computed_on_first_use_from_the_method_s_own_simulate():
+    """``FitResult.slip_check`` runs nothing until it is read (no thread, no program compiled by the
+    fit for it): reading it lowers its program then, once, and its friction_required is the largest
+    of the method's own ``simulate`` at the fitted material (an independent compiled run)."""
     sc, obs = truth_observations(sc=scenes(9, seed=11))
-    with slip_check_ahead():
-        res = fitting.fit(
-            fitting.Impacts.from_arrays(*sc, **obs),
-            method=vi.ClosedForm(),
-            fix={"k_p": TRUTH["k_p"]},
-        )
-    assert not _ahead.on
-    _ahead.wait()
+    res = fitting.fit(
+        fitting.Impacts.from_arrays(*sc, **obs), method=vi.ClosedForm(), fix={"k_p": TRUTH["k_p"]}
+    )
+    assert not [t for t in threading.enumerate() if t.name.startswith("viscoimpact")]
+    assert "slip_check" not in vars(res)
     with jax_events(LOWERING) as lowered:
         check = res.slip_check
-    assert lowered == []
+    assert lowered
+    with jax_events(LOWERING) as again:
+        assert res.slip_check is check
+    assert again == []
     r = simulate_jit(res.material, vi.Scene(*sc), method=vi.ClosedForm(), throw=False)
     assert check["sliding_rows"] == 0
     assert check["friction_required"] == pytest.approx(

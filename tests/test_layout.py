@@ -196,7 +196,7 @@ def test_public_api_is_all_and_imports(package):
 def test_ruff_format_and_lint_are_clean():
     """ruff (configured in pyproject.toml: line length 100) formats and lints the packages, tests,
     benchmarks and scripts without a change or a finding."""
-    paths = ["viscoimpact_jax", "fitting", "tests", "benchmarks", "scripts"]
+    paths = ["viscoimpact_jax", "fitting", "tests", "benchmarks", "scripts", "data"]
     lint = subprocess.run(
         [sys.executable, "-m", "ruff", "check", *paths], cwd=ROOT, capture_output=True, text=True
     )

@@ -29,22 +29,20 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import hmac
 import os
-import pathlib
-import secrets
-import stat
 import warnings
 
 import jax
 import numpy as np
 from jax._src.lib import lapack
 from jax.experimental import serialize_executable
-from jaxlib import version as jaxlib_version
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._factored import SceneFactors
-from viscoimpact_jax._io import atomic_path
+
+from .cache import CACHE
+from .sealed import ProgramStoreWarning as ProgramStoreWarning
+from .sealed import _cache_key, _delete, _read_sealed, _store
 
 # the pytrees in the programs' arguments and results besides dicts and tuples
 # (fitting._solver.solvers: Solution)
@@ -75,104 +73,10 @@ _UNGUARANTEED_CALLS = tuple(
     jax.export.DisabledSafetyCheck.custom_call(f"lapack_{t}ormqr_ffi") for t in "sdcz"
 )
 
-_state = {"folder": None, "loaded": {}, "unwritable": set()}
-_SOURCE_DIGEST = None
-
 
 def enable(folder) -> None:
     """Store and load programs under ``folder``/programs (None: off)."""
-    _state["folder"] = None if folder is None else os.path.join(folder, "programs")
-    _state["loaded"] = {}
-    _state["key"] = None
-
-
-MAGIC = b"viscoimpact-sealed-1\n"
-
-
-def private_folder(folder) -> None:
-    """Create ``folder`` (and its parents) and make it 0700, whatever the umask."""
-    os.makedirs(folder, mode=0o700, exist_ok=True)
-    os.chmod(folder, 0o700)
-
-
-def _cache_key(folder) -> bytes | None:
-    """This cache's sealing key (``folder``/.key, 32 random bytes), created 0600 where missing; None
-    where it cannot be made or is not private to this user (then nothing is loaded or stored)."""
-    if _state.get("key") is not None:
-        return _state["key"]
-    path = os.path.join(folder, ".key")
-    try:
-        private_folder(folder)
-        try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "wb") as f:
-                f.write(secrets.token_bytes(32))
-        except FileExistsError:
-            pass
-        st = os.lstat(path)
-        if not stat.S_ISREG(st.st_mode) or st.st_mode & 0o077 or st.st_uid != os.getuid():
-            raise OSError(f"{path} is not a private file of this user")
-        _state["key"] = pathlib.Path(path).read_bytes()
-    except OSError as e:
-        _warn_once(
-            folder,
-            f"cannot store compiled programs in {folder}: no private key there ({e}); this run "
-            "neither loads nor stores them (VISCOIMPACT_CACHE_DIR picks another folder)",
-        )
-        return None
-    return _state["key"]
-
-
-def _seal(key: bytes, name: str, blob: bytes) -> bytes:
-    return MAGIC + hmac.new(key, name.encode() + b"\0" + blob, hashlib.sha256).digest() + blob
-
-
-def _unseal(key: bytes, name: str, data: bytes) -> bytes | None:
-    """The content of a sealed file, or None where its seal does not verify."""
-    if not data.startswith(MAGIC) or len(data) < len(MAGIC) + 32:
-        return None
-    mac, blob = data[len(MAGIC) : len(MAGIC) + 32], data[len(MAGIC) + 32 :]
-    good = hmac.new(key, name.encode() + b"\0" + blob, hashlib.sha256).digest()
-    return blob if hmac.compare_digest(mac, good) else None
-
-
-def _read_sealed(path) -> bytes | None:
-    """The verified content of the sealed file at ``path``; None where it is missing or does not
-    verify (then it is deleted, with a warning: it is built again)."""
-    key = _cache_key(os.path.dirname(path))
-    if key is None or not os.path.exists(path):
-        return None
-    try:
-        blob = _unseal(key, os.path.basename(path), pathlib.Path(path).read_bytes())
-    except OSError:
-        return None
-    if blob is None:
-        _delete(path, "does not verify: damaged, or not written by this installation")
-    return blob
-
-
-def _delete(path, why) -> None:
-    try:
-        os.unlink(path)
-    except OSError:
-        pass
-    warnings.warn(
-        f"a stored program {os.path.basename(path)} {why}; it was deleted and is built again",
-        ProgramStoreWarning,
-        stacklevel=4,
-    )
-
-
-def _source_digest() -> str:
-    global _SOURCE_DIGEST
-    if _SOURCE_DIGEST is None:
-        h = hashlib.sha256(f"{jax.__version__} {jaxlib_version.__version__}".encode())
-        here = pathlib.Path(__file__).resolve().parent
-        for pkg in (here, here.parent / "viscoimpact_jax"):
-            for f in sorted(pkg.glob("*.py")):
-                h.update(f.name.encode() + f.read_bytes())
-        _SOURCE_DIGEST = h.hexdigest()
-    return _SOURCE_DIGEST
+    CACHE.enable(folder)
 
 
 def _aval(x) -> str:
@@ -188,7 +92,7 @@ def _key(name, args, dynamic, static):
     leaves, tree = jax.tree_util.tree_flatten((args, dynamic))
     text = "|".join(
         [
-            _source_digest(),
+            CACHE.source_digest(),
             name,
             jax.default_backend(),
             str(jax.config.jax_enable_x64),
@@ -215,7 +119,7 @@ def serialised(jitted, static_argnames):
 
     @functools.wraps(jitted)
     def call(*args, **kwargs):
-        folder = _state["folder"]
+        folder = CACHE.folder
         static = {k: v for k, v in kwargs.items() if k in static_names}
         dynamic = {k: v for k, v in kwargs.items() if k not in static_names}
         if (
@@ -226,7 +130,7 @@ def serialised(jitted, static_argnames):
         ):
             return jitted(*args, **kwargs)
         key = _key(f"{jitted.__module__}.{jitted.__qualname__}", args, dynamic, static)
-        program = _state["loaded"].get(key) or _load_or_export(
+        program = CACHE.loaded.get(key) or _load_or_export(
             folder, key, jitted, args, static, dynamic
         )
         try:
@@ -242,7 +146,7 @@ def serialised(jitted, static_argnames):
 
 def _discard(folder, key, error) -> None:
     """Delete the stored files of program ``key`` after it failed, with a warning."""
-    _state["loaded"].pop(key, None)
+    CACHE.loaded.pop(key, None)
     for ext in (".jax", ".xla"):
         try:
             os.unlink(os.path.join(folder, key + ext))
@@ -271,13 +175,13 @@ def _load_or_export(folder, key, jitted, args, static, dynamic, stored=True):
     usable key."""
     path = os.path.join(folder, key)
     if _cache_key(folder) is None:
-        _state["loaded"][key] = functools.partial(jitted, **static)
-        return _state["loaded"][key]
+        CACHE.loaded[key] = functools.partial(jitted, **static)
+        return CACHE.loaded[key]
     executables = jax.default_backend() == "cpu"  # where loading them was tested (_load_executable)
     exported = _load_exported(path + ".jax") if stored else None
     compiled = _load_executable(path + ".xla", exported, args, dynamic) if executables else None
     if compiled is not None:
-        _state["loaded"][key] = compiled
+        CACHE.loaded[key] = compiled
         return compiled
     if exported is None:
         try:
@@ -286,17 +190,17 @@ def _load_or_export(folder, key, jitted, args, static, dynamic, stored=True):
             )
             blob = exported.serialize()
         except Exception:
-            _state["loaded"][key] = functools.partial(jitted, **static)
-            return _state["loaded"][key]
+            CACHE.loaded[key] = functools.partial(jitted, **static)
+            return CACHE.loaded[key]
         _store(path + ".jax", blob)
     program = jax.jit(
         _named_for_this_version(exported.call),
         compiler_options=getattr(jitted, "compiler_options", lambda: None)(),
     )
-    _state["loaded"][key] = (
+    CACHE.loaded[key] = (
         _compile_and_store(program, args, dynamic, path + ".xla") if executables else program
     )
-    return _state["loaded"][key]
+    return CACHE.loaded[key]
 
 
 def _named_for_this_version(call):
@@ -308,7 +212,7 @@ def _named_for_this_version(call):
     def stored(*args, **kwargs):
         return call(*args, **kwargs)
 
-    stored.__name__ = stored.__qualname__ = f"stored_{_source_digest()[:16]}"
+    stored.__name__ = stored.__qualname__ = f"stored_{CACHE.source_digest()[:16]}"
     return stored
 
 
@@ -390,34 +294,3 @@ def _compile_and_store(program, args, dynamic, path):
         return compiled  # a structure _load_executable would not rebuild: nothing stored
     _store(path, payload)
     return compiled
-
-
-class ProgramStoreWarning(UserWarning):
-    """The folder for stored programs cannot be written: the run goes on without storing them."""
-
-
-def _store(path, blob: bytes) -> None:
-    """Write ``blob`` sealed (``_seal``) to ``path`` atomically, 0600, creating its folder 0700. A
-    folder that cannot be written (a read-only or full disk, a path through a file) only costs the
-    next run its stored
-    programs: one warning per folder, and the run goes on."""
-    folder = os.path.dirname(path)
-    key = _cache_key(folder)
-    if key is None:
-        return
-    try:
-        private_folder(folder)
-        with atomic_path(path, mode=0o600) as tmp:
-            pathlib.Path(tmp).write_bytes(_seal(key, os.path.basename(path), blob))
-    except OSError as e:
-        _warn_once(
-            folder,
-            f"cannot store compiled programs in {folder} ({e}); this run goes on without storing "
-            "them (VISCOIMPACT_CACHE_DIR picks another folder)",
-        )
-
-
-def _warn_once(folder, text) -> None:
-    if folder not in _state["unwritable"]:
-        _state["unwritable"].add(folder)
-        warnings.warn(text, ProgramStoreWarning, stacklevel=3)

@@ -20,7 +20,7 @@ from .._rate.fit import constant_fix, fit_from_constant
 from .._solver.globalization import Globalization
 from .._solver.solvers import as_solver
 from .problem import _Problem
-from .report import _report, _slip_check_ahead
+from .report import _report
 from .run import _build_and_run, _hold_undetermined
 
 
@@ -124,7 +124,6 @@ def fit(
         seed=seed,
         progress=progress,
         globalize=globalize,
-        compiled=functools.partial(_slip_check_ahead, user_method),
     )
     problem, run = _build_and_run(build, method, optimizer, g, kw)
     held = {}

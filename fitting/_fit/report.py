@@ -12,13 +12,12 @@ import viscoimpact_jax as vi
 
 from .._compile.objective import _loss_jit
 from .._compile.optimum import _at_optimum
-from .._problem.loss import TANGENTIAL_OBSERVABLES
 from .._problem.priors import prior_arrays
 from .._problem.reach import row_issues as _row_issues
 from .._problem.transforms import PARAMETERS
 from .._report import goodness as _goodness
 from .._report.advice import Context
-from .._report.result import FitResult, _ahead
+from .._report.result import FitResult
 from .._solver.solvers import RESULTS
 from .._uncertainty import covariance as _covariance
 from .._uncertainty.determined import determined
@@ -236,18 +235,6 @@ def _material(problem, at) -> vi.Material:
         np.asarray(k_h, dtype),
         None if mu == math.inf else mu,
     )
-
-
-def _slip_check_ahead(user_method, problem) -> None:
-    """Start compiling the Coulomb check where the result will have one (``_SlipCheckAhead``; off
-    unless the caller turned it on): the scenes, dtype and structure of the no-slip material it will
-    be called with."""
-    no_slip = (
-        "log_friction" not in problem.param.free
-        and problem.param.fixed_dict.get("friction", math.inf) == math.inf
-    )
-    if no_slip and any(o in TANGENTIAL_OBSERVABLES for o in problem.observables):
-        _ahead.start(_fitted_scenes(problem), problem.data["obs"].dtype, user_method)
 
 
 def _all_rows(values, kept, n_rows) -> np.ndarray:

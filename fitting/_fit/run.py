@@ -146,25 +146,12 @@ def _starts(z0, free, n_starts, seed) -> np.ndarray:
 
 
 def _run(
-    problem,
-    method,
-    optimizer,
-    g,
-    *,
-    max_steps,
-    tol,
-    n_starts,
-    seed,
-    progress,
-    globalize,
-    compiled=None,
+    problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize
 ) -> dict | None:
     """Globalise (optionally), rank the candidates and fit locally: the host copy of
     ``_local_fit``'s output, plus "implausible" (a lower-loss candidate with an implausible k_p was
     passed over: its loss and k_p). None where the problem's structural check was left to the
-    ranking and a slot moves no residual there. ``compiled(problem)``: called once, after the
-    structural check's evaluation where the ranking does that check (its program then compiled),
-    else before the ranking or the local fits."""
+    ranking and a slot moves no residual there."""
     pr = problem
     z0s = _starts(pr.z0, pr.param.free, n_starts, seed)
     data_x, impacts_x = pr.data, pr.impacts
@@ -194,9 +181,7 @@ def _run(
         progress=progress,
     )
     n_s = cands.shape[0]
-    compiled = compiled or (lambda _: None)
     if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
-        compiled(pr)
         out = _starts_over_devices(local, cands[:, 0], np.zeros(n_s, dtype=bool))
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
@@ -213,7 +198,6 @@ def _run(
             )
             if not _every_slot_moves(first):
                 return None
-        compiled(pr)
         z, loss, runaway, pick, implausible, last = rank_candidates(
             cands, pr, data_x, tol_arr, method, optimizer, steps, max_steps, g, first
         )

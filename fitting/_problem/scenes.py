@@ -10,8 +10,8 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
-from .._rate.fit import model_from_json
 from .._rate.params import MODELS
+from .._rate.result import model_from_json
 from .arguments import UsageError, parse_assignments
 from .csv import DataError, Rows
 from .data import check_header, scene_columns

@@ -14,15 +14,10 @@ import viscoimpact_jax as vi
 
 from .._fit import _constraints, fit
 from .._problem.priors import MAX_DEFORMATION
-from .fit import (
-    RateFitResult,
-    constant_fix,
-    effective_parameters,
-    fit_from_constant,
-    impact_frequencies,
-    information_criteria,
-)
+from .fit import constant_fix, fit_from_constant, impact_frequencies
 from .params import MODELS
+from .report import effective_parameters, information_criteria
+from .result import RateFitResult
 
 
 def fit_rate_model(

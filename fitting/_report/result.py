@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import functools
 import math
-import threading
 
 import jax
 import numpy as np
@@ -255,7 +253,6 @@ class FitResult:
             o in ("v_tangential_exit", "spin_exit") for o in self.observables
         ):
             return None
-        _ahead.wait()
         valid, status, required, sliding = jax.device_get(
             _slip_arrays(self.material, self.scenes, method=self.method.for_one_run())
         )
@@ -379,54 +376,3 @@ def _slip_arrays(material, scenes, method):
 
 
 _slip_arrays = serialised(_slip_arrays, ("method",))
-
-
-class _SlipCheckAhead:
-    """The Coulomb check compiled ahead, on a background thread, for a caller that reads it after
-    every fit (the CLI prints it): a fit's host loop and its tracing keep one of the cores busy, and
-    the check's program depends only on the shapes of the fitted rows, so it can be compiled while
-    the fit runs (docs/architecture.md, "Measured design choices"). Off by default: a library user
-    may never read the check."""
-
-    def __init__(self):
-        self.on, self.threads = False, []
-
-    def start(self, scenes, dtype, method) -> None:
-        """Compile (and run once, on placeholder moduli) ``_slip_arrays`` for these scenes, the
-        no-slip material of ``dtype`` and ``method.for_one_run()``; a no-op unless turned on."""
-        if not self.on:
-            return
-        material = vi.Material(
-            *(np.asarray(v, dtype) for v in (1e7, 1e6, 3e6, 3e5, 1.0, 1.0)), None
-        )
-
-        def run():
-            try:
-                jax.block_until_ready(_slip_arrays(material, scenes, method=method.for_one_run()))
-            except Exception:  # the check itself, called later, raises it where it belongs
-                pass
-
-        thread = threading.Thread(target=run, name="viscoimpact-slip-check", daemon=True)
-        thread.start()
-        self.threads.append(thread)
-
-    def wait(self) -> None:
-        while self.threads:
-            self.threads.pop().join()
-
-
-_ahead = _SlipCheckAhead()
-
-
-@contextlib.contextmanager
-def slip_check_ahead():
-    """Within the block, every fit compiles its Coulomb check (``FitResult.slip_check``) on a
-    background thread while it runs (``_SlipCheckAhead``). Leaving the block waits for those
-    threads, so that none is still compiling when the process exits (a fit that raised, for
-    instance)."""
-    _ahead.on = True
-    try:
-        yield
-    finally:
-        _ahead.on = False
-        _ahead.wait()

@@ -22,6 +22,7 @@ import jax
 import viscoimpact_jax as vi
 from viscoimpact_jax import _example, _io
 
+from .._compile import sealed as _sealed
 from .._compile import stored as _serialized
 from .._problem.data import DataError
 from .._problem.errors import FitInputError
@@ -69,7 +70,7 @@ def _enable_compilation_cache() -> None:
     if path is not None:
         try:
             # 0700: JAX's cache files beside the programs are the user's alone
-            _serialized.private_folder(path)
+            _sealed.private_folder(path)
         except OSError:
             pass  # JAX's cache warns for itself; the programs' store says why below
     # the fit's programs, stored traced and lowered next to the cache (None: off)

@@ -92,15 +92,12 @@ def _at_impact_frequency(model, scene):
     return model.at(vi.impact_frequency(model, scene))
 
 
-_per_scene_jit = None
+_per_scene_jit = jax.jit(_at_impact_frequency)
 
 
 def _per_scene_material(model, scene):
     """The constant ``Material`` of each scene: ``model`` at that scene's impact frequency omega*
     (Eq. 78), one compiled program for every chunk of the same length."""
-    global _per_scene_jit
-    if _per_scene_jit is None:
-        _per_scene_jit = jax.jit(_at_impact_frequency)
     return _per_scene_jit(model, scene)
 
 

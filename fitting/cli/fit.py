@@ -13,7 +13,7 @@ from .. import LBFGS, LevenbergMarquardt, Optimistix, bootstrap, fit, load_impac
 from .._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
 from .._problem.transforms import Parameterisation
 from .._report import text as _report
-from .._report.result import FitStatus, slip_check_ahead
+from .._report.result import FitStatus
 from .._solver.solvers import _optimistix
 from .._uncertainty.posterior import PosteriorWarning, corner_plot, sample_posterior
 from .common import (
@@ -64,7 +64,7 @@ def cmd_fit(args) -> int:
         f"{', '.join(impacts.observables)})",
         file=sys.stderr,
     )
-    with warnings.catch_warnings(), slip_check_ahead():  # the report prints the Coulomb check
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", ClosedFormBiasWarning)  # printed above as one line
         result = fit(
             impacts,
