@@ -150,7 +150,7 @@ def test_bootstrap_coverage_over_noise_draws():
 
 def test_at_the_stiff_edge_the_determined_combinations_are_calibrated():
     """At the k_p-G' edge (E' = 10 GPa: the contact stays near x_m / R = 1 %, k_p trades against G'
-    through P_x, Eq. 46) the data determine E' k_p and tan_E, and neither E' nor k_p: over 50 noise
+    through P_x, Eq. 46) the data determine E' k_p and tan_E, and neither E' nor k_p: over 100 noise
     draws the 68 % intervals of those two combinations hold the truth in 58-78 % of the (draw,
     combination) pairs, from the cases bootstrap (percentiles of the combination over the refits)
     and from Gauss-Newton (``FitResult.combination``). The per-parameter coverage is reported, not
@@ -163,7 +163,7 @@ def test_at_the_stiff_edge_the_determined_combinations_are_calibrated():
     forms = ({"E_storage": 1.0, "k_p": 1.0}, {"E_loss": 1.0, "E_storage": -1.0})
     truth = {k: float(getattr(edge, k)) for k in fitting.PARAMETERS if k != "friction"}
     boot, gn, per_parameter, undetermined = [], [], [], []
-    for d in range(50):
+    for d in range(100):
         imp, res, b = _draw_fit_and_bootstrap(sc, obs, 1000 + d, boot_seed=d)
         for form in forms:
             t = np.prod([truth[k] ** e for k, e in form.items()])
