@@ -26,7 +26,7 @@ import viscoimpact_jax as vi  # noqa: E402
 from fitting._compile.objective import _residuals_at
 from fitting._problem.loss import pack_data
 from fitting._problem.transforms import Parameterisation
-from fitting._solver import levenberg_marquardt as _lm
+from fitting._solver.base import Objective
 
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.sqrt(2.0))
 START = dict(E_storage=20e6, E_loss=2e6, G_storage=7e6, G_loss=1e6, k_p=1.2)
@@ -96,8 +96,9 @@ def main(argv=None):
                 return jnp.concatenate(_residuals_at(z, base, data, OBSERVABLES, method, param))
 
             def ours(z):
-                out = _lm.solve(rfun, z, 4 * n, 1e-10, 500, fitting.LevenbergMarquardt())
-                return out[0], out[3]
+                objective = Objective(rfun, None, 4 * n)
+                out = fitting.LevenbergMarquardt().minimise(objective, z, 1e-10, 500)
+                return out.z, out.steps
 
             def theirs(z):
                 sol = optx.least_squares(

@@ -25,6 +25,7 @@ from ._report.result import RowIssue as RowIssue
 from ._solver.globalization import Globalization as Globalization
 from ._solver.solvers import LBFGS as LBFGS
 from ._solver.solvers import RESULTS as RESULTS
+from ._solver.solvers import AbstractSolver as AbstractSolver
 from ._solver.solvers import LevenbergMarquardt as LevenbergMarquardt
 from ._solver.solvers import Optax as Optax
 from ._solver.solvers import Optimistix as Optimistix
@@ -35,6 +36,7 @@ from ._uncertainty.posterior import PosteriorWarning as PosteriorWarning
 from ._uncertainty.posterior import sample_posterior as sample_posterior
 
 __all__ = [
+    "AbstractSolver",
     "ClosedFormBiasWarning",
     "Comparison",
     "Constraints",

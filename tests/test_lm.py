@@ -9,9 +9,10 @@ import pytest
 from scipy.optimize import least_squares
 
 import fitting
-from fitting._solver import levenberg_marquardt as _lm
+from fitting._solver import trust_region as _tr
+from fitting._solver.base import Objective
 
-_step = jax.jit(_lm.trust_region_step)
+_step = jax.jit(_tr.trust_region_step)
 
 
 def _random_problem(seed, k=5, rank=None):
@@ -70,7 +71,7 @@ def test_normal_equations_against_an_explicit_jacobian():
         return (z[0] * jnp.exp(-z[1] * t) - y, 0.1 * (z[2] * t**2 - y))
 
     z = jnp.asarray([1.3, 0.7, -0.4])
-    _, H, g, cost = jax.jit(lambda zz: _lm.normal_equations(residuals, zz))(z)
+    _, H, g, cost = jax.jit(lambda zz: _tr.normal_equations(residuals, zz))(z)
     zz = np.asarray(z)
     J = np.concatenate(
         [
@@ -98,19 +99,18 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
 
     z0 = np.array([1.0, 1.5, 0.0])
     ref = least_squares(res_np, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    solve = jax.jit(
-        lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, fitting.LevenbergMarquardt())
-    )
-    z, loss, gnorm, steps, _, converged, _ = solve(jnp.asarray(z0))
-    assert bool(converged) and int(steps) < 30
+    objective = Objective(res_jax, None, t.size)
+    solve = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise(objective, z, 1e-12, 100))
+    z, loss, gnorm, steps, _, result, _ = solve(jnp.asarray(z0))
+    assert fitting.RESULTS.converged(int(result)) and int(steps) < 30
     np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
     assert float(loss) * t.size == pytest.approx(ref.cost, rel=1e-10)
 
 
 def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
-    """``solve_on_host`` (the iterations in numpy around a compiled evaluation, over all starts at
-    once) and ``solve`` (a compiled while_loop, vmapped over the starts) from 4 starts of the
-    textbook problem above: the same optimum as scipy's least_squares and the same steps, the
+    """``minimise_starts_on_host`` (the iterations in numpy around a compiled evaluation, over all
+    starts at once) and ``minimise`` (a compiled while_loop, vmapped over the starts) from 4 starts
+    of the textbook problem above: the same optimum as scipy's least_squares and the same steps, the
     history included. A start that has stopped keeps its state while the others go on (the starts
     need 2 to 16 steps)."""
     rng = np.random.default_rng(0)
@@ -122,11 +122,14 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
 
     Z0 = np.array([[1.0, 1.5, 0.0], [3.0, 0.4, 0.5], [10.0, 0.05, -2.0], [0.5, 3.0, 1.0]])
     config = fitting.LevenbergMarquardt()
-    compiled = jax.jit(jax.vmap(lambda z: _lm.solve(res_jax, z, t.size, 1e-12, 100, config)))(
+    objective = Objective(res_jax, None, t.size)
+    compiled = jax.jit(jax.vmap(lambda z: config.minimise(objective, z, 1e-12, 100)))(
         jnp.asarray(Z0)
     )
-    evaluate = jax.jit(jax.vmap(lambda z: _lm.evaluate(res_jax, z, False)))
-    host = _lm.solve_on_host(lambda Z: jax.device_get(evaluate(Z)), Z0, t.size, 1e-12, 100, config)
+    evaluate = jax.jit(jax.vmap(lambda z: _tr.evaluate(res_jax, z, False)))
+    host = config.minimise_starts_on_host(
+        lambda Z: jax.device_get(evaluate(Z)), Z0, t.size, 1e-12, 100
+    )
     ref = least_squares(
         lambda z: z[0] * np.exp(-z[1] * t) + z[2] - y,
         Z0[0],
@@ -135,8 +138,8 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
         ftol=1e-15,
         gtol=1e-15,
     )
-    z, loss, _, steps, hist, converged, _ = (np.asarray(a) for a in host)
-    assert converged.all() and len(set(steps.tolist())) > 1
+    z, loss, _, steps, hist, result = (np.asarray(a) for a in host[:6])
+    assert fitting.RESULTS.converged(result).all() and len(set(steps.tolist())) > 1
     np.testing.assert_allclose(z, np.broadcast_to(ref.x, z.shape), rtol=1e-8)
     np.testing.assert_array_equal(steps, np.asarray(compiled[3]))
     np.testing.assert_allclose(z, np.asarray(compiled[0]), rtol=1e-12)
@@ -211,18 +214,18 @@ def test_solvers_share_one_interface_and_their_results():
         # the traced limit below covers it (one compile fewer)
         if not isinstance(solver, fitting.Optimistix):
             short = solver.minimise_starts(obj, Z0, 1e-14, 2)
-            assert np.all(np.asarray(short.result) == R.max_steps_reached)
+            assert np.all(np.asarray(short.result) == R.MAX_STEPS_REACHED)
         # a traced step limit below the static max_steps stops the solve there (the globalisation's
         # ranking)
         capped = jax.jit(
             lambda z, cap: solver.minimise_starts(obj._replace(step_limit=cap), z, 1e-14, steps)
         )(Z0, jnp.asarray(3, jnp.int32))
         np.testing.assert_array_equal(np.asarray(capped.steps), 3)
-        assert np.all(np.asarray(capped.result) == R.max_steps_reached)
+        assert np.all(np.asarray(capped.result) == R.MAX_STEPS_REACHED)
     bad = fitting.LevenbergMarquardt().minimise_starts(
         Objective(lambda z: (z * jnp.inf,), loss, 2), Z0, 1e-10, 5
     )
-    assert np.all(np.asarray(bad.result) == R.nonfinite)
+    assert np.all(np.asarray(bad.result) == R.NONFINITE)
 
 
 def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
@@ -230,7 +233,7 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
     adaptive integrator's error): at the least-squares optimum no trial step lowers the cost, the
     trust radius collapses with |grad| > tol and a Gauss-Newton step above xtol, and the model
     predicts a decrease far below ftol times the cost. The
-    fit is converged there (RESULTS.decrease_below_ftol) at numpy's lstsq solution; without the
+    fit is converged there (RESULTS.DECREASE_BELOW_FTOL) at numpy's lstsq solution; without the
     noise the gradient test ends it."""
     from fitting._solver.solvers import Objective
 
@@ -246,7 +249,7 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
         return (smooth + noise * jax.lax.stop_gradient(jnp.sin(1e8 * (smooth + jnp.arange(50.0)))),)
 
     R = fitting.RESULTS
-    for noise, code in ((1e-6, R.decrease_below_ftol), (0.0, R.successful)):
+    for noise, code in ((1e-6, R.DECREASE_BELOW_FTOL), (0.0, R.SUCCESSFUL)):
         obj = Objective(lambda z: residuals(z, noise), None, 50)
         sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(
             jnp.zeros((1, 3))
@@ -257,7 +260,7 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
 
 def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
     """A float32 least-squares loss (column scales 1, 0.1, 0.01) at its optimum: |grad| cannot reach
-    tol, and every line search fails. LBFGS stops there (RESULTS.stalled, not converged) at numpy's
+    tol, and every line search fails. LBFGS stops there (RESULTS.STALLED, not converged) at numpy's
     float64 lstsq solution to float32 accuracy, well before max_steps. The loss is counted on the
     host: a start that has stopped must not keep the batch's line searches at their 20 trials (21578
     evaluations for these two starts over 300 steps without the stop). In float64 the same problem
@@ -273,7 +276,7 @@ def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
         calls[0] += 1
 
     R = fitting.RESULTS
-    for dtype, code in ((np.float32, R.stalled), (np.float64, R.successful)):
+    for dtype, code in ((np.float32, R.STALLED), (np.float64, R.SUCCESSFUL)):
         Ad, bd = jnp.asarray(A, dtype), jnp.asarray(b, dtype)
 
         def loss(z):
@@ -302,22 +305,22 @@ def test_a_stalled_fit_is_reported_as_not_converged_with_what_to_do():
     cases = (
         (
             np.float32,
-            R.stalled,
+            R.STALLED,
             7,
             S.STALLED,
             "the line search failed",
             "float32: use float64 data or",
         ),
-        (np.float64, R.stalled, 7, S.STALLED, "the line search failed", "use the default"),
+        (np.float64, R.STALLED, 7, S.STALLED, "the line search failed", "use the default"),
         (
             np.float32,
-            R.max_steps_reached,
+            R.MAX_STEPS_REACHED,
             3,
             S.STALLED,
             "no trial step lowered the cost after 3 of",
             "use float64",
         ),
-        (np.float64, R.max_steps_reached, 500, S.MAX_STEPS, "|grad|", "(max_steps = 500)"),
+        (np.float64, R.MAX_STEPS_REACHED, 500, S.MAX_STEPS, "|grad|", "(max_steps = 500)"),
     )
     for dtype, code, steps, status_expected, words, hint in cases:
         run = {
@@ -354,13 +357,10 @@ def test_in_float32_the_ftol_test_asks_for_no_less_than_the_costs_rounding():
     sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(
         jnp.zeros((1, 3), jnp.float32)
     )
-    assert int(sol.result[0]) == fitting.RESULTS.decrease_below_ftol, (
+    assert int(sol.result[0]) == fitting.RESULTS.DECREASE_BELOW_FTOL, (
         int(sol.result[0]),
         int(sol.steps[0]),
     )
     assert int(sol.steps[0]) < 200
     np.testing.assert_allclose(np.asarray(sol.z[0], np.float64), z_ls, rtol=0, atol=5e-5)
-    assert (
-        fitting._solver.levenberg_marquardt.ftol_of(fitting.LevenbergMarquardt(), np.float64)
-        == 1e-12
-    )
+    assert _tr.ftol_of(fitting.LevenbergMarquardt(), np.float64) == 1e-12

@@ -8,69 +8,59 @@ import enum
 import jax
 
 
-class Status(enum.IntEnum):
+class StatusEnum(enum.IntEnum):
+    """An int code with a message, the one style of the status enums of both packages: members
+    are written ``NAME = code, "message"``; ``int(member)`` is the code a jitted function returns
+    in an int array, ``member.message`` says it in words."""
+
+    def __new__(cls, code: int, message: str):
+        member = int.__new__(cls, code)
+        member._value_ = code
+        member.message = message
+        return member
+
+
+class Status(StatusEnum):
     """Why an entry of a result is (in)valid. Stored as an int array in ``Rebound.status``."""
 
-    SUCCESSFUL = 0
-    NONFINITE_INPUT = 1  # an input is NaN or inf (friction may be +inf: no slip)
-    NONPOSITIVE_INPUT = 2  # E', G', k_p, m, R or V0x <= 0, or E'', G'', k_h, friction < 0
-    TAN_E_OUT_OF_DOMAIN = 3  # E''/E' >= 1/3, Eq. (79)
-    TAN_G_OUT_OF_DOMAIN = 4  # G''/G' >= 1, Eq. (83)
-    DEFORMATION_TOO_LARGE = 5  # q_xm <= 0, i.e. x_m >= 1.4 R (Eq. 57)
-    RESONANCE = 6  # omega_0s == omega_x with G'' = 0: Eqs. (66), (67) divide by zero
-    MAX_STEPS_REACHED = 7  # numerical method: the integrator ran out of steps
-    NO_SEPARATION = 8  # numerical method: contact did not end within the integration window
+    SUCCESSFUL = 0, "successful"
+    NONFINITE_INPUT = 1, "an input is NaN or infinite (friction may be +inf)"
+    NONPOSITIVE_INPUT = (
+        2,
+        "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h, friction >= 0",
+    )
+    TAN_E_OUT_OF_DOMAIN = 3, "tan_E = E''/E' must be < 1/3 (Eq. 79)"
+    TAN_G_OUT_OF_DOMAIN = 4, "tan_G = G''/G' must be < 1 (Eq. 83)"
+    DEFORMATION_TOO_LARGE = 5, "q_xm = P_xm (1 - 5 x_m / (7 R)) must be > 0, i.e. x_m < 1.4 R"
+    RESONANCE = 6, "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is singular"
+    MAX_STEPS_REACHED = 7, "the numerical integration reached max_steps"
+    NO_SEPARATION = 8, "the numerical integration found no end of contact"
     INACCURATE = (
-        9  # similarity method: the fixed-step error estimate of Eq. (53) exceeds its tolerance
+        9,
+        "the error estimate of the fixed-step tangential integration exceeds Similarity's "
+        "tolerance: raise Similarity(steps=...) or use Numerical()",
     )
-    # a no-slip method with friction < friction_required: the contact slides, use Numerical()
-    SLIDING = 10
+    SLIDING = (
+        10,
+        "friction is below friction_required: the contact slides, which this no-slip method does "
+        "not model; use Numerical(), which integrates the stick-slip motion",
+    )
+    # set by a fit (its max_deformation), never by simulate
     LARGE_DEFORMATION = (
-        11  # x_m / R above a fit's max_deformation (set by the fit, never by simulate)
+        11,
+        "max_compression / radius exceeds the fit's max_deformation (0.1 by default: the paper's "
+        "small-deformation premise)",
     )
+    # the ranges: viscoimpact_jax._domain.RANGES
     OUT_OF_RANGE = (
-        12  # an input beyond the range in which the arithmetic stays finite (_domain.RANGES)
+        12,
+        "an input lies beyond the range in which the arithmetic stays finite: positive fields "
+        "within 1e-150-1e150 (float64) or 1e-30-1e30 (float32)",
     )
     NONFINITE_RESULT = (
-        13  # the arithmetic overflowed or underflowed to a NaN or inf: flagged, filled with 0
+        13,
+        "the arithmetic of this entry overflowed to NaN or inf; its outputs are 0, flagged",
     )
-
-    @property
-    def message(self) -> str:
-        return _MESSAGES[self]
-
-
-_MESSAGES = {
-    Status.SUCCESSFUL: "successful",
-    Status.NONFINITE_INPUT: "an input is NaN or infinite (friction may be +inf)",
-    Status.NONPOSITIVE_INPUT: "E', G', k_p, mass, radius and v_normal must be > 0; E'', G'', k_h, "
-    "friction >= 0",
-    Status.TAN_E_OUT_OF_DOMAIN: "tan_E = E''/E' must be < 1/3 (Eq. 79)",
-    Status.TAN_G_OUT_OF_DOMAIN: "tan_G = G''/G' must be < 1 (Eq. 83)",
-    Status.DEFORMATION_TOO_LARGE: "q_xm = P_xm (1 - 5 x_m / (7 R)) must be > 0, i.e. x_m < 1.4 R",
-    Status.RESONANCE: "omega_0s equals omega_x with G'' = 0: the closed form (66), (67) is "
-    "singular",
-    Status.MAX_STEPS_REACHED: "the numerical integration reached max_steps",
-    Status.NO_SEPARATION: "the numerical integration found no end of contact",
-    Status.INACCURATE: (
-        "the error estimate of the fixed-step tangential integration exceeds Similarity's "
-        "tolerance: raise Similarity(steps=...) or use Numerical()"
-    ),
-    Status.SLIDING: (
-        "friction is below friction_required: the contact slides, which this no-slip method does "
-        "not model; use Numerical(), which integrates the stick-slip motion"
-    ),
-    Status.LARGE_DEFORMATION: (
-        "max_compression / radius exceeds the fit's max_deformation (0.1 by default: the "
-        "paper's small-deformation premise)"
-    ),
-    Status.OUT_OF_RANGE: (
-        "an input lies beyond the range in which the arithmetic stays finite: positive fields "
-        "within 1e-150-1e150 (float64) or 1e-30-1e30 (float32)"
-    ),
-    Status.NONFINITE_RESULT: "the arithmetic of this entry overflowed to NaN or inf; its outputs "
-    "are 0, flagged",
-}
 
 
 # statuses set by a solver, not by the validity domain

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from viscoimpact_jax._numerics import reverse_via_forward
 
-from .._solver.levenberg_marquardt import sum_of_squares
+from .._solver.trust_region import sum_of_squares
 from .optimum import _residuals_and_report
 
 

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from .._problem.loss import hertz_excess, prior_residuals, statuses, weighted
 from .._problem.transforms import PARAMETERS
-from .._solver.levenberg_marquardt import value_and_tangents
+from .._solver.trust_region import value_and_tangents
 from .quick import quick_compile_jit
 from .stored import serialised
 

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._solver.levenberg_marquardt import evaluate
 from .._solver.solvers import RESULTS, LevenbergMarquardt, Objective, Solution
+from .._solver.trust_region import evaluate
 from .objective import _loss_fn, _loss_jit, _residuals_at
 from .optimum import _at_optimum, _report_arrays, _report_zeros, _residuals_and_report
 from .quick import quick_compile_jit
@@ -145,7 +145,7 @@ def solve_starts(
     (``fitting._compile.quick``); None: where the method is expensive to compile. with_evaluation:
     return (Solution, the evaluation at its z), the latter None where the solve was compiled
     whole."""
-    if not (isinstance(optimizer, LevenbergMarquardt) and isinstance(Z0, np.ndarray)):
+    if not (optimizer.host_loop and isinstance(Z0, np.ndarray)):
         quick = method.expensive_to_compile if quick_compile is None else quick_compile
         solve = _solve_quick_compile if quick else _solve
         solution = solve(

@@ -18,7 +18,6 @@ from .._problem.loss import pack_data
 from .._problem.priors import prior_arrays
 from .._problem.transforms import PARAMETERS
 from .._solver.globalization import candidates, rank_candidates
-from .._solver.solvers import LevenbergMarquardt
 from .problem import _every_slot_moves
 from .report import _cell_weights, _optimum
 from .status import AT_BOUND_RTOL
@@ -126,7 +125,7 @@ def _build_and_run(build, method, optimizer, g, kw) -> tuple:
     start) shows which slots the data depend on, and the structural check compiles no program of its
     own; only where a slot moves no residual there is the problem built again with the check, and
     fitted again."""
-    in_ranking = kw["globalize"] and isinstance(optimizer, LevenbergMarquardt)
+    in_ranking = kw["globalize"] and optimizer.host_loop
     problem = build(check_dependence=not in_ranking)
     run = _run(problem, method, optimizer, g, **kw)
     if run is None:

@@ -29,30 +29,30 @@ def _status_text(
     if not finite:
         return FitStatus.NONFINITE_LOSS, "the loss is not finite at any start"
     code = RESULTS(int(run["result"][best]))
-    if code == RESULTS.successful:
+    if code == RESULTS.SUCCESSFUL:
         return (
             FitStatus.GRADIENT_BELOW_TOL,
             f"converged: |grad| = {gnorm:.2e} < tol = {tol:g} after {steps} steps",
         )
-    if code == RESULTS.step_below_xtol:
+    if code == RESULTS.STEP_BELOW_XTOL:
         return FitStatus.STEP_BELOW_XTOL, (
             f"converged: the Gauss-Newton step is below xtol (|grad| = {gnorm:.2e}, "
             f"at the rounding floor of this problem) after {steps} steps"
         )
-    if code == RESULTS.decrease_below_ftol:
+    if code == RESULTS.DECREASE_BELOW_FTOL:
         return FitStatus.DECREASE_BELOW_FTOL, (
             "converged: no trial step lowered the cost and the Gauss-Newton model predicts less "
             "than ftol of it "
             f"(|grad| = {gnorm:.2e}, at the noise floor of the method) after {steps} steps"
         )
-    if at_noise_floor and (code == RESULTS.stalled or steps < max_steps):
+    if at_noise_floor and (code == RESULTS.STALLED or steps < max_steps):
         return FitStatus.DECREASE_BELOW_FTOL, (
             "converged: no trial step lowered the cost, and the Gauss-Newton model predicts a "
             "decrease within the "
             f"method's own noise (|grad| = {gnorm:.2e}) after {steps} steps"
         )
     float32 = np.asarray(run["loss"]).dtype == np.float32
-    if code == RESULTS.stalled:
+    if code == RESULTS.STALLED:
         return FitStatus.STALLED, (
             f"not converged: the line search failed with a step below xtol after {steps} steps, at "
             "|grad| = "

@@ -16,8 +16,8 @@ import numpy as np
 
 from .._compile.programs import solve_on_host
 from .._problem.errors import FitInputError
-from .._solver.levenberg_marquardt import evaluate
 from .._solver.solvers import RESULTS, LevenbergMarquardt
+from .._solver.trust_region import evaluate
 from .._uncertainty.bootstrap import Intervals, summarise
 from .fit import _residuals_and_report
 

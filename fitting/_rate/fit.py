@@ -24,8 +24,8 @@ from .._compile.programs import solve_on_host
 from .._compile.stored import serialised
 from .._problem.loss import TANGENTIAL_OBSERVABLES, host_data, simulated, weighted
 from .._problem.priors import Constraints
-from .._solver.levenberg_marquardt import evaluate
 from .._solver.solvers import RESULTS, LevenbergMarquardt
+from .._solver.trust_region import evaluate
 from .params import RateParameterisation
 from .report import _report
 from .result import RateFitResult
@@ -242,9 +242,9 @@ def fit_from_constant(
         sol.z[best], jax.tree_util.tree_map(lambda a: a[best], sol.at_end), data, programs
     )
     code = RESULTS(int(sol.result[best]))
-    if code == RESULTS.max_steps_reached and int(sol.steps[best]) < max_steps:
+    if code == RESULTS.MAX_STEPS_REACHED and int(sol.steps[best]) < max_steps:
         # stopped early: no trial step lowered the cost (``fitting._fit._status_text``)
-        code = RESULTS.stalled
+        code = RESULTS.STALLED
     res = _report(
         impacts,
         param,

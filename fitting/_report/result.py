@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import enum
 import functools
 import math
 
@@ -11,6 +10,7 @@ import jax
 import numpy as np
 
 import viscoimpact_jax as vi
+from viscoimpact_jax._result import StatusEnum
 
 from .._compile.quick import quick_compile_jit
 from .._compile.stored import serialised
@@ -58,28 +58,33 @@ def describe(obj) -> dict:
     }
 
 
-class FitStatus(enum.Enum):
+class FitStatus(StatusEnum):
     """How a fit ended (``FitResult.result``; ``FitResult.status`` is the same in words, with the
     numbers)."""
 
-    GRADIENT_BELOW_TOL = "converged: |grad| of the mean loss below tol"
+    GRADIENT_BELOW_TOL = 0, "converged: |grad| of the mean loss below tol"
     STEP_BELOW_XTOL = (
-        "converged: the Gauss-Newton step below xtol (the rounding floor of the problem)"
+        1,
+        "converged: the Gauss-Newton step below xtol (the rounding floor of the problem)",
     )
     DECREASE_BELOW_FTOL = (
-        "converged: the Gauss-Newton model predicts a decrease below ftol (the model's noise floor)"
+        2,
+        "converged: the Gauss-Newton model predicts a decrease below ftol (the model's noise "
+        "floor)",
     )
-    MAX_STEPS = "not converged: max_steps reached"
+    MAX_STEPS = 3, "not converged: max_steps reached"
     STALLED = (
-        "not converged: the solver stopped before max_steps, as no step lowered the loss, "
-        "without passing a test"
+        4,
+        "not converged: the solver stopped before max_steps, as no step lowered the loss, without "
+        "passing a test",
     )
-    RAN_OFF = "not converged: every candidate ran off along an undetermined direction"
+    RAN_OFF = 5, "not converged: every candidate ran off along an undetermined direction"
     INVALID_ROWS = (
-        "not a fit: rows are invalid (outside the domain, a solver status, too deep) at "
-        "the end point"
+        6,
+        "not a fit: rows are invalid (outside the domain, a solver status, too deep) at the end "
+        "point",
     )
-    NONFINITE_LOSS = "not converged: the loss is not finite at any start"
+    NONFINITE_LOSS = 7, "not converged: the loss is not finite at any start"
 
     @property
     def converged(self) -> bool:

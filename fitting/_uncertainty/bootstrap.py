@@ -36,8 +36,9 @@ from .._compile.programs import evaluate_each
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
-from .._solver import levenberg_marquardt as _lm
-from .._solver.solvers import RESULTS, LevenbergMarquardt, _lm_solution
+from .._solver import trust_region as _tr
+from .._solver.levenberg_marquardt import levenberg_marquardt, lm_solution
+from .._solver.solvers import RESULTS, LevenbergMarquardt
 from . import taylor_start as _taylor_start
 from .intervals import Intervals as Intervals
 from .intervals import fitted_friction_unsupported as fitted_friction_unsupported
@@ -75,45 +76,45 @@ def _resampled_residuals(leaves, base, data, observables, method, param):
 
 
 def _lm_refit(fn, n_res, s0, tol, passes, config, max_steps):
-    """The Levenberg-Marquardt refit (``fitting._solver.levenberg_marquardt``) from the state s0
-    (``_lm.initial_state`` at its start, or where an earlier round left it) with at most ``passes``
-    more evaluations of the model; from its start it stops after the first where the start passes
-    the xtol test. Returns z, the RESULTS code, whether it has more to do, and its state: a round
-    that goes on from it runs the iterations of one uninterrupted loop."""
-    x = _lm.xtol_of(config, s0.z.dtype)
+    """The Levenberg-Marquardt refit (the ``levenberg_marquardt`` transformation) from the state s0
+    (``trust_region.initial_state`` at its start, or where an earlier round left it) with at most
+    ``passes`` more evaluations of the model; from its start it stops after the first where the
+    start passes the xtol test. Returns z, the RESULTS code, whether it has more to do, and its
+    state: a round that goes on from it runs the iterations of one uninterrupted loop."""
+    tx = levenberg_marquardt(config, max_steps, n_res)
+    x = _tr.xtol_of(config, s0.z.dtype)
 
     def step(s):
-        z_t, delta = _lm.trial_point(s)
-        return _lm.advance(s, delta, _lm.evaluate(fn, z_t, False), n_res, x)
+        return tx.update(None, s, s.z, evaluate=lambda z: _tr.evaluate(fn, z, False))[1]
 
     last = s0.k + passes
     s = jax.lax.while_loop(
-        lambda s: (s.k < 0) | (_lm.unfinished(s, max_steps, x) & (s.k < last)), step, s0
+        lambda s: (s.k < 0) | (_tr.unfinished(s, max_steps, x) & (s.k < last)), step, s0
     )
-    sol = _lm_solution(_lm.outcome(s, n_res, tol, config), tol, jnp)
-    return sol.z, sol.result, _lm.unfinished(s, max_steps, x), s
+    sol = lm_solution(s, n_res, tol, config)
+    return sol.z, sol.result, _tr.unfinished(s, max_steps, x), s
 
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
 def _refits(base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol):
     """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "state" (B, W),
-    where it starts or stopped (``_lm.packed``), "rows" (B, m), the rows it uses, "counts" (B, m),
-    their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m). A cases
-    resample evaluates only the about 63 % of the rows it draws. A refit evaluates the model at most
-    ``passes`` more times (traced: one program for every round of ``_refit_all``). Returns the
-    RESULTS codes (B,), the five parameters (dict of (B,)), whether each refit has more to do, and
-    the refits' states, packed."""
+    where it starts or stopped (``trust_region.packed``), "rows" (B, m), the rows it uses, "counts"
+    (B, m), their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m).
+    A cases resample evaluates only the about 63 % of the rows it draws. A refit evaluates the model
+    at most ``passes`` more times (traced: one program for every round of ``_refit_all``). Returns
+    the RESULTS codes (B,), the five parameters (dict of (B,)), whether each refit has more to do,
+    and the refits' states, packed."""
     config = LevenbergMarquardt(xtol=xtol)
 
     def one(leaves):
         fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
-        like = _lm.initial_state(
+        like = _tr.initial_state(
             jnp.zeros(len(param.free), leaves["state"].dtype), max_steps, config
         )
         z, code, more, s = _lm_refit(
-            fn, n_res, _lm.unpacked(leaves["state"], like), tol, passes, config, max_steps
+            fn, n_res, _tr.unpacked(leaves["state"], like), tol, passes, config, max_steps
         )
-        return z, code, more, _lm.packed(s)
+        return z, code, more, _tr.packed(s)
 
     z, code, more, state = jax.vmap(one)(batch)
     return code, _parameters_jit(z, base, param=param), more, state
@@ -281,8 +282,8 @@ class _Calls:
         """``_chunk``'s batch with each refit's "start" replaced by the loop's state before its
         first evaluation (packed)."""
         rest = {k: v for k, v in batch.items() if k != "start"}
-        state = _lm.initial_state(batch["start"], self.static["max_steps"], self.config, xp=np)
-        return dict(rest, state=_lm.packed(state, np))
+        state = _tr.initial_state(batch["start"], self.static["max_steps"], self.config, xp=np)
+        return dict(rest, state=_tr.packed(state, np))
 
     def dispatch(self, batch, passes):
         """Start the refits of ``batch`` (asynchronous: the host builds the next chunk

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from .._solver.levenberg_marquardt import _gauss_newton
+from .._solver.trust_region import _gauss_newton
 
 
 @functools.lru_cache(maxsize=None)
