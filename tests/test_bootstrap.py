@@ -12,6 +12,7 @@ from helpers import BACKEND_COMPILE, cli_in_process, jax_events
 
 import fitting
 import viscoimpact_jax as vi
+from fitting._compile.variants import for_batched_derivatives, for_derivatives
 
 CF = vi.ClosedForm()
 # the design's fastest rows reach max_compression / radius = 0.12, beyond the default deformation
@@ -99,23 +100,23 @@ def test_seeded_bootstrap_is_reproducible(homoscedastic):
 
 
 def test_refits_run_each_methods_batched_derivative_variant(homoscedastic, monkeypatch):
-    """The refits' program gets ``method.for_batched_derivatives()``: for Similarity the unrolled
+    """The refits' program gets ``for_batched_derivatives(method)``: for Similarity the unrolled
     stages (the looped ones' memory traffic grows with the batch) without the slip check, which a
     derivative program cannot run; the others' derivative variant."""
     import fitting._uncertainty.bootstrap as fb
 
     sim = vi.Similarity()
-    assert sim.for_batched_derivatives() == vi.Similarity(unroll_stages=True, slip_check=False)
-    assert sim.for_derivatives().unroll_stages is False
+    assert for_batched_derivatives(sim) == vi.Similarity(unroll_stages=True, slip_check=False)
+    assert for_derivatives(sim).unroll_stages is False
     for method in (CF, vi.Numerical()):
-        assert method.for_batched_derivatives() == method.for_derivatives()
+        assert for_batched_derivatives(method) == for_derivatives(method)
     seen, init = [], fb._Calls.__init__
 
     def spy(self, problem, static, *args):
         seen.append(static["method"])
         init(self, problem, static, *args)
 
-    marker = CF.for_derivatives()
+    marker = for_derivatives(CF)
     monkeypatch.setattr(vi.ClosedForm, "for_batched_derivatives", lambda self: marker)
     monkeypatch.setattr(fb._Calls, "__init__", spy)
     imp, res = homoscedastic

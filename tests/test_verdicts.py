@@ -13,6 +13,7 @@ import scipy.stats
 
 import fitting
 import viscoimpact_jax as vi
+from fitting._compile.variants import for_values
 from fitting._problem import loss as _loss
 from fitting._report import goodness as _goodness
 from fitting._uncertainty import covariance as _covariance
@@ -475,14 +476,12 @@ def test_the_grid_screens_with_the_closed_form_unless_the_fit_slides():
     sim, g = vi.Similarity(), fitting.Globalization()
     no_slip = Parameterisation.build({"k_p": 1.2})
     assert g.screening_method(sim, no_slip) == vi.ClosedForm()
-    assert (
-        fitting.Globalization(grid_method=None).screening_method(sim, no_slip) == sim.for_values()
-    )
+    assert fitting.Globalization(grid_method=None).screening_method(sim, no_slip) == for_values(sim)
     for param in (
         Parameterisation.build({"friction": 0.3}),
         Parameterisation.build(None, fit_friction=True),
     ):
-        assert g.screening_method(vi.Numerical(), param) == vi.Numerical().for_values()
+        assert g.screening_method(vi.Numerical(), param) == for_values(vi.Numerical())
 
 
 def test_with_k_p_fixed_the_grid_proposes_its_local_minima_along_g_first():

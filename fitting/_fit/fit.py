@@ -11,6 +11,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from .._compile.variants import for_derivatives
 from .._problem.data import Impacts
 from .._problem.errors import FitInputError
 from .._problem.priors import MAX_DEFORMATION, Constraints
@@ -108,7 +109,7 @@ def fit(
     optimizer = as_solver(optimizer)
     if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
-    method = user_method.for_derivatives()
+    method = for_derivatives(user_method)
     unreachable = unreachable_rows(impacts, user_method)
     kept = _kept_rows(impacts, unreachable, drop_unreachable)
     fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)

@@ -12,6 +12,7 @@ import viscoimpact_jax as vi
 
 from .._compile.objective import _loss_jit
 from .._compile.optimum import _at_optimum
+from .._compile.variants import for_derivatives
 from .._problem.priors import prior_arrays
 from .._problem.reach import row_issues as _row_issues
 from .._problem.transforms import PARAMETERS
@@ -82,7 +83,7 @@ def _report(
 ) -> FitResult:
     """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
     pr, held = problem, dict(held or {})
-    at, best, loss = _optimum(pr, run, user_method.for_derivatives())
+    at, best, loss = _optimum(pr, run, for_derivatives(user_method))
     state = np.rint(at["status"]).astype(int)
     invalid = _row_issues(impacts, kept, state)
     weights = _cell_weights(pr, at)

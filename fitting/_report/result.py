@@ -14,6 +14,7 @@ from viscoimpact_jax._result import StatusEnum
 
 from .._compile.quick import quick_compile_jit
 from .._compile.stored import serialised
+from .._compile.variants import for_one_run
 from .._problem.priors import Constraints
 from .._problem.transforms import PARAMETERS
 from .._uncertainty.identifiability import (
@@ -259,7 +260,7 @@ class FitResult:
         ):
             return None
         valid, status, required, sliding = jax.device_get(
-            _slip_arrays(self.material, self.scenes, method=self.method.for_one_run())
+            _slip_arrays(self.material, self.scenes, method=for_one_run(self.method))
         )
         need = required[valid | (status == int(vi.Status.SLIDING))]
         return {

@@ -33,6 +33,7 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from .._compile.programs import _grid_losses, ran_off, solve_starts
+from .._compile.variants import for_values
 from .._problem.loss import host_data, pack_data
 from .._problem.transforms import TAN_MAX
 
@@ -127,7 +128,7 @@ class Globalization:
         sliding = (
             "log_friction" in param.free or param.fixed_dict.get("friction", math.inf) != math.inf
         )
-        return (method if self.grid_method is None or sliding else self.grid_method).for_values()
+        return for_values((method if self.grid_method is None or sliding else self.grid_method))
 
 
 def _normal_presolve(z0s, impacts, base, observables, method, param, tol, optimizer, g):

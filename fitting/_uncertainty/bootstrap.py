@@ -33,6 +33,7 @@ from viscoimpact_jax import _distributed
 from .._compile.objective import _residuals_at
 from .._compile.optimum import _parameters_jit
 from .._compile.programs import evaluate_each
+from .._compile.variants import for_batched_derivatives, for_derivatives
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
@@ -456,7 +457,7 @@ def bootstrap(
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
     static = dict(
-        observables=problem.observables, method=method.for_derivatives(), param=problem.param
+        observables=problem.observables, method=for_derivatives(method), param=problem.param
     )
     lin = _linearization(res, problem)
     # the Taylor model is the observables' residuals': with priors, the refits start from the
@@ -471,7 +472,7 @@ def bootstrap(
         taylor = _taylor_model(z0, problem, static) if use_taylor else None
         calls = _Calls(
             problem,
-            dict(static, method=method.for_batched_derivatives()),
+            dict(static, method=for_batched_derivatives(method)),
             z0.dtype,
             tol,
             max_steps,

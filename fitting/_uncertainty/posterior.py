@@ -32,6 +32,7 @@ from viscoimpact_jax._io import atomic_path
 
 from .._compile.objective import _residuals_at
 from .._compile.optimum import _parameters_jit
+from .._compile.variants import for_derivatives
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS, TAN_MAX
@@ -201,7 +202,7 @@ def sample_posterior(
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
 
     fitted_friction_unsupported(res, "sample_posterior")
-    method = res.method.for_derivatives()
+    method = for_derivatives(res.method)
     if not method.reverse_mode:
         raise FitInputError(
             "NUTS needs reverse-mode gradients: use method=Similarity() or ClosedForm()"

@@ -44,8 +44,9 @@ class ClosedForm(AbstractMethod):
 
     slip_check: compute ``Rebound.friction_required`` (``_slip_check``). False (the variant of
         programs that
-    differentiate, ``for_derivatives``, which never need it) reports it as inf, the value that flags
-    any finite friction ``Status.SLIDING``: an unchecked contact is never passed as not sliding.
+    differentiate, ``fitting._compile.variants``, which never need it) reports it as inf, the value
+    that flags any finite friction ``Status.SLIDING``: an unchecked contact is never passed as not
+    sliding.
     """
 
     slip_check: bool = True
@@ -68,19 +69,6 @@ class ClosedForm(AbstractMethod):
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return closed_form_rebound(material, scene, tangential, self.slip_check)
 
-    def for_derivatives(self) -> "ClosedForm":
-        """The variant for programs that differentiate it: without the slip check."""
-        return dataclasses.replace(self, slip_check=False)
-
-    def for_batched_derivatives(self) -> "ClosedForm":
-        """The variant for programs that differentiate it over large batches (the bootstrap's
-        refits): as ``for_derivatives``."""
-        return self.for_derivatives()
-
-    def for_values(self) -> "ClosedForm":
-        """The variant for programs of values only (itself)."""
-        return self
-
     def normal_curves(self, tan_E):
         """On the host (numpy) at tan_E [-]: the restitution k_x [-] (Eq. 39) and tau = k_x^(-1/10)
         / c_x [-] (Eqs. 41, 78), with which the contact time is time_scale tau (k_p E')^(-2/5) [s]
@@ -88,11 +76,6 @@ class ClosedForm(AbstractMethod):
         tan_E = np.asarray(tan_E, float)
         k_x = restitution_coefficient(tan_E)
         return k_x, np.exp(-0.1 * np.log(k_x)) / frequency_ratio(tan_E, 3.0, np)
-
-    def for_one_run(self) -> "ClosedForm":
-        """The variant for a program compiled to run once on few rows (the fit's slip check):
-        itself."""
-        return self
 
     def trajectory(self, material: Material, scene: Scene, t) -> Trajectory:
         return closed_form_trajectory(material, scene, t)

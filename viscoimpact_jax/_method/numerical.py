@@ -73,10 +73,11 @@ class Numerical(AbstractMethod):
     A finite ``Material.friction`` integrates the stick-slip motion (``stick_slip``): G'' > 0 is
     needed there (Status.NONPOSITIVE_INPUT otherwise). slip_check: also compute
     ``Rebound.friction_required`` from the no-slip solution (a second integration when the friction
-    is finite); False, the variant of programs that differentiate (``for_derivatives``), reports it
-    as inf. unroll_stages: True writes the Runge-Kutta stages out (fastest to run); False loops over
-    them, the same values to rounding: under jacfwd the program compiles in about a third of the
-    time and runs about 3.5x slower (docs/architecture.md). ``for_derivatives`` uses False.
+    is finite); False, the variant of programs that differentiate (``fitting._compile.variants``),
+    reports it as inf. unroll_stages: True writes the Runge-Kutta stages out (fastest to run); False
+    loops over them, the same values to rounding: under jacfwd the program compiles in about a third
+    of the time and runs about 3.5x slower (docs/architecture.md). The fit's derivative programs use
+    False.
     """
 
     rtol: float = 1e-6
@@ -118,29 +119,10 @@ class Numerical(AbstractMethod):
         """Whether jax.grad works through it (mode="reverse")."""
         return self.mode == "reverse"
 
-    def for_derivatives(self) -> "Numerical":
-        """The variant for programs that differentiate it: forward mode (jvp, jacfwd), no slip
-        check, looped stages (the fit's programs compile in about a third of the time)."""
-        return dataclasses.replace(self, mode="forward", slip_check=False, unroll_stages=False)
-
-    def for_batched_derivatives(self) -> "Numerical":
-        """The variant for programs that differentiate it over large batches (the bootstrap's
-        refits): as ``for_derivatives``, whose derivative programs through the adaptive loop are the
-        costly ones to compile (``expensive_to_compile``)."""
-        return self.for_derivatives()
-
-    def for_values(self) -> "Numerical":
-        return self
-
     def normal_curves(self, tan_E):
         """The restitution [-] and the scaled contact time tau [-] of Eq. (25) at tan_E [-], on the
         host, from ``Similarity``'s tables of the same equation (``similarity.normal_curves``)."""
         return normal_curves(tan_E, self.contact_end)
-
-    def for_one_run(self) -> "Numerical":
-        """The variant for a program compiled to run once on few rows (the fit's slip check): looped
-        stages, which compile faster; the same values to rounding."""
-        return dataclasses.replace(self, unroll_stages=False)
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         return numerical_rebound(self, material, scene, tangential)

@@ -85,8 +85,9 @@ class Similarity(AbstractMethod):
     under jacfwd/grad and about 6x slower to run (docs/accuracy.md). ``fitting.fit``, whose time
     goes into compiling, uses False in its programs with derivatives. slip_check: compute
     ``Rebound.friction_required`` from the steps' cubic Hermite interpolants of |F_t| / F_n (to
-    ~3e-5 relative at 16 steps); False (with ``for_derivatives``) reports it as inf, which flags any
-    finite friction ``Status.SLIDING``.
+    ~3e-5 relative at 16 steps); False (the fit's derivative programs,
+    ``fitting._compile.variants``) reports it as inf, which flags any finite friction
+    ``Status.SLIDING``.
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only:
     ``trajectory``
@@ -120,27 +121,6 @@ class Similarity(AbstractMethod):
     cache_blocked: ClassVar[bool] = False  # see ClosedForm.cache_blocked
     reverse_mode: ClassVar[bool] = True  # jax.grad works through it
     forward_mode: ClassVar[bool] = True  # jax.jvp and jacfwd work through it
-
-    def for_derivatives(self) -> "Similarity":
-        """The variant for programs that differentiate it: looped stages (they compile 2-5x
-        faster)."""
-        return dataclasses.replace(self, unroll_stages=False, slip_check=False)
-
-    def for_batched_derivatives(self) -> "Similarity":
-        """The variant for programs that differentiate it over large batches, pass after pass (the
-        bootstrap's refits): unrolled stages. The looped stages' memory traffic grows with the batch
-        (each stage reads the whole stage buffer), so there the unrolled ones run many times faster,
-        which repays their longer compile (docs/fitting.md, "Cost")."""
-        return dataclasses.replace(self, unroll_stages=True, slip_check=False)
-
-    def for_values(self) -> "Similarity":
-        """The variant for programs of values only: unrolled stages (they run about 6x faster)."""
-        return dataclasses.replace(self, unroll_stages=True)
-
-    def for_one_run(self) -> "Similarity":
-        """The variant for a program compiled to run once on few rows (the fit's slip check): looped
-        stages, which compile faster; the same values to rounding."""
-        return dataclasses.replace(self, unroll_stages=False)
 
     def simulate(self, material: Material, scene: Scene, tangential: bool = True) -> Rebound:
         def one(m, s, omega_x, omega_s):
