@@ -165,7 +165,7 @@ def main(argv=None):
     res = timings[next(iter(timings))][2]
     n_res = 4 * args.n  # cost = 0.5 * sum r^2 = loss * n_res
 
-    # scipy: same residuals (r = (pred - obs) / sigma), same parameterisation (log moduli, logit
+    # scipy: same residuals (r = (pred - obs) / sigma), same parameterization (log moduli, logit
     # tangents)
     sigm = lambda u: 1 / (1 + np.exp(-u))  # noqa: E731
 
@@ -208,9 +208,9 @@ def main(argv=None):
     print("|---|---|---|---|---|")
     labels = {
         "local": "fitting.fit(globalize=False, optimizer=LBFGS()): one local L-BFGS fit, jitted",
-        "default": "fitting.fit(optimizer=LBFGS()) (globalised start, ~15 local L-BFGS fits)",
+        "default": "fitting.fit(optimizer=LBFGS()) (globalized start, ~15 local L-BFGS fits)",
         "local LM": "fitting.fit(globalize=False) (LevenbergMarquardt), jitted",
-        "default LM": "fitting.fit() (default: LevenbergMarquardt, globalised start)",
+        "default LM": "fitting.fit() (default: LevenbergMarquardt, globalized start)",
     }
     labels = {k: v for k, v in labels.items() if k in timings}
     for key, text in labels.items():

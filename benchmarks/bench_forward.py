@@ -1,4 +1,4 @@
-"""Forward throughput: jit+vmap closed form against a numpy-vectorised version, same process.
+"""Forward throughput: jit+vmap closed form against a numpy-vectorized version, same process.
 
 Run: python benchmarks/bench_forward.py [--n 1000000] [--repeat 5] [--eager-only]
 Prints impacts per second (run time; compile time separately), float64 and float32, the full model,
@@ -195,7 +195,7 @@ def main(argv=None):
         rows.append(
             (
                 np.dtype(dtype).name,
-                "numpy vectorised, full model",
+                "numpy vectorized, full model",
                 float("nan"),
                 numpy_full,
                 n / numpy_full,
@@ -207,7 +207,7 @@ def main(argv=None):
         rows.append(
             (
                 np.dtype(dtype).name,
-                "numpy vectorised, normal only",
+                "numpy vectorized, normal only",
                 float("nan"),
                 numpy_normal,
                 n / numpy_normal,

@@ -1,5 +1,5 @@
 """The hand-written trust-region LM (fitting.LevenbergMarquardt) against optimistix's
-LevenbergMarquardt on the fit's own residuals: same data, same start, same parameterisation, compile
+LevenbergMarquardt on the fit's own residuals: same data, same start, same parameterization, compile
 and run timed separately.
 
 Run: python benchmarks/bench_optimistix.py [--rows 60,1000] [--methods similarity,closed-form]
@@ -25,7 +25,7 @@ import fitting  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
 from fitting._compile.objective import _residuals_at
 from fitting._problem.loss import pack_data
-from fitting._problem.transforms import Parameterisation
+from fitting._problem.transforms import Parameterization
 from fitting._solver.base import Objective
 
 TRUTH = dict(E_storage=30e6, E_loss=4.5e6, G_storage=12e6, G_loss=3e6, k_p=math.sqrt(2.0))
@@ -49,7 +49,7 @@ def problem(n, method, seed=0):
     sig = {k: 0.02 * np.abs(v) for k, v in obs.items()}
     noisy = {k: v + sig[k] * rng.standard_normal(n) for k, v in obs.items()}
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
-    param = Parameterisation.build({}, None)
+    param = Parameterization.build({}, None)
     slots = param.all_slots_from_parameters(START)
     base = {s: jnp.asarray(v) for s, v in slots.items()}
     z0 = jnp.asarray([slots[s] for s in param.free])
@@ -97,7 +97,7 @@ def main(argv=None):
 
             def ours(z):
                 objective = Objective(rfun, None, 4 * n)
-                out = fitting.LevenbergMarquardt().minimise(objective, z, 1e-10, 500)
+                out = fitting.LevenbergMarquardt().minimize(objective, z, 1e-10, 500)
                 return out.z, out.steps
 
             def theirs(z):

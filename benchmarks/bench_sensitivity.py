@@ -37,7 +37,7 @@ def best(fn, repeat=3):
 
 
 def numpy_fd(inp, rel=1e-6):
-    """Central-difference Jacobian (n, 4, 11) of the numpy closed form: 22 vectorised
+    """Central-difference Jacobian (n, 4, 11) of the numpy closed form: 22 vectorized
     evaluations."""
     n = inp["E1"].size
     J = np.empty((n, 4, len(KEYS)))

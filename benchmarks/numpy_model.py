@@ -1,4 +1,4 @@
-"""A numpy-vectorised closed form (the baseline a user would write instead of jit+vmap).
+"""A numpy-vectorized closed form (the baseline a user would write instead of jit+vmap).
 
 Same equations as viscoimpact_jax (the corrected plain reading of the paper), no validity handling.
 """
@@ -49,7 +49,7 @@ OBSERVABLES = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
 
 def weighted_residuals(E1, tan_E, G1, tan_G, k_p, scenes, obs, sigma):
     """(prediction - observed) / sigma for the four OBSERVABLES, flattened; scenes = (R, m, V, Vy,
-    w), obs and sigma dicts of arrays (the residuals fitting.fit minimises, with k_h = 1)."""
+    w), obs and sigma dicts of arrays (the residuals fitting.fit minimizes, with k_h = 1)."""
     pred = np.stack(
         np.broadcast_arrays(*closed_form(E1, tan_E * E1, G1, tan_G * G1, k_p, 1.0, *scenes))
     )

@@ -3,7 +3,7 @@
     python benchmarks/oblique.py [--friction 0.3] [--speed 1.4142] [--plot docs/img/oblique.png]
 
 Sweeps the incidence angle theta from the normal (tan theta = V0y / V0x) for the paper's example
-material (docs/model.md) and prints, against psi = tan(theta) / mu (the normalised incidence of Maw,
+material (docs/model.md) and prints, against psi = tan(theta) / mu (the normalized incidence of Maw,
 Barber and Fawcett 1976), the tangential restitution of the centre e_t = y'(end) / V0y, that of the
 contact point beta = -v_c(end) / v_c(0) (v_c = y_s', the contact-point velocity), and the
 friction-scaled rebound spin omega R / (mu V0x), with mu = inf (no slip) and the given mu side by

@@ -261,7 +261,7 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
 
 
 def test_corner_plot_is_written(normal_only, tmp_path):
-    from fitting._uncertainty.bootstrap import summarise
+    from fitting._uncertainty.bootstrap import summarize
     from fitting._uncertainty.posterior import corner_plot
 
     rng = np.random.default_rng(0)
@@ -269,7 +269,7 @@ def test_corner_plot_is_written(normal_only, tmp_path):
         k: np.exp(rng.normal(np.log(v), 0.01, 500)) for k, v in normal_only[1].parameters.items()
     }
     samples["k_p"] = np.full(500, 1.2)  # fixed: left out of the plot
-    corner_plot(summarise(samples, "posterior-nuts", 500, 1.0), tmp_path / "c.png")
+    corner_plot(summarize(samples, "posterior-nuts", 500, 1.0), tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 10_000
 
 
@@ -541,14 +541,14 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
 def test_a_constant_float32_sample_has_no_spread():
     """numpy's float32 mean of 152 copies of 0.9 is one ulp off, so a float32 std gave a fixed k_p a
     standard error of 6e-8; the summary's must be 0, as for any constant."""
-    from fitting._uncertainty.bootstrap import summarise
+    from fitting._uncertainty.bootstrap import summarize
 
     rng = np.random.default_rng(0)
     samples = {
         "E_storage": rng.lognormal(np.log(3e7), 0.01, 152).astype(np.float32),
         "k_p": np.full(152, 0.9, np.float32),
     }
-    out = summarise(samples, "bootstrap-cases", 152, 1.0)
+    out = summarize(samples, "bootstrap-cases", 152, 1.0)
     assert out.std_errors["k_p"] == 0.0
     assert out.std_errors["E_storage"] == pytest.approx(
         np.std(samples["E_storage"].astype(np.float64), ddof=1)

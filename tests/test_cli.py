@@ -67,7 +67,7 @@ def test_serialised_programs_round_trip(tmp_path):
     def f(x, d, *, power):
         return {"y": jnp.sum(x**power) + d["a"], "z": (x * d["a"],)}
 
-    g = _serialized.serialised(f, ("power",))
+    g = _serialized.serialized(f, ("power",))
     x, d = np.linspace(0.0, 1.0, 7), {"a": np.float32(2.0)}
     want = jax.device_get(f(x, d, power=3))
     try:
@@ -103,7 +103,7 @@ def test_serialised_programs_round_trip(tmp_path):
         with pytest.warns(_serialized.ProgramStoreWarning, match="cannot store compiled programs"):
             assert jax.device_get(g(x, d, power=3))["y"] == want["y"]
         assert jax.grad(lambda xx: g(xx, d, power=3)["y"])(x) == pytest.approx(3 * x**2)
-        h = _serialized.serialised(
+        h = _serialized.serialized(
             jax.jit(lambda v, *, op: op(v), static_argnames=("op",)), ("op",)
         )
         assert np.array_equal(np.asarray(h(x, op=jnp.sin)), np.asarray(jnp.sin(x)))
@@ -111,10 +111,10 @@ def test_serialised_programs_round_trip(tmp_path):
         assert len(list((tmp_path / "programs").glob("*.jax"))) == 1
 
         @jax.tree_util.register_static
-        class Tag:  # a pytree node that jax.export has no serialisation for
+        class Tag:  # a pytree node that jax.export has no serialization for
             pass
 
-        k = _serialized.serialised(jax.jit(lambda v: (v * 2, Tag())), ())
+        k = _serialized.serialized(jax.jit(lambda v: (v * 2, Tag())), ())
         assert np.array_equal(np.asarray(k(x)[0]), 2 * x) and isinstance(k(x)[1], Tag)
         assert len(list((tmp_path / "programs").glob("*.jax"))) == 1  # run plainly, not stored
     finally:
@@ -130,7 +130,7 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
     script = (
         "import sys, jax, jax.numpy as jnp, numpy as np\n"
         "from fitting._compile import stored as _serialized\n"
-        "f = _serialized.serialised(jax.jit(lambda a: jnp.linalg.eigh(a)[0]), ())\n"
+        "f = _serialized.serialized(jax.jit(lambda a: jnp.linalg.eigh(a)[0]), ())\n"
         "_serialized.enable(sys.argv[1])\n"
         "print(np.asarray(f(np.array([[2.0, 1.0], [1.0, 2.0]], np.float32))).tolist())\n"
     )
@@ -153,7 +153,7 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
 
 def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(tmp_path):
     """fitting._compile.stored after an upgrade, and after a damaged stored executable. An
-    executable that JAX's persistent cache returns serialises without its kernels on XLA:CPU, and
+    executable that JAX's persistent cache returns serializes without its kernels on XLA:CPU, and
     storing one made every later run fail ("Function add_divide_fusion not found"). So each
     version's stored programs compile under a name of their own (a new version's miss JAX's cache
     and compile afresh), and an executable that cache returned, as it does when a damaged one is
@@ -166,7 +166,7 @@ def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(t
         "jax.config.update('jax_compilation_cache_dir', sys.argv[1] + '/jax')\n"
         "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
         "CACHE.digest = sys.argv[2]  # the package's version\n"
-        "f = _serialized.serialised(jax.jit(lambda a: jnp.sin(a) / (a + 2.0)), ())\n"
+        "f = _serialized.serialized(jax.jit(lambda a: jnp.sin(a) / (a + 2.0)), ())\n"
         "_serialized.enable(sys.argv[1])\n"
         "print(np.asarray(f(np.linspace(0.0, 1.0, 5, dtype=np.float32))).tolist())\n"
     )
@@ -199,7 +199,7 @@ def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(t
 
 def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
     """fitting._compile.quick: on the CPU a quick-compile program is compiled with its options (its
-    optimised HLO differs from the default compile's), gives the plain jit's values, runs inside
+    optimized HLO differs from the default compile's), gives the plain jit's values, runs inside
     jit, vmap and grad (where JAX admits compiler options only on the outermost jit), and through a
     stored exported program."""
     import jax
@@ -231,7 +231,7 @@ def test_quick_compile_programs_take_their_options_and_nest(tmp_path):
     )
     grad = jax.grad(lambda v: q(v, power=2).sum())(x)
     np.testing.assert_allclose(grad, 4.0 * np.sin(x) * np.cos(x) + x.size * np.exp(x), rtol=1e-12)
-    g = _serialized.serialised(q, ("power",))
+    g = _serialized.serialized(q, ("power",))
     try:
         _serialized.enable(str(tmp_path))
         np.testing.assert_allclose(np.asarray(g(x, power=2)), want, rtol=1e-15, atol=0.0)

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
 
 # the fitting machinery as these tests were written for it: no deformation limit (three of the
 # scenes below reach max_compression / radius = 0.10-0.12 at TRUTH, beyond the default 0.1), k_p
-# unbounded and nothing held, so that the tests see every parameter the optimiser fitted.
+# unbounded and nothing held, so that the tests see every parameter the optimizer fitted.
 # tests/test_trust.py covers the defaults.
 AS_FITTED = dict(max_deformation=None, hold=False, bounds={"k_p": None})
 
@@ -131,7 +131,7 @@ def test_multistart_keeps_the_global_optimum():
 
     The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p
     trades against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20
-    (measured); fit() globalises each start first (fitting._solver.globalization)."""
+    (measured); fit() globalizes each start first (fitting._solver.globalization)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
@@ -258,7 +258,7 @@ def test_fix_validation():
 
 def test_another_fixed_value_runs_the_programs_already_compiled():
     """Fixed values are data of the fit's programs, not constants compiled into them
-    (``Parameterisation.split``): a fit with another fixed k_p, of data made with that k_p, lowers
+    (``Parameterization.split``): a fit with another fixed k_p, of data made with that k_p, lowers
     no new program, and recovers that material exactly, so the new value did reach the programs. A
     fixed value held as a static argument (as before) lowered every program again: about 6 s per fit
     through the closed form."""
@@ -292,14 +292,14 @@ def test_start_outside_the_domain_is_pulled_inside():
     "fix", [{}, {"k_p": 1.3}, {"tan_G": 0.2}], ids=["free", "fixed", "other-fixed"]
 )
 def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
-    """The ranking's plausibility rule reads k_p on the host (``Parameterisation.k_p_on_host``): it
+    """The ranking's plausibility rule reads k_p on the host (``Parameterization.k_p_on_host``): it
     must be the k_p that ``parameters`` maps every point to, with k_p free (a slot), fixed (a value
     in base) or free beside another fixed parameter."""
     import jax
 
-    from fitting._problem.transforms import Parameterisation
+    from fitting._problem.transforms import Parameterization
 
-    param, fixed = Parameterisation.build(fix).split()
+    param, fixed = Parameterization.build(fix).split()
     slots = param.all_slots_from_parameters(dict(TRUTH))
     base = jax.device_put(
         {
@@ -338,11 +338,11 @@ def test_the_coulomb_check_is_computed_on_first_use_from_the_method_s_own_simula
 
 
 def test_slots_no_column_depends_on_are_found_when_the_ranking_checks_them():
-    """Where the globalisation ranks its candidates through the host loop, ``fit`` reads which slots
+    """Where the globalization ranks its candidates through the host loop, ``fit`` reads which slots
     the data depend on from that loop's first evaluation instead of compiling a check of its own.
     Without a tangential column, G' and G'' move no residual (the closed form's Eq. 39', 41 have no
     shear modulus): the fit must drop them and say why, as the structural check does where it runs
-    first (no globalisation). With every column, every slot stays free."""
+    first (no globalization). With every column, every slot stays free."""
     sc, obs = truth_observations()
     normal = fitting.Impacts.from_arrays(
         *sc, restitution=obs["restitution"], contact_time=obs["contact_time"]
@@ -425,8 +425,8 @@ NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
 
 
 def test_numerical_method_noise_free_and_two_percent_noise():
-    """Data from the numerical model, fitted with it and the default optimiser (Levenberg-Marquardt,
-    not globalised: Numerical is expensive to compile): exact recovery, then 2 % noise within 3
+    """Data from the numerical model, fitted with it and the default optimizer (Levenberg-Marquardt,
+    not globalized: Numerical is expensive to compile): exact recovery, then 2 % noise within 3
     sigma. With scipy's first trust radius, |z0| ~ 25 in log-moduli, the noisy fit's first step left
     for a far valley (E' = 6.8 kPa, k_p = 3850) and ended not converged at 12 times the optimum's
     loss."""
@@ -500,7 +500,7 @@ def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
 def test_optimistix_reaches_the_scipy_optimum():
     """fitting.Optimistix (optimistix's LM behind the same interface) reaches the optimum that
     scipy's least_squares finds on the independent numpy model, with 2 % noise: a local fit (not
-    globalised, to keep the test short) from 30 % off the truth."""
+    globalized, to keep the test short) from 30 % off the truth."""
     start = {k: v * (1.3 if i % 2 else 0.7) for i, (k, v) in enumerate(TRUTH.items())}
     _assert_at_the_scipy_optimum(
         fitting.Optimistix(), *truth_observations(), globalize=False, init=start
@@ -550,7 +550,7 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     ids=["closed-form", "similarity"],
 )
 def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(method):
-    """The globalisation's normal presolve (step 2) solves the normal observables' least squares on
+    """The globalization's normal presolve (step 2) solves the normal observables' least squares on
     the host (``_normal_optimum``: tan_E from the weighted mean restitution, then k_p E' from the
     contact times by linear least squares). It equals the Levenberg-Marquardt presolve it replaces,
     run as before on the device, from two different starts, and the method's ``normal_curves`` equal

@@ -54,7 +54,7 @@ def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impact
     around it (log-uniform +-1 decade in E' and G', +-2 in the logits), k_p fixed at its value:
     every start reaches the
     optimum of a plain local fit started at the truth, with E', E'', G', G'' within 3 sigma, E' and
-    E'' within 2 %. The globalisation screens its grid with the closed form
+    E'' within 2 %. The globalization screens its grid with the closed form
     (``Globalization.grid_method``) and ranks the candidates through Similarity; plain local fits
     (``globalize=False``) from the two spread starts miss that optimum (measured)."""
     fix = {"k_p": TRUTH["k_p"]}

@@ -39,7 +39,7 @@ def test_step_minimises_the_model_in_the_region(seed):
             continue
         assert not inside
         assert np.linalg.norm(d) == pytest.approx(radius, rel=1e-6)
-        # reference: the boundary minimiser d(lam) = -(H + lam I)^-1 g, lam found by bisection in
+        # reference: the boundary minimizer d(lam) = -(H + lam I)^-1 g, lam found by bisection in
         # numpy
         lo, hi = 0.0, 1e6 * np.abs(H).max()
         for _ in range(200):
@@ -100,7 +100,7 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
     z0 = np.array([1.0, 1.5, 0.0])
     ref = least_squares(res_np, z0, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     objective = Objective(res_jax, None, t.size)
-    solve = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise(objective, z, 1e-12, 100))
+    solve = jax.jit(lambda z: fitting.LevenbergMarquardt().minimize(objective, z, 1e-12, 100))
     z, loss, gnorm, steps, _, result, _ = solve(jnp.asarray(z0))
     assert fitting.RESULTS.converged(int(result)) and int(steps) < 30
     np.testing.assert_allclose(np.asarray(z), ref.x, rtol=1e-8)
@@ -109,7 +109,7 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
 
 def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
     """``minimise_starts_on_host`` (the iterations in numpy around a compiled evaluation, over all
-    starts at once) and ``minimise`` (a compiled while_loop, vmapped over the starts) from 4 starts
+    starts at once) and ``minimize`` (a compiled while_loop, vmapped over the starts) from 4 starts
     of the textbook problem above: the same optimum as scipy's least_squares and the same steps, the
     history included. A start that has stopped keeps its state while the others go on (the starts
     need 2 to 16 steps)."""
@@ -123,7 +123,7 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
     Z0 = np.array([[1.0, 1.5, 0.0], [3.0, 0.4, 0.5], [10.0, 0.05, -2.0], [0.5, 3.0, 1.0]])
     config = fitting.LevenbergMarquardt()
     objective = Objective(res_jax, None, t.size)
-    compiled = jax.jit(jax.vmap(lambda z: config.minimise(objective, z, 1e-12, 100)))(
+    compiled = jax.jit(jax.vmap(lambda z: config.minimize(objective, z, 1e-12, 100)))(
         jnp.asarray(Z0)
     )
     evaluate = jax.jit(jax.vmap(lambda z: _tr.evaluate(res_jax, z, False)))
@@ -184,7 +184,7 @@ def test_fit_in_float32_converges_by_the_xtol_test():
 
 
 def test_solvers_share_one_interface_and_their_results():
-    """Every solver minimises the same Objective through minimise_starts and reports a RESULTS code:
+    """Every solver minimizes the same Objective through minimise_starts and reports a RESULTS code:
     the
     minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when
     stopped early by max_steps or by the traced step limit, nonfinite where the loss is not finite;
@@ -215,7 +215,7 @@ def test_solvers_share_one_interface_and_their_results():
         if not isinstance(solver, fitting.Optimistix):
             short = solver.minimise_starts(obj, Z0, 1e-14, 2)
             assert np.all(np.asarray(short.result) == R.MAX_STEPS_REACHED)
-        # a traced step limit below the static max_steps stops the solve there (the globalisation's
+        # a traced step limit below the static max_steps stops the solve there (the globalization's
         # ranking)
         capped = jax.jit(
             lambda z, cap: solver.minimise_starts(obj._replace(step_limit=cap), z, 1e-14, steps)

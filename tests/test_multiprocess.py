@@ -180,7 +180,7 @@ def test_cli_simulate_process_killed_mid_run(tmp_path, env):
     """Process 1 is killed (SIGKILL) once process 0 has written its first chunk: process 0 must stop
     with the lost-process error (exit 5) well within the heartbeat timeout, and no output or
     temporary file remains. With one device per process (main aborted there with SIGABRT, exit 134,
-    from the distributed runtime's heartbeat thread, after a Gloo error it did not recognise) as
+    from the distributed runtime's heartbeat thread, after a Gloo error it did not recognize) as
     with two."""
     csv, out = tmp_path / "scenes.csv", tmp_path / "out.csv"
     _scenes_csv(csv, 200_003)

@@ -263,7 +263,7 @@ def test_frequency_sweep_follows_the_true_moduli(rebounds, tmp_path, monkeypatch
 def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
     """A rate model's fixed values (here k_p; also a Prony fit's relaxation times, and the shear
     moduli held without tangential columns) are data of its programs
-    (``RateParameterisation.split``): a second fit with another value lowers no program. The value
+    (``RateParameterization.split``): a second fit with another value lowers no program. The value
     reaches them: the fit's predictions are the method's own ``simulate`` of the returned model,
     whose k_p is the new one."""
     imp = impacts(rebounds, "kelvin-voigt", seed=4)

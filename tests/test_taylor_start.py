@@ -112,7 +112,7 @@ def test_newton_minimum_is_scipys_least_squares_on_the_cubic():
     """The minimum of sum_c w_c (cubic_c(d))^2 for three weightings, by Newton's method from one
     Gauss-Newton step, against scipy.optimize.least_squares on the cubic residuals sqrt(w) *
     cubic(d) (tight tolerances). These residuals are O(1) at the minimum, far more than a fit's, so
-    Newton gets 8 iterations here instead of the bootstrap's 2; ``refined_starts`` is ``minimise``
+    Newton gets 8 iterations here instead of the bootstrap's 2; ``refined_starts`` is ``minimize``
     on offset + moments @ matrix."""
     p, r, J, _, _ = cubic_model()
     phi = ts.squared(p, K)
@@ -121,11 +121,11 @@ def test_newton_minimum_is_scipys_least_squares_on_the_cubic():
     gn = np.stack(
         [Z0 - np.linalg.lstsq(np.sqrt(wi)[:, None] * J, np.sqrt(wi) * r, rcond=None)[0] for wi in w]
     )
-    got = Z0 + ts.minimise(w @ phi, gn - Z0, K, 10.0, iterations=8)
+    got = Z0 + ts.minimize(w @ phi, gn - Z0, K, 10.0, iterations=8)
     wired = ts.refined_starts(
         {"z0": Z0, "offset": np.zeros(phi.shape[1]), "matrix": phi}, w, gn, 10.0
     )
-    np.testing.assert_allclose(wired, Z0 + ts.minimise(w @ phi, gn - Z0, K, 10.0), rtol=1e-12)
+    np.testing.assert_allclose(wired, Z0 + ts.minimize(w @ phi, gn - Z0, K, 10.0), rtol=1e-12)
     for i, wi in enumerate(w):
         ref = (
             least_squares(
@@ -147,4 +147,4 @@ def test_a_failed_newton_keeps_its_start():
     p, *_ = cubic_model()
     phi = ts.squared(p, K)
     d0 = np.full((1, K), 0.01)
-    np.testing.assert_array_equal(ts.minimise(phi[:1], d0, K, radius=1e-9), d0)
+    np.testing.assert_array_equal(ts.minimize(phi[:1], d0, K, radius=1e-9), d0)

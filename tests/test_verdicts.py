@@ -471,15 +471,15 @@ def test_the_grid_screens_with_the_closed_form_unless_the_fit_slides():
     """The grid's losses come from Globalization.grid_method (the closed form) for a no-slip fit,
     and from the fit's own method (its values variant) where grid_method is None or the friction is
     finite or fitted."""
-    from fitting._problem.transforms import Parameterisation
+    from fitting._problem.transforms import Parameterization
 
     sim, g = vi.Similarity(), fitting.Globalization()
-    no_slip = Parameterisation.build({"k_p": 1.2})
+    no_slip = Parameterization.build({"k_p": 1.2})
     assert g.screening_method(sim, no_slip) == vi.ClosedForm()
     assert fitting.Globalization(grid_method=None).screening_method(sim, no_slip) == for_values(sim)
     for param in (
-        Parameterisation.build({"friction": 0.3}),
-        Parameterisation.build(None, fit_friction=True),
+        Parameterization.build({"friction": 0.3}),
+        Parameterization.build(None, fit_friction=True),
     ):
         assert g.screening_method(vi.Numerical(), param) == for_values(vi.Numerical())
 
@@ -758,11 +758,11 @@ def test_resonance_status_in_the_closed_form_and_the_fit_loss():
 def test_runaway_flag_and_its_status():
     from fitting._compile.programs import ran_off
     from fitting._fit import _status_text
-    from fitting._problem.transforms import Parameterisation
+    from fitting._problem.transforms import Parameterization
 
     RUNAWAY = fitting.Globalization().runaway
     # slots log_E, logit_tan_E, log_G, logit_tan_G, log_k_p
-    param = Parameterisation.build({}, None)
+    param = Parameterization.build({}, None)
     z0 = np.zeros((1, 5))
     assert not ran_off(z0 + RUNAWAY * 0.9, z0, param, RUNAWAY).any()
     # log G' ran off
@@ -810,7 +810,7 @@ def _csv_of(path, sc, obs, sig=None):
 
 def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     """--tie-poisson and --starts reach fit(): the CLI's answer equals the library's on the data of
-    tests/test_fit.py, with the default optimiser (Levenberg-Marquardt: a third of L-BFGS's compile
+    tests/test_fit.py, with the default optimizer (Levenberg-Marquardt: a third of L-BFGS's compile
     time)."""
     from test_fit import _noisy, fit_cf, truth_observations
 
@@ -886,9 +886,9 @@ def test_no_separation_status_and_solver_error(monkeypatch):
 
 
 def test_fixed_shear_loss_zero_is_an_elastic_pair():
-    from fitting._problem.transforms import Parameterisation
+    from fitting._problem.transforms import Parameterization
 
-    param = Parameterisation.build({"G_loss": 0.0}, None)
+    param = Parameterization.build({"G_loss": 0.0}, None)
     assert "logit_tan_G" not in param.free and "log_G" in param.free
     z = np.array([math.log(2e6), 0.0, math.log(7e5), math.log(1.2)])
     p = param.parameters(z, {s: 0.0 for s in fitting._problem.transforms.SLOTS})

@@ -6,7 +6,7 @@ branches.
 Conventions (docs/batches.md, "Several processes"): the mesh lists the devices process by process,
     so that each
 process's devices hold one contiguous block of a sharded axis; "full" inputs are the same host array
-in every process (each process materialises only its own devices' shards); "process-local" inputs
+in every process (each process materializes only its own devices' shards); "process-local" inputs
 are each process's own rows, concatenated in process order.
 """
 

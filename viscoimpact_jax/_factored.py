@@ -30,7 +30,7 @@ material-only quantities are scalars; per scene there remain a few products, one
 (tests/test_factored.py).
 
 No domain checks: the material must lie in the domain (Eqs. 79, 83; E', G', k_p > 0), and the scenes
-must have R, m, V0x > 0, as the fit's data validation and bounded parameterisation guarantee. The
+must have R, m, V0x > 0, as the fit's data validation and bounded parameterization guarantee. The
 returned ``valid`` flags the two conditions that ``ClosedForm`` detects after the inputs:
 deformation too large (q_xm <= 0,
 Eq. 57; the tangential outputs are then finite fillers) and exact resonance without damping.

@@ -75,7 +75,7 @@ def normal_solution(E_storage, E_loss, k_p, radius, mass, v_normal) -> NormalSol
     delta_x = rho_x * omega_x
     B_x = 2.0 * mass * delta_x
     # Eq. (36): tau_1 = atan2(omega_x, delta_x) / omega_x = (pi/2 - atan(delta_x / omega_x)) /
-    # omega_x, as omega_x > 0; = pi/(2 omega_x) at E'' = 0. The polynomial arctan vectorises
+    # omega_x, as omega_x > 0; = pi/(2 omega_x) at E'' = 0. The polynomial arctan vectorizes
     # (XLA:CPU's atan2 does not).
     tau_1 = (0.5 * jnp.pi - arctan(rho_x)) / omega_x
     tau_x = jnp.pi / omega_x  # zero of Eq. (34), docs/model.md A20

@@ -76,10 +76,10 @@ def reverse_via_forward(fun):
     return wrapped
 
 
-# Vectorisable elementary functions. XLA:CPU evaluates sin, cos and atan2 with scalar library calls
+# Vectorizable elementary functions. XLA:CPU evaluates sin, cos and atan2 with scalar library calls
 # (about 10 ns each in float64, 4-7 ns in float32, measured in benchmarks/bench_forward.py), which
 # dominated the closed form's run time. The helpers below use exact argument reduction and Taylor
-# polynomials whose length follows the dtype, so they vectorise, stay accurate to a few ulp, and
+# polynomials whose length follows the dtype, so they vectorize, stay accurate to a few ulp, and
 # differentiate like any polynomial.
 
 

@@ -213,7 +213,7 @@ class FractionalZener(_RateModel):
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Prony(_RateModel):
-    """Generalised Maxwell (Prony series): E*(omega) = E_inf + sum_i E_i i omega tau_i / (1 + i
+    """Generalized Maxwell (Prony series): E*(omega) = E_inf + sum_i E_i i omega tau_i / (1 + i
     omega tau_i).
 
     taus: the relaxation times tau_i [s], shape (N,), given by the user (log-spaced over the

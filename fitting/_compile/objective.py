@@ -28,7 +28,7 @@ def _loss_fn(z, base, data, observables, method, param):
 
 @functools.partial(jax.jit, static_argnames=("observables", "method", "param"))
 def _loss_jit(z, base, data, *, observables, method, param):
-    """The loss as its own jitted function: traced once however often the optimiser calls it."""
+    """The loss as its own jitted function: traced once however often the optimizer calls it."""
     if not method.reverse_mode:
         # the integrator's while_loop differentiates in forward mode: gradient = J^T r over the <= 5
         # slots

@@ -12,7 +12,7 @@ from .._problem.loss import hertz_excess, prior_residuals, statuses, weighted
 from .._problem.transforms import PARAMETERS
 from .._solver.trust_region import value_and_tangents
 from .quick import quick_compile_jit
-from .stored import serialised
+from .stored import serialized
 
 
 def _residuals_and_report(z, base, data, observables, method, param):
@@ -124,7 +124,7 @@ def _parameters_jit(Z, base, *, param):
     return {n: v.reshape(Z.shape[:-1]) for n, v in out.items()}
 
 
-_slot_dependence = serialised(_slot_dependence, ("observables", "method", "param", "rows"))
+_slot_dependence = serialized(_slot_dependence, ("observables", "method", "param", "rows"))
 
 
-_parameters_jit = serialised(_parameters_jit, ("param",))
+_parameters_jit = serialized(_parameters_jit, ("param",))

@@ -1,7 +1,7 @@
 """The fit's jitted programs: residuals, loss, the multi-start solvers and the report at the
 optimum.
 
-Each is traced once per (observables, method, parameterisation, optimiser) and data shape;
+Each is traced once per (observables, method, parameterization, optimizer) and data shape;
 ``fitting._fit`` composes them. The solvers themselves are in ``fitting._solver.solvers``."""
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from .._solver.trust_region import evaluate
 from .objective import _loss_fn, _loss_jit, _residuals_at
 from .optimum import _at_optimum, _report_arrays, _report_zeros, _residuals_and_report
 from .quick import quick_compile_jit
-from .stored import serialised
+from .stored import serialized
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (fit)
-POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimiser (see _finish_local)
+POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimizer (see _finish_local)
 
 
 # --- the jitted solver
@@ -44,7 +44,7 @@ def _minimise_starts(
     max_steps,
     progress,
 ) -> Solution:
-    """Minimise from each row of z0 (vmapped multi-start) with the solver ``optimizer``
+    """Minimize from each row of z0 (vmapped multi-start) with the solver ``optimizer``
     (``fitting._solver.solvers``), for at most max_steps steps (static: the history's length) or
     step_limit (traced), whichever is smaller. ``progress`` has no default: jit keys its cache on
     which keywords a call names, so a call that left it out compiled apart from one that passed
@@ -251,7 +251,7 @@ def _local_fit(
 ):
     """The local fit from each row of Z0: ``solve_starts``, then ``_finish_local``. With ``pad_to``,
     the starts are padded (with copies of the last) to that many rows, so that the fit reuses the
-    globalisation's compiled solve of as many candidates on the same rows instead of compiling one
+    globalization's compiled solve of as many candidates on the same rows instead of compiling one
     of its own. ``first_evaluation``: the host loop's evaluation at the rows of Z0 (the ranking's,
     on the same rows), padded alike and used for the first iteration."""
     n = Z0.shape[0]
@@ -360,10 +360,10 @@ def _finish_local(
 
 # the programs a fit runs from the host: stored and reloaded across processes where the CLI enables
 # it
-_solve = serialised(_solve, SOLVE_STATIC)
-_solve_quick_compile = serialised(_solve_quick_compile, SOLVE_STATIC)
-_evaluate_starts_program = serialised(_evaluate_starts_program, ("observables", "method", "param"))
-_grid_losses = serialised(_grid_losses, ("observables", "method", "param"))
-_finish_local = serialised(
+_solve = serialized(_solve, SOLVE_STATIC)
+_solve_quick_compile = serialized(_solve_quick_compile, SOLVE_STATIC)
+_evaluate_starts_program = serialized(_evaluate_starts_program, ("observables", "method", "param"))
+_grid_losses = serialized(_grid_losses, ("observables", "method", "param"))
+_finish_local = serialized(
     _finish_local, ("observables", "method", "param", "optimizer", "runaway")
 )

@@ -1,9 +1,9 @@
-"""Serialised programs: the fit's jitted programs stored next to JAX's persistent compilation cache,
+"""Serialized programs: the fit's jitted programs stored next to JAX's persistent compilation cache,
 so that a later process loads them instead of tracing, lowering and compiling them again.
 
 JAX's persistent cache skips XLA's compilation, but a process still traces and lowers every program
 to find its cache key; for the CLI's default fit that was about half of a warm run
-(docs/architecture.md, "Measured design choices"). ``serialised(fn)`` wraps a jitted function: once
+(docs/architecture.md, "Measured design choices"). ``serialized(fn)`` wraps a jitted function: once
 ``enable(folder)`` has been called (the CLI does, with its cache folder), a call with concrete
 arrays looks up the program for its static arguments and its arguments' shapes and dtypes in
 ``folder``. It keeps two files per program, written atomically: the program exported with
@@ -20,7 +20,7 @@ Nothing stored can run code that this installation did not write. Each file is s
 HMAC-SHA256 of its name and content under a key of this cache (``.key``, 32 random bytes, created
 0600), and a file whose seal does not verify (damaged, foreign, or copied under another name) is
 never loaded. No file is read with pickle: an executable is stored as the bytes of its
-serialisation, and its argument and result structures come from the call and from the exported
+serialization, and its argument and result structures come from the call and from the exported
 program beside it. The folder is 0700 and its files 0600, whatever the umask. A stored program that
 fails to load or to run is deleted and built again once, with a warning.
 """
@@ -112,7 +112,7 @@ def _concrete(leaves) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in leaves)
 
 
-def serialised(jitted, static_argnames):
+def serialized(jitted, static_argnames):
     """``jitted`` (a ``jax.jit`` function with these static argument names), run through a stored
     exported program when ``enable`` has named a folder (module docstring)."""
     static_names = frozenset(static_argnames)
@@ -218,14 +218,14 @@ def _named_for_this_version(call):
 
 def _load_exported(path):
     """The exported program stored (sealed) at ``path``, or None where there is none or it does not
-    verify or deserialise (deleted then: it is exported again)."""
+    verify or deserialize (deleted then: it is exported again)."""
     blob = _read_sealed(path)
     if blob is None:
         return None
     try:
         return jax.export.deserialize(bytearray(blob))
     except Exception as e:
-        _delete(path, f"does not deserialise ({type(e).__name__})")
+        _delete(path, f"does not deserialize ({type(e).__name__})")
         return None
 
 
@@ -266,9 +266,9 @@ def _compile_and_store(program, args, dynamic, path):
     """``program`` compiled for these arguments, its executable stored at ``path`` (atomically):
     loading it
     skips the lowering and the compilation cache's lookup (docs/architecture.md, "Measured design
-    choices"). A backend that cannot serialise its executables stores nothing, and neither does a
+    choices"). A backend that cannot serialize its executables stores nothing, and neither does a
     compile that JAX's persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable
-    serialises without its kernels, and the process that loads it fails when it runs it ("Function
+    serializes without its kernels, and the process that loads it fails when it runs it ("Function
     add_divide_fusion not found"). Each version's programs compile under a name of their own
     (``_named_for_this_version``), so that cache answers only a version's own program again, where
     its stored executable did not load (a damaged file); a later run then compiles the exported

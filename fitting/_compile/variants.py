@@ -16,7 +16,7 @@ class Purpose(enum.Enum):
 
     DERIVATIVES = "programs that differentiate it (jvp, jacfwd): the fit's loss and Jacobians"
     BATCHED_DERIVATIVES = "programs that differentiate it over large batches: bootstrap refits"
-    VALUES = "programs of values only: the globalisation's grid"
+    VALUES = "programs of values only: the globalization's grid"
     ONE_RUN = "a program compiled to run once on few rows: the fit's Coulomb check"
 
 

@@ -1,6 +1,6 @@
 """The inverse problem: fit E', E'', G', G'', k_p to impacts. ``fit`` (``fit.py``) composes named
-stages: the problem (``problem.py``: packed data, parameterisation, start), the run (``run.py``:
-    globalisation and the local
+stages: the problem (``problem.py``: packed data, parameterization, start), the run (``run.py``:
+    globalization and the local
 fits of ``fitting._compile.programs``), the status (``status.py``) and the report (``report.py``:
 covariance,
 identifiability, goodness of fit)."""

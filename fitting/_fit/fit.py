@@ -17,7 +17,6 @@ from .._problem.errors import FitInputError
 from .._problem.priors import MAX_DEFORMATION, Constraints
 from .._problem.reach import unreachable_rows
 from .._problem.transforms import K_P_BOUNDS
-from .._rate.fit import constant_fix, fit_from_constant
 from .._solver.globalization import Globalization
 from .._solver.solvers import as_solver
 from .problem import _Problem
@@ -55,7 +54,6 @@ def fit(
     globalize: bool | None = None,
     globalization: Globalization | None = None,
     drop_unreachable: bool = False,
-    model=None,
     fit_friction: bool = False,
     bounds=None,
     max_deformation: float | None = MAX_DEFORMATION,
@@ -75,20 +73,18 @@ def fit(
         tie_poisson: nu, to tie G' = E' / (2 (1 + nu)).
         optimizer: ``fitting.LevenbergMarquardt()`` (default), ``fitting.LBFGS()``,
             ``fitting.Optax(...)`` or a bare optax GradientTransformation.
-        max_steps: stop after max_steps optimiser steps.
+        max_steps: stop after max_steps optimizer steps.
         tol: stop when |grad| of the mean loss < tol (in z-space); the LM also stops when its step
             is below xtol.
         n_starts: > 1 runs a vmapped multi-start around init (log-uniform over two decades).
         progress: optional callable(step, loss), called every 25 steps from inside the jitted loop.
         globalize: move each start into the best basin first (None: True but for the numerical
             method).
-        globalization: the globalisation's grids and thresholds (``Globalization()`` by default).
+        globalization: the globalization's grids and thresholds (``Globalization()`` by default).
         fit_friction: fit the Coulomb mu too (Numerical only; docs/fitting.md, "Friction").
         drop_unreachable: leave out the rows the model cannot produce
             (``FitResult.unreachable_rows``).
-        model: a rate-dependent model class (``vi.Zener``, ...): a ``RateFitResult``, as
-            ``fit_rate_model``.
-        bounds: {"k_p": (low, high)}, the range of a fitted k_p through the parameterisation
+        bounds: {"k_p": (low, high)}, the range of a fitted k_p through the parameterization
             (default (0.5, 4)); {"k_p": None}: unbounded.
         max_deformation: the largest max_compression / radius of a valid row (default 0.1, the
             paper's small-deformation premise); None: no limit.
@@ -102,8 +98,6 @@ def fit(
     (``held``).
     """
     constraints = _constraints(bounds, max_deformation, priors, hold)
-    if model is not None and model.rate_dependent:  # from the constant fit (fitting._rate.fit)
-        return _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints)
     user_method = vi.Similarity() if method is None else method
     _check_friction(fix, user_method, fit_friction)
     optimizer = as_solver(optimizer)
@@ -143,33 +137,6 @@ def fit(
         tol,
         max_steps,
         held,
-    )
-
-
-def _rate_fit(impacts, model, method, fix, tie_poisson, init, constraints):
-    """``fit(model=...)`` of a rate-dependent model: from the constant fit, as
-    ``fitting.fit_rate_model``."""
-    if constraints.priors:
-        raise FitInputError(
-            "priors apply to the constant-moduli fit; a rate model's parameters take fix="
-        )
-    base = fit(
-        impacts,
-        method=method,
-        fix=constant_fix(fix),
-        tie_poisson=tie_poisson,
-        bounds={"k_p": constraints.k_p_bounds},
-        max_deformation=constraints.max_deformation,
-    )
-    return fit_from_constant(
-        impacts,
-        model,
-        base,
-        method=method,
-        fix=fix,
-        tie_poisson=tie_poisson,
-        init=init,
-        constraints=constraints,
     )
 
 

@@ -1,4 +1,4 @@
-"""The fit's problem: packed data, parameterisation, start (``_Problem``), and the structural checks
+"""The fit's problem: packed data, parameterization, start (``_Problem``), and the structural checks
 on it."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from .._problem.data import Impacts
 from .._problem.errors import FitInputError
 from .._problem.loss import pack_data
 from .._problem.priors import Constraints, as_priors, prior_arrays
-from .._problem.transforms import PARAMETERS, SLOTS, Parameterisation
+from .._problem.transforms import PARAMETERS, SLOTS, Parameterization
 from .._uncertainty import covariance as _covariance
 
 DEPENDENCE_ROWS = 16  # rows of the first structural-dependence check (_dependent_slots)
@@ -78,7 +78,7 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson, max_deformation=ma
 
 @dataclasses.dataclass(frozen=True)
 class _Problem:
-    """The packed data and the parameterisation of one fit: observables, device data, the slots'
+    """The packed data and the parameterization of one fit: observables, device data, the slots'
     base values, the slots the data depend on (``param``; every free slot where
     ``dependence_checked`` is False), the start z0 and the parameters no column depends on."""
 
@@ -86,7 +86,7 @@ class _Problem:
     observables: tuple
     data: dict
     base: dict
-    param: Parameterisation
+    param: Parameterization
     z0: np.ndarray
     structural_zero: tuple
     dependence_checked: bool = True
@@ -117,7 +117,7 @@ class _Problem:
         (``Constraints``; the defaults where None)."""
         fix = dict(fix or {})
         c = Constraints() if constraints is None else constraints
-        param = Parameterisation.build(fix, tie_poisson, fit_friction, c.k_p_bounds)
+        param = Parameterization.build(fix, tie_poisson, fit_friction, c.k_p_bounds)
         priors = as_priors(c.priors, fix, c.k_p_bounds)
         observables = tuple(
             o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o]))

@@ -1,4 +1,4 @@
-"""The run: starts, globalisation and local fits over the devices, and the refits that hold
+"""The run: starts, globalization and local fits over the devices, and the refits that hold
 undetermined directions."""
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def _refit(problem, run, method, optimizer, g, kw, z) -> dict:
 
 
 def _build_and_run(build, method, optimizer, g, kw) -> tuple:
-    """The problem (``build(check_dependence=...)``) and ``_run``'s output. Where the globalisation
+    """The problem (``build(check_dependence=...)``) and ``_run``'s output. Where the globalization
     ranks its candidates through the host loop, that loop's first evaluation (the Jacobian at every
     start) shows which slots the data depend on, and the structural check compiles no program of its
     own; only where a slot moves no residual there is the problem built again with the check, and
@@ -147,7 +147,7 @@ def _starts(z0, free, n_starts, seed) -> np.ndarray:
 def _run(
     problem, method, optimizer, g, *, max_steps, tol, n_starts, seed, progress, globalize
 ) -> dict | None:
-    """Globalise (optionally), rank the candidates and fit locally: the host copy of
+    """Globalize (optionally), rank the candidates and fit locally: the host copy of
     ``_local_fit``'s output, plus "implausible" (a lower-loss candidate with an implausible k_p was
     passed over: its loss and k_p). None where the problem's structural check was left to the
     ranking and a slot moves no residual there."""

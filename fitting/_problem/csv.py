@@ -133,7 +133,7 @@ class Rows:
 
 def strict_floats(cells, empty):
     """(values, unparsed): the non-empty cells as floats (NaN where empty or not a number),
-    strictly: a cell outside ``_NUMBER`` (or inf, nan) is unparsed. One vectorised conversion where
+    strictly: a cell outside ``_NUMBER`` (or inf, nan) is unparsed. One vectorized conversion where
         every character is one a
     number may hold; else cell by cell, to find which."""
     values = np.full(cells.shape, np.nan)

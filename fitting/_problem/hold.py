@@ -18,7 +18,7 @@ moduli, a start from the data: tan_E from the restitution, E' k_p from the conta
 E'/3).
 
 A hold is exact and costs no compilation: the slot that stands for the parameter keeps its value
-through base["hold"] (``Parameterisation.parameters``), so its Jacobian column is zero and no solver
+through base["hold"] (``Parameterization.parameters``), so its Jacobian column is zero and no solver
 moves it.
 """
 

@@ -137,8 +137,8 @@ def weighted(pred, valid, data, excess=None):
         deep, so that
     a point where every row is too deep still has a gradient back towards the limit. Any step that
     makes a row invalid raises the loss by far more than the residuals of valid rows could lower it,
-    so the optimisers (which accept only steps that lower the loss) stay in the domain, and the grid
-    of the globalisation never picks such a point while a valid one exists."""
+    so the optimizers (which accept only steps that lower the loss) stay in the domain, and the grid
+    of the globalization never picks such a point while a valid one exists."""
     wall = INVALID_RESIDUAL if excess is None else INVALID_RESIDUAL * (1.0 + excess)
     return tuple(
         jnp.where(

@@ -95,7 +95,7 @@ MAX_DEFORMATION = 0.1  # x_m / R: the paper's small-deformation premise
 class Constraints:
     """What keeps a fit's answer physically plausible, and what the report states of it.
 
-    k_p_bounds: (low, high) of a fitted k_p [-], a bound through the parameterisation ((0.5, 4) by
+    k_p_bounds: (low, high) of a fitted k_p [-], a bound through the parameterization ((0.5, 4) by
         default);
         None: unbounded.
     max_deformation: the largest max_compression / radius [-] of a valid row (the paper's
@@ -103,7 +103,7 @@ class Constraints:
         outside the domain is. None: no limit.
     priors: name -> ``Prior`` (or (value, rel)): log-normal priors of the maximum a posteriori fit.
     hold: hold each parameter the data (and priors) do not determine at a stated value
-        (``fitting._problem.hold``), instead of reporting whatever value the optimiser stopped at.
+        (``fitting._problem.hold``), instead of reporting whatever value the optimizer stopped at.
     """
 
     k_p_bounds: tuple | None = K_P_BOUNDS

@@ -1,4 +1,4 @@
-"""Bounded parameterisation: an unconstrained vector z maps onto the validity domain.
+"""Bounded parameterization: an unconstrained vector z maps onto the validity domain.
 
 Slots of z (each present only when it is free):
   log_E: log E' [log Pa]     logit_tan_E: tan_E = (1/3) sigmoid(z) (Eq. 79)
@@ -9,7 +9,7 @@ Slots of z (each present only when it is free):
 Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; a fixed loss modulus
 turns its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
 
-The fit's programs take a parameterisation whose fixed values are data (``Parameterisation.split``):
+The fit's programs take a parameterization whose fixed values are data (``Parameterization.split``):
 which
 parameters are fixed is static, their values travel in ``base["fixed"]``, so a fit with another
 fixed value runs the programs already compiled. A fixed friction stays static: at inf (no slip) the
@@ -46,7 +46,7 @@ FIXED_AS_DATA = tuple(n for n in FIXABLE if n != "friction")
 
 
 @dataclasses.dataclass(frozen=True)
-class Parameterisation:
+class Parameterization:
     """Static description of which parameters are free and which fixed. Hashable (a jit static
     argument); the programs get it from ``split``, with the fixed values (friction's aside) moved
     into their data."""
@@ -59,7 +59,7 @@ class Parameterisation:
     @classmethod
     def build(
         cls, fix=None, tie_poisson=None, fit_friction=False, k_p_bounds=K_P_BOUNDS
-    ) -> "Parameterisation":
+    ) -> "Parameterization":
         fix = dict(fix or {})
         k_p_bounds = check_k_p_bounds(k_p_bounds)
         if fit_friction and "friction" in fix:
@@ -121,14 +121,14 @@ class Parameterisation:
         free = tuple(s for s in SLOTS if s in free)
         return cls(tuple(sorted(fix.items())), tie_poisson, free, k_p_bounds)
 
-    def with_free(self, free) -> "Parameterisation":
+    def with_free(self, free) -> "Parameterization":
         return dataclasses.replace(self, free=tuple(s for s in SLOTS if s in free))
 
     def moved(self, base=None) -> set:
         """The parameters that some free slot moves (``parameters``' structure, whatever the slots'
         values: a saturated logit at an optimum moves nothing to first order, but its parameter is
             fitted, not fixed).
-        ``base``: where a split parameterisation keeps its fixed values."""
+        ``base``: where a split parameterization keeps its fixed values."""
         fix = self.fixed_dict if base is None else self.fixed_values(base)
         free, out = set(self.free), set()
         for pair, (S, L, T) in (
@@ -152,8 +152,8 @@ class Parameterisation:
         base)."""
         return dict(self.fixed)
 
-    def split(self) -> tuple["Parameterisation", dict]:
-        """(this parameterisation with the fixed values of FIXED_AS_DATA replaced by None, those
+    def split(self) -> tuple["Parameterization", dict]:
+        """(this parameterization with the fixed values of FIXED_AS_DATA replaced by None, those
         values): the first is the programs' static argument, the second goes into their base as
         ``base["fixed"]``."""
         values = {n: float(v) for n, v in self.fixed if n in FIXED_AS_DATA and v is not None}
@@ -161,7 +161,7 @@ class Parameterisation:
         return dataclasses.replace(self, fixed=fixed), values
 
     def fixed_values(self, base: dict) -> dict:
-        """The fixed parameters and their values, those of a split parameterisation read from
+        """The fixed parameters and their values, those of a split parameterization read from
         base["fixed"]."""
         return {n: base["fixed"][n] if v is None else v for n, v in self.fixed}
 

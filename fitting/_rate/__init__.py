@@ -1,2 +1,2 @@
-"""Rate-dependent material models: their parameterisation, fit, bootstrap, plot and comparison, and
+"""Rate-dependent material models: their parameterization, fit, bootstrap, plot and comparison, and
 the frequency sweep."""

@@ -18,7 +18,7 @@ from .._compile.programs import solve_on_host
 from .._problem.errors import FitInputError
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from .._solver.trust_region import evaluate
-from .._uncertainty.bootstrap import Intervals, summarise
+from .._uncertainty.bootstrap import Intervals, summarize
 from .fit import _residuals_and_report
 
 CHUNK = 50
@@ -100,4 +100,4 @@ def rate_bootstrap(
     code, v = np.concatenate(codes), np.concatenate(values)
     ok = RESULTS.converged(code)
     samples = {name: v[ok, i] for i, name in enumerate(param.free)}
-    return summarise(samples, "bootstrap-cases", n, float(ok.mean()), {"chunk": CHUNK})
+    return summarize(samples, "bootstrap-cases", n, float(ok.mean()), {"chunk": CHUNK})

@@ -21,12 +21,12 @@ import numpy as np
 import viscoimpact_jax as vi
 
 from .._compile.programs import solve_on_host
-from .._compile.stored import serialised
+from .._compile.stored import serialized
 from .._problem.loss import TANGENTIAL_OBSERVABLES, host_data, simulated, weighted
 from .._problem.priors import Constraints
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from .._solver.trust_region import evaluate
-from .params import RateParameterisation
+from .params import RateParameterization
 from .report import _report
 from .result import RateFitResult
 
@@ -128,8 +128,8 @@ def _at_optimum(z, end, data, param):
 
 # stored and reloaded across processes where the CLI enables it (fitting._compile.stored): a warm
 # rate-model fit traced its solve again otherwise
-_evaluate_starts = serialised(_evaluate_starts, ("param", "method", "observables"))
-_parameter_map = serialised(_parameter_map, ("param",))
+_evaluate_starts = serialized(_evaluate_starts, ("param", "method", "observables"))
+_parameter_map = serialized(_parameter_map, ("param",))
 
 
 # called eagerly, impact_frequency's fixed-point loop was traced and compiled again in every fit
@@ -208,7 +208,7 @@ def fit_from_constant(
         fix["taus"] = np.geomspace(0.1 / omega_c.max(), 10.0 / omega_c.min(), n)
     observables = tuple(o for o in impacts.observables if np.any(~np.isnan(impacts.observed[o])))
     unused = _unused_shear(model, material, omega_med, fix, tie_poisson, observables)
-    param = RateParameterisation.build(
+    param = RateParameterization.build(
         model, {**fix, **unused}, tie_poisson, constraints.k_p_bounds
     )
     # fixed values as data: other values run the same compiled programs

@@ -35,8 +35,8 @@ def fit_rate_model(
     bounds=None,
     max_deformation=MAX_DEFORMATION,
 ) -> RateFitResult:
-    """Fit a rate-dependent material model to impacts (``fitting.fit(impacts, model=...)`` is the
-    same).
+    """Fit a rate-dependent material model to impacts: a ``RateFitResult`` (``fitting.fit`` fits
+    constant moduli, a ``FitResult``).
 
     Args:
         impacts: ``fitting.Impacts``. model: ``vi.KelvinVoigt``, ``vi.Zener``,

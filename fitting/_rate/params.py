@@ -1,4 +1,4 @@
-"""Parameterisation of a rate-dependent material model for the fit: an unconstrained z onto each
+"""Parameterization of a rate-dependent material model for the fit: an unconstrained z onto each
 model's domain.
 
 Each free parameter of the model (``model.parameter_names``) gets slots of z:
@@ -50,7 +50,7 @@ def _kind(name, k_p_bounds=None) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
-class RateParameterisation:
+class RateParameterization:
     """Which parameters of ``model`` are free, and how z maps onto them. Hashable (a jit static
     argument).
 
@@ -67,7 +67,7 @@ class RateParameterisation:
     @classmethod
     def build(
         cls, model, fix=None, tie_poisson=None, k_p_bounds=K_P_BOUNDS
-    ) -> "RateParameterisation":
+    ) -> "RateParameterization":
         fix = dict(fix or {})
         k_p_bounds = check_k_p_bounds(k_p_bounds)
         names = model.parameter_names(tie_poisson)
@@ -94,8 +94,8 @@ class RateParameterisation:
         )
         return cls(model, tie_poisson, frozen, tuple(slots), k_p_bounds)
 
-    def split(self) -> tuple["RateParameterisation", dict]:
-        """(this parameterisation with every fixed value replaced by None, those values as arrays):
+    def split(self) -> tuple["RateParameterization", dict]:
+        """(this parameterization with every fixed value replaced by None, those values as arrays):
         the first is
         the programs' static argument, the second goes into their data as ``data["fixed"]``, so that
         a fit with other fixed values (another data set's held shear moduli, other relaxation times)
@@ -110,7 +110,7 @@ class RateParameterisation:
 
     def values(self, z, fixed=None) -> dict:
         """name -> value of every model parameter at z (vectors as arrays); ``fixed``: the values
-        that ``split`` took out (None where this parameterisation holds them)."""
+        that ``split`` took out (None where this parameterization holds them)."""
         dtype = z.dtype
         out = {n: jnp.asarray(fixed[n] if v is None else v, dtype) for n, v in self.fixed}
         raw = {}

@@ -51,7 +51,7 @@ class RateFitResult:
     constraints: Constraints | None = None
     # a rate fit holds nothing; the constant one may
     held: dict = dataclasses.field(default_factory=dict)
-    # what a refit of resampled rows needs: the programs' parameterisation, the data, observables,
+    # what a refit of resampled rows needs: the programs' parameterization, the data, observables,
     # the optimum z
     refit: dict | None = dataclasses.field(default=None, repr=False, compare=False)
 

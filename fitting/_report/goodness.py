@@ -51,7 +51,7 @@ COVARIATE_TEXT = {
 
 
 def chi2_sf(chi2: float, dof: float) -> float:
-    """P(X >= chi2) for X ~ chi^2(dof): the regularised upper incomplete gamma Q(dof / 2, chi2 /
+    """P(X >= chi2) for X ~ chi^2(dof): the regularized upper incomplete gamma Q(dof / 2, chi2 /
     2)."""
     return float(gammaincc(dof / 2.0, chi2 / 2.0))
 

@@ -13,7 +13,7 @@ import viscoimpact_jax as vi
 from viscoimpact_jax._result import StatusEnum
 
 from .._compile.quick import quick_compile_jit
-from .._compile.stored import serialised
+from .._compile.stored import serialized
 from .._compile.variants import for_one_run
 from .._problem.priors import Constraints
 from .._problem.transforms import PARAMETERS
@@ -50,7 +50,7 @@ def _json_value(v):
 
 
 def describe(obj) -> dict:
-    """A method or optimiser as JSON: its class name and, for a dataclass, its options (a value that
+    """A method or optimizer as JSON: its class name and, for a dataclass, its options (a value that
     JSON cannot hold, such as an optax transformation, as its repr)."""
     fields = dataclasses.fields(obj) if dataclasses.is_dataclass(obj) else ()
     return {
@@ -381,4 +381,4 @@ def _slip_arrays(material, scenes, method):
     return r.valid, r.status, r.friction_required, r.sliding
 
 
-_slip_arrays = serialised(_slip_arrays, ("method",))
+_slip_arrays = serialized(_slip_arrays, ("method",))

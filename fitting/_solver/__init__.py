@@ -1,2 +1,2 @@
 """The fit's local solvers (Levenberg-Marquardt, optax, optimistix) behind one abstract solver, and
-the globalisation that chooses their starts."""
+the globalization that chooses their starts."""

@@ -1,11 +1,11 @@
 """The contract of the fit's local solvers: ``AbstractSolver`` (``init``, ``step``, ``terminate``,
-``solution``), the one loop that runs any of them (``AbstractSolver.minimise``), what they minimise
+``solution``), the one loop that runs any of them (``AbstractSolver.minimize``), what they minimize
 (``Objective``), what they return (``Solution``) and how a solve ended (``RESULTS``).
 
 A solver is a frozen (hashable) dataclass, so that a compiled program can take it as a static
 argument. Its class-level flags say how the fit uses it:
 
-- ``few_steps``: it converges in a few (5-10) steps, so the globalisation explores with a shorter
+- ``few_steps``: it converges in a few (5-10) steps, so the globalization explores with a shorter
   budget;
 - ``polished``: its result is refined by Gauss-Newton steps where that is cheap;
 - ``reports_progress``: it calls ``progress(step, loss)`` (a solver that does not gets None, so
@@ -55,12 +55,12 @@ class RESULTS(StatusEnum):
 
 
 class Objective(NamedTuple):
-    """What a solver minimises.
+    """What a solver minimizes.
 
     residuals: z -> a tuple of weighted-residual arrays; loss: z -> 0.5 |r|^2 / n_residuals (its
     own jitted function, with the gradient mode the method needs); n_residuals: the number of
     observed cells; step_limit: a traced cap on the steps, at most the static max_steps (None:
-    max_steps), so that one compiled solve serves both the globalisation's short fits and the
+    max_steps), so that one compiled solve serves both the globalization's short fits and the
     local fit; with_report: (z -> (r, aux), zeros shaped as (r, J^T, aux)), so that a solver that
     can returns them at its end point in ``Solution.at_end`` (None: not asked for)."""
 
@@ -106,7 +106,7 @@ def result_code(loss, gnorm, tol, by_step, by_decrease=False, xp=jnp, stalled=Fa
 class AbstractSolver(abc.ABC):
     """A local solver of the fit, in the shape of optimistix's: ``init`` makes the loop's state at
     z0, ``step`` advances it by one iteration, ``terminate`` says whether it is done, and
-    ``solution`` reads the ``Solution`` off the final state. ``minimise`` is the one loop that
+    ``solution`` reads the ``Solution`` off the final state. ``minimize`` is the one loop that
     runs them, for every solver."""
 
     few_steps: ClassVar[bool]
@@ -132,9 +132,9 @@ class AbstractSolver(abc.ABC):
 
     @abc.abstractmethod
     def presolver(self) -> AbstractSolver:
-        """The solver for the globalisation's normal-only presolve."""
+        """The solver for the globalization's normal-only presolve."""
 
-    def minimise(self, objective, z0, tol, max_steps: int, progress=None) -> Solution:
+    def minimize(self, objective, z0, tol, max_steps: int, progress=None) -> Solution:
         """Run ``init``, then ``step`` until ``terminate``, in one ``lax.while_loop``; the state's
         non-array leaves (an optimistix solver's structures) stay outside the loop's carry."""
         state = self.init(objective, z0, tol, max_steps)
@@ -151,9 +151,9 @@ class AbstractSolver(abc.ABC):
         return self.solution(objective, eqx.combine(dynamic, static), tol)
 
     def minimise_starts(self, objective, Z0, tol, max_steps: int, progress=None) -> Solution:
-        """``minimise`` from every row of Z0 (vmapped); a single start of a few-step solver runs
+        """``minimize`` from every row of Z0 (vmapped); a single start of a few-step solver runs
         unbatched (no start waits for the slowest one)."""
         if self.few_steps and Z0.shape[0] == 1:
-            out = self.minimise(objective, Z0[0], tol, max_steps, progress)
+            out = self.minimize(objective, Z0[0], tol, max_steps, progress)
             return jax.tree_util.tree_map(lambda a: a[None], out)
-        return jax.vmap(lambda z: self.minimise(objective, z, tol, max_steps, progress))(Z0)
+        return jax.vmap(lambda z: self.minimize(objective, z, tol, max_steps, progress))(Z0)

@@ -1,4 +1,4 @@
-"""Globalisation: move each start into the right basin before the local fit.
+"""Globalization: move each start into the right basin before the local fit.
 
 The tangential observables oscillate with omega_s / omega_x (Eq. 70) and k_p trades against G' in
 P_x (Eq. 46), so the loss has many local minima in G' and k_p. Each start becomes a set of
@@ -42,7 +42,7 @@ NORMAL_OBSERVABLES = ("restitution", "contact_time")
 
 @dataclasses.dataclass(frozen=True)
 class Globalization:
-    """Every grid and threshold of the globalisation (module docstring); ``fit(...,
+    """Every grid and threshold of the globalization (module docstring); ``fit(...,
     globalization=...)``.
 
     g_decades, g_points: the grid of G' around each start, +-g_decades decades in g_points points.
@@ -57,10 +57,10 @@ class Globalization:
         loss, then the other values by loss. The ranking's cost grows with the candidates: with k_p
         fixed, 33 of them made it take 3.5 s instead of 1.1 s on 60 rows (docs/architecture.md).
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
-    explore_steps: optimiser steps per candidate while ranking, for L-BFGS and optax optimisers;
+    explore_steps: optimizer steps per candidate while ranking, for L-BFGS and optax optimizers;
         explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in
             5-10 steps).
-    normal_steps: optimiser steps of the normal presolve (step 2) where it runs Levenberg-Marquardt
+    normal_steps: optimizer steps of the normal presolve (step 2) where it runs Levenberg-Marquardt
         (a method without ``normal_curves``, or E', E'' or tan_E fixed).
     runaway: a log-parameter that moved by more than e^runaway from its start went off along an
         undetermined
@@ -122,7 +122,7 @@ class Globalization:
         return self.explore_steps_lm if optimizer.few_steps else self.explore_steps
 
     def screening_method(self, method, param):
-        """The method of the grid's losses for a fit through ``method`` with parameterisation
+        """The method of the grid's losses for a fit through ``method`` with parameterization
         ``param``: the fit's own where ``grid_method`` is None or the fit slides (a fitted or finite
         friction)."""
         sliding = (
@@ -235,7 +235,7 @@ def _normal_optimum(zn0, impacts, base, observables, method, param, slots):
     rows = {o: j for j, o in enumerate(observables)}
     out = np.array(zn0, dtype=float)
 
-    def tan_E(logit):  # the slot's map, as in Parameterisation.parameters
+    def tan_E(logit):  # the slot's map, as in Parameterization.parameters
         return TAN_MAX["E"] / (1.0 + np.exp(-logit))
 
     if "restitution" in rows and w[rows["restitution"]].sum() > 0:

@@ -1,4 +1,4 @@
-"""Gradient solvers on the mean loss: any optax optimiser (``Optax``) and optax's L-BFGS with its
+"""Gradient solvers on the mean loss: any optax optimizer (``Optax``) and optax's L-BFGS with its
 zoom line search (``LBFGS``), in ``AbstractSolver``'s loop."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ STALLS = 3
 
 
 class GradientState(NamedTuple):
-    """The loop's state: the latest iterate z and the optimiser's state, the step count, the loss
+    """The loop's state: the latest iterate z and the optimizer's state, the step count, the loss
     history, the point whose gradient was evaluated last and |grad| there, and the run of
     stalled steps."""
 
@@ -102,8 +102,8 @@ class GradientSolver(AbstractSolver):
 
 @dataclasses.dataclass(frozen=True)
 class Optax(GradientSolver):
-    """Any optax optimiser (``optax.GradientTransformation``), e.g. ``Optax(optax.adam(1e-2))``:
-    minimises the mean loss until |grad| < tol; with the closed form its result is polished by
+    """Any optax optimizer (``optax.GradientTransformation``), e.g. ``Optax(optax.adam(1e-2))``:
+    minimizes the mean loss until |grad| < tol; with the closed form its result is polished by
     Gauss-Newton steps."""
 
     transform: Any

@@ -1,6 +1,6 @@
 """The fit's local solvers, one module each, behind ``AbstractSolver`` (``fitting._solver.base``):
 ``LevenbergMarquardt`` (the default, an optax transformation run in the solvers' one loop),
-``LBFGS`` and ``Optax`` (any optax optimiser) and ``Optimistix`` (the optional extra); and
+``LBFGS`` and ``Optax`` (any optax optimizer) and ``Optimistix`` (the optional extra); and
 ``as_solver``, which reads ``fit(optimizer=...)``."""
 
 from __future__ import annotations

@@ -4,7 +4,7 @@
 The fit is a small nonlinear least-squares problem (<= 5 slots, thousands of residuals). Each
 iteration costs one forward-mode pass for the normal equations at its trial point, H = J^T J and g =
 J^T r, with the k tangent directions batched on the leading axis (no Jacobian of shape (N, k) is
-formed). The step minimises the Gauss-Newton model within a trust region |delta| <= Delta (Levenberg
+formed). The step minimizes the Gauss-Newton model within a trust region |delta| <= Delta (Levenberg
 1944, Marquardt 1963, in the trust-region form of More 1978): delta(lambda) = -(H + lambda I)^-1 g
 with lambda = 0 when the Gauss-Newton step fits, else lambda > 0 such that |delta| = Delta, from
 Newton's method on 1/|delta(lambda)| (Hebden 1973) in H's eigenbasis. The radius follows the gain
@@ -42,7 +42,7 @@ def sum_of_squares(r):
 def value_and_tangents(fun, z):
     """``(fun(z), T)``: T holds fun's tangents along each coordinate of z (1-D), stacked on a
     leading axis (forward mode). Unlike ``jax.jacfwd`` (tangent axis last), the leading axis keeps
-    each tangent a contiguous, vectorisable array."""
+    each tangent a contiguous, vectorizable array."""
     eye = jnp.eye(z.shape[0], dtype=z.dtype)
     return jax.vmap(lambda v: jax.jvp(fun, (z,), (v,)), out_axes=(None, 0))(eye)
 

@@ -9,7 +9,7 @@ Two kinds (Efron and Tibshirani 1993, ch. 9):
   "residuals": each resample keeps the rows and sets the observations to the fit's predictions plus
       weighted residuals drawn with replacement among the same observable's, times the row's own
       scale.
-Every refit is a Levenberg-Marquardt solve in the fit's own parameterisation, run to the fit's own
+Every refit is a Levenberg-Marquardt solve in the fit's own parameterization, run to the fit's own
 tolerances. It starts one Gauss-Newton step from the point estimate for its resample, a step taken
 from the fit's Jacobian there with no model evaluation (``_gauss_newton_starts``), and from there at
 the minimum of its resample's Taylor polynomial (``fitting._uncertainty.taylor_start``), which on
@@ -43,7 +43,7 @@ from .._solver.solvers import RESULTS, LevenbergMarquardt
 from . import taylor_start as _taylor_start
 from .intervals import Intervals as Intervals
 from .intervals import fitted_friction_unsupported as fitted_friction_unsupported
-from .intervals import summarise as summarise
+from .intervals import summarize as summarize
 
 # resamples per device call, rounded up to a multiple of the devices of all processes: one compiled
 # program for every chunk (a chunk runs until its slowest refit ends)
@@ -488,7 +488,7 @@ def bootstrap(
         code, params, left, rounds = _refit_all(calls, chunks, max_steps)
     ok = RESULTS.converged(code)
     samples = {k: params[k][ok] for k in PARAMETERS if k in res.parameters}
-    return summarise(
+    return summarize(
         samples,
         f"bootstrap-{kind}",
         n,

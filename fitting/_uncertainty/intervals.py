@@ -55,7 +55,7 @@ def fitted_friction_unsupported(res, what: str) -> None:
         )
 
 
-def summarise(
+def summarize(
     samples: dict, method: str, n: int, converged_fraction: float, diagnostics=None
 ) -> Intervals:
     """Percentile intervals, standard deviations and the log-parameter correlation of parameter

@@ -36,7 +36,7 @@ from .._compile.variants import for_derivatives
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS, TAN_MAX
-from .bootstrap import fitted_friction_unsupported, summarise
+from .bootstrap import fitted_friction_unsupported, summarize
 
 PRIOR_BOUNDS = {
     "E_storage": (1e3, 1e12),
@@ -175,7 +175,7 @@ def sample_posterior(
         result: the ``FitResult`` whose optimum starts the chains.
         adapt_mass_matrix: re-estimate the mass matrix from the warm-up draws (numpyro's windowed
             adaptation).
-            False: the chains keep the prior-regularised Gauss–Newton one and adapt the step size
+            False: the chains keep the prior-regularized Gauss–Newton one and adapt the step size
                 only. None
             (default): True where the fit's identifiability report names a combination the data do
             not determine, else False. Where the data determine every parameter the Gauss–Newton
@@ -281,7 +281,7 @@ def sample_posterior(
     diagnostics["warnings"] = sampler_warnings(diagnostics)
     for w in diagnostics["warnings"]:
         warnings.warn(w, PosteriorWarning, stacklevel=2)
-    return summarise(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
+    return summarize(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
 
 
 class _ChainSpec(NamedTuple):

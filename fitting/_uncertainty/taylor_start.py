@@ -1,7 +1,7 @@
 """Bootstrap refit starts from a third-order Taylor model of the weighted residuals at the point
 estimate.
 
-A refit minimises sum_c w_c r_c(z)^2 over the cells c (row, observable) of its resample, with
+A refit minimizes sum_c w_c r_c(z)^2 over the cells c (row, observable) of its resample, with
 weights w (a row's count, cases bootstrap) or its own observations (residuals bootstrap). Around the
 point estimate z0 each cell's residual is expanded to third order in d = z - z0:
 
@@ -11,7 +11,7 @@ with the second and third derivatives from central differences of J at 1 + 2k + 
 len(mixed_pairs(k)) points (``stencil``: 13 for k = 4), evaluated once for all refits by the fit's
 own evaluation program. The square of that cubic is a polynomial of degree 6 in d whose coefficients
 are linear in the weights (``squared``): a resample's polynomial is one product of its moments with
-the cells' coefficients (``TaylorStarts.surrogate``), and two Newton iterations on it (``minimise``)
+the cells' coefficients (``TaylorStarts.surrogate``), and two Newton iterations on it (``minimize``)
 take about 1.5 ms for 100 refits, on the host. Its minimum is the refit's optimum up to the cubic's
 error, O(|d|^4).
 
@@ -189,12 +189,12 @@ class TaylorStarts:
 
 def refined_starts(surrogate, moments, z_start, radius: float):
     """Each refit's start (b, k): the minimum of its polynomial (``TaylorStarts.surrogate``) by
-    Newton's method from z_start (b, k), or z_start where Newton fails (``minimise``)."""
+    Newton's method from z_start (b, k), or z_start where Newton fails (``minimize``)."""
     z0, offset = surrogate["z0"], surrogate["offset"]
     # the residuals' matrix holds the cubic's coefficients alone: the rest are 0
     w = moments @ surrogate["matrix"]
     coef = offset[None] + np.pad(w, ((0, 0), (0, offset.shape[0] - w.shape[1])))
-    return z0[None] + minimise(coef, z_start - z0[None], z0.shape[0], radius)
+    return z0[None] + minimize(coef, z_start - z0[None], z0.shape[0], radius)
 
 
 @functools.lru_cache(maxsize=None)
@@ -228,7 +228,7 @@ def derivative_tables(k: int):
     return src1, fac1, src2, fac2
 
 
-def minimise(coef, d0, k: int, radius: float, iterations: int = 2) -> np.ndarray:
+def minimize(coef, d0, k: int, radius: float, iterations: int = 2) -> np.ndarray:
     """Newton's method on the polynomials coef (B, n6) over ``monomials(k, 6)`` from d0 (B, k); two
     iterations take a start one Gauss-Newton step from the point estimate (about |d|^2 from the
     minimum) to the rounding floor. Each step is the refits' own

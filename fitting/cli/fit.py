@@ -11,7 +11,7 @@ from viscoimpact_jax._io import atomic_write_json
 
 from .. import LBFGS, LevenbergMarquardt, Optimistix, bootstrap, fit, load_impacts
 from .._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
-from .._problem.transforms import Parameterisation
+from .._problem.transforms import Parameterization
 from .._report import text as _report
 from .._report.result import FitStatus
 from .._solver.optimistix_solver import _optimistix
@@ -40,8 +40,8 @@ def cmd_fit(args) -> int:
     limits = constraint_options(args)  # bad values are refused before the file is read
     fix = _parse_fix(args.fix)
     method = _method(args.method)
-    if args.material_model == "constant":  # a rate model's parameterisation checks its own fix
-        Parameterisation.build(fix, args.tie_poisson, args.fit_friction)  # FitInputError: exit 2
+    if args.material_model == "constant":  # a rate model's parameterization checks its own fix
+        Parameterization.build(fix, args.tie_poisson, args.fit_friction)  # FitInputError: exit 2
     impacts = load_impacts(args.csv)
     if args.bootstrap:
         check_bootstrap_rows(impacts, args)
@@ -184,7 +184,7 @@ def check_bootstrap_rows(impacts, args) -> None:
     (UsageError)."""
     try:
         k = len(
-            Parameterisation.build(_parse_fix(args.fix), args.tie_poisson, args.fit_friction).free
+            Parameterization.build(_parse_fix(args.fix), args.tie_poisson, args.fit_friction).free
         )
     except ValueError:
         k = 5  # the fit itself reports the bad --fix
@@ -312,7 +312,7 @@ def register(sub) -> None:
         "--max-steps",
         type=int,
         default=None,
-        help="optimiser steps (default 500; 200 for a rate-dependent model)",
+        help="optimizer steps (default 500; 200 for a rate-dependent model)",
     )
     p.add_argument(
         "--optimizer",
@@ -372,7 +372,7 @@ def register(sub) -> None:
         "--bounds",
         action="append",
         metavar="k_p=LOW:HIGH",
-        help="the range of a fitted k_p, a bound through the parameterisation (default k_p=0.5:4); "
+        help="the range of a fitted k_p, a bound through the parameterization (default k_p=0.5:4); "
         "k_p=none: unbounded",
     )
     p.add_argument(

@@ -84,7 +84,7 @@ def _setting(args, name):
 
 
 def start(args) -> Processes:
-    """Initialise jax.distributed when the options or environment ask for it (before any JAX
+    """Initialize jax.distributed when the options or environment ask for it (before any JAX
     computation)."""
     explicit = {k: _setting(args, k) for k in ENV}
     if not args.distributed and all(v is None for v in explicit.values()):

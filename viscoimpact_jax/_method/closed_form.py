@@ -87,7 +87,7 @@ class ClosedForm(AbstractMethod):
 
 
 def _checked_inputs(material: Material, scene: Scene):
-    """Cast, flag and sanitise the inputs; returns (material, scene, status)."""
+    """Cast, flag and sanitize the inputs; returns (material, scene, status)."""
     material, scene = _domain.as_arrays(material, scene)
     status = _domain.input_status(material, scene)
     m, s = _domain.sanitize(material, scene)

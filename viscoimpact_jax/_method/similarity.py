@@ -126,7 +126,7 @@ class Similarity(AbstractMethod):
         def one(m, s, omega_x, omega_s):
             return _single(self, m, s, omega_x, omega_s)
 
-        # normal only, the solution cannot fail: invalid entries keep its values at the sanitised
+        # normal only, the solution cannot fail: invalid entries keep its values at the sanitized
         # inputs
         return per_impact_rebound(
             one, material, scene, tangential, elementwise=True, own_fillers=not tangential
