@@ -50,7 +50,7 @@ def test_compilation_cache_dir_resolution():
     )
 
 
-def test_serialised_programs_round_trip(tmp_path):
+def test_serialized_programs_round_trip(tmp_path):
     """fitting._compile.stored: a program is exported and compiled to the folder on first use and
     its executable loaded from it later, with the plain jitted function's results; a damaged
     executable is compiled again from the exported program, a damaged exported program is exported

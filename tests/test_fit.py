@@ -291,7 +291,7 @@ def test_start_outside_the_domain_is_pulled_inside():
 @pytest.mark.parametrize(
     "fix", [{}, {"k_p": 1.3}, {"tan_G": 0.2}], ids=["free", "fixed", "other-fixed"]
 )
-def test_k_p_on_the_host_is_the_parameterisation_s_k_p(fix):
+def test_k_p_on_the_host_is_the_parameterization_s_k_p(fix):
     """The ranking's plausibility rule reads k_p on the host (``Parameterization.k_p_on_host``): it
     must be the k_p that ``parameters`` maps every point to, with k_p free (a slot), fixed (a value
     in base) or free beside another fixed parameter."""

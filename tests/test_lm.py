@@ -29,7 +29,7 @@ def _model(H, g, d):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_step_minimises_the_model_in_the_region(seed):
+def test_step_minimizes_the_model_in_the_region(seed):
     H, g = _random_problem(seed)
     gn = -np.linalg.solve(H, g)
     for radius in (2.0 * np.linalg.norm(gn), 0.3 * np.linalg.norm(gn), 1e-3 * np.linalg.norm(gn)):
@@ -108,7 +108,7 @@ def test_solver_reaches_the_scipy_optimum_of_a_textbook_problem():
 
 
 def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
-    """``minimise_starts_on_host`` (the iterations in numpy around a compiled evaluation, over all
+    """``minimize_starts_on_host`` (the iterations in numpy around a compiled evaluation, over all
     starts at once) and ``minimize`` (a compiled while_loop, vmapped over the starts) from 4 starts
     of the textbook problem above: the same optimum as scipy's least_squares and the same steps, the
     history included. A start that has stopped keeps its state while the others go on (the starts
@@ -127,7 +127,7 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
         jnp.asarray(Z0)
     )
     evaluate = jax.jit(jax.vmap(lambda z: _tr.evaluate(res_jax, z, False)))
-    host = config.minimise_starts_on_host(
+    host = config.minimize_starts_on_host(
         lambda Z: jax.device_get(evaluate(Z)), Z0, t.size, 1e-12, 100
     )
     ref = least_squares(
@@ -184,7 +184,7 @@ def test_fit_in_float32_converges_by_the_xtol_test():
 
 
 def test_solvers_share_one_interface_and_their_results():
-    """Every solver minimizes the same Objective through minimise_starts and reports a RESULTS code:
+    """Every solver minimizes the same Objective through minimize_starts and reports a RESULTS code:
     the
     minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when
     stopped early by max_steps or by the traced step limit, nonfinite where the loss is not finite;
@@ -208,21 +208,21 @@ def test_solvers_share_one_interface_and_their_results():
         (fitting.LBFGS(), 500),
         (fitting.Optimistix(), 200),
     ):
-        sol = jax.jit(lambda z: solver.minimise_starts(obj, z, 1e-10, steps))(Z0)
+        sol = jax.jit(lambda z: solver.minimize_starts(obj, z, 1e-10, steps))(Z0)
         np.testing.assert_allclose(sol.z, 1.0, atol=1e-6)
         assert np.all(R.converged(np.asarray(sol.result)))
         # the traced limit below covers it (one compile fewer)
         if not isinstance(solver, fitting.Optimistix):
-            short = solver.minimise_starts(obj, Z0, 1e-14, 2)
+            short = solver.minimize_starts(obj, Z0, 1e-14, 2)
             assert np.all(np.asarray(short.result) == R.MAX_STEPS_REACHED)
         # a traced step limit below the static max_steps stops the solve there (the globalization's
         # ranking)
         capped = jax.jit(
-            lambda z, cap: solver.minimise_starts(obj._replace(step_limit=cap), z, 1e-14, steps)
+            lambda z, cap: solver.minimize_starts(obj._replace(step_limit=cap), z, 1e-14, steps)
         )(Z0, jnp.asarray(3, jnp.int32))
         np.testing.assert_array_equal(np.asarray(capped.steps), 3)
         assert np.all(np.asarray(capped.result) == R.MAX_STEPS_REACHED)
-    bad = fitting.LevenbergMarquardt().minimise_starts(
+    bad = fitting.LevenbergMarquardt().minimize_starts(
         Objective(lambda z: (z * jnp.inf,), loss, 2), Z0, 1e-10, 5
     )
     assert np.all(np.asarray(bad.result) == R.NONFINITE)
@@ -251,7 +251,7 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
     R = fitting.RESULTS
     for noise, code in ((1e-6, R.DECREASE_BELOW_FTOL), (0.0, R.SUCCESSFUL)):
         obj = Objective(lambda z: residuals(z, noise), None, 50)
-        sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(
+        sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimize_starts(obj, z, 1e-13, 200))(
             jnp.zeros((1, 3))
         )
         assert int(sol.result[0]) == code, (noise, int(sol.result[0]), float(sol.gnorm[0]))
@@ -287,7 +287,7 @@ def test_lbfgs_stops_where_a_float32_loss_is_flat_to_its_rounding():
         calls[0] = 0
         Z0 = jnp.asarray(np.stack([np.zeros(3), z_ls + 1e-3]), dtype)
         sol = jax.block_until_ready(
-            jax.jit(lambda z: fitting.LBFGS().minimise_starts(obj, z, 1e-13, 300))(Z0)
+            jax.jit(lambda z: fitting.LBFGS().minimize_starts(obj, z, 1e-13, 300))(Z0)
         )
         np.testing.assert_array_equal(np.asarray(sol.result), code)
         assert np.all(np.asarray(sol.steps) < 150), np.asarray(sol.steps)
@@ -354,7 +354,7 @@ def test_in_float32_the_ftol_test_asks_for_no_less_than_the_costs_rounding():
         return (smooth + 1e-4 * jax.lax.stop_gradient(jnp.sin(1e8 * (smooth + rows))),)
 
     obj = Objective(residuals, None, 50)
-    sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimise_starts(obj, z, 1e-13, 200))(
+    sol = jax.jit(lambda z: fitting.LevenbergMarquardt().minimize_starts(obj, z, 1e-13, 200))(
         jnp.zeros((1, 3), jnp.float32)
     )
     assert int(sol.result[0]) == fitting.RESULTS.DECREASE_BELOW_FTOL, (

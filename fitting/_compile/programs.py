@@ -30,7 +30,7 @@ POLISH_STEPS = 5  # Gauss-Newton steps after an optax optimizer (see _finish_loc
 SOLVE_STATIC = ("observables", "method", "param", "optimizer", "max_steps", "progress")
 
 
-def _minimise_starts(
+def _minimize_starts(
     z0,
     base,
     data,
@@ -60,16 +60,16 @@ def _minimise_starts(
             _report_zeros(z0.shape[-1], data, observables),
         ),
     )
-    return optimizer.minimise_starts(objective, z0, tol, max_steps, progress)
+    return optimizer.minimize_starts(objective, z0, tol, max_steps, progress)
 
 
 # the whole multi-start solve as one program (``solve_starts`` where the host does not run the
 # loop), compiled for run time, and for compile time (a solve that runs once, and every solve
 # through a method that is expensive to compile, whose run does not slow down:
 # fitting._compile.quick)
-_solve = jax.jit(_minimise_starts, static_argnames=SOLVE_STATIC)
+_solve = jax.jit(_minimize_starts, static_argnames=SOLVE_STATIC)
 _solve_quick_compile = quick_compile_jit(
-    _minimise_starts, static_argnames=SOLVE_STATIC, name="_solve_quick_compile"
+    _minimize_starts, static_argnames=SOLVE_STATIC, name="_solve_quick_compile"
 )
 
 
@@ -134,10 +134,10 @@ def solve_starts(
     first_evaluation=None,
     with_evaluation=False,
 ):
-    """The multi-start solve from every row of Z0 (``_minimise_starts``' arguments and Solution).
+    """The multi-start solve from every row of Z0 (``_minimize_starts``' arguments and Solution).
     With ``LevenbergMarquardt`` and starts on the host, the host runs the iterations and one
     compiled program evaluates the model at every start (``evaluate_starts``;
-    ``LevenbergMarquardt.minimise_starts_on_host``): that program, without the loop, compiles faster
+    ``LevenbergMarquardt.minimize_starts_on_host``): that program, without the loop, compiles faster
     than the whole solve. ``first_evaluation``: its output at Z0 where the caller has it (the fit's
     structural-dependence check, or the ranking's end points), used for the first iteration.
     Otherwise (another solver, or starts split over devices) the whole solve is one compiled program
@@ -196,12 +196,12 @@ def solve_on_host(
     with_evaluation=False,
     n_priors=None,
 ):
-    """``optimizer.minimise_starts_on_host`` from every row of the host array Z0 around
+    """``optimizer.minimize_starts_on_host`` from every row of the host array Z0 around
     ``evaluate_at`` (one compiled evaluation at every row: ((H, g, cost), (r, J^T, aux))), over the
     observed cells of ``data``, with the report's zeros (``_report_zeros``, ``per_row``) as the
     evaluation's end before the first one."""
     n = int(np.sum(np.asarray(data["mask"])))
-    return optimizer.minimise_starts_on_host(
+    return optimizer.minimize_starts_on_host(
         evaluate_at,
         np.asarray(Z0),
         n,

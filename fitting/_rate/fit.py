@@ -75,7 +75,7 @@ def _evaluate_starts(Z, data, *, param, method, observables):
 
 def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     """The LM fit from every row of Z0 (S, k), its iterations on the host around one compiled
-    evaluation of the model at every start (``LevenbergMarquardt.minimise_starts_on_host``, as the
+    evaluation of the model at every start (``LevenbergMarquardt.minimize_starts_on_host``, as the
     constant-moduli fit). The Solution's at_end holds each start's last evaluation, which the report
     reads (``_at_optimum``)."""
 

@@ -11,7 +11,7 @@ argument. Its class-level flags say how the fit uses it:
 - ``reports_progress``: it calls ``progress(step, loss)`` (a solver that does not gets None, so
   that a fit with and one without a progress callback share their compiled programs);
 - ``host_loop``: the host can run its iterations around one compiled evaluation of the model at
-  every start (``minimise_starts_on_host``).
+  every start (``minimize_starts_on_host``).
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ class AbstractSolver(abc.ABC):
         dynamic = jax.lax.while_loop(running, body, dynamic)
         return self.solution(objective, eqx.combine(dynamic, static), tol)
 
-    def minimise_starts(self, objective, Z0, tol, max_steps: int, progress=None) -> Solution:
+    def minimize_starts(self, objective, Z0, tol, max_steps: int, progress=None) -> Solution:
         """``minimize`` from every row of Z0 (vmapped); a single start of a few-step solver runs
         unbatched (no start waits for the slowest one)."""
         if self.few_steps and Z0.shape[0] == 1:

@@ -119,7 +119,7 @@ class LevenbergMarquardt(AbstractSolver):
         with_end = objective.with_report is not None
         return lm_solution(state, objective.n_residuals, tol, self, jnp, with_end)
 
-    def minimise_starts_on_host(
+    def minimize_starts_on_host(
         self,
         evaluate_at,
         Z0,
@@ -130,7 +130,7 @@ class LevenbergMarquardt(AbstractSolver):
         end_init=None,
         with_evaluation=False,
     ):
-        """``minimise_starts`` with the iterations run by the host (``solve_on_host``):
+        """``minimize_starts`` with the iterations run by the host (``solve_on_host``):
         ``evaluate_at(Z) -> ((H, g, cost), end)`` at every row of Z, as host arrays. Returns host
         arrays: the Solution, and with ``with_evaluation`` (Solution, ``evaluate_at``'s output at
         its z)."""

@@ -234,7 +234,7 @@ def sample_posterior(
         SLOT_PRIOR[s]: _inside(math.log(start[SLOT_PRIOR[s]]), bounds[SLOT_PRIOR[s]])
         for s in pr.param.free
     }
-    r, J = _linearised(pr, init, method)
+    r, J = _linearized(pr, init, method)
     n_obs = np.sum(np.asarray(pr.data["mask"]), axis=1).astype(np.float64)
     init.update(_noise_start(r, n_obs, pr, sigma_given, bounds))
     sites, inverse_mass = _initial_mass(pr, sigma_given, bounds, init, J, n_obs)
@@ -353,7 +353,7 @@ def _inside(u, bound):
     return min(max(u, lo + 0.01 * (hi - lo)), hi - 0.01 * (hi - lo))
 
 
-def _linearised(pr, init, method):
+def _linearized(pr, init, method):
     """The weighted residuals (a tuple, one array per observable) and their Jacobian (rows, slots)
     with respect to u = log(parameter) of the free slots, at ``init``: one forward-mode pass."""
     free = pr.param.free
