@@ -87,35 +87,93 @@ def _report(
     state = np.rint(at["status"]).astype(int)
     invalid = _row_issues(impacts, kept, state)
     weights = _cell_weights(pr, at)
+    noise_floor = _at_noise_floor(pr, at, weights, user_method)
     result, status = _status_text(
-        run,
-        best,
-        tol,
-        max_steps,
-        g.runaway,
-        invalid,
-        len(kept),
-        _at_noise_floor(pr, at, weights, user_method),
+        run, best, tol, max_steps, g.runaway, invalid, len(kept), noise_floor
     )
+    est = _estimates(pr, at, run, best, g, state, weights, held)
     n_obs = len(pr.observables)
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
-    sigma_given = np.array([pr.impacts.sigma.get(o) is not None for o in pr.observables])
-    H = at["dlogp_dz"]
-    names = [PARAMETERS[i] for i in _covariance.slot_parameters(H, pr.param.free)]
+    residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
+    sigma_given = {o: pr.impacts.sigma.get(o) is not None for o in pr.observables}
+    goodness = _goodness.assess(
+        residuals_,
+        sigma_given,
+        len(pr.param.free) - len(held),
+        _goodness.covariates(pr.impacts),
+        approximate_method=user_method.approximate,
+        unreachable=() if dropped else unreachable,
+        invalid_rows=invalid,
+        noise=user_method.relative_noise,
+        context=_context(pr, user_method, held),
+    )
+    values, std = est["values"], est["std"]
+    h = run["hist"][best]
+    return FitResult(
+        material=_material(pr, at),
+        parameters=values,
+        std_errors=std,
+        correlation=est["corr"],
+        residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
+        predictions={
+            o: _all_rows(at["pred"][j], kept, impacts.n_rows) for j, o in enumerate(pr.observables)
+        },
+        loss_history=h[~np.isnan(h)],
+        loss=float(loss[best]),
+        converged=result.converged,
+        status=status,
+        identifiability=est["ident"],
+        fixed=est["fixed"],
+        n_rows=impacts.n_rows,
+        n_steps=int(run["steps"][best]),
+        starts={
+            "loss": loss,
+            "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
+            "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values},
+        },
+        goodness=goodness,
+        result=result,
+        invalid_rows=invalid,
+        unreachable_rows=unreachable,
+        dropped_unreachable=dropped,
+        method=user_method,
+        optimizer=optimizer,
+        observables=pr.observables,
+        scenes=_fitted_scenes(pr),
+        linearization=_linearization(pr, at, kept),
+        log_covariance=est["log_covariance"],
+        constraints=pr.constraints,
+        held={n: dict(h, value=values[n]) for n, h in held.items()},
+        sources=est["sources"],
+        at_bound=est["at_bound"],
+    )
+
+
+def _linearization(pr, at, kept) -> dict:
+    """The residuals and J^T at the optimum, for the bootstrap's Gauss-Newton starts."""
+    return {
+        "free": pr.param.free,
+        "observables": pr.observables,
+        "rows": kept,
+        "r": np.asarray(at["r"]).reshape(-1),
+        "JT": np.asarray(at["JT"]),
+    }
+
+
+def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
+    """The parameters at the optimum and what the data determine of them: "values", "std" and
+    "corr" (standard errors and correlations of the determined ones), "ident"
+    (``Identifiability``), "fixed" (as listed: a friction only where the user fixed it),
+    "at_bound", "log_covariance" and "sources"."""
+    names = [PARAMETERS[i] for i in _covariance.slot_parameters(at["dlogp_dz"], pr.param.free)]
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
     moved = pr.param.moved(pr.base)
     fixed = tuple(
         p for p in PARAMETERS if p not in moved and p not in pr.structural_zero and p not in held
     )
-    at_bound = _at_bound(
-        values,
-        pr.param,
-        names,
-        at["deformation_ratio"],
-        state == 0,
-        pr.constraints.deformation_limit,
-    )
+    limit = pr.constraints.deformation_limit
+    at_bound = _at_bound(values, pr.param, names, at["deformation_ratio"], state == 0, limit)
     free = pr.param.free
     left_out = [i for i, s in enumerate(free) if bool(pr.base["hold"][s]["held"])]
     left_out += [free.index(pr.param.k_p_slot)] if "k_p" in at_bound and "k_p" in names else []
@@ -138,70 +196,23 @@ def _report(
     std, corr = _covariance.standard_errors(
         det.log_covariance, values, undetermined | set(held), fixed
     )
-    residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
-    goodness = _goodness.assess(
-        residuals_,
-        dict(zip(pr.observables, sigma_given)),
-        len(pr.param.free) - len(held),
-        _goodness.covariates(pr.impacts),
-        approximate_method=user_method.approximate,
-        unreachable=() if dropped else unreachable,
-        invalid_rows=invalid,
-        noise=user_method.relative_noise,
-        context=_context(pr, user_method, held),
-    )
-    # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed is
-    # listed
+    # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed
+    # is listed
     fixed_all = tuple(p for p in fixed if p != "friction") + tuple(
         k for k in ("k_h", "friction") if k in pr.param.fixed_dict
     )
     # the no-slip default: not a parameter of this fit
     if "friction" not in fixed_all and "friction" not in names:
         values, std = _without_friction(values), _without_friction(std)
-    h = run["hist"][best]
-    return FitResult(
-        material=_material(pr, at),
-        parameters=values,
-        std_errors=std,
-        correlation=corr,
-        residuals={o: _all_rows(v, kept, impacts.n_rows) for o, v in residuals_.items()},
-        predictions={
-            o: _all_rows(at["pred"][j], kept, impacts.n_rows) for j, o in enumerate(pr.observables)
-        },
-        loss_history=h[~np.isnan(h)],
-        loss=float(loss[best]),
-        converged=result.converged,
-        status=status,
-        identifiability=ident,
+    return dict(
+        values=values,
+        std=std,
+        corr=corr,
+        ident=ident,
         fixed=fixed_all,
-        n_rows=impacts.n_rows,
-        n_steps=int(run["steps"][best]),
-        starts={
-            "loss": loss,
-            "converged": RESULTS.converged(np.asarray(run["result"])) & np.isfinite(loss),
-            "parameters": {n: v for n, v in zip(PARAMETERS, at["starts"]) if n in values},
-        },
-        goodness=goodness,
-        result=result,
-        invalid_rows=invalid,
-        unreachable_rows=unreachable,
-        dropped_unreachable=dropped,
-        method=user_method,
-        optimizer=optimizer,
-        observables=pr.observables,
-        scenes=_fitted_scenes(pr),
-        linearization={
-            "free": pr.param.free,
-            "observables": pr.observables,
-            "rows": kept,
-            "r": np.asarray(at["r"]).reshape(-1),
-            "JT": np.asarray(at["JT"]),
-        },
-        log_covariance=det.log_covariance,
-        constraints=pr.constraints,
-        held={n: dict(h, value=values[n]) for n, h in held.items()},
-        sources=det.sources,
         at_bound=at_bound,
+        log_covariance=det.log_covariance,
+        sources=det.sources,
     )
 
 

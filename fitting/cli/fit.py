@@ -27,6 +27,14 @@ from .common import (
     parse_priors,
 )
 from .common import method_from_name as _method
+from .fit_options import (
+    FIT_EPILOG,
+    _constraint_options,
+    _model_options,
+    _output_options,
+    _solver_options,
+    _uncertainty_options,
+)
 from .rate import cmd_fit_rate
 
 
@@ -254,15 +262,6 @@ def _posterior(args, impacts, result) -> dict:
     return post.to_json()
 
 
-FIT_EPILOG = """exit codes:
-  0  converged, and the model describes the data (or it cannot be judged: no sigmas, no trend)
-  2  bad input (one line naming the file, row and column)
-  3  not converged
-  4  converged, but the model does not describe the data: chi^2 (p < 1e-3), a residual trend against
-     v_normal, the incidence angle or the radius (p < 1e-3), rows the method cannot reach, or rows
-     outside the domain at the optimum; the report says which"""
-
-
 def register(sub) -> None:
     p = sub.add_parser(
         "fit",
@@ -271,130 +270,9 @@ def register(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("csv", help="impacts CSV")
-    p.add_argument(
-        "--method",
-        default="similarity",
-        help="similarity (default: the nonlinear Eqs. 25, 53 at close to closed-form cost), "
-        "numerical "
-        "(adaptive integration of the same equations), or closed-form (the paper's approximation: "
-        "biased, see docs/accuracy.md)",
-    )
-    p.add_argument(
-        "--fix",
-        action="append",
-        metavar="NAME=VALUE",
-        help="hold a parameter, e.g. --fix k_p=1.4142 (repeatable); "
-        "--fix friction=0.09 holds a Coulomb limit (needs --method numerical)",
-    )
-    p.add_argument(
-        "--fit-friction",
-        action="store_true",
-        help="fit the Coulomb coefficient mu too (needs --method numerical)",
-    )
-    p.add_argument(
-        "--tie-poisson",
-        type=float,
-        metavar="NU",
-        help="tie G' = E' / (2 (1 + NU)); with a rate model G*(omega) = E*(omega) / (2 (1 + NU))",
-    )
-    p.add_argument(
-        "--material-model",
-        default="constant",
-        help="constant (default: the paper's constant moduli), kelvin-voigt, zener, "
-        "fractional-zener, "
-        "prony:N (N log-spaced relaxation times), or compare (fit them all, recommend the lowest "
-        "BIC among those that describe the data); see docs/rate.md",
-    )
-    p.add_argument(
-        "--starts", type=int, default=None, help="number of vmapped multi-starts (default 1)"
-    )
-    p.add_argument(
-        "--max-steps",
-        type=int,
-        default=None,
-        help="optimizer steps (default 500; 200 for a rate-dependent model)",
-    )
-    p.add_argument(
-        "--optimizer",
-        default=None,
-        help="lm (default: trust-region Levenberg-Marquardt), lbfgs (optax L-BFGS; slower end to "
-        "end) "
-        "or optimistix (optimistix's LevenbergMarquardt, for comparison; slower end to end)",
-    )
-    p.add_argument(
-        "--drop-unreachable",
-        action="store_true",
-        help="leave out rows whose observations the method cannot produce at any parameter value "
-        "(without it, such rows make the fit exit 4)",
-    )
-    p.add_argument(
-        "--json",
-        metavar="FILE",
-        help="write the whole result: parameters (k_h included), std errors, "
-        "fixed, method, optimizer, chi2, p_value, adequate, invalid rows",
-    )
-    p.add_argument(
-        "--plot",
-        metavar="FILE.png",
-        help="measured against predicted, and the residuals against "
-        "v_normal, the incidence angle and the radius",
-    )
-    p.add_argument(
-        "--bootstrap",
-        type=int,
-        metavar="N",
-        default=0,
-        help="N bootstrap refits in one vmapped program: 68 %% and 95 %% percentile intervals, in "
-        "the "
-        "report and the JSON's intervals block (docs/fitting.md)",
-    )
-    p.add_argument(
-        "--bootstrap-kind",
-        default=None,
-        choices=("cases", "residuals"),
-        help="resample rows (cases, default) or the fit's residuals",
-    )
-    p.add_argument(
-        "--posterior",
-        action="store_true",
-        help="NUTS posterior samples (numpyro: pip install 'viscoimpact-jax[bayes]'): intervals, "
-        "r_hat, "
-        "n_eff, divergences; with --plot also a corner plot FILE.corner.png",
-    )
-    p.add_argument(
-        "--samples", type=int, default=None, help="posterior samples per chain (default 1000)"
-    )
-    p.add_argument(
-        "--warmup", type=int, default=None, help="posterior warm-up steps per chain (default 500)"
-    )
-    p.add_argument("--chains", type=int, default=None, help="posterior chains (default 2)")
-    p.add_argument(
-        "--bounds",
-        action="append",
-        metavar="k_p=LOW:HIGH",
-        help="the range of a fitted k_p, a bound through the parameterization (default k_p=0.5:4); "
-        "k_p=none: unbounded",
-    )
-    p.add_argument(
-        "--max-deformation",
-        metavar="X",
-        default=None,
-        help="the largest max_compression / radius of a valid row (default 0.1, the paper's "
-        "small-deformation premise); rows beyond it are invalid in the loss; none: no limit",
-    )
-    p.add_argument(
-        "--prior",
-        action="append",
-        metavar="NAME=VALUE:REL",
-        help="a log-normal prior (median VALUE, relative standard deviation REL) on E_storage, "
-        "E_loss, "
-        "G_storage, G_loss, k_p or friction, e.g. --prior E_storage=63e9:0.2 (repeatable)",
-    )
-    p.add_argument(
-        "--no-hold",
-        action="store_true",
-        help="report every free parameter as fitted; by default a parameter the data and priors do "
-        "not determine is held at a stated value and marked 'held'",
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    _model_options(p)
+    _constraint_options(p)
+    _solver_options(p)
+    _uncertainty_options(p)
+    _output_options(p)
     p.set_defaults(func=cmd_fit)
