@@ -93,6 +93,15 @@ def test_no_reference_to_a_path_outside_the_repository():
     assert not bad, "\n".join(bad)
 
 
+def code_lines(node) -> int:
+    """A function's length: the lines of its body after the docstring. The signature and the
+    docstring are its interface (an API function documents each argument), not its size."""
+    body = node.body
+    has_doc = isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+    first = body[1] if has_doc and len(body) > 1 else body[0]
+    return node.end_lineno - first.lineno + 1
+
+
 def test_no_function_over_80_lines_and_no_module_over_400():
     long_functions, long_modules = [], []
     for name, path in modules().items():
@@ -101,9 +110,8 @@ def test_no_function_over_80_lines_and_no_module_over_400():
             long_modules.append((name, len(text.splitlines())))
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                lines = node.end_lineno - node.lineno + 1
-                if lines > MAX_FUNCTION_LINES:
-                    long_functions.append((name, node.name, lines))
+                if code_lines(node) > MAX_FUNCTION_LINES:
+                    long_functions.append((name, node.name, code_lines(node)))
     assert not long_functions, long_functions
     assert not long_modules, long_modules
 

@@ -213,15 +213,7 @@ def fit_from_constant(
     )
     # fixed values as data: other values run the same compiled programs
     programs, fixed = param.split()
-    host = host_data(impacts, observables)
-    dtype = host["obs"].dtype
-    data = jax.device_put(
-        {
-            **host,
-            "fixed": {n: np.asarray(v, dtype) for n, v in fixed.items()},
-            "max_deformation": np.asarray(constraints.deformation_limit, dtype),
-        }
-    )
+    data = _device_data(impacts, observables, fixed, constraints)
     Z0 = _starts(param, material, omega_med)
     if init:
         Z0 = np.concatenate([param.z_from({**_start_params(param, Z0[0]), **init})[None], Z0])
@@ -277,6 +269,20 @@ def fit_from_constant(
             ),
         )
     return res
+
+
+def _device_data(impacts, observables, fixed, constraints) -> dict:
+    """The packed observations on the device, with the fixed values and the deformation limit as
+    data of the same dtype."""
+    host = host_data(impacts, observables)
+    dtype = host["obs"].dtype
+    return jax.device_put(
+        {
+            **host,
+            "fixed": {n: np.asarray(v, dtype) for n, v in fixed.items()},
+            "max_deformation": np.asarray(constraints.deformation_limit, dtype),
+        }
+    )
 
 
 def _unused_shear(model, material, omega_med, fix, tie_poisson, observables) -> dict:
