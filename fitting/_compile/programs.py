@@ -90,7 +90,7 @@ def _evaluate_starts(Z, base, data, *, observables, method, param):
 
 # compiled for a short compile (fitting._compile.quick): with the iterations on the host, the
 # model's evaluation is the whole program, and a cold fit waits for its compile more than a warm one
-# for its runs (docs/architecture.md, "Measured design choices")
+# for its runs (docs/devdocs/design-log.md)
 _evaluate_starts_program = quick_compile_jit(
     _evaluate_starts, static_argnames=("observables", "method", "param")
 )
@@ -304,8 +304,8 @@ def _finish_local(
     """The local fits' results in one device call: a start whose log-slot moved by more than
     e^runaway from Z0 (or ``flagged``) gets an infinite loss; an optax result that passed its test
     is polished (the polished point is kept only where it passes too), for the closed form only
-    (through the numerical method the polish doubled the compile time, docs/architecture.md
-    "Measured design choices"; pass ``optimizer=LevenbergMarquardt()`` there for the same test); the
+    (through the numerical method the polish doubled the compile time, docs/devdocs/design-log.md;
+    pass ``optimizer=LevenbergMarquardt()`` there for the same test); the
     report (``_at_optimum``) at the start with the lowest loss. ``solution`` may hold more starts
     than Z0 (``_local_fit``'s padding): those beyond Z0's are dropped."""
     solution = jax.tree_util.tree_map(lambda a: a[: Z0.shape[0]], solution)

@@ -3,7 +3,7 @@ so that a later process loads them instead of tracing, lowering and compiling th
 
 JAX's persistent cache skips XLA's compilation, but a process still traces and lowers every program
 to find its cache key; for the CLI's default fit that was about half of a warm run
-(docs/architecture.md, "Measured design choices"). ``serialized(fn)`` wraps a jitted function: once
+(docs/devdocs/design-log.md). ``serialized(fn)`` wraps a jitted function: once
 ``enable(folder)`` has been called (the CLI does, with its cache folder), a call with concrete
 arrays looks up the program for its static arguments and its arguments' shapes and dtypes in
 ``folder``. It keeps two files per program, written atomically: the program exported with
@@ -265,11 +265,11 @@ _CACHE_HIT = "/jax/compilation_cache/cache_hits"
 def _compile_and_store(program, args, dynamic, path):
     """``program`` compiled for these arguments, its executable stored at ``path`` (atomically):
     loading it
-    skips the lowering and the compilation cache's lookup (docs/architecture.md, "Measured design
-    choices"). A backend that cannot serialize its executables stores nothing, and neither does a
-    compile that JAX's persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable
-    serializes without its kernels, and the process that loads it fails when it runs it ("Function
-    add_divide_fusion not found"). Each version's programs compile under a name of their own
+    skips the lowering and the compilation cache's lookup (docs/devdocs/design-log.md). A backend
+    that cannot serialize its executables stores nothing, and neither does a compile that JAX's
+    persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable serializes without its
+    kernels, and the process that loads it fails when it runs it ("Function add_divide_fusion not
+    found"). Each version's programs compile under a name of their own
     (``_named_for_this_version``), so that cache answers only a version's own program again, where
     its stored executable did not load (a damaged file); a later run then compiles the exported
     program again, as this one did."""

@@ -64,7 +64,7 @@ def statuses(material, data, observables, method, max_deformation=None):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,).
     The closed form runs on the precomputed scene factors (``viscoimpact_jax._factored``); other
     methods through ``simulate``. Kept apart, not stacked: stacking the forward-mode tangents
-    tripled the cost of the normal equations (docs/architecture.md, "Measured design choices"). A
+    tripled the cost of the normal equations (docs/devdocs/design-log.md). A
     valid row whose max_compression / radius exceeds ``max_deformation`` (a scalar, inf: no limit)
     gets ``Status.LARGE_DEFORMATION``. Third: x_m / R per row."""
     if method.scene_factored:

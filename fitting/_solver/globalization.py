@@ -55,7 +55,8 @@ class Globalization:
     lead_candidates: at most this many of those per-value candidates (with k_p fixed, one per G'
         value of the grid, of which there are g_points): the local minima along the axis first, by
         loss, then the other values by loss. The ranking's cost grows with the candidates: with k_p
-        fixed, 33 of them made it take 3.5 s instead of 1.1 s on 60 rows (docs/architecture.md).
+        fixed, 33 of them made it take 3.5 s instead of 1.1 s on 60 rows
+        (docs/devdocs/design-log.md).
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
     explore_steps: optimizer steps per candidate while ranking, for L-BFGS and optax optimizers;
         explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in
@@ -70,9 +71,9 @@ class Globalization:
         by default, or None for the fit's own method. The grid only proposes candidates, which are
         then ranked by short local fits through the fit's own method, so the closed form's bias
         (docs/accuracy.md) does not reach the result; it computes the grid's losses about 100 times
-        faster than ``Similarity`` and compiles in less time (docs/architecture.md, "Measured design
-        choices"). A fit with a finite or fitted Coulomb friction screens through its own method:
-        the closed form has no sliding.
+        faster than ``Similarity`` and compiles in less time (docs/devdocs/design-log.md). A fit
+        with a finite or fitted Coulomb friction screens through its own method: the closed form has
+        no sliding.
     """
 
     g_decades: float = 2.0

@@ -76,8 +76,8 @@ class Numerical(AbstractMethod):
     is finite); False, the variant of programs that differentiate (``fitting._compile.variants``),
     reports it as inf. unroll_stages: True writes the Runge-Kutta stages out (fastest to run); False
     loops over them, the same values to rounding: under jacfwd the program compiles in about a third
-    of the time and runs about 3.5x slower (docs/architecture.md). The fit's derivative programs use
-    False.
+    of the time and runs about 3.5x slower (docs/devdocs/design-log.md). The fit's derivative
+    programs use False.
     """
 
     rtol: float = 1e-6

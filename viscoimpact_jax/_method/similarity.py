@@ -250,7 +250,7 @@ def _looped_step(z, h, beta, c):
     """One Dopri8 step, looping over the stages with the tableau as a matrix (a small program to
     compile). The weighted sums over the stages are products and sums, not ``tensordot``: XLA fuses
     them with the right-hand side, where a dot ran as a kernel of its own per stage
-    (docs/architecture.md)."""
+    (docs/devdocs/design-log.md)."""
     z = jnp.stack(z)
     dtype = z.dtype
     A, b, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _B, _B_ERR))
