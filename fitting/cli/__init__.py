@@ -63,8 +63,8 @@ def _enable_compilation_cache() -> None:
     """Turn on JAX's persistent compilation cache (before the first JAX operation): a second run of
     the same job skips XLA compilation. Every program is cached, however fast it compiles: with
     JAX's default floor (1 s) or 0.2 s the small ones (the CSV's unpacking, the p-values' special
-    functions) were compiled again in every run, 0.9 s of a warm fit (docs/devdocs/design-log.md,
-    "Measured design choices")."""
+    functions) were compiled again in every run, 0.9 s of a warm fit
+    (docs/devdocs/design-log.md)."""
 
     path = compilation_cache_dir()
     if path is not None:

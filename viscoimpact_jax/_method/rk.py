@@ -75,8 +75,8 @@ def rk_step(f, t, z, h, args, k1, unroll=True):
 def _looped_step(f, t, z, h, args, k1):
     """``rk_step`` looping over the stages with the tableau as a matrix: the same values to
     rounding, a smaller program. Under the fit's forward-mode derivatives it compiles in about a
-    third of the time of the unrolled step and runs about 3.5x slower (docs/devdocs/design-log.md,
-    "Measured design choices")."""
+    third of the time of the unrolled step and runs about 3.5x slower
+    (docs/devdocs/design-log.md)."""
     dtype = z.dtype
     A, c, b_err = (jnp.asarray(v, dtype) for v in (_A_MATRIX, _C, _B_ERR))
     K = jnp.zeros((len(_C),) + z.shape, dtype).at[0].set(k1)
