@@ -6,9 +6,9 @@ benchmarks/numpy_model.py plus scipy least_squares) fitting the same file. Each 
 
 Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods
 similarity,closed-form,numerical]
-    [--optimizers lm]  (lm,optimistix adds each method's fit through optimistix's
-    LevenbergMarquardt, which needs optimistix installed: the end-to-end comparison of the two
-    solvers)
+    [--optimizers lm]  (lm,lbfgs,optimistix adds each method's fit through optax's L-BFGS and
+    optimistix's LevenbergMarquardt: the end-to-end comparison of the solvers, with each row's
+    ratio to the default lm in the same cache state)
 """
 
 from __future__ import annotations
@@ -67,9 +67,10 @@ def main(argv=None):
         for _ in range(args.repeat)
     )
     rows = [
-        ("bare JAX process (floor)", floor),
-        ("plain scipy script (numpy closed form + least_squares)", scipy_s),
+        ("bare JAX process (floor)", floor, None),
+        ("plain scipy script (numpy closed form + least_squares)", scipy_s, None),
     ]
+    times = {}  # (method, optimizer, cache state) -> wall time
     for method in args.methods.split(","):
         for optimizer in args.optimizers.split(","):
             cold, warm = [], []
@@ -82,13 +83,16 @@ def main(argv=None):
                     warm.append(wall(cli + flags, env))
                 finally:
                     shutil.rmtree(cache, ignore_errors=True)
-            rows.append((f"viscoimpact fit {' '.join(flags)}, cold cache", min(cold)))
-            rows.append((f"viscoimpact fit {' '.join(flags)}, warm cache", min(warm)))
+            for state, t in (("cold", min(cold)), ("warm", min(warm))):
+                times[(method, optimizer, state)] = t
+                label = f"viscoimpact fit {' '.join(flags)}, {state} cache"
+                rows.append((label, t, (method, "lm", state)))
     print(f"{args.csv}, best of {args.repeat}, {os.cpu_count()} CPU cores\n")
-    print("| process | wall [s] | / bare JAX | / scipy script |")
-    print("|---|---|---|---|")
-    for label, t in rows:
-        print(f"| {label} | {t:.2f} | {t / floor:.1f}x | {t / scipy_s:.1f}x |")
+    print("| process | wall [s] | / bare JAX | / scipy script | / default optimizer (lm) |")
+    print("|---|---|---|---|---|")
+    for label, t, default in rows:
+        ratio = f"{t / times[default]:.1f}x" if default in times else "-"
+        print(f"| {label} | {t:.2f} | {t / floor:.1f}x | {t / scipy_s:.1f}x | {ratio} |")
 
 
 if __name__ == "__main__":
