@@ -7,9 +7,9 @@ restitution,contact_time,v_tangential_exit]
 Each run is its own process and reads its own high-water mark, VmHWM: Linux carries getrusage's
 ru_maxrss across fork and exec, so a run started by a large process (a long pytest session: 2.68 GiB
 measured where the job's own peak was 0.99 GiB) would report its parent's peak; ru_maxrss is the
-fallback where /proc is missing. The inputs alone (5 float64 arrays) take
-40 bytes per scene and the outputs 8 per output plus 5 (valid, status): 10^7 scenes hold about 0.8
-GB of numpy arrays before JAX allocates anything.
+fallback where /proc is missing. The inputs alone (5 float64 arrays) take 40 bytes per scene and the
+outputs 8 per output plus 5 (valid, status): 10^7 scenes hold about 0.8 GB of numpy arrays before
+JAX allocates anything.
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ parameters).
   estimate and with the same convergence test (--xtol on the relative step, default 1e-10; ftol and
   gtol off), on the same resampled rows; timed on the first --scipy-refits resamples and scaled to
   n;
-- fitting.sample_posterior on the same 1000 rows (NUTS, 2 chains).
-Compile time is reported apart: the bootstrap's first call less a second call with another seed.
+- fitting.sample_posterior on the same 1000 rows (NUTS, 2 chains). Compile time is reported apart:
+  the bootstrap's first call less a second call with another seed.
 
 Run: python benchmarks/bench_bootstrap.py [--n-rows 1000] [--n 1000] [--scipy-refits 100] [--samples
 500] [--repeat 5]

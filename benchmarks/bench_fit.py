@@ -2,10 +2,9 @@
 fitting.LevenbergMarquardt) against scipy.optimize.least_squares on the numpy model with
 finite-difference Jacobians, same data, same process.
 
-Run: python benchmarks/bench_fit.py [--n 1000]
-     python benchmarks/bench_fit.py --models [--n 60]: one row per rate-dependent material model
-     (fitting.fit_rate_model on Zener rebounds over 0.1-10 m/s, Similarity), the constant fit as
-     baseline.
+Run: python benchmarks/bench_fit.py [--n 1000] python benchmarks/bench_fit.py --models [--n 60]: one
+    row per rate-dependent material model (fitting.fit_rate_model on Zener rebounds over 0.1-10 m/s,
+    Similarity), the constant fit as baseline.
 Compile and run times are reported separately (run: the best of 10 calls after the first; scipy: the
 best of 10; this 2-core machine's timings scatter by up to 1.5x between runs); the scipy fit is
 stopped at (or below) the same cost.

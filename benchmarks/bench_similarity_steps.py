@@ -5,14 +5,13 @@ Run: python benchmarks/bench_similarity_steps.py [--steps 16,20,24,32] [--scenes
 [--repeat 3]
 
 Accuracy: --scenes seeded scenes of tests/test_similarity.py's grid (benchmarks/similarity_grid.py:
-tan_E in
-[0, 1/3), tan_G in [0, 0.99), G'/E' in [0.05, 5], E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4, k_h 0-2,
-V0x 0.01-10 m/s, V0y and R omega up to +-3 m/s, x_m / R < 0.5), both contact ends. The tangential
-error is |v_tangential_exit - reference| / (|V0y| + R |omega_zi| + V0x), taken with the INACCURATE
-flag off (tolerance = inf), so that it is the steps' own error; "flagged" counts the scenes the
-default tolerance (1e-6) flags INACCURATE. Cost: microseconds per impact of the full model (4
-outputs) on --n scenes of benchmarks/bench_forward.py's inputs, one flat jit+vmap, best of --repeat,
-the closed form timed in the same run and interleaved with the others.
+tan_E in [0, 1/3), tan_G in [0, 0.99), G'/E' in [0.05, 5], E' 1e5-1e10 Pa, R 0.1-100 mm, k_p 0.5-4,
+k_h 0-2, V0x 0.01-10 m/s, V0y and R omega up to +-3 m/s, x_m / R < 0.5), both contact ends. The
+tangential error is |v_tangential_exit - reference| / (|V0y| + R |omega_zi| + V0x), taken with the
+INACCURATE flag off (tolerance = inf), so that it is the steps' own error; "flagged" counts the
+scenes the default tolerance (1e-6) flags INACCURATE. Cost: microseconds per impact of the full
+model (4 outputs) on --n scenes of benchmarks/bench_forward.py's inputs, one flat jit+vmap, best of
+--repeat, the closed form timed in the same run and interleaved with the others.
 """
 
 from __future__ import annotations

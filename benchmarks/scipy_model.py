@@ -92,8 +92,8 @@ def integrate_stick_slip(
     segment by segment: v_tangential_exit [m/s], spin_exit [rad/s], restitution, slid (a slip
     segment before the end of contact) and the list of switch times [s].
 
-    State (x, x', y_s, y_s', delta). Forces divided by x^(1/2), which vanishes at first contact:
-    Fn = c_damp x' + c_el x, Ft = G' P delta + (G''/omega_s) P delta' + P (x/R) (G' y_phi +
+    State (x, x', y_s, y_s', delta). Forces divided by x^(1/2), which vanishes at first contact: Fn
+    = c_damp x' + c_el x, Ft = G' P delta + (G''/omega_s) P delta' + P (x/R) (G' y_phi +
     (G''/omega_s) y_phi'), P = k_h x^(1/2) + 2 k_p R^(1/2), y_phi = (5/7 V0y + R w) t - (5/7) y_s.
     Stick: delta' = y_s'. Slip in direction s: Ft = s mu max(Fn, 0), from which delta'. m y_s'' =
     -(7/2) x^(1/2) Ft. switch_states: the state at each switch."""

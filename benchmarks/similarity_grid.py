@@ -1,7 +1,6 @@
 """The seeded grid of scenes on which Similarity is checked against Numerical:
-tests/test_similarity.py and
-benchmarks/bench_similarity_steps.py draw the same scenes from it. Call it with x64 enabled (both
-do)."""
+tests/test_similarity.py and benchmarks/bench_similarity_steps.py draw the same scenes from it. Call
+it with x64 enabled (both do)."""
 
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ Run: python benchmarks/stability_map.py [--n 24] [--plot docs/stability_map.png]
 
 Planes (other inputs fixed, 45 degree incidence at |v| = 1 m/s unless varied, steel sphere, k_p =
 sqrt(2), nu = 0.5, tan_G = 0.2, spin 0):
-  (tan_E, v_normal): tan_E in [0, 0.333], |v| from 1e-4 to 100 m/s, E' = 1 GPa, R = 1 cm.
-  (E', R): E' from 1e5 to 1e12 Pa, R from 1e-5 to 1 m, tan_E = 0.2.
+  (tan_E, v_normal): tan_E in [0, 0.333], |v| from 1e-4 to 100 m/s, E' = 1 GPa, R = 1 cm. (E', R):
+  E' from 1e5 to 1e12 Pa, R from 1e-5 to 1 m, tan_E = 0.2.
 Per cell: the relative error of float32 against float64 of restitution, contact_time,
 v_tangential_exit (relative to |v|) and spin_exit (relative to |v|/R), and the error of the gradient
 as the largest absolute error of the elasticities d ln out / d ln p over the 11 Material and Scene

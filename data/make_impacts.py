@@ -3,9 +3,9 @@
 Known truth, made with the nonlinear Eqs. (25) and (53) themselves (``Numerical(rtol=1e-10)``, the
 physics a measurement sees, not the closed-form approximation): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5
 MPa), G' = 12 MPa (0.4 E', away from the fit's default guess E'/3), tan_G = 0.25 (G'' = 3 MPa), k_p
-= sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3,
-speed 0.3-2.5 m/s at 15-75 degrees to the surface, spin -50..50 rad/s. Each observed value gets
-Gaussian noise of a relative level drawn per row in 1-5 %, recorded in the *_sigma columns.
+= sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3, speed 0.3-2.5 m/s at 15-75
+degrees to the surface, spin -50..50 rad/s. Each observed value gets Gaussian noise of a relative
+level drawn per row in 1-5 %, recorded in the *_sigma columns.
 
 Run: python data/make_impacts.py  (writes data/impacts.csv and data/paper_example.csv; seed
     20261214)

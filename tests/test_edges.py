@@ -132,9 +132,8 @@ def test_edge_grid_float64(example, name):
 
 @pytest.mark.parametrize("name", list(METHODS))
 def test_edge_grid_float32(example, name):
-    """Float32 subset: finite values and gradients everywhere; values near float64. 1/3 - 1e-9 and
-    1 - 1e-9 round to the bounds in float32 (eps 1.2e-7), so the float32 grid uses margins of
-    1e-6."""
+    """Float32 subset: finite values and gradients everywhere; values near float64. 1/3 - 1e-9 and 1
+    - 1e-9 round to the bounds in float32 (eps 1.2e-7), so the float32 grid uses margins of 1e-6."""
     method = METHODS[name] if name == "closed_form" else vi.Numerical(rtol=1e-6, atol=1e-9)
     P = _edge_matrix(example)
     names = list(EDGES)

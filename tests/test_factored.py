@@ -1,7 +1,6 @@
 """The factored closed form (scene factors computed once, used by the fit) equals the closed form:
-against
-the independent numpy model, against ClosedForm in both dtypes and at the domain's edges, and in its
-derivatives (against finite differences of the numpy model)."""
+against the independent numpy model, against ClosedForm in both dtypes and at the domain's edges,
+and in its derivatives (against finite differences of the numpy model)."""
 
 import sys
 from pathlib import Path

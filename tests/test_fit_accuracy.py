@@ -52,9 +52,8 @@ def numerical_impacts():
 def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impacts):
     """From the data-driven start (G' = E'/3, tan_G = 0.2: away from the truth) and 2 starts spread
     around it (log-uniform +-1 decade in E' and G', +-2 in the logits), k_p fixed at its value:
-    every start reaches the
-    optimum of a plain local fit started at the truth, with E', E'', G', G'' within 3 sigma, E' and
-    E'' within 2 %. The globalization screens its grid with the closed form
+    every start reaches the optimum of a plain local fit started at the truth, with E', E'', G', G''
+    within 3 sigma, E' and E'' within 2 %. The globalization screens its grid with the closed form
     (``Globalization.grid_method``) and ranks the candidates through Similarity; plain local fits
     (``globalize=False``) from the two spread starts miss that optimum (measured)."""
     fix = {"k_p": TRUTH["k_p"]}

@@ -185,8 +185,7 @@ def test_fit_in_float32_converges_by_the_xtol_test():
 
 def test_solvers_share_one_interface_and_their_results():
     """Every solver minimizes the same Objective through minimize_starts and reports a RESULTS code:
-    the
-    minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when
+    the minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when
     stopped early by max_steps or by the traced step limit, nonfinite where the loss is not finite;
     a bare optax transformation is wrapped in Optax."""
     import optax
@@ -232,9 +231,9 @@ def test_a_noisy_model_at_its_optimum_converges_by_the_ftol_test():
     """Residuals with a deterministic noise of 1e-6 that their derivatives do not see (as an
     adaptive integrator's error): at the least-squares optimum no trial step lowers the cost, the
     trust radius collapses with |grad| > tol and a Gauss-Newton step above xtol, and the model
-    predicts a decrease far below ftol times the cost. The
-    fit is converged there (RESULTS.DECREASE_BELOW_FTOL) at numpy's lstsq solution; without the
-    noise the gradient test ends it."""
+    predicts a decrease far below ftol times the cost. The fit is converged there
+    (RESULTS.DECREASE_BELOW_FTOL) at numpy's lstsq solution; without the noise the gradient test
+    ends it."""
     from fitting._solver.solvers import Objective
 
     rng = np.random.default_rng(3)

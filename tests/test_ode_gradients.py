@@ -1,6 +1,6 @@
-"""Derivatives through the numerical method against central finite differences (float64):
-the Sundman-transformed system of viscoimpact_jax._method.nonlinear is smooth, so AD must match FD
-to 1e-4."""
+"""Derivatives through the numerical method against central finite differences (float64): the
+Sundman-transformed system of viscoimpact_jax._method.nonlinear is smooth, so AD must match FD to
+1e-4."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Rate-dependent material models (viscoimpact_jax._rate) against independent references:
-Brilliantov's
-viscoelastic Hertz law integrated by scipy, the Ramirez series, the Zener limits, the Prony/Zener
-identity, the fixed point of Eq. (78) and central differences of its implicit derivative."""
+Brilliantov's viscoelastic Hertz law integrated by scipy, the Ramirez series, the Zener limits, the
+Prony/Zener identity, the fixed point of Eq. (78) and central differences of its implicit
+derivative."""
 
 import dataclasses
 from math import gamma, pi, sqrt

@@ -322,9 +322,9 @@ def test_per_observable_noise_without_sigmas():
 
 def test_unreachable_restitution_exits_4_unless_dropped(tmp_path, monkeypatch, capsys):
     """Restitution 0.40 is below (pi - 1)/(pi + 1) = 0.517, the closed form's floor at tan_E -> 1/3:
-    the rows
-    are named before the fit and make it exit 4; --drop-unreachable fits the rest (exit 0). (The 40
-    other rows are those of the test above, so the dropped fit reuses its compiled programs.)"""
+    the rows are named before the fit and make it exit 4; --drop-unreachable fits the rest (exit 0).
+    (The 40 other rows are those of the test above, so the dropped fit reuses its compiled
+    programs.)"""
     R, m, V, e, tau = noisy_normal_impacts()
     R, m, V, tau = (np.insert(a, [2, 7], a[[2, 7]]) for a in (R, m, V, tau))
     e = np.insert(e, [2, 7], 0.40)

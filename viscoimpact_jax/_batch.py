@@ -74,9 +74,8 @@ def _kernel(material, scene, *, outputs, method, tangential, n_dev=1, block=None
 def _chunking(n, n_dev, chunk_size, block_size, blocked: bool):
     """(chunk, block): scenes per chunk, at most n and a multiple of the device count (and of n_dev
     * block), and scenes per cache block, or None when not ``blocked``. Blocking pays off for the
-      closed form's tangential
-    part (~30 intermediates); the normal part alone fuses into a few loops that XLA already runs on
-    all cores, and blocking made it 2-3x slower."""
+      closed form's tangential part (~30 intermediates); the normal part alone fuses into a few
+      loops that XLA already runs on all cores, and blocking made it 2-3x slower."""
     chunk = int(chunk_size or DEFAULT_CHUNK)
     if chunk <= 0:
         raise ValueError(f"chunk_size must be > 0, got {chunk_size}")
@@ -116,8 +115,7 @@ def simulate_batch(
             (and of ``block_size`` per device). Peak memory is about N x (inputs + outputs) plus one
             chunk's intermediates.
         block_size: scenes per cache block within a device's share of a chunk (default 65536; None:
-            none).
-            Used by the closed form when it computes the tangential model.
+            none). Used by the closed form when it computes the tangential model.
         dtype: float dtype of the computation (default: float64 if x64 is on, else float32).
         devices: devices of the mesh (default: jax.devices(), all devices of all processes).
         progress: optional callable(done, total) after each chunk (``process_local``: this process's
@@ -127,8 +125,7 @@ def simulate_batch(
             number, scalar fields equal in every process) and gets the results of its own rows; the
             global batch is the processes' rows in process order.
 
-    Returns:
-        dict output -> numpy array (N,), plus "valid" (bool) and "status" (int32).
+    Returns: dict output -> numpy array (N,), plus "valid" (bool) and "status" (int32).
 
     Several processes (after ``jax.distributed.initialize()``): each chunk is split over the devices
     of all processes; each process builds only its own devices' shards, and with

@@ -5,8 +5,7 @@ factors into a material part and a scene part, and so does everything downstream
 
     x_m = a s_1,    a = (k_x / (k_p E'))^(2/5),    s_1 = (15 m V0x^2 / (16 R^(1/2)))^(2/5)
     (41) omega_x = b_x s_2,    b_x = c_x k_x^(1/2) / a,    s_2 = V0x / s_1             (31 with 41,
-    78) tau_x = (pi / s_2) / b_x
-    (docs/model.md A20)
+    78) tau_x = (pi / s_2) / b_x (docs/model.md A20)
 
 The tangential motion depends on the scene through x_m / R = a s_1 / R, through the frequency ratio
 r = omega_s / omega_x, with r^2 = c_s^2 3.5 G' q_xm / (m omega_x^2) (Eqs. 57, 82, docs/model.md
@@ -32,8 +31,8 @@ material-only quantities are scalars; per scene there remain a few products, one
 No domain checks: the material must lie in the domain (Eqs. 79, 83; E', G', k_p > 0), and the scenes
 must have R, m, V0x > 0, as the fit's data validation and bounded parameterization guarantee. The
 returned ``valid`` flags the two conditions that ``ClosedForm`` detects after the inputs:
-deformation too large (q_xm <= 0,
-Eq. 57; the tangential outputs are then finite fillers) and exact resonance without damping.
+deformation too large (q_xm <= 0, Eq. 57; the tangential outputs are then finite fillers) and exact
+resonance without damping.
 """
 
 from __future__ import annotations
@@ -56,10 +55,10 @@ AUXILIARY = ("deformation_ratio",)  # x_m / R (Eq. 41): the fit's deformation li
 class SceneFactors(NamedTuple):
     """Scene-only factors of the closed form (see the module docstring), one entry per scene.
 
-    With a = (k_x / (k_p E'))^(2/5) [Pa^(-2/5)] and x_m = a s_1: s1_over_R = s_1 / R [Pa^(2/5)];
-    j = s_1 / (m s_2^2) [m Pa^(6/5) s^2/kg]; h = (R s_1)^(1/2) / (m s_2^2) [m Pa s^2/kg]; time_scale
-    = pi / s_2 [Pa^(2/5) s], so that tau_x = time_scale / b_x; v_forcing = 5/7 V0y + R omega_zi
-    [m/s]; v_tangential = V0y [m/s]; spin omega_zi [rad/s]; radius R [m].
+    With a = (k_x / (k_p E'))^(2/5) [Pa^(-2/5)] and x_m = a s_1: s1_over_R = s_1 / R [Pa^(2/5)]; j =
+    s_1 / (m s_2^2) [m Pa^(6/5) s^2/kg]; h = (R s_1)^(1/2) / (m s_2^2) [m Pa s^2/kg]; time_scale =
+    pi / s_2 [Pa^(2/5) s], so that tau_x = time_scale / b_x; v_forcing = 5/7 V0y + R omega_zi [m/s];
+    v_tangential = V0y [m/s]; spin omega_zi [rad/s]; radius R [m].
     """
 
     s1_over_R: jnp.ndarray

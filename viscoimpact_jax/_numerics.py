@@ -15,8 +15,7 @@ import jax.numpy as jnp
 
 def safe_sqrt(x, xp=jnp):
     """``sqrt(x)`` for ``x > 0`` and ``0`` for ``x <= 0``; the gradient at ``x <= 0`` is ``0``. xp:
-    the array
-    module (numpy: on the host)."""
+    the array module (numpy: on the host)."""
     positive = x > 0
     x_safe = xp.where(positive, x, xp.ones_like(x))
     return xp.where(positive, xp.sqrt(x_safe), xp.zeros_like(x))
@@ -54,10 +53,9 @@ def value_and_jacfwd(fun, x, has_aux=False):
 
 def reverse_via_forward(fun):
     """``fun(x, *consts)`` (x a 1-D array) made reverse-differentiable in x through forward mode:
-    the VJP
-    is ``ct . J`` with ``J = jacfwd(fun)(x)``, computed with the primal. For functions that contain
-    a ``lax.while_loop`` (differentiable in forward mode only) and have few inputs. ``consts``
-    (pytrees of arrays, possibly traced) are passed through and get zero cotangents."""
+    the VJP is ``ct . J`` with ``J = jacfwd(fun)(x)``, computed with the primal. For functions that
+    contain a ``lax.while_loop`` (differentiable in forward mode only) and have few inputs.
+    ``consts`` (pytrees of arrays, possibly traced) are passed through and get zero cotangents."""
 
     @jax.custom_vjp
     def wrapped(x, *consts):

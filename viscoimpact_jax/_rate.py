@@ -5,9 +5,9 @@ The paper's moduli are the values at the impact's loading frequency (docs/rate.m
 is a pytree with ``.at(omega) -> Material``; ``impact_frequency`` finds the self-consistent omega* =
 omega_x(model.at(omega*)) of Eq. (78), at which ``simulate`` evaluates it.
 
-Shear has parameters of the same form as compression, or is tied by ``tie_poisson = nu``:
-G*(omega) = E*(omega) / (2 (1 + nu)). k_p, k_h and the friction coefficient mu are constants. Every
-model broadcasts like ``Material``.
+Shear has parameters of the same form as compression, or is tied by ``tie_poisson = nu``: G*(omega)
+= E*(omega) / (2 (1 + nu)). k_p, k_h and the friction coefficient mu are constants. Every model
+broadcasts like ``Material``.
 """
 
 from __future__ import annotations

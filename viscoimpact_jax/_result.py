@@ -9,9 +9,9 @@ import jax
 
 
 class StatusEnum(enum.IntEnum):
-    """An int code with a message, the one style of the status enums of both packages: members
-    are written ``NAME = code, "message"``; ``int(member)`` is the code a jitted function returns
-    in an int array, ``member.message`` says it in words."""
+    """An int code with a message, the one style of the status enums of both packages: members are
+    written ``NAME = code, "message"``; ``int(member)`` is the code a jitted function returns in an
+    int array, ``member.message`` says it in words."""
 
     def __new__(cls, code: int, message: str):
         member = int.__new__(cls, code)
@@ -85,8 +85,8 @@ class Rebound:
     max_compression: x_m, maximum indentation, Eq. (41) [m].
     compression_time: tau_1, time of maximum compression, Eq. (36) [s].
     contact_time: tau_x = pi / omega_x, contact duration (docs/model.md A20) [s].
-    omega_x, delta_x: normal damped frequency (78) [1/s] and damping factor (43) [1/s].
-    omega_s, delta_s: tangential damped frequency (82) [1/s] and damping factor [1/s].
+    omega_x, delta_x: normal damped frequency (78) [1/s] and damping factor (43) [1/s]. omega_s,
+    delta_s: tangential damped frequency (82) [1/s] and damping factor [1/s].
     v_normal_exit: k_x V0x, rebound normal speed [m/s].
     v_tangential_exit: y'(tau_x), tangential exit velocity of the centre of mass, Eq. (72),
         docs/model.md A16 [m/s].

@@ -44,8 +44,8 @@ class Scene:
 
     @classmethod
     def from_angle(cls, radius, mass, speed, angle_deg, spin=0.0) -> "Scene":
-        """From the speed V0 [m/s] and the angle of attack alpha [deg] to the surface (Fig. 1):
-        V0x = V0 sin(alpha), V0y = V0 cos(alpha)."""
+        """From the speed V0 [m/s] and the angle of attack alpha [deg] to the surface (Fig. 1): V0x
+        = V0 sin(alpha), V0y = V0 cos(alpha)."""
         a = jnp.deg2rad(angle_deg)
         return cls(radius, mass, speed * jnp.sin(a), speed * jnp.cos(a), spin)
 

@@ -55,10 +55,10 @@ class Sensitivity:
     """d output / d parameter at each scene: elasticities d ln out / d ln p when ``relative``.
 
     values: output -> array (batch shape). derivatives: output -> parameter -> array (batch shape).
-    valid, status: as in Rebound (derivatives of invalid entries are 0).
-    Elasticities are 0 for a parameter that is exactly 0 (the limit p * d out / d p -> 0) and NaN
-    where the output itself is exactly 0 (a relative change of 0 is undefined); relative=False gives
-    plain derivatives [output unit / parameter unit] with no such cases.
+    valid, status: as in Rebound (derivatives of invalid entries are 0). Elasticities are 0 for a
+    parameter that is exactly 0 (the limit p * d out / d p -> 0) and NaN where the output itself is
+    exactly 0 (a relative change of 0 is undefined); relative=False gives plain derivatives [output
+    unit / parameter unit] with no such cases.
     """
 
     outputs: tuple

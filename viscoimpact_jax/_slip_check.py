@@ -1,12 +1,12 @@
 """The no-slip check of the closed form: friction_required from its forces (docs/model.md,
 "Sliding").
 
-The closed form solves the equivalent linear equations m x'' + B_x x' + C_x x = 0 (Eq. 26) and
-m y_s'' + B_s y_s' + C_s y_s = -F_s sin(omega_x t) (Eq. 63), so its contact forces are
-F_n = B_x x' + C_x x and F_t = (2/7) (B_s y_s' + C_s y_s + F_s sin(omega_x t)) (Eqs. 1, 2, 8), on
-the motion of Eqs. (34), (35), (69), (70). Both are finite and F_n = B_x V0x > 0 at t = 0, so |F_t|
-/ F_n is smooth on the checked part of the contact, [0, t_c], where t_c is the instant in
-restitution at which F_n has fallen to CHECK_END_FORCE times F_n(tau_1) = C_x x(tau_1).
+The closed form solves the equivalent linear equations m x'' + B_x x' + C_x x = 0 (Eq. 26) and m
+y_s'' + B_s y_s' + C_s y_s = -F_s sin(omega_x t) (Eq. 63), so its contact forces are F_n = B_x x' +
+C_x x and F_t = (2/7) (B_s y_s' + C_s y_s + F_s sin(omega_x t)) (Eqs. 1, 2, 8), on the motion of
+Eqs. (34), (35), (69), (70). Both are finite and F_n = B_x V0x > 0 at t = 0, so |F_t| / F_n is
+smooth on the checked part of the contact, [0, t_c], where t_c is the instant in restitution at
+which F_n has fallen to CHECK_END_FORCE times F_n(tau_1) = C_x x(tau_1).
 """
 
 from __future__ import annotations

@@ -113,8 +113,8 @@ def shear_velocity_at_contact_end(sol: TangentialSolution, omega_x):
 
 
 def shear_velocity(t, sol: TangentialSolution, omega_x):
-    """Eq. (70) with docs/model.md A16 (the exact derivative of (69)) [m/s]:
-    y_s' = C e^(-d t)[w_s cos(w_s t) - d sin(w_s t)] + A {e^(-d t)[w_s sin(w_s t) + d cos(w_s t)]
+    """Eq. (70) with docs/model.md A16 (the exact derivative of (69)) [m/s]: y_s' = C e^(-d t)[w_s
+    cos(w_s t) - d sin(w_s t)] + A {e^(-d t)[w_s sin(w_s t) + d cos(w_s t)]
     - w_x sin(w_x t)} + B w_x cos(w_x t)."""
     d, ws, decay = sol.delta_s, sol.omega_s, jnp.exp(-sol.delta_s * t)
     ws_t, wx_t = ws * t, omega_x * t

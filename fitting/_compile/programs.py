@@ -305,9 +305,9 @@ def _finish_local(
     e^runaway from Z0 (or ``flagged``) gets an infinite loss; an optax result that passed its test
     is polished (the polished point is kept only where it passes too), for the closed form only
     (through the numerical method the polish doubled the compile time, docs/devdocs/design-log.md;
-    pass ``optimizer=LevenbergMarquardt()`` there for the same test); the
-    report (``_at_optimum``) at the start with the lowest loss. ``solution`` may hold more starts
-    than Z0 (``_local_fit``'s padding): those beyond Z0's are dropped."""
+    pass ``optimizer=LevenbergMarquardt()`` there for the same test); the report (``_at_optimum``)
+    at the start with the lowest loss. ``solution`` may hold more starts than Z0 (``_local_fit``'s
+    padding): those beyond Z0's are dropped."""
     solution = jax.tree_util.tree_map(lambda a: a[: Z0.shape[0]], solution)
     z, loss, gnorm, steps, hist, code, at_end = solution
     off = ran_off(z, Z0, param, runaway) | flagged

@@ -7,8 +7,8 @@ the time, and a cold ``viscoimpact fit`` waits mostly for XLA's compiler. The mo
 the fit's host loop (``_programs.evaluate_starts``) is one of them: it runs slower, which every warm
 run pays, and compiles in much less time, which a cold run waits for. The whole multi-start solve
 (``_programs._solve``, where the loop stays compiled) through a method that is cheap to compile
-keeps the default emitters. The figures are in docs/devdocs/design-log.md. On
-other backends no option is passed: it names an XLA:CPU setting.
+keeps the default emitters. The figures are in docs/devdocs/design-log.md. On other backends no
+option is passed: it names an XLA:CPU setting.
 """
 
 from __future__ import annotations

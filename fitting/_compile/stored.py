@@ -3,18 +3,18 @@ so that a later process loads them instead of tracing, lowering and compiling th
 
 JAX's persistent cache skips XLA's compilation, but a process still traces and lowers every program
 to find its cache key; for the CLI's default fit that was about half of a warm run
-(docs/devdocs/design-log.md). ``serialized(fn)`` wraps a jitted function: once
-``enable(folder)`` has been called (the CLI does, with its cache folder), a call with concrete
-arrays looks up the program for its static arguments and its arguments' shapes and dtypes in
-``folder``. It keeps two files per program, written atomically: the program exported with
-``jax.export`` (``.jax``) and its compiled executable (``.xla``,
-``jax.experimental.serialize_executable``). A later call loads the executable; where that fails
-(another machine's CPU features, a damaged file) or there is none it compiles the exported program,
-which needs no tracing, and stores the executable, unless JAX's persistent cache answered that
-compile (``_compile_and_store``). Without ``enable``, under a transformation, with several devices
-(the multi-start fits are then sharded), or with static arguments that have no stable ``repr`` (a
-callable), it calls ``fn`` itself. The key holds the jax and jaxlib versions and a digest of the
-package's own source files, so an edited package never runs a program stored by an older one.
+(docs/devdocs/design-log.md). ``serialized(fn)`` wraps a jitted function: once ``enable(folder)``
+has been called (the CLI does, with its cache folder), a call with concrete arrays looks up the
+program for its static arguments and its arguments' shapes and dtypes in ``folder``. It keeps two
+files per program, written atomically: the program exported with ``jax.export`` (``.jax``) and its
+compiled executable (``.xla``, ``jax.experimental.serialize_executable``). A later call loads the
+executable; where that fails (another machine's CPU features, a damaged file) or there is none it
+compiles the exported program, which needs no tracing, and stores the executable, unless JAX's
+persistent cache answered that compile (``_compile_and_store``). Without ``enable``, under a
+transformation, with several devices (the multi-start fits are then sharded), or with static
+arguments that have no stable ``repr`` (a callable), it calls ``fn`` itself. The key holds the jax
+and jaxlib versions and a digest of the package's own source files, so an edited package never runs
+a program stored by an older one.
 
 Nothing stored can run code that this installation did not write. Each file is sealed with an
 HMAC-SHA256 of its name and content under a key of this cache (``.key``, 32 random bytes, created
@@ -264,12 +264,11 @@ _CACHE_HIT = "/jax/compilation_cache/cache_hits"
 
 def _compile_and_store(program, args, dynamic, path):
     """``program`` compiled for these arguments, its executable stored at ``path`` (atomically):
-    loading it
-    skips the lowering and the compilation cache's lookup (docs/devdocs/design-log.md). A backend
-    that cannot serialize its executables stores nothing, and neither does a compile that JAX's
-    persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable serializes without its
-    kernels, and the process that loads it fails when it runs it ("Function add_divide_fusion not
-    found"). Each version's programs compile under a name of their own
+    loading it skips the lowering and the compilation cache's lookup (docs/devdocs/design-log.md). A
+    backend that cannot serialize its executables stores nothing, and neither does a compile that
+    JAX's persistent cache answered: on XLA:CPU (jaxlib 0.10.2) such an executable serializes
+    without its kernels, and the process that loads it fails when it runs it ("Function
+    add_divide_fusion not found"). Each version's programs compile under a name of their own
     (``_named_for_this_version``), so that cache answers only a version's own program again, where
     its stored executable did not load (a damaged file); a later run then compiles the exported
     program again, as this one did."""

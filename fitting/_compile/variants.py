@@ -1,7 +1,7 @@
 """The method variants the fit compiles, by purpose: the compile layer's tuning of a method's
-options for the program it goes into. The model's methods know nothing of it: a variant is the
-same method with other options, and a method class not listed here (a user's ``AbstractMethod``)
-is used as it is."""
+options for the program it goes into. The model's methods know nothing of it: a variant is the same
+method with other options, and a method class not listed here (a user's ``AbstractMethod``) is used
+as it is."""
 
 from __future__ import annotations
 

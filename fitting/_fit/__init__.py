@@ -2,8 +2,7 @@
 stages: the problem (``problem.py``: packed data, parameterization, start), the run (``run.py``:
     globalization and the local
 fits of ``fitting._compile.programs``), the status (``status.py``) and the report (``report.py``:
-covariance,
-identifiability, goodness of fit)."""
+covariance, identifiability, goodness of fit)."""
 
 from .fit import CLOSED_FORM_WARNING as CLOSED_FORM_WARNING
 from .fit import ClosedFormBiasWarning as ClosedFormBiasWarning

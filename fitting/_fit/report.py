@@ -162,10 +162,10 @@ def _linearization(pr, at, kept) -> dict:
 
 
 def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
-    """The parameters at the optimum and what the data determine of them: "values", "std" and
-    "corr" (standard errors and correlations of the determined ones), "ident"
-    (``Identifiability``), "fixed" (as listed: a friction only where the user fixed it),
-    "at_bound", "log_covariance" and "sources"."""
+    """The parameters at the optimum and what the data determine of them: "values", "std" and "corr"
+    (standard errors and correlations of the determined ones), "ident" (``Identifiability``),
+    "fixed" (as listed: a friction only where the user fixed it), "at_bound", "log_covariance" and
+    "sources"."""
     names = [PARAMETERS[i] for i in _covariance.slot_parameters(at["dlogp_dz"], pr.param.free)]
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
     moved = pr.param.moved(pr.base)

@@ -166,8 +166,7 @@ def check_header(path, header, line=1) -> None:
 def numeric_column(path, frame, col, rows, *, required, positive):
     """The column ``col`` of a table of strings (a dict of columns) as floats (NaN where empty),
     parsed strictly (``_csv.strict_floats``); DataError naming the first bad row (its line:
-    ``rows``) and the
-    column."""
+    ``rows``) and the column."""
     cells = np.char.strip(np.asarray(frame[col], dtype=str))
     empty = cells == ""
     values, unparsed = strict_floats(cells, empty)

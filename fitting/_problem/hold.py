@@ -82,9 +82,8 @@ def loose_direction(I, H, left_out):
 def along(values, move, name, value) -> dict:
     """The parameters ``values`` (name -> value) moved along the loose direction, whose change of
     the log-parameters is ``move`` (over PARAMETERS), until parameter ``name`` reaches ``value``:
-    the data barely feel
-    that move, so the fit goes on from a point as good as its optimum. A parameter that is 0 or inf
-    stays."""
+    the data barely feel that move, so the fit goes on from a point as good as its optimum. A
+    parameter that is 0 or inf stays."""
     step = (math.log(value) - math.log(values[name])) / move[PARAMETERS.index(name)]
     out = dict(values)
     for i, n in enumerate(PARAMETERS):

@@ -64,9 +64,9 @@ def statuses(material, data, observables, method, max_deformation=None):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,).
     The closed form runs on the precomputed scene factors (``viscoimpact_jax._factored``); other
     methods through ``simulate``. Kept apart, not stacked: stacking the forward-mode tangents
-    tripled the cost of the normal equations (docs/devdocs/design-log.md). A
-    valid row whose max_compression / radius exceeds ``max_deformation`` (a scalar, inf: no limit)
-    gets ``Status.LARGE_DEFORMATION``. Third: x_m / R per row."""
+    tripled the cost of the normal equations (docs/devdocs/design-log.md). A valid row whose
+    max_compression / radius exceeds ``max_deformation`` (a scalar, inf: no limit) gets
+    ``Status.LARGE_DEFORMATION``. Third: x_m / R per row."""
     if method.scene_factored:
         m = material
         out, status = factored_observables(
@@ -158,10 +158,9 @@ def residuals(material, data, observables, method, max_deformation=None):
 
 def prior_residuals(log_values, base):
     """The priors' residuals (log p - log p0) / s per parameter, 0 where a parameter has none:
-    ``log_values``
-    (n,) over PRIOR_NAMES, base["prior"] = {"mean": log p0 (n,), "weight": 1 / s (n,), 0 where
-    none}. A log-normal prior on p with median p0 and log-standard deviation s is a Gaussian
-    residual in log p."""
+    ``log_values`` (n,) over PRIOR_NAMES, base["prior"] = {"mean": log p0 (n,), "weight": 1 / s
+    (n,), 0 where none}. A log-normal prior on p with median p0 and log-standard deviation s is a
+    Gaussian residual in log p."""
     w = base["prior"]["weight"]
     return jnp.where(
         w > 0,

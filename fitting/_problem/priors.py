@@ -1,10 +1,10 @@
 """Priors on the material parameters, the held parameters and the k_p bounds of a fit.
 
-A prior ``NAME=VALUE:REL`` is log-normal: median VALUE, relative standard deviation REL, so that
-log p ~ N(log VALUE, s^2) with s^2 = log(1 + REL^2). In the fit (a maximum a posteriori estimate) it
-is one more weighted residual, (log p - log VALUE) / s (``fitting._problem.loss.prior_residuals``),
-and in the covariance one more row of the Jacobian: it counts as information, and the
-identifiability report says which parameters the data determine and which only the priors.
+A prior ``NAME=VALUE:REL`` is log-normal: median VALUE, relative standard deviation REL, so that log
+p ~ N(log VALUE, s^2) with s^2 = log(1 + REL^2). In the fit (a maximum a posteriori estimate) it is
+one more weighted residual, (log p - log VALUE) / s (``fitting._problem.loss.prior_residuals``), and
+in the covariance one more row of the Jacobian: it counts as information, and the identifiability
+report says which parameters the data determine and which only the priors.
 
 Priors are values in the fit's programs, never static: a fit with other priors runs the programs it
 has already compiled.

@@ -10,10 +10,9 @@ Fixed values (``fix``) and the Poisson tie G' = E' / (2 (1 + nu)) remove slots; 
 turns its pair around (S = L / tan). Every z maps to positive moduli with tan_E < 1/3 and tan_G < 1.
 
 The fit's programs take a parameterization whose fixed values are data (``Parameterization.split``):
-which
-parameters are fixed is static, their values travel in ``base["fixed"]``, so a fit with another
-fixed value runs the programs already compiled. A fixed friction stays static: at inf (no slip) the
-methods take another code path.
+which parameters are fixed is static, their values travel in ``base["fixed"]``, so a fit with
+another fixed value runs the programs already compiled. A fixed friction stays static: at inf (no
+slip) the methods take another code path.
 """
 
 from __future__ import annotations

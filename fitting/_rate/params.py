@@ -96,10 +96,9 @@ class RateParameterization:
 
     def split(self) -> tuple["RateParameterization", dict]:
         """(this parameterization with every fixed value replaced by None, those values as arrays):
-        the first is
-        the programs' static argument, the second goes into their data as ``data["fixed"]``, so that
-        a fit with other fixed values (another data set's held shear moduli, other relaxation times)
-        runs the programs already compiled."""
+        the first is the programs' static argument, the second goes into their data as
+        ``data["fixed"]``, so that a fit with other fixed values (another data set's held shear
+        moduli, other relaxation times) runs the programs already compiled."""
         values = {n: np.asarray(v, float) for n, v in self.fixed}
         return dataclasses.replace(self, fixed=tuple((n, None) for n, _ in self.fixed)), values
 

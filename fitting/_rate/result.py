@@ -19,9 +19,8 @@ from .params import MODELS
 @dataclasses.dataclass(frozen=True)
 class RateFitResult:
     """Outcome of ``fit_rate_model``. model: the fitted model instance; parameters / std_errors:
-    free parameter
-    -> value / 1-sigma [SI units] (NaN: not determined); omega: per-row impact frequency omega*
-    [rad/s];
+    free parameter -> value / 1-sigma [SI units] (NaN: not determined); omega: per-row impact
+    frequency omega* [rad/s];
     omega_range: (min, max) [rad/s]; goodness: as ``FitResult.goodness``; aic, bic: information
         criteria;
     n_params: free parameters; notes: identifiability in words; converged, status: how the solve

@@ -181,11 +181,10 @@ class FitResult:
         e.g. {"E_storage": 1, "k_p": 1} for E' k_p [Pa]) and its Gauss-Newton standard error [the
         same unit]: the delta method on ``log_covariance``. Finite for a combination the data
         determine (in the row space of J^T J, ``identifiability``), even where its factors are not:
-        at a stiff material, where the contact stays
-        small, the data determine E' k_p and tan_E but neither E' nor k_p (docs/fitting.md,
-        "Calibration"). NaN for a combination with a component above ROW_SPACE_TOL along an
-        undetermined direction (of its unit vector in log-parameter space); fixed parameters
-        contribute no variance."""
+        at a stiff material, where the contact stays small, the data determine E' k_p and tan_E but
+        neither E' nor k_p (docs/fitting.md, "Calibration"). NaN for a combination with a component
+        above ROW_SPACE_TOL along an undetermined direction (of its unit vector in log-parameter
+        space); fixed parameters contribute no variance."""
         unknown = set(exponents) - set(self.parameters)
         if unknown:
             raise ValueError(
@@ -275,8 +274,8 @@ class FitResult:
     @property
     def suggestions(self) -> tuple:
         """What might help (``goodness.suggestions``, checked against the data:
-        ``fitting._report.advice``), and for an
-        oblique no-slip fit whose solution needs an implausible friction, the stick-slip fit."""
+        ``fitting._report.advice``), and for an oblique no-slip fit whose solution needs an
+        implausible friction, the stick-slip fit."""
         tips = list(self.goodness.suggestions)
         check = self.slip_check if self.goodness.adequate is False else None
         if check is not None:

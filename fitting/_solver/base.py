@@ -8,8 +8,8 @@ argument. Its class-level flags say how the fit uses it:
 - ``few_steps``: it converges in a few (5-10) steps, so the globalization explores with a shorter
   budget;
 - ``polished``: its result is refined by Gauss-Newton steps where that is cheap;
-- ``reports_progress``: it calls ``progress(step, loss)`` (a solver that does not gets None, so
-  that a fit with and one without a progress callback share their compiled programs);
+- ``reports_progress``: it calls ``progress(step, loss)`` (a solver that does not gets None, so that
+  a fit with and one without a progress callback share their compiled programs);
 - ``host_loop``: the host can run its iterations around one compiled evaluation of the model at
   every start (``minimize_starts_on_host``).
 """
@@ -60,9 +60,9 @@ class Objective(NamedTuple):
     residuals: z -> a tuple of weighted-residual arrays; loss: z -> 0.5 |r|^2 / n_residuals (its
     own jitted function, with the gradient mode the method needs); n_residuals: the number of
     observed cells; step_limit: a traced cap on the steps, at most the static max_steps (None:
-    max_steps), so that one compiled solve serves both the globalization's short fits and the
-    local fit; with_report: (z -> (r, aux), zeros shaped as (r, J^T, aux)), so that a solver that
-    can returns them at its end point in ``Solution.at_end`` (None: not asked for)."""
+    max_steps), so that one compiled solve serves both the globalization's short fits and the local
+    fit; with_report: (z -> (r, aux), zeros shaped as (r, J^T, aux)), so that a solver that can
+    returns them at its end point in ``Solution.at_end`` (None: not asked for)."""
 
     residuals: Callable
     loss: Callable
@@ -106,8 +106,8 @@ def result_code(loss, gnorm, tol, by_step, by_decrease=False, xp=jnp, stalled=Fa
 class AbstractSolver(abc.ABC):
     """A local solver of the fit, in the shape of optimistix's: ``init`` makes the loop's state at
     z0, ``step`` advances it by one iteration, ``terminate`` says whether it is done, and
-    ``solution`` reads the ``Solution`` off the final state. ``minimize`` is the one loop that
-    runs them, for every solver."""
+    ``solution`` reads the ``Solution`` off the final state. ``minimize`` is the one loop that runs
+    them, for every solver."""
 
     few_steps: ClassVar[bool]
     polished: ClassVar[bool]

@@ -6,15 +6,14 @@ candidates:
 
 1. the start itself (so the result is never worse than a plain local fit);
 2. the start after fitting its normal slots (E', tan_E, with k_p E' fixed by the contact times) to
-the normal
-   observables, which determine them uniquely (Eqs. 39, 41, 78): on the host where the method gives
-   its ``normal_curves`` (``_normal_optimum``), else by a Levenberg-Marquardt presolve;
+   the normal observables, which determine them uniquely (Eqs. 39, 41, 78): on the host where the
+   method gives its ``normal_curves`` (``_normal_optimum``), else by a Levenberg-Marquardt presolve;
 3. the best points of a grid over the tangential slots: G' over +-``g_decades`` around the start,
-k_p over its
-   plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value (or, with k_p fixed, per
-   G' value: the local minima along G' first, at most ``lead_candidates``), then the overall best.
-   The grid's losses come from ``Globalization.grid_method``, the closed form by default: the grid
-   only proposes candidates, so a fast approximation of the fit's model serves there.
+   k_p over its plausible range (at fixed k_p E'), tan_G over (0, 1); one per k_p value (or, with
+   k_p fixed, per G' value: the local minima along G' first, at most ``lead_candidates``), then the
+   overall best. The grid's losses come from ``Globalization.grid_method``, the closed form by
+   default: the grid only proposes candidates, so a fast approximation of the fit's model serves
+   there.
 
 Every candidate gets a short local fit through the fit's own method on at most ``explore_rows``
 rows; each start keeps its best candidate with a plausible k_p (an implausible one only when no
@@ -104,7 +103,7 @@ class Globalization:
             (min(self.explore_steps, self.explore_steps_lm, self.normal_steps) >= 1, "steps >= 1"),
             (self.runaway > 0, "runaway > 0"),
             (
-                self.grid_method is None or hasattr(self.grid_method, "simulate"),
+                self.grid_method is None or isinstance(self.grid_method, vi.AbstractMethod),
                 "grid_method None or a forward method (ClosedForm(), Similarity(), Numerical())",
             ),
         ]

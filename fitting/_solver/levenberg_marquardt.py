@@ -71,16 +71,15 @@ class LevenbergMarquardt(AbstractSolver):
 
     ftol: a loop that stops without passing the tests below (the trust radius collapsed: no trial
     step lowered the cost) is converged when the Gauss-Newton model predicts at most ftol times the
-    cost for its full step (``RESULTS.DECREASE_BELOW_FTOL``): the model's own noise then hides
-    what is left. scipy's ``least_squares`` has the same test with ftol = 1e-8 on the actual and
+    cost for its full step (``RESULTS.DECREASE_BELOW_FTOL``): the model's own noise then hides what
+    is left. scipy's ``least_squares`` has the same test with ftol = 1e-8 on the actual and
     predicted decrease.
 
     Converged: |grad| < tol, or the Gauss-Newton step from the current point, -(J^T J)^+ J^T r, is
-    at most xtol (relative), as scipy's ``least_squares`` xtol test
-    (``RESULTS.STEP_BELOW_XTOL``). |grad| < tol alone is not enough (along weakly determined
-    directions a small gradient can still leave z ~1e-6 off) and not always reachable: on 1000
-    rows with 2 % noise, |grad| of the mean loss scatters over 4e-11-3e-10 at the optimum (steps
-    of 1e-14 in z)."""
+    at most xtol (relative), as scipy's ``least_squares`` xtol test (``RESULTS.STEP_BELOW_XTOL``).
+    |grad| < tol alone is not enough (along weakly determined directions a small gradient can still
+    leave z ~1e-6 off) and not always reachable: on 1000 rows with 2 % noise, |grad| of the mean
+    loss scatters over 4e-11-3e-10 at the optimum (steps of 1e-14 in z)."""
 
     initial_radius: float | None = 1.0
     xtol: float = 1e-10
@@ -143,10 +142,10 @@ def solve_on_host(evaluate_at, Z0, n_residuals, max_steps: int, config, limit=No
     """The ``levenberg_marquardt`` loop from every row of Z0 (S, k) at once, run by the host in
     numpy: ``evaluate_at(Z)`` returns ((H, g, cost), end) at every row of Z as host arrays, one
     compiled program for the model's forward-mode pass; the trust-region steps and the tests take
-    microseconds on <= 5 slots. A start that has stopped keeps its state while the others go on,
-    as under ``vmap`` of the compiled loop. The program holds no loop of its own, so it compiles
-    faster than the whole solve (docs/devdocs/design-log.md). end_init: zeros shaped as one row's
-    end (None: no end, and ``evaluate_at`` returns () for it). Returns the final state."""
+    microseconds on <= 5 slots. A start that has stopped keeps its state while the others go on, as
+    under ``vmap`` of the compiled loop. The program holds no loop of its own, so it compiles faster
+    than the whole solve (docs/devdocs/design-log.md). end_init: zeros shaped as one row's end
+    (None: no end, and ``evaluate_at`` returns () for it). Returns the final state."""
     Z0 = np.asarray(Z0)
     xtol = _tr.xtol_of(config, Z0.dtype)
     cap = max_steps if limit is None else min(int(limit), max_steps)

@@ -19,8 +19,8 @@ STALLS = 3
 
 class GradientState(NamedTuple):
     """The loop's state: the latest iterate z and the optimizer's state, the step count, the loss
-    history, the point whose gradient was evaluated last and |grad| there, and the run of
-    stalled steps."""
+    history, the point whose gradient was evaluated last and |grad| there, and the run of stalled
+    steps."""
 
     z: Any
     opt_state: Any
@@ -32,14 +32,14 @@ class GradientState(NamedTuple):
 
 
 class GradientSolver(AbstractSolver):
-    """An optax ``GradientTransformationExtraArgs`` on the mean loss, until |grad| < tol or the
-    step limit. With a line search (``line_search_failed``) it also stops, as
-    ``RESULTS.STALLED``, after ``STALLS`` consecutive steps whose line search failed with a step
-    below xtol (|z| + xtol): the loss is flat to its own rounding along the steps. Under vmap the
-    body runs for every start until the last one stops, so a start that has stopped gets a zero
-    gradient, whose line search ends at its first trial; with its real gradient a stalled start
-    made every step of the batch run the line search's 20 trials. The solution is the point whose
-    gradient passed where one did, else the latest iterate."""
+    """An optax ``GradientTransformationExtraArgs`` on the mean loss, until |grad| < tol or the step
+    limit. With a line search (``line_search_failed``) it also stops, as ``RESULTS.STALLED``, after
+    ``STALLS`` consecutive steps whose line search failed with a step below xtol (|z| + xtol): the
+    loss is flat to its own rounding along the steps. Under vmap the body runs for every start until
+    the last one stops, so a start that has stopped gets a zero gradient, whose line search ends at
+    its first trial; with its real gradient a stalled start made every step of the batch run the
+    line search's 20 trials. The solution is the point whose gradient passed where one did, else the
+    latest iterate."""
 
     few_steps: ClassVar[bool] = False
     polished: ClassVar[bool] = True
@@ -117,9 +117,9 @@ class Optax(GradientSolver):
 
 @dataclasses.dataclass(frozen=True)
 class LBFGS(GradientSolver):
-    """optax.lbfgs() with its zoom line search, in the same loop as ``Optax``; with the closed
-    form its result is polished by Gauss-Newton steps. Slower end to end than
-    ``LevenbergMarquardt`` (the default) with the nonlinear methods (docs/fitting.md).
+    """optax.lbfgs() with its zoom line search, in the same loop as ``Optax``; with the closed form
+    its result is polished by Gauss-Newton steps. Slower end to end than ``LevenbergMarquardt`` (the
+    default) with the nonlinear methods (docs/fitting.md).
 
     xtol: stop, not converged (``RESULTS.STALLED``), after 3 consecutive steps whose line search
     failed with a step below xtol (|z| + xtol); at least 16 eps of the dtype (float32: 1.9e-6), as

@@ -26,8 +26,8 @@ def _optimistix():
 
 
 class OptimistixState(NamedTuple):
-    """The loop's state: the point, optimistix's solver state, the step count, whether
-    optimistix stopped and whether its own test passed, and the (NaN) loss history."""
+    """The loop's state: the point, optimistix's solver state, the step count, whether optimistix
+    stopped and whether its own test passed, and the (NaN) loss history."""
 
     z: Any
     inner: Any
@@ -42,13 +42,13 @@ class Optimistix(AbstractSolver):
     """optimistix's ``LevenbergMarquardt`` (``pip install optimistix``) behind the fit's solver
     interface: the maintained alternative to ``LevenbergMarquardt``, kept for the end-to-end
     comparison of the two (``benchmarks/bench_cli.py --optimizers lm,optimistix``). It stops when
-    optimistix's Cauchy test passes (the step below rtol |z| + atol and the cost's change below
-    rtol |cost| + atol), or after the objective's step limit. The loss, |grad| and the report's
-    residuals and J^T come from one forward-mode pass at its end point. Converged: |grad| < tol,
-    or optimistix's test passed before the step limit (``RESULTS.STEP_BELOW_XTOL``). No loss
-    history (NaN). rtol = 1e-8: at 1e-10 its test never passed on a closed-form fit of 30 impacts
-    (500 steps at the optimum, where |grad| stayed at 1.2e-10 > tol = 1e-10), while 1e-8 stopped
-    after 10 steps at the same loss to 12 digits (``tests/test_fit.py``)."""
+    optimistix's Cauchy test passes (the step below rtol |z| + atol and the cost's change below rtol
+    |cost| + atol), or after the objective's step limit. The loss, |grad| and the report's residuals
+    and J^T come from one forward-mode pass at its end point. Converged: |grad| < tol, or
+    optimistix's test passed before the step limit (``RESULTS.STEP_BELOW_XTOL``). No loss history
+    (NaN). rtol = 1e-8: at 1e-10 its test never passed on a closed-form fit of 30 impacts (500 steps
+    at the optimum, where |grad| stayed at 1.2e-10 > tol = 1e-10), while 1e-8 stopped after 10 steps
+    at the same loss to 12 digits (``tests/test_fit.py``)."""
 
     rtol: float = 1e-8
     atol: float = 1e-14

@@ -103,9 +103,9 @@ def predicted_decrease(decomposition, xp=jnp):
 def trust_region_step(H, g, radius, decomposition=None, xp=jnp):
     """argmin g.d + d.H d / 2 subject to |d| <= radius, for symmetric H >= 0 (directions with H's
     eigenvalue below 1e-12 of the largest and no gradient are left alone). ``decomposition``:
-    ``_gauss_newton(H, g)``
-    where the caller has it. Returns the step and whether it is the Gauss-Newton step (inside the
-    region). H (..., k, k), g (..., k), radius (...); xp: the array module (numpy: on the host)."""
+    ``_gauss_newton(H, g)`` where the caller has it. Returns the step and whether it is the
+    Gauss-Newton step (inside the region). H (..., k, k), g (..., k), radius (...); xp: the array
+    module (numpy: on the host)."""
     lam_H, V, c, floor, gn = _gauss_newton(H, g, xp) if decomposition is None else decomposition
     gn_norm = xp.linalg.norm(gn, axis=-1)
 

@@ -34,8 +34,7 @@ def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
     """The noise variance of each observable's weighted residuals: 1 where the CSV gives sigmas;
     else the observable's own residual variance sum(r^2) / (n_j - k n_j / n), with the k fitted
     parameters shared out by the observable's share n_j / n of the observed values. r, cells:
-    (n_obs, n_rows) residuals and the
-    observed, valid cells; sigma_given: (n_obs,) bool."""
+    (n_obs, n_rows) residuals and the observed, valid cells; sigma_given: (n_obs,) bool."""
     dof = observable_dof(cells.sum(axis=1), n_params)
     own = np.where(cells, r, 0.0) ** 2
     # noise-free data: error bars of zero size, not a division by zero

@@ -43,10 +43,9 @@ def _progress_bar(done, total, start):
 
 def material_and_method(args):
     """The --material (a ``Material``, or a rate model from a rate-model fit JSON) and the method:
-    --method when
-    given; else the method of the fit JSON given as --material; else the closed form. DomainError
-    (exit 2) naming the parameter and its bound when a constant material lies outside the model's
-    domain (a batch would otherwise give filler values for every row)."""
+    --method when given; else the method of the fit JSON given as --material; else the closed form.
+    DomainError (exit 2) naming the parameter and its bound when a constant material lies outside
+    the model's domain (a batch would otherwise give filler values for every row)."""
 
     material, fit_method = parse_material(args.material)
     if not material.rate_dependent:

@@ -142,8 +142,7 @@ def _mode(args) -> str:
 
 def check_options(args) -> None:
     """Every option given must apply to the mode (``OPTION_MODES``) and to the options beside it:
-    else a
-    UsageError (exit 2) with a one-line reason, before anything is read or fitted."""
+    else a UsageError (exit 2) with a one-line reason, before anything is read or fitted."""
     mode = _mode(args)
     for name, (modes, default) in OPTION_MODES.items():
         value = getattr(args, name)

@@ -155,8 +155,8 @@ def along_flow(g, z, args):
 
 
 def implicit_shift(g, z, args):
-    """z at a zero of g, moved along the flow by the implicit derivative of the event's location
-    (d theta = -dg / (dg / d theta)); its value is unchanged, its tangents are first-order exact."""
+    """z at a zero of g, moved along the flow by the implicit derivative of the event's location (d
+    theta = -dg / (dg / d theta)); its value is unchanged, its tangents are first-order exact."""
     sg = jax.lax.stop_gradient
     val = g(z)
     return z + sg(_rhs_sundman(0.0, z, args)) * (-(val - sg(val)) / sg(along_flow(g, z, args)))

@@ -161,8 +161,7 @@ def _solve(method, rhs, args, y0, t0, t1, *, ts):
 def _observables(method, args, z0, friction):
     """The no-slip observables of ``_scaled_observables`` or, with ``friction`` (the Coulomb
     coefficient array, or None), the stick-slip ones with the no-slip friction_required:
-    [restitution, T_end, T_1, X_m,
-    Y'_end, status, friction_required, sliding]."""
+    [restitution, T_end, T_1, X_m, Y'_end, status, friction_required, sliding]."""
     if friction is None or z0.shape[0] == 3:
         no_slip = _scaled_observables(method, args, z0)
         return jnp.concatenate([no_slip, jnp.zeros_like(no_slip[:1])])

@@ -175,9 +175,8 @@ def _hermite(p0, p1, m0, m1, s):
 def hermite_peak(p0, p1, m0, m1, upto=1.0):
     """Largest |p(s)| for s in [0, upto] (upto <= 1) of the cubic Hermite interpolant with p(0) =
     p0, p(1) = p1, p'(0) = m0, p'(1) = m1 (slopes per unit s, i.e. h times the time derivatives):
-    the ends and
-    the real roots of p'(s) = a s^2 + b s + c in (0, upto). NaN-free: degenerate quadratics fall
-    back to the linear root."""
+    the ends and the real roots of p'(s) = a s^2 + b s + c in (0, upto). NaN-free: degenerate
+    quadratics fall back to the linear root."""
     a = 6.0 * p0 + 3.0 * m0 - 6.0 * p1 + 3.0 * m1
     b = -6.0 * p0 - 4.0 * m0 + 6.0 * p1 - 2.0 * m1
     c = m0

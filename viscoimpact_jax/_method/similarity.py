@@ -20,10 +20,9 @@ steps (diffrax's tableau) in a ``lax.scan``: no adaptive loop, no while_loop, so
 derivatives come from one straight-line program. With P0 = 2 k_p (R x_h)^(1/2), the scaled Eq. (53)
 is
 
-    Y'' = -S (1 + kappa S) [(1 - rho S^2)(d1 Y' + d2 Y) + S^2 (f1 T + f0)],
-    kappa = k_h x_h / P0, rho = 5 x_h / (7 R), a = t_h P0 / (V0x m), d1 = (7/2) a V0x G'' / omega_s,
-    d2 = (7/2) a x_h G', (f1, f0) = (7/2) a (x_h / R) (5/7 V0y + R omega_zi) (G' t_h, G'' /
-    omega_s),
+    Y'' = -S (1 + kappa S) [(1 - rho S^2)(d1 Y' + d2 Y) + S^2 (f1 T + f0)], kappa = k_h x_h / P0,
+    rho = 5 x_h / (7 R), a = t_h P0 / (V0x m), d1 = (7/2) a V0x G'' / omega_s, d2 = (7/2) a x_h G',
+    (f1, f0) = (7/2) a (x_h / R) (5/7 V0y + R omega_zi) (G' t_h, G'' / omega_s),
 
 with omega_s of Eq. (82), as in ``Numerical``. The step count is static: each step's embedded error
 estimate of y_s' (the difference of the 8th- and 7th-order solutions) is summed; over a random grid
@@ -90,8 +89,7 @@ class Similarity(AbstractMethod):
     ``Status.SLIDING``.
 
     Accuracy against ``Numerical(rtol=1e-11)`` and cost: docs/accuracy.md. Rebounds only:
-    ``trajectory``
-    needs ``Numerical``.
+    ``trajectory`` needs ``Numerical``.
     """
 
     contact_end: str = "overlap"

@@ -14,10 +14,10 @@ The sphere obeys m y_s'' = -(7/2) F_t in both (Eqs. 2, 8), so Eqs. (14), (16) st
 velocity and spin. The state (S, X', T, Y, Y', D) is integrated in the Sundman time of ``nonlinear``
 phase by phase: each phase ends at the first of the events maximum compression (X' = 0), end of the
 checked part (``nonlinear``), end of contact, F_n = 0 (an "overlap" contact, after which the limit
-is 0), and stick -> slip (mu max(F_n, 0) - |F_t| = 0) or slip -> stick (s v_r = 0). Each event
-is located by Newton iteration inside its step and carries its implicit derivative, as the contact
-end of ``nonlinear`` does. Events are detected at step ends: a slip interval shorter than one step
-is missed (steps are ~1/30 of the contact at rtol 1e-6).
+is 0), and stick -> slip (mu max(F_n, 0) - |F_t| = 0) or slip -> stick (s v_r = 0). Each event is
+located by Newton iteration inside its step and carries its implicit derivative, as the contact end
+of ``nonlinear`` does. Events are detected at step ends: a slip interval shorter than one step is
+missed (steps are ~1/30 of the contact at rtol 1e-6).
 """
 
 from __future__ import annotations
@@ -66,9 +66,8 @@ def rhs(theta, z, p):
 
 def _limit(z, p):
     """mu max(F_n, 0) / S in units of m V0x / t_h. The sign of F_n is the phase's (p["pulling"]:
-    past the
-    event F_n = 0 of an "overlap" contact), not tested at each stage: a max() inside the Runge-Kutta
-    step would put a kink into it, which costs accuracy and first-order derivatives."""
+    past the event F_n = 0 of an "overlap" contact), not tested at each stage: a max() inside the
+    Runge-Kutta step would put a kink into it, which costs accuracy and first-order derivatives."""
     return jnp.where(p["pulling"], 0.0, p["mu"] * _forces.normal_force(z, p))
 
 
