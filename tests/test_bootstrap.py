@@ -117,7 +117,8 @@ def test_refits_run_each_methods_batched_derivative_variant(homoscedastic, monke
         init(self, problem, static, *args)
 
     marker = for_derivatives(CF)
-    monkeypatch.setattr(vi.ClosedForm, "for_batched_derivatives", lambda self: marker)
+    real = fb.for_batched_derivatives
+    monkeypatch.setattr(fb, "for_batched_derivatives", lambda m: marker if m == CF else real(m))
     monkeypatch.setattr(fb._Calls, "__init__", spy)
     imp, res = homoscedastic
     fitting.bootstrap(imp, n=100, result=res, fix={"k_p": 1.2}, seed=5)

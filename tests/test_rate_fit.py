@@ -78,8 +78,8 @@ def _truth_value(truth, name):
 def test_each_model_recovered_within_three_sigma(rebounds, name):
     truth = TRUTHS[name]
     fix = {"k_p": 1.2, **({"taus": TAUS} if name == "prony" else {})}
-    res = fitting.fit(
-        impacts(rebounds, name, seed=1), model=type(truth), fix=fix, tie_poisson=0.5, **WIDE
+    res = fitting.fit_rate_model(
+        impacts(rebounds, name, seed=1), type(truth), fix=fix, tie_poisson=0.5, **WIDE
     )
     assert isinstance(res, fitting.RateFitResult) and res.converged and res.adequate
     for n, v in res.parameters.items():
