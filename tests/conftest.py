@@ -30,8 +30,28 @@ def pytest_addoption(parser):
     )
 
 
+# parametrized cases of the full tier whose other cases stay in the fast tier (a whole test of the
+# full tier carries @pytest.mark.slow): the numerical method's and the costly parameters' cases
+SLOW_CASES = {
+    "tests/test_domain.py::test_a_second_eager_call_of_the_same_shapes_compiles_nothing[Numerical]",
+    "tests/test_bootstrap.py::test_bootstrap_agrees_with_gauss_newton_in_the_linear_regime[residuals-0.1]",
+    "tests/test_bootstrap.py::test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate[cases]",
+    "tests/test_friction.py::test_matches_an_independent_scipy_event_integration[overlap]",
+    "tests/test_rate.py::test_zener_limits_are_elastic_materials[1e-12-E_relaxed]",
+    "tests/test_similarity.py::test_worked_example_and_edges_against_scipy[force]",
+    "tests/test_edges.py::test_edge_grid_float64[numerical]",
+    "tests/test_edges.py::test_edge_grid_float32[numerical]",
+    "tests/test_edges.py::test_trajectory_at_contact_start_and_end[numerical]",
+    "tests/test_sensitivity.py::test_matches_central_differences[numerical]",
+}
+
+
 def pytest_collection_modifyitems(config, items):
-    """Without --full, the tests marked slow are deselected: the fast tier."""
+    """Without --full, the tests marked slow (or listed in SLOW_CASES) are deselected: the fast
+    tier, a few minutes on two cores. The full tier runs them all."""
+    for item in items:
+        if item.nodeid in SLOW_CASES:
+            item.add_marker(pytest.mark.slow)
     if config.getoption("--full"):
         return
     slow = [item for item in items if item.get_closest_marker("slow")]

@@ -70,6 +70,7 @@ def test_per_scene_materials_invalid_entries_and_progress():
     assert seen[-1] == (50, 50) and len(seen) == 4
 
 
+@pytest.mark.slow
 def test_numerical_method_in_batches(example):
     sc = _scenes(20, seed=2)
     method = vi.Numerical()
@@ -130,6 +131,7 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharded_over_four_host_devices_equals_single_device():
     env = dict(
         os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu"

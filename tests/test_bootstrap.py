@@ -136,6 +136,7 @@ def _draw_fit_and_bootstrap(sc, obs, seed, boot_seed):
     return imp, res, fitting.bootstrap(imp, n=200, result=res, seed=boot_seed)
 
 
+@pytest.mark.slow
 def test_bootstrap_coverage_over_noise_draws():
     """50 noise draws at 2 % (sigma columns, k_p free, E' = 30 MPa): the 68 % bootstrap interval
     (cases) holds the truth in 58-78 % of the draws and parameters; Gauss-Newton's coverage is
@@ -150,6 +151,7 @@ def test_bootstrap_coverage_over_noise_draws():
     assert 0.58 <= np.mean(boot) <= 0.78, (np.mean(boot), np.mean(gn))
 
 
+@pytest.mark.slow
 def test_at_the_stiff_edge_the_determined_combinations_are_calibrated():
     """At the k_p-G' edge (E' = 10 GPa: the contact stays near x_m / R = 1 %, k_p trades against G'
     through P_x, Eq. 46) the data determine E' k_p and tan_E, and neither E' nor k_p: over 100 noise
@@ -242,6 +244,7 @@ def normal_only():
     return imp, fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
 
 
+@pytest.mark.slow
 def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
     """NUTS (2 chains x 400 after 200 warm-up) on a near-linear case with known sigmas: posterior
     standard deviations of E' and E'' within 10 % of Gauss-Newton's, r_hat < 1.05, no divergence;
@@ -345,6 +348,7 @@ def test_a_second_posterior_of_the_same_shape_compiles_nothing(normal_only):
     assert compiles == [] and post.samples["E_storage"].size == 60
 
 
+@pytest.mark.slow
 def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
     """Each cases refit equals fitting.fit on the rows its resample draws, repeated as drawn (an
     independent path: no weights, no compaction of the rows into slots), from the point estimate.
@@ -487,6 +491,7 @@ def test_taylor_starts_reach_the_same_refits(homoscedastic, kind, monkeypatch):
         np.testing.assert_allclose(taylor.samples[k], plain.samples[k], rtol=1e-8, err_msg=k)
 
 
+@pytest.mark.slow
 def test_on_many_rows_most_refits_pass_the_xtol_test_at_their_taylor_start(monkeypatch):
     """1000 impacts with 1 % noise (the benchmark's case): the resamples' spread is small, the cubic
     model's error (its fourth order) smaller than the refits' xtol, and at least 90 of 100 refits

@@ -151,6 +151,7 @@ def test_a_stored_executable_that_calls_lapack_runs_in_a_fresh_process(tmp_path)
     assert json.loads(runs[1].stdout) == pytest.approx([1.0, 3.0], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_programs_of_an_upgraded_package_run_where_jaxs_cache_holds_their_code(tmp_path):
     """fitting._compile.stored after an upgrade, and after a damaged stored executable. An
     executable that JAX's persistent cache returns serializes without its kernels on XLA:CPU, and

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 from test_cli import run_cli
 
 import viscoimpact_jax as vi
@@ -29,6 +30,7 @@ def _scenes_csv(path, n=25, seed=0):
     return df
 
 
+@pytest.mark.slow
 def test_simulate_streams_chunks_and_matches_the_library(tmp_path):
     src = tmp_path / "scenes.csv"
     df = _scenes_csv(src)
@@ -68,6 +70,7 @@ def test_simulate_streams_chunks_and_matches_the_library(tmp_path):
     assert not [f for f in tmp_path.iterdir() if f.name.startswith(".")]  # no temporary file left
 
 
+@pytest.mark.slow
 def test_simulate_bad_row_reports_row_and_column_and_keeps_old_output(tmp_path):
     src = tmp_path / "scenes.csv"
     rows = ["radius_m,mass_kg,v_normal_mps"] + ["0.01,0.03,1.0"] * 12 + ["0.01,0.03,-2"]

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 from test_cli import CACHE_DIR, ROOT, run_cli
 
 
+@pytest.mark.slow
 def test_fit_bundled_data_exit_0_json_plot(tmp_path):
     """The main job with its defaults (Similarity, Levenberg-Marquardt) on data of the nonlinear
     equations."""
@@ -68,6 +70,7 @@ def test_fit_bad_input_exit_2_one_line(tmp_path):
     assert p.returncode == 2 and "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 def test_fit_not_converged_exit_3():
     p = run_cli(
         "fit",

@@ -73,6 +73,7 @@ def assert_recovers(res, truth, label=""):
         assert res.parameters[k] == pytest.approx(v, rel=1e-6), (label, k)
 
 
+@pytest.mark.slow
 def test_noise_free_recovers_every_parameter():
     sc, obs = truth_observations()
     res = fit_cf(fitting.Impacts.from_arrays(*sc, **obs))
@@ -96,6 +97,7 @@ CALIBRATION_TRUTH = dict(
 )
 
 
+@pytest.mark.slow
 def test_two_percent_noise_within_three_sigma_and_coverage():
     """50 seeded 2 % noise draws: the 1-sigma intervals cover the truth 55-80 % of the time. A draw
     whose optimum lies on the tan_G = 0 boundary reports G'' as undetermined (no error bar); at most
@@ -124,6 +126,7 @@ def test_two_percent_noise_within_three_sigma_and_coverage():
     assert 0.55 <= coverage <= 0.80, coverage
 
 
+@pytest.mark.slow
 def test_multistart_keeps_the_global_optimum():
     """20 starts spread over two decades around the data-driven start, not the truth (log-uniform
     +-1 decade in E', G', k_p, +-2 in the logits): at least 19 reach the optimum of a fit started at
@@ -148,6 +151,7 @@ def test_multistart_keeps_the_global_optimum():
     assert same.sum() >= 19, same.sum()
 
 
+@pytest.mark.slow
 def test_normal_only_reports_what_is_undetermined():
     sc, obs = truth_observations()
     res = fit_cf(
@@ -239,6 +243,7 @@ def test_weak_directions_of_a_covariance_built_from_its_eigen_directions():
     )
 
 
+@pytest.mark.slow
 def test_tie_poisson():
     m = vi.Material.from_poisson(30e6, 0.15, 0.5, 0.25, math.sqrt(2.0))
     sc, obs = truth_observations(m)
@@ -424,6 +429,7 @@ def test_the_local_fit_starts_from_the_ranking_s_evaluation_at_its_picks(monkeyp
 NUMERICAL = vi.Numerical(rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_numerical_method_noise_free_and_two_percent_noise():
     """Data from the numerical model, fitted with it and the default optimizer (Levenberg-Marquardt,
     not globalized: Numerical is expensive to compile): exact recovery, then 2 % noise within 3

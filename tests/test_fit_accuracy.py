@@ -49,6 +49,7 @@ def numerical_impacts():
     return fitting.Impacts.from_arrays(*sc, sigma=sig, **obs)
 
 
+@pytest.mark.slow
 def test_default_fit_recovers_moduli_of_the_nonlinear_equations(numerical_impacts):
     """From the data-driven start (G' = E'/3, tan_G = 0.2: away from the truth) and 2 starts spread
     around it (log-uniform +-1 decade in E' and G', +-2 in the logits), k_p fixed at its value:

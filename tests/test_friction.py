@@ -53,6 +53,7 @@ def _float(r, name):
     return float(getattr(r, name))
 
 
+@pytest.mark.slow
 def test_zero_friction_keeps_tangential_velocity_and_spin():
     m, s = _case(0.0, v_tangential=1.3, spin=40.0)
     r = _force_end(m, s)
@@ -137,6 +138,7 @@ def test_matches_an_independent_scipy_event_integration(end):
         assert abs(_float(r, "restitution") - ref["restitution"]) <= 1e-7
 
 
+@pytest.mark.slow
 def test_jacobian_matches_central_differences_through_switches():
     """mu = 0.3: stick, slip, stick again, and a last slip (4 switches), each with its implicit
     derivative; with the looped Runge-Kutta stages of the fit's derivative programs
@@ -165,6 +167,7 @@ def test_jacobian_matches_central_differences_through_switches():
         np.testing.assert_allclose(J[:, j], fd, rtol=1e-5, err_msg=names[j])
 
 
+@pytest.mark.slow
 def test_friction_required_is_where_the_no_slip_solution_starts_to_slide():
     m, s = _case(math.inf)
     required = _float(_force_end(m, s), "friction_required")
@@ -240,6 +243,7 @@ def test_friction_domain():
     assert int(_force_end(*_arrays(elastic_shear, s)).status) == int(vi.Status.NONPOSITIVE_INPUT)
 
 
+@pytest.mark.slow
 def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
     """Synthetic oblique impacts over 5-75 degrees at 1.5 m/s, made with the tight numerical method
     at mu = 0.3; fitted at rtol 1e-8 from mu = 0.42 and 1.3 G' (E', E'', k_p and tan_G held)."""

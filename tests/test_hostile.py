@@ -431,6 +431,7 @@ def _cached_fit(tmp_path, cache, umask=None):
     )
 
 
+@pytest.mark.slow
 def test_the_program_cache_runs_no_code_of_its_own_and_is_private(tmp_path):
     """main read its stored programs with pickle: a crafted programs/*.xla ran a shell command
     during an ordinary fit, and with umask 000 the cache was world-writable. Now: created 0700 /

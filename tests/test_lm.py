@@ -146,6 +146,7 @@ def test_the_loop_on_the_host_takes_the_compiled_loops_steps():
     np.testing.assert_allclose(hist, np.asarray(compiled[4]), rtol=1e-10)
 
 
+@pytest.mark.slow
 def test_fit_in_float32_converges_by_the_xtol_test():
     """Without x64 (the library follows the dtype) the LM fit stops on its xtol test, floored at 16
     eps: a Gauss-Newton step below 1e-10 relative is not representable in float32, and |grad| <
@@ -183,6 +184,7 @@ def test_fit_in_float32_converges_by_the_xtol_test():
     assert p.returncode == 0 and "ok" in p.stdout, p.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_solvers_share_one_interface_and_their_results():
     """Every solver minimizes the same Objective through minimize_starts and reports a RESULTS code:
     the minimum of a Rosenbrock least-squares problem (known: z = (1, 1)), max_steps_reached when

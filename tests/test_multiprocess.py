@@ -69,6 +69,7 @@ def _finish(procs, timeout=TIMEOUT):
     return out
 
 
+@pytest.mark.slow
 def test_simulate_batch_over_two_processes_equals_one(tmp_path):
     coordinator = f"127.0.0.1:{_free_port()}"
     files = [tmp_path / f"p{i}.npz" for i in range(2)]
@@ -143,6 +144,7 @@ def _cli_commands(csv, out, coordinator, extra=(), quiet=(True, True)):
     ]
 
 
+@pytest.mark.slow
 def test_cli_simulate_over_two_processes_equals_one(tmp_path, monkeypatch, capsys):
     csv = tmp_path / "scenes.csv"
     _scenes_csv(csv, 8_001)  # the last chunk: one row for process 0, none for process 1
@@ -215,6 +217,7 @@ def test_cli_simulate_process_killed_mid_run(tmp_path, env):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scenes.csv"]
 
 
+@pytest.mark.slow
 def test_cli_simulate_peer_that_never_starts(tmp_path):
     """Process 1 of 2 never starts: process 0 gives up after --heartbeat-timeout (not after 5
     minutes, as main did, and not by aborting): exit 5, the reason, no output."""
@@ -237,6 +240,7 @@ def test_cli_simulate_peer_that_never_starts(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scenes.csv"]
 
 
+@pytest.mark.slow
 def test_fit_starts_and_bootstrap_over_two_processes_equal_one(tmp_path):
     """fitting.fit's 4 starts and bootstrap's refits are split over the 4 devices of both processes;
     the fitted parameters and every refit equal the single-process run's to 1e-6 of the refits'

@@ -46,6 +46,7 @@ def test_hertz_limit():
     assert float(r.compression_time) == pytest.approx(float(r.contact_time) / 2, rel=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("unroll", [True, False], ids=["unrolled", "looped"])
 def test_agrees_with_scipy_on_random_scenes(unroll):
     """All 200 random grid scenes (those inside the validity domain) against DOP853 at rtol 1e-12,
@@ -85,6 +86,7 @@ def test_example_agrees_with_scipy_and_differs_from_closed_form(example):
     assert abs(float(r.restitution) - float(cf.restitution)) > 0.1
 
 
+@pytest.mark.slow
 def test_force_criterion_ends_no_later_than_overlap(example):
     material, scene = example
     a = simulate_jit(
@@ -101,6 +103,7 @@ def test_force_criterion_ends_no_later_than_overlap(example):
         assert float(getattr(a, k)) == pytest.approx(v, rel=1e-7), k
 
 
+@pytest.mark.slow
 def test_max_steps_is_flagged(example):
     r = simulate_jit(*example, method=vi.Numerical(max_steps=3))
     assert vi.Status(int(r.status)) == vi.Status.MAX_STEPS_REACHED and not bool(r.valid)
@@ -114,6 +117,7 @@ def test_bad_options():
         vi.Numerical(contact_end="never")
 
 
+@pytest.mark.slow
 def test_normal_only_integrates_three_states_and_agrees_with_scipy(monkeypatch):
     """tangential=False integrates Eq. (25) alone: Eq. (53) is never traced, the tangential fields
     are 0, and the normal observables agree with DOP853 to 1e-6 on random grid scenes, for both

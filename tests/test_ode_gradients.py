@@ -76,6 +76,7 @@ def _fd_from(out, H):
 _EXAMPLE_JACOBIAN = {}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("contact_end", ["overlap", "force"])
 def test_jacfwd_matches_central_differences(example, contact_end):
     """Every observable w.r.t. every Material and Scene field, at every named point, to 1e-4
@@ -103,6 +104,7 @@ def test_jacfwd_matches_central_differences(example, contact_end):
         )
 
 
+@pytest.mark.slow
 def test_reverse_mode_matches_forward_mode(example):
     """jax.grad (mode="reverse") equals jax.jacfwd (mode="forward") at the worked example; the
     reverse mode with the looped Runge-Kutta stages (a third of the compile time), the forward mode

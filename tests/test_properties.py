@@ -94,12 +94,14 @@ def test_properties_closed_form_float64(P):
     _check_batch("closed_form", P, jnp.float64)
 
 
+@pytest.mark.slow
 @settings(**SETTINGS)
 @given(batches)
 def test_properties_numerical_float64(P):
     _check_batch("numerical", P, jnp.float64)
 
 
+@pytest.mark.slow
 @settings(**dict(SETTINGS, max_examples=6))
 @given(batches)
 def test_properties_float32_subset(P):
@@ -115,6 +117,7 @@ _single = {name: jax.jit(_values(name)) for name in METHODS}
 _batched = {name: jax.jit(jax.vmap(_values(name))) for name in METHODS}
 
 
+@pytest.mark.slow
 @settings(**SETTINGS)
 @given(batches)
 def test_vmap_equals_loop(P):

@@ -239,6 +239,7 @@ def test_loading_frequency_is_the_closed_form_omega_x():
     np.testing.assert_allclose(vi.impact_frequency(m, sc), vi.simulate(m, sc).omega_x, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_vmap_over_models_and_scenes_equals_broadcasting():
     """simulate of a rate model under jax.vmap (over the model's parameters and the scenes) equals
     one broadcast call, with ClosedForm and Similarity."""

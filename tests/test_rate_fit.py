@@ -90,6 +90,7 @@ def test_each_model_recovered_within_three_sigma(rebounds, name):
     assert 1e3 < lo < hi < 1e4  # the impacts probe a few krad/s
 
 
+@pytest.mark.slow
 def test_compare_picks_the_true_model(rebounds):
     """Zener data: compare recommends zener in at least 9 of 10 seeds; Kelvin-Voigt data
     likewise."""

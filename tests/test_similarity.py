@@ -121,6 +121,7 @@ def test_scaled_observables_depend_on_tan_E_alone(tan_E, expected):
     np.testing.assert_allclose(np.asarray(r.max_compression) / X, expected[2], rtol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("contact_end", ENDS)
 def test_against_numerical_on_random_grid(contact_end):
     """Normal observables within 1e-8 relative, tangential outputs within 1e-7 of |v|, over 40
@@ -159,6 +160,7 @@ def test_inaccurate_flag_is_honest():
         vi.simulate(*unpack(jnp.asarray(P[~valid][0])), method=coarse)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("contact_end", ENDS)
 def test_gradients_against_central_differences(contact_end):
     """jacfwd within 1e-6 of central differences (as elasticities); jacrev of the looped-stage
@@ -184,6 +186,7 @@ def test_gradients_against_central_differences(contact_end):
     )
 
 
+@pytest.mark.slow
 def test_float32_subset():
     """float32 inputs give float32 outputs within 2e-5 of the float64 reference, finite values and
     jacobians."""

@@ -72,6 +72,7 @@ def _plausible(data):
 # -------------------------------------------
 
 
+@pytest.mark.slow
 def test_no_slip_fit_of_sliding_impacts_says_so_and_points_to_the_friction_fit(
     tmp_path, monkeypatch, capsys
 ):
@@ -119,6 +120,7 @@ def test_an_end_point_where_every_row_is_invalid_is_no_fit():
 # ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_no_slip_fit_stays_within_the_small_deformation_premise():
     """Walton's chart of cellulose acetate (e = 0.87, mu = 0.25, beta_0 = 0.43): main fitted E' =
     1.9 Pa and k_p = 8845, x_m close to the radius, without a word. Now every valid row keeps
@@ -178,6 +180,7 @@ def drops():
     return L.hard_polymer_drops()
 
 
+@pytest.mark.slow
 def test_comparison_calls_close_models_indistinguishable_and_picks_a_plausible_one(drops):
     """main recommended the fractional Zener "at delta BIC = 0.575" with k_p = 11.6 and tau = 20 ns.
     Now k_p is bounded in every model, models within delta BIC 2 are indistinguishable (listed), and
@@ -203,6 +206,7 @@ def test_comparison_calls_close_models_indistinguishable_and_picks_a_plausible_o
     assert json.loads(json.dumps(c.to_json()))["indistinguishable"] == list(c.indistinguishable)
 
 
+@pytest.mark.slow
 def test_a_rate_fit_with_k_p_fixed_never_asks_to_fix_k_p(drops):
     """Restitution only (the contact times left out): the fractional Zener model's four parameters
     are not all determined. The note asks for a prior or a fix of those that are free and for the
@@ -227,6 +231,7 @@ def test_a_rate_fit_with_k_p_fixed_never_asks_to_fix_k_p(drops):
     assert not any("contact_time_s fixes" in n for n in timed.notes), timed.notes
 
 
+@pytest.mark.slow
 def test_rate_fits_plot_and_bootstrap(tmp_path, monkeypatch, capsys, drops):
     """--plot and --bootstrap work with a rate model (main refused the one and ignored the
     other)."""
@@ -396,6 +401,7 @@ def _normal_only(n=30, seed=0):
     )
 
 
+@pytest.mark.slow
 def test_a_prior_is_information_and_the_report_says_where_each_value_comes_from():
     """Normal observations determine E' k_p, not E' or k_p. Without a prior k_p is held; with a
     log-normal prior k_p = 1.2 +- 5 % it is determined by the prior, E' and E'' by the data and that

@@ -808,6 +808,7 @@ def _csv_of(path, sc, obs, sig=None):
     return path
 
 
+@pytest.mark.slow
 def test_cli_tie_poisson_and_starts(tmp_path, monkeypatch, capsys):
     """--tie-poisson and --starts reach fit(): the CLI's answer equals the library's on the data of
     tests/test_fit.py, with the default optimizer (Levenberg-Marquardt: a third of L-BFGS's compile
