@@ -184,6 +184,7 @@ def test_normal_only_reports_what_is_undetermined():
     assert fixed.parameters["E_storage"] == pytest.approx(TRUTH["E_storage"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_a_determined_combination_has_the_error_bar_of_the_fit_that_fixes_the_rest():
     """Normal observables depend on E' and k_p only through E' k_p (Eq. 31): a fit with k_p free
     determines E' k_p and E''/E' but neither E' nor k_p. ``FitResult.combination`` gives E' k_p the
@@ -284,6 +285,7 @@ def test_another_fixed_value_runs_the_programs_already_compiled():
     assert before > 0  # the listener sees the first fit's programs
 
 
+@pytest.mark.slow
 def test_start_outside_the_domain_is_pulled_inside():
     sc, obs = truth_observations()
     res = fit_cf(

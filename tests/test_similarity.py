@@ -139,6 +139,7 @@ def test_against_numerical_on_random_grid(contact_end):
     np.testing.assert_allclose(np.asarray(y_looped), np.asarray(y), rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_inaccurate_flag_is_honest():
     """Too few steps for a stiff shear (G'/E' = 4): flagged INACCURATE, never a silent
     approximation; eagerly a RuntimeError. Every unflagged entry of a coarse run still meets the
