@@ -125,7 +125,7 @@ def _build_and_run(build, method, optimizer, g, kw) -> tuple:
     start) shows which slots the data depend on, and the structural check compiles no program of its
     own; only where a slot moves no residual there is the problem built again with the check, and
     fitted again."""
-    in_ranking = kw["globalize"] and optimizer.host_loop
+    in_ranking = kw["globalize"] and optimizer.ranking_solver().host_loop
     problem = build(check_dependence=not in_ranking)
     run = _run(problem, method, optimizer, g, **kw)
     if run is None:
@@ -184,7 +184,8 @@ def _run(
         out = _starts_over_devices(local, cands[:, 0], np.zeros(n_s, dtype=bool))
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
-        steps = min(max_steps, g.explore_steps_for(optimizer))
+        ranker = optimizer.ranking_solver()
+        steps = min(max_steps, g.explore_steps_for(ranker))
         first = None
         if not pr.dependence_checked:
             first = evaluate_starts(
@@ -198,12 +199,12 @@ def _run(
             if not _every_slot_moves(first):
                 return None
         z, loss, runaway, pick, implausible, last = rank_candidates(
-            cands, pr, data_x, tol_arr, method, optimizer, steps, max_steps, g, first
+            cands, pr, data_x, tol_arr, method, ranker, steps, max_steps, g, first
         )
         sel = np.arange(n_s)
         pad_to = None
         # the ranking's compiled solve, and its evaluation at the picks, on the same rows
-        if data_x is pr.data:
+        if data_x is pr.data and ranker == optimizer:
             pad_to = cands.shape[0] * cands.shape[1]
             local = functools.partial(local, pad_to=pad_to, first_evaluation=last)
         out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))

@@ -134,6 +134,11 @@ class AbstractSolver(abc.ABC):
     def presolver(self) -> AbstractSolver:
         """The solver for the globalization's normal-only presolve."""
 
+    def ranking_solver(self) -> AbstractSolver:
+        """The solver of the globalization's short fits that rank each start's candidates (only the
+        pick goes on to this solver's local fit): itself by default."""
+        return self
+
     def minimize(self, objective, z0, tol, max_steps: int, progress=None) -> Solution:
         """Run ``init``, then ``step`` until ``terminate``, in one ``lax.while_loop``; the state's
         non-array leaves (an optimistix solver's structures) stay outside the loop's carry."""

@@ -57,7 +57,8 @@ class Globalization:
         fixed, 33 of them made it take 3.5 s instead of 1.1 s on 60 rows
         (docs/devdocs/design-log.md).
     explore_rows: rows used to rank the candidates (a random subset of larger data sets).
-    explore_steps: optimizer steps per candidate while ranking, for L-BFGS and optax optimizers;
+    explore_steps: steps per candidate while ranking, for a ranking solver without ``few_steps``
+        (``AbstractSolver.ranking_solver``; the gradient solvers rank with Levenberg-Marquardt);
         explore_steps_lm: the same for a solver with ``few_steps`` (Levenberg-Marquardt converges in
             5-10 steps).
     normal_steps: optimizer steps of the normal presolve (step 2) where it runs Levenberg-Marquardt

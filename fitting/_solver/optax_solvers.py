@@ -12,6 +12,7 @@ import optax
 
 from . import trust_region as _tr
 from .base import AbstractSolver, Solution, result_code
+from .levenberg_marquardt import LevenbergMarquardt
 
 # consecutive stalled steps: one failed line search is often followed by steps that succeed
 STALLS = 3
@@ -47,6 +48,13 @@ class GradientSolver(AbstractSolver):
 
     def transformation(self) -> optax.GradientTransformationExtraArgs:
         raise NotImplementedError
+
+    def ranking_solver(self) -> AbstractSolver:
+        """Levenberg-Marquardt: the ranking only picks each start's basin, in short fits of every
+        candidate, which L-BFGS needs about 150 steps with line searches for where
+        Levenberg-Marquardt needs 12 (on data/impacts.csv the ranking took 251 s of a 267 s L-BFGS
+        fit); the local fit from the pick is this solver's own."""
+        return LevenbergMarquardt()
 
     def value_and_grad(self, objective, z, opt_state):
         return jax.value_and_grad(objective.loss)(z)
