@@ -18,8 +18,10 @@ TEXT = (".py", ".md", ".toml", ".cfg", ".txt", ".yml", ".yaml", ".csv", "")
 PACKAGES = ("viscoimpact_jax", "fitting")
 MAX_FUNCTION_LINES = 80
 MAX_MODULE_LINES = 400
-# optional extras, imported where they are used so that the core installs without them
-OPTIONAL = ("matplotlib", "numpyro", "optimistix", "lammps")
+# imported where they are used: the optional extras, so that the core installs without them, and
+# the two libraries that one method each needs (a figure, a DataFrame), so that a process that
+# never draws or tabulates does not pay for their import (0.2-0.3 s each)
+OPTIONAL = ("matplotlib", "numpyro", "optimistix", "lammps", "pandas")
 
 
 def tracked_files():

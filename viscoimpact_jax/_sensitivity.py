@@ -9,7 +9,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pandas as pd
 
 from . import _domain
 from ._material import MATERIAL_FIELDS, Material
@@ -79,6 +78,9 @@ class Sensitivity:
                 row = {"scene": i, "output": o, "value": float(np.ravel(self.values[o])[i])}
                 row.update({p: float(np.ravel(self.derivatives[o][p])[i]) for p in self.parameters})
                 rows.append(row)
+        # pandas for this table only: imported at the top it cost every process 0.2 s
+        import pandas as pd
+
         return pd.DataFrame(rows).set_index(["scene", "output"])
 
 
