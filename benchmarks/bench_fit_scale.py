@@ -24,7 +24,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+import jax
+
+jax.config.update("jax_enable_x64", True)  # as the CLI: the data and the in-process profile
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_memory import measured  # noqa: E402
