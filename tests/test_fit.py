@@ -611,3 +611,18 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     contact = scene_factors(*(v[0] for v in sc), xp=np).time_scale * tau * (k_p * E) ** -0.4
     np.testing.assert_allclose(rho, np.asarray(r.restitution), rtol=1e-13)
     np.testing.assert_allclose(contact, np.asarray(r.contact_time), rtol=1e-13)
+
+
+def test_large_fits_differentiate_the_unrolled_stages():
+    """From ``LARGE_BATCH_ROWS`` rows the fit's derivative programs and its Coulomb check take
+    Similarity's unrolled stages (75x faster on 1e4 rows), below it the looped ones (a shorter
+    compile); the closed form has no stages and keeps its derivative variant."""
+    from fitting._compile import variants
+
+    sim, big = vi.Similarity(), variants.LARGE_BATCH_ROWS
+    assert variants.for_derivatives(sim, big) == vi.Similarity(unroll_stages=True, slip_check=False)
+    assert variants.for_derivatives(sim, big - 1).unroll_stages is False
+    assert variants.for_one_run(sim, big).unroll_stages is True
+    assert variants.for_one_run(sim, 10).unroll_stages is False
+    cf = vi.ClosedForm()
+    assert variants.for_derivatives(cf, big) == variants.for_derivatives(cf)

@@ -57,8 +57,17 @@ def variant(method, purpose: Purpose):
     return method
 
 
-def for_derivatives(method):
-    """The variant for programs that differentiate the method (``Purpose.DERIVATIVES``)."""
+# rows from which a fit's derivative programs take the batched variant: Similarity's looped stages
+# ran a forward-mode evaluation of 1e4 rows in 1.7 s against 0.023 s unrolled (75x), so a fit of
+# 1e4 rows spent 18 s of 21 s in its evaluations; below this their shorter compile wins
+LARGE_BATCH_ROWS = 1000
+
+
+def for_derivatives(method, rows: int | None = None):
+    """The variant for programs that differentiate the method (``Purpose.DERIVATIVES``); from
+    ``LARGE_BATCH_ROWS`` rows, the batched one (``Purpose.BATCHED_DERIVATIVES``)."""
+    if rows is not None and rows >= LARGE_BATCH_ROWS:
+        return variant(method, Purpose.BATCHED_DERIVATIVES)
     return variant(method, Purpose.DERIVATIVES)
 
 
@@ -72,6 +81,9 @@ def for_values(method):
     return variant(method, Purpose.VALUES)
 
 
-def for_one_run(method):
-    """The variant for a program compiled to run once on few rows (``Purpose.ONE_RUN``)."""
+def for_one_run(method, rows: int | None = None):
+    """The variant for a program compiled to run once on few rows (``Purpose.ONE_RUN``); from
+    ``LARGE_BATCH_ROWS`` rows, the one for values (``Purpose.VALUES``), which runs faster."""
+    if rows is not None and rows >= LARGE_BATCH_ROWS:
+        return variant(method, Purpose.VALUES)
     return variant(method, Purpose.ONE_RUN)

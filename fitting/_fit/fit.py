@@ -103,7 +103,7 @@ def fit(
     optimizer = as_solver(optimizer)
     if user_method.approximate:
         warnings.warn(CLOSED_FORM_WARNING, ClosedFormBiasWarning, stacklevel=2)
-    method = for_derivatives(user_method)
+    method = for_derivatives(user_method, impacts.n_rows)
     unreachable = unreachable_rows(impacts, user_method)
     kept = _kept_rows(impacts, unreachable, drop_unreachable)
     fitted = impacts if kept.size == impacts.n_rows else impacts.subset(kept)

@@ -83,7 +83,7 @@ def _report(
 ) -> FitResult:
     """Covariance, identifiability and goodness of fit at the optimum, as a ``FitResult``."""
     pr, held = problem, dict(held or {})
-    at, best, loss = _optimum(pr, run, for_derivatives(user_method))
+    at, best, loss = _optimum(pr, run, for_derivatives(user_method, pr.impacts.n_rows))
     state = np.rint(at["status"]).astype(int)
     invalid = _row_issues(impacts, kept, state)
     weights = _cell_weights(pr, at)

@@ -259,7 +259,11 @@ class FitResult:
         ):
             return None
         valid, status, required, sliding = jax.device_get(
-            _slip_arrays(self.material, self.scenes, method=for_one_run(self.method))
+            _slip_arrays(
+                self.material,
+                self.scenes,
+                method=for_one_run(self.method, int(np.size(self.scenes.radius))),
+            )
         )
         need = required[valid | (status == int(vi.Status.SLIDING))]
         return {

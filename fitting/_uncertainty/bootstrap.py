@@ -349,7 +349,9 @@ def bootstrap(
     pred = np.stack([res.predictions[o] for o in problem.observables])
     r = np.stack([res.residuals[o] for o in problem.observables])
     static = dict(
-        observables=problem.observables, method=for_derivatives(method), param=problem.param
+        observables=problem.observables,
+        method=for_derivatives(method, problem.impacts.n_rows),
+        param=problem.param,
     )
     lin = _linearization(res, problem)
     # the Taylor model is the observables' residuals': with priors, the refits start from the

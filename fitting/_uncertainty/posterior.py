@@ -148,7 +148,7 @@ def sample_posterior(
     res = result or fit(impacts, method=method, fix=fix, tie_poisson=tie_poisson)
 
     fitted_friction_unsupported(res, "sample_posterior")
-    method = for_derivatives(res.method)
+    method = for_derivatives(res.method, impacts.n_rows)
     if not method.reverse_mode:
         raise FitInputError(
             "NUTS needs reverse-mode gradients: use method=Similarity() or ClosedForm()"
