@@ -2,10 +2,10 @@
 parameters).
 
 - fitting.bootstrap(n=1000, kind="cases"): all refits in one compiled, vmapped Levenberg-Marquardt
-  program, from the Taylor starts (fitting._uncertainty.taylor_start), and without them (every refit
-  one Gauss-Newton step from the point estimate: ``fitting._uncertainty.bootstrap.TAYLOR_STARTS =
+  program, from the Taylor starts (fitting._sampling.taylor_start), and without them (every refit
+  one Gauss-Newton step from the point estimate: ``fitting._sampling.bootstrap.TAYLOR_STARTS =
   False``), and with numpy's BLAS threads left as they are
-  (``fitting._uncertainty.bootstrap.BLAS_THREADS = None``; the default runs it on one thread), each
+  (``fitting._sampling.bootstrap.BLAS_THREADS = None``; the default runs it on one thread), each
   the median of --repeat seeds;
 - the baseline, in the same run: a loop of scipy.optimize.least_squares refits (trf, 2-point finite
   differences) on the numpy closed form (benchmarks/numpy_model.py), each from the same point
@@ -38,7 +38,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 import numpy_model  # noqa: E402
 
 import fitting  # noqa: E402
-import fitting._uncertainty.bootstrap as fb
+import fitting._sampling.bootstrap as fb
 import viscoimpact_jax as vi  # noqa: E402
 
 TRUTH = dict(E_storage=30e6, E_loss=1.5e6, G_storage=12e6, G_loss=1.2e6, k_p=1.2)

@@ -1,5 +1,11 @@
 """fitting: recover E', E'', G', G'', k_p from measured rebounds (the inverse problem)."""
 
+from fitting._fit.globalization import Globalization as Globalization
+from fitting._sampling.bootstrap import Intervals as Intervals
+from fitting._sampling.bootstrap import bootstrap as bootstrap
+from fitting._sampling.posterior import PosteriorWarning as PosteriorWarning
+from fitting._sampling.posterior import sample_posterior as sample_posterior
+
 from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
 from ._fit import fit as fit
 from ._problem.data import DataError as DataError
@@ -9,6 +15,7 @@ from ._problem.data import load_impacts as load_impacts
 from ._problem.errors import FitInputError as FitInputError
 from ._problem.priors import Constraints as Constraints
 from ._problem.priors import Prior as Prior
+from ._problem.reach import RowIssue as RowIssue
 from ._problem.transforms import PARAMETERS as PARAMETERS
 from ._rate.models import Comparison as Comparison
 from ._rate.models import compare_models as compare_models
@@ -21,19 +28,13 @@ from ._report.goodness import GoodnessOfFit as GoodnessOfFit
 from ._report.goodness import Trend as Trend
 from ._report.result import FitResult as FitResult
 from ._report.result import FitStatus as FitStatus
-from ._report.result import RowIssue as RowIssue
-from ._solver.globalization import Globalization as Globalization
 from ._solver.solvers import LBFGS as LBFGS
 from ._solver.solvers import RESULTS as RESULTS
 from ._solver.solvers import AbstractSolver as AbstractSolver
 from ._solver.solvers import LevenbergMarquardt as LevenbergMarquardt
 from ._solver.solvers import Optax as Optax
 from ._solver.solvers import Optimistix as Optimistix
-from ._uncertainty.bootstrap import Intervals as Intervals
-from ._uncertainty.bootstrap import bootstrap as bootstrap
 from ._uncertainty.identifiability import Identifiability as Identifiability
-from ._uncertainty.posterior import PosteriorWarning as PosteriorWarning
-from ._uncertainty.posterior import sample_posterior as sample_posterior
 
 __all__ = [
     "AbstractSolver",

@@ -103,7 +103,7 @@ def test_refits_run_each_methods_batched_derivative_variant(homoscedastic, monke
     """The refits' program gets ``for_batched_derivatives(method)``: for Similarity the unrolled
     stages (the looped ones' memory traffic grows with the batch) without the slip check, which a
     derivative program cannot run; the others' derivative variant."""
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     sim = vi.Similarity()
     assert for_batched_derivatives(sim) == vi.Similarity(unroll_stages=True, slip_check=False)
@@ -265,8 +265,8 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
 
 
 def test_corner_plot_is_written(normal_only, tmp_path):
-    from fitting._uncertainty.bootstrap import summarize
-    from fitting._uncertainty.posterior import corner_plot
+    from fitting._sampling.bootstrap import summarize
+    from fitting._sampling.posterior import corner_plot
 
     rng = np.random.default_rng(0)
     samples = {
@@ -375,7 +375,7 @@ def test_a_cases_refit_is_the_fit_of_its_resampled_rows(monkeypatch):
         assert b.samples["E_storage"][i] != pytest.approx(res.parameters["E_storage"], rel=1e-6)
     # a resample that draws more distinct rows than the width (here: a width of 1) runs its chunk on
     # all rows
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     monkeypatch.setattr(fb, "slots_for", lambda n_rows: 1)
     wide = fitting.bootstrap(imp, n=3, kind="cases", result=res, fix={"k_p": 1.2}, seed=5)
@@ -387,7 +387,7 @@ def test_a_gauss_newton_start_is_at_most_the_first_trust_radius_away():
     """Along a direction the data barely determine (eigenvalue 1e-9 of the largest) the Gauss-Newton
     step is long: the start takes its direction, shortened to the refit's first trust radius; a
     short step is the solve's own. Reference: numpy's solve of H delta = -g."""
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     z0 = np.array([1.0, -2.0, 0.5])
     Q = np.linalg.qr(np.random.default_rng(0).standard_normal((3, 3)))[0]
@@ -417,7 +417,7 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
     the step's error is second order."""
     import jax
 
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
     from fitting._compile.objective import _residuals_at
     from fitting._fit import _Problem
 
@@ -477,10 +477,10 @@ def test_each_refit_starts_one_gauss_newton_step_from_the_point_estimate(kind):
 
 @pytest.mark.parametrize("kind", ["cases", "residuals"])
 def test_taylor_starts_reach_the_same_refits(homoscedastic, kind, monkeypatch):
-    """With the Taylor starts (fitting._uncertainty.taylor_start), every refit ends where the refit
+    """With the Taylor starts (fitting._sampling.taylor_start), every refit ends where the refit
     from one Gauss-Newton step ends (the path without the Taylor model, ``TAYLOR_STARTS = False``),
     to the refits' tolerance."""
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     imp, res = homoscedastic
     taylor = fitting.bootstrap(imp, n=100, kind=kind, result=res, fix={"k_p": 1.2}, seed=7)
@@ -497,7 +497,7 @@ def test_on_many_rows_most_refits_pass_the_xtol_test_at_their_taylor_start(monke
     model's error (its fourth order) smaller than the refits' xtol, and at least 90 of 100 refits
     converge after one evaluation of the model, at their start; the rest go on in a second round.
     From one Gauss-Newton step (about |d|^2 from the optimum) most refits need a second."""
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     imp = with_sigma_noise(1000, 11, 12)
     res = fitting.fit(imp, method=CF, fix={"k_p": 1.2}, **WIDE)
@@ -515,7 +515,7 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
     """The rounds of ``_refit_all`` go on from each refit's packed state (``_lm.packed``): one pass,
     then 2, then 4, and then the rest, end where one call that runs every refit to its end does, to
     rounding; the Levenberg-Marquardt steps are the same."""
-    import fitting._uncertainty.bootstrap as fb
+    import fitting._sampling.bootstrap as fb
 
     seen = []
     whole = fb._refit_all
@@ -547,7 +547,7 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
 def test_a_constant_float32_sample_has_no_spread():
     """numpy's float32 mean of 152 copies of 0.9 is one ulp off, so a float32 std gave a fixed k_p a
     standard error of 6e-8; the summary's must be 0, as for any constant."""
-    from fitting._uncertainty.bootstrap import summarize
+    from fitting._sampling.bootstrap import summarize
 
     rng = np.random.default_rng(0)
     samples = {

@@ -96,7 +96,7 @@ def test_schema_table_in_the_docs_matches_the_reader():
 
 
 def test_v_tangential_is_optional_in_both_readers(tmp_path):
-    from fitting._problem.scenes import iter_scenes
+    from fitting.cli.scenes import iter_scenes
 
     path = write(
         tmp_path, rows("0.01,0.03,1.0,0.7", header="radius_m,mass_kg,v_normal_mps,restitution")
@@ -109,7 +109,7 @@ def test_v_tangential_is_optional_in_both_readers(tmp_path):
 def test_a_row_with_more_or_fewer_cells_than_the_header_is_named_in_both_readers(tmp_path, extra):
     """Too many cells used to end in pandas' traceback (exit 1); too few in the impacts reader used
     to read as empty cells."""
-    from fitting._problem.scenes import iter_scenes
+    from fitting.cli.scenes import iter_scenes
 
     short = GOOD[1].rsplit(",", 1)[0] if not extra else GOOD[1] + extra
     path = write(tmp_path, rows(GOOD[0], short))

@@ -134,7 +134,7 @@ def test_multistart_keeps_the_global_optimum():
 
     The closed form's tangential exit velocity oscillates with omega_s / omega_x (Eq. 70) and k_p
     trades against G' (P_x of Eq. 46), so plain local fits from such starts reach 3 of 20
-    (measured); fit() globalizes each start first (fitting._solver.globalization)."""
+    (measured); fit() globalizes each start first (fitting._fit.globalization)."""
     sc, obs = truth_observations()
     noisy, sig = _noisy(obs, np.random.default_rng(7))
     impacts = fitting.Impacts.from_arrays(*sc, sigma=sig, **noisy)
@@ -565,7 +565,7 @@ def test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum(meth
     its ``simulate`` to rounding."""
     from fitting._compile import programs as _programs
     from fitting._fit import _Problem
-    from fitting._solver import globalization as G
+    from fitting._fit import globalization as G
     from fitting._solver.solvers import LevenbergMarquardt
     from viscoimpact_jax._factored import scene_factors
 

@@ -302,7 +302,7 @@ def test_fit_recovers_friction_and_shear_modulus_from_oblique_impacts():
 def test_material_option_and_fit_json_carry_friction(tmp_path):
     import json
 
-    from fitting._problem.scenes import parse_material
+    from fitting.cli.scenes import parse_material
 
     m, _ = parse_material(
         "E_storage=2e6,E_loss=4e5,G_storage=6.7e5,G_loss=1.3e5,k_p=1.414,friction=0.1"

@@ -151,6 +151,25 @@ def test_no_import_circle_anywhere():
     _assert_acyclic(graph)
 
 
+def test_no_circle_between_folders():
+    """fitting's folders (``fitting._fit``, ``fitting._solver``, ...) import one way too: the graph
+    of module imports, folded onto the folders that hold the modules, has no cycle
+    (docs/architecture.md draws them bottom up). viscoimpact_jax's root holds both the equations
+    its methods use and the entry points that call them, so it is not folded."""
+
+    def folder(module):
+        path = modules()[module]
+        return ".".join(path.parent.relative_to(ROOT).parts)
+
+    graph = {}
+    for a, deps in import_graph().items():
+        if a.startswith("fitting"):
+            inside = {folder(b) for b in deps if b.startswith("fitting")}
+            graph.setdefault(folder(a), set()).update(inside - {folder(a)})
+    assert "fitting._sampling" in graph and "fitting._fit" in graph
+    _assert_acyclic(graph)
+
+
 def test_imports_at_module_level_except_optional_extras():
     """An import inside a function is one of an optional extra, with a comment on its line or above
     its block of imports that says why."""

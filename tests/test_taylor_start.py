@@ -1,4 +1,4 @@
-"""The bootstrap's Taylor starts (fitting._uncertainty.taylor_start): the stencil's derivatives
+"""The bootstrap's Taylor starts (fitting._sampling.taylor_start): the stencil's derivatives
 against jax's nested forward mode, the squared polynomial against the square of the cubic evaluated
 directly, Newton's minimum against scipy's least_squares on the same cubic residuals."""
 
@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
-from fitting._uncertainty import taylor_start as ts
+from fitting._sampling import taylor_start as ts
 
 K = 4
 # a smooth, non-polynomial residual function of 4 slots

@@ -488,7 +488,7 @@ def test_with_k_p_fixed_the_grid_proposes_its_local_minima_along_g_first():
     """Beyond lead_candidates values of the lead axis, the per-value bests that are local minima
     along the axis come first, by loss, then the others by loss; up to it, every value's best, in
     the axis' order."""
-    from fitting._solver.globalization import _lead_candidates
+    from fitting._fit.globalization import _lead_candidates
 
     # 6 values of the axis, two grid points each; the bests: 3 (point 1), 2 (3), 1 (5), 7 (6), 0.5
     # (8), 9 (10)

@@ -17,8 +17,8 @@ from .._problem.errors import FitInputError
 from .._problem.priors import MAX_DEFORMATION, Constraints
 from .._problem.reach import unreachable_rows
 from .._problem.transforms import K_P_BOUNDS
-from .._solver.globalization import Globalization
 from .._solver.solvers import as_solver
+from .globalization import Globalization
 from .problem import _Problem
 from .report import _report
 from .run import _build_and_run, _hold_undetermined

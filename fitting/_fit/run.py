@@ -17,7 +17,7 @@ from .._problem import hold as _hold
 from .._problem.loss import pack_data
 from .._problem.priors import prior_arrays
 from .._problem.transforms import PARAMETERS
-from .._solver.globalization import candidates, rank_candidates
+from .globalization import candidates, rank_candidates
 from .problem import _every_slot_moves
 from .report import _cell_weights, _optimum
 from .status import AT_BOUND_RTOL

@@ -20,12 +20,33 @@ value plus REACH_SIGMAS sigma lies below the floor; without sigmas, when its val
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._domain import RANGES
 
-from .._report.result import RowIssue
+
+@dataclasses.dataclass(frozen=True)
+class RowIssue:
+    """A row of the impacts that the fit could not use as it stands. index: 0-based row of the
+    ``Impacts``;
+    row: its number in the CSV (header = row 1), or None for arrays; status: a ``Status`` name or
+    "UNREACHABLE"; message: plain words."""
+
+    index: int
+    row: int | None
+    status: str
+    message: str
+
+    @property
+    def where(self) -> str:
+        return f"row {self.row}" if self.row is not None else f"index {self.index}"
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
 
 REACH_SIGMAS = 3.0
 MOMENTUM_RTOL = 0.01  # without sigmas: a 1 % break of v_t + (2/5) R omega is no measurement noise

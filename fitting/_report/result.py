@@ -16,6 +16,7 @@ from .._compile.quick import quick_compile_jit
 from .._compile.stored import serialized
 from .._compile.variants import for_one_run
 from .._problem.priors import Constraints
+from .._problem.reach import RowIssue as RowIssue
 from .._problem.transforms import PARAMETERS
 from .._uncertainty.identifiability import (
     ROW_SPACE_TOL,
@@ -94,26 +95,6 @@ class FitStatus(StatusEnum):
             FitStatus.STEP_BELOW_XTOL,
             FitStatus.DECREASE_BELOW_FTOL,
         )
-
-
-@dataclasses.dataclass(frozen=True)
-class RowIssue:
-    """A row of the impacts that the fit could not use as it stands. index: 0-based row of the
-    ``Impacts``;
-    row: its number in the CSV (header = row 1), or None for arrays; status: a ``Status`` name or
-    "UNREACHABLE"; message: plain words."""
-
-    index: int
-    row: int | None
-    status: str
-    message: str
-
-    @property
-    def where(self) -> str:
-        return f"row {self.row}" if self.row is not None else f"index {self.index}"
-
-    def to_json(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 @dataclasses.dataclass(frozen=True)

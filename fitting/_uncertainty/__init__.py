@@ -1,2 +1,2 @@
-"""Error bars: the covariance at the optimum, what the data and priors determine, the bootstrap and
-the posterior."""
+"""What the data determine at the optimum: the Gauss-Newton covariance, identifiability and the
+determined combinations."""

@@ -15,9 +15,9 @@ from viscoimpact_jax._io import atomic_file, atomic_write_json
 from viscoimpact_jax._sensitivity import check_outputs
 
 from .._problem.csv import count_rows
-from .._problem.scenes import iter_scene_share, iter_scenes, parse_material
 from . import processes as _cli_processes
 from .common import EXIT_INADEQUATE, EXIT_OK, UsageError, method_from_name
+from .scenes import iter_scene_share, iter_scenes, parse_material
 
 
 def _outputs(text):

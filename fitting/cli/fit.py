@@ -14,8 +14,8 @@ from .._fit import CLOSED_FORM_WARNING, ClosedFormBiasWarning
 from .._problem.transforms import Parameterization
 from .._report import text as _report
 from .._report.result import FitStatus
+from .._sampling.posterior import PosteriorWarning, corner_plot, sample_posterior
 from .._solver.optimistix_solver import _optimistix
-from .._uncertainty.posterior import PosteriorWarning, corner_plot, sample_posterior
 from .common import (
     EXIT_INADEQUATE,
     EXIT_NOT_CONVERGED,

@@ -10,11 +10,11 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from .._problem.arguments import UsageError, parse_assignments
+from .._problem.csv import DataError, Rows
+from .._problem.data import check_header, scene_columns
 from .._rate.params import MODELS
 from .._rate.result import model_from_json
-from .arguments import UsageError, parse_assignments
-from .csv import DataError, Rows
-from .data import check_header, scene_columns
 
 MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "friction")
 

@@ -21,7 +21,7 @@ refits' xtol bound there: 2.4e-9), and 97-98 % of the refits passed the xtol tes
 evaluation of the model. Truncating the square at degree 4 instead left them 8e-8 (median) to 4e-5
 away. On 200 rows without sigma columns (|d| up to 0.06) the starts lay 3e-6 (median) from the
 optima: there they save a pass or two, not the whole refit
-    (``fitting._uncertainty.bootstrap._refit_all``).
+    (``fitting._sampling.bootstrap._refit_all``).
 """
 
 from __future__ import annotations
