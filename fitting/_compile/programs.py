@@ -75,7 +75,7 @@ _solve_quick_compile = quick_compile_jit(
 
 def _evaluate_starts(Z, base, data, *, observables, method, param):
     """One Levenberg-Marquardt evaluation at every row of Z (S, k): ((H, g, cost), (r, J^T,
-    (predictions, status))) per row (``fitting._solver.levenberg_marquardt.evaluate``), for
+    (predictions, status))) per row (``fitting._solver.trust_region.evaluate``), for
     ``solve_starts``' host loop."""
     fn = functools.partial(
         _residuals_and_report,

@@ -4,11 +4,11 @@ compiled for a short compile rather than a fast run.
 On the CPU backend these programs are compiled with XLA:CPU's elemental fusion emitters
 (``xla_cpu_use_fusion_emitters=False``) instead of the default MLIR ones: they compile in about half
 the time, and a cold ``viscoimpact fit`` waits mostly for XLA's compiler. The model's evaluation of
-the fit's host loop (``_programs.evaluate_starts``) is one of them: it runs slower, which every warm
-run pays, and compiles in much less time, which a cold run waits for. The whole multi-start solve
-(``_programs._solve``, where the loop stays compiled) through a method that is cheap to compile
-keeps the default emitters. The figures are in docs/devdocs/design-log.md. On other backends no
-option is passed: it names an XLA:CPU setting.
+the fit's host loop (``fitting._compile.programs.evaluate_starts``) is one of them: it runs slower,
+which every warm run pays, and compiles in much less time, which a cold run waits for. The whole
+multi-start solve (``fitting._compile.programs._solve``, where the loop stays compiled) through a
+method that is cheap to compile keeps the default emitters. The figures are in
+docs/devdocs/design-log.md. On other backends no option is passed: it names an XLA:CPU setting.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ After the fit, the information about the free slots z is I = J^T W J from the da
 rows. Its direction of least information v, at 1 sigma, moves the log-parameters by H v /
 sqrt(lambda) (H = d log p / dz); where that moves some parameter by more than DETERMINED_LOG_STD (a
 relative error of 50 %), the direction is not determined: one parameter along it is held, and the
-fit goes on from its optimum with the others (``fitting._fit._hold_undetermined``), until every
+fit goes on from its optimum with the others (``fitting._fit.run._hold_undetermined``), until every
 direction is determined. A slot at a bound (k_p at one of its bounds) is left out: its value is the
 bound's.
 

@@ -6,7 +6,7 @@ frequencies the impacts probe; starts of the model that reproduce that fit's mod
 frequency, over a grid of omega tau; one vmapped Levenberg-Marquardt solve from all starts
 (``fitting._solver.solvers``); and the report: Gauss-Newton errors in the model's own parameters,
 identifiability against the probed frequency range, the goodness of fit
-(``fitting._report.text.goodness``) and AIC/BIC. ``compare_models`` fits several and picks one.
+(``fitting._report.goodness``) and AIC/BIC. ``compare_models`` fits several and picks one.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def _residuals_and_report(z, data, *, param, method, observables):
 def _evaluate_starts(Z, data, *, param, method, observables):
     """One Levenberg-Marquardt evaluation at every row of Z (S, k), for ``_solve``'s host loop: ((H,
     g, cost), (r, J^T, (predictions, status, omega*))) per row
-    (``fitting._solver.levenberg_marquardt.evaluate``)."""
+    (``fitting._solver.trust_region.evaluate``)."""
 
     def fn(z):
         return _residuals_and_report(z, data, param=param, method=method, observables=observables)

@@ -86,9 +86,8 @@ def add_or_fix(ctx: Context, candidates) -> str:
 
 
 def suggestions(ctx: Context, failing_trends, failing_observables, invalid_rows) -> tuple:
-    """What might help a fit that does not describe the data
-    (``fitting._report.text.goodness.assess``): each tip only where the data and the fit make it
-    true."""
+    """What might help a fit that does not describe the data (``fitting._report.goodness.assess``):
+    each tip only where the data and the fit make it true."""
     tips = []
     if ctx.approximate:
         tips.append(

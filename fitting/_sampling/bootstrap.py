@@ -12,8 +12,8 @@ Two kinds (Efron and Tibshirani 1993, ch. 9):
 Every refit is a Levenberg-Marquardt solve in the fit's own parameterization, run to the fit's own
 tolerances. It starts one Gauss-Newton step from the point estimate for its resample, a step taken
 from the fit's Jacobian there with no model evaluation (``_gauss_newton_starts``), and from there at
-the minimum of its resample's Taylor polynomial (``fitting._sampling.taylor_start``), which on
-many rows already passes the refit's xtol test. The refits then run in rounds of the same program
+the minimum of its resample's Taylor polynomial (``fitting._sampling.taylor_start``), which on many
+rows already passes the refit's xtol test. The refits then run in rounds of the same program
 (``_refit_all``): one evaluation each, then the unfinished ones gathered into full chunks, each
 round going on from where the one before stopped.
 """
@@ -266,9 +266,9 @@ def _refit_all(calls, chunks, max_steps):
 
 
 def _taylor_model(z0, problem, static):
-    """The refits' cubic model of the weighted residuals at z0
-    (``fitting._sampling.taylor_start``), from the model's Jacobian at the
-    ``_taylor_start.stencil`` points over every row, from the fit's evaluation program."""
+    """The refits' cubic model of the weighted residuals at z0 (``fitting._sampling.taylor_start``),
+    from the model's Jacobian at the ``_taylor_start.stencil`` points over every row, from the fit's
+    evaluation program."""
     dtype = np.asarray(z0).dtype
     # O(h^2) truncation against O(eps / h^2) rounding in the third derivatives
     h = float(np.finfo(dtype).eps) ** 0.25

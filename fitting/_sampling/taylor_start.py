@@ -232,8 +232,8 @@ def minimize(coef, d0, k: int, radius: float, iterations: int = 2) -> np.ndarray
     """Newton's method on the polynomials coef (B, n6) over ``monomials(k, 6)`` from d0 (B, k); two
     iterations take a start one Gauss-Newton step from the point estimate (about |d|^2 from the
     minimum) to the rounding floor. Each step is the refits' own
-    (``fitting._solver.levenberg_marquardt._gauss_newton``: directions with an eigenvalue below
-    1e-12 of the largest are left alone). A refit whose Newton point is not finite, is farther than
+    (``fitting._solver.trust_region._gauss_newton``: directions with an eigenvalue below 1e-12 of
+    the largest are left alone). A refit whose Newton point is not finite, is farther than
     ``radius`` from the point estimate, or has a larger gradient than d0 keeps d0."""
     src1, fac1, src2, fac2 = derivative_tables(k)
     D1, D2 = coef[:, src1] * fac1[None], coef[:, src2] * fac2[None]  # (B, k, n5), (B, k, k, n4)

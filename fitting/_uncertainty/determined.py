@@ -43,10 +43,11 @@ class Determined:
 def determined(
     at, free, weights, prior_weight, left_out, not_fitted, structural_zero
 ) -> Determined:
-    """``Determined`` at the optimum from the report arrays ``at`` (``_programs._at_optimum``), the
-    free slots, the cells' inverse noise variances ``weights``, the user's priors' weights (over
-    PARAMETERS, 0 where none), the slots left out (held, or at a bound: by index), the parameters
-    not fitted (fixed, held, at a bound) and those no column depends on."""
+    """``Determined`` at the optimum from the report arrays ``at``
+    (``fitting._compile.optimum._at_optimum``), the free slots, the cells' inverse noise variances
+    ``weights``, the user's priors' weights (over PARAMETERS, 0 where none), the slots left out
+    (held, or at a bound: by index), the parameters not fitted (fixed, held, at a bound) and those
+    no column depends on."""
     H = np.asarray(at["dlogp_dz"], float)
     keep = [i for i in range(len(free)) if i not in left_out]
     H_k = H[:, keep]
