@@ -203,6 +203,7 @@ def test_closed_form_friction_required_from_its_own_forces():
     )
 
 
+@pytest.mark.slow
 def test_similarity_friction_required_matches_the_numerical_method():
     m, s = paper_example()
     tight = vi.simulate(m, s, OVERLAP_END, throw=False)

@@ -432,6 +432,7 @@ def test_a_prior_is_information_and_the_report_says_where_each_value_comes_from(
         fitting.fit(imp, method=vi.ClosedForm(), priors={"tan_E": (0.05, 0.1)})
 
 
+@pytest.mark.slow
 def test_the_bootstrap_refits_use_the_fit_s_priors():
     """With the prior on k_p only it keeps k_p from wandering along E' k_p: the refits' spread of
     log k_p is the prior's (the data do not move it), that of log(E' k_p) the data's."""

@@ -101,6 +101,7 @@ def png_size(path):
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
+@pytest.mark.slow
 def test_speed_trend_is_inadequate_exit_4(tmp_path, monkeypatch, capsys):
     import matplotlib
 
@@ -911,6 +912,7 @@ def test_fit_help_states_the_exit_codes(monkeypatch, capsys):
         assert line in text
 
 
+@pytest.mark.slow
 def test_cli_method_numerical(tmp_path, monkeypatch, capsys):
     """--method numerical reaches fit(): 4 normal impacts made by the numerical method itself, k_p
     fixed: E' and E'' recovered, adequate (the rows have sigmas)."""
