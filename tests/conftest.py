@@ -33,7 +33,6 @@ def pytest_addoption(parser):
 # parametrized cases of the full tier whose other cases stay in the fast tier (a whole test of the
 # full tier carries @pytest.mark.slow): the numerical method's and the costly parameters' cases
 SLOW_CASES = {
-    "tests/test_fit.py::test_fit_at_the_edges[tan_E=0.001]",
     "tests/test_rate.py::test_zener_limits_are_elastic_materials[1000000.0-E_unrelaxed]",
     "tests/test_multiprocess.py::test_cli_simulate_process_killed_mid_run[two devices each]",
     "tests/test_fit.py::test_the_normal_presolve_on_the_host_is_the_levenberg_marquardt_optimum[similarity]",

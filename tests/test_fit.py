@@ -471,6 +471,7 @@ EDGE_TRUTHS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("edge", list(EDGE_TRUTHS))
 def test_fit_at_the_edges(edge):
     """Noise-free: recovers the truth to 1e-6. With 2 % noise: converges (or says it did not), no
