@@ -1,13 +1,8 @@
 """fitting: recover E', E'', G', G'', k_p from measured rebounds (the inverse problem)."""
 
-from fitting._fit.globalization import Globalization as Globalization
-from fitting._sampling.bootstrap import Intervals as Intervals
-from fitting._sampling.bootstrap import bootstrap as bootstrap
-from fitting._sampling.posterior import PosteriorWarning as PosteriorWarning
-from fitting._sampling.posterior import sample_posterior as sample_posterior
-
 from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
 from ._fit import fit as fit
+from ._fit.globalization import Globalization as Globalization
 from ._problem.data import DataError as DataError
 from ._problem.data import Impacts as Impacts
 from ._problem.data import UnknownColumnWarning as UnknownColumnWarning
@@ -28,6 +23,10 @@ from ._report.goodness import GoodnessOfFit as GoodnessOfFit
 from ._report.goodness import Trend as Trend
 from ._report.result import FitResult as FitResult
 from ._report.result import FitStatus as FitStatus
+from ._sampling.bootstrap import bootstrap as bootstrap
+from ._sampling.intervals import Intervals as Intervals
+from ._sampling.posterior import PosteriorWarning as PosteriorWarning
+from ._sampling.posterior import sample_posterior as sample_posterior
 from ._solver.solvers import LBFGS as LBFGS
 from ._solver.solvers import RESULTS as RESULTS
 from ._solver.solvers import AbstractSolver as AbstractSolver

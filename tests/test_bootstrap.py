@@ -265,7 +265,7 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
 
 
 def test_corner_plot_is_written(normal_only, tmp_path):
-    from fitting._sampling.bootstrap import summarize
+    from fitting._sampling.intervals import summarize
     from fitting._sampling.posterior import corner_plot
 
     rng = np.random.default_rng(0)
@@ -547,7 +547,7 @@ def test_a_refit_resumed_in_rounds_runs_the_iterations_of_one_loop(homoscedastic
 def test_a_constant_float32_sample_has_no_spread():
     """numpy's float32 mean of 152 copies of 0.9 is one ulp off, so a float32 std gave a fixed k_p a
     standard error of 6e-8; the summary's must be 0, as for any constant."""
-    from fitting._sampling.bootstrap import summarize
+    from fitting._sampling.intervals import summarize
 
     rng = np.random.default_rng(0)
     samples = {

@@ -20,7 +20,7 @@ MAX_FUNCTION_LINES = 80
 MAX_MODULE_LINES = 400
 # imported where they are used: the optional extras, so that the core installs without them, and
 # the two libraries that one method each needs (a figure, a DataFrame), so that a process that
-# never draws or tabulates does not pay for their import (0.2-0.3 s each)
+# never draws or tabulates does not pay for their import (docs/devdocs/design-log.md)
 OPTIONAL = ("matplotlib", "numpyro", "optimistix", "lammps", "pandas")
 
 
@@ -154,8 +154,8 @@ def test_no_import_circle_anywhere():
 def test_no_circle_between_folders():
     """fitting's folders (``fitting._fit``, ``fitting._solver``, ...) import one way too: the graph
     of module imports, folded onto the folders that hold the modules, has no cycle
-    (docs/architecture.md draws them bottom up). viscoimpact_jax's root holds both the equations
-    its methods use and the entry points that call them, so it is not folded."""
+    (docs/architecture.md draws them bottom up). viscoimpact_jax's root holds both the equations its
+    methods use and the entry points that call them, so it is not folded."""
 
     def folder(module):
         path = modules()[module]

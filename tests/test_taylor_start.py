@@ -1,5 +1,5 @@
-"""The bootstrap's Taylor starts (fitting._sampling.taylor_start): the stencil's derivatives
-against jax's nested forward mode, the squared polynomial against the square of the cubic evaluated
+"""The bootstrap's Taylor starts (fitting._sampling.taylor_start): the stencil's derivatives against
+jax's nested forward mode, the squared polynomial against the square of the cubic evaluated
 directly, Newton's minimum against scipy's least_squares on the same cubic residuals."""
 
 import itertools

@@ -78,7 +78,7 @@ class Sensitivity:
                 row = {"scene": i, "output": o, "value": float(np.ravel(self.values[o])[i])}
                 row.update({p: float(np.ravel(self.derivatives[o][p])[i]) for p in self.parameters})
                 rows.append(row)
-        # pandas for this table only: imported at the top it cost every process 0.2 s
+        # pandas for this table only: imported at the top, every process would pay for its import
         import pandas as pd
 
         return pd.DataFrame(rows).set_index(["scene", "output"])

@@ -58,8 +58,8 @@ def variant(method, purpose: Purpose):
 
 
 # rows from which a fit's derivative programs take the batched variant: Similarity's looped stages
-# ran a forward-mode evaluation of 1e4 rows in 1.7 s against 0.023 s unrolled (75x), so a fit of
-# 1e4 rows spent 18 s of 21 s in its evaluations; below this their shorter compile wins
+# read the whole stage buffer at every stage, so on many rows they run far slower than the unrolled
+# ones (docs/devdocs/design-log.md, 2026-12-24); below this their shorter compile wins
 LARGE_BATCH_ROWS = 1000
 
 

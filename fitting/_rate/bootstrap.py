@@ -16,7 +16,7 @@ import numpy as np
 
 from .._compile.programs import solve_on_host
 from .._problem.errors import FitInputError
-from .._sampling.bootstrap import Intervals, summarize
+from .._sampling.intervals import Intervals, summarize
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from .._solver.trust_region import evaluate
 from .fit import _residuals_and_report

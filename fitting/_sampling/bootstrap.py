@@ -40,9 +40,7 @@ from .._solver import trust_region as _tr
 from .._solver.levenberg_marquardt import levenberg_marquardt, lm_solution
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from . import taylor_start as _taylor_start
-from .intervals import Intervals as Intervals
-from .intervals import fitted_friction_unsupported as fitted_friction_unsupported
-from .intervals import summarize as summarize
+from .intervals import Intervals, fitted_friction_unsupported, summarize
 from .resample import (
     _case_batch,
     _case_counts,

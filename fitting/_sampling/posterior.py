@@ -33,7 +33,6 @@ from .._compile.variants import for_derivatives
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
-from .bootstrap import fitted_friction_unsupported, summarize
 from .chains import (
     SLOT_PRIOR,
     _ChainSpec,
@@ -45,6 +44,7 @@ from .chains import (
     _run_chains,
     _slot_from_log,
 )
+from .intervals import fitted_friction_unsupported, summarize
 
 PRIOR_BOUNDS = {
     "E_storage": (1e3, 1e12),

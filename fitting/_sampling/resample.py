@@ -7,10 +7,6 @@ import math
 
 import numpy as np
 
-from .intervals import Intervals as Intervals
-from .intervals import fitted_friction_unsupported as fitted_friction_unsupported
-from .intervals import summarize as summarize
-
 
 def _case_counts(n_rows, rng, n):
     """How often each of n resamples draws each row (n, n_rows)."""

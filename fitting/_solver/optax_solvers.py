@@ -52,8 +52,8 @@ class GradientSolver(AbstractSolver):
     def ranking_solver(self) -> AbstractSolver:
         """Levenberg-Marquardt: the ranking only picks each start's basin, in short fits of every
         candidate, which L-BFGS needs about 150 steps with line searches for where
-        Levenberg-Marquardt needs 12 (on data/impacts.csv the ranking took 251 s of a 267 s L-BFGS
-        fit); the local fit from the pick is this solver's own."""
+        Levenberg-Marquardt needs 12 (the ranking was most of an L-BFGS fit's time:
+        docs/devdocs/design-log.md); the local fit from the pick is this solver's own."""
         return LevenbergMarquardt()
 
     def value_and_grad(self, objective, z, opt_state):

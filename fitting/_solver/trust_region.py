@@ -299,7 +299,7 @@ def unfinished(s: State, limit, xtol, xp=jnp):
 
 def outcome(s: State, n, tol, config, xp=jnp):
     """(z, mean loss, |grad| of the mean loss, steps, history, converged, converged by the decrease
-    test) at the end of the loop (``solve``)."""
+    test) at the end of the loop (``levenberg_marquardt.lm_solution`` reads it)."""
     converged = xp.isfinite(s.cost) & ((s.gnorm < tol) | ~s.moving)
     ftol = ftol_of(config, s.cost.dtype)
     by_decrease = (
