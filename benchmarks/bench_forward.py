@@ -76,7 +76,7 @@ def make_blocked(outputs, tangential, n, method):
 METHODS = {"closed form": vi.ClosedForm(), "Similarity": vi.Similarity()}
 
 
-KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
+KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "vt", "w")
 
 
 def eager_table(repeat):

@@ -23,7 +23,7 @@ import numpy_model  # noqa: E402
 import viscoimpact_jax as vi  # noqa: E402
 from viscoimpact_jax._sensitivity import _values_and_jacobian
 
-KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
+KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "vt", "w")
 OUTPUTS = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
 
 

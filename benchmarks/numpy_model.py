@@ -8,8 +8,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def closed_form(E1, E2, G1, G2, k_p, k_h, R, m, V, Vy, w, tangential=True):
-    """Returns restitution, contact_time, v_tangential_exit, spin_exit (arrays)."""
+def closed_form(E1, E2, G1, G2, k_p, k_h, R, m, V, v_t, w, tangential=True):
+    """Returns restitution, contact_time, v_tangential_exit, spin_exit (arrays). v_t: the centre's
+    tangential velocity and w the spin (topspin positive), as measured; the paper's equations take
+    the contact point's V0y = v_t - R w."""
+    Vy = v_t - R * w
     tE = E2 / E1
     kx = (np.pi - 3 * tE) / (np.pi + 3 * tE)  # (39)
     xm = (15 * m * V**2 * kx / (16 * k_p * E1 * np.sqrt(R))) ** 0.4  # (41)
@@ -39,16 +42,16 @@ def closed_form(E1, E2, G1, G2, k_p, k_h, R, m, V, Vy, w, tangential=True):
     e = np.exp(-ds * t)
     s, c = np.sin(ws * t), np.cos(ws * t)
     ysd = C * e * (ws * c - ds * s) + A * e * (ws * s + ds * c) - B * wx
-    vt = 5 / 7 * Vy + 2 / 7 * ysd + R * w  # (72)
+    vt_exit = 5 / 7 * Vy + 2 / 7 * ysd + R * w  # (72)
     spin = (5 / 7 * Vy - 5 / 7 * ysd + R * w) / R  # (74)
-    return kx, taux, vt, spin
+    return kx, taux, vt_exit, spin
 
 
 OBSERVABLES = ("restitution", "contact_time", "v_tangential_exit", "spin_exit")
 
 
 def weighted_residuals(E1, tan_E, G1, tan_G, k_p, scenes, obs, sigma):
-    """(prediction - observed) / sigma for the four OBSERVABLES, flattened; scenes = (R, m, V, Vy,
+    """(prediction - observed) / sigma for the four OBSERVABLES, flattened; scenes = (R, m, V, v_t,
     w), obs and sigma dicts of arrays (the residuals fitting.fit minimizes, with k_h = 1)."""
     pred = np.stack(
         np.broadcast_arrays(*closed_form(E1, tan_E * E1, G1, tan_G * G1, k_p, 1.0, *scenes))
@@ -76,7 +79,7 @@ def random_inputs(n, seed=0, dtype=np.float64):
         R=R,
         m=4 / 3 * np.pi * R**3 * 7800.0,
         V=speed * np.sin(ang),
-        Vy=speed * np.cos(ang),
+        vt=speed * np.cos(ang),
         w=rng.uniform(-50, 50, n),
     )
     return {k: v.astype(dtype) for k, v in d.items()}

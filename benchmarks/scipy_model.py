@@ -24,9 +24,10 @@ def integrate(
     E1, E2, G1, G2, kp, kh = (
         float(getattr(mat, f)) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
     )
-    R, m, V, Vy, w = (
+    R, m, V, v_t, w = (
         float(getattr(sc, f)) for f in ("radius", "mass", "v_normal", "v_tangential", "spin")
     )
+    Vy = v_t - R * w  # the paper's V0y, the contact point's velocity; the scene gives the centre's
     sR = math.sqrt(R)
     c_damp, c_el = 4 * kp * E2 / omega_x * sR, 4 / 3 * kp * E1 * sR
 
@@ -100,9 +101,10 @@ def integrate_stick_slip(
     E1, E2, G1, G2, kp, kh = (
         float(getattr(mat, f)) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
     )
-    R, m, V, Vy, w = (
+    R, m, V, v_t, w = (
         float(getattr(sc, f)) for f in ("radius", "mass", "v_normal", "v_tangential", "spin")
     )
+    Vy = v_t - R * w  # the paper's V0y, the contact point's velocity; the scene gives the centre's
     mu, sR, eta = float(friction), math.sqrt(R), G2 / omega_s
     c_damp, c_el = 4 * kp * E2 / omega_x * sR, 4 / 3 * kp * E1 * sR
     u = 5 / 7 * Vy + R * w
@@ -194,9 +196,10 @@ def force_ratio_peak(
     E1, E2, G1, G2, kp, kh = (
         float(getattr(mat, f)) for f in ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
     )
-    R, m, V, Vy, w = (
+    R, m, V, v_t, w = (
         float(getattr(sc, f)) for f in ("radius", "mass", "v_normal", "v_tangential", "spin")
     )
+    Vy = v_t - R * w  # the paper's V0y, the contact point's velocity; the scene gives the centre's
     sR, eta = math.sqrt(R), G2 / omega_s
     c_damp, c_el = 4 * kp * E2 / omega_x * sR, 4 / 3 * kp * E1 * sR
     u = 5 / 7 * Vy + R * w

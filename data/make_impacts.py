@@ -3,9 +3,10 @@
 Known truth, made with the nonlinear Eqs. (25) and (53) themselves (``Numerical(rtol=1e-10)``, the
 physics a measurement sees, not the closed-form approximation): E' = 30 MPa, tan_E = 0.15 (E'' = 4.5
 MPa), G' = 12 MPa (0.4 E', away from the fit's default guess E'/3), tan_G = 0.25 (G'' = 3 MPa), k_p
-= sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3, speed 0.3-2.5 m/s at 15-75
-degrees to the surface, spin -50..50 rad/s. Each observed value gets Gaussian noise of a relative
-level drawn per row in 1-5 %, recorded in the *_sigma columns.
+= sqrt(2), k_h = 1. 60 impacts: radius 2-10 mm, density 7800 kg/m^3, spin -50..50 rad/s, and a
+contact-point velocity (the paper's V0x, V0y) of 0.3-2.5 m/s at 15-75 degrees to the surface; the
+file gives the centre's tangential velocity, V0y + R omega (docs/csv.md). Each observed value gets
+Gaussian noise of a relative level drawn per row in 1-5 %, recorded in the *_sigma columns.
 
 Run: python data/make_impacts.py  (writes data/impacts.csv and data/paper_example.csv; seed
     20261214)
@@ -29,6 +30,11 @@ METHOD = vi.Numerical(rtol=1e-10, atol=1e-12)
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def r_scene_center(R, V0y, spin):
+    """The centre's tangential velocity [m/s] of the paper's V0y [m/s] and spin [rad/s]."""
+    return V0y + R * spin
+
+
 def make(n=60, seed=20261214):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.010, n)
@@ -38,13 +44,13 @@ def make(n=60, seed=20261214):
     V, Vy = speed * np.sin(angle), speed * np.cos(angle)
     spin = rng.uniform(-50, 50, n)
     mass = 4 / 3 * math.pi * R**3 * rho
-    r = vi.simulate(vi.Material(**TRUTH), vi.Scene(R, mass, V, Vy, spin), method=METHOD)
+    r = vi.simulate(vi.Material(**TRUTH), vi.Scene.paper(R, mass, V, Vy, spin), method=METHOD)
     frame = pd.DataFrame(
         {
             "radius_m": R,
             "density_kgm3": rho,
             "v_normal_mps": V,
-            "v_tangential_mps": Vy,
+            "v_tangential_center_mps": np.asarray(r_scene_center(R, Vy, spin)),
             "spin_radps": spin,
         }
     )

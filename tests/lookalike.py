@@ -12,8 +12,8 @@ points along v_t), the impulse laws of a sphere with J = 2 m R^2 / 5 give
 
 so that v_t + (2/5) R omega (the angular momentum about the contact point, over m R) is conserved.
 
-The CSV's tangential columns are in the model's convention (docs/csv.md): v_tangential is the
-contact point's velocity u_in, the exit velocity is the centre's.
+The CSV's columns are in the lab's convention (docs/csv.md): the centre's velocities, topspin
+positive.
 """
 
 from __future__ import annotations
@@ -90,7 +90,7 @@ def write_csv(path, impacts: fitting.Impacts) -> None:
         "radius_m": impacts.radius,
         "mass_kg": impacts.mass,
         "v_normal_mps": impacts.v_normal,
-        "v_tangential_mps": impacts.v_tangential,
+        "v_tangential_center_mps": impacts.v_tangential,
         "spin_radps": impacts.spin,
     }
     for k, v in impacts.observed.items():

@@ -200,7 +200,7 @@ def test_cli_bootstrap_block(tmp_path, monkeypatch, capsys):
             "radius_m": sc[0],
             "mass_kg": sc[1],
             "v_normal_mps": sc[2],
-            "v_tangential_mps": sc[3],
+            "v_tangential_center_mps": sc[3],
             "spin_radps": sc[4],
             "restitution": obs["restitution"] * (1 + 0.01 * rng.standard_normal(40)),
             "contact_time_s": obs["contact_time"] * (1 + 0.01 * rng.standard_normal(40)),

@@ -155,7 +155,7 @@ def test_trajectory_velocities_are_derivatives(example, spin):
     """Analytic velocities vs central differences of the displacements (checks docs/model.md
     A16)."""
     material, scene = example
-    scene = vi.Scene(scene.radius, scene.mass, scene.v_normal, scene.v_tangential, spin)
+    scene = vi.Scene.paper(scene.radius, scene.mass, scene.v_normal, scene.v_contact, spin)
     tau = float(simulate_jit(material, scene).contact_time)
     t = jnp.linspace(0.02 * tau, 0.98 * tau, 25)
     h = 1e-6 * tau
@@ -166,7 +166,7 @@ def test_trajectory_velocities_are_derivatives(example, spin):
             np.asarray(getattr(tr, vel)), fd, rtol=1e-6, atol=1e-8, err_msg=vel
         )
     # y = y_s + y_phi (6); Eq. (18) and Eq. (20)
-    V, R = float(scene.v_tangential), float(scene.radius)
+    V, R = float(scene.v_contact), float(scene.radius)  # the paper's V0y
     tt = np.asarray(t)
     np.testing.assert_allclose(
         np.asarray(tr.y), np.asarray(tr.y_s) + np.asarray(tr.y_phi), rtol=1e-12, atol=1e-15

@@ -17,12 +17,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import numpy_model  # noqa: E402
 from helpers import simulate_jit  # noqa: E402
 
-KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w")
+KEYS = ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "vt", "w")
 
 
 @jax.jit
-def _factored(E1, E2, G1, G2, k_p, k_h, R, m, V, Vy, w):
-    out, valid = factored_observables(E1, E2, G1, G2, k_p, k_h, scene_factors(R, m, V, Vy, w))
+def _factored(E1, E2, G1, G2, k_p, k_h, R, m, V, v_t, w):
+    """The factored closed form of a scene in the lab's convention (v_t the centre's velocity):
+    scene_factors takes the paper's V0y = v_t - R w."""
+    f = scene_factors(R, m, V, v_t - R * w, w)
+    out, valid = factored_observables(E1, E2, G1, G2, k_p, k_h, f)
     return out, valid
 
 
@@ -33,8 +36,8 @@ def _edge_inputs(dtype=np.float64):
     d = numpy_model.random_inputs(64, seed=11)
     d["E2"][:4] = d["E1"][:4] * np.array([0.0, 1e-12, 1 / 3 - 1e-9, 0.3333])
     d["G2"][4:8] = d["G1"][4:8] * np.array([0.0, 1e-12, 1 - 1e-9, 0.9999])
-    d["Vy"][8], d["w"][8] = 0.0, 0.0
-    d["Vy"][9], d["w"][9] = 0.0, 30.0
+    d["vt"][8], d["w"][8] = 0.0, 0.0
+    d["vt"][9], d["w"][9] = 0.0, 30.0
     for i, E1, V in (
         (10, 1e3, 20.0),
         (11, 1e12, 1e-3),
@@ -94,7 +97,8 @@ def test_material_derivatives_against_finite_differences():
     numpy model."""
     d = numpy_model.random_inputs(16, seed=9)
     scenes = [d[k] for k in KEYS[6:]]
-    fac = scene_factors(*(jnp.asarray(v) for v in scenes))
+    R, m, V, v_t, w = (jnp.asarray(v) for v in scenes)
+    fac = scene_factors(R, m, V, v_t - R * w, w)  # it takes the paper's V0y
     p0 = np.array([3e7, 4e6, 1e7, 2e6, 1.4])
 
     def f(p):

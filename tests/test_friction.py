@@ -44,9 +44,11 @@ _overlap_end = jax.jit(lambda m, s: vi.simulate(m, s, OVERLAP_END, throw=False))
 
 
 def _case(friction, v_tangential=1.0, spin=0.0, **material):
+    """The paper's example with ``friction``; v_tangential is the paper's V0y (the contact point's
+    velocity, in which the reference integrations are written)."""
     m, s = paper_example()
     m = dataclasses.replace(m, friction=friction, **material)
-    return _arrays(m, dataclasses.replace(s, v_tangential=v_tangential, spin=spin))
+    return _arrays(m, vi.Scene.paper(s.radius, s.mass, s.v_normal, v_tangential, spin))
 
 
 def _float(r, name):
@@ -108,7 +110,7 @@ def test_infinite_friction_is_the_no_slip_solution():
     r = _force_end(m, s)  # through the stick-slip program, which never slides at mu = inf
     m0, s0 = paper_example()
     plain = vi.simulate(
-        m0, dataclasses.replace(s0, v_tangential=0.7, spin=-30.0), FORCE_END, throw=False
+        m0, vi.Scene.paper(s0.radius, s0.mass, s0.v_normal, 0.7, -30.0), FORCE_END, throw=False
     )
     for name in (
         "restitution",

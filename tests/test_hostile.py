@@ -316,7 +316,8 @@ def test_extreme_values_are_invalid_rows_never_a_traceback(tmp_path, monkeypatch
     """A huge tangential speed, spin or density, and a tiny sigma (main: a LinAlgError from the
     fit's Gauss-Newton step): the rows beyond the arithmetic's range are invalid (simulate flags
     them; the fit names them and exits 4), and a sigma of 1e-300 is no crash."""
-    header = HEADER + ",spin_radps,restitution_sigma"
+    header = HEADER.replace("v_tangential_mps", "v_tangential_center_mps")
+    header += ",spin_radps,restitution_sigma"
     rows = [ROW.format(v=0.5 + 0.1 * i) + ",0,0.01" for i in range(12)]
     rows[3] = "0.005,0.004,1.0,1e200,0.7,0.0003,0,0.01"
     rows[5] = "0.005,0.004,1.0,0.5,0.7,0.0003,1e200,0.01"

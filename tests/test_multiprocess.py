@@ -103,7 +103,7 @@ def _scenes_csv(path, n):
             "radius_m": s["radius"],
             "mass_kg": s["mass"],
             "v_normal_mps": s["v_normal"],
-            "v_tangential_mps": s["v_tangential"],
+            "v_tangential_center_mps": s["v_tangential"],
             "spin_radps": s["spin"],
         }
     ).to_csv(path, index=False)

@@ -16,11 +16,11 @@ from helpers import simulate_jit  # noqa: E402
 def test_numpy_model_matches_library():
     d = numpy_model.random_inputs(200, seed=3)
     kx, tau, vt, spin = numpy_model.closed_form(
-        *(d[k] for k in ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "Vy", "w"))
+        *(d[k] for k in ("E1", "E2", "G1", "G2", "k_p", "k_h", "R", "m", "V", "vt", "w"))
     )
     r = simulate_jit(
         vi.Material(d["E1"], d["E2"], d["G1"], d["G2"], d["k_p"], d["k_h"]),
-        vi.Scene(d["R"], d["m"], d["V"], d["Vy"], d["w"]),
+        vi.Scene(d["R"], d["m"], d["V"], d["vt"], d["w"]),
         throw=False,
     )
     assert np.all(np.asarray(r.valid))

@@ -547,12 +547,16 @@ def test_plots_leave_the_matplotlib_backend_alone(tmp_path):
 
 def test_spin_convention_initial_velocity():
     """y'(0) = V0y + R omega_zi (the paper's convention after Eq. 10), y_s'(0) = V0y, y_phi'(0) = R
-    omega_zi."""
+    omega_zi; in the lab's convention y'(0) is the centre's velocity, and V0y = v_t - R omega."""
     m, s = (
         vi.Material(2e6, 4e5, 2e6 / 3, 1e5, math.sqrt(2.0)),
-        vi.Scene(0.01, 0.0327, 1.0, 0.7, -40.0),
+        vi.Scene.paper(0.01, 0.0327, 1.0, 0.7, -40.0),
     )
     tr = vi.trajectory(m, s, 0.0, method=vi.ClosedForm())
+    assert float(s.v_tangential) == pytest.approx(0.7 + 0.01 * -40.0, rel=1e-15)
+    lab = vi.trajectory(m, vi.Scene(0.01, 0.0327, 1.0, 0.3, -40.0), 0.0, method=vi.ClosedForm())
+    assert float(lab.y_dot) == pytest.approx(0.3, rel=1e-12)
+    assert float(lab.y_s_dot) == pytest.approx(0.3 + 0.01 * 40.0, rel=1e-12)
     assert float(tr.y_dot) == pytest.approx(0.7 + 0.01 * -40.0, rel=1e-12)
     assert float(tr.y_s_dot) == pytest.approx(0.7, rel=1e-12)
     assert float(tr.y_phi_dot) == pytest.approx(0.01 * -40.0, rel=1e-12)
@@ -794,7 +798,13 @@ def test_passed_over_implausible_k_p_is_warned():
 
 def _csv_of(path, sc, obs, sig=None):
     R, m, V, Vy, w = sc
-    cols = {"radius_m": R, "mass_kg": m, "v_normal_mps": V, "v_tangential_mps": Vy, "spin_radps": w}
+    cols = {
+        "radius_m": R,
+        "mass_kg": m,
+        "v_normal_mps": V,
+        "v_tangential_center_mps": Vy,
+        "spin_radps": w,
+    }
     names = {
         "restitution": "restitution",
         "contact_time": "contact_time_s",

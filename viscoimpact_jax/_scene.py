@@ -12,22 +12,24 @@ import jax.numpy as jnp
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """One impact (or a batch, when fields are arrays), as a JAX pytree.
+    """One impact (or a batch, when fields are arrays), as a JAX pytree, in the lab's convention:
+    the velocities are the centre of mass's, as a camera measures them (docs/csv.md, "Signs").
 
     Attributes:
         radius: R, sphere radius [m], > 0.
         mass: m, sphere mass [kg], > 0.
-        v_normal: V0x, normal approach speed [m/s], > 0.
-        v_tangential: V0y, the initial tangential velocity of the direct shear, y_s'(0) [m/s]
-            (default 0); without spin it is the tangential speed of the centre of mass.
-        spin: omega_zi, initial spin about the centre of mass [rad/s]; positive when the surface
-            velocity R*omega_zi points along V0y (section 2), negative for backspin (default 0).
+        v_normal: the centre's normal approach speed V0x [m/s], > 0 (towards the surface).
+        v_tangential: the centre's tangential velocity v_t [m/s] along the surface (default 0): it
+            defines the positive tangential direction.
+        spin: omega, the spin about the centre [rad/s] (default 0); positive is topspin, the sense
+            in which a sphere moving along +v_t rolls without sliding (v_t = R omega), negative is
+            backspin.
 
-    Spin convention (the paper's, stated after its Eq. 10): the rolling part starts at y_phi'(0) = R
-    omega_zi, so the total tangential velocity starts at y'(0) = y_s'(0) + y_phi'(0) = V0y + R
-    omega_zi, and the constant of Eq. (10) is C = V0y + (7/5) R omega_zi.
-    ``Rebound.v_tangential_exit`` is y'(tau_x) in the same convention. tests/test_verdicts.py checks
-    y'(0) and the exit velocities with spin.
+    The contact point slides at ``v_contact`` = v_t - R omega: the paper's V0y = y_s'(0), its
+    shear velocity at t = 0 (its convention after Eq. 10: y'(0) = y_s'(0) + R omega_zi is the
+    centre's velocity). ``Rebound.v_tangential_exit`` and ``spin_exit`` are the centre's velocity
+    and the spin at the end of contact, in the same convention. ``Scene.paper`` builds a scene from
+    the paper's V0y.
     """
 
     radius: jax.Array | float
@@ -35,6 +37,19 @@ class Scene:
     v_normal: jax.Array | float
     v_tangential: jax.Array | float = 0.0
     spin: jax.Array | float = 0.0
+
+    @property
+    def v_contact(self):
+        """V0y = v_t - R omega [m/s]: the contact point's tangential (sliding) velocity at first
+        contact, the paper's y_s'(0) (its Eqs. 10-14)."""
+        return self.v_tangential - self.radius * self.spin
+
+    @classmethod
+    def paper(cls, radius, mass, v_normal, V0y=0.0, spin=0.0) -> "Scene":
+        """From the paper's variables: V0y = y_s'(0) [m/s], the contact point's initial tangential
+        velocity, and omega_zi [rad/s]; the centre's velocity is V0y + R omega_zi (after its Eq.
+        10)."""
+        return cls(radius, mass, v_normal, V0y + radius * spin, spin)
 
     @classmethod
     def sphere(cls, radius, density, v_normal, v_tangential=0.0, spin=0.0) -> "Scene":
@@ -45,9 +60,31 @@ class Scene:
     @classmethod
     def from_angle(cls, radius, mass, speed, angle_deg, spin=0.0) -> "Scene":
         """From the speed V0 [m/s] and the angle of attack alpha [deg] to the surface (Fig. 1): V0x
-        = V0 sin(alpha), V0y = V0 cos(alpha)."""
-        a = jnp.deg2rad(angle_deg)
-        return cls(radius, mass, speed * jnp.sin(a), speed * jnp.cos(a), spin)
+        = V0 sin(alpha), v_t = V0 cos(alpha); the same as ``from_speed(...,
+        angle_from_surface_deg=alpha)``."""
+        return cls.from_speed(radius, mass, speed, angle_from_surface_deg=angle_deg, spin=spin)
+
+    @classmethod
+    def from_speed(
+        cls,
+        radius,
+        mass,
+        speed,
+        *,
+        angle_from_normal_deg=None,
+        angle_from_surface_deg=None,
+        spin=0.0,
+    ) -> "Scene":
+        """From the centre's speed |v| [m/s] and its angle [deg], from the surface normal (theta:
+        v_n = |v| cos theta, v_t = |v| sin theta) or from the surface (alpha = 90 - theta); give
+        exactly one angle."""
+        if (angle_from_normal_deg is None) == (angle_from_surface_deg is None):
+            raise ValueError("give exactly one of angle_from_normal_deg, angle_from_surface_deg")
+        if angle_from_normal_deg is None:
+            theta = jnp.deg2rad(90.0 - jnp.asarray(angle_from_surface_deg))
+        else:
+            theta = jnp.deg2rad(jnp.asarray(angle_from_normal_deg))
+        return cls(radius, mass, speed * jnp.cos(theta), speed * jnp.sin(theta), spin)
 
 
 SCENE_FIELDS = tuple(f.name for f in dataclasses.fields(Scene))

@@ -47,12 +47,7 @@ def default_initial(impacts: Impacts, fix: dict, tie_poisson, max_deformation=ma
         # the closed form's contact times at k_p E' = K0 (Eqs. 41, 78), on the host: no compiled
         # program
         f = scene_factors(
-            impacts.radius,
-            impacts.mass,
-            impacts.v_normal,
-            impacts.v_tangential,
-            impacts.spin,
-            xp=np,
+            impacts.radius, impacts.mass, impacts.v_normal, impacts.v_contact, impacts.spin, xp=np
         )
         tau0 = f.time_scale * vi.ClosedForm().normal_curves(tan_E)[1] * K0**-0.4
         ratio = np.nanmedian(tau0 / obs["contact_time"])

@@ -12,6 +12,7 @@ import warnings
 import numpy as np
 
 from .csv import MAX_FIT_ROWS, DataError, Rows, count_rows, strict_floats
+from .velocity import VELOCITY_COLUMNS, check_velocity_header, velocity_columns
 
 # observation column -> Rebound field
 OBSERVATIONS = {
@@ -31,9 +32,7 @@ SCHEMA = {
     "radius_m": "m",
     "mass_kg": "kg",
     "density_kgm3": "kg/m^3",
-    "v_normal_mps": "m/s",
-    "v_tangential_mps": "m/s",
-    "spin_radps": "rad/s",
+    **VELOCITY_COLUMNS,
     "restitution": "-",
     "contact_time_s": "s",
     "v_tangential_exit_mps": "m/s",
@@ -64,7 +63,8 @@ def warn_unknown_columns(path, header, known) -> None:
 class Impacts:
     """Validated impacts. Arrays have one entry per row; unobserved values are NaN.
 
-    radius [m], mass [kg], v_normal [m/s], v_tangential [m/s], spin [rad/s];
+    radius [m], mass [kg], v_normal [m/s], v_tangential [m/s], spin [rad/s], in the lab's
+    convention (``viscoimpact_jax.Scene``: the centre's velocity, topspin positive);
     observed: Rebound field name -> values; sigma: Rebound field name -> 1-sigma values, or None.
     """
 
@@ -90,10 +90,10 @@ class Impacts:
         return tuple(self.observed)
 
     @property
-    def v_centre(self) -> np.ndarray:
-        """The centre's incoming tangential velocity [m/s]: V0y + R omega_zi (the model's
-        convention, Eq. 14 at t = 0)."""
-        return self.v_tangential + self.radius * self.spin
+    def v_contact(self) -> np.ndarray:
+        """The contact point's incoming tangential velocity [m/s], v_t - R omega: the paper's V0y
+        (``viscoimpact_jax.Scene.v_contact``)."""
+        return self.v_tangential - self.radius * self.spin
 
     @classmethod
     def from_arrays(
@@ -156,9 +156,10 @@ def check_header(path, header, line=1) -> None:
             _fail(path, f'row {line}: duplicated column "{h}" (columns {seen[h] + 1} and {i + 1})')
         seen[h] = i
     warn_unknown_columns(path, header, KNOWN_COLUMNS)
-    missing = [c for c in ("radius_m", "v_normal_mps") if c not in header]
+    missing = [] if "radius_m" in header else ["radius_m"]
     if "mass_kg" not in header and "density_kgm3" not in header:
         missing.append("mass_kg or density_kgm3")
+    missing += check_velocity_header(path, header, line)
     if missing:
         _fail(path, f"row {line}: missing required column(s): {', '.join(missing)}")
 
@@ -184,32 +185,24 @@ def numeric_column(path, frame, col, rows, *, required, positive):
     return values
 
 
-def scene_columns(path, frame, header, rows) -> dict:
-    """radius, mass (or from density), v_normal, v_tangential, spin [SI] of a frame, validated."""
+def scene_columns(path, frame, header, rows, convention="lab") -> dict:
+    """radius, mass (or from density), v_normal, v_tangential, spin [SI] of a frame, validated, in
+    the lab's convention (the centre's velocities; ``fitting._problem.velocity`` reads the columns
+    a file gives, under ``convention``, "lab" or "paper")."""
 
-    def col(name, **kw):
-        return numeric_column(path, frame, name, rows, **kw)
+    def col(name, positive=False):
+        if name not in header:
+            return np.zeros(len(rows))
+        values = numeric_column(path, frame, name, rows, required=True, positive=positive)
+        return values
 
-    def optional(name):
-        return (
-            np.nan_to_num(col(name, required=True, positive=False))
-            if name in header
-            else np.zeros(len(radius))
-        )
-
-    radius = col("radius_m", required=True, positive=True)
+    col.header = header
+    radius = col("radius_m", positive=True)
     if "mass_kg" in header:
-        mass = col("mass_kg", required=True, positive=True)
+        mass = col("mass_kg", positive=True)
     else:
-        mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", required=True, positive=True)
-    v_normal = col("v_normal_mps", required=True, positive=True)
-    return dict(
-        radius=radius,
-        mass=mass,
-        v_normal=v_normal,
-        v_tangential=optional("v_tangential_mps"),
-        spin=optional("spin_radps"),
-    )
+        mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", positive=True)
+    return dict(radius=radius, mass=mass, **velocity_columns(path, col, rows, radius, convention))
 
 
 def _observation(path, frame, col, rows):
@@ -271,9 +264,10 @@ def _table(path) -> tuple[list, dict, np.ndarray]:
     return table.header, frame, rows
 
 
-def load_impacts(path) -> Impacts:
+def load_impacts(path, convention="lab") -> Impacts:
     """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM;
-    the columns of ``SCHEMA``, docs/csv.md).
+    the columns of ``SCHEMA``, docs/csv.md). convention: "lab" (the centre's velocities) or "paper"
+    (``v_tangential_mps`` is the paper's V0y even with spin; ``fitting._problem.velocity``).
 
     Raises ``DataError`` naming the file, the row ("row N", the header being row 1) and the column.
     """
@@ -290,7 +284,7 @@ def load_impacts(path) -> Impacts:
             _fail(
                 path, f'row 1: column "{c}" has no observation column "{c[: -len(SIGMA_SUFFIX)]}"'
             )
-    scene = scene_columns(path, frame, header, rows)
+    scene = scene_columns(path, frame, header, rows, convention)
     observed, sigma = {}, {}
     for col in obs_cols:
         observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col, rows)

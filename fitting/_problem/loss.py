@@ -35,7 +35,7 @@ def host_data(impacts, observables) -> dict:
         scale[j] = sig if sig is not None else (rms if rms > 0 else 1.0)
     scale = np.where(np.isnan(scale), 1.0, scale)
     dtype = jax.dtypes.canonicalize_dtype(np.float64)  # float64 under x64, else float32
-    R, m, V, Vy, w = (
+    R, m, V, v_t, w = (
         np.asarray(v, dtype)
         for v in (
             impacts.radius,
@@ -51,9 +51,9 @@ def host_data(impacts, observables) -> dict:
         "radius": R,
         "mass": m,
         "v_normal": V,
-        "v_tangential": Vy,
+        "v_tangential": v_t,
         "spin": w,
-        "factors": scene_factors(R, m, V, Vy, w, xp=np),
+        "factors": scene_factors(R, m, V, v_t - R * w, w, xp=np),  # V0y = v_t - R omega
         "obs": np.where(mask, obs, 0.0).astype(dtype),
         "mask": mask,
         "scale": scale.astype(dtype),

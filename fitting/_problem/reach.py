@@ -96,7 +96,7 @@ def momentum_rows(impacts) -> tuple:
     if "v_tangential_exit" not in obs or "spin_exit" not in obs:
         return ()
     R = impacts.radius
-    before = impacts.v_centre + 0.4 * R * impacts.spin
+    before = impacts.v_tangential + 0.4 * R * impacts.spin
     after = obs["v_tangential_exit"] + 0.4 * R * obs["spin_exit"]
     d = after - before
     s_v, s_w = sig.get("v_tangential_exit"), sig.get("spin_exit")

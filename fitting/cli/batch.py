@@ -16,7 +16,7 @@ from viscoimpact_jax._sensitivity import check_outputs
 
 from .._problem.csv import count_rows
 from . import processes as _cli_processes
-from .common import EXIT_INADEQUATE, EXIT_OK, UsageError, method_from_name
+from .common import EXIT_INADEQUATE, EXIT_OK, UsageError, add_convention_argument, method_from_name
 from .scenes import iter_scene_share, iter_scenes, parse_material
 
 
@@ -154,9 +154,9 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
         f.write(",".join([*columns, *outputs, "valid", "status"]) + "\n")
     several = processes.count > 1
     chunks = (
-        iter_scene_share(args.csv, args.chunk_rows, processes)
+        iter_scene_share(args.csv, args.chunk_rows, processes, args.convention)
         if several
-        else iter_scenes(args.csv, args.chunk_rows)
+        else iter_scenes(args.csv, args.chunk_rows, args.convention)
     )
     total, fmt = 0, ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
     for lines, a in chunks:
@@ -204,7 +204,7 @@ def cmd_sensitivity(args) -> int:
         )
     outputs = _outputs(args.outputs)
     if args.scenes:
-        parts = [a for _, a in iter_scenes(args.scenes)]
+        parts = [a for _, a in iter_scenes(args.scenes, convention=args.convention)]
         cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         scene = vi.Scene(
             cat["radius"], cat["mass"], cat["v_normal"], cat["v_tangential"], cat["spin"]
@@ -218,12 +218,12 @@ def cmd_sensitivity(args) -> int:
             raise UsageError(
                 "give --scenes FILE.csv, or --radius, --mass (or --density) and --v-normal"
             )
+        v_t = args.v_tangential  # the paper's V0y under --convention paper
+        v_t = v_t + args.radius * args.spin if args.convention == "paper" else v_t
         if args.mass is not None:
-            scene = vi.Scene(args.radius, args.mass, args.v_normal, args.v_tangential, args.spin)
+            scene = vi.Scene(args.radius, args.mass, args.v_normal, v_t, args.spin)
         else:
-            scene = vi.Scene.sphere(
-                args.radius, args.density, args.v_normal, args.v_tangential, args.spin
-            )
+            scene = vi.Scene.sphere(args.radius, args.density, args.v_normal, v_t, args.spin)
     s = vi.sensitivity(material, scene, outputs=outputs, method=method, relative=not args.absolute)
     frame = s.to_frame()
     kind = (
@@ -280,9 +280,10 @@ def register(sub) -> None:
     )
     p.add_argument(
         "csv",
-        help="scenes CSV: radius_m, mass_kg or density_kgm3, v_normal_mps[, v_tangential_mps, "
-        "spin_radps]",
+        help="scenes CSV: radius_m, mass_kg or density_kgm3, v_normal_mps[, "
+        "v_tangential_center_mps, spin_radps] (or speed_mps with an angle; docs/csv.md)",
     )
+    add_convention_argument(p)
     p.add_argument("--material", required=True, help=MATERIAL_HELP)
     p.add_argument("--out", required=True, help="results CSV (written atomically)")
     p.add_argument(
@@ -313,8 +314,14 @@ def register(sub) -> None:
     q.add_argument("--mass", type=float, help="[kg]")
     q.add_argument("--density", type=float, help="[kg/m^3] (instead of --mass)")
     q.add_argument("--v-normal", type=float, help="[m/s]")
-    q.add_argument("--v-tangential", type=float, default=0.0, help="[m/s] (default 0)")
-    q.add_argument("--spin", type=float, default=0.0, help="[rad/s] (default 0)")
+    q.add_argument(
+        "--v-tangential",
+        type=float,
+        default=0.0,
+        help="the centre's tangential velocity [m/s] (default 0)",
+    )
+    q.add_argument("--spin", type=float, default=0.0, help="[rad/s], topspin positive (default 0)")
+    add_convention_argument(q)
     q.add_argument(
         "--outputs",
         default="restitution,contact_time,v_tangential_exit",

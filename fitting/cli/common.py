@@ -147,3 +147,15 @@ def guard_files(args) -> None:
                     )
                 raise UsageError(f"refusing to write two outputs to one file: {other} and {path}")
         seen[_identity(path)] = seen[("path", os.path.realpath(path))] = ("output", path)
+
+
+def add_convention_argument(p) -> None:
+    """--convention lab|paper: how a CSV's velocity columns read (docs/csv.md, "Signs")."""
+    p.add_argument(
+        "--convention",
+        choices=("lab", "paper"),
+        default="lab",
+        help="lab (default): the CSV gives the centre's velocities (v_tangential_center_mps, or "
+        "v_tangential_mps without spin); paper: v_tangential_mps is the paper's V0y = v_t - R "
+        "omega, the contact point's, even with spin",
+    )

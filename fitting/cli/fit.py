@@ -21,6 +21,7 @@ from .common import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     UsageError,
+    add_convention_argument,
     parse_assignments,
     parse_bounds,
     parse_max_deformation,
@@ -50,7 +51,7 @@ def cmd_fit(args) -> int:
     method = _method(args.method)
     if args.material_model == "constant":  # a rate model's parameterization checks its own fix
         Parameterization.build(fix, args.tie_poisson, args.fit_friction)  # FitInputError: exit 2
-    impacts = load_impacts(args.csv)
+    impacts = load_impacts(args.csv, args.convention)
     if args.bootstrap:
         check_bootstrap_rows(impacts, args)
     if args.material_model != "constant":
@@ -269,6 +270,7 @@ def register(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("csv", help="impacts CSV")
+    add_convention_argument(p)
     _model_options(p)
     _constraint_options(p)
     _solver_options(p)

@@ -22,6 +22,7 @@ from .common import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     UsageError,
+    add_convention_argument,
     parse_assignments,
     parse_bounds,
     parse_max_deformation,
@@ -177,7 +178,7 @@ def cmd_sweep(args) -> int:
     """``viscoimpact sweep``: the moduli per group at the frequencies the group probes; --plot
     overlays the rate models fitted to all rows."""
 
-    impacts = load_impacts(args.csv)
+    impacts = load_impacts(args.csv, args.convention)
     method = _method(args.method)
     fix = parse_assignments(args.fix, "--fix")
     limits = dict(
@@ -214,6 +215,7 @@ def register(sub) -> None:
         "sweep", help="moduli per group of impacts at the frequencies each probes (like a DMA)"
     )
     p.add_argument("csv", help="impacts CSV; an optional group column groups the rows")
+    add_convention_argument(p)
     p.add_argument(
         "--bins",
         type=int,

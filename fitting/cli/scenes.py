@@ -19,11 +19,11 @@ from .._rate.result import model_from_json
 MATERIAL_NAMES = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h", "friction")
 
 
-def iter_scenes(path, chunk_rows: int = 100_000):
+def iter_scenes(path, chunk_rows: int = 100_000, convention: str = "lab"):
     """Yield (line numbers, arrays) per chunk of at most ``chunk_rows`` rows: arrays radius, mass,
     v_normal, v_tangential, spin [SI], validated; each row's line number as a spreadsheet shows it
     (header = row 1). Through the one reader (``fitting._problem.csv``): memory is bounded by the
-    chunk. DataError with row and column."""
+    chunk. DataError with row and column. convention: as ``fitting.load_impacts``."""
     path = os.fspath(path)
     with Rows(path) as table:
         if table.header is None:
@@ -34,7 +34,7 @@ def iter_scenes(path, chunk_rows: int = 100_000):
         any_rows = False
         for lines, frame in table.chunks(chunk_rows):
             any_rows = True
-            yield lines, scene_columns(path, frame, table.header, lines)
+            yield lines, scene_columns(path, frame, table.header, lines, convention)
     if not any_rows:
         raise DataError(f"{path}: no data rows (only a header)")
 
@@ -42,7 +42,7 @@ def iter_scenes(path, chunk_rows: int = 100_000):
 EMPTY = ("radius", "mass", "v_normal", "v_tangential", "spin")
 
 
-def iter_scene_share(path, chunk_rows: int, processes):
+def iter_scene_share(path, chunk_rows: int, processes, convention: str = "lab"):
     """``iter_scenes`` for process ``processes.index`` of ``processes.count``: one item per chunk of
     the CSV, (the chunk's line numbers of this process's part, that part: ``Processes.share``; empty
     past the end). Each process reads every row (csv decides where rows end) but converts only its
@@ -64,7 +64,7 @@ def iter_scene_share(path, chunk_rows: int, processes):
             if not part[table.header[0]].size:
                 yield lines[lo:hi], {k: np.zeros(0) for k in EMPTY}
                 continue
-            yield lines[lo:hi], scene_columns(path, part, table.header, lines[lo:hi])
+            yield lines[lo:hi], scene_columns(path, part, table.header, lines[lo:hi], convention)
     if not any_rows:
         raise DataError(f"{path}: no data rows (only a header)")
 

@@ -108,15 +108,7 @@ def _solutions(m: Material, s: Scene, status, tangential: bool):
     if tangential:
         safe_normal = normal._replace(x_m=jnp.where(too_deep, 0.1 * s.radius, normal.x_m))
         tang = tangential_solution(
-            safe_normal,
-            m.G_storage,
-            m.G_loss,
-            m.k_p,
-            m.k_h,
-            s.radius,
-            s.mass,
-            s.v_tangential,
-            s.spin,
+            safe_normal, m.G_storage, m.G_loss, m.k_p, m.k_h, s.radius, s.mass, s.v_contact, s.spin
         )
         # Exact resonance without shear damping: (66), (67) divide by zero.
         # scaled by omega_x^4
@@ -144,9 +136,9 @@ def closed_form_rebound(
     if tang is not None:
         y_s_dot_end = shear_velocity_at_contact_end(tang, normal.omega_x)
         # Eq. (72)
-        v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin)
+        v_t_exit = total_tangential_velocity(y_s_dot_end, s.v_contact, s.radius, s.spin)
         # Eq. (74)
-        spin_exit = rolling_velocity(y_s_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
+        spin_exit = rolling_velocity(y_s_dot_end, s.v_contact, s.radius, s.spin) / s.radius
         tangential_fields = {k: getattr(tang, k) for k in TANGENTIAL_CONSTANTS}
         tangential_fields.update(v_tangential_exit=v_t_exit, spin_exit=spin_exit)
     else:
@@ -190,10 +182,10 @@ def closed_form_trajectory(material: Material, scene: Scene, t) -> Trajectory:
     x_dot = normal_velocity(t, s.v_normal, normal.omega_x, normal.delta_x)
     y_s = shear_displacement(t, tang, normal.omega_x)
     y_s_dot = shear_velocity(t, tang, normal.omega_x)
-    y = total_tangential_displacement(t, y_s, s.v_tangential, s.radius, s.spin)
-    y_phi = rolling_displacement(t, y_s, s.v_tangential, s.radius, s.spin)
-    y_dot = total_tangential_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
-    y_phi_dot = rolling_velocity(y_s_dot, s.v_tangential, s.radius, s.spin)
+    y = total_tangential_displacement(t, y_s, s.v_contact, s.radius, s.spin)
+    y_phi = rolling_displacement(t, y_s, s.v_contact, s.radius, s.spin)
+    y_dot = total_tangential_velocity(y_s_dot, s.v_contact, s.radius, s.spin)
+    y_phi_dot = rolling_velocity(y_s_dot, s.v_contact, s.radius, s.spin)
     shape = jnp.broadcast_shapes(x.shape, y.shape, status.shape)
 
     def b(v):

@@ -103,7 +103,7 @@ def _args(m, s, omega_x, omega_s):
         "R": s.radius,
         "k_h": m.k_h,
         "k_p": m.k_p,
-        "u_vel": (5.0 / 7.0) * s.v_tangential + s.radius * s.spin,
+        "u_vel": (5.0 / 7.0) * s.v_contact + s.radius * s.spin,
         "V": s.v_normal,
         "c1": 3.5 * m.G_loss / omega_s,
         "c2": 3.5 * m.G_storage,
@@ -120,7 +120,7 @@ def _start(s, dtype, tangential=True):
     if not tangential:
         return jnp.stack([zero, jnp.ones((), dtype), zero])
     return jnp.stack(
-        [zero, jnp.ones((), dtype), zero, zero, (s.v_tangential / s.v_normal).astype(dtype)]
+        [zero, jnp.ones((), dtype), zero, zero, (s.v_contact / s.v_normal).astype(dtype)]
     )
 
 

@@ -221,9 +221,9 @@ def _single(method, m, s, omega_x, omega_s, friction=False):
     if omega_s is not None:
         ys_dot_end = V * Yd_end
         out["v_tangential_exit"] = total_tangential_velocity(
-            ys_dot_end, s.v_tangential, s.radius, s.spin
+            ys_dot_end, s.v_contact, s.radius, s.spin
         )
-        out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
+        out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_contact, s.radius, s.spin) / s.radius
     return out
 
 
@@ -253,30 +253,25 @@ def numerical_trajectory(method: Numerical, material: Material, scene: Scene, t)
     t = jnp.atleast_1d(jnp.asarray(t, dtype=normal.x_m.dtype))
     dtype = t.dtype
     y0 = jnp.stack(
-        [
-            jnp.zeros((), dtype),
-            jnp.ones((), dtype),
-            jnp.zeros((), dtype),
-            s.v_tangential / s.v_normal,
-        ]
+        [jnp.zeros((), dtype), jnp.ones((), dtype), jnp.zeros((), dtype), s.v_contact / s.v_normal]
     )
     T = t / args["t_h"]
     sol = _solve(method, _rhs, args, y0, 0.0, jnp.maximum(T[-1], 1e-12), ts=T)
     X, Xd, Y, Yd = sol.ys.T
     x, xd, ys, ysd = args["x_h"] * X, s.v_normal * Xd, args["x_h"] * Y, s.v_normal * Yd
-    y = total_tangential_displacement(t, ys, s.v_tangential, s.radius, s.spin)
-    yphi = rolling_displacement(t, ys, s.v_tangential, s.radius, s.spin)
+    y = total_tangential_displacement(t, ys, s.v_contact, s.radius, s.spin)
+    yphi = rolling_displacement(t, ys, s.v_contact, s.radius, s.spin)
     st = jnp.broadcast_to(status, t.shape)
     return Trajectory(
         t=t,
         x=x,
         x_dot=xd,
         y=y,
-        y_dot=total_tangential_velocity(ysd, s.v_tangential, s.radius, s.spin),
+        y_dot=total_tangential_velocity(ysd, s.v_contact, s.radius, s.spin),
         y_s=ys,
         y_s_dot=ysd,
         y_phi=yphi,
-        y_phi_dot=rolling_velocity(ysd, s.v_tangential, s.radius, s.spin),
+        y_phi_dot=rolling_velocity(ysd, s.v_contact, s.radius, s.spin),
         valid=st == 0,
         status=st,
     )

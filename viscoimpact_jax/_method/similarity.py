@@ -206,7 +206,7 @@ def _shear_constants(m, s, x_h, t_h, omega_s):
     """(kappa, rho, d1, d2, f1, f0) of the scaled Eq. (53) (module docstring)."""
     P0 = 2.0 * m.k_p * jnp.sqrt(s.radius * x_h)
     a = t_h * P0 / (s.v_normal * s.mass)
-    u_vel = (5.0 / 7.0) * s.v_tangential + s.radius * s.spin
+    u_vel = (5.0 / 7.0) * s.v_contact + s.radius * s.spin
     forcing = 3.5 * a * (x_h / s.radius) * u_vel
     return (
         m.k_h * x_h / P0,
@@ -341,7 +341,7 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
         beta,
         c,
         n["theta_end"],
-        s.v_tangential / V,
+        s.v_contact / V,
         method.steps,
         method.unroll_stages,
         check=(p, level) if method.slip_check else None,
@@ -350,11 +350,9 @@ def _single(method: Similarity, m: Material, s: Scene, omega_x, omega_s):
         _forces.uncapped(peak) if method.slip_check else jnp.full_like(peak, jnp.inf)
     )
     ys_dot_end = V * Yd_end
-    out["v_tangential_exit"] = total_tangential_velocity(
-        ys_dot_end, s.v_tangential, s.radius, s.spin
-    )
-    out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_tangential, s.radius, s.spin) / s.radius
-    scale = jnp.abs(s.v_tangential) + s.radius * jnp.abs(s.spin) + V
+    out["v_tangential_exit"] = total_tangential_velocity(ys_dot_end, s.v_contact, s.radius, s.spin)
+    out["spin_exit"] = rolling_velocity(ys_dot_end, s.v_contact, s.radius, s.spin) / s.radius
+    scale = jnp.abs(s.v_contact) + s.radius * jnp.abs(s.spin) + V
     inaccurate = jax.lax.stop_gradient(ESTIMATE_SCALE * V * err > method.tolerance * scale)
     out["status"] = jnp.where(inaccurate, int(Status.INACCURATE), 0).astype(jnp.int32)
     return out
