@@ -15,6 +15,7 @@ nav:
       - Uncertainty and held parameters: plausible.md
       - Verdicts: verdicts.md
       - Batches, sensitivities and several processes: batches.md
+      - From impacts to a DEM simulation: dem.md
   - Reference:
       - The model: model.md
       - The CSV schema: csv.md

@@ -1,5 +1,9 @@
 """fitting: recover E', E'', G', G'', k_p from measured rebounds (the inverse problem)."""
 
+from ._dem.export import DemExport as DemExport
+from ._dem.export import export_dem as export_dem
+from ._dem.lines import input_lines as dem_input_lines
+from ._dem.replica import EngineParameters as EngineParameters
 from ._fit import ClosedFormBiasWarning as ClosedFormBiasWarning
 from ._fit import fit as fit
 from ._fit.globalization import Globalization as Globalization
@@ -36,11 +40,15 @@ from ._solver.solvers import Optimistix as Optimistix
 from ._uncertainty.identifiability import Identifiability as Identifiability
 
 __all__ = [
+    "dem_input_lines",
+    "export_dem",
     "AbstractSolver",
     "ClosedFormBiasWarning",
     "Comparison",
     "Constraints",
     "DataError",
+    "DemExport",
+    "EngineParameters",
     "FitInputError",
     "FitResult",
     "FitStatus",

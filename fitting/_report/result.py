@@ -11,6 +11,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._result import StatusEnum
+from viscoimpact_jax._scene import SCENE_FIELDS
 
 from .._compile.quick import quick_compile_jit
 from .._compile.stored import serialized
@@ -311,6 +312,7 @@ class FitResult:
                 else _finite_or_none(float(self.material.friction))
             },
             "slip_check": self.slip_check,
+            "data_ranges": data_ranges(self.scenes),
             "std_errors": {k: _finite_or_none(v) for k, v in self.std_errors.items()},
             "determined": {k: bool(v) for k, v in self.determined.items()},
             "fixed": list(self.fixed),
@@ -355,6 +357,21 @@ class FitResult:
             "well_determined_combination_values": _finite_values(self.weak_values()),
             "warnings": self.identifiability.warnings,
         }
+
+
+def data_ranges(scenes) -> dict | None:
+    """The fitted rows' sizes and incoming speeds (the centre's |v| [m/s] and its angle from the
+    normal [deg]): what ``viscoimpact export`` chooses engine values for by default."""
+    if scenes is None:
+        return None
+    R, m, v_n, v_t = (np.asarray(getattr(scenes, k), float) for k in SCENE_FIELDS[:4])
+    speed, angle = np.hypot(v_n, v_t), np.degrees(np.arctan2(np.abs(v_t), v_n))
+    return {
+        "radius_m": [float(R.min()), float(np.median(R)), float(R.max())],
+        "mass_kg": [float(m.min()), float(np.median(m)), float(m.max())],
+        "speed_mps": [float(speed.min()), float(np.median(speed)), float(speed.max())],
+        "angle_from_normal_deg": [float(angle.min()), float(np.median(angle)), float(angle.max())],
+    }
 
 
 @quick_compile_jit(static_argnames=("method",))

@@ -27,6 +27,7 @@ from .._compile import stored as _serialized
 from .._problem.data import DataError
 from .._problem.errors import FitInputError
 from . import batch as _cli_batch
+from . import export as _cli_export
 from . import fit as _cli_fit
 from . import rate as _cli_rate
 from .common import (
@@ -162,6 +163,7 @@ def _register_optional(sub) -> None:
     _cli_fit.register(sub)
     _cli_batch.register(sub)
     _cli_rate.register(sub)
+    _cli_export.register(sub)
 
 
 def _input_errors() -> tuple:

@@ -1,0 +1,271 @@
+"""The export of a fitted material to a DEM engine's Hertz-Mindlin law: the engine's coefficients
+that reproduce the viscoimpact model's bounces over a range of speeds and angles, chosen by fitting
+the engine's own equations (``fitting._dem.replica``) to the model's predictions, with the mismatch
+left and what the engine's law cannot carry."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import least_squares
+
+import viscoimpact_jax as vi
+
+from .replica import Bounce, EngineParameters, bounce
+
+ENGINES = ("lammps", "liggghts")
+OBSERVABLES = ("restitution", "contact_time", "v_tangential_exit", "spin_exit", "beta")
+STEPS_PER_CONTACT = 4000  # the replica's time step: the shortest contact over this
+NO_SLIP_FRICTION = 1e3  # mu for a material fitted without sliding: the engine never reaches it
+
+
+@dataclasses.dataclass(frozen=True)
+class DemExport:
+    """Engine coefficients for a material, and how well the engine's law reproduces the model.
+
+    engine: "lammps" or "liggghts"; parameters: ``EngineParameters`` (SI); contact: "wall" (a sphere
+    on the material's half-space) or "pair" (two equal spheres); radius [m], mass [kg], speeds
+    [m/s] and angles [deg from the normal]: the grid the values were chosen for; model, replica:
+    observable -> (speeds, angles) array of the model's and the engine law's bounces; mismatch:
+    observable -> the largest difference over the grid (relative for restitution and contact time,
+    absolute for beta; for the exit velocity and spin, R omega, over the incoming speed);
+    limitations: sentences on what the engine's law cannot carry; dt: the replica's time step [s].
+    """
+
+    engine: str
+    parameters: EngineParameters
+    contact: str
+    radius: float
+    mass: float
+    speeds: tuple
+    angles: tuple
+    model: dict
+    replica: dict
+    mismatch: dict
+    limitations: tuple
+    dt: float
+
+
+def grid_scenes(radius, mass, speeds, angles_deg):
+    """(speed, angle) grid arrays [m/s, deg from the normal] and its v_n, v_t [m/s]."""
+    V, A = np.meshgrid(np.asarray(speeds, float), np.asarray(angles_deg, float), indexing="ij")
+    theta = np.deg2rad(A)
+    return V, A, V * np.cos(theta), V * np.sin(theta)
+
+
+def model_bounces(material, radius, mass, speeds, angles_deg, method=None) -> dict:
+    """The viscoimpact model's observables (``OBSERVABLES``) over the grid, without incoming spin:
+    beta = -(v_t - R omega)_out / v_t,in."""
+    V, A, v_n, v_t = grid_scenes(radius, mass, speeds, angles_deg)
+    if method is None:
+        friction = material.friction
+        method = vi.Similarity() if friction is None or math.isinf(friction) else vi.Numerical()
+    r = vi.simulate(material, vi.Scene(radius, mass, v_n, v_t), method=method)
+    out = {k: np.asarray(getattr(r, k)) for k in OBSERVABLES[:4]}
+    u_out = out["v_tangential_exit"] - radius * out["spin_exit"]
+    out["beta"] = np.where(v_t > 0, -u_out / np.where(v_t > 0, v_t, 1.0), 0.0)
+    return out
+
+
+def replica_bounces(p, radius, mass, speeds, angles_deg, dt, engine="lammps", pair=False):
+    """The engine law's ``Bounce`` over the grid (float64 arrays), for ``EngineParameters`` p."""
+    _, _, v_n, v_t = grid_scenes(radius, mass, speeds, angles_deg)
+    with jax.enable_x64(True):
+        b = _replica_grid(
+            EngineParameters(*(jnp.float64(x) for x in p)),
+            jnp.asarray(v_n),
+            jnp.asarray(v_t),
+            radius,
+            mass,
+            dt,
+            engine == "liggghts",
+            pair,
+        )
+        return {k: np.asarray(v) for k, v in b._asdict().items()}
+
+
+def _replica_grid(p, v_n, v_t, radius, mass, dt, liggghts, pair) -> Bounce:
+    max_steps = 50 * STEPS_PER_CONTACT
+
+    def one(vn, vt):
+        return bounce(p, radius, mass, vn, vt, 0.0, dt, max_steps, pair=pair, liggghts=liggghts)
+
+    return jax.jit(jax.vmap(jax.vmap(one)))(v_n, v_t)
+
+
+def _initial_guess(model, radius, mass, speeds, pair):
+    """z0 = (ln E*, e, nu, x_gamma, ln k_t): E* from the elastic Hertz contact time t_c = 2.87
+    (m*^2 / (R* E*^2 v))^(1/5) at the median speed, e the model's mean restitution, nu = 0.3,
+    x_gamma = 1, k_t = 8 G* at that nu."""
+    R_eff, m_eff = (radius / 2, mass / 2) if pair else (radius, mass)
+    i = len(speeds) // 2
+    t_c, v = float(np.mean(model["contact_time"][i])), float(speeds[i]) * (2 if pair else 1)
+    E_star = math.sqrt(2.87**5 * m_eff**2 / (R_eff * v * t_c**5))
+    e = float(np.clip(np.mean(model["restitution"]), 1e-3, 0.999))
+    k_t = 8 * 2 * (1 - 0.3**2) * E_star / (4 * (2 - 0.3) * 1.3)
+    return np.array([math.log(E_star), e, 0.3, 1.0, math.log(k_t)])
+
+
+def _parameters(z, mu, liggghts):
+    """EngineParameters of z = (ln E*, e, nu, x_gamma, ln k_t): E = 2 (1 - nu^2) E*. LAMMPS takes
+    k_t itself (nu then only converts E* to E); LIGGGHTS derives k_t and x_gamma from nu."""
+    nu = z[2]
+    if liggghts:
+        x_gamma = jnp.sqrt(2 * (1 - nu) / (2 - nu))
+        return EngineParameters(2 * (1 - nu**2) * jnp.exp(z[0]), nu, z[1], x_gamma, mu)
+    return EngineParameters(2 * (1 - nu**2) * jnp.exp(z[0]), nu, z[1], z[3], mu, jnp.exp(z[4]))
+
+
+def _fit(model, radius, mass, speeds, angles, dt, engine, pair, mu):
+    """In two stages, so that the normal bounce is matched whatever the tangential one allows: E*
+    and e to the restitution and contact time (which nu and x_gamma do not change), then nu and
+    x_gamma to the exit velocity and spin (LIGGGHTS: nu alone) at that E*."""
+    V, _, v_n, v_t = grid_scenes(radius, mass, speeds, angles)
+    liggghts = engine == "liggghts"
+    target = {k: jnp.asarray(model[k]) for k in OBSERVABLES}
+    scale = jnp.asarray(V)
+
+    def residuals(z, stage):
+        p = _parameters(z, mu, liggghts)
+        b = _replica_grid(p, jnp.asarray(v_n), jnp.asarray(v_t), radius, mass, dt, liggghts, pair)
+        if stage == 0:
+            parts = [
+                b.restitution / target["restitution"] - 1.0,
+                b.contact_time / target["contact_time"] - 1.0,
+            ]
+        else:
+            parts = [
+                (b.v_tangential_exit - target["v_tangential_exit"]) / scale,
+                radius * (b.spin_exit - target["spin_exit"]) / scale,
+            ]
+        return jnp.concatenate([x.ravel() for x in parts])
+
+    z = _initial_guess(model, radius, mass, speeds, pair)
+    bounds = ([-np.inf, 1e-3, -0.99, 0.0, -np.inf], [np.inf, 0.9999, 0.49, 20.0, np.inf])
+    stages = ([0, 1], [2] if liggghts else [3, 4])
+    with jax.enable_x64(True):
+        z = _least_squares(residuals, 0, z, stages[0], bounds)
+        z = _grid_start(residuals, z, liggghts)
+        z = _least_squares(residuals, 1, z, stages[1], bounds)
+    p = _parameters(jnp.asarray(z), mu, liggghts)
+    return EngineParameters(*(float(x) for x in p))
+
+
+def _grid_start(residuals, z, liggghts):
+    """The tangential stage's start: the best of a coarse grid of nu (LIGGGHTS), or of k_t and
+    x_gamma (LAMMPS), whose residuals have more than one basin."""
+    f = jax.jit(jax.vmap(lambda z: jnp.sum(residuals(z, 1) ** 2)))
+    if liggghts:
+        Z = np.repeat(z[None], 8, axis=0)
+        Z[:, 2] = np.linspace(-0.9, 0.49, 8)
+    else:
+        k_t, g = np.meshgrid(np.linspace(-2.5, 1.0, 8), [0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0])
+        Z = np.repeat(z[None], k_t.size, axis=0)
+        Z[:, 4], Z[:, 3] = z[4] + k_t.ravel(), g.ravel()
+    best = int(np.nanargmin(np.asarray(f(jnp.asarray(Z)))))
+    return Z[best]
+
+
+def _least_squares(residuals, stage, z, free, bounds):
+    """scipy's trust-region least squares over the coordinates ``free`` of z, with jax's
+    forward-mode Jacobian (through the replica's while loop)."""
+    f = jax.jit(lambda z: residuals(z, stage))
+    jac = jax.jit(jax.jacfwd(lambda z: residuals(z, stage)))
+
+    def full(x):
+        out = z.copy()
+        out[free] = x
+        return jnp.asarray(out)
+
+    sol = least_squares(
+        lambda x: np.asarray(f(full(x))),
+        z[free],
+        jac=lambda x: np.asarray(jac(full(x)))[:, free],
+        bounds=([bounds[0][i] for i in free], [bounds[1][i] for i in free]),
+        xtol=1e-12,
+        ftol=1e-12,
+        gtol=1e-12,
+    )
+    return np.asarray(full(sol.x))
+
+
+def _mismatch(model, replica, speeds, radius):
+    V = np.asarray(speeds, float)[:, None]
+    return {
+        "restitution": float(np.max(np.abs(replica["restitution"] / model["restitution"] - 1))),
+        "contact_time": float(np.max(np.abs(replica["contact_time"] / model["contact_time"] - 1))),
+        "v_tangential_exit": float(
+            np.max(np.abs(replica["v_tangential_exit"] - model["v_tangential_exit"]) / V)
+        ),
+        "spin_exit": float(np.max(radius * np.abs(replica["spin_exit"] - model["spin_exit"]) / V)),
+        "beta": float(np.max(np.abs(replica["beta"] - model["beta"]))),
+    }
+
+
+def _limitations(material, model, friction_given) -> tuple:
+    notes = []
+    e = model["restitution"]
+    if float(np.max(e) - np.min(e)) > 1e-3:
+        notes.append(
+            f"the model's restitution varies over these speeds ({np.min(e):.4g} to "
+            f"{np.max(e):.4g}): coeff_restitution is one constant, so the engine keeps e fixed"
+        )
+    if getattr(material, "rate_dependent", False):
+        notes.append(
+            "the material's moduli depend on the loading rate: the engine's law has constant "
+            "coefficients, chosen for these speeds only"
+        )
+    notes.append(
+        "the model's tangential loss (tan_G = G''/G') has no counterpart: the engine damps "
+        "sliding in proportion to its normal damping (x_gamma), fitted to the exit velocity and "
+        "spin"
+    )
+    if not friction_given:
+        notes.append(
+            f"the fit found no sliding (friction = inf): mu = {NO_SLIP_FRICTION:g} keeps the "
+            "engine from sliding too"
+        )
+    return tuple(notes)
+
+
+def export_dem(
+    material, *, to: str = "lammps", radius: float, mass: float, speeds, angles_deg, method=None
+) -> DemExport:
+    """Engine coefficients (``EngineParameters``) that reproduce ``material``'s bounces of a sphere
+    (radius [m], mass [kg]) over ``speeds`` [m/s] and ``angles_deg`` [deg from the normal], without
+    incoming spin: the replica of the engine's law (``fitting._dem.replica``) fitted by least
+    squares to the model's restitution, contact time, exit velocity and spin. to: "lammps" or
+    "liggghts"; the engine's contact is a sphere on a wall of the material (``fix wall/gran``), as
+    the model's is a sphere on a half-space; method: the viscoimpact method (default: Similarity,
+    or Numerical with stick-slip where the material has a finite friction)."""
+    if to not in ENGINES:
+        raise ValueError(f"to={to!r}: choose from {', '.join(ENGINES)}")
+    speeds, angles = tuple(float(v) for v in speeds), tuple(float(a) for a in angles_deg)
+    if min(speeds) <= 0 or not all(0 <= a < 90 for a in angles):
+        raise ValueError("speeds must be > 0 and angles in [0, 90) deg from the normal")
+    model = model_bounces(material, radius, mass, speeds, angles, method)
+    dt = float(np.min(model["contact_time"])) / STEPS_PER_CONTACT
+    friction = material.friction
+    given = friction is not None and math.isfinite(float(friction))
+    mu = float(friction) if given else NO_SLIP_FRICTION
+    pair = False
+    p = _fit(model, radius, mass, speeds, angles, dt, to, pair, mu)
+    replica = replica_bounces(p, radius, mass, speeds, angles, dt, to, pair)
+    return DemExport(
+        engine=to,
+        parameters=p,
+        contact="wall",
+        radius=float(radius),
+        mass=float(mass),
+        speeds=speeds,
+        angles=angles,
+        model=model,
+        replica=replica,
+        mismatch=_mismatch(model, replica, speeds, radius),
+        limitations=_limitations(material, model, given),
+        dt=dt,
+    )

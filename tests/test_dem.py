@@ -1,0 +1,158 @@
+"""The DEM export (fitting._dem): the JAX replica of the engines' Hertz-Mindlin law against the real
+LAMMPS (its Python module, the dem extra) and LIGGGHTS (Debian's binary), against the law's own
+closed-form limits, and the exported coefficients against the viscoimpact model in the real
+engine."""
+
+import json
+import math
+
+import jax
+import pytest
+
+import viscoimpact_jax as vi
+from fitting._dem import engines
+from fitting._dem.export import export_dem
+from fitting._dem.lines import input_lines
+from fitting._dem.replica import EngineParameters, bounce
+from fitting.cli import main as cli_main
+
+R, RHO = 0.005, 7800.0
+M = 4.0 / 3.0 * math.pi * R**3 * RHO
+LAW = EngineParameters(7.6e7, 0.3, 0.56, 0.74, 0.3, 1.58e7)
+DT = 2e-7
+# a sticking and a sliding bounce, backspin and topspin, and normal incidence
+CASES = [(1.0, 0.5, 20.0), (0.6, 1.5, -40.0), (2.0, 0.2, 0.0), (1.0, 0.0, 0.0), (0.4, 0.8, 90.0)]
+
+
+def _replica(p, v_n, v_t, spin, pair=False, liggghts=False):
+    with jax.enable_x64(True):
+        b = bounce(p, R, M, v_n, v_t, spin, DT, 100_000, pair=pair, liggghts=liggghts)
+        return {k: float(v) for k, v in b._asdict().items()}
+
+
+def _close(engine, replica, v_n, v_t, spin):
+    """1e-3 on e_n, beta and the exit velocity and spin (relative to the incoming speed), and the
+    contact time within one step (the engine counts the steps in contact)."""
+    speed = math.hypot(v_n, v_t) + R * abs(spin)
+    assert engine["restitution"] == pytest.approx(replica["restitution"], rel=1e-3)
+    assert abs(engine["contact_time"] - replica["contact_time"]) <= DT * 1.001
+    assert abs(engine["v_tangential_exit"] - replica["v_tangential_exit"]) <= 1e-3 * speed
+    assert abs(engine["spin_exit"] - replica["spin_exit"]) * R <= 1e-3 * speed
+    assert abs(engine["beta"] - replica["beta"]) <= 1e-3
+
+
+@pytest.mark.parametrize("v_n, v_t, spin", CASES)
+def test_replica_matches_lammps_on_a_wall(v_n, v_t, spin):
+    got = engines.lammps_bounce(LAW, R, M, v_n, v_t, spin, DT, 20_000)
+    _close(got, _replica(LAW, v_n, v_t, spin), v_n, v_t, spin)
+
+
+def test_replica_matches_lammps_for_two_spheres_head_on():
+    """Two equal spheres through pair_style granular, head on (an oblique pair's contact normal
+    turns during the contact, which the replica's fixed normal does not follow)."""
+    got = engines.lammps_bounce(LAW, R, M, 1.0, 0.0, 0.0, DT, 20_000, pair=True)
+    _close(got, _replica(LAW, 1.0, 0.0, 0.0, pair=True), 1.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("v_n, v_t", [(1.0, 0.5), (0.6, 1.5), (2.0, 0.0)])
+def test_replica_matches_liggghts_on_a_wall(v_n, v_t):
+    assert engines.liggghts_available(), "the liggghts binary (Debian's liggghts) is missing"
+    law = LAW._replace(tangential_stiffness=float("nan"))
+    got = engines.liggghts_bounce(law, R, M, v_n, v_t, 0.0, DT, 20_000)
+    _close(got, _replica(law, v_n, v_t, 0.0, liggghts=True), v_n, v_t, 0.0)
+
+
+def test_replica_normal_limits():
+    """coeff_restitution gives the restitution e at every speed, and at e -> 1 the contact time
+    tends to Hertz's elastic one, 2.8683 (m^2 / (R E*^2 v))^(1/5) (Johnson 1985, Eq. 11.24)."""
+    for v in (0.1, 1.0, 5.0):
+        assert _replica(LAW, v, 0.0, 0.0)["restitution"] == pytest.approx(0.56, rel=2e-4)
+    elastic = LAW._replace(restitution=0.999999)
+    E_star = LAW.youngs_modulus / (2 * (1 - LAW.poisson**2))
+    hertz = 2.8683 * (M**2 / (R * E_star**2 * 1.0)) ** 0.2
+    assert _replica(elastic, 1.0, 0.0, 0.0)["contact_time"] == pytest.approx(hertz, rel=1e-3)
+
+
+MATERIAL = vi.Material(2.98e7, 4.48e6, 1.2e7, 2.79e6, math.sqrt(2.0))
+
+
+@pytest.fixture(scope="module")
+def exported():
+    with jax.enable_x64(True):
+        return export_dem(
+            MATERIAL, radius=R, mass=M, speeds=[0.5, 1.0, 2.0], angles_deg=[0, 20, 40, 60]
+        )
+
+
+def test_export_matches_the_model_in_lammps(exported):
+    """LAMMPS run with the exported coefficients agrees with the viscoimpact model within the
+    mismatch the export reports (plus the 1e-3 of the replica's agreement with LAMMPS)."""
+    x, worst = exported, {k: 0.0 for k in exported.mismatch}
+    for i, v in enumerate(x.speeds):
+        for j, a in enumerate(x.angles):
+            v_n, v_t = v * math.cos(math.radians(a)), v * math.sin(math.radians(a))
+            steps = int(3 * x.model["contact_time"][i, j] / x.dt)
+            got = engines.lammps_bounce(x.parameters, R, M, v_n, v_t, 0.0, x.dt, steps)
+            m = {k: x.model[k][i, j] for k in x.model}
+            worst["restitution"] = max(
+                worst["restitution"], abs(got["restitution"] / m["restitution"] - 1)
+            )
+            worst["contact_time"] = max(
+                worst["contact_time"], abs(got["contact_time"] / m["contact_time"] - 1)
+            )
+            worst["v_tangential_exit"] = max(
+                worst["v_tangential_exit"],
+                abs(got["v_tangential_exit"] - m["v_tangential_exit"]) / v,
+            )
+            worst["spin_exit"] = max(
+                worst["spin_exit"], R * abs(got["spin_exit"] - m["spin_exit"]) / v
+            )
+            worst["beta"] = max(worst["beta"], abs(got["beta"] - m["beta"]))
+    for k, w in worst.items():
+        assert w <= x.mismatch[k] + 1e-3, (k, w, x.mismatch[k])
+    assert x.mismatch["restitution"] < 1e-3 and x.mismatch["contact_time"] < 1e-3
+
+
+def test_export_states_what_the_engine_cannot_carry(exported):
+    text = input_lines(exported)
+    assert "pair_coeff * * hertz/material" in text and "fix wall all wall/gran granular" in text
+    assert "tan_G" in text and "no sliding" in text and "mismatch" in text
+
+
+def test_a_rate_dependent_model_has_speed_dependent_restitution_reported():
+    zener = vi.Zener(
+        E_relaxed=2e8, E_unrelaxed=3.2e8, tau_E=1.2e-4, k_p=math.sqrt(2.0), tie_poisson=0.5
+    )
+    with jax.enable_x64(True):
+        x = export_dem(zener, radius=0.01, mass=0.005, speeds=[0.5, 5.0], angles_deg=[0])
+    assert any("varies over these speeds" in n for n in x.limitations)
+    assert any("loading rate" in n for n in x.limitations)
+
+
+def test_cli_export_from_a_fit_json(tmp_path, capsys):
+    fit = {
+        "parameters": {
+            "E_storage": 2.98e7,
+            "E_loss": 4.48e6,
+            "G_storage": 1.2e7,
+            "G_loss": 2.79e6,
+            "k_p": math.sqrt(2.0),
+            "k_h": 1.0,
+            "friction": 0.4,
+        },
+        "data_ranges": {
+            "radius_m": [R, R, R],
+            "mass_kg": [M, M, M],
+            "speed_mps": [0.5, 1.0, 2.0],
+            "angle_from_normal_deg": [10.0, 30.0, 60.0],
+        },
+    }
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps(fit))
+    out = tmp_path / "export.json"
+    assert cli_main(["export", str(path), "--to", "liggghts", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "fix m4 all property/global coefficientFriction peratomtypepair 1 0.4" in text
+    data = json.loads(out.read_text())
+    assert data["engine"] == "liggghts" and data["parameters"]["friction"] == 0.4
+    assert cli_main(["export", str(path), "--speeds", "2:1"]) == 2
