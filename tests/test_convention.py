@@ -10,10 +10,10 @@ import pytest
 
 import fitting
 import viscoimpact_jax as vi
-from fitting.cli import main as cli_main
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import scipy_model  # noqa: E402
+from helpers import cli_in_process  # noqa: E402
 
 MATERIAL = vi.Material(2e6, 4e5, 8e5, 2e5, math.sqrt(2.0))
 R, M = 0.01, 0.0327
@@ -109,12 +109,12 @@ def test_old_tangential_column_without_spin_reads_as_before(tmp_path):
     assert fitting.load_impacts(f).v_tangential.tolist() == [0.5]
 
 
-def test_cli_names_the_new_columns(tmp_path, capsys):
+def test_cli_names_the_new_columns(tmp_path, monkeypatch, capsys):
     old = _impacts_file(
         tmp_path, "old.csv", ["v_normal_mps", "v_tangential_mps", "spin_radps"], [(1.0, 0.9, -70)]
     )
-    assert cli_main(["fit", str(old), "--quiet"]) == 2
-    err = capsys.readouterr().err
+    rc, _, err = cli_in_process(monkeypatch, capsys, "fit", old, "--quiet")
+    assert rc == 2
     assert "v_tangential_center_mps" in err and "--convention paper" in err
 
 

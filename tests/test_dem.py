@@ -8,13 +8,13 @@ import math
 
 import jax
 import pytest
+from helpers import cli_in_process
 
 import viscoimpact_jax as vi
 from fitting._dem import engines
 from fitting._dem.export import export_dem
 from fitting._dem.lines import input_lines
 from fitting._dem.replica import EngineParameters, bounce
-from fitting.cli import main as cli_main
 
 R, RHO = 0.005, 7800.0
 M = 4.0 / 3.0 * math.pi * R**3 * RHO
@@ -129,7 +129,7 @@ def test_a_rate_dependent_model_has_speed_dependent_restitution_reported():
     assert any("loading rate" in n for n in x.limitations)
 
 
-def test_cli_export_from_a_fit_json(tmp_path, capsys):
+def test_cli_export_from_a_fit_json(tmp_path, monkeypatch, capsys):
     fit = {
         "parameters": {
             "E_storage": 2.98e7,
@@ -150,9 +150,11 @@ def test_cli_export_from_a_fit_json(tmp_path, capsys):
     path = tmp_path / "fit.json"
     path.write_text(json.dumps(fit))
     out = tmp_path / "export.json"
-    assert cli_main(["export", str(path), "--to", "liggghts", "--json", str(out)]) == 0
-    text = capsys.readouterr().out
+    rc, text, _ = cli_in_process(
+        monkeypatch, capsys, "export", path, "--to", "liggghts", "--json", out
+    )
+    assert rc == 0
     assert "fix m4 all property/global coefficientFriction peratomtypepair 1 0.4" in text
     data = json.loads(out.read_text())
     assert data["engine"] == "liggghts" and data["parameters"]["friction"] == 0.4
-    assert cli_main(["export", str(path), "--speeds", "2:1"]) == 2
+    assert cli_in_process(monkeypatch, capsys, "export", str(path), "--speeds", "2:1")[0] == 2

@@ -9,6 +9,9 @@ from ._method.base import AbstractMethod as AbstractMethod
 from ._method.closed_form import ClosedForm as ClosedForm
 from ._method.numerical import Numerical as Numerical
 from ._method.similarity import Similarity as Similarity
+from ._observables import LAB_OBSERVABLES as LAB_OBSERVABLES
+from ._observables import lab_defined as lab_defined
+from ._observables import lab_observable as lab_observable
 from ._rate import FractionalZener as FractionalZener
 from ._rate import KelvinVoigt as KelvinVoigt
 from ._rate import Prony as Prony
@@ -26,6 +29,9 @@ from ._simulate import trajectory as trajectory
 __version__ = "0.1.0"
 
 __all__ = [
+    "LAB_OBSERVABLES",
+    "lab_defined",
+    "lab_observable",
     "AbstractMethod",
     "ClosedForm",
     "DomainError",

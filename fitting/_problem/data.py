@@ -11,6 +11,8 @@ import warnings
 
 import numpy as np
 
+from viscoimpact_jax._observables import lab_defined
+
 from .csv import MAX_FIT_ROWS, DataError, Rows, count_rows, strict_floats
 from .velocity import VELOCITY_COLUMNS, check_velocity_header, velocity_columns
 
@@ -20,6 +22,9 @@ OBSERVATIONS = {
     "contact_time_s": "contact_time",
     "v_tangential_exit_mps": "v_tangential_exit",
     "spin_exit_radps": "spin_exit",
+    "beta": "beta",
+    "rebound_angle_deg": "rebound_angle",
+    "tangential_restitution": "tangential_restitution",
 }
 SIGMA_SUFFIX = "_sigma"
 SIGMA_RTOL_MIN = (
@@ -37,6 +42,9 @@ SCHEMA = {
     "contact_time_s": "s",
     "v_tangential_exit_mps": "m/s",
     "spin_exit_radps": "rad/s",
+    "beta": "-",
+    "rebound_angle_deg": "deg",
+    "tangential_restitution": "-",
     "group": "label",
 }
 KNOWN_COLUMNS = set(SCHEMA) | {o + SIGMA_SUFFIX for o in OBSERVATIONS}
@@ -264,6 +272,25 @@ def _table(path) -> tuple[list, dict, np.ndarray]:
     return table.header, frame, rows
 
 
+UNDEFINED = {
+    "beta": "the contact point does not slide in (v_t - R omega = 0)",
+    "tangential_restitution": "the centre has no incoming tangential velocity",
+}
+
+
+def _check_defined(path, observed, scene, rows) -> None:
+    """DataError for a lab observable observed where it is undefined (its denominator is 0)."""
+    column = {v: k for k, v in OBSERVATIONS.items()}
+    for name, why in UNDEFINED.items():
+        if name not in observed:
+            continue
+        defined = lab_defined(name, scene["radius"], scene["v_tangential"], scene["spin"], xp=np)
+        bad = ~np.isnan(observed[name]) & ~defined
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, f'row {int(rows[i])}, column "{column[name]}": undefined where {why}')
+
+
 def load_impacts(path, convention="lab") -> Impacts:
     """Read and validate an impacts CSV (comma or semicolon delimited, UTF-8 with or without BOM;
     the columns of ``SCHEMA``, docs/csv.md). convention: "lab" (the centre's velocities) or "paper"
@@ -290,6 +317,7 @@ def load_impacts(path, convention="lab") -> Impacts:
         observed[OBSERVATIONS[col]], sigma[OBSERVATIONS[col]] = _observation(path, frame, col, rows)
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
+    _check_defined(path, observed, scene, rows)
     group = np.char.strip(frame["group"]) if "group" in frame else None
     return Impacts(
         scene["radius"],

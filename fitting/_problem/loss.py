@@ -8,8 +8,9 @@ import numpy as np
 
 import viscoimpact_jax as vi
 from viscoimpact_jax._factored import factored_observables, scene_factors
+from viscoimpact_jax._observables import LAB_OBSERVABLES, lab_observable
 
-TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit")
+TANGENTIAL_OBSERVABLES = ("v_tangential_exit", "spin_exit", *LAB_OBSERVABLES)
 
 
 def pack_data(impacts, observables) -> dict:
@@ -60,6 +61,21 @@ def host_data(impacts, observables) -> dict:
     }
 
 
+def base_fields(observables) -> tuple:
+    """The Rebound fields the observables are computed from (a lab observable's, or itself)."""
+    return tuple(dict.fromkeys(f for o in observables for f in LAB_OBSERVABLES.get(o, (o,))))
+
+
+def predictions(values, observables, data) -> tuple:
+    """Each observable from ``values`` (Rebound field -> (n_rows,) array) and the packed scenes:
+    a Rebound field itself, or a lab observable (``viscoimpact_jax._observables``)."""
+    scene = (data["radius"], data["v_normal"], data["v_tangential"], data["spin"])
+    return tuple(
+        lab_observable(o, values, *scene) if o in LAB_OBSERVABLES else values[o]
+        for o in observables
+    )
+
+
 def statuses(material, data, observables, method, max_deformation=None):
     """Model values (a tuple: one (n_rows,) array per observable) and ``Status`` codes (n_rows,).
     The closed form runs on the precomputed scene factors (``viscoimpact_jax._factored``); other
@@ -67,6 +83,7 @@ def statuses(material, data, observables, method, max_deformation=None):
     tripled the cost of the normal equations (docs/devdocs/design-log.md). A valid row whose
     max_compression / radius exceeds ``max_deformation`` (a scalar, inf: no limit) gets
     ``Status.LARGE_DEFORMATION``. Third: x_m / R per row."""
+    base = base_fields(observables)
     if method.scene_factored:
         m = material
         out, status = factored_observables(
@@ -77,17 +94,14 @@ def statuses(material, data, observables, method, max_deformation=None):
             m.k_p,
             m.k_h,
             data["factors"],
-            outputs=observables + ("deformation_ratio",),
+            outputs=base + ("deformation_ratio",),
             return_status=True,
         )
-        pred, ratio = tuple(out[o] for o in observables), out["deformation_ratio"]
+        pred, ratio = predictions(out, observables, data), out["deformation_ratio"]
     else:
         r = simulated(material, data, observables, method)
-        pred, status, ratio = (
-            tuple(getattr(r, o) for o in observables),
-            r.status,
-            r.deformation_ratio,
-        )
+        values = {f: getattr(r, f) for f in base}
+        pred, status, ratio = predictions(values, observables, data), r.status, r.deformation_ratio
     if max_deformation is not None:
         status = jnp.where(
             (status == 0) & (ratio > max_deformation), int(vi.Status.LARGE_DEFORMATION), status

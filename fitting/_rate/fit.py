@@ -22,7 +22,14 @@ import viscoimpact_jax as vi
 
 from .._compile.programs import solve_on_host
 from .._compile.stored import serialized
-from .._problem.loss import TANGENTIAL_OBSERVABLES, host_data, simulated, weighted
+from .._problem.loss import (
+    TANGENTIAL_OBSERVABLES,
+    base_fields,
+    host_data,
+    predictions,
+    simulated,
+    weighted,
+)
 from .._problem.priors import Constraints
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from .._solver.trust_region import evaluate
@@ -43,7 +50,7 @@ def _rate_residuals(z, data, *, param, method, observables):
     max_compression / radius exceeds data["max_deformation"] is invalid
     (``Status.LARGE_DEFORMATION``)."""
     r = simulated(param.model_at(z, data["fixed"]), data, observables, method)
-    pred = tuple(getattr(r, o) for o in observables)
+    pred = predictions({f: getattr(r, f) for f in base_fields(observables)}, observables, data)
     status = jnp.where(
         (r.status == 0) & (r.deformation_ratio > data["max_deformation"]),
         int(vi.Status.LARGE_DEFORMATION),

@@ -15,6 +15,9 @@ UNITS = {
     "contact_time": "contact time [s]",
     "v_tangential_exit": "tangential exit velocity [m/s]",
     "spin_exit": "exit spin [rad/s]",
+    "beta": "beta [-]",
+    "rebound_angle": "rebound angle [deg]",
+    "tangential_restitution": "tangential restitution [-]",
 }
 CURVE_POINTS = 60
 

@@ -16,7 +16,8 @@ import dataclasses
 # a Coulomb coefficient above this is no plausible friction: a no-slip fit that needs more slides in
 # reality
 FRICTION_PLAUSIBLE = 1.0
-TANGENTIAL = ("v_tangential_exit", "spin_exit")
+# the tangential observables: the exit velocity and spin, and the lab observables made of them
+TANGENTIAL = ("v_tangential_exit", "spin_exit", "beta", "rebound_angle", "tangential_restitution")
 
 # what each observation column adds, for a fit that lacks it
 ADDS = {
@@ -58,7 +59,7 @@ def missing_observations(observables, shear_free=True) -> list:
     """What each observation absent from ``observables`` would add (``ADDS``), in words; the
     tangential ones only where a shear parameter is fitted."""
     present = set(observables)
-    tangential = "spin_exit" in present or "v_tangential_exit" in present
+    tangential = bool(present.intersection(TANGENTIAL))
     return [
         text
         for o, text in ADDS.items()

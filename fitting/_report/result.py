@@ -16,6 +16,7 @@ from viscoimpact_jax._scene import SCENE_FIELDS
 from .._compile.quick import quick_compile_jit
 from .._compile.stored import serialized
 from .._compile.variants import for_one_run
+from .._problem.loss import TANGENTIAL_OBSERVABLES
 from .._problem.priors import Constraints
 from .._problem.reach import RowIssue as RowIssue
 from .._problem.transforms import PARAMETERS
@@ -236,9 +237,7 @@ class FitResult:
         inf), and "friction_required", the largest Rebound.friction_required: the smallest mu for
         which no row's no-slip solution slides. Computed on first use (one more compiled forward
         run)."""
-        if self.scenes is None or not any(
-            o in ("v_tangential_exit", "spin_exit") for o in self.observables
-        ):
+        if self.scenes is None or not any(o in TANGENTIAL_OBSERVABLES for o in self.observables):
             return None
         valid, status, required, sliding = jax.device_get(
             _slip_arrays(

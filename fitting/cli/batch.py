@@ -12,6 +12,7 @@ import numpy as np
 import viscoimpact_jax as vi
 from viscoimpact_jax import _distributed, _domain
 from viscoimpact_jax._io import atomic_file, atomic_write_json
+from viscoimpact_jax._observables import LAB_OBSERVABLES, lab_defined, lab_observable
 from viscoimpact_jax._sensitivity import check_outputs
 
 from .._problem.csv import count_rows
@@ -20,12 +21,53 @@ from .common import EXIT_INADEQUATE, EXIT_OK, UsageError, add_convention_argumen
 from .scenes import iter_scene_share, iter_scenes, parse_material
 
 
-def _outputs(text):
-
+def _outputs(text, lab=False):
+    """The --outputs names, checked: Rebound fields, and with ``lab`` the lab observables too
+    (``viscoimpact_jax._observables``)."""
+    names = [o.strip() for o in text.split(",") if o.strip()]
     try:
-        return check_outputs([o.strip() for o in text.split(",") if o.strip()])
+        if lab and any(o in LAB_OBSERVABLES for o in names):
+            rest = [o for o in names if o not in LAB_OBSERVABLES]
+            check_outputs(rest or ["restitution"])
+            return tuple(names)
+        return check_outputs(names)
     except ValueError as e:
-        raise UsageError(str(e)) from None
+        raise UsageError(f"{e} (or the lab observables {', '.join(LAB_OBSERVABLES)})") from None
+
+
+def _base_outputs(outputs) -> tuple:
+    """The Rebound fields ``simulate_batch`` computes for ``outputs``."""
+    return tuple(dict.fromkeys(f for o in outputs for f in LAB_OBSERVABLES.get(o, (o,))))
+
+
+def _lab_values(r, scene_arrays, outputs) -> dict:
+    """Each lab observable of ``outputs`` as (values, defined) from the batch's fields."""
+    a = scene_arrays
+    scene = (a["radius"], a["v_normal"], a["v_tangential"], a["spin"])
+    return {
+        o: (
+            lab_observable(o, r, *scene, xp=np),
+            lab_defined(o, a["radius"], a["v_tangential"], a["spin"], xp=np),
+        )
+        for o in outputs
+        if o in LAB_OBSERVABLES
+    }
+
+
+def _write_block(f, rows, outputs, lab) -> None:
+    """The rows as CSV lines: %.17g numbers, an empty cell where a lab observable is undefined."""
+    columns = [*(rows[c] for c in SCENE_COLUMNS), *(rows[o] for o in outputs)]
+    if not lab:
+        block = np.column_stack([*columns, rows["valid"].astype(int), rows["status"]])
+        np.savetxt(f, block, delimiter=",", fmt=["%.17g"] * len(columns) + ["%d", "%d"])
+        return
+    cells = [np.char.mod("%.17g", np.asarray(c, float)) for c in columns]
+    for k, o in enumerate(outputs):
+        if o in lab:
+            j = len(SCENE_COLUMNS) + k
+            cells[j] = np.where(lab[o][1], cells[j], "")
+    cells += [np.char.mod("%d", rows["valid"].astype(int)), np.char.mod("%d", rows["status"])]
+    f.write("".join(",".join(r) + "\n" for r in zip(*cells)))
 
 
 def _progress_bar(done, total, start):
@@ -109,7 +151,7 @@ def cmd_simulate(args) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-    outputs = _outputs(args.outputs)
+    outputs = _outputs(args.outputs, lab=True)
     processes = _cli_processes.start(args)  # before any JAX computation
     material, method = material_and_method(args)
 
@@ -149,7 +191,7 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
     the row count. Several processes: each simulates its part of every chunk, and process 0 gathers
     the chunk in row order."""
 
-    columns = [f"{c}_{u}" for c, u in zip(SCENE_COLUMNS, ("m", "kg", "mps", "mps", "radps"))]
+    columns = ["radius_m", "mass_kg", "v_normal_mps", "v_tangential_center_mps", "spin_radps"]
     if f is not None:
         f.write(",".join([*columns, *outputs, "valid", "status"]) + "\n")
     several = processes.count > 1
@@ -158,36 +200,32 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
         if several
         else iter_scenes(args.csv, args.chunk_rows, args.convention)
     )
-    total, fmt = 0, ["%.17g"] * (5 + len(outputs)) + ["%d", "%d"]
+    total = 0
     for lines, a in chunks:
         scene = vi.Scene(*(a[c] for c in SCENE_COLUMNS))
         at = _per_scene_material(material, scene) if material.rate_dependent else material
         r = vi.simulate_batch(
             at,
             scene,
-            outputs=outputs,
+            outputs=_base_outputs(outputs),
             method=method,
             chunk_size=args.chunk_size,
             process_local=several,
         )
+        lab = _lab_values(r, a, outputs)
         rows = {
             **{c: a[c] for c in SCENE_COLUMNS},
-            **{k: r[k] for k in (*outputs, "valid", "status")},
+            **{k: r[k] for k in (*_base_outputs(outputs), "valid", "status")},
+            **{o: v for o, (v, _) in lab.items()},
+            **{f"{o}_defined": d for o, (_, d) in lab.items()},
         }
         if several:
             rows = _distributed.gather_rows({**rows, "line": lines.astype(np.int64)})
         total += rows["radius"].size
         if f is None:
             continue
-        block = np.column_stack(
-            [
-                *(rows[c] for c in SCENE_COLUMNS),
-                *(rows[o] for o in outputs),
-                rows["valid"].astype(int),
-                rows["status"],
-            ]
-        )
-        np.savetxt(f, block, delimiter=",", fmt=fmt)
+        lab = {o: (rows[o], rows[f"{o}_defined"]) for o in outputs if o in LAB_OBSERVABLES}
+        _write_block(f, rows, outputs, lab)
         invalid.add(rows.get("line", lines), np.asarray(rows["status"]))
         if not args.quiet:
             _progress_bar(total, max(expected, total), start)

@@ -1,4 +1,5 @@
-"""``viscoimpact export``: a fitted material's coefficients for a DEM engine's Hertz-Mindlin law."""
+"""``viscoimpact export`` (a fitted material's coefficients for a DEM engine's Hertz-Mindlin law)
+and ``viscoimpact walton`` (its parameters of Walton's oblique-impact law)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from viscoimpact_jax._io import atomic_write_json
 
 from .._dem.export import ENGINES, export_dem
 from .._dem.lines import export_json, input_lines
+from .._dem.walton import chart_text, walton_chart
 from .common import EXIT_OK, UsageError, strict_float
 from .scenes import parse_material, read_json
 
@@ -77,6 +79,27 @@ def cmd_export(args) -> int:
     return EXIT_OK
 
 
+def cmd_walton(args) -> int:
+    material, method = parse_material(args.fit)
+    args.speeds = None if args.speed is None else repr(args.speed)
+    radius, mass, speeds, angles = _defaults(args, read_json(args.fit, "walton"))
+    speed = float(np.median(speeds))
+    try:
+        chart = walton_chart(
+            material, radius=radius, mass=mass, speed=speed, angles_deg=angles, method=method
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    print(chart_text(chart, radius, mass, speed), end="")
+    return EXIT_OK
+
+
+def _sphere_options(p) -> None:
+    p.add_argument("--radius", type=float, help="[m] (default: the fitted data's median)")
+    p.add_argument("--mass", type=float, help="[kg] (default: the fitted data's median)")
+    p.add_argument("--density", type=float, help="[kg/m^3] of a solid sphere (instead of --mass)")
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "export",
@@ -91,8 +114,16 @@ def register(sub) -> None:
         "--angles",
         help="LO:HI[:N] [deg from the normal] (default: the fitted data's, at most 85, N = 6)",
     )
-    p.add_argument("--radius", type=float, help="[m] (default: the fitted data's median)")
-    p.add_argument("--mass", type=float, help="[kg] (default: the fitted data's median)")
-    p.add_argument("--density", type=float, help="[kg/m^3] of a solid sphere (instead of --mass)")
+    _sphere_options(p)
     p.add_argument("--json", metavar="FILE", help="write the export as JSON")
     p.set_defaults(func=cmd_export)
+    w = sub.add_parser(
+        "walton", help="Walton's e_n, mu and beta_0 of a fit, and his beta(psi) against the model's"
+    )
+    w.add_argument("fit", help="the JSON of viscoimpact fit --json")
+    w.add_argument("--speed", type=float, help="[m/s] (default: the fitted data's median)")
+    w.add_argument(
+        "--angles", help="A0:A1[:N] [deg from the normal] (default: the fitted data's, N = 6)"
+    )
+    _sphere_options(w)
+    w.set_defaults(func=cmd_walton)
