@@ -15,6 +15,8 @@ import subprocess
 import sys
 import tempfile
 
+import numpy as np
+
 from .replica import EngineParameters
 
 LAMMPS_INSTALL = "pip install 'viscoimpact[dem]' (the registry's lammps and mpich)"
@@ -93,6 +95,9 @@ def lammps_bounce(p, radius, mass, v_normal, v_tangential, spin, dt, steps, pair
     _load_mpi()
     import lammps  # the optional dem extra (LAMMPS_INSTALL)
 
+    radius, mass, v_normal, v_tangential, spin, dt = (
+        float(x) for x in (radius, mass, v_normal, v_tangential, spin, dt)
+    )
     density = mass / (4.0 / 3.0 * math.pi * radius**3)
     L = lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
     try:
@@ -105,6 +110,63 @@ def lammps_bounce(p, radius, mass, v_normal, v_tangential, spin, dt, steps, pair
         v, w = L.numpy.extract_atom("v")[i], L.numpy.extract_atom("omega")[i]
         in_contact = L.extract_fix("count", 0, 0) * steps
         return _observables(v[2], v[0], w[1], in_contact * dt, radius, v_normal, v_tangential, spin)
+    finally:
+        L.close()
+
+
+def lammps_batch(p, radius, mass, v_normal, v_tangential, spin, dt, steps) -> dict:
+    """Many independent bounces on a wall in one LAMMPS run (each sphere far from the others, all
+    touching at t = 0): the observables of ``Bounce`` as arrays, one entry per sphere. The arrays
+    (radius [m], mass [kg], v_normal, v_tangential [m/s], spin [rad/s]) have one entry per
+    sphere."""
+    _load_mpi()
+    import lammps  # the optional dem extra (LAMMPS_INSTALL)
+
+    R, m, vn, vt, w = (
+        [float(x) for x in np.ravel(a)] for a in (radius, mass, v_normal, v_tangential, spin)
+    )
+    n, gap = len(R), 4.0 * max(R) + max(abs(v) for v in vt) * dt * steps
+    side = int(math.ceil(math.sqrt(n)))
+    L = lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
+    try:
+        half = float(gap * side)
+        lines = [
+            "units si",
+            "atom_style sphere",
+            "atom_modify map array",
+            "boundary f f f",
+            f"region box block {-half!r} {half!r} {-half!r} {half!r} -1 {half!r}",
+            "create_box 1 box",
+            f"timestep {dt!r}",
+        ]
+        for i in range(n):
+            x, y = float(gap * (i % side - side / 2)), float(gap * (i // side - side / 2))
+            density = m[i] / (4.0 / 3.0 * math.pi * R[i] ** 3)
+            lines += [
+                f"create_atoms 1 single {x!r} {y!r} {R[i]!r}",
+                f"set atom {i + 1} diameter {2 * R[i]!r} density {density!r} vx {vt[i]!r} "
+                f"vz {-vn[i]!r} omega 0 {w[i]!r} 0",
+            ]
+        lines += [
+            "fix 1 all nve/sphere",
+            f"fix 2 all wall/gran granular {_mindlin(p)} zplane 0.0 NULL",
+            'variable on atom "z < radius"',
+            f"fix count all ave/atom 1 {steps} {steps} v_on",
+            f"run {steps}",
+        ]
+        L.commands_string("\n".join(lines))
+        v, om = L.numpy.extract_atom("v")[:n], L.numpy.extract_atom("omega")[:n]
+        frac = np.asarray(L.numpy.extract_fix("count", 1, 1))[:n]
+        R, vn, vt, w = (np.asarray(a) for a in (R, vn, vt, w))
+        u_in = vt - R * w
+        u_out = v[:, 0] - R * om[:, 1]
+        return {
+            "restitution": v[:, 2] / vn,
+            "contact_time": frac * steps * dt,
+            "v_tangential_exit": v[:, 0].copy(),
+            "spin_exit": om[:, 1].copy(),
+            "beta": np.where(u_in != 0, -u_out / np.where(u_in != 0, u_in, 1.0), 0.0),
+        }
     finally:
         L.close()
 
@@ -169,6 +231,9 @@ def liggghts_bounce(p, radius, mass, v_normal, v_tangential, spin, dt, steps) ->
     incoming spin (its ``set`` command has no omega keyword)."""
     if spin != 0:
         raise ValueError("liggghts_bounce starts without spin (LIGGGHTS's set has no omega)")
+    radius, mass, v_normal, v_tangential, dt = (
+        float(x) for x in (radius, mass, v_normal, v_tangential, dt)
+    )
     density = mass / (4.0 / 3.0 * math.pi * radius**3)
     script = _liggghts_script(p, radius, density, v_normal, v_tangential, spin, dt, steps)
     with tempfile.TemporaryDirectory() as tmp:
