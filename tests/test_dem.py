@@ -10,6 +10,7 @@ import jax
 import pytest
 from helpers import cli_in_process
 
+import fitting
 import viscoimpact_jax as vi
 from fitting._dem import engines
 from fitting._dem.export import export_dem
@@ -158,3 +159,80 @@ def test_cli_export_from_a_fit_json(tmp_path, monkeypatch, capsys):
     data = json.loads(out.read_text())
     assert data["engine"] == "liggghts" and data["parameters"]["friction"] == 0.4
     assert cli_in_process(monkeypatch, capsys, "export", str(path), "--speeds", "2:1")[0] == 2
+
+
+def test_pair_scene_is_the_pair_s_impulse_law():
+    """Two unequal solid spheres: a tangential impulse J_t (and the normal one) applied to each
+    sphere by the rigid-body laws changes the contact points' relative sliding as it changes the
+    effective sphere's of Scene.pair (R*, m*, omega* = (R1 w1 + R2 w2) / R*)."""
+    R1, m1, R2, m2, w1, w2 = 0.004, 0.002, 0.007, 0.011, 30.0, -12.0
+    s = vi.Scene.pair(R1, m1, R2, m2, 1.1, 0.6, w1, w2)
+    u_pair = 0.6 - (R1 * w1 + R2 * w2)
+    assert float(s.v_contact) == pytest.approx(u_pair, rel=1e-14)
+    J = -0.3 * 1e-3  # a tangential impulse on sphere 1, the opposite on sphere 2 [N s]
+    dv = J / m1 + J / m2
+    dRw = R1 * (-R1 * J / (0.4 * m1 * R1**2)) + R2 * (-R2 * J / (0.4 * m2 * R2**2))
+    I_eff = 0.4 * float(s.mass) * float(s.radius) ** 2
+    assert dv == pytest.approx(J / float(s.mass), rel=1e-12)
+    assert dRw == pytest.approx(float(s.radius) * (-float(s.radius) * J / I_eff), rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def pair_export():
+    """Two equal spheres of radius R and mass M: the export at their effective sphere."""
+    eff = vi.Scene.pair(R, M, R, M, 1.0)
+    with jax.enable_x64(True):
+        x = export_dem(
+            MATERIAL,
+            radius=float(eff.radius),
+            mass=float(eff.mass),
+            speeds=[0.5, 1.0, 2.0],
+            angles_deg=[0, 10, 20],
+        )
+    return x, eff
+
+
+def test_two_spheres_head_on_in_lammps_match_the_model(pair_export):
+    """A head-on collision of two equal spheres in LAMMPS (pair_style granular, the exported
+    coefficients) against the viscoimpact model of its effective sphere (Scene.pair)."""
+    x, _ = pair_export
+    for i, v in enumerate(x.speeds):
+        got = engines.lammps_bounce(x.parameters, R, M, v / 2, 0.0, 0.0, x.dt, 30_000, pair=True)
+        m = {k: x.model[k][i, 0] for k in ("restitution", "contact_time")}
+        assert got["restitution"] == pytest.approx(
+            m["restitution"], rel=x.mismatch["restitution"] + 1e-3
+        )
+        assert abs(got["contact_time"] - m["contact_time"]) <= x.dt + m["contact_time"] * (
+            x.mismatch["contact_time"] + 1e-3
+        )
+
+
+def test_two_spheres_oblique_in_lammps_turn_their_contact_normal(pair_export):
+    """Oblique, the pair's line of centres turns during the contact (by about v_t t_c / (2 R)),
+    which the half-space model and its effective sphere leave out: LAMMPS's restitution stays
+    within 1 %, beta within 0.03 of the model at 10 and 20 deg."""
+    x, _ = pair_export
+    for j in (1, 2):
+        a = math.radians(x.angles[j])
+        v_n, v_t = math.cos(a), math.sin(a)
+        got = engines.lammps_bounce(
+            x.parameters, R, M, v_n / 2, v_t / 2, 0.0, x.dt, 30_000, pair=True
+        )
+        assert got["restitution"] == pytest.approx(x.model["restitution"][1, j], rel=1e-2)
+        assert abs(got["beta"] - x.model["beta"][1, j]) <= 0.03
+
+
+def test_pair_columns_read_as_the_effective_sphere(tmp_path):
+    path = tmp_path / "pairs.csv"
+    path.write_text(
+        "radius_m,mass_kg,radius_2_m,mass_2_kg,v_normal_mps,v_tangential_center_mps,spin_radps,"
+        "spin_2_radps,restitution,beta\n0.004,0.002,0.007,0.011,1.1,0.6,30,-12,0.7,0.3\n"
+    )
+    imp = fitting.load_impacts(path)
+    s = vi.Scene.pair(0.004, 0.002, 0.007, 0.011, 1.1, 0.6, 30.0, -12.0)
+    for k in ("radius", "mass", "v_normal", "v_tangential", "spin"):
+        assert getattr(imp, k)[0] == pytest.approx(float(getattr(s, k)), rel=1e-14), k
+    bad = tmp_path / "bad.csv"
+    bad.write_text(path.read_text().replace(",beta\n", ",spin_exit_radps\n"))
+    with pytest.raises(fitting.DataError, match="two spheres"):
+        fitting.load_impacts(bad)

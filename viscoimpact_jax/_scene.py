@@ -52,6 +52,22 @@ class Scene:
         return cls(radius, mass, v_normal, V0y + radius * spin, spin)
 
     @classmethod
+    def pair(
+        cls, radius_1, mass_1, radius_2, mass_2, v_normal, v_tangential=0.0, spin_1=0.0, spin_2=0.0
+    ) -> "Scene":
+        """Two spheres colliding, as the one sphere on a half-space with the same contact: the
+        effective radius R* = R1 R2 / (R1 + R2) [m] and mass m* = m1 m2 / (m1 + m2) [kg] (Hertz's
+        reduction), sphere 1's velocity relative to sphere 2 (v_normal towards it, v_tangential
+        [m/s]), and the spin omega* = (R1 omega_1 + R2 omega_2) / R* [rad/s] of both spheres' spins
+        about the same axis (topspin of sphere 1 positive), so that the contact points slide at
+        v_t - R* omega* as the pair's do. For solid spheres the impulse laws of the pair and of the
+        effective sphere give the same relative exit velocity and beta; the rebound's spin_exit is
+        omega*."""
+        R = radius_1 * radius_2 / (radius_1 + radius_2)
+        m = mass_1 * mass_2 / (mass_1 + mass_2)
+        return cls(R, m, v_normal, v_tangential, (radius_1 * spin_1 + radius_2 * spin_2) / R)
+
+    @classmethod
     def sphere(cls, radius, density, v_normal, v_tangential=0.0, spin=0.0) -> "Scene":
         """A solid sphere of ``density`` [kg/m^3]: m = (4/3) pi R^3 rho (section 5)."""
         mass = (4.0 / 3.0) * math.pi * radius**3 * density

@@ -37,6 +37,10 @@ SCHEMA = {
     "radius_m": "m",
     "mass_kg": "kg",
     "density_kgm3": "kg/m^3",
+    "radius_2_m": "m",
+    "mass_2_kg": "kg",
+    "density_2_kgm3": "kg/m^3",
+    "spin_2_radps": "rad/s",
     **VELOCITY_COLUMNS,
     "restitution": "-",
     "contact_time_s": "s",
@@ -168,6 +172,11 @@ def check_header(path, header, line=1) -> None:
     if "mass_kg" not in header and "density_kgm3" not in header:
         missing.append("mass_kg or density_kgm3")
     missing += check_velocity_header(path, header, line)
+    pair = [c for c in ("mass_2_kg", "density_2_kgm3", "spin_2_radps") if c in header]
+    if pair and PAIR_RADIUS not in header:
+        missing.append(f"radius_2_m (the second sphere of {', '.join(pair)})")
+    if PAIR_RADIUS in header and "mass_2_kg" not in header and "density_2_kgm3" not in header:
+        missing.append("mass_2_kg or density_2_kgm3 (the second sphere)")
     if missing:
         _fail(path, f"row {line}: missing required column(s): {', '.join(missing)}")
 
@@ -205,12 +214,32 @@ def scene_columns(path, frame, header, rows, convention="lab") -> dict:
         return values
 
     col.header = header
-    radius = col("radius_m", positive=True)
-    if "mass_kg" in header:
-        mass = col("mass_kg", positive=True)
-    else:
-        mass = 4.0 / 3.0 * math.pi * radius**3 * col("density_kgm3", positive=True)
-    return dict(radius=radius, mass=mass, **velocity_columns(path, col, rows, radius, convention))
+    radius, mass = _sphere(col, header, "")
+    velocity = velocity_columns(path, col, rows, radius, convention)
+    if PAIR_RADIUS not in header:
+        return dict(radius=radius, mass=mass, **velocity)
+    # two spheres: the effective sphere of viscoimpact_jax.Scene.pair
+    radius_2, mass_2 = _sphere(col, header, "_2")
+    R, m = radius * radius_2 / (radius + radius_2), mass * mass_2 / (mass + mass_2)
+    spin = (radius * velocity["spin"] + radius_2 * col("spin_2_radps")) / R
+    return dict(
+        radius=R,
+        mass=m,
+        v_normal=velocity["v_normal"],
+        v_tangential=velocity["v_tangential"],
+        spin=spin,
+    )
+
+
+PAIR_RADIUS = "radius_2_m"
+
+
+def _sphere(col, header, suffix) -> tuple:
+    """radius [m] and mass [kg] (or from the density) of sphere ``suffix`` ("" or "_2")."""
+    radius = col(f"radius{suffix}_m", positive=True)
+    if f"mass{suffix}_kg" in header:
+        return radius, col(f"mass{suffix}_kg", positive=True)
+    return radius, 4.0 / 3.0 * math.pi * radius**3 * col(f"density{suffix}_kgm3", positive=True)
 
 
 def _observation(path, frame, col, rows):
@@ -318,6 +347,12 @@ def load_impacts(path, convention="lab") -> Impacts:
     if all(np.all(np.isnan(v)) for v in observed.values()):
         _fail(path, "no observed value in any row")
     _check_defined(path, observed, scene, rows)
+    if PAIR_RADIUS in header and "spin_exit" in observed:
+        _fail(
+            path,
+            'row 1: column "spin_exit_radps" with two spheres: their exit spins are two numbers; '
+            "give beta (the contact points' tangential restitution) instead (docs/csv.md)",
+        )
     group = np.char.strip(frame["group"]) if "group" in frame else None
     return Impacts(
         scene["radius"],
