@@ -400,6 +400,21 @@ def _normal_only(n=30, seed=0):
     )
 
 
+def test_a_value_determined_only_given_a_held_one_says_so():
+    """Normal observations fix E' k_p and tan_E: with k_p held, E' and E'' carry error bars, but
+    they hold only given k_p. The table says "yes, given k_p", and the JSON names them."""
+    from fitting._report import text as _report
+
+    res = fitting.fit(_normal_only(), method=vi.ClosedForm())
+    assert "k_p" in res.held
+    assert set(res.held["k_p"]["given"]) >= {"E_storage", "E_loss"}
+    table = _report.table(res)
+    for name in ("E_storage", "E_loss"):
+        row = next(line for line in table.splitlines() if line.startswith(name))
+        assert row.endswith("yes, given k_p"), row
+    assert "E_storage" in res.to_json()["held"]["k_p"]["given"]
+
+
 @pytest.mark.slow
 def test_a_prior_is_information_and_the_report_says_where_each_value_comes_from():
     """Normal observations determine E' k_p, not E' or k_p. Without a prior k_p is held; with a

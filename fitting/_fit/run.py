@@ -69,7 +69,13 @@ def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
         problem, run, held[name] = (
             trial,
             refit,
-            {"source": source, "spread_1sigma": spread, "slot": slot, "z": float(slots[slot])},
+            {
+                "source": source,
+                "spread_1sigma": spread,
+                "slot": slot,
+                "z": float(slots[slot]),
+                "given": _hold.conditional_on(move, name, spread),
+            },
         )
     return problem, run, held
 

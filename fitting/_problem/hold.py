@@ -79,6 +79,19 @@ def loose_direction(I, H, left_out):
     return (None, None, spread) if spread <= DETERMINED_LOG_STD else (v, move, spread)
 
 
+def conditional_on(move, name, spread) -> tuple:
+    """The parameters other than ``name`` that its loose direction (``loose_direction``'s move and
+    spread) moves by more than DETERMINED_LOG_STD at 1 sigma: with ``name`` held they look
+    determined, but only given its value."""
+    move = np.abs(np.asarray(move, float))
+    scale = float(np.max(move))
+    return tuple(
+        p
+        for p, m in zip(PARAMETERS, move)
+        if p != name and m > 0 and (math.isinf(spread) or spread * m / scale > DETERMINED_LOG_STD)
+    )
+
+
 def along(values, move, name, value) -> dict:
     """The parameters ``values`` (name -> value) moved along the loose direction, whose change of
     the log-parameters is ``move`` (over PARAMETERS), until parameter ``name`` reaches ``value``:

@@ -337,6 +337,8 @@ class FitResult:
                     "slot": h["slot"],
                     "z": h["z"],
                     "factor_1sigma": _finite_or_none(math.exp(min(h["spread_1sigma"], 700.0))),
+                    # the parameters determined only given this held value
+                    "given": list(h.get("given", ())),
                 }
                 for n, h in self.held.items()
             },

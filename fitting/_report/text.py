@@ -58,6 +58,8 @@ def _tag(result, n) -> str:
     if not result.determined.get(n, False):
         return "NO (undetermined)"
     tag = "weakly" if n in result.weak_directions.parameters else "yes"
+    given = [h for h, info in result.held.items() if n in info.get("given", ())]
+    tag = f"{tag}, given {' and '.join(given)}" if given else tag
     source = result.sources.get(n, "data")
     return (
         tag
