@@ -217,7 +217,9 @@ def _limitations(material, model, friction_given) -> tuple:
     if getattr(material, "rate_dependent", False):
         notes.append(
             "the material's moduli depend on the loading rate: the engine's law has constant "
-            "coefficients, chosen for these speeds only"
+            "coefficients, chosen for these speeds only (LAMMPS's viscoelastic or tsuji damping "
+            "makes e vary with speed, but not as the material's rate law does: export to the "
+            "speeds of your run)"
         )
     notes.append(
         "the model's tangential loss (tan_G = G''/G') has no counterpart: the engine damps "
