@@ -28,13 +28,9 @@ def design(n, seed, material=TRUTH, speeds=(0.3, 2.5)):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
     speed, ang = rng.uniform(*speeds, n), np.deg2rad(rng.uniform(15, 75, n))
-    sc = (
-        R,
-        4 / 3 * np.pi * R**3 * 7800,
-        speed * np.sin(ang),
-        speed * np.cos(ang),
-        rng.uniform(-50, 50, n),
-    )
+    spin = rng.uniform(-50, 50, n)
+    # the contact point's velocity (the paper's V0y) drawn at the angle; the centre's is V0y + R w
+    sc = (R, 4 / 3 * np.pi * R**3 * 7800, speed * np.sin(ang), speed * np.cos(ang) + R * spin, spin)
     r = vi.simulate(material, vi.Scene(*sc), method=CF, throw=False)
     return sc, {
         k: np.asarray(getattr(r, k))

@@ -53,7 +53,7 @@ def test_simulate_streams_chunks_and_matches_the_library(tmp_path):
         "radius_m",
         "mass_kg",
         "v_normal_mps",
-        "v_tangential_mps",
+        "v_tangential_center_mps",
         "spin_radps",
         "restitution",
         "v_tangential_exit",

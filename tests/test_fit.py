@@ -48,12 +48,14 @@ def scenes(n=N_ROWS, seed=0):
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.01, n)
     speed, ang = rng.uniform(0.3, 2.5, n), np.deg2rad(rng.uniform(15, 75, n))
+    spin = rng.uniform(-50, 50, n)
+    # the contact point's velocity (the paper's V0y) drawn at the angle; the centre's is V0y + R w
     return (
         R,
         4 / 3 * np.pi * R**3 * 7800,
         speed * np.sin(ang),
-        speed * np.cos(ang),
-        rng.uniform(-50, 50, n),
+        speed * np.cos(ang) + R * spin,
+        spin,
     )
 
 
