@@ -54,7 +54,7 @@ def write_impacts(path: Path, rows: int, seed: int = 0) -> None:
     spin = rng.uniform(-50.0, 50.0, rows)
     scene = vi.Scene(R, 4 / 3 * np.pi * R**3 * rho, V, Vy, spin)
     r = vi.simulate_batch(vi.Material(**TRUTH), scene, method=vi.Similarity(), outputs=OUTPUTS)
-    cols = {"radius_m": R, "density_kgm3": rho, "v_normal_mps": V, "v_tangential_mps": Vy}
+    cols = {"radius_m": R, "density_kgm3": rho, "v_normal_mps": V, "v_tangential_center_mps": Vy}
     cols["spin_radps"] = spin
     for field, col in COLUMNS.items():
         true = np.asarray(r[field])

@@ -29,7 +29,7 @@ def write_scenes(path: Path, rows: int) -> None:
     """``rows`` random scenes in blocks (radius, mass, v_normal, v_tangential, spin)."""
     rng = np.random.default_rng(0)
     with open(path, "w") as f:
-        f.write("radius_m,mass_kg,v_normal_mps,v_tangential_mps,spin_radps\n")
+        f.write("radius_m,mass_kg,v_normal_mps,v_tangential_center_mps,spin_radps\n")
         for start in range(0, rows, 1_000_000):
             n = min(1_000_000, rows - start)
             R = rng.uniform(0.002, 0.01, n)

@@ -115,7 +115,7 @@ def main() -> None:
                 "radius_m": s["radius"],
                 "mass_kg": s["mass"],
                 "v_normal_mps": s["v_normal"],
-                "v_tangential_mps": s["v_tangential"],
+                "v_tangential_center_mps": s["v_tangential"],
                 "spin_radps": s["spin"],
             }
         ).to_csv(csv, index=False)
