@@ -71,11 +71,19 @@ def write_impacts(path: Path, rows: int, seed: int = 0) -> None:
     )
 
 
+def impacts_file(folder: Path, rows: int) -> Path:
+    """The folder's impacts CSV of ``rows`` rows, written unless one with the current header is
+    there (a file of an older schema is written again)."""
+    csv = folder / f"impacts_{rows}.csv"
+    current = csv.exists() and "v_tangential_center_mps" in csv.open().readline()
+    if not current:
+        write_impacts(csv, rows)
+    return csv
+
+
 def whole_process(folder: Path, rows: int) -> dict:
     """simulate and fit of ``rows`` impacts, each a fresh process with an empty cache."""
-    csv = folder / f"impacts_{rows}.csv"
-    if not csv.exists():
-        write_impacts(csv, rows)
+    csv = impacts_file(folder, rows)
     cli = [sys.executable, "-m", "fitting.cli"]
     material = ",".join(f"{k}={v!r}" for k, v in TRUTH.items())
     out = folder / "simulated.csv"
@@ -112,9 +120,7 @@ def profile(rows: int, folder: Path) -> None:
     from fitting._report import goodness, text
     from fitting._report.result import FitResult
 
-    csv = folder / f"impacts_{rows}.csv"
-    if not csv.exists():
-        write_impacts(csv, rows)
+    csv = impacts_file(folder, rows)
     spent: dict = {}
 
     def timed(module, name, label):
