@@ -55,6 +55,8 @@ def test_replica_matches_lammps_for_two_spheres_head_on():
     _close(got, _replica(LAW, 1.0, 0.0, 0.0, pair=True), 1.0, 0.0, 0.0)
 
 
+# the full tier: it needs Debian's liggghts binary, which .ci/run installs (README)
+@pytest.mark.slow
 @pytest.mark.parametrize("v_n, v_t", [(1.0, 0.5), (0.6, 1.5), (2.0, 0.0)])
 def test_replica_matches_liggghts_on_a_wall(v_n, v_t):
     assert engines.liggghts_available(), "the liggghts binary (Debian's liggghts) is missing"
