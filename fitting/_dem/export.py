@@ -11,10 +11,11 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import least_squares
 
 import viscoimpact_jax as vi
 
+from .._solver.levenberg_marquardt import LevenbergMarquardt
+from .._solver.trust_region import normal_equations
 from .replica import Bounce, EngineParameters, bounce
 
 ENGINES = ("lammps", "liggghts")
@@ -97,33 +98,53 @@ def _replica_grid(p, v_n, v_t, radius, mass, dt, liggghts, pair) -> Bounce:
     return jax.jit(jax.vmap(jax.vmap(one)))(v_n, v_t)
 
 
+# the export's coordinates z, unbounded: ln E*, e through a logistic onto (E_MIN, E_MAX), nu
+# through tanh onto (NU_MIN, NU_MAX), x_gamma through softplus onto x_gamma > 0, ln k_t
+E_MIN, E_MAX = 1e-3, 0.9999
+NU_MIN, NU_MAX = -0.99, 0.49
+
+
+def _natural(z):
+    """(E*, e, nu, x_gamma, k_t) of z (module comment above)."""
+    e = E_MIN + (E_MAX - E_MIN) * jax.nn.sigmoid(z[1])
+    nu = 0.5 * (NU_MIN + NU_MAX) + 0.5 * (NU_MAX - NU_MIN) * jnp.tanh(z[2])
+    return jnp.exp(z[0]), e, nu, jax.nn.softplus(z[3]), jnp.exp(z[4])
+
+
+def _coordinates(E_star, e, nu, x_gamma, k_t) -> np.ndarray:
+    """z of natural values (the inverse of ``_natural``; x_gamma = 0 maps to a large negative z)."""
+    u = (e - E_MIN) / (E_MAX - E_MIN)
+    t = (nu - 0.5 * (NU_MIN + NU_MAX)) / (0.5 * (NU_MAX - NU_MIN))
+    x = np.log(np.expm1(np.maximum(x_gamma, 1e-12)))
+    return np.array([np.log(E_star), np.log(u / (1 - u)), np.arctanh(t), x, np.log(k_t)])
+
+
 def _initial_guess(model, radius, mass, speeds, pair):
-    """z0 = (ln E*, e, nu, x_gamma, ln k_t): E* from the elastic Hertz contact time t_c = 2.87
-    (m*^2 / (R* E*^2 v))^(1/5) at the median speed, e the model's mean restitution, nu = 0.3,
-    x_gamma = 1, k_t = 8 G* at that nu."""
+    """z0 of: E* from the elastic Hertz contact time t_c = 2.87 (m*^2 / (R* E*^2 v))^(1/5) at the
+    median speed, e the model's mean restitution, nu = 0.3, x_gamma = 1, k_t = 8 G* at that nu."""
     R_eff, m_eff = (radius / 2, mass / 2) if pair else (radius, mass)
     i = len(speeds) // 2
     t_c, v = float(np.mean(model["contact_time"][i])), float(speeds[i]) * (2 if pair else 1)
     E_star = math.sqrt(2.87**5 * m_eff**2 / (R_eff * v * t_c**5))
-    e = float(np.clip(np.mean(model["restitution"]), 1e-3, 0.999))
+    e = float(np.clip(np.mean(model["restitution"]), 0.01, 0.99))
     k_t = 8 * 2 * (1 - 0.3**2) * E_star / (4 * (2 - 0.3) * 1.3)
-    return np.array([math.log(E_star), e, 0.3, 1.0, math.log(k_t)])
+    return _coordinates(E_star, e, 0.3, 1.0, k_t)
 
 
 def _parameters(z, mu, liggghts):
-    """EngineParameters of z = (ln E*, e, nu, x_gamma, ln k_t): E = 2 (1 - nu^2) E*. LAMMPS takes
-    k_t itself (nu then only converts E* to E); LIGGGHTS derives k_t and x_gamma from nu."""
-    nu = z[2]
+    """EngineParameters of z: E = 2 (1 - nu^2) E*. LAMMPS takes k_t itself (nu then only converts
+    E* to E); LIGGGHTS derives k_t and x_gamma from nu."""
+    E_star, e, nu, x_gamma, k_t = _natural(z)
+    E = 2 * (1 - nu**2) * E_star
     if liggghts:
-        x_gamma = jnp.sqrt(2 * (1 - nu) / (2 - nu))
-        return EngineParameters(2 * (1 - nu**2) * jnp.exp(z[0]), nu, z[1], x_gamma, mu)
-    return EngineParameters(2 * (1 - nu**2) * jnp.exp(z[0]), nu, z[1], z[3], mu, jnp.exp(z[4]))
+        return EngineParameters(E, nu, e, jnp.sqrt(2 * (1 - nu) / (2 - nu)), mu)
+    return EngineParameters(E, nu, e, x_gamma, mu, k_t)
 
 
 def _fit(model, radius, mass, speeds, angles, dt, engine, pair, mu):
     """In two stages, so that the normal bounce is matched whatever the tangential one allows: E*
-    and e to the restitution and contact time (which nu and x_gamma do not change), then nu and
-    x_gamma to the exit velocity and spin (LIGGGHTS: nu alone) at that E*."""
+    and e to the restitution and contact time (which nu, k_t and x_gamma do not change), then k_t
+    and x_gamma (LIGGGHTS: nu) to the exit velocity and spin at that E*."""
     V, _, v_n, v_t = grid_scenes(radius, mass, speeds, angles)
     liggghts = engine == "liggghts"
     target = {k: jnp.asarray(model[k]) for k in OBSERVABLES}
@@ -145,52 +166,52 @@ def _fit(model, radius, mass, speeds, angles, dt, engine, pair, mu):
         return jnp.concatenate([x.ravel() for x in parts])
 
     z = _initial_guess(model, radius, mass, speeds, pair)
-    bounds = ([-np.inf, 1e-3, -0.99, 0.0, -np.inf], [np.inf, 0.9999, 0.49, 20.0, np.inf])
     stages = ([0, 1], [2] if liggghts else [3, 4])
     with jax.enable_x64(True):
-        z = _least_squares(residuals, 0, z, stages[0], bounds)
+        z = _least_squares(residuals, 0, z, stages[0])
         z = _grid_start(residuals, z, liggghts)
-        z = _least_squares(residuals, 1, z, stages[1], bounds)
-    p = _parameters(jnp.asarray(z), mu, liggghts)
-    return EngineParameters(*(float(x) for x in p))
+        z = _least_squares(residuals, 1, z, stages[1])
+        p = _parameters(jnp.asarray(z), mu, liggghts)
+        return EngineParameters(*(float(x) for x in p))
 
 
 def _grid_start(residuals, z, liggghts):
     """The tangential stage's start: the best of a coarse grid of nu (LIGGGHTS), or of k_t and
     x_gamma (LAMMPS), whose residuals have more than one basin."""
     f = jax.jit(jax.vmap(lambda z: jnp.sum(residuals(z, 1) ** 2)))
+    E_star, e, nu, _, k_t = (float(v) for v in _natural(jnp.asarray(z)))
     if liggghts:
-        Z = np.repeat(z[None], 8, axis=0)
-        Z[:, 2] = np.linspace(-0.9, 0.49, 8)
+        grid = [(E_star, e, n, 1.0, k_t) for n in np.linspace(-0.9, 0.45, 8)]
     else:
-        k_t, g = np.meshgrid(np.linspace(-2.5, 1.0, 8), [0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0])
-        Z = np.repeat(z[None], k_t.size, axis=0)
-        Z[:, 4], Z[:, 3] = z[4] + k_t.ravel(), g.ravel()
-    best = int(np.nanargmin(np.asarray(f(jnp.asarray(Z)))))
-    return Z[best]
+        grid = [
+            (E_star, e, nu, g, k_t * math.exp(d))
+            for d in np.linspace(-2.5, 1.0, 8)
+            for g in (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+        ]
+    Z = np.stack([_coordinates(*point) for point in grid])
+    return Z[int(np.nanargmin(np.asarray(f(jnp.asarray(Z)))))]
 
 
-def _least_squares(residuals, stage, z, free, bounds):
-    """scipy's trust-region least squares over the coordinates ``free`` of z, with jax's
-    forward-mode Jacobian (through the replica's while loop)."""
-    f = jax.jit(lambda z: residuals(z, stage))
-    jac = jax.jit(jax.jacfwd(lambda z: residuals(z, stage)))
+def _least_squares(residuals, stage, z, free, max_steps=200):
+    """The fit's Levenberg-Marquardt (``fitting.LevenbergMarquardt``, run by the host) over the
+    coordinates ``free`` of z, with the replica's forward-mode normal equations (through its while
+    loop)."""
+    z = jnp.asarray(z)
+    index = jnp.asarray(free)
 
-    def full(x):
-        out = z.copy()
-        out[free] = x
-        return jnp.asarray(out)
+    def part(x):
+        return residuals(z.at[index].set(x), stage)
 
-    sol = least_squares(
-        lambda x: np.asarray(f(full(x))),
-        z[free],
-        jac=lambda x: np.asarray(jac(full(x)))[:, free],
-        bounds=([bounds[0][i] for i in free], [bounds[1][i] for i in free]),
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-12,
+    n = int(part(z[index]).size)
+    ev = jax.jit(jax.vmap(lambda x: normal_equations(part, x)[1:]))
+
+    def evaluate_at(X):
+        return tuple(np.asarray(a) for a in ev(jnp.asarray(X))), ()
+
+    sol = LevenbergMarquardt().minimize_starts_on_host(
+        evaluate_at, np.asarray(z[index])[None], n, 1e-14, max_steps
     )
-    return np.asarray(full(sol.x))
+    return np.asarray(z.at[index].set(jnp.asarray(sol.z[0])))
 
 
 def _mismatch(model, replica, speeds, radius):
