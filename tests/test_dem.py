@@ -132,6 +132,7 @@ def test_a_rate_dependent_model_has_speed_dependent_restitution_reported():
     assert any("loading rate" in n for n in x.limitations)
 
 
+@pytest.mark.slow
 def test_cli_export_from_a_fit_json(tmp_path, monkeypatch, capsys):
     fit = {
         "parameters": {
@@ -194,6 +195,7 @@ def pair_export():
     return x, eff
 
 
+@pytest.mark.slow
 def test_two_spheres_head_on_in_lammps_match_the_model(pair_export):
     """A head-on collision of two equal spheres in LAMMPS (pair_style granular, the exported
     coefficients) against the viscoimpact model of its effective sphere (Scene.pair)."""
@@ -209,6 +211,7 @@ def test_two_spheres_head_on_in_lammps_match_the_model(pair_export):
         )
 
 
+@pytest.mark.slow
 def test_two_spheres_oblique_in_lammps_turn_their_contact_normal(pair_export):
     """Oblique, the pair's line of centres turns during the contact (by about v_t t_c / (2 R)),
     which the half-space model and its effective sphere leave out: LAMMPS's restitution stays
@@ -238,3 +241,26 @@ def test_pair_columns_read_as_the_effective_sphere(tmp_path):
     bad.write_text(path.read_text().replace(",beta\n", ",spin_exit_radps\n"))
     with pytest.raises(fitting.DataError, match="two spheres"):
         fitting.load_impacts(bad)
+
+
+def test_cli_export_of_a_no_slip_fit(tmp_path, monkeypatch, capsys):
+    """The fast tier's export through the command line: a fit without friction (the default
+    no-slip model) to LAMMPS lines, its JSON, and a bad range refused (exit 2)."""
+    fit = {
+        "parameters": dict(
+            E_storage=2.98e7,
+            E_loss=4.48e6,
+            G_storage=1.2e7,
+            G_loss=2.79e6,
+            k_p=1.4142,
+            friction=None,
+        )
+    }
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps(fit))
+    out = tmp_path / "export.json"
+    argv = ["export", path, "--radius", R, "--mass", M, "--speeds", "0.5:2:2", "--angles", "0:40:2"]
+    rc, text, _ = cli_in_process(monkeypatch, capsys, *argv, "--json", out)
+    assert rc == 0 and "fix wall all wall/gran granular hertz/material" in text
+    assert json.loads(out.read_text())["parameters"]["friction"] == 1000.0
+    assert cli_in_process(monkeypatch, capsys, *argv[:-1], "90:10")[0] == 2
