@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
@@ -141,3 +142,14 @@ def cli_in_process(monkeypatch, capsys, *args):
     rc = main([str(a) for a in args])
     out = capsys.readouterr()
     return rc, out.out, out.err
+
+
+def write_fit_json(path, material, data_ranges=None):
+    """A fit JSON as ``viscoimpact fit --json`` writes its "parameters" (friction null for no slip)
+    for ``material`` (a ``vi.Material``), with an optional "data_ranges" block; the path."""
+    names = ("E_storage", "E_loss", "G_storage", "G_loss", "k_p", "k_h")
+    params = {k: float(getattr(material, k)) for k in names}
+    params["friction"] = None if material.friction is None else float(material.friction)
+    fit = {"parameters": params} | ({} if data_ranges is None else {"data_ranges": data_ranges})
+    path.write_text(json.dumps(fit))
+    return path

@@ -3,12 +3,13 @@ LAMMPS (its Python module, the dem extra) and LIGGGHTS (Debian's binary), agains
 closed-form limits, and the exported coefficients against the viscoimpact model in the real
 engine."""
 
+import dataclasses
 import json
 import math
 
 import jax
 import pytest
-from helpers import cli_in_process
+from helpers import cli_in_process, write_fit_json
 
 import fitting
 import viscoimpact_jax as vi
@@ -134,25 +135,14 @@ def test_a_rate_dependent_model_has_speed_dependent_restitution_reported():
 
 @pytest.mark.slow
 def test_cli_export_from_a_fit_json(tmp_path, monkeypatch, capsys):
-    fit = {
-        "parameters": {
-            "E_storage": 2.98e7,
-            "E_loss": 4.48e6,
-            "G_storage": 1.2e7,
-            "G_loss": 2.79e6,
-            "k_p": math.sqrt(2.0),
-            "k_h": 1.0,
-            "friction": 0.4,
-        },
-        "data_ranges": {
-            "radius_m": [R, R, R],
-            "mass_kg": [M, M, M],
-            "speed_mps": [0.5, 1.0, 2.0],
-            "angle_from_normal_deg": [10.0, 30.0, 60.0],
-        },
+    ranges = {
+        "radius_m": [R, R, R],
+        "mass_kg": [M, M, M],
+        "speed_mps": [0.5, 1.0, 2.0],
+        "angle_from_normal_deg": [10.0, 30.0, 60.0],
     }
-    path = tmp_path / "fit.json"
-    path.write_text(json.dumps(fit))
+    material = dataclasses.replace(MATERIAL, friction=0.4)
+    path = write_fit_json(tmp_path / "fit.json", material, ranges)
     out = tmp_path / "export.json"
     rc, text, _ = cli_in_process(
         monkeypatch, capsys, "export", path, "--to", "liggghts", "--json", out
@@ -246,18 +236,7 @@ def test_pair_columns_read_as_the_effective_sphere(tmp_path):
 def test_cli_export_of_a_no_slip_fit(tmp_path, monkeypatch, capsys):
     """The fast tier's export through the command line: a fit without friction (the default
     no-slip model) to LAMMPS lines, its JSON, and a bad range refused (exit 2)."""
-    fit = {
-        "parameters": dict(
-            E_storage=2.98e7,
-            E_loss=4.48e6,
-            G_storage=1.2e7,
-            G_loss=2.79e6,
-            k_p=1.4142,
-            friction=None,
-        )
-    }
-    path = tmp_path / "fit.json"
-    path.write_text(json.dumps(fit))
+    path = write_fit_json(tmp_path / "fit.json", MATERIAL)
     out = tmp_path / "export.json"
     argv = ["export", path, "--radius", R, "--mass", M, "--speeds", "0.5:2:2", "--angles", "0:40:2"]
     rc, text, _ = cli_in_process(monkeypatch, capsys, *argv, "--json", out)

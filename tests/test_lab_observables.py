@@ -2,12 +2,11 @@
 restitution): their definitions against Walton's law and rigid-body kinematics, `fit` taking them as
 measurements, and `simulate` writing them."""
 
-import json
 import math
 
 import numpy as np
 import pytest
-from helpers import cli_in_process
+from helpers import cli_in_process, write_fit_json
 from lookalike import walton_rebound
 
 import fitting
@@ -126,19 +125,7 @@ def test_walton_chart_of_a_sliding_material_follows_the_impulse_law():
 
 
 def test_cli_walton_prints_the_three_parameters(tmp_path, monkeypatch, capsys):
-    fit = {
-        "parameters": {
-            "E_storage": 3e7,
-            "E_loss": 4.5e6,
-            "G_storage": 1.2e7,
-            "G_loss": 3e6,
-            "k_p": math.sqrt(2.0),
-            "k_h": 1.0,
-            "friction": None,
-        }
-    }
-    path = tmp_path / "fit.json"
-    path.write_text(json.dumps(fit))
+    path = write_fit_json(tmp_path / "fit.json", TRUTH)
     argv = ["walton", path, "--speed", "1", "--angles", "10:60:6", "--radius", R, "--mass", M]
     rc, out, _ = cli_in_process(monkeypatch, capsys, *argv)
     assert rc == 0

@@ -17,27 +17,25 @@ import tempfile
 
 import numpy as np
 
+from viscoimpact_jax._observables import beta
+
 from .replica import EngineParameters
 
-LAMMPS_INSTALL = "pip install 'viscoimpact[dem]' (the registry's lammps and mpich)"
+LAMMPS_INSTALL = "pip install 'viscoimpact-jax[dem]' (the registry's lammps and mpich)"
 
 
-def _load_mpi() -> None:
-    """``import lammps`` needs libmpi.so.12 loaded first: mpich installs it in the environment's
-    lib/, which the dynamic loader does not search."""
+def _lammps():
+    """A new LAMMPS instance (no log, no screen). ``import lammps`` needs libmpi.so.12 loaded
+    first: mpich installs it in the environment's lib/, which the dynamic loader does not search.
+    ImportError naming the extra where it is not installed."""
     for lib in glob.glob(os.path.join(sys.prefix, "lib", "libmpi.so.12*")):
         ctypes.CDLL(lib, mode=ctypes.RTLD_GLOBAL)
-        return
-
-
-def lammps_available() -> bool:
-    """Whether LAMMPS's Python module imports (the ``dem`` extra)."""
+        break
     try:
-        _load_mpi()
-        import lammps  # noqa: F401  (the optional dem extra)
-    except (ImportError, OSError):
-        return False
-    return True
+        import lammps  # the optional dem extra
+    except ImportError as e:
+        raise ImportError(f"LAMMPS is not installed: {LAMMPS_INSTALL}") from e
+    return lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
 
 
 def _mindlin(p: EngineParameters) -> str:
@@ -92,14 +90,11 @@ def lammps_bounce(p, radius, mass, v_normal, v_tangential, spin, dt, steps, pair
     observables of ``Bounce`` (contact_time: the steps in contact times dt). ``pair``: two equal
     spheres with opposite velocities (the bounce of atom 2, the one coming down), through
     ``pair_style granular``; else ``fix wall/gran granular``."""
-    _load_mpi()
-    import lammps  # the optional dem extra (LAMMPS_INSTALL)
-
     radius, mass, v_normal, v_tangential, spin, dt = (
         float(x) for x in (radius, mass, v_normal, v_tangential, spin, dt)
     )
     density = mass / (4.0 / 3.0 * math.pi * radius**3)
-    L = lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
+    L = _lammps()
     try:
         L.commands_string(
             _lammps_script(p, radius, density, v_normal, v_tangential, spin, dt, pair)
@@ -119,15 +114,12 @@ def lammps_batch(p, radius, mass, v_normal, v_tangential, spin, dt, steps) -> di
     touching at t = 0): the observables of ``Bounce`` as arrays, one entry per sphere. The arrays
     (radius [m], mass [kg], v_normal, v_tangential [m/s], spin [rad/s]) have one entry per
     sphere."""
-    _load_mpi()
-    import lammps  # the optional dem extra (LAMMPS_INSTALL)
-
     R, m, vn, vt, w = (
         [float(x) for x in np.ravel(a)] for a in (radius, mass, v_normal, v_tangential, spin)
     )
     n, gap = len(R), 4.0 * max(R) + max(abs(v) for v in vt) * dt * steps
     side = int(math.ceil(math.sqrt(n)))
-    L = lammps.lammps(cmdargs=["-log", "none", "-screen", "none"])
+    L = _lammps()
     try:
         half = float(gap * side)
         lines = [
@@ -158,27 +150,24 @@ def lammps_batch(p, radius, mass, v_normal, v_tangential, spin, dt, steps) -> di
         v, om = L.numpy.extract_atom("v")[:n], L.numpy.extract_atom("omega")[:n]
         frac = np.asarray(L.numpy.extract_fix("count", 1, 1))[:n]
         R, vn, vt, w = (np.asarray(a) for a in (R, vn, vt, w))
-        u_in = vt - R * w
-        u_out = v[:, 0] - R * om[:, 1]
         return {
             "restitution": v[:, 2] / vn,
             "contact_time": frac * steps * dt,
             "v_tangential_exit": v[:, 0].copy(),
             "spin_exit": om[:, 1].copy(),
-            "beta": np.where(u_in != 0, -u_out / np.where(u_in != 0, u_in, 1.0), 0.0),
+            "beta": beta(v[:, 0], om[:, 1], R, vt - R * w, xp=np),
         }
     finally:
         L.close()
 
 
 def _observables(vz, vx, wy, contact_time, radius, v_normal, v_tangential, spin) -> dict:
-    u_in = v_tangential - radius * spin
     return {
         "restitution": float(vz) / v_normal,
         "contact_time": float(contact_time),
         "v_tangential_exit": float(vx),
         "spin_exit": float(wy),
-        "beta": -(float(vx) - radius * float(wy)) / u_in if u_in else 0.0,
+        "beta": float(beta(float(vx), float(wy), radius, v_tangential - radius * spin, xp=np)),
     }
 
 

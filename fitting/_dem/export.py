@@ -28,13 +28,14 @@ NO_SLIP_FRICTION = 1e3  # mu for a material fitted without sliding: the engine n
 class DemExport:
     """Engine coefficients for a material, and how well the engine's law reproduces the model.
 
-    engine: "lammps" or "liggghts"; parameters: ``EngineParameters`` (SI); contact: "wall" (a sphere
-    on the material's half-space) or "pair" (two equal spheres); radius [m], mass [kg], speeds
-    [m/s] and angles [deg from the normal]: the grid the values were chosen for; model, replica:
-    observable -> (speeds, angles) array of the model's and the engine law's bounces; mismatch:
-    observable -> the largest difference over the grid (relative for restitution and contact time,
-    absolute for beta; for the exit velocity and spin, R omega, over the incoming speed);
-    limitations: sentences on what the engine's law cannot carry; dt: the replica's time step [s].
+    engine: "lammps" or "liggghts"; parameters: ``EngineParameters`` (SI); contact: "wall" (a
+    sphere on a wall of the material, as the model's sphere on its half-space); radius [m], mass
+    [kg], speeds [m/s] and angles [deg from the normal]: the grid the values were chosen for;
+    model, replica: observable -> (speeds, angles) array of the model's and the engine law's
+    bounces; mismatch: observable -> the largest difference over the grid (relative for restitution
+    and contact time, absolute for beta; for the exit velocity and spin, R omega, over the incoming
+    speed); limitations: sentences on what the engine's law cannot carry; dt: the replica's time
+    step [s].
     """
 
     engine: str
@@ -51,7 +52,7 @@ class DemExport:
     dt: float
 
 
-def grid_scenes(radius, mass, speeds, angles_deg):
+def grid_scenes(speeds, angles_deg):
     """(speed, angle) grid arrays [m/s, deg from the normal] and its v_n, v_t [m/s]."""
     V, A = np.meshgrid(np.asarray(speeds, float), np.asarray(angles_deg, float), indexing="ij")
     theta = np.deg2rad(A)
@@ -61,20 +62,19 @@ def grid_scenes(radius, mass, speeds, angles_deg):
 def model_bounces(material, radius, mass, speeds, angles_deg, method=None) -> dict:
     """The viscoimpact model's observables (``OBSERVABLES``) over the grid, without incoming spin:
     beta = -(v_t - R omega)_out / v_t,in."""
-    V, A, v_n, v_t = grid_scenes(radius, mass, speeds, angles_deg)
+    V, A, v_n, v_t = grid_scenes(speeds, angles_deg)
     if method is None:
         friction = material.friction
         method = vi.Similarity() if friction is None or math.isinf(friction) else vi.Numerical()
     r = vi.simulate(material, vi.Scene(radius, mass, v_n, v_t), method=method)
     out = {k: np.asarray(getattr(r, k)) for k in OBSERVABLES[:4]}
-    u_out = out["v_tangential_exit"] - radius * out["spin_exit"]
-    out["beta"] = np.where(v_t > 0, -u_out / np.where(v_t > 0, v_t, 1.0), 0.0)
+    out["beta"] = vi.lab_observable("beta", out, radius, v_n, v_t, 0.0, xp=np)
     return out
 
 
-def replica_bounces(p, radius, mass, speeds, angles_deg, dt, engine="lammps", pair=False):
+def replica_bounces(p, radius, mass, speeds, angles_deg, dt, engine="lammps"):
     """The engine law's ``Bounce`` over the grid (float64 arrays), for ``EngineParameters`` p."""
-    _, _, v_n, v_t = grid_scenes(radius, mass, speeds, angles_deg)
+    _, _, v_n, v_t = grid_scenes(speeds, angles_deg)
     with jax.enable_x64(True):
         b = _replica_grid(
             EngineParameters(*(jnp.float64(x) for x in p)),
@@ -84,16 +84,15 @@ def replica_bounces(p, radius, mass, speeds, angles_deg, dt, engine="lammps", pa
             mass,
             dt,
             engine == "liggghts",
-            pair,
         )
         return {k: np.asarray(v) for k, v in b._asdict().items()}
 
 
-def _replica_grid(p, v_n, v_t, radius, mass, dt, liggghts, pair) -> Bounce:
+def _replica_grid(p, v_n, v_t, radius, mass, dt, liggghts) -> Bounce:
     max_steps = 50 * STEPS_PER_CONTACT
 
     def one(vn, vt):
-        return bounce(p, radius, mass, vn, vt, 0.0, dt, max_steps, pair=pair, liggghts=liggghts)
+        return bounce(p, radius, mass, vn, vt, 0.0, dt, max_steps, liggghts=liggghts)
 
     return jax.jit(jax.vmap(jax.vmap(one)))(v_n, v_t)
 
@@ -119,13 +118,12 @@ def _coordinates(E_star, e, nu, x_gamma, k_t) -> np.ndarray:
     return np.array([np.log(E_star), np.log(u / (1 - u)), np.arctanh(t), x, np.log(k_t)])
 
 
-def _initial_guess(model, radius, mass, speeds, pair):
+def _initial_guess(model, radius, mass, speeds):
     """z0 of: E* from the elastic Hertz contact time t_c = 2.87 (m*^2 / (R* E*^2 v))^(1/5) at the
     median speed, e the model's mean restitution, nu = 0.3, x_gamma = 1, k_t = 8 G* at that nu."""
-    R_eff, m_eff = (radius / 2, mass / 2) if pair else (radius, mass)
     i = len(speeds) // 2
-    t_c, v = float(np.mean(model["contact_time"][i])), float(speeds[i]) * (2 if pair else 1)
-    E_star = math.sqrt(2.87**5 * m_eff**2 / (R_eff * v * t_c**5))
+    t_c, v = float(np.mean(model["contact_time"][i])), float(speeds[i])
+    E_star = math.sqrt(2.87**5 * mass**2 / (radius * v * t_c**5))
     e = float(np.clip(np.mean(model["restitution"]), 0.01, 0.99))
     k_t = 8 * 2 * (1 - 0.3**2) * E_star / (4 * (2 - 0.3) * 1.3)
     return _coordinates(E_star, e, 0.3, 1.0, k_t)
@@ -141,18 +139,18 @@ def _parameters(z, mu, liggghts):
     return EngineParameters(E, nu, e, x_gamma, mu, k_t)
 
 
-def _fit(model, radius, mass, speeds, angles, dt, engine, pair, mu):
+def _fit(model, radius, mass, speeds, angles, dt, engine, mu):
     """In two stages, so that the normal bounce is matched whatever the tangential one allows: E*
     and e to the restitution and contact time (which nu, k_t and x_gamma do not change), then k_t
     and x_gamma (LIGGGHTS: nu) to the exit velocity and spin at that E*."""
-    V, _, v_n, v_t = grid_scenes(radius, mass, speeds, angles)
+    V, _, v_n, v_t = grid_scenes(speeds, angles)
     liggghts = engine == "liggghts"
     target = {k: jnp.asarray(model[k]) for k in OBSERVABLES}
     scale = jnp.asarray(V)
 
     def residuals(z, stage):
         p = _parameters(z, mu, liggghts)
-        b = _replica_grid(p, jnp.asarray(v_n), jnp.asarray(v_t), radius, mass, dt, liggghts, pair)
+        b = _replica_grid(p, jnp.asarray(v_n), jnp.asarray(v_t), radius, mass, dt, liggghts)
         if stage == 0:
             parts = [
                 b.restitution / target["restitution"] - 1.0,
@@ -165,7 +163,7 @@ def _fit(model, radius, mass, speeds, angles, dt, engine, pair, mu):
             ]
         return jnp.concatenate([x.ravel() for x in parts])
 
-    z = _initial_guess(model, radius, mass, speeds, pair)
+    z = _initial_guess(model, radius, mass, speeds)
     stages = ([0, 1], [2] if liggghts else [3, 4])
     with jax.enable_x64(True):
         z = _least_squares(residuals, 0, z, stages[0])
@@ -275,9 +273,8 @@ def export_dem(
     friction = material.friction
     given = friction is not None and math.isfinite(float(friction))
     mu = float(friction) if given else NO_SLIP_FRICTION
-    pair = False
-    p = _fit(model, radius, mass, speeds, angles, dt, to, pair, mu)
-    replica = replica_bounces(p, radius, mass, speeds, angles, dt, to, pair)
+    p = _fit(model, radius, mass, speeds, angles, dt, to, mu)
+    replica = replica_bounces(p, radius, mass, speeds, angles, dt, to)
     return DemExport(
         engine=to,
         parameters=p,

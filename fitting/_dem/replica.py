@@ -36,6 +36,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from viscoimpact_jax._observables import beta as contact_restitution
+
 ROOT_THREE_HALVES_TWO_ROOT_FIVE_SIXTHS = math.sqrt(1.5) * 2.0 * math.sqrt(5.0 / 6.0)
 
 
@@ -154,12 +156,10 @@ def bounce(
     # the overlap crossed zero within the last step: interpolate the end
     rate = twice * vn
     t_end = n * dt - jnp.clip(-delta / jnp.where(rate < 0, -rate, 1.0), 0.0, dt)
-    u_in, u_out = v_tangential - radius * spin, vt - radius * w
-    beta = jnp.where(u_in != 0, -u_out / jnp.where(u_in != 0, u_in, 1.0), 0.0)
     return Bounce(
         restitution=-vn / v_normal,
         contact_time=jnp.where(delta <= 0, t_end, jnp.inf),
         v_tangential_exit=vt,
         spin_exit=w,
-        beta=beta,
+        beta=contact_restitution(vt, w, radius, v_tangential - radius * spin),
     )

@@ -13,7 +13,8 @@ import numpy as np
 
 from viscoimpact_jax._observables import lab_defined
 
-from .csv import MAX_FIT_ROWS, DataError, Rows, count_rows, strict_floats
+from .csv import MAX_FIT_ROWS, Rows, _fail, count_rows, strict_floats
+from .csv import DataError as DataError
 from .velocity import VELOCITY_COLUMNS, check_velocity_header, velocity_columns
 
 # observation column -> Rebound field
@@ -155,10 +156,6 @@ class Impacts:
         )
 
 
-def _fail(path, msg):
-    raise DataError(f"{path}: {msg}")
-
-
 def check_header(path, header, line=1) -> None:
     """DataError for a duplicated or missing required column of ``header`` (on row ``line``);
     unknown columns are warned about (``warn_unknown_columns``)."""
@@ -210,8 +207,7 @@ def scene_columns(path, frame, header, rows, convention="lab") -> dict:
     def col(name, positive=False):
         if name not in header:
             return np.zeros(len(rows))
-        values = numeric_column(path, frame, name, rows, required=True, positive=positive)
-        return values
+        return numeric_column(path, frame, name, rows, required=True, positive=positive)
 
     col.header = header
     radius, mass = _sphere(col, header, "")

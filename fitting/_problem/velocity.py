@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .csv import DataError
+from .csv import _fail
 
 CONVENTIONS = ("lab", "paper")
 VELOCITY_COLUMNS = {
@@ -26,10 +26,6 @@ VELOCITY_COLUMNS = {
     "spin_radps": "rad/s",
 }
 ANGLES = ("angle_from_normal_deg", "angle_from_surface_deg")
-
-
-def _fail(path, msg):
-    raise DataError(f"{path}: {msg}")
 
 
 def check_velocity_header(path, header, line=1) -> list:

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 
+from .._problem.loss import TANGENTIAL_OBSERVABLES as TANGENTIAL
+
 # a Coulomb coefficient above this is no plausible friction: a no-slip fit that needs more slides in
 # reality
 FRICTION_PLAUSIBLE = 1.0
-# the tangential observables: the exit velocity and spin, and the lab observables made of them
-TANGENTIAL = ("v_tangential_exit", "spin_exit", "beta", "rebound_angle", "tangential_restitution")
 
 # what each observation column adds, for a fit that lacks it
 ADDS = {

@@ -16,6 +16,7 @@ from viscoimpact_jax._observables import LAB_OBSERVABLES, lab_defined, lab_obser
 from viscoimpact_jax._sensitivity import check_outputs
 
 from .._problem.csv import count_rows
+from .._problem.loss import base_fields
 from . import processes as _cli_processes
 from .common import EXIT_INADEQUATE, EXIT_OK, UsageError, add_convention_argument, method_from_name
 from .scenes import iter_scene_share, iter_scenes, parse_material
@@ -32,21 +33,17 @@ def _outputs(text, lab=False):
             return tuple(names)
         return check_outputs(names)
     except ValueError as e:
-        raise UsageError(f"{e} (or the lab observables {', '.join(LAB_OBSERVABLES)})") from None
+        also = f" (or the lab observables {', '.join(LAB_OBSERVABLES)})" if lab else ""
+        raise UsageError(f"{e}{also}") from None
 
 
-def _base_outputs(outputs) -> tuple:
-    """The Rebound fields ``simulate_batch`` computes for ``outputs``."""
-    return tuple(dict.fromkeys(f for o in outputs for f in LAB_OBSERVABLES.get(o, (o,))))
-
-
-def _lab_values(r, scene_arrays, outputs) -> dict:
-    """Each lab observable of ``outputs`` as (values, defined) from the batch's fields."""
-    a = scene_arrays
+def _lab_values(a, outputs) -> dict:
+    """Each lab observable of ``outputs`` as (values, defined), from ``a``: the rows' scene columns
+    and the Rebound fields they are made of."""
     scene = (a["radius"], a["v_normal"], a["v_tangential"], a["spin"])
     return {
         o: (
-            lab_observable(o, r, *scene, xp=np),
+            lab_observable(o, a, *scene, xp=np),
             lab_defined(o, a["radius"], a["v_tangential"], a["spin"], xp=np),
         )
         for o in outputs
@@ -54,18 +51,19 @@ def _lab_values(r, scene_arrays, outputs) -> dict:
     }
 
 
-def _write_block(f, rows, outputs, lab) -> None:
-    """The rows as CSV lines: %.17g numbers, an empty cell where a lab observable is undefined."""
+def _write_block(f, rows, outputs, defined) -> None:
+    """The rows as CSV lines: %.17g numbers, an empty cell where a lab observable is undefined
+    (``defined``: lab observable -> where it is defined)."""
     columns = [*(rows[c] for c in SCENE_COLUMNS), *(rows[o] for o in outputs)]
-    if not lab:
+    if not defined:
         block = np.column_stack([*columns, rows["valid"].astype(int), rows["status"]])
         np.savetxt(f, block, delimiter=",", fmt=["%.17g"] * len(columns) + ["%d", "%d"])
         return
     cells = [np.char.mod("%.17g", np.asarray(c, float)) for c in columns]
     for k, o in enumerate(outputs):
-        if o in lab:
+        if o in defined:
             j = len(SCENE_COLUMNS) + k
-            cells[j] = np.where(lab[o][1], cells[j], "")
+            cells[j] = np.where(defined[o], cells[j], "")
     cells += [np.char.mod("%d", rows["valid"].astype(int)), np.char.mod("%d", rows["status"])]
     f.write("".join(",".join(r) + "\n" for r in zip(*cells)))
 
@@ -207,25 +205,23 @@ def _simulate_rows(args, processes, material, method, outputs, f, invalid, start
         r = vi.simulate_batch(
             at,
             scene,
-            outputs=_base_outputs(outputs),
+            outputs=base_fields(outputs),
             method=method,
             chunk_size=args.chunk_size,
             process_local=several,
         )
-        lab = _lab_values(r, a, outputs)
         rows = {
             **{c: a[c] for c in SCENE_COLUMNS},
-            **{k: r[k] for k in (*_base_outputs(outputs), "valid", "status")},
-            **{o: v for o, (v, _) in lab.items()},
-            **{f"{o}_defined": d for o, (_, d) in lab.items()},
+            **{k: r[k] for k in (*base_fields(outputs), "valid", "status")},
         }
         if several:
             rows = _distributed.gather_rows({**rows, "line": lines.astype(np.int64)})
         total += rows["radius"].size
         if f is None:
             continue
-        lab = {o: (rows[o], rows[f"{o}_defined"]) for o in outputs if o in LAB_OBSERVABLES}
-        _write_block(f, rows, outputs, lab)
+        lab = _lab_values(rows, outputs)
+        values = {o: v for o, (v, _) in lab.items()}
+        _write_block(f, {**rows, **values}, outputs, {o: d for o, (_, d) in lab.items()})
         invalid.add(rows.get("line", lines), np.asarray(rows["status"]))
         if not args.quiet:
             _progress_bar(total, max(expected, total), start)

@@ -29,8 +29,9 @@ def parse_range(text: str, name: str, points: int) -> tuple:
     return tuple(np.linspace(values[0], values[-1], n))
 
 
-def _defaults(args, data) -> tuple:
-    """radius, mass, speeds, angles from the options, else from the fit JSON's data ranges."""
+def _defaults(args, data, speeds_text) -> tuple:
+    """radius, mass, speeds, angles from the options (speeds from ``speeds_text``, LO:HI[:N]), else
+    from the fit JSON's data ranges."""
     ranges = data.get("data_ranges") or {}
 
     def need(option, key, index=1):
@@ -45,8 +46,8 @@ def _defaults(args, data) -> tuple:
         mass = 4.0 / 3.0 * math.pi * radius**3 * args.density
     else:
         mass = need("--mass or --density", "mass_kg")
-    if args.speeds:
-        speeds = parse_range(args.speeds, "--speeds", 3)
+    if speeds_text:
+        speeds = parse_range(speeds_text, "--speeds", 3)
     else:
         speeds = tuple(np.linspace(need("--speeds", "speed_mps", 0), ranges["speed_mps"][2], 3))
     if args.angles:
@@ -59,7 +60,7 @@ def _defaults(args, data) -> tuple:
 
 def cmd_export(args) -> int:
     material, method = parse_material(args.fit)
-    radius, mass, speeds, angles = _defaults(args, read_json(args.fit, "export"))
+    radius, mass, speeds, angles = _defaults(args, read_json(args.fit, "export"), args.speeds)
     try:
         x = export_dem(
             material,
@@ -81,8 +82,8 @@ def cmd_export(args) -> int:
 
 def cmd_walton(args) -> int:
     material, method = parse_material(args.fit)
-    args.speeds = None if args.speed is None else repr(args.speed)
-    radius, mass, speeds, angles = _defaults(args, read_json(args.fit, "walton"))
+    speed_text = None if args.speed is None else repr(args.speed)
+    radius, mass, speeds, angles = _defaults(args, read_json(args.fit, "walton"), speed_text)
     speed = float(np.median(speeds))
     try:
         chart = walton_chart(
