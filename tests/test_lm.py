@@ -28,12 +28,18 @@ def _model(H, g, d):
     return g @ d + 0.5 * d @ H @ d
 
 
+@pytest.mark.parametrize("scale", [1.0, 1e12])
 @pytest.mark.parametrize("seed", range(4))
-def test_step_minimizes_the_model_in_the_region(seed):
+def test_step_minimizes_the_model_in_the_region(seed, scale):
+    """scale: J^T J and J^T r of 1e5 rows reach eigenvalues of 1e11-1e12 (the step is the same;
+    lambda scales with them)."""
     H, g = _random_problem(seed)
+    H, g = scale * H, scale * g
     gn = -np.linalg.solve(H, g)
     for radius in (2.0 * np.linalg.norm(gn), 0.3 * np.linalg.norm(gn), 1e-3 * np.linalg.norm(gn)):
         d, inside = map(np.asarray, _step(jnp.asarray(H), jnp.asarray(g), radius))
+        d_host, _ = _tr.trust_region_step(H, g, np.asarray(radius), xp=np)  # the host loop's
+        np.testing.assert_allclose(d_host, d, rtol=1e-9, atol=1e-12 * radius)
         if radius > np.linalg.norm(gn):
             assert inside and np.allclose(d, gn, rtol=1e-10)
             continue

@@ -123,7 +123,11 @@ def trust_region_step(H, g, radius, decomposition=None, xp=jnp):
         for i in range(NEWTON_ITERATIONS):
             lam = newton(i, lam)
     constrained = -c / (lam_H + lam[..., None])
-    shrink = xp.minimum(1.0, radius / xp.maximum(xp.linalg.norm(constrained, axis=-1), floor))
+    # Newton stops a little below the root, where |d| is a little above the radius: scale it back
+    # (floor is an eigenvalue, not a length: a norm of d never meets it)
+    norm = xp.linalg.norm(constrained, axis=-1)
+    tiny = xp.finfo(H.dtype).tiny
+    shrink = xp.minimum(1.0, radius / xp.maximum(norm, tiny))
     inside = gn_norm <= radius
     step = xp.einsum(
         "...ij,...j->...i", V, xp.where(inside[..., None], gn, constrained * shrink[..., None])
