@@ -518,6 +518,37 @@ def test_optimistix_reaches_the_scipy_optimum():
     )
 
 
+def test_levenberg_marquardt_over_row_chunks_reaches_the_scipy_optimum(monkeypatch):
+    """Large data are evaluated in chunks of rows (``fitting._compile.chunks``), their
+    J^T J and J^T r summed, from the optimum of one chunk: cut into chunks of 7 rows (30 rows: the
+    last chunk padded), the fit reaches scipy's optimum on the independent numpy model, a prior
+    counted once."""
+    from fitting._compile import chunks
+
+    monkeypatch.setattr(chunks, "CHUNK_ROWS", 7)
+    from fitting._fit import run
+
+    calls, first = [], []
+    monkeypatch.setattr(chunks, "in_row_order", _counting(chunks.in_row_order, calls))
+    monkeypatch.setattr(run, "solve_starts", _counting(run.solve_starts, first))
+    _assert_at_the_scipy_optimum(
+        fitting.LevenbergMarquardt(),
+        *truth_observations(),
+        globalize=False,
+        priors={"k_p": fitting.Prior(1.1, 0.2)},
+    )
+    assert calls, "the fit's evaluations were not chunked"
+    assert first, "the fit did not start from one chunk's optimum"
+
+
+def _counting(fun, calls):
+    def counted(*a, **k):
+        calls.append(1)
+        return fun(*a, **k)
+
+    return counted
+
+
 def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     import sys
     from pathlib import Path
@@ -533,10 +564,15 @@ def _assert_at_the_scipy_optimum(optimizer, sc, obs, **fit_kw):
     )
     assert res.converged, res.status
 
+    priors = fit_kw.get("priors", {})
+    slot = {"E_storage": 0, "G_storage": 2, "k_p": 4}  # the log slots of the numpy model
+
     def resid(z):
-        return numpy_model.weighted_residuals(
+        r = numpy_model.weighted_residuals(
             np.exp(z[0]), z[1], np.exp(z[2]), z[3], np.exp(z[4]), sc, noisy, sig
         )
+        prior = [(z[slot[k]] - math.log(p.value)) / p.log_sigma for k, p in priors.items()]
+        return np.concatenate([r, prior])
 
     p = res.parameters
     z = np.array(

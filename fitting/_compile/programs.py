@@ -14,6 +14,7 @@ import numpy as np
 
 from .._solver.solvers import RESULTS, LevenbergMarquardt, Objective, Solution
 from .._solver.trust_region import evaluate
+from . import chunks
 from .objective import _loss_fn, _loss_jit, _residuals_at
 from .optimum import _at_optimum, _report_arrays, _report_zeros, _residuals_and_report
 from .quick import quick_compile_jit
@@ -104,6 +105,19 @@ def evaluate_starts(Z, base, data, *, observables, method, param):
     )
 
 
+def chunked_evaluation(base, data, *, observables, method, param, size=None):
+    """``evaluate_starts`` as a function of Z alone, over the rows of ``data`` in chunks
+    (``fitting._compile.chunks``; data of at most ``size`` rows, CHUNK_ROWS by default, in one
+    piece)."""
+    static = dict(observables=observables, method=method, param=param)
+    bases, pieces, n = chunks.row_chunks(base, data, chunks.CHUNK_ROWS if size is None else size)
+    if len(pieces) == 1:
+        return lambda Z: evaluate_starts(Z, base, data, **static)
+    return chunks.summed(
+        lambda Z, b, d: _evaluate_starts_program(Z, b, d, **static), bases, pieces, n
+    )
+
+
 def evaluate_each(Z, base, data, *, observables, method, param):
     """``evaluate_starts`` at each row of Z (S, k) in a call of its own: the shape of the fit's
     local solve, one start, whose program is then compiled already. The calls are dispatched
@@ -164,10 +178,10 @@ def solve_starts(
         return (solution, None) if with_evaluation else solution
     pending = [first_evaluation] if first_evaluation is not None else []
 
+    evaluate = chunked_evaluation(base, data, observables=observables, method=method, param=param)
+
     def evaluate_at(Z):
-        if pending:
-            return pending.pop()
-        return evaluate_starts(Z, base, data, observables=observables, method=method, param=param)
+        return pending.pop() if pending else evaluate(Z)
 
     return solve_on_host(
         evaluate_at,

@@ -11,12 +11,14 @@ import numpy as np
 
 from viscoimpact_jax import _distributed
 
+from .._compile import chunks
 from .._compile.optimum import _parameters_jit
-from .._compile.programs import _local_fit, evaluate_starts
+from .._compile.programs import _local_fit, evaluate_starts, ran_off, solve_starts
 from .._problem import hold as _hold
 from .._problem.loss import pack_data
 from .._problem.priors import prior_arrays
 from .._problem.transforms import PARAMETERS
+from .._solver.base import RESULTS
 from .globalization import candidates, rank_candidates
 from .problem import _every_slot_moves
 from .report import _cell_weights, _optimum
@@ -186,8 +188,12 @@ def _run(
         progress=progress,
     )
     n_s = cands.shape[0]
+    first_chunk = functools.partial(
+        _on_a_chunk_first, pr, method=method, optimizer=optimizer, tol=tol_arr, seed=seed
+    )
+    first_chunk = functools.partial(first_chunk, max_steps=max_steps, runaway=g.runaway)
     if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
-        out = _starts_over_devices(local, cands[:, 0], np.zeros(n_s, dtype=bool))
+        out = _starts_over_devices(local, first_chunk(cands[:, 0]), np.zeros(n_s, dtype=bool))
         implausible = None
     else:  # rank each start's candidates on the exploration rows, then refine its pick on all rows
         ranker = optimizer.ranking_solver()
@@ -213,10 +219,35 @@ def _run(
         if data_x is pr.data and ranker == optimizer:
             pad_to = cands.shape[0] * cands.shape[1]
             local = functools.partial(local, pad_to=pad_to, first_evaluation=last)
-        out = _starts_over_devices(local, np.asarray(z[sel, pick]), np.asarray(runaway[sel, pick]))
+        picks = first_chunk(np.asarray(z[sel, pick])) if pad_to is None else z[sel, pick]
+        out = _starts_over_devices(local, np.asarray(picks), np.asarray(runaway[sel, pick]))
         out["pad_to"] = pad_to
     out.update(implausible=implausible, first_candidates=cands[:, 0])
     return out
+
+
+def _on_a_chunk_first(pr, Z, *, method, optimizer, tol, seed, max_steps, runaway):
+    """The starts Z (S, k) moved to their optimum on one chunk of rows drawn at random
+    (``fitting._compile.chunks``: the same compiled evaluation as the whole data's chunks), where
+    the data hold at least two chunks and the host runs the Levenberg-Marquardt loop: the fit on all
+    rows then starts within the chunk's noise of its optimum, and takes fewer of its steps, each of
+    which evaluates every row. A start that does not converge there, or runs off, stays where it
+    was."""
+    n = pr.impacts.n_rows
+    size = chunks.chunk_size(n)
+    if not (optimizer.host_loop and isinstance(Z, np.ndarray)) or n < 2 * size:
+        return Z
+    rows = np.sort(np.random.default_rng(seed).choice(n, size, replace=False))
+    data = pack_data(pr.impacts.subset(rows), pr.observables)
+    static = dict(observables=pr.observables, method=method, param=pr.param)
+    sol = solve_starts(
+        Z, pr.base, data, tol, np.asarray(max_steps, np.int32), optimizer=optimizer,
+        max_steps=max_steps, progress=None, **static,
+    )  # fmt: skip
+    z = np.asarray(sol.z)
+    ok = np.isfinite(sol.loss) & RESULTS.converged(np.asarray(sol.result))
+    ok &= ~ran_off(z, Z, pr.param, runaway)
+    return np.where(ok[:, None], z, Z).astype(Z.dtype)
 
 
 def _starts_over_devices(local, Z0, flagged) -> dict:
