@@ -2,6 +2,7 @@
 
     python benchmarks/bench_fit_scale.py [--rows 1e3,1e4,1e5] [--folder /tmp/vi-scale]
     python benchmarks/bench_fit_scale.py --profile 1e4   (the fit's time by stage, in-process)
+    python benchmarks/bench_fit_scale.py --rows 1e4 --also bootstrap,rate   (and those fits' times)
 
 Rows: random impacts (radius 2-10 mm, steel density, 0.3-2.5 m/s at 15-75 degrees, spin +-50 rad/s)
 whose restitution, contact time and tangential exit velocity come from ``Similarity`` at a known
@@ -81,6 +82,19 @@ def impacts_file(folder: Path, rows: int) -> Path:
     return csv
 
 
+# --also: further fits of the same rows, each its own process (its LM steps not counted)
+ALSO = {"bootstrap": ["--bootstrap", "100"], "rate": ["--material-model", "kelvin-voigt"]}
+
+
+def also_fits(folder: Path, rows: int, names) -> dict:
+    """Whole-process fits of the rows with the options of each name in ALSO: (wall s, peak MiB,
+    exit code)."""
+    csv = impacts_file(folder, rows)
+    cli = [sys.executable, "-m", "fitting.cli", "fit", csv, "--quiet"]
+    fix = ["--fix", f"k_p={TRUTH['k_p']!r}"]
+    return {name: measured(cli + fix + ALSO[name]) for name in names}
+
+
 def whole_process(folder: Path, rows: int) -> dict:
     """simulate and fit of ``rows`` impacts, each a fresh process with an empty cache."""
     csv = impacts_file(folder, rows)
@@ -138,6 +152,7 @@ def profile(rows: int, folder: Path) -> None:
     stages = [
         (run_module, "candidates", "globalization: grid and presolve"),
         (run_module, "rank_candidates", "ranking of the candidates"),
+        (run_module, "_on_a_chunk_first", "local solve on one chunk of rows"),
         (run_module, "_local_fit", "local solve (LM) and its report arrays"),
         (report_module, "_optimum", "optimum: report arrays"),
         (report_module, "determined", "covariance and identifiability"),
@@ -171,6 +186,7 @@ def main() -> None:
     ap.add_argument("--rows", default="1e3,1e4,1e5")
     ap.add_argument("--folder", default=os.path.join(tempfile.gettempdir(), "vi-scale"))
     ap.add_argument("--profile", default=None, help="rows of an in-process profile by stage")
+    ap.add_argument("--also", default="", help="further fits to time: " + ",".join(ALSO))
     args = ap.parse_args()
     folder = Path(args.folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -182,6 +198,8 @@ def main() -> None:
         "peak RSS simulate [MiB] | fit exit |"
     )
     print("|---|---|---|---|---|---|---|---|")
+    also = [a for a in args.also.split(",") if a]
+    extra = {}
     for r in (int(float(v)) for v in args.rows.split(",")):
         row = whole_process(folder, r)
         (ts, ms, _), (tf, mf, rc) = row["simulate"], row["fit"]
@@ -189,6 +207,14 @@ def main() -> None:
             f"| {r:,} | {ts:.1f} | {tf:.1f} | {tf / ts:.1f}x | {row['steps']} | {mf:.0f} | "
             f"{ms:.0f} | {rc} |"
         )
+        extra[r] = (ts, also_fits(folder, r, also))
+    if also:
+        print("\n| rows | fit with | wall [s] | / simulate | peak RSS [MiB] | exit |")
+        print("|---|---|---|---|---|---|")
+        for r, (ts, fits) in extra.items():
+            for name, (t, m, rc) in fits.items():
+                opts = " ".join(ALSO[name])
+                print(f"| {r:,} | `{opts}` | {t:.1f} | {t / ts:.1f}x | {m:.0f} | {rc} |")
     print(f"({time.strftime('%Y-%m-%d')}; {os.cpu_count()} cores; cold: an empty cache per run)")
 
 

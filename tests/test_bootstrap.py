@@ -316,6 +316,7 @@ def test_posterior_sizes_are_checked_before_anything_runs(normal_only, bad):
         fitting.sample_posterior(imp, result=res, fix={"k_p": 1.2}, **bad)
 
 
+@pytest.mark.slow
 def test_short_chains_warn_that_the_posterior_is_not_sampled(normal_only):
     """2 chains of 30 samples after 10 warm-up cannot give 100 effective samples: the result says
     so, in its diagnostics and as a PosteriorWarning."""

@@ -495,6 +495,7 @@ def test_fit_at_the_edges(edge):
         assert "not converged" in res.status or "ran off" in res.status
 
 
+@pytest.mark.slow
 def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
     """The LM option recovers the truth noise-free, and with 2 % noise reaches the optimum that
     scipy's least_squares finds on the independent numpy model (benchmarks/numpy_model.py), same
@@ -508,6 +509,7 @@ def test_levenberg_marquardt_noise_free_and_against_scipy_least_squares():
     _assert_at_the_scipy_optimum(lm, sc, obs)
 
 
+@pytest.mark.slow
 def test_optimistix_reaches_the_scipy_optimum():
     """fitting.Optimistix (optimistix's LM behind the same interface) reaches the optimum that
     scipy's least_squares finds on the independent numpy model, with 2 % noise: a local fit (not

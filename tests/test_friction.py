@@ -66,6 +66,7 @@ def test_zero_friction_keeps_tangential_velocity_and_spin():
     np.testing.assert_allclose(_float(r, "spin_exit"), 40.0, rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_gross_sliding_follows_the_impulse_laws():
     """Sliding from the first instant to the end: Delta v_t = -mu J_n / m, Delta omega = (5/2) mu
     J_n / (m R) with J_n = m (1 + e) V0x. At x -> 0 the slip test compares the viscous parts of both

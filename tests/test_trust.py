@@ -231,6 +231,7 @@ def test_a_rate_fit_with_k_p_fixed_never_asks_to_fix_k_p(drops):
     assert not any("contact_time_s fixes" in n for n in timed.notes), timed.notes
 
 
+@pytest.mark.slow
 def test_rate_fits_plot_and_bootstrap(tmp_path, monkeypatch, capsys, drops):
     """--plot and --bootstrap work with a rate model (main refused the one and ignored the
     other)."""
