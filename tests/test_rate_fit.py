@@ -91,6 +91,26 @@ def test_each_model_recovered_within_three_sigma(rebounds, name):
 
 
 @pytest.mark.slow
+def test_a_rate_fit_over_row_chunks_recovers_the_model(rebounds, monkeypatch):
+    """The rate fit's evaluation in chunks of rows (``fitting._compile.chunks``), here of 7 rows,
+    the last padded: the Kelvin-Voigt truth within 3 sigma, as in one piece."""
+    from fitting._compile import chunks
+
+    monkeypatch.setattr(chunks, "CHUNK_ROWS", 7)
+    joined = []
+    real = chunks.in_row_order
+    monkeypatch.setattr(chunks, "in_row_order", lambda *a: joined.append(1) or real(*a))
+    truth = TRUTHS["kelvin-voigt"]
+    res = fitting.fit_rate_model(
+        impacts(rebounds, "kelvin-voigt", seed=1), type(truth), fix={"k_p": 1.2},
+        tie_poisson=0.5, **WIDE,
+    )  # fmt: skip
+    assert res.converged and res.adequate and joined
+    for n, v in res.parameters.items():
+        assert abs(v - _truth_value(truth, n)) <= 3 * res.std_errors[n], n
+
+
+@pytest.mark.slow
 def test_compare_picks_the_true_model(rebounds):
     """Zener data: compare recommends zener in at least 9 of 10 seeds; Kelvin-Voigt data
     likewise."""

@@ -26,16 +26,16 @@ def chunk_size(n: int, size: int | None = None) -> int:
     return -(-n // m // CHUNK_GRAIN) * CHUNK_GRAIN if size >= CHUNK_GRAIN else size
 
 
-def row_chunks(base, data, size):
-    """(bases, chunks, rows): ``data`` (the packed rows: every leaf's last axis) cut into chunks of
-    ``chunk_size(rows, size)`` rows on the device, the last padded with copies of its last row,
-    unobserved (they add nothing to a residual or its derivative); the priors (``base["prior"]``)
-    weigh only in the first chunk's base, so that each counts once in the sum."""
-    host = jax.device_get(data)
+def row_chunks(data, size, shared=()):
+    """(chunks, rows): ``data`` (the packed rows: every leaf's last axis, but the entries named in
+    ``shared``, which every chunk holds whole) cut into chunks of ``chunk_size(rows, size)`` rows on
+    the device, the last padded with copies of its last row, unobserved (they add nothing to a
+    residual or its derivative)."""
+    host = jax.device_get({k: v for k, v in data.items() if k not in shared})
     n = host["mask"].shape[-1]
     size = chunk_size(n, size)
     if size == n:
-        return [base], [data], n
+        return [data], n
     m = -(-n // size)
 
     def padded(a):
@@ -44,26 +44,37 @@ def row_chunks(base, data, size):
 
     full = jax.tree_util.tree_map(padded, host)
     full["mask"][..., n:] = False
+    whole = {k: data[k] for k in shared}
     pieces = [
-        jax.device_put(
-            jax.tree_util.tree_map(lambda a, i=i: a[..., i * size : (i + 1) * size], full)
-        )
+        {
+            **jax.device_put(
+                jax.tree_util.tree_map(lambda a, i=i: a[..., i * size : (i + 1) * size], full)
+            ),
+            **whole,
+        }
         for i in range(m)
     ]
+    return pieces, n
+
+
+def priors_once(base, m):
+    """The fit's base for each of m chunks: the priors (``base["prior"]``) weigh only in the first,
+    so that each counts once in the sum."""
     prior = base["prior"]
     quiet = {**base, "prior": {**prior, "weight": jnp.zeros_like(prior["weight"])}}
-    return [base] + [quiet] * (m - 1), pieces, n
+    return [base] + [quiet] * (m - 1)
 
 
-def summed(evaluate_chunk, bases, pieces, n):
+def summed(evaluate_chunk, bases, pieces, n, priors=True):
     """Z -> ((H, g, cost), (r, J^T, aux)) over all rows, from ``evaluate_chunk(Z, base, chunk)``
     (one compiled evaluation, ``fitting._compile.programs._evaluate_starts``) at every chunk of
-    ``row_chunks``; the chunks are dispatched together and fetched at the end."""
+    ``row_chunks`` with its base; the chunks are dispatched together and fetched at the end.
+    priors: whether the residuals and J^T end with the priors' leaf."""
 
     def evaluate_at(Z):
         outs = jax.device_get([evaluate_chunk(Z, b, d) for b, d in zip(bases, pieces)])
         H, g, cost = (sum(o[0][i] for o in outs) for i in range(3))
-        r, T, aux = (in_row_order([o[1][i] for o in outs], n, i < 2) for i in range(3))
+        r, T, aux = (in_row_order([o[1][i] for o in outs], n, priors and i < 2) for i in range(3))
         return (H, g, cost), (r, T, aux)
 
     return evaluate_at

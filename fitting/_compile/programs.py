@@ -110,9 +110,10 @@ def chunked_evaluation(base, data, *, observables, method, param, size=None):
     (``fitting._compile.chunks``; data of at most ``size`` rows, CHUNK_ROWS by default, in one
     piece)."""
     static = dict(observables=observables, method=method, param=param)
-    bases, pieces, n = chunks.row_chunks(base, data, chunks.CHUNK_ROWS if size is None else size)
+    pieces, n = chunks.row_chunks(data, chunks.CHUNK_ROWS if size is None else size)
     if len(pieces) == 1:
         return lambda Z: evaluate_starts(Z, base, data, **static)
+    bases = chunks.priors_once(base, len(pieces))
     return chunks.summed(
         lambda Z, b, d: _evaluate_starts_program(Z, b, d, **static), bases, pieces, n
     )

@@ -19,10 +19,9 @@ from .._problem.errors import FitInputError
 from .._sampling.intervals import Intervals, summarize
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from .._solver.trust_region import evaluate
-from .fit import _residuals_and_report
+from .fit import SHARED, _residuals_and_report
 
 CHUNK = 50
-SHARED = ("fixed", "max_deformation")  # data that every resample shares
 
 
 @functools.partial(jax.jit, static_argnames=("param", "method", "observables"))

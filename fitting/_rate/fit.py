@@ -20,6 +20,7 @@ import numpy as np
 
 import viscoimpact_jax as vi
 
+from .._compile import chunks
 from .._compile.programs import solve_on_host
 from .._compile.stored import serialized
 from .._problem.loss import (
@@ -59,6 +60,9 @@ def _rate_residuals(z, data, *, param, method, observables):
     return weighted(pred, status == 0, data), pred, status, r.omega_eval
 
 
+SHARED = ("fixed", "max_deformation")  # data that every chunk of rows and every resample shares
+
+
 def _residuals_and_report(z, data, *, param, method, observables):
     """The weighted residuals at z and, as aux, what the report needs besides them: predictions,
     statuses (as floats) and omega* per row."""
@@ -83,13 +87,13 @@ def _evaluate_starts(Z, data, *, param, method, observables):
 def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     """The LM fit from every row of Z0 (S, k), its iterations on the host around one compiled
     evaluation of the model at every start (``LevenbergMarquardt.minimize_starts_on_host``, as the
-    constant-moduli fit). The Solution's at_end holds each start's last evaluation, which the report
-    reads (``_at_optimum``)."""
-
-    def evaluate_at(Z):
-        return jax.device_get(
-            _evaluate_starts(Z, data, param=param, method=method, observables=observables)
-        )
+    constant-moduli fit), over the rows in chunks (``fitting._compile.chunks``). The Solution's
+    at_end holds each start's last evaluation, which the report reads (``_at_optimum``)."""
+    static = dict(param=param, method=method, observables=observables)
+    pieces, n = chunks.row_chunks(data, chunks.CHUNK_ROWS, SHARED)
+    evaluate_at = chunks.summed(
+        lambda Z, _, d: _evaluate_starts(Z, d, **static), [None] * len(pieces), pieces, n, False
+    )
 
     return solve_on_host(
         evaluate_at,

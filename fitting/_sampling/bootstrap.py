@@ -53,8 +53,19 @@ from .resample import (
 )
 
 # resamples per device call, rounded up to a multiple of the devices of all processes: one compiled
-# program for every chunk (a chunk runs until its slowest refit ends)
+# program for every chunk (a chunk runs until its slowest refit ends); fewer where the rows are
+# many, so that a chunk holds at most CHUNK_CELLS resampled rows (its memory is bounded by them)
 CHUNK = 100
+CHUNK_CELLS = 100 * 2000
+
+
+def refits_per_chunk(n_rows: int, devices: int = 1) -> int:
+    """The resamples of one device call for data of n_rows rows: CHUNK, or as many as CHUNK_CELLS
+    rows allow (at least one per device), a multiple of ``devices``."""
+    size = max(1, min(CHUNK, CHUNK_CELLS // max(n_rows, 1)))
+    return -(-size // devices) * devices
+
+
 # the longest Gauss-Newton step a refit starts from: the first trust radius of its
 # LevenbergMarquardt
 START_RADIUS = LevenbergMarquardt().initial_radius
@@ -161,7 +172,7 @@ class _Calls:
 
     def __init__(self, problem, static, dtype, tol, max_steps, xtol):
         mesh = _distributed.global_mesh()
-        self.size = -(-CHUNK // mesh.devices.size) * mesh.devices.size
+        self.size = refits_per_chunk(problem.data["mask"].shape[1], mesh.devices.size)
         self.rows, whole = _distributed.sharded(mesh), _distributed.replicated(mesh)
         self.base, self.data, self.tol = _distributed.put_full_tree(
             (problem.base, problem.data, np.asarray(tol, dtype)), whole
@@ -311,9 +322,9 @@ def bootstrap(
     xtol: float = 1e-10,
 ) -> Intervals:
     """Bootstrap intervals of the constant-modulus fit: ``n`` refits of resampled impacts in one
-    compiled, vmapped program (chunks of CHUNK), each a Levenberg-Marquardt solve from its Taylor
-    start (module docstring; from the point estimate itself when ``result`` did not fit the same
-    rows and slots).
+    compiled, vmapped program (chunks of ``refits_per_chunk``), each a Levenberg-Marquardt solve
+    from its Taylor start (module docstring; from the point estimate itself when ``result`` did not
+    fit the same rows and slots).
 
     Args:
         impacts: ``fitting.Impacts``. n: resamples. kind: "cases" (rows with replacement) or
