@@ -127,7 +127,8 @@ def whole_process(folder: Path, rows: int) -> dict:
 
 
 def profile(rows: int, folder: Path) -> None:
-    """The fit's wall time by stage, in this process (stages timed by wrapping their functions)."""
+    """The fit's wall time by stage, in this process (stages timed by wrapping their functions):
+    a first fit (cold: it compiles), then a second of the same rows (warm)."""
     import fitting
     from fitting._fit import report as report_module
     from fitting._fit import run as run_module
@@ -160,24 +161,28 @@ def profile(rows: int, folder: Path) -> None:
     ]
     for module, name, label in stages:
         timed(module, name, label)
-    t0 = time.perf_counter()
-    impacts = fitting.load_impacts(str(csv))
-    spent["load the CSV"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    res = fitting.fit(impacts, fix={"k_p": TRUTH["k_p"]})
-    total_fit = time.perf_counter() - t1
-    t2 = time.perf_counter()
-    _ = res.slip_check
-    spent["slip check (first read)"] = time.perf_counter() - t2
-    t3 = time.perf_counter()
-    text.table(res), text.quality(res), text.verdict(res)
-    spent["text report"] = time.perf_counter() - t3
+    passes = []
+    for _ in range(2):  # cold (this process compiles), then warm (nothing left to compile)
+        spent.clear()
+        t0 = time.perf_counter()
+        impacts = fitting.load_impacts(str(csv))
+        spent["load the CSV"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        res = fitting.fit(impacts, fix={"k_p": TRUTH["k_p"]})
+        total_fit = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        _ = res.slip_check
+        spent["slip check (first read)"] = time.perf_counter() - t2
+        t3 = time.perf_counter()
+        text.table(res), text.quality(res), text.verdict(res)
+        spent["text report"] = time.perf_counter() - t3
+        spent["fit() in all"] = total_fit
+        passes.append(dict(spent))
     print(f"profile of a fit of {rows:,} rows ({res.n_steps} LM steps, {res.status})")
-    print("| stage | wall [s] |")
-    print("|---|---|")
-    for label, t in spent.items():
-        print(f"| {label} | {t:.2f} |")
-    print(f"| fit() in all | {total_fit:.2f} |")
+    print("| stage | cold [s] | warm [s] |")
+    print("|---|---|---|")
+    for label in passes[0]:
+        print(f"| {label} | {passes[0][label]:.2f} | {passes[1].get(label, 0.0):.2f} |")
     assert isinstance(res, FitResult)
 
 
