@@ -86,6 +86,40 @@ def test_bootstrap_agrees_with_gauss_newton_in_the_linear_regime(homoscedastic, 
     assert b.std_errors["k_p"] < 1e-12  # fixed: every refit keeps it
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["residuals", "cases"])
+def test_refits_over_row_chunks_agree_with_gauss_newton(homoscedastic, kind, monkeypatch):
+    """Each refit evaluated in chunks of 48 rows (``fitting._sampling.refit``; 200 rows, 126-200
+    slots: the last chunk padded): the standard errors within the same bounds of Gauss-Newton's as
+    in one piece (``test_bootstrap_agrees_with_gauss_newton_in_the_linear_regime``)."""
+    from fitting._compile import chunks
+
+    monkeypatch.setattr(chunks, "CHUNK_ROWS", 48)
+    imp, res = homoscedastic
+    b = fitting.bootstrap(imp, n=1000, kind=kind, result=res, fix={"k_p": 1.2}, seed=0)
+    assert b.converged_fraction > 0.99
+    for k in MODULI:
+        rel = 0.25 if (kind == "cases" and k.startswith("G")) else 0.10
+        assert b.std_errors[k] == pytest.approx(res.std_errors[k], rel=rel), k
+
+
+@pytest.mark.slow
+def test_refits_over_row_chunks_count_a_prior_once(monkeypatch):
+    """With a prior, refits in chunks of 48 rows reach the refits in one piece (same resamples) to
+    1e-6: the prior's residual enters each refit once, not once per chunk."""
+    from fitting._compile import chunks
+
+    imp = with_sigma_noise(150, 3, 4)
+    kw = dict(method=CF, fix={"k_p": 1.2}, priors={"G_loss": (1.2e6, 0.3)}, **WIDE)
+    res = fitting.fit(imp, **kw)
+    whole = fitting.bootstrap(imp, n=40, result=res, fix={"k_p": 1.2}, seed=5)
+    monkeypatch.setattr(chunks, "CHUNK_ROWS", 48)
+    cut = fitting.bootstrap(imp, n=40, result=res, fix={"k_p": 1.2}, seed=5)
+    for k in MODULI:
+        assert cut.std_errors[k] == pytest.approx(whole.std_errors[k], rel=1e-6), k
+        assert cut.intervals[k]["p50"] == pytest.approx(whole.intervals[k]["p50"], rel=1e-9), k
+
+
 def test_seeded_bootstrap_is_reproducible(homoscedastic):
     imp, res = homoscedastic
     a, b, c = (

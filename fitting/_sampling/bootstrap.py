@@ -29,7 +29,7 @@ import threadpoolctl
 
 from viscoimpact_jax import _distributed
 
-from .._compile.objective import _residuals_at
+from .._compile import chunks as _chunks
 from .._compile.optimum import _parameters_jit
 from .._compile.programs import evaluate_each
 from .._compile.variants import for_batched_derivatives, for_derivatives
@@ -37,10 +37,10 @@ from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
 from .._solver import trust_region as _tr
-from .._solver.levenberg_marquardt import levenberg_marquardt, lm_solution
 from .._solver.solvers import RESULTS, LevenbergMarquardt
 from . import taylor_start as _taylor_start
 from .intervals import Intervals, fitted_friction_unsupported, summarize
+from .refit import _lm_refit, resampled_evaluation
 from .resample import (
     _case_batch,
     _case_counts,
@@ -77,61 +77,31 @@ TAYLOR_STARTS = True
 BLAS_THREADS = 1
 
 
-def _resampled_residuals(leaves, base, data, observables, method, param):
-    """The weighted residuals z -> r of one resample (``_refits``' leaves): its rows, their counts
-    (a row drawn c times weighs c: its weighted residuals scale by c^(1/2)), its observations
-    (residuals bootstrap), and their number."""
-    rows, c = leaves["rows"], leaves["counts"]
-    dtype = leaves["state"].dtype
-    root = jnp.sqrt(c.astype(dtype))
-    d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
-    d.update(mask=d["mask"] & (c > 0)[None], scale=d["scale"] / jnp.where(c > 0, root, 1.0)[None])
-    if "obs" in leaves:
-        d["obs"] = leaves["obs"]
-    fn = functools.partial(
-        _residuals_at, base=base, data=d, observables=observables, method=method, param=param
-    )
-    return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(dtype)
-
-
-def _lm_refit(fn, n_res, s0, tol, passes, config, max_steps):
-    """The Levenberg-Marquardt refit (the ``levenberg_marquardt`` transformation) from the state s0
-    (``trust_region.initial_state`` at its start, or where an earlier round left it) with at most
-    ``passes`` more evaluations of the model; from its start it stops after the first where the
-    start passes the xtol test. Returns z, the RESULTS code, whether it has more to do, and its
-    state: a round that goes on from it runs the iterations of one uninterrupted loop."""
-    tx = levenberg_marquardt(config, max_steps, n_res)
-    x = _tr.xtol_of(config, s0.z.dtype)
-
-    def step(s):
-        return tx.update(None, s, s.z, evaluate=lambda z: _tr.evaluate(fn, z, False))[1]
-
-    last = s0.k + passes
-    s = jax.lax.while_loop(
-        lambda s: (s.k < 0) | (_tr.unfinished(s, max_steps, x) & (s.k < last)), step, s0
-    )
-    sol = lm_solution(s, n_res, tol, config)
-    return sol.z, sol.result, _tr.unfinished(s, max_steps, x), s
-
-
-@functools.partial(jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol"))
-def _refits(base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol):
+@functools.partial(
+    jax.jit, static_argnames=("observables", "method", "param", "max_steps", "xtol", "chunk_rows")
+)
+def _refits(
+    base, data, batch, tol, passes, *, observables, method, param, max_steps, xtol, chunk_rows
+):
     """The Levenberg-Marquardt refit (``_lm_refit``) of every resample in ``batch``: "state" (B, W),
     where it starts or stopped (``trust_region.packed``), "rows" (B, m), the rows it uses, "counts"
     (B, m), their weights (0: a padding slot), and for the residuals bootstrap "obs" (B, n_obs, m).
     A cases resample evaluates only the about 63 % of the rows it draws. A refit evaluates the model
     at most ``passes`` more times (traced: one program for every round of ``_refit_all``). Returns
     the RESULTS codes (B,), the five parameters (dict of (B,)), whether each refit has more to do,
-    and the refits' states, packed."""
+    and the refits' states, packed. A resample of more than ``chunk_rows`` slots is evaluated in
+    chunks of them (``refit.resampled_evaluation``)."""
     config = LevenbergMarquardt(xtol=xtol)
 
     def one(leaves):
-        fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
+        evaluate, n_res = resampled_evaluation(
+            leaves, base, data, observables, method, param, chunk_rows
+        )
         like = _tr.initial_state(
             jnp.zeros(len(param.free), leaves["state"].dtype), max_steps, config
         )
         z, code, more, s = _lm_refit(
-            fn, n_res, _tr.unpacked(leaves["state"], like), tol, passes, config, max_steps
+            evaluate, n_res, _tr.unpacked(leaves["state"], like), tol, passes, config, max_steps
         )
         return z, code, more, _tr.packed(s)
 
@@ -177,7 +147,7 @@ class _Calls:
         self.base, self.data, self.tol = _distributed.put_full_tree(
             (problem.base, problem.data, np.asarray(tol, dtype)), whole
         )
-        self.static = dict(static, max_steps=max_steps, xtol=xtol)
+        self.static = dict(static, max_steps=max_steps, xtol=xtol, chunk_rows=_chunks.CHUNK_ROWS)
         self.config = LevenbergMarquardt(xtol=xtol)
 
     def started(self, batch):
