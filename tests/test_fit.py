@@ -526,10 +526,9 @@ def test_levenberg_marquardt_over_row_chunks_reaches_the_scipy_optimum(monkeypat
     last chunk padded), the fit reaches scipy's optimum on the independent numpy model, a prior
     counted once."""
     from fitting._compile import chunks
-
-    monkeypatch.setattr(chunks, "CHUNK_ROWS", 7)
     from fitting._fit import run
 
+    monkeypatch.setattr(chunks, "CHUNK_ROWS", 7)
     calls, first = [], []
     monkeypatch.setattr(chunks, "in_row_order", _counting(chunks.in_row_order, calls))
     monkeypatch.setattr(run, "solve_starts", _counting(run.solve_starts, first))

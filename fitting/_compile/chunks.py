@@ -65,14 +65,21 @@ def priors_once(base, m):
     return [base] + [quiet] * (m - 1)
 
 
-def summed(evaluate_chunk, bases, pieces, n, priors=True):
-    """Z -> ((H, g, cost), (r, J^T, aux)) over all rows, from ``evaluate_chunk(Z, base, chunk)``
-    (one compiled evaluation, ``fitting._compile.programs._evaluate_starts``) at every chunk of
-    ``row_chunks`` with its base; the chunks are dispatched together and fetched at the end.
-    priors: whether the residuals and J^T end with the priors' leaf."""
+def summed(evaluate_chunk, pieces, n, bases=None):
+    """Z -> ((H, g, cost), (r, J^T, aux)) over all rows, from ``evaluate_chunk(Z, chunk)``, or
+    ``evaluate_chunk(Z, base, chunk)`` with each chunk's base from ``priors_once`` (one compiled
+    evaluation, ``fitting._compile.programs._evaluate_starts``), at every chunk of ``row_chunks``;
+    the chunks are dispatched together and fetched at the end. With bases, the residuals and J^T
+    end with the priors' leaf."""
+    priors = bases is not None
+    calls = (
+        (lambda Z: [evaluate_chunk(Z, b, d) for b, d in zip(bases, pieces)])
+        if priors
+        else (lambda Z: [evaluate_chunk(Z, d) for d in pieces])
+    )
 
     def evaluate_at(Z):
-        outs = jax.device_get([evaluate_chunk(Z, b, d) for b, d in zip(bases, pieces)])
+        outs = jax.device_get(calls(Z))
         H, g, cost = (sum(o[0][i] for o in outs) for i in range(3))
         r, T, aux = (in_row_order([o[1][i] for o in outs], n, priors and i < 2) for i in range(3))
         return (H, g, cost), (r, T, aux)

@@ -115,7 +115,7 @@ def chunked_evaluation(base, data, *, observables, method, param, size=None):
         return lambda Z: evaluate_starts(Z, base, data, **static)
     bases = chunks.priors_once(base, len(pieces))
     return chunks.summed(
-        lambda Z, b, d: _evaluate_starts_program(Z, b, d, **static), bases, pieces, n
+        lambda Z, b, d: _evaluate_starts_program(Z, b, d, **static), pieces, n, bases
     )
 
 

@@ -189,9 +189,9 @@ def _run(
     )
     n_s = cands.shape[0]
     first_chunk = functools.partial(
-        _on_a_chunk_first, pr, method=method, optimizer=optimizer, tol=tol_arr, seed=seed
-    )
-    first_chunk = functools.partial(first_chunk, max_steps=max_steps, runaway=g.runaway)
+        _on_a_chunk_first, pr, method=method, optimizer=optimizer, tol=tol_arr, seed=seed,
+        max_steps=max_steps, runaway=g.runaway,
+    )  # fmt: skip
     if cands.shape[1] == 1:  # one candidate per start: one device call fits, polishes and reports
         out = _starts_over_devices(local, first_chunk(cands[:, 0]), np.zeros(n_s, dtype=bool))
         implausible = None

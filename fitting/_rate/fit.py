@@ -91,9 +91,7 @@ def _solve(Z0, data, tol, *, param, method, observables, optimizer, max_steps):
     at_end holds each start's last evaluation, which the report reads (``_at_optimum``)."""
     static = dict(param=param, method=method, observables=observables)
     pieces, n = chunks.row_chunks(data, chunks.CHUNK_ROWS, SHARED)
-    evaluate_at = chunks.summed(
-        lambda Z, _, d: _evaluate_starts(Z, d, **static), [None] * len(pieces), pieces, n, False
-    )
+    evaluate_at = chunks.summed(lambda Z, d: _evaluate_starts(Z, d, **static), pieces, n)
 
     return solve_on_host(
         evaluate_at,

@@ -30,25 +30,26 @@ def _resampled_data(rows, counts, obs, data, dtype):
     return d
 
 
-def _resampled_residuals(leaves, base, data, observables, method, param):
-    """The weighted residuals z -> r of one resample (``_refits``' leaves: its rows, their counts,
-    for the residuals bootstrap its observations) and their number."""
-    dtype = leaves["state"].dtype
-    d = _resampled_data(leaves["rows"], leaves["counts"], leaves.get("obs"), data, dtype)
-    fn = functools.partial(
+def _resampled_residuals(piece, base, data, observables, method, param, dtype):
+    """The weighted residuals z -> r of a resample's slots ``piece`` (its rows, their counts, for
+    the residuals bootstrap its observations)."""
+    d = _resampled_data(piece["rows"], piece["counts"], piece.get("obs"), data, dtype)
+    return functools.partial(
         _residuals_at, base=base, data=d, observables=observables, method=method, param=param
     )
-    return fn, jnp.maximum(jnp.sum(d["mask"]), 1).astype(dtype)
 
 
 def resampled_evaluation(leaves, base, data, observables, method, param, size):
-    """z -> ((H, g, cost), ()) of one resample (``trust_region.evaluate``), and its number of
-    residuals. A resample of more than ``size`` slots is evaluated chunk by chunk in a
-    ``lax.scan`` (``fitting._compile.chunks``: its slots padded with slots of count 0 to whole
+    """z -> ((H, g, cost), ()) of one resample (``_refits``' leaves; ``trust_region.evaluate``),
+    and its number of residuals. A resample of more than ``size`` slots is evaluated chunk by chunk
+    in a ``lax.scan`` (``fitting._compile.chunks``: its slots padded with slots of count 0 to whole
     chunks, the priors' part added once), so that a refit's memory is bounded by the chunk."""
-    fn, n_res = _resampled_residuals(leaves, base, data, observables, method, param)
+    dtype = leaves["state"].dtype
+    observed = data["mask"][..., leaves["rows"]] & (leaves["counts"] > 0)[None]
+    n_res = jnp.maximum(jnp.sum(observed), 1).astype(dtype)
     m = leaves["rows"].shape[-1]
     if m <= size:
+        fn = _resampled_residuals(leaves, base, data, observables, method, param, dtype)
         return (lambda z: _tr.evaluate(fn, z, False)), n_res
     q = -(-m // size)
 
@@ -58,19 +59,14 @@ def resampled_evaluation(leaves, base, data, observables, method, param, size):
 
     pieces = {k: cut(v) for k, v in leaves.items() if k in ("rows", "counts", "obs")}
     quiet = chunks.priors_once(base, 2)[1]
-    dtype = leaves["state"].dtype
 
     def priors(z):
         return (prior_residuals(_log_params(z, base, param), base),)
 
     def evaluate(z):
         def add(total, piece):
-            d = _resampled_data(piece["rows"], piece["counts"], piece.get("obs"), data, dtype)
-            r = functools.partial(
-                _residuals_at, base=quiet, data=d, observables=observables, method=method,
-                param=param,
-            )  # fmt: skip
-            part, _ = _tr.evaluate(r, z, False)
+            fn = _resampled_residuals(piece, quiet, data, observables, method, param, dtype)
+            part, _ = _tr.evaluate(fn, z, False)
             return jax.tree_util.tree_map(jnp.add, total, part), None
 
         k = z.shape[0]
