@@ -5,6 +5,7 @@ fit.json reproduces the predictions). Fits start from a constant-modulus fit, aw
 truth."""
 
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -308,3 +309,19 @@ def test_another_fixed_value_runs_the_rate_programs_already_compiled(rebounds):
     np.testing.assert_allclose(
         res.predictions["contact_time"], np.asarray(r.contact_time), rtol=1e-10
     )
+
+
+@pytest.mark.slow
+def test_one_row_without_sigmas_gives_no_error_bars_and_says_why(rebounds):
+    """A Kelvin-Voigt fit of E and eta_E (k_p fixed, G tied) to one row's restitution and contact
+    time: two values for two parameters leave no degree of freedom, and without sigma columns no
+    noise, so no std error, can be estimated. The notes say so, not "undetermined"."""
+    e, t = rebounds["kelvin-voigt"]
+    imp = fitting.Impacts.from_arrays(
+        np.full(1, R), np.full(1, MASS), V[:1], restitution=e[:1], contact_time=t[:1]
+    )
+    res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
+    assert set(res.parameters) >= {"E", "eta_E"} and res.n_params == 2, res.parameters
+    assert all(math.isnan(s) for s in res.std_errors.values()), res.std_errors
+    assert any(n.startswith("std errors: not estimated") for n in res.notes), res.notes
+    assert not any("is not determined" in n for n in res.notes), res.notes

@@ -527,3 +527,58 @@ def test_at_the_noise_floor_converged_and_the_verdict_agree():
         clean.goodness.problems
     )
     assert abs(clean.parameters["friction"] - 0.25) < 3 * clean.std_errors["friction"]
+
+
+def _one_closed_form_row(sigma):
+    R = np.array([0.004])
+    m, V = 4 / 3 * np.pi * R**3 * 7800, np.array([0.8])
+    r = vi.simulate(
+        vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2),
+        vi.Scene(R, m, V),
+        method=vi.ClosedForm(),
+        tangential=False,
+    )
+    obs = {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}
+    sig = {k: sigma * v for k, v in obs.items()} if sigma else None
+    return fitting.Impacts.from_arrays(R, m, V, sigma=sig, **obs), (R, m, V)
+
+
+def _log_observables(E, tan_E, k_p, scene):
+    r = vi.simulate(
+        vi.Material(E, tan_E * E, 12e6, 1.2e6, k_p),
+        vi.Scene(*scene),
+        method=vi.ClosedForm(),
+        tangential=False,
+    )
+    return np.log([float(r.restitution[0]), float(r.contact_time[0])])
+
+
+@pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
+def test_one_row_without_sigmas_has_no_error_bars_and_with_sigmas_has_the_gauss_newton_ones():
+    """Two observations (restitution, contact time) for two fitted parameters (E', tan_E; k_p is
+    held) leave no degree of freedom: without sigma columns no noise, so no std error, can be
+    estimated, and the fit says so. With 1 % sigmas the std error of E' is the Gauss-Newton one,
+    from central finite differences of the simulated observables in (ln E', tan_E)."""
+    imp, _ = _one_closed_form_row(None)
+    res = fitting.fit(imp, method=vi.ClosedForm())
+    assert "k_p" in res.held
+    for name in ("E_storage", "E_loss"):
+        assert math.isnan(res.std_errors[name]), res.std_errors
+        assert np.isfinite(res.parameters[name]) and res.parameters[name] > 0
+    why = [w for w in res.identifiability.warnings if w.startswith("std errors: not estimated")]
+    assert why and "restitution_sigma" in why[0] and "contact_time_s_sigma" in why[0], why
+    assert "E_storage" in res.to_json()["held"]["k_p"]["given"]
+
+    imp, scene = _one_closed_form_row(0.01)
+    res = fitting.fit(imp, method=vi.ClosedForm())
+    p = res.parameters
+    x0, h = np.array([math.log(p["E_storage"]), p["E_loss"] / p["E_storage"]]), 1e-5
+    J = np.empty((2, 2))
+    for j in range(2):
+        dx = np.eye(2)[j] * h
+        up = _log_observables(math.exp((x0 + dx)[0]), (x0 + dx)[1], p["k_p"], scene)
+        down = _log_observables(math.exp((x0 - dx)[0]), (x0 - dx)[1], p["k_p"], scene)
+        J[:, j] = (up - down) / (2 * h) / 0.01
+    sd_log_E = math.sqrt(np.linalg.inv(J.T @ J)[0, 0])
+    assert res.std_errors["E_storage"] / p["E_storage"] == pytest.approx(sd_log_E, rel=1e-4)
+    assert not any(w.startswith("std errors") for w in res.identifiability.warnings)

@@ -193,8 +193,10 @@ def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
         for n in PARAMETERS
         if n in pr.structural_zero or (n not in fixed and n not in held and not ident.determined[n])
     }
+    unknown_noise = _unknown_noise(pr, weights, len(free) - len(left_out), ident.warnings)
+    no_bars = set(PARAMETERS) - set(fixed) if unknown_noise else set()
     std, corr = _covariance.standard_errors(
-        det.log_covariance, values, undetermined | set(held), fixed
+        det.log_covariance, values, undetermined | set(held) | no_bars, fixed
     )
     # the default friction (inf, no slip) is fixed internally, but only a friction the user fixed
     # is listed
@@ -214,6 +216,17 @@ def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
         log_covariance=det.log_covariance,
         sources=det.sources,
     )
+
+
+def _unknown_noise(pr, weights, n_fitted, warnings) -> bool:
+    """Whether no std error can be estimated (``_covariance.unknown_noise``); adds the warning that
+    says why."""
+    sigma_given = [pr.impacts.sigma.get(o) is not None for o in pr.observables]
+    why = _covariance.unknown_noise(
+        pr.observables, sigma_given, int(np.count_nonzero(weights)), n_fitted
+    )
+    warnings.extend([why] if why else [])
+    return why is not None
 
 
 def _context(problem, method, held) -> Context:

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from .._problem.data import OBSERVATIONS, SIGMA_SUFFIX
 from .._problem.transforms import PARAMETERS
 from .identifiability import NULL_RTOL
 
@@ -40,6 +41,26 @@ def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
     # noise-free data: error bars of zero size, not a division by zero
     floor = np.finfo(np.float64).eps ** 2
     return np.where(sigma_given, 1.0, np.maximum(own.sum(axis=1) / dof, floor))
+
+
+def unknown_noise(observables, sigma_given, n_cells, n_fitted) -> str | None:
+    """Why no std error can be estimated, or None where one can: some observable has no sigma
+    column, and the n_cells observed values leave no degree of freedom over the n_fitted parameters
+    (n_cells <= n_fitted), so its noise variance cannot be estimated from the residuals."""
+    if all(sigma_given) or n_cells > n_fitted:
+        return None
+    column = {field: col for col, field in OBSERVATIONS.items()}
+    missing = ", ".join(column[o] + SIGMA_SUFFIX for o, s in zip(observables, sigma_given) if not s)
+    return (
+        f"std errors: not estimated: with {_count(n_cells, 'observed value')} for "
+        f"{_count(n_fitted, 'fitted parameter')}, no degree of freedom is left to estimate the "
+        f"noise, and the data have no sigma column ({missing}). Give the sigma columns, or more "
+        "rows."
+    )
+
+
+def _count(n, noun) -> str:
+    return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
 def slot_parameters(H, free) -> list:
