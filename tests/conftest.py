@@ -47,6 +47,18 @@ SLOW_CASES = {
     "tests/test_edges.py::test_edge_grid_float32[numerical]",
     "tests/test_edges.py::test_trajectory_at_contact_start_and_end[numerical]",
     "tests/test_sensitivity.py::test_matches_central_differences[numerical]",
+    "tests/test_rate_fit.py::test_each_model_recovered_within_three_sigma[zener]",
+    "tests/test_rate_fit.py::test_each_model_recovered_within_three_sigma[fractional-zener]",
+    "tests/test_rate_fit.py::test_each_model_recovered_within_three_sigma[prony]",
+    "tests/test_convention.py::test_angular_momentum_about_the_contact_point_is_conserved[0.8--60.0-method2]",
+    "tests/test_convention.py::test_angular_momentum_about_the_contact_point_is_conserved[0.3-45.0-method2]",
+    "tests/test_convention.py::test_angular_momentum_about_the_contact_point_is_conserved[-0.5-20.0-method2]",
+    "tests/test_convention.py::test_angular_momentum_about_the_contact_point_is_conserved[0.0-80.0-method2]",
+    "tests/test_bootstrap.py::test_taylor_starts_reach_the_same_refits[residuals]",
+    "tests/test_bootstrap.py::test_bootstrap_agrees_with_gauss_newton_in_the_linear_regime[cases-0.25]",
+    "tests/test_rate.py::test_fixed_point_and_its_implicit_derivative[zener]",
+    "tests/test_rate.py::test_fixed_point_and_its_implicit_derivative[fractional-zener]",
+    "tests/test_rate.py::test_fixed_point_and_its_implicit_derivative[prony]",
 }
 
 

@@ -148,6 +148,7 @@ def test_sharded_over_four_host_devices_equals_single_device():
     assert "SHARDED-OK" in p.stdout
 
 
+@pytest.mark.slow
 def test_ten_million_scenes_within_two_gib():
     """benchmarks/bench_batch.py in its own process: 10^7 scenes, peak RSS (getrusage) <= 2 GiB."""
     p = subprocess.run(

@@ -294,6 +294,7 @@ def test_posterior_agrees_with_gauss_newton_and_is_reproducible(normal_only):
     assert fitting.sample_posterior(imp, **kw).intervals == post.intervals
 
 
+@pytest.mark.slow
 def test_corner_plot_is_written(normal_only, tmp_path):
     from fitting._sampling.intervals import summarize
     from fitting._sampling.posterior import corner_plot

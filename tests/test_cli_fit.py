@@ -47,6 +47,7 @@ def test_fit_bundled_data_exit_0_json_plot(tmp_path):
         assert second[key] == data[key], key
 
 
+@pytest.mark.slow
 def test_fit_closed_form_warns_in_one_line(tmp_path):
     """--method closed-form: exit 0, and one warning line naming the bias (--optimizer lbfgs:
     test_fit_not_converged)."""

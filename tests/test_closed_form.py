@@ -137,6 +137,7 @@ def test_jacfwd_matches_central_differences(example, point):
     assert_jacobian_close(J_ad, J_fd, p, _obs_jit(jnp.asarray(p)), rtol=1e-6, msg=str(point))
 
 
+@pytest.mark.slow
 def test_jax_grad_works(example):
     material, scene = example
     g = jax.grad(lambda m: vi.simulate(m, scene).v_tangential_exit)(material)

@@ -123,6 +123,7 @@ def test_export_states_what_the_engine_cannot_carry(exported):
     assert "tan_G" in text and "no sliding" in text and "mismatch" in text
 
 
+@pytest.mark.slow
 def test_a_rate_dependent_model_has_speed_dependent_restitution_reported():
     zener = vi.Zener(
         E_relaxed=2e8, E_unrelaxed=3.2e8, tau_E=1.2e-4, k_p=math.sqrt(2.0), tie_poisson=0.5

@@ -106,6 +106,7 @@ def test_initial_stick_bounds_the_deviation_from_the_impulse_laws():
     assert 0 < deviation <= 2 * mu * j_stick
 
 
+@pytest.mark.slow
 def test_infinite_friction_is_the_no_slip_solution():
     m, s = _case(math.inf, v_tangential=0.7, spin=-30.0)
     r = _force_end(m, s)  # through the stick-slip program, which never slides at mu = inf

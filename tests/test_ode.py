@@ -33,6 +33,7 @@ def random_scenes(n, seed):
     return bench_accuracy.split(p)
 
 
+@pytest.mark.slow
 def test_hertz_limit():
     m = vi.Material(2e6, 0.0, 2e6 / 3, 0.0, math.sqrt(2))
     s = vi.Scene.sphere(0.01, 7800.0, 1.0, 1.0)

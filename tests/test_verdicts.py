@@ -256,6 +256,7 @@ def test_rows_invalid_at_the_optimum_are_listed(tmp_path):
 # ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fix_loss_modulus_zero_is_an_elastic_pair():
     """--fix E_loss=0 used to give E' = 0 / tan_E and a LinAlgError: now tan_E = 0, E' is fitted."""
     R, m, V, Vy, *_ = soft_impacts(10, seed=6)
@@ -407,6 +408,7 @@ def test_covariance_never_raises_on_a_saturated_slot():
     assert np.all(np.isfinite(cov))
 
 
+@pytest.mark.slow
 def test_final_k_p_outside_the_plausible_range_is_warned():
     R, m, V, Vy, *_ = soft_impacts(10, seed=9)
     truth = vi.Material(20e6, 3e6, 6e6, 2e6, 6.0)
@@ -566,6 +568,7 @@ def test_spin_convention_initial_velocity():
 # ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_fit_json_is_complete_and_reproduces_the_predictions(tmp_path, monkeypatch, capsys):
     """k_h fixed at 0.5: the JSON lists it under parameters and fixed, names the method, and
     `simulate` and `sensitivity --material fit.json` (which take the fit's method from it) reproduce
