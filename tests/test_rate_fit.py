@@ -16,6 +16,8 @@ from helpers import LOWERING, cli_in_process, jax_events
 
 import fitting
 import viscoimpact_jax as vi
+from fitting._rate.bootstrap import rate_bootstrap
+from fitting._rate.plot import plot_rate_fit
 
 R, RHO, N = 0.01, 1200.0, 30
 V = np.geomspace(0.1, 10.0, N)
@@ -325,3 +327,21 @@ def test_one_row_without_sigmas_gives_no_error_bars_and_says_why(rebounds):
     assert all(math.isnan(s) for s in res.std_errors.values()), res.std_errors
     assert any(n.startswith("std errors: not estimated") for n in res.notes), res.notes
     assert not any("is not determined" in n for n in res.notes), res.notes
+
+
+def test_rate_fit_bootstrap_and_plot_at_small_size(rebounds, tmp_path):
+    """The rate fit's bootstrap (cases) and plot, at the fast tier's size: 50 refits (one compiled
+    chunk) of the Kelvin-Voigt fit. Each parameter's bootstrap spread (p16-p84, half) agrees with
+    its Gauss-Newton std error within a factor 2 (50 refits estimate a spread to about 10 %), and
+    the plot is a PNG."""
+    imp = impacts(rebounds, "kelvin-voigt", seed=1)
+    res = fitting.fit_rate_model(imp, vi.KelvinVoigt, fix={"k_p": 1.2}, tie_poisson=0.5, **WIDE)
+    iv = rate_bootstrap(res, n=50, seed=3)
+    assert iv.method == "bootstrap-cases" and iv.n == 50 and iv.converged_fraction > 0.9
+    for name, s in res.std_errors.items():
+        q = iv.intervals[name]
+        half = (q["p84"] - q["p16"]) / 2
+        assert 0.5 * s < half < 2.0 * s, (name, half, s)
+    png = tmp_path / "kv.png"
+    plot_rate_fit(res, imp, png)
+    assert png.read_bytes()[:4] == b"\x89PNG"
