@@ -591,3 +591,25 @@ def test_a_constant_float32_sample_has_no_spread():
     assert out.std_errors["E_storage"] == pytest.approx(
         np.std(samples["E_storage"].astype(np.float64), ddof=1)
     )
+
+
+@pytest.mark.slow
+def test_a_posterior_without_degrees_of_freedom_says_its_noise_follows_the_prior():
+    """One closed-form row of restitution and contact time without sigma columns, E' and tan_E
+    sampled (k_p fixed): the likelihood's two values fix the two moduli exactly and leave nothing
+    for the noise scales, which then follow their log-uniform prior, and so do the intervals. The
+    posterior says so; with sigma columns it does not."""
+    R, V = np.array([0.004]), np.array([0.8])
+    m = 4 / 3 * np.pi * R**3 * 7800
+    r = vi.simulate(
+        vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2), vi.Scene(R, m, V), method=CF, tangential=False
+    )
+    obs = {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}
+    kw = dict(num_samples=30, num_warmup=10, chains=1, fix={"k_p": 1.2}, method=CF)
+    for sigma, says in ((None, True), ({k: 0.01 * v for k, v in obs.items()}, False)):
+        imp = fitting.Impacts.from_arrays(R, m, V, sigma=sigma, **obs)
+        with pytest.warns(fitting.PosteriorWarning):
+            post = fitting.sample_posterior(imp, **kw)
+        noted = [w for w in post.diagnostics["warnings"] if "follow their prior" in w]
+        assert bool(noted) is says, post.diagnostics["warnings"]
+        assert not says or "restitution_sigma" in noted[0]

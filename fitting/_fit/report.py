@@ -225,7 +225,7 @@ def _unknown_noise(pr, weights, n_fitted, warnings) -> bool:
     why = _covariance.unknown_noise(
         pr.observables, sigma_given, int(np.count_nonzero(weights)), n_fitted
     )
-    warnings.extend([why] if why else [])
+    warnings.extend([f"std errors: not estimated: {why}."] if why else [])
     return why is not None
 
 

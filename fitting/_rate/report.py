@@ -142,7 +142,7 @@ def _notes(values, std, omega, rank, ctx, at_bound, no_bars=None) -> tuple:
             "to "
             f"determine the rest, {_advice.add_or_fix(ctx, [n for n in values if n != 'k_h'])}"
         )
-    out += [no_bars] if no_bars else []
+    out += [f"std errors: not estimated: {no_bars}"] if no_bars else []
     for n, s in std.items():
         if not s < abs(values[n]) and not no_bars:
             why = (

@@ -33,6 +33,7 @@ from .._compile.variants import for_derivatives
 from .._fit import _Problem, fit
 from .._problem.errors import FitInputError
 from .._problem.transforms import PARAMETERS
+from .._uncertainty import covariance as _covariance
 from .chains import (
     SLOT_PRIOR,
     _ChainSpec,
@@ -196,10 +197,20 @@ def sample_posterior(
     samples = _samples(grouped, pr, res)
     diagnostics = _diagnostics(grouped, diverging, chains, num_warmup, num_samples)
     diagnostics["adapt_mass_matrix"] = adapt_mass_matrix
-    diagnostics["warnings"] = sampler_warnings(diagnostics)
+    diagnostics["warnings"] = sampler_warnings(diagnostics) + _noise_from_prior(
+        pr, sigma_given, n_obs, res
+    )
     for w in diagnostics["warnings"]:
         warnings.warn(w, PosteriorWarning, stacklevel=2)
     return summarize(samples, "posterior-nuts", chains * num_samples, 1.0, diagnostics)
+
+
+def _noise_from_prior(pr, sigma_given, n_obs, res) -> list:
+    """The warning that the noise scales, and so the intervals, follow their prior where the data
+    leave no degree of freedom to estimate them (``_covariance.unknown_noise``)."""
+    n_fitted = len(pr.param.free) - len(res.held)
+    why = _covariance.unknown_noise(pr.observables, sigma_given, int(n_obs.sum()), n_fitted)
+    return [f"the noise scales follow their prior, and so do the intervals: {why}"] if why else []
 
 
 def _prior_bounds(priors, k_p_bounds) -> dict:

@@ -44,7 +44,8 @@ def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
 
 
 def unknown_noise(observables, sigma_given, n_cells, n_fitted) -> str | None:
-    """Why no std error can be estimated, or None where one can: some observable has no sigma
+    """Why no noise variance, and so no std error, can be estimated (a clause), or None where it
+    can: some observable has no sigma
     column, and the n_cells observed values leave no degree of freedom over the n_fitted parameters
     (n_cells <= n_fitted), so its noise variance cannot be estimated from the residuals."""
     if all(sigma_given) or n_cells > n_fitted:
@@ -52,10 +53,9 @@ def unknown_noise(observables, sigma_given, n_cells, n_fitted) -> str | None:
     column = {field: col for col, field in OBSERVATIONS.items()}
     missing = ", ".join(column[o] + SIGMA_SUFFIX for o, s in zip(observables, sigma_given) if not s)
     return (
-        f"std errors: not estimated: with {_count(n_cells, 'observed value')} for "
-        f"{_count(n_fitted, 'fitted parameter')}, no degree of freedom is left to estimate the "
-        f"noise, and the data have no sigma column ({missing}). Give the sigma columns, or more "
-        "rows."
+        f"with {_count(n_cells, 'observed value')} for {_count(n_fitted, 'fitted parameter')}, no "
+        f"degree of freedom is left to estimate the noise, and the data have no sigma column "
+        f"({missing}). Give the sigma columns, or more rows"
     )
 
 
