@@ -153,3 +153,15 @@ def write_fit_json(path, material, data_ranges=None):
     fit = {"parameters": params} | ({} if data_ranges is None else {"data_ranges": data_ranges})
     path.write_text(json.dumps(fit))
     return path
+
+
+def closed_form_normal_observations(R, m, V):
+    """Restitution and contact time of the closed-form material Material(30e6, 1.5e6, 12e6, 1.2e6,
+    k_p = 1.2) for spheres of radius R [m] and mass m [kg] at v_normal V [m/s]."""
+    r = vi.simulate(
+        vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2),
+        vi.Scene(R, m, V),
+        method=vi.ClosedForm(),
+        tangential=False,
+    )
+    return {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}

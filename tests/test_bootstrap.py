@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from helpers import BACKEND_COMPILE, cli_in_process, jax_events
+from helpers import BACKEND_COMPILE, cli_in_process, closed_form_normal_observations, jax_events
 
 import fitting
 import viscoimpact_jax as vi
@@ -601,10 +601,7 @@ def test_a_posterior_without_degrees_of_freedom_says_its_noise_follows_the_prior
     posterior says so; with sigma columns it does not."""
     R, V = np.array([0.004]), np.array([0.8])
     m = 4 / 3 * np.pi * R**3 * 7800
-    r = vi.simulate(
-        vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2), vi.Scene(R, m, V), method=CF, tangential=False
-    )
-    obs = {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}
+    obs = closed_form_normal_observations(R, m, V)
     kw = dict(num_samples=30, num_warmup=10, chains=1, fix={"k_p": 1.2}, method=CF)
     for sigma, says in ((None, True), ({k: 0.01 * v for k, v in obs.items()}, False)):
         imp = fitting.Impacts.from_arrays(R, m, V, sigma=sigma, **obs)

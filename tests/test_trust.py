@@ -13,6 +13,7 @@ import lookalike as L
 import numpy as np
 import pytest
 from helpers import cli_in_process as cli
+from helpers import closed_form_normal_observations
 
 import fitting
 import viscoimpact_jax as vi
@@ -382,24 +383,13 @@ def test_every_option_with_every_mode_applies_or_is_refused(option, mode):
 # ------------------------------------------------------------------------------------------------
 
 
-def _normal_observations(R, m, V):
-    """Restitution and contact time of the closed-form material of ``_normal_only`` (k_p = 1.2)."""
-    r = vi.simulate(
-        vi.Material(30e6, 1.5e6, 12e6, 1.2e6, 1.2),
-        vi.Scene(R, m, V),
-        method=vi.ClosedForm(),
-        tangential=False,
-    )
-    return {k: np.asarray(getattr(r, k)) for k in ("restitution", "contact_time")}
-
-
 def _normal_only(n=30, seed=0):
     """Restitution and contact times (1 % noise, sigma columns) of a closed-form material, k_p =
     1.2: they fix E' k_p and tan_E (Eqs. 31, 39), never E' and k_p apart."""
     rng = np.random.default_rng(seed)
     R = rng.uniform(0.002, 0.006, n)
     m, V = 4 / 3 * np.pi * R**3 * 7800, rng.uniform(0.3, 1.5, n)
-    obs = _normal_observations(R, m, V)
+    obs = closed_form_normal_observations(R, m, V)
     sig = {k: 0.01 * v for k, v in obs.items()}
     return fitting.Impacts.from_arrays(
         R, m, V, sigma=sig, **{k: v * (1 + 0.01 * rng.standard_normal(n)) for k, v in obs.items()}
@@ -537,7 +527,7 @@ def test_at_the_noise_floor_converged_and_the_verdict_agree():
 def _one_closed_form_row(sigma):
     R = np.array([0.004])
     m, V = 4 / 3 * np.pi * R**3 * 7800, np.array([0.8])
-    obs = _normal_observations(R, m, V)
+    obs = closed_form_normal_observations(R, m, V)
     sig = {k: sigma * v for k, v in obs.items()} if sigma else None
     return fitting.Impacts.from_arrays(R, m, V, sigma=sig, **obs), (R, m, V)
 

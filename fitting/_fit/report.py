@@ -34,9 +34,13 @@ def _cell_weights(problem, at) -> np.ndarray:
     state = np.rint(at["status"]).astype(int)
     cells = np.asarray(problem.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, np.asarray(at["r"]).reshape(n_obs, -1), np.nan)
-    sigma_given = np.array([problem.impacts.sigma.get(o) is not None for o in problem.observables])
-    s2 = _covariance.observable_variances(r, cells, sigma_given, len(problem.param.free))
+    s2 = _covariance.observable_variances(r, cells, _sigma_given(problem), len(problem.param.free))
     return np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
+
+
+def _sigma_given(problem) -> np.ndarray:
+    """Per observable of the fit, whether the data give its sigma column (bool, (n_obs,))."""
+    return np.array([problem.impacts.sigma.get(o) is not None for o in problem.observables])
 
 
 def _optimum(problem, run, method):
@@ -96,7 +100,7 @@ def _report(
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
     residuals_ = {o: r[j] for j, o in enumerate(pr.observables)}
-    sigma_given = {o: pr.impacts.sigma.get(o) is not None for o in pr.observables}
+    sigma_given = dict(zip(pr.observables, _sigma_given(pr).tolist()))
     goodness = _goodness.assess(
         residuals_,
         sigma_given,
@@ -221,9 +225,8 @@ def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
 def _unknown_noise(pr, weights, n_fitted, warnings) -> bool:
     """Whether no std error can be estimated (``_covariance.unknown_noise``); adds the warning that
     says why."""
-    sigma_given = [pr.impacts.sigma.get(o) is not None for o in pr.observables]
     why = _covariance.unknown_noise(
-        pr.observables, sigma_given, int(np.count_nonzero(weights)), n_fitted
+        pr.observables, _sigma_given(pr), int(np.count_nonzero(weights)), n_fitted
     )
     warnings.extend([f"std errors: not estimated: {why}."] if why else [])
     return why is not None

@@ -125,7 +125,7 @@ def _report(
     )
 
 
-def _notes(values, std, omega, rank, ctx, at_bound, no_bars=None) -> tuple:
+def _notes(values, std, omega, rank, ctx, at_bound, no_bars) -> tuple:
     """Identifiability in words: how many combinations are determined, what would determine the rest
     (checked against the data and the fixed parameters: ``fitting._report.advice``), a parameter at
     its bound, and each parameter whose error bar is as large as itself (or undefined); or, where

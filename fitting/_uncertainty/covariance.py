@@ -45,9 +45,9 @@ def observable_variances(r, cells, sigma_given, n_params) -> np.ndarray:
 
 def unknown_noise(observables, sigma_given, n_cells, n_fitted) -> str | None:
     """Why no noise variance, and so no std error, can be estimated (a clause), or None where it
-    can: some observable has no sigma
-    column, and the n_cells observed values leave no degree of freedom over the n_fitted parameters
-    (n_cells <= n_fitted), so its noise variance cannot be estimated from the residuals."""
+    can: some observable has no sigma column, and the n_cells observed values leave no degree of
+    freedom over the n_fitted parameters (n_cells <= n_fitted: ``observable_dof`` before its clamp
+    to 1)."""
     if all(sigma_given) or n_cells > n_fitted:
         return None
     column = {field: col for col, field in OBSERVATIONS.items()}
