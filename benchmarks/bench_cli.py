@@ -1,8 +1,9 @@
-"""Whole-process wall time of `viscoimpact fit`, as a CLI user waits for it, against two baselines
+"""Whole-process wall time of `viscoimpact fit`, as a CLI user waits for it, against three baselines
 run in the same session: the bare-JAX floor (`python -c "import jax, jax.numpy as jnp;
-jnp.zeros(1).block_until_ready()"`) and a plain scipy script (the numpy closed form of
-benchmarks/numpy_model.py plus scipy least_squares) fitting the same file. Each CLI row runs cold
-(an empty persistent compilation cache) and then warm (the cache the cold run filled).
+jnp.zeros(1).block_until_ready()"`), the package's import alone (`python -c "import fitting.cli"`:
+the part of every CLI run that no fit setting changes) and a plain scipy script (the numpy closed
+form of benchmarks/numpy_model.py plus scipy least_squares) fitting the same file. Each CLI row runs
+cold (an empty persistent compilation cache) and then warm (the cache the cold run filled).
 
 Run: python benchmarks/bench_cli.py [--csv data/impacts.csv] [--repeat 2] [--methods
 similarity,closed-form,numerical]
@@ -24,6 +25,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 FLOOR = "import jax, jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
+IMPORT = "import fitting.cli"
 SCIPY_SCRIPT = """
 import sys, math, numpy as np
 sys.path.insert(0, {here!r}); sys.path.insert(0, {root!r})
@@ -62,12 +64,14 @@ def main(argv=None):
     py = sys.executable
     cli = [py, "-m", "fitting.cli", "fit", args.csv, "--quiet"]
     floor = min(wall([py, "-c", FLOOR]) for _ in range(args.repeat))
+    imports = min(wall([py, "-c", IMPORT]) for _ in range(args.repeat))
     scipy_s = min(
         wall([py, "-c", SCIPY_SCRIPT.format(here=HERE, root=ROOT, csv=args.csv)])
         for _ in range(args.repeat)
     )
     rows = [
         ("bare JAX process (floor)", floor, None),
+        ("the package's import alone (import fitting.cli)", imports, None),
         ("plain scipy script (numpy closed form + least_squares)", scipy_s, None),
     ]
     times = {}  # (method, optimizer, cache state) -> wall time
