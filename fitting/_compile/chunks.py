@@ -72,14 +72,10 @@ def summed(evaluate_chunk, pieces, n, bases=None):
     the chunks are dispatched together and fetched at the end. With bases, the residuals and J^T
     end with the priors' leaf."""
     priors = bases is not None
-    calls = (
-        (lambda Z: [evaluate_chunk(Z, b, d) for b, d in zip(bases, pieces)])
-        if priors
-        else (lambda Z: [evaluate_chunk(Z, d) for d in pieces])
-    )
+    arguments = list(zip(bases, pieces)) if priors else [(d,) for d in pieces]
 
     def evaluate_at(Z):
-        outs = jax.device_get(calls(Z))
+        outs = jax.device_get([evaluate_chunk(Z, *a) for a in arguments])
         H, g, cost = (sum(o[0][i] for o in outs) for i in range(3))
         r, T, aux = (in_row_order([o[1][i] for o in outs], n, priors and i < 2) for i in range(3))
         return (H, g, cost), (r, T, aux)

@@ -59,9 +59,9 @@ def _report(
     sd = np.sqrt(np.clip(np.diag(D @ cov_z @ D.T), 0, None))
     values = dict(zip(param.free, np.asarray(at["values"], dtype=np.float64)))
     omega = np.where(ok, np.asarray(at["omega"]), np.nan)
-    no_bars = _covariance.unknown_noise(observables, sigma_given, int(cells.sum()), rank)
+    why_no_bars = _covariance.unknown_noise(observables, sigma_given, int(cells.sum()), rank)
     std = {
-        n: float(s) if np.isfinite(s) and not u and not no_bars else math.nan
+        n: float(s) if np.isfinite(s) and not u and not why_no_bars else math.nan
         for n, s, u in zip(param.free, sd, lost)
     }
     residuals = {o: r[j] for j, o in enumerate(observables)}
@@ -112,7 +112,7 @@ def _report(
         aic=aic,
         bic=bic,
         n_params=rank,
-        notes=_notes(values, std, omega, rank, ctx, at_bound, no_bars),
+        notes=_notes(values, std, omega, rank, ctx, at_bound, why_no_bars),
         converged=converged,
         status=status,
         residuals=residuals,
@@ -125,11 +125,11 @@ def _report(
     )
 
 
-def _notes(values, std, omega, rank, ctx, at_bound, no_bars) -> tuple:
+def _notes(values, std, omega, rank, ctx, at_bound, why_no_bars) -> tuple:
     """Identifiability in words: how many combinations are determined, what would determine the rest
     (checked against the data and the fixed parameters: ``fitting._report.advice``), a parameter at
     its bound, and each parameter whose error bar is as large as itself (or undefined); or, where
-    no error bar can be estimated, why (``no_bars``)."""
+    no error bar can be estimated, why (``why_no_bars``)."""
     w = omega[np.isfinite(omega)]
     span = f"{w.min() / 1e3:.3g}-{w.max() / 1e3:.3g} krad/s" if w.size else "no valid row"
     out = [
@@ -142,9 +142,9 @@ def _notes(values, std, omega, rank, ctx, at_bound, no_bars) -> tuple:
             "to "
             f"determine the rest, {_advice.add_or_fix(ctx, [n for n in values if n != 'k_h'])}"
         )
-    out += [f"std errors: not estimated: {no_bars}"] if no_bars else []
+    out += [f"std errors: not estimated: {why_no_bars}"] if why_no_bars else []
     for n, s in std.items():
-        if not s < abs(values[n]) and not no_bars:
+        if not s < abs(values[n]) and not why_no_bars:
             why = (
                 f"the data span omega = {span} only"
                 if n.startswith(("tau", "alpha", "eta")) or "weights" in n

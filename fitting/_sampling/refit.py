@@ -24,10 +24,16 @@ def _resampled_data(rows, counts, obs, data, dtype):
     root = jnp.sqrt(counts.astype(dtype))
     d = jax.tree_util.tree_map(lambda a: a[..., rows], data)
     scale = d["scale"] / jnp.where(counts > 0, root, 1.0)[None]
-    d.update(mask=d["mask"] & (counts > 0)[None], scale=scale)
+    d.update(mask=_observed_slots(rows, counts, data), scale=scale)
     if obs is not None:
         d["obs"] = obs
     return d
+
+
+def _observed_slots(rows, counts, data):
+    """The observed cells of a resample's slots (bool, (n_obs, slots)): the rows' observed cells,
+    in slots of count > 0."""
+    return data["mask"][..., rows] & (counts > 0)[None]
 
 
 def _resampled_residuals(piece, base, data, observables, method, param, dtype):
@@ -45,7 +51,7 @@ def resampled_evaluation(leaves, base, data, observables, method, param, size):
     in a ``lax.scan`` (``fitting._compile.chunks``: its slots padded with slots of count 0 to whole
     chunks, the priors' part added once), so that a refit's memory is bounded by the chunk."""
     dtype = leaves["state"].dtype
-    observed = data["mask"][..., leaves["rows"]] & (leaves["counts"] > 0)[None]
+    observed = _observed_slots(leaves["rows"], leaves["counts"], data)
     n_res = jnp.maximum(jnp.sum(observed), 1).astype(dtype)
     m = leaves["rows"].shape[-1]
     if m <= size:
