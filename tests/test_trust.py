@@ -571,3 +571,42 @@ def test_one_row_without_sigmas_has_no_error_bars_and_with_sigmas_has_the_gauss_
     sd_log_E = math.sqrt(np.linalg.inv(J.T @ J)[0, 0])
     assert res.std_errors["E_storage"] / p["E_storage"] == pytest.approx(sd_log_E, rel=1e-4)
     assert not any(w.startswith("std errors") for w in res.identifiability.warnings)
+
+
+@pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
+def test_without_sigmas_the_noise_counts_only_the_fitted_parameters():
+    """Six rows of restitution and contact time with 1 % noise and no sigma columns: k_p is held,
+    so two parameters (E', tan_E) are fitted, and each observable's noise variance is its residual
+    sum of squares over n_j - 2 n_j / n degrees of freedom. The std error of E' is then the
+    Gauss-Newton one from central finite differences of the simulated observables in (ln E',
+    tan_E), with those variances; counting the held k_p as fitted makes it 5 % wider."""
+    rng = np.random.default_rng(3)
+    R = rng.uniform(0.002, 0.006, 6)
+    m, V = 4 / 3 * np.pi * R**3 * 7800, rng.uniform(0.3, 1.5, 6)
+    obs = {
+        k: v * (1 + 0.01 * rng.standard_normal(6))
+        for k, v in closed_form_normal_observations(R, m, V).items()
+    }
+    res = fitting.fit(fitting.Impacts.from_arrays(R, m, V, **obs), method=vi.ClosedForm())
+    assert "k_p" in res.held and res.converged
+    p = res.parameters
+
+    def observables(x):
+        r = vi.simulate(
+            vi.Material(math.exp(x[0]), x[1] * math.exp(x[0]), 12e6, 1.2e6, p["k_p"]),
+            vi.Scene(R, m, V),
+            method=vi.ClosedForm(),
+            tangential=False,
+        )
+        return np.stack([np.asarray(r.restitution), np.asarray(r.contact_time)])
+
+    x0, h = np.array([math.log(p["E_storage"]), p["E_loss"] / p["E_storage"]]), 1e-6
+    J = np.stack(
+        [(observables(x0 + h * e) - observables(x0 - h * e)) / (2 * h) for e in np.eye(2)], axis=-1
+    )  # (observable, row, parameter)
+    pred = observables(x0)
+    measured = np.stack([obs["restitution"], obs["contact_time"]])
+    s2 = np.sum((pred - measured) ** 2, axis=1) / (6 - 2 * 6 / 12)
+    info = sum(J[j].T @ J[j] / s2[j] for j in range(2))
+    sd_log_E = math.sqrt(np.linalg.inv(info)[0, 0])
+    assert res.std_errors["E_storage"] / p["E_storage"] == pytest.approx(sd_log_E, rel=1e-3)

@@ -23,18 +23,18 @@ from .._solver.solvers import RESULTS
 from .._uncertainty import covariance as _covariance
 from .._uncertainty.determined import determined
 from .problem import _fitted_scenes, _without_friction
-from .status import _at_bound, _at_noise_floor, _k_p_warnings, _status_text
+from .status import _at_bound, _at_noise_floor, _k_p_warnings, _left_out, _status_text
 
 
-def _cell_weights(problem, at) -> np.ndarray:
+def _cell_weights(problem, at, n_fitted) -> np.ndarray:
     """The inverse noise variance of every cell (n_obs * n_rows,), 0 where not observed or invalid
-    at the
-    optimum: 1 with sigma columns, else the observable's own residual variance (``_covariance``)."""
+    at the optimum: 1 with sigma columns, else the observable's own residual variance over its
+    degrees of freedom with the n_fitted parameters (``_covariance``)."""
     n_obs = len(problem.observables)
     state = np.rint(at["status"]).astype(int)
     cells = np.asarray(problem.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, np.asarray(at["r"]).reshape(n_obs, -1), np.nan)
-    s2 = _covariance.observable_variances(r, cells, _sigma_given(problem), len(problem.param.free))
+    s2 = _covariance.observable_variances(r, cells, _sigma_given(problem), n_fitted)
     return np.repeat(1.0 / s2, r.shape[1]) * cells.reshape(-1)
 
 
@@ -90,12 +90,14 @@ def _report(
     at, best, loss = _optimum(pr, run, for_derivatives(user_method, pr.impacts.n_rows))
     state = np.rint(at["status"]).astype(int)
     invalid = _row_issues(impacts, kept, state)
-    weights = _cell_weights(pr, at)
+    left_out = _left_out(pr, {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])})
+    n_fitted = len(pr.param.free) - len(left_out)
+    weights = _cell_weights(pr, at, n_fitted)
     noise_floor = _at_noise_floor(pr, at, weights, user_method)
     result, status = _status_text(
         run, best, tol, max_steps, g.runaway, invalid, len(kept), noise_floor
     )
-    est = _estimates(pr, at, run, best, g, state, weights, held)
+    est = _estimates(pr, at, run, best, g, state, weights, held, left_out)
     n_obs = len(pr.observables)
     cells = np.asarray(pr.data["mask"]) & (state == 0)[None, :]
     r = np.where(cells, at["r"].reshape(n_obs, -1), np.nan)
@@ -104,7 +106,7 @@ def _report(
     goodness = _goodness.assess(
         residuals_,
         sigma_given,
-        len(pr.param.free) - len(held),
+        n_fitted,
         _goodness.covariates(pr.impacts),
         approximate_method=user_method.approximate,
         unreachable=() if dropped else unreachable,
@@ -165,11 +167,11 @@ def _linearization(pr, at, kept) -> dict:
     }
 
 
-def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
+def _estimates(pr, at, run, best, g, state, weights, held, left_out) -> dict:
     """The parameters at the optimum and what the data determine of them: "values", "std" and "corr"
     (standard errors and correlations of the determined ones), "ident" (``Identifiability``),
     "fixed" (as listed: a friction only where the user fixed it), "at_bound", "log_covariance" and
-    "sources"."""
+    "sources". left_out: the free slots not estimated (``_left_out``)."""
     names = [PARAMETERS[i] for i in _covariance.slot_parameters(at["dlogp_dz"], pr.param.free)]
     values = {n: float(v) for n, v in zip(PARAMETERS, at["parameters"])}
     moved = pr.param.moved(pr.base)
@@ -178,12 +180,9 @@ def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
     )
     limit = pr.constraints.deformation_limit
     at_bound = _at_bound(values, pr.param, names, at["deformation_ratio"], state == 0, limit)
-    free = pr.param.free
-    left_out = [i for i, s in enumerate(free) if bool(pr.base["hold"][s]["held"])]
-    left_out += [free.index(pr.param.k_p_slot)] if "k_p" in at_bound and "k_p" in names else []
     det = determined(
         at,
-        free,
+        pr.param.free,
         weights,
         prior_arrays(pr.priors)["weight"],
         left_out,
@@ -197,7 +196,7 @@ def _estimates(pr, at, run, best, g, state, weights, held) -> dict:
         for n in PARAMETERS
         if n in pr.structural_zero or (n not in fixed and n not in held and not ident.determined[n])
     }
-    unknown_noise = _unknown_noise(pr, weights, len(free) - len(left_out), ident.warnings)
+    unknown_noise = _unknown_noise(pr, weights, len(pr.param.free) - len(left_out), ident.warnings)
     no_bars = set(PARAMETERS) - set(fixed) if unknown_noise else set()
     std, corr = _covariance.standard_errors(
         det.log_covariance, values, undetermined | set(held) | no_bars, fixed

@@ -22,7 +22,7 @@ from .._solver.base import RESULTS
 from .globalization import candidates, rank_candidates
 from .problem import _every_slot_moves
 from .report import _cell_weights, _optimum
-from .status import AT_BOUND_RTOL
+from .status import _left_out
 
 
 def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
@@ -39,13 +39,9 @@ def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
             break
         values = dict(zip(PARAMETERS, np.asarray(at["parameters"], float)))
         free = problem.param.free
-        left_out = [free.index(s) for s in slots]
-        left_out += (
-            [free.index(problem.param.k_p_slot)] if _k_p_at_bound(values, problem.param) else []
-        )
-        I = _hold.information(
-            at, _cell_weights(problem, at), prior_arrays(problem.priors)["weight"]
-        )
+        left_out = _left_out(problem, values)
+        weights = _cell_weights(problem, at, len(free) - len(left_out))
+        I = _hold.information(at, weights, prior_arrays(problem.priors)["weight"])
         v, move, spread = _hold.loose_direction(I, at["dlogp_dz"], left_out)
         name, slot = (None, None) if v is None else _hold.parameter_to_hold(move, free, slots)
         if name is None:
@@ -85,12 +81,6 @@ def _hold_undetermined(problem, run, method, optimizer, g, kw) -> tuple:
 def _all_valid(problem, run, method) -> bool:
     at, best, loss = _optimum(problem, run, method)
     return bool(np.isfinite(loss[best]) and not np.any(np.rint(at["status"]) != 0))
-
-
-def _k_p_at_bound(values, param) -> bool:
-    return param.k_p_bounds is not None and any(
-        abs(values["k_p"] - b) <= AT_BOUND_RTOL * b for b in param.k_p_bounds
-    )
 
 
 def _parameters_at(z, problem):

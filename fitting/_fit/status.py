@@ -94,6 +94,25 @@ def _invalid_text(invalid, n_rows, gnorm, steps) -> str:
 AT_BOUND_RTOL = 1e-3  # a fitted k_p within this of a bound is reported at that bound
 
 
+def _k_p_at_bound(values, param) -> bool:
+    """Whether a bounded k_p sits at one of its bounds (within AT_BOUND_RTOL)."""
+    return param.k_p_bounds is not None and any(
+        abs(values["k_p"] - b) <= AT_BOUND_RTOL * b for b in param.k_p_bounds
+    )
+
+
+def _left_out(problem, values) -> list:
+    """The free slots (by index) that the fit does not estimate: the held ones (``base["hold"]``)
+    and a free k_p at one of its bounds, whose value is the bound's. The fitted parameters, the k
+    of every degree-of-freedom count in the report, are the other free slots."""
+    free = problem.param.free
+    out = [i for i, s in enumerate(free) if bool(problem.base["hold"][s]["held"])]
+    k_p = problem.param.k_p_slot
+    if k_p in free and free.index(k_p) not in out and _k_p_at_bound(values, problem.param):
+        out.append(free.index(k_p))
+    return out
+
+
 def _at_bound(values, param, names, ratio, valid, limit) -> dict:
     """name -> the bound, in words, of a free parameter that sits at one (within AT_BOUND_RTOL): k_p
     at one of its bounds; E' (the stiffness k_p E') where the deepest valid row's max_compression /
