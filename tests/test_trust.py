@@ -532,14 +532,20 @@ def _one_closed_form_row(sigma):
     return fitting.Impacts.from_arrays(R, m, V, sigma=sig, **obs), (R, m, V)
 
 
-def _log_observables(E, tan_E, k_p, scene):
+def _normal_observables(E, tan_E, k_p, scene):
+    """Closed-form restitution and contact time, (2, rows), at E' [Pa], tan_E, k_p and the scene
+    (R, m, V)."""
     r = vi.simulate(
         vi.Material(E, tan_E * E, 12e6, 1.2e6, k_p),
         vi.Scene(*scene),
         method=vi.ClosedForm(),
         tangential=False,
     )
-    return np.log([float(r.restitution[0]), float(r.contact_time[0])])
+    return np.stack([np.asarray(r.restitution), np.asarray(r.contact_time)])
+
+
+def _log_observables(E, tan_E, k_p, scene):
+    return np.log(_normal_observables(E, tan_E, k_p, scene)[:, 0])
 
 
 @pytest.mark.filterwarnings("ignore::fitting.ClosedFormBiasWarning")
@@ -592,13 +598,7 @@ def test_without_sigmas_the_noise_counts_only_the_fitted_parameters():
     p = res.parameters
 
     def observables(x):
-        r = vi.simulate(
-            vi.Material(math.exp(x[0]), x[1] * math.exp(x[0]), 12e6, 1.2e6, p["k_p"]),
-            vi.Scene(R, m, V),
-            method=vi.ClosedForm(),
-            tangential=False,
-        )
-        return np.stack([np.asarray(r.restitution), np.asarray(r.contact_time)])
+        return _normal_observables(math.exp(x[0]), x[1], p["k_p"], (R, m, V))
 
     x0, h = np.array([math.log(p["E_storage"]), p["E_loss"] / p["E_storage"]]), 1e-6
     J = np.stack(

@@ -94,11 +94,9 @@ def _invalid_text(invalid, n_rows, gnorm, steps) -> str:
 AT_BOUND_RTOL = 1e-3  # a fitted k_p within this of a bound is reported at that bound
 
 
-def _k_p_at_bound(values, param) -> bool:
-    """Whether a bounded k_p sits at one of its bounds (within AT_BOUND_RTOL)."""
-    return param.k_p_bounds is not None and any(
-        abs(values["k_p"] - b) <= AT_BOUND_RTOL * b for b in param.k_p_bounds
-    )
+def _k_p_bounds_at(k_p, k_p_bounds) -> tuple:
+    """The bounds of k_p (``k_p_bounds``; None: unbounded) that it sits at, within AT_BOUND_RTOL."""
+    return tuple(b for b in k_p_bounds or () if abs(k_p - b) <= AT_BOUND_RTOL * b)
 
 
 def _left_out(problem, values) -> list:
@@ -108,7 +106,8 @@ def _left_out(problem, values) -> list:
     free = problem.param.free
     out = [i for i, s in enumerate(free) if bool(problem.base["hold"][s]["held"])]
     k_p = problem.param.k_p_slot
-    if k_p in free and free.index(k_p) not in out and _k_p_at_bound(values, problem.param):
+    at_bound = _k_p_bounds_at(values["k_p"], problem.param.k_p_bounds)
+    if k_p in free and free.index(k_p) not in out and at_bound:
         out.append(free.index(k_p))
     return out
 
@@ -119,10 +118,9 @@ def _at_bound(values, param, names, ratio, valid, limit) -> dict:
     radius (``ratio``) is at the deformation limit, which then sets the stiffness instead of the
     data."""
     out = {}
-    if "k_p" in names and param.k_p_bounds is not None:
-        v = values["k_p"]
+    if "k_p" in names:
         out.update(
-            {"k_p": f"its bound {b:g}" for b in param.k_p_bounds if abs(v - b) <= AT_BOUND_RTOL * b}
+            {"k_p": f"its bound {b:g}" for b in _k_p_bounds_at(values["k_p"], param.k_p_bounds)}
         )
     ratio = np.asarray(ratio, float)[np.asarray(valid)]
     stiff = next((n for n in ("E_storage", "k_p") if n in names and n not in out), None)
@@ -163,15 +161,12 @@ def _k_p_warnings(run, best, values, k_p_free, g, k_p_bounds=None) -> list:
     lower-loss candidate, and a k_p at one of its bounds."""
     out = []
     lo, hi = g.k_p_range
-    for b in (k_p_bounds or ()) if k_p_free else ():
-        if abs(values["k_p"] - b) <= AT_BOUND_RTOL * b:
-            out.append(
-                f"k_p = {values['k_p']:.4g} sits at its bound {b:g}: the data would push it "
-                "further, "
-                "which a plausible contact does not do; the other parameters are fitted at that "
-                "bound. "
-                "Widen the bounds (--bounds k_p=LOW:HIGH) only with a reason."
-            )
+    for b in _k_p_bounds_at(values["k_p"], k_p_bounds) if k_p_free else ():
+        out.append(
+            f"k_p = {values['k_p']:.4g} sits at its bound {b:g}: the data would push it further, "
+            "which a plausible contact does not do; the other parameters are fitted at that bound. "
+            "Widen the bounds (--bounds k_p=LOW:HIGH) only with a reason."
+        )
     if k_p_free and not lo <= values["k_p"] <= hi:
         out.append(
             f"the fitted k_p = {values['k_p']:.3g} lies outside the plausible range {lo:g}-{hi:g}: "
